@@ -1,0 +1,71 @@
+"""Value types crossing the controller boundary. The runtime, the evaluation and log replay all build
+these, so the controllers never see MAVLink, sockets or clocks."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+REFERENCE_NAMES = ("roll_rate", "pitch_rate", "yaw_rate", "thrust", "roll", "pitch", "yaw")
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """What the controller knows at one tick (body FRD rates, ZYX Euler angles, estimated rotor speeds)."""
+
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    p_radps: float
+    q_radps: float
+    r_radps: float
+    rotor_omega_radps: np.ndarray  # estimated from the commands through the lag model (N,)
+
+    def is_finite(self) -> bool:
+        scalars = (self.roll_rad, self.pitch_rad, self.yaw_rad, self.p_radps, self.q_radps, self.r_radps)
+        return all(math.isfinite(v) for v in scalars) and bool(np.all(np.isfinite(self.rotor_omega_radps)))
+
+
+@dataclass(frozen=True)
+class Reference:
+    """What the controller is asked for. Rates in rad/s (body axes); thrust as a fraction of hover thrust.
+
+    Attitude targets (roll/pitch/yaw in rad) are optional; when set, an outer P loop turns them into rate
+    references (the rate loop stays the paper's controller).
+    """
+
+    roll_rate_radps: float = 0.0
+    pitch_rate_radps: float = 0.0
+    yaw_rate_radps: float = 0.0
+    thrust_frac: float = 1.0
+    roll_rad: float | None = None
+    pitch_rad: float | None = None
+    yaw_rad: float | None = None
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """Outcome of one controller evaluation, as a value (the supervisor decides what to do with it)."""
+
+    u_radps2: np.ndarray  # rotor-speed-squared setpoints (N,), (rad/s)^2, before the final guard
+    ok: bool
+    status: str  # e.g. "solved", "solved_inaccurate", "time_limit", "infeasible", "nonfinite", "exception"
+    iterations: int = 0
+    solve_time_s: float = 0.0  # as reported by the solver itself (no clock in controller code)
+    cost: float = float("nan")
+    slack_max: float = 0.0  # largest attitude-constraint slack used (rad), MPC only
+
+
+@dataclass(frozen=True)
+class Command:
+    """What leaves the supervisor: guarded motor commands plus why they are what they are."""
+
+    u_radps2: np.ndarray  # clamped to [0, omega_max^2], always finite (N,)
+    motor_cmd_norm: np.ndarray  # c = sqrt(u)/omega_max in [0, 1] (N,)
+    mode: str  # "mpc", "lqr" or "failsafe"
+    reason: str  # why this mode this tick ("ok", "mpc:time_limit", "mpc:exception", ...)
+    solve: SolveResult
+    clamped: bool = False  # the guard had to clamp (the controller asked for something out of range)
+    extra: dict = field(default_factory=dict)
