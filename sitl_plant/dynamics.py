@@ -1,0 +1,453 @@
+"""The plant: nonlinear 6-DOF multirotor dynamics, integrated with RK4 at the physics rate.
+
+Pure: no sockets, no clock; time is the simulated ``t_ns`` the caller advances with :meth:`Plant.step`.
+This is an implementation of THE PHYSICS of the project independent of ``vtol_companion.model`` (it
+shares only the airframe file). State: NED position and velocity, quaternion [w, x, y, z] body->NED,
+body rates (FRD), rotor speeds.
+
+The hot path (``_derivative`` and the RK4 step) works on Python floats in lists: for a 17-element state
+numpy's per-call overhead costs more than the arithmetic, and the plant must run many times faster than
+real time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sitl_plant.disturbance import Disturbance, parse_disturbances
+from sitl_plant.rotation import euler_zyx_from_quat, quat_from_euler_zyx
+from vtol_companion.airframe import GRAVITY_MPS2, Airframe
+from vtol_companion.errors import ConfigError
+
+_N_RIGID = 13  # position 3, velocity 3, quaternion 4, body rates 3; rotor speeds follow
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Plant options. Noise standard deviations are per physics step (process) or per sample (sensor).
+
+    - ``process_noise_std``: i.i.d. N(0, std^2) added to the three body angular accelerations (rad/s^2) and
+      the three NED linear accelerations (m/s^2), drawn once per physics step and held over it.
+    - ``gyro_noise_std_radps``: added to each reported body rate (p, q, r) per measurement.
+    - ``attitude_noise_std_rad``: added to each reported Euler angle (roll, pitch, yaw) per measurement.
+    - ``disturbances``: a tuple of :class:`Disturbance` or a spec string (see ``sitl_plant.disturbance``).
+    - ``linear_drag``: airframe drag in N/(m/s); None takes the airframe file's value.
+    """
+
+    physics_rate_hz: float = 1000.0
+    process_noise_std: float = 0.0
+    gyro_noise_std_radps: float = 0.0
+    attitude_noise_std_rad: float = 0.0
+    seed: int = 0
+    disturbances: tuple[Disturbance, ...] = ()
+    linear_drag: float | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.disturbances, str):
+            object.__setattr__(self, "disturbances", parse_disturbances(self.disturbances))
+        else:
+            object.__setattr__(self, "disturbances", tuple(self.disturbances))
+        for d in self.disturbances:
+            if not isinstance(d, Disturbance):
+                raise ConfigError(f"PlantConfig.disturbances: expected Disturbance entries, got {d!r}")
+        rate = self.physics_rate_hz
+        if isinstance(rate, bool) or not isinstance(rate, int | float) or not math.isfinite(rate) or rate <= 0:
+            raise ConfigError(f"PlantConfig.physics_rate_hz must be a positive number, got {rate!r}")
+        if rate > 1e6:
+            raise ConfigError(f"PlantConfig.physics_rate_hz must be at most 1e6 Hz, got {rate!r}")
+        for name in ("process_noise_std", "gyro_noise_std_radps", "attitude_noise_std_rad"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+                raise ConfigError(f"PlantConfig.{name} must be a finite number >= 0, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"PlantConfig.seed must be an integer >= 0, got {self.seed!r}")
+        ld = self.linear_drag
+        if ld is not None and (
+            isinstance(ld, bool) or not isinstance(ld, int | float) or not math.isfinite(ld) or ld < 0
+        ):
+            raise ConfigError(f"PlantConfig.linear_drag must be None or a finite number >= 0, got {ld!r}")
+
+    @property
+    def physics_step_ns(self) -> int:
+        return max(1, round(1e9 / self.physics_rate_hz))
+
+
+@dataclass(frozen=True, eq=False)
+class PlantState:
+    """A snapshot of the plant (copies; mutating the arrays does not touch the plant)."""
+
+    t_ns: int
+    position_ned_m: np.ndarray
+    velocity_ned_mps: np.ndarray
+    quat_wxyz: np.ndarray  # body -> NED, unit norm
+    omega_body_radps: np.ndarray  # p, q, r
+    rotor_omega_radps: np.ndarray
+
+    @property
+    def euler_zyx_rad(self) -> tuple[float, float, float]:
+        """(roll, pitch, yaw) in rad."""
+        w, x, y, z = (float(v) for v in self.quat_wxyz)
+        return euler_zyx_from_quat(w, x, y, z)
+
+    @property
+    def altitude_m(self) -> float:
+        return -float(self.position_ned_m[2])
+
+    @classmethod
+    def from_euler(
+        cls,
+        *,
+        t_ns: int = 0,
+        position_ned_m: Any = (0.0, 0.0, 0.0),
+        velocity_ned_mps: Any = (0.0, 0.0, 0.0),
+        euler_zyx_rad: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        omega_body_radps: Any = (0.0, 0.0, 0.0),
+        rotor_omega_radps: Any = (),
+    ) -> PlantState:
+        """Build a state from (roll, pitch, yaw) instead of a quaternion."""
+        return cls(
+            t_ns=int(t_ns),
+            position_ned_m=np.array(position_ned_m, dtype=float),
+            velocity_ned_mps=np.array(velocity_ned_mps, dtype=float),
+            quat_wxyz=np.array(quat_from_euler_zyx(*euler_zyx_rad), dtype=float),
+            omega_body_radps=np.array(omega_body_radps, dtype=float),
+            rotor_omega_radps=np.array(rotor_omega_radps, dtype=float),
+        )
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the plant's sensors report: attitude and rates with sensor noise; position/velocity exact."""
+
+    t_ns: int
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    p_radps: float
+    q_radps: float
+    r_radps: float
+    quat_wxyz: tuple[float, float, float, float]  # consistent with the (noisy) Euler angles
+    position_ned_m: tuple[float, float, float]
+    velocity_ned_mps: tuple[float, float, float]
+
+
+def _make_derivative(af: Airframe, linear_drag: float):
+    """Build f(x, w_sp, ext) -> dx/dt with every airframe constant bound as a local (fast lookups).
+
+    ext = (torque_body_Nm[3], force_ned_N[3], wind_ned_mps[3], noise_ang_accel[3], noise_lin_accel[3]),
+    flattened to 15 floats.
+    """
+    m_inv = 1.0 / af.mass_kg
+    kT = af.k_thrust_N_per_radps2
+    kQ = af.k_torque_Nm_per_radps2
+    kH = af.k_hub_N_per_radps_mps
+    Ir = af.rotor_inertia_kgm2
+    inv_tau = 1.0 / af.rotor_time_constant_s
+    cd = float(linear_drag)
+    g = GRAVITY_MPS2
+    (I00, I01, I02), (I10, I11, I12), (I20, I21, I22) = (tuple(float(v) for v in row) for row in af.inertia_kgm2)
+    J = np.linalg.inv(af.inertia)
+    (J00, J01, J02), (J10, J11, J12), (J20, J21, J22) = (tuple(float(v) for v in row) for row in J)
+    rotors = tuple(
+        (float(r.position_m_frd[0]), float(r.position_m_frd[1]), float(r.position_m_frd[2]), float(r.spin_sign_z_frd))
+        for r in af.rotors
+    )
+
+    def derivative(x: list[float], w_sp: list[float], ext: tuple[float, ...]) -> list[float]:
+        _, _, _, vn, ve, vd, qw, qx, qy, qz, p, q, r = x[:_N_RIGID]
+        tx, ty, tz, fn, fe, fd, wn, we, wd, np_, nq, nr, nn, ne, nd = ext
+        # R_body2ned from the quaternion (rows r0*, r1*, r2*)
+        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        r01 = 2.0 * (qx * qy - qw * qz)
+        r02 = 2.0 * (qx * qz + qw * qy)
+        r10 = 2.0 * (qx * qy + qw * qz)
+        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        r12 = 2.0 * (qy * qz - qw * qx)
+        r20 = 2.0 * (qx * qz - qw * qy)
+        r21 = 2.0 * (qy * qz + qw * qx)
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        # air-relative velocity in body axes (R_ned2body = R_body2ned^T); only x, y matter for the hub force
+        an, ae, ad = vn - wn, ve - we, vd - wd
+        ub = r00 * an + r10 * ae + r20 * ad
+        vb = r01 * an + r11 * ae + r21 * ad
+        Fx = Fy = Fz = 0.0
+        Mx, My, Mz = tx, ty, tz
+        hz = 0.0  # sum s_i * Omega_i (rotor angular momentum / I_r along body z)
+        sdw = 0.0  # sum s_i * dOmega_i/dt
+        dW = []
+        for (rx, ry, rz, s), Wi, Wsi in zip(rotors, x[_N_RIGID:], w_sp, strict=True):
+            w2 = Wi * Wi
+            fz = -kT * w2  # thrust along -z_b
+            kw = -kH * Wi  # hub force: in-plane part of the hub's air velocity (z_b = (0, 0, 1) in body)
+            fx = kw * (ub + q * rz - r * ry)
+            fy = kw * (vb + r * rx - p * rz)
+            Fx += fx
+            Fy += fy
+            Fz += fz
+            Mx += ry * fz - rz * fy
+            My += rz * fx - rx * fz
+            Mz += rx * fy - ry * fx - s * kQ * w2  # lever arm plus reaction torque
+            hz += s * Wi
+            d = (Wsi - Wi) * inv_tau
+            dW.append(d)
+            sdw += s * d
+        # I omega_dot = M - omega x (I omega + h_r) - I_r * sum(s dOmega) z_b
+        Lx = I00 * p + I01 * q + I02 * r
+        Ly = I10 * p + I11 * q + I12 * r
+        Lz = I20 * p + I21 * q + I22 * r + Ir * hz
+        bx = Mx - (q * Lz - r * Ly)
+        by = My - (r * Lx - p * Lz)
+        bz = Mz - (p * Ly - q * Lx) - Ir * sdw
+        pd = J00 * bx + J01 * by + J02 * bz + np_
+        qd = J10 * bx + J11 * by + J12 * bz + nq
+        rd = J20 * bx + J21 * by + J22 * bz + nr
+        # m dv/dt = R (F_body) + m g z_ned - c_drag (v - wind) + external force
+        dvn = (r00 * Fx + r01 * Fy + r02 * Fz + fn - cd * an) * m_inv + nn
+        dve = (r10 * Fx + r11 * Fy + r12 * Fz + fe - cd * ae) * m_inv + ne
+        dvd = (r20 * Fx + r21 * Fy + r22 * Fz + fd - cd * ad) * m_inv + g + nd
+        # q_dot = 1/2 q (x) (0, omega)
+        dqw = 0.5 * (-qx * p - qy * q - qz * r)
+        dqx = 0.5 * (qw * p + qy * r - qz * q)
+        dqy = 0.5 * (qw * q - qx * r + qz * p)
+        dqz = 0.5 * (qw * r + qx * q - qy * p)
+        return [vn, ve, vd, dvn, dve, dvd, dqw, dqx, dqy, dqz, pd, qd, rd, *dW]
+
+    return derivative
+
+
+class Plant:
+    """The simulated vehicle. Drive it with :meth:`step`; read :attr:`state` or :meth:`measure`."""
+
+    def __init__(self, airframe: Airframe, config: PlantConfig | None = None) -> None:
+        self.airframe = airframe
+        self.config = config if config is not None else PlantConfig()
+        drag = airframe.linear_drag_N_per_mps if self.config.linear_drag is None else self.config.linear_drag
+        self.linear_drag_N_per_mps = float(drag)
+        self.n_rotors = airframe.n_rotors
+        self.physics_step_ns = self.config.physics_step_ns
+        self.rng = np.random.default_rng(self.config.seed)
+        self._f = _make_derivative(airframe, self.linear_drag_N_per_mps)
+        self._omega_max = airframe.omega_max_radps
+        self._kT = airframe.k_thrust_N_per_radps2
+        self._sigma = float(self.config.process_noise_std)
+        self._disturbances = self.config.disturbances
+        self._zero_ext = (0.0,) * 15
+        self._x: list[float] = []
+        self._t_ns = 0
+        self.on_ground = False
+        self.reset_ground()
+
+    @property
+    def seed(self) -> int:
+        return self.config.seed
+
+    @property
+    def t_ns(self) -> int:
+        return self._t_ns
+
+    def hover_command(self) -> np.ndarray:
+        """Normalised command c per rotor that holds level hover (Omega_sp = hover speed)."""
+        return np.full(self.n_rotors, self.airframe.hover_omega_radps / self._omega_max)
+
+    # -- resets and state access ---------------------------------------------------------------------------
+
+    def reset_ground(self, yaw_rad: float = 0.0) -> None:
+        """At rest on the ground (z = 0), level, rotors stopped; simulated time back to 0."""
+        qw, qx, qy, qz = quat_from_euler_zyx(0.0, 0.0, yaw_rad)
+        self._x = [0.0] * 6 + [qw, qx, qy, qz] + [0.0] * 3 + [0.0] * self.n_rotors
+        self._t_ns = 0
+        self.on_ground = True
+
+    def reset_hover(self, altitude_m: float = 10.0, yaw_rad: float = 0.0) -> None:
+        """Level hover at ``altitude_m`` above ground, at rest, rotors at hover speed; time back to 0."""
+        if not math.isfinite(altitude_m) or altitude_m <= 0:
+            raise ConfigError(f"hover altitude must be a positive number of metres, got {altitude_m!r}")
+        qw, qx, qy, qz = quat_from_euler_zyx(0.0, 0.0, yaw_rad)
+        w_h = self.airframe.hover_omega_radps
+        self._x = [0.0, 0.0, -float(altitude_m), 0.0, 0.0, 0.0, qw, qx, qy, qz, 0.0, 0.0, 0.0]
+        self._x += [w_h] * self.n_rotors
+        self._t_ns = 0
+        self.on_ground = False
+
+    @property
+    def state(self) -> PlantState:
+        x = self._x
+        return PlantState(
+            t_ns=self._t_ns,
+            position_ned_m=np.array(x[0:3]),
+            velocity_ned_mps=np.array(x[3:6]),
+            quat_wxyz=np.array(x[6:10]),
+            omega_body_radps=np.array(x[10:13]),
+            rotor_omega_radps=np.array(x[_N_RIGID:]),
+        )
+
+    def set_state(self, state: PlantState) -> None:
+        """Replace the whole state (the quaternion is normalised; rotor speeds must be within limits)."""
+        parts = {
+            "position_ned_m": 3,
+            "velocity_ned_mps": 3,
+            "quat_wxyz": 4,
+            "omega_body_radps": 3,
+            "rotor_omega_radps": self.n_rotors,
+        }
+        vals: dict[str, list[float]] = {}
+        for name, n in parts.items():
+            arr = np.asarray(getattr(state, name), dtype=float).ravel()
+            if arr.shape != (n,):
+                raise ConfigError(f"PlantState.{name} must have {n} elements, got shape {arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                raise ConfigError(f"PlantState.{name} must be finite, got {arr.tolist()}")
+            vals[name] = arr.tolist()
+        qn = math.sqrt(sum(v * v for v in vals["quat_wxyz"]))
+        if qn < 1e-9:
+            raise ConfigError(f"PlantState.quat_wxyz must be non-zero, got {vals['quat_wxyz']}")
+        w = vals["rotor_omega_radps"]
+        if min(w) < 0 or max(w) > self._omega_max:
+            raise ConfigError(f"PlantState.rotor_omega_radps must be within [0, {self._omega_max}], got {w}")
+        if isinstance(state.t_ns, bool) or not isinstance(state.t_ns, int | np.integer) or state.t_ns < 0:
+            raise ConfigError(f"PlantState.t_ns must be an integer >= 0, got {state.t_ns!r}")
+        self._x = (
+            vals["position_ned_m"]
+            + vals["velocity_ned_mps"]
+            + [v / qn for v in vals["quat_wxyz"]]
+            + vals["omega_body_radps"]
+            + w
+        )
+        self._t_ns = int(state.t_ns)
+        self.on_ground = self._x[2] >= 0.0
+
+    # -- integration ---------------------------------------------------------------------------------------
+
+    def step(self, motor_cmd_norm: Any, duration_ns: int) -> PlantState:
+        """Hold the normalised motor commands c (clamped to [0, 1]) for ``duration_ns``; return the state.
+
+        The time is integrated in physics steps of ``physics_step_ns``; a remainder shorter than one step
+        is integrated as one shorter step, so ``t_ns`` advances by exactly ``duration_ns``.
+        """
+        w_sp = self._setpoints(motor_cmd_norm)
+        if isinstance(duration_ns, bool) or not isinstance(duration_ns, int | np.integer) or duration_ns < 0:
+            raise ConfigError(f"step duration_ns must be an integer >= 0, got {duration_ns!r}")
+        remaining = int(duration_ns)
+        h_ns = self.physics_step_ns
+        while remaining > 0:
+            dt = h_ns if remaining >= h_ns else remaining
+            self._physics_step(w_sp, dt)
+            remaining -= dt
+        return self.state
+
+    def _setpoints(self, motor_cmd_norm: Any) -> list[float]:
+        try:
+            cmd = [float(c) for c in motor_cmd_norm]
+        except (TypeError, ValueError):
+            raise ConfigError(f"motor command must be a sequence of numbers, got {motor_cmd_norm!r}") from None
+        if len(cmd) != self.n_rotors:
+            raise ConfigError(f"motor command must have {self.n_rotors} entries (one per rotor), got {len(cmd)}")
+        om = self._omega_max
+        out = []
+        for c in cmd:
+            if not math.isfinite(c):
+                raise ConfigError(f"motor command must be finite, got {cmd}")
+            out.append((0.0 if c < 0.0 else 1.0 if c > 1.0 else c) * om)
+        return out
+
+    def _external(self, t_ns: int) -> tuple[float, ...]:
+        """Disturbances active at t_ns and this step's process noise, as the 15 ext floats."""
+        if not self._disturbances and self._sigma == 0.0:
+            return self._zero_ext
+        ext = [0.0] * 15
+        offsets = {"torque_body_Nm": 0, "force_ned_N": 3, "wind_ned_mps": 6}
+        for d in self._disturbances:
+            if d.active(t_ns):
+                ext[offsets[d.kind] + d.axis] += d.value
+        if self._sigma > 0.0:
+            ext[9:15] = self.rng.normal(0.0, self._sigma, 6).tolist()
+        return tuple(ext)
+
+    def _physics_step(self, w_sp: list[float], dt_ns: int) -> None:
+        f = self._f
+        x = self._x
+        ext = self._external(self._t_ns)
+        h = dt_ns * 1e-9
+        h2 = 0.5 * h
+        k1 = f(x, w_sp, ext)
+        k2 = f([a + h2 * b for a, b in zip(x, k1, strict=True)], w_sp, ext)
+        k3 = f([a + h2 * b for a, b in zip(x, k2, strict=True)], w_sp, ext)
+        k4 = f([a + h * b for a, b in zip(x, k3, strict=True)], w_sp, ext)
+        h6 = h / 6.0
+        xn = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+        # keep the quaternion on the unit sphere (RK4 drifts off it slowly)
+        qw, qx, qy, qz = xn[6:10]
+        inv_n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        xn[6:10] = [qw * inv_n, qx * inv_n, qy * inv_n, qz * inv_n]
+        om = self._omega_max
+        for i in range(_N_RIGID, len(xn)):
+            w = xn[i]
+            if w < 0.0:
+                xn[i] = 0.0
+            elif w > om:
+                xn[i] = om
+        self._x = xn
+        self._t_ns += dt_ns
+        self._ground_contact(ext)
+
+    def _ground_contact(self, ext: tuple[float, ...]) -> None:
+        """The ground (z = 0) is a floor: no penetration; resting (no bounce) while thrust cannot lift."""
+        x = self._x
+        if x[2] < 0.0:
+            self.on_ground = False
+            return
+        x[2] = 0.0
+        if x[5] > 0.0:
+            x[5] = 0.0
+        qw, qx, qy, qz = x[6:10]
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        thrust = self._kT * sum(w * w for w in x[_N_RIGID:])
+        down_accel = GRAVITY_MPS2 + (ext[5] - thrust * r22) / self.airframe.mass_kg
+        if down_accel >= 0.0:
+            # Resting on the landing gear: the ground's reaction stops all motion and levels the frame
+            # (keeping the heading), as skids do; this is what "on the ground, disarmed" looks like.
+            _, _, yaw = euler_zyx_from_quat(qw, qx, qy, qz)
+            x[3:6] = [0.0, 0.0, 0.0]
+            x[6:10] = list(quat_from_euler_zyx(0.0, 0.0, yaw))
+            x[10:13] = [0.0, 0.0, 0.0]
+            self.on_ground = True
+        else:
+            self.on_ground = False
+
+    # -- sensors -------------------------------------------------------------------------------------------
+
+    def measure(self) -> Measurement:
+        """Attitude and body rates with sensor noise (per call: gyro std, attitude std); exact position."""
+        x = self._x
+        roll, pitch, yaw = euler_zyx_from_quat(*x[6:10])
+        p, q, r = x[10:13]
+        cfg = self.config
+        if cfg.gyro_noise_std_radps > 0.0:
+            n = self.rng.normal(0.0, cfg.gyro_noise_std_radps, 3).tolist()
+            p, q, r = p + n[0], q + n[1], r + n[2]
+        if cfg.attitude_noise_std_rad > 0.0:
+            n = self.rng.normal(0.0, cfg.attitude_noise_std_rad, 3).tolist()
+            roll, pitch = roll + n[0], pitch + n[1]
+            yaw = math.remainder(yaw + n[2], 2.0 * math.pi)
+            quat = quat_from_euler_zyx(roll, pitch, yaw)
+        else:
+            quat = (x[6], x[7], x[8], x[9])
+        return Measurement(
+            t_ns=self._t_ns,
+            roll_rad=roll,
+            pitch_rad=pitch,
+            yaw_rad=yaw,
+            p_radps=p,
+            q_radps=q,
+            r_radps=r,
+            quat_wxyz=quat,
+            position_ned_m=(x[0], x[1], x[2]),
+            velocity_ned_mps=(x[3], x[4], x[5]),
+        )
+
+
+__all__ = ["Measurement", "Plant", "PlantConfig", "PlantState"]

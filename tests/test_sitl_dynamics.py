@@ -1,0 +1,272 @@
+"""The SITL plant's physics, checked against hand-derived predictions (no controller code involved)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sitl_plant.disturbance import Disturbance, parse_disturbances
+from sitl_plant.dynamics import Plant, PlantConfig, PlantState
+from sitl_plant.rotation import euler_zyx_from_quat, quat_from_euler_zyx
+from vtol_companion.airframe import GRAVITY_MPS2, load_airframe
+from vtol_companion.errors import ConfigError
+
+MS = 1_000_000
+
+
+@pytest.fixture(scope="module")
+def f450():
+    return load_airframe("f450")
+
+
+def _hover_with_rotors(af, w, physics_rate_hz=1000.0, **cfg):
+    """A plant hovering at 10 m whose rotors already spin at w (so there is no rotor acceleration)."""
+    plant = Plant(af, PlantConfig(physics_rate_hz=physics_rate_hz, **cfg))
+    plant.set_state(PlantState.from_euler(position_ned_m=(0, 0, -10), rotor_omega_radps=w))
+    return plant
+
+
+def test_hover_command_holds_attitude_and_position_for_10_s(f450):
+    plant = Plant(f450, PlantConfig())
+    plant.reset_hover(altitude_m=10.0)
+    cmd = plant.hover_command()
+    for _ in range(2500):
+        s = plant.step(cmd, 4 * MS)
+    assert s.t_ns == 10_000_000_000
+    assert max(abs(a) for a in s.euler_zyx_rad) < 1e-9
+    assert np.max(np.abs(s.omega_body_radps)) < 1e-9
+    assert np.max(np.abs(s.position_ned_m - [0, 0, -10])) < 1e-6
+    assert np.allclose(s.rotor_omega_radps, f450.hover_omega_radps, rtol=1e-12)
+
+
+@pytest.mark.parametrize("airframe_name", ["f450", "f450-x"])
+def test_hover_command_is_an_equilibrium_for_both_layouts(airframe_name):
+    af = load_airframe(airframe_name)
+    plant = Plant(af)
+    plant.reset_hover(5.0)
+    s = plant.step(plant.hover_command(), 1000 * MS)
+    assert np.max(np.abs(s.omega_body_radps)) < 1e-9
+    assert abs(s.velocity_ned_mps[2]) < 1e-9
+
+
+def _initial_angular_accel(plant, cmd, window_ns=100_000):
+    """Body angular acceleration averaged over a short window, starting from rest."""
+    s = plant.step(cmd, window_ns)
+    return s.omega_body_radps / (window_ns * 1e-9)
+
+
+def test_differential_thrust_gives_predicted_roll_and_pitch_acceleration(f450):
+    # + layout: rotor 1 front, 2 right, 3 back, 4 left; L = kT l (W4^2 - W2^2), M = kT l (W1^2 - W3^2)
+    wh, dw = f450.hover_omega_radps, 20.0
+    l_m, kT = 0.225, f450.k_thrust_N_per_radps2
+    ixx, iyy = f450.inertia[0, 0], f450.inertia[1, 1]
+    w_roll = [wh, wh - dw, wh, wh + dw]  # left rotor faster: roll right (positive)
+    plant = _hover_with_rotors(f450, w_roll, physics_rate_hz=100_000.0)
+    acc = _initial_angular_accel(plant, np.array(w_roll) / f450.omega_max_radps)
+    expected = kT * l_m * ((wh + dw) ** 2 - (wh - dw) ** 2) / ixx
+    assert acc[0] > 0
+    assert acc[0] == pytest.approx(expected, rel=0.01)
+    assert abs(acc[1]) < 1e-3 * abs(acc[0])
+
+    w_pitch = [wh + dw, wh, wh - dw, wh]  # front rotor faster: pitch up (positive)
+    plant = _hover_with_rotors(f450, w_pitch, physics_rate_hz=100_000.0)
+    acc = _initial_angular_accel(plant, np.array(w_pitch) / f450.omega_max_radps)
+    expected = kT * l_m * ((wh + dw) ** 2 - (wh - dw) ** 2) / iyy
+    assert acc[1] > 0
+    assert acc[1] == pytest.approx(expected, rel=0.01)
+    assert abs(acc[0]) < 1e-3 * abs(acc[1])
+
+
+def test_reaction_torque_gives_predicted_yaw_acceleration(f450):
+    # N = kQ (-W1^2 + W2^2 - W3^2 + W4^2): the ccw rotors (2, 4) faster yaws the body right (positive)
+    wh, dw = f450.hover_omega_radps, 20.0
+    kQ, izz = f450.k_torque_Nm_per_radps2, f450.inertia[2, 2]
+    w = [wh - dw, wh + dw, wh - dw, wh + dw]
+    plant = _hover_with_rotors(f450, w, physics_rate_hz=100_000.0)
+    acc = _initial_angular_accel(plant, np.array(w) / f450.omega_max_radps)
+    expected = kQ * 2 * ((wh + dw) ** 2 - (wh - dw) ** 2) / izz
+    assert acc[2] > 0
+    assert acc[2] == pytest.approx(expected, rel=0.01)
+
+
+def test_accelerating_rotors_give_the_reaction_yaw_acceleration(f450):
+    # Speeding up the cw rotors (1, 3) from equal speeds: at that instant the reaction torques still
+    # cancel, and the only yaw torque is -I_r * sum(s_i dOmega_i/dt): the body yaws left (negative).
+    wh, step = f450.hover_omega_radps, 50.0
+    Ir, izz, tau = f450.rotor_inertia_kgm2, f450.inertia[2, 2], f450.rotor_time_constant_s
+    plant = _hover_with_rotors(f450, [wh] * 4, physics_rate_hz=1_000_000.0)
+    cmd = np.array([wh + step, wh, wh + step, wh]) / f450.omega_max_radps
+    acc = _initial_angular_accel(plant, cmd, window_ns=20_000)
+    expected = -Ir * (2 * step / tau) / izz
+    assert acc[2] < 0
+    assert acc[2] == pytest.approx(expected, rel=0.01)
+
+
+def test_rotor_reaches_63_percent_of_a_speed_step_after_tau(f450):
+    plant = Plant(f450)
+    plant.reset_hover()
+    w0 = f450.hover_omega_radps
+    w_sp = 0.9 * f450.omega_max_radps
+    cmd = np.full(4, 0.9)
+    tau_ns = round(f450.rotor_time_constant_s * 1e9)
+    s = plant.step(cmd, tau_ns)
+    frac = (s.rotor_omega_radps - w0) / (w_sp - w0)
+    assert np.allclose(frac, 1 - math.exp(-1), atol=1e-6)
+
+
+def test_rotor_speed_is_limited_to_omega_max_and_zero(f450):
+    plant = Plant(f450)
+    plant.reset_hover()
+    s = plant.step([2.0, 2.0, -1.0, -1.0], 2000 * MS)
+    assert np.all(s.rotor_omega_radps[:2] <= f450.omega_max_radps)
+    assert s.rotor_omega_radps[0] == pytest.approx(f450.omega_max_radps, rel=1e-6)
+    assert np.all(s.rotor_omega_radps[2:] >= 0)
+
+
+def test_on_the_ground_with_idle_motors_it_rests(f450):
+    plant = Plant(f450)
+    plant.reset_ground()
+    s = plant.step([0, 0, 0, 0], 2000 * MS)
+    assert s.position_ned_m.tolist() == [0.0, 0.0, 0.0]
+    assert s.velocity_ned_mps.tolist() == [0.0, 0.0, 0.0]
+    assert plant.on_ground
+
+
+def test_a_dropped_vehicle_falls_at_g_and_stops_on_the_ground(f450):
+    plant = Plant(f450)
+    plant.set_state(PlantState.from_euler(position_ned_m=(0, 0, -2.0), rotor_omega_radps=[0] * 4))
+    s = plant.step([0] * 4, 100 * MS)
+    assert s.velocity_ned_mps[2] == pytest.approx(GRAVITY_MPS2 * 0.1, rel=1e-9)
+    for _ in range(200):
+        s = plant.step([0] * 4, 10 * MS)
+        assert s.position_ned_m[2] <= 0.0
+    assert s.position_ned_m[2] == 0.0
+    assert s.velocity_ned_mps.tolist() == [0.0, 0.0, 0.0]
+
+
+def test_full_throttle_lifts_off_the_ground(f450):
+    plant = Plant(f450)
+    plant.reset_ground()
+    s = plant.step([1, 1, 1, 1], 1000 * MS)
+    assert s.altitude_m > 0.5
+    assert not plant.on_ground
+
+
+def test_process_noise_is_reproducible_with_a_seed(f450):
+    def run(seed):
+        plant = Plant(f450, PlantConfig(process_noise_std=0.2, gyro_noise_std_radps=0.01, seed=seed))
+        plant.reset_hover()
+        for _ in range(100):
+            plant.step(plant.hover_command(), 4 * MS)
+        return plant.state, plant.measure()
+
+    (a, ma), (b, mb), (c, _) = run(7), run(7), run(8)
+    assert np.array_equal(a.omega_body_radps, b.omega_body_radps)
+    assert np.array_equal(a.velocity_ned_mps, b.velocity_ned_mps)
+    assert ma == mb
+    assert not np.array_equal(a.omega_body_radps, c.omega_body_radps)
+
+
+def test_process_noise_has_the_configured_std_per_step(f450):
+    # One physics step from rest: the rate change is the held angular-acceleration noise times dt.
+    plant = Plant(f450, PlantConfig(process_noise_std=0.2, seed=3))
+    samples = []
+    for _ in range(2000):
+        plant.reset_hover()
+        s = plant.step(plant.hover_command(), 1 * MS)
+        samples.append(s.omega_body_radps / 1e-3)
+    std = np.std(np.array(samples), axis=0)
+    assert np.allclose(std, 0.2, rtol=0.08)
+
+
+def test_sensor_noise_enters_the_measurement_not_the_state(f450):
+    plant = Plant(f450, PlantConfig(gyro_noise_std_radps=0.05, attitude_noise_std_rad=0.01, seed=1))
+    plant.reset_hover()
+    ms = [plant.measure() for _ in range(2000)]
+    assert np.std([m.p_radps for m in ms]) == pytest.approx(0.05, rel=0.08)
+    assert np.std([m.roll_rad for m in ms]) == pytest.approx(0.01, rel=0.08)
+    assert np.all(plant.state.omega_body_radps == 0)
+
+
+def test_torque_step_disturbance_gives_its_angular_acceleration(f450):
+    plant = Plant(f450, PlantConfig(physics_rate_hz=100_000, disturbances="torque_roll=0.05@0.01"))
+    plant.reset_hover()
+    s = plant.step(plant.hover_command(), 10 * MS)
+    assert s.omega_body_radps[0] == 0.0
+    s = plant.step(plant.hover_command(), 100_000)
+    assert s.omega_body_radps[0] / 1e-4 == pytest.approx(0.05 / f450.inertia[0, 0], rel=1e-3)
+
+
+def test_torque_pulse_delivers_its_impulse(f450):
+    plant = Plant(f450, PlantConfig(disturbances="torque_yaw=0.2@0.1~0.02"))
+    plant.reset_hover()
+    s = plant.step(plant.hover_command(), 120 * MS)
+    # 0.2 N*m for 20 ms. Yawing moves each hub sideways at r*l, so the hub force damps the yaw rate with
+    # D = 4 kH W l^2 / Izz (about 0.2 1/s here): r(T) = (a / D) (1 - exp(-D T)) with a = 0.2 / Izz.
+    izz, l_m = f450.inertia[2, 2], 0.225
+    D = 4 * f450.k_hub_N_per_radps_mps * f450.hover_omega_radps * l_m**2 / izz
+    expected = (0.2 / izz) / D * (1 - math.exp(-D * 0.02))
+    assert s.omega_body_radps[2] == pytest.approx(expected, rel=1e-4)
+    s = plant.step(plant.hover_command(), 100 * MS)
+    assert s.omega_body_radps[2] == pytest.approx(expected * math.exp(-D * 0.1), rel=1e-4)
+
+
+def test_gust_pushes_downwind_through_the_hub_force(f450):
+    plant = Plant(f450, PlantConfig(disturbances="gust_north=3@0"))
+    plant.reset_hover()
+    s = plant.step(plant.hover_command(), 10 * MS)
+    expected_accel = 4 * f450.k_hub_N_per_radps_mps * f450.hover_omega_radps * 3.0 / f450.mass_kg
+    assert s.velocity_ned_mps[0] / 0.01 == pytest.approx(expected_accel, rel=0.02)
+
+
+def test_disturbance_spec_round_trip_and_errors():
+    ds = parse_disturbances("torque_roll=0.05@1.0, torque_yaw=0.2@1.0~0.02,gust_north=3@2.0~1.0")
+    assert ds == (
+        Disturbance("torque_roll", 0.05, 1_000_000_000),
+        Disturbance("torque_yaw", 0.2, 1_000_000_000, 20_000_000),
+        Disturbance("gust_north", 3.0, 2_000_000_000, 1_000_000_000),
+    )
+    assert parse_disturbances(",".join(d.to_spec() for d in ds)) == ds
+    assert parse_disturbances("") == ()
+    for bad, word in [
+        ("torque_rol=1@1", "torque_rol"),
+        ("torque_roll=x@1", "'x'"),
+        ("torque_roll=1", "@T"),
+        ("torque_roll=1@-1", "start"),
+        ("torque_roll=1@1~0", "duration"),
+        ("torque_roll", "NAME=VALUE"),
+        ("torque_roll=nan@1", "finite"),
+    ]:
+        with pytest.raises(ConfigError, match=word):
+            parse_disturbances(bad)
+
+
+def test_bad_inputs_raise_clear_errors(f450):
+    plant = Plant(f450)
+    with pytest.raises(ConfigError, match="4 entries"):
+        plant.step([0.5] * 3, MS)
+    with pytest.raises(ConfigError, match="finite"):
+        plant.step([0.5, 0.5, float("nan"), 0.5], MS)
+    with pytest.raises(ConfigError, match="duration_ns"):
+        plant.step([0.5] * 4, -1)
+    with pytest.raises(ConfigError, match="physics_rate_hz"):
+        PlantConfig(physics_rate_hz=0)
+    with pytest.raises(ConfigError, match="process_noise_std"):
+        PlantConfig(process_noise_std=-1)
+    with pytest.raises(ConfigError, match="rotor_omega_radps"):
+        plant.set_state(PlantState.from_euler(rotor_omega_radps=[0, 0, 0]))
+
+
+def test_odd_durations_advance_time_exactly(f450):
+    plant = Plant(f450)
+    plant.reset_hover()
+    s = plant.step(plant.hover_command(), 2_500_001)
+    assert s.t_ns == 2_500_001
+
+
+def test_quaternion_euler_round_trip():
+    for roll, pitch, yaw in [(0.1, -0.2, 0.3), (-1.0, 0.5, -2.9), (0.0, 0.0, math.pi - 1e-3)]:
+        got = euler_zyx_from_quat(*quat_from_euler_zyx(roll, pitch, yaw))
+        assert got == pytest.approx((roll, pitch, yaw), abs=1e-12)
