@@ -1,0 +1,89 @@
+"""JSON encoding of recorder payloads and the JSON Schema derived from a topic's first payload.
+
+Foxglove needs a ``jsonschema`` schema of ``"type": "object"`` for a ``json`` channel; deriving it from the
+first payload means callers never write schemas by hand. Values are made JSON-safe here (numpy scalars and
+arrays, bytes, tuples); non-finite floats become ``null`` because JSON has no NaN and Foxglove rejects it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+
+def _default(obj: Any) -> Any:
+    """json.dumps fallback for the non-JSON types the control loop naturally produces."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    if isinstance(obj, bytes | bytearray | memoryview):
+        return list(bytes(obj))
+    if isinstance(obj, set | frozenset):
+        return sorted(obj)
+    raise TypeError(f"value of type {type(obj).__name__} is not JSON-serialisable")
+
+
+def _sanitise(obj: Any) -> Any:
+    """Replace non-finite floats by None, recursively (slow path, used only when NaN/inf is present)."""
+    if isinstance(obj, float | np.floating):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _sanitise(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_sanitise(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _sanitise(obj.tolist())
+    return obj
+
+
+def encode_json(payload: dict) -> bytes:
+    """Serialise one payload to compact UTF-8 JSON (strict: NaN/inf written as null)."""
+    try:
+        text = json.dumps(payload, default=_default, allow_nan=False, separators=(",", ":"))
+    except ValueError:
+        # Fast path failed because of a non-finite float somewhere: sanitise and retry once.
+        text = json.dumps(_sanitise(payload), default=_default, allow_nan=False, separators=(",", ":"))
+    return text.encode("utf-8")
+
+
+def _type_of(value: Any) -> dict:
+    # bool before int: bool is a subclass of int in Python.
+    if isinstance(value, bool | np.bool_):
+        return {"type": "boolean"}
+    if isinstance(value, int | np.integer):
+        return {"type": "integer"}
+    if isinstance(value, float | np.floating):
+        # Non-finite floats are written as null, so the field is "number or null".
+        return {"type": ["number", "null"]}
+    if isinstance(value, str):
+        return {"type": "string"}
+    if isinstance(value, dict):
+        return object_schema(value)
+    if isinstance(value, list | tuple | np.ndarray | bytes | bytearray):
+        seq = list(value) if not isinstance(value, np.ndarray) else value.tolist()
+        out: dict = {"type": "array"}
+        if seq:
+            out["items"] = _type_of(seq[0])
+        return out
+    # None or anything else: leave the type open rather than guess wrongly.
+    return {}
+
+
+def object_schema(payload: dict, title: str | None = None) -> dict:
+    """A JSON Schema (``"type": "object"``) describing the keys and value types of ``payload``."""
+    schema: dict = {"type": "object", "properties": {str(k): _type_of(v) for k, v in payload.items()}}
+    if title:
+        schema["title"] = title
+    return schema
+
+
+def schema_bytes(payload: dict, title: str) -> bytes:
+    return json.dumps(object_schema(payload, title), separators=(",", ":"), sort_keys=True).encode("utf-8")

@@ -1,0 +1,512 @@
+"""MCAP flight recorder: the control loop enqueues, a writer thread serialises, compresses and writes.
+
+Design (DESIGN.md §5, notes/mcap.md):
+
+* Every public call made from the loop (:meth:`FlightRecorder.raw`, :meth:`~FlightRecorder.decoded`,
+  :meth:`~FlightRecorder.record`) only appends a tuple to a bounded deque. ``len()`` + ``append()`` never
+  block and never wait for the writer; when the deque is full the message is dropped and counted.
+* The writer thread pops in small batches (so it does not hold the GIL for long stretches while the loop
+  wants to run), does ``json.dumps`` and ``Writer.add_message``, closes the open chunk with
+  ``Writer.flush()`` about every ``flush_interval_ns`` (a SIGKILL loses at most ~1 s) and fsyncs every
+  ``fsync_interval_ns``. zstd compression releases the GIL.
+* The file is written as ``NAME.mcap.part`` and renamed to ``NAME.mcap`` after ``finish()``, so a file
+  without ``.part`` is always finished and indexed.
+* A disk error (ENOSPC, EIO, ...) never reaches the loop: the recorder marks itself failed, keeps the
+  error text in :meth:`stats`, stops writing, tries to finish what it has and the caller keeps flying.
+* ``/recorder/status`` (enqueued, written, dropped, high-water mark, bytes, error) is written every flush and
+  at close, so the log itself says how many messages it lacks.
+"""
+
+from __future__ import annotations
+
+import collections
+import errno
+import os
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+from vtol_companion import __version__
+from vtol_companion.errors import ConfigError, LogError
+from vtol_companion.recorder.schema import encode_json, schema_bytes
+
+RAW_TOPICS = {"rx": "/mavlink/rx", "tx": "/mavlink/tx"}
+RAW_ENCODING = "x-mavlink2"
+STATUS_TOPIC = "/recorder/status"
+PROFILE = ""  # no well-known MCAP profile fits MAVLink + JSON; Foxglove reads json channels without one
+LIBRARY = f"vtol-companion/{__version__}"
+
+_KIND_RAW = 0
+_KIND_JSON = 1
+_KIND_DECODED = 2
+
+_BATCH = 64  # items per GIL-holding burst of the writer thread (~0.3-0.6 ms of work)
+_POLL_S = 0.005  # writer wake-up period when idle
+_UINT32 = 1 << 32
+
+Opener = Callable[[Path], IO[bytes]]
+
+
+def _media_type(name: str) -> str:
+    suffix = name.rsplit(".", 1)[-1].lower() if "." in name else ""
+    return {
+        "toml": "application/toml",
+        "json": "application/json",
+        "txt": "text/plain",
+        "yaml": "application/yaml",
+        "yml": "application/yaml",
+    }.get(suffix, "application/octet-stream")
+
+
+def _default_clock() -> Callable[[], int]:
+    # Unix epoch anchored once and advanced by the monotonic clock (docs/conventions.md: Time).
+    anchor = time.time_ns() - time.monotonic_ns()
+    return lambda: anchor + time.monotonic_ns()
+
+
+def _describe(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.errno is not None:
+        name = errno.errorcode.get(exc.errno, str(exc.errno))
+        return f"{name}: {exc.strerror or exc}"
+    return f"{type(exc).__name__}: {exc}"
+
+
+class FlightRecorder:
+    """Record MAVLink frames, decoded messages and controller topics to one MCAP file.
+
+    Parameters
+    ----------
+    path
+        Final file name (``flight.mcap``); data goes to ``flight.mcap.part`` until :meth:`close`.
+    metadata
+        ``{name: {key: value}}`` string maps written as MCAP metadata records at :meth:`start`
+        (run config, airframe, software version, seed, ...).
+    attachments
+        ``{file_name: bytes}`` written as MCAP attachments at :meth:`start` (e.g. ``config.toml``).
+    queue_size
+        Bound of the in-memory queue; messages arriving while it is full are dropped and counted.
+    flush_interval_ns
+        How often the open chunk is closed and written (bounds the loss on SIGKILL) and the status written.
+    chunk_size
+        Uncompressed chunk size at which a chunk is closed even between flushes.
+    fsync_interval_ns
+        How often the file is fsynced (bounds the loss on power failure).
+    clock_ns
+        Clock for the recorder's own records (status, metadata time); default: Unix epoch anchored once and
+        advanced by the monotonic clock.
+    opener
+        Opens the ``.part`` file for binary writing (tests inject failing files); default ``open(p, "wb")``.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        metadata: dict[str, dict[str, str]] | None = None,
+        attachments: dict[str, bytes] | None = None,
+        queue_size: int = 65536,
+        flush_interval_ns: int = 1_000_000_000,
+        chunk_size: int = 256 * 1024,
+        fsync_interval_ns: int = 5_000_000_000,
+        clock_ns: Callable[[], int] | None = None,
+        opener: Opener | None = None,
+    ) -> None:
+        self.path = Path(path)
+        if self.path.name.endswith(".part"):
+            raise ConfigError(f"recorder path {str(self.path)!r}: must not end in .part (added while writing)")
+        self.part_path = self.path.with_name(self.path.name + ".part")
+        for name, value, low in (
+            ("queue_size", queue_size, 1),
+            ("flush_interval_ns", flush_interval_ns, 1_000_000),
+            ("chunk_size", chunk_size, 1024),
+            ("fsync_interval_ns", fsync_interval_ns, 1_000_000),
+        ):
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ConfigError(f"recorder {name}={value!r}: must be an integer >= {low}")
+        self._metadata = self._check_metadata(metadata or {})
+        self._attachments = self._check_attachments(attachments or {})
+        self._queue_size = queue_size
+        self._flush_interval_ns = flush_interval_ns
+        self._fsync_interval_ns = fsync_interval_ns
+        self._chunk_size = chunk_size
+        self._clock = clock_ns or _default_clock()
+        self._opener: Opener = opener or (lambda p: open(p, "wb"))  # noqa: SIM115 - closed by the writer thread
+
+        self._queue: collections.deque = collections.deque()
+        self._counter_lock = threading.Lock()  # producers only; held for a few increments, never for I/O
+        self._enqueued = 0
+        self._dropped = 0
+        self._high_water = 0
+        # Written by the writer thread only.
+        self._written = 0
+        self._errors = 0
+        self._bytes = 0
+        self._good_offset = 0  # end of the last complete record known to be in the file (after a flush)
+        self._error: str | None = None
+        self._failed = False
+        self._flush_supported = hasattr(Writer, "flush")
+        self._finished_ok = False
+
+        self._stream: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._accepting = False
+        self._closed = False
+        self._result: Path | None = None
+        self._channels: dict[str, int] = {}
+        self._sequences: dict[int, int] = {}
+        self._raw_schema_id = 0
+
+    # ------------------------------------------------------------------ validation
+    @staticmethod
+    def _check_metadata(metadata: dict) -> dict[str, dict[str, str]]:
+        if not isinstance(metadata, dict):
+            raise ConfigError(f"recorder metadata: expected a dict of dicts, got {type(metadata).__name__}")
+        out: dict[str, dict[str, str]] = {}
+        for name, record in metadata.items():
+            if not isinstance(name, str) or not isinstance(record, dict):
+                raise ConfigError(f"recorder metadata {name!r}: expected {{str: {{str: str}}}}")
+            for key, value in record.items():
+                if not isinstance(key, str) or not isinstance(value, str):
+                    raise ConfigError(f"recorder metadata {name}.{key}={value!r}: keys and values must be strings")
+            out[name] = dict(record)
+        return out
+
+    @staticmethod
+    def _check_attachments(attachments: dict) -> dict[str, bytes]:
+        if not isinstance(attachments, dict):
+            raise ConfigError(f"recorder attachments: expected a dict, got {type(attachments).__name__}")
+        out: dict[str, bytes] = {}
+        for name, data in attachments.items():
+            if not isinstance(name, str) or not name:
+                raise ConfigError(f"recorder attachment name {name!r}: must be a non-empty string")
+            if isinstance(data, str):
+                data = data.encode("utf-8")
+            if not isinstance(data, bytes | bytearray):
+                raise ConfigError(f"recorder attachment {name!r}: expected bytes, got {type(data).__name__}")
+            out[name] = bytes(data)
+        return out
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Open ``NAME.mcap.part``, write header, metadata and attachments, start the writer thread.
+
+        Raises :class:`LogError` naming the path when it cannot be created or written.
+        """
+        if self._thread is not None or self._closed:
+            raise LogError(f"recorder {self.path}: start() called twice")
+        try:
+            self.part_path.parent.mkdir(parents=True, exist_ok=True)
+            self._stream = self._opener(self.part_path)
+            self._writer = Writer(self._stream, chunk_size=self._chunk_size, compression=CompressionType.ZSTD)
+            self._writer.start(profile=PROFILE, library=LIBRARY)
+            now = self._clock()
+            recorder_meta = {
+                "software_version": __version__,
+                "library": LIBRARY,
+                "started_unix_ns": str(now),
+                "queue_size": str(self._queue_size),
+                "flush_interval_ns": str(self._flush_interval_ns),
+                "chunk_size": str(self._chunk_size),
+            }
+            self._writer.add_metadata("recorder", recorder_meta)
+            for name, record in self._metadata.items():
+                self._writer.add_metadata(name, record)
+            for name, data in self._attachments.items():
+                self._writer.add_attachment(create_time=now, log_time=now, name=name,
+                                            media_type=_media_type(name), data=data)
+            self._stream.flush()
+            self._bytes = self._good_offset = self._stream.tell()
+        except OSError as exc:
+            self._close_stream_quietly()
+            raise LogError(f"cannot write flight log {self.part_path}: {_describe(exc)}") from exc
+        self._accepting = True
+        self._thread = threading.Thread(target=self._run, name="flight-recorder", daemon=True)
+        self._thread.start()
+
+    def close(self, timeout_s: float = 60.0) -> Path | None:
+        """Drain the queue, ``finish()``, fsync, rename ``.part`` to the final name; idempotent.
+
+        Returns the finished file's path, the ``.part`` path when the recorder failed and could not finish
+        (the data written so far is kept), or ``None`` if it was never started.
+        """
+        if self._closed:
+            return self._result
+        self._closed = True
+        self._accepting = False
+        if self._thread is None:
+            return None
+        self._stop.set()
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            # The disk is hung; leave the thread (daemon) and report what exists.
+            self._error = self._error or f"writer thread did not finish within {timeout_s} s"
+            self._failed = True
+            self._result = self.part_path if self.part_path.exists() else None
+            return self._result
+        if self._finished_ok:
+            try:
+                os.replace(self.part_path, self.path)
+                self._fsync_dir(self.path.parent)
+                self._result = self.path
+            except OSError as exc:
+                self._error = self._error or f"rename {self.part_path} -> {self.path}: {_describe(exc)}"
+                self._failed = True
+                self._result = self.part_path if self.part_path.exists() else None
+        else:
+            self._result = self.part_path if self.part_path.exists() else None
+        return self._result
+
+    def __enter__(self) -> FlightRecorder:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ producer side (non-blocking)
+    def _put(self, item: tuple) -> None:
+        q = self._queue
+        with self._counter_lock:
+            if not self._accepting or len(q) >= self._queue_size:
+                self._dropped += 1
+                return
+            q.append(item)
+            self._enqueued += 1
+            depth = len(q)
+            if depth > self._high_water:
+                self._high_water = depth
+
+    def raw(self, direction: str, frame: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Record one MAVLink frame exactly as on the wire; ``direction`` is ``"rx"`` or ``"tx"``."""
+        topic = RAW_TOPICS.get(direction)
+        if topic is None:
+            raise ConfigError(f"recorder raw direction {direction!r}: expected 'rx' or 'tx'")
+        # bytes() copies: pymavlink hands out bytearrays it may reuse.
+        self._put((_KIND_RAW, topic, bytes(frame), log_time_ns, publish_time_ns))
+
+    def decoded(self, sysid: int, compid: int, msg_name: str, message: dict, seq: int,
+                log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Record one decoded MAVLink message on ``/mavlink/<sys>/<comp>/<MSG>`` ({header, message})."""
+        self._put((_KIND_DECODED, (sysid, compid, msg_name, seq), message, log_time_ns, publish_time_ns))
+
+    def record(self, topic: str, payload: dict, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Record a JSON payload on any topic (schema derived from the topic's first payload).
+
+        The payload is serialised later by the writer thread: do not mutate it after the call.
+        """
+        self._put((_KIND_JSON, topic, payload, log_time_ns, publish_time_ns))
+
+    def stats(self) -> dict[str, Any]:
+        """Counters: enqueued, written, dropped, high_water, queue_depth, bytes, errors, failed, error."""
+        with self._counter_lock:
+            enqueued, dropped, high_water = self._enqueued, self._dropped, self._high_water
+        return {
+            "enqueued": enqueued,
+            "written": self._written,
+            "dropped": dropped,
+            "high_water": high_water,
+            "queue_depth": len(self._queue),
+            "queue_size": self._queue_size,
+            "bytes": self._bytes,
+            "errors": self._errors,
+            "failed": self._failed,
+            "error": self._error,
+            "flush_supported": self._flush_supported,
+        }
+
+    # ------------------------------------------------------------------ writer thread
+    def _run(self) -> None:
+        mono = time.monotonic_ns
+        next_flush = mono() + self._flush_interval_ns
+        next_fsync = mono() + self._fsync_interval_ns
+        try:
+            while True:
+                stopping = self._stop.is_set()
+                more = self._write_batch()
+                now = mono()
+                if not self._failed and now >= next_flush:
+                    self._write_status(final=False)
+                    self._flush()
+                    next_flush = now + self._flush_interval_ns
+                if not self._failed and now >= next_fsync:
+                    self._fsync()
+                    next_fsync = now + self._fsync_interval_ns
+                if stopping and not more:
+                    break
+                if self._failed and stopping:
+                    break
+                # Yield the GIL between bursts; sleep longer when idle.
+                self._stop.wait(0.0002 if more else _POLL_S)
+        finally:
+            self._finish()
+
+    def _write_batch(self) -> bool:
+        """Write up to _BATCH queued items; return True when more are waiting."""
+        q = self._queue
+        for _ in range(_BATCH):
+            try:
+                item = q.popleft()
+            except IndexError:
+                return False
+            if self._failed:
+                continue  # the file is gone; the loss is visible as enqueued - written
+            self._write_item(item)
+        return bool(q)
+
+    def _write_item(self, item: tuple, count: bool = True) -> None:
+        kind, key, payload, log_time_ns, publish_time_ns = item
+        try:
+            if kind == _KIND_RAW:
+                channel_id = self._channel(key, RAW_ENCODING, None)
+                data = payload
+            elif kind == _KIND_JSON:
+                channel_id = self._channel(key, "json", payload)
+                data = encode_json(payload)
+            else:
+                sysid, compid, msg_name, seq = key
+                fields = {k: v for k, v in payload.items() if k != "mavpackettype"}
+                body = {
+                    "header": {"system_id": int(sysid), "component_id": int(compid), "sequence": int(seq)},
+                    "message": {"type": msg_name, **fields},
+                }
+                channel_id = self._channel(f"/mavlink/{int(sysid)}/{int(compid)}/{msg_name}", "json", body)
+                data = encode_json(body)
+        except (TypeError, ValueError, AttributeError) as exc:
+            # A payload we cannot serialise is the caller's bug, not a disk failure: count it, keep recording.
+            self._errors += 1
+            if self._error is None:
+                self._error = f"unserialisable payload on {key}: {exc}"
+            return
+        seq_no = self._sequences[channel_id]
+        self._sequences[channel_id] = (seq_no + 1) % _UINT32
+        publish = log_time_ns if publish_time_ns is None else publish_time_ns
+        try:
+            self._writer.add_message(channel_id=channel_id, log_time=int(log_time_ns), data=data,
+                                     publish_time=int(publish), sequence=seq_no)
+        except OSError as exc:
+            self._fail(exc)
+            return
+        if count:
+            self._written += 1
+
+    def _channel(self, topic: str, encoding: str, first_payload: dict | None) -> int:
+        channel_id = self._channels.get(topic)
+        if channel_id is not None:
+            return channel_id
+        if encoding == RAW_ENCODING:
+            schema_id = 0  # opaque bytes: no schema (MCAP allows schema 0 for self-describing encodings)
+        else:
+            schema_id = self._writer.register_schema(name=topic.strip("/").replace("/", ".") or "root",
+                                                     encoding="jsonschema",
+                                                     data=schema_bytes(first_payload, topic))
+        channel_id = self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=schema_id)
+        self._channels[topic] = channel_id
+        self._sequences[channel_id] = 0
+        return channel_id
+
+    def _status_payload(self, final: bool) -> dict:
+        s = self.stats()
+        return {
+            "enqueued": s["enqueued"],
+            "written": s["written"],
+            "dropped": s["dropped"],
+            "high_water": s["high_water"],
+            "queue_depth": s["queue_depth"],
+            "bytes": s["bytes"],
+            "errors": s["errors"],
+            "error": s["error"] or "",
+            "final": final,
+        }
+
+    def _write_status(self, final: bool) -> None:
+        now = self._clock()
+        # Status is written directly (not queued) so it is present even when the queue is full.
+        self._write_item((_KIND_JSON, STATUS_TOPIC, self._status_payload(final), now, now), count=False)
+
+    def _flush(self) -> None:
+        try:
+            if self._flush_supported:
+                self._writer.flush()
+            else:
+                self._stream.flush()  # older mcap: chunks close at chunk_size only
+            self._bytes = self._good_offset = self._stream.tell()
+        except OSError as exc:
+            self._fail(exc)
+
+    def _fsync(self) -> None:
+        try:
+            self._stream.flush()
+            os.fsync(self._stream.fileno())
+        except OSError as exc:  # includes io.UnsupportedOperation (a stream without a file descriptor)
+            if exc.errno is not None:
+                self._fail(exc)
+
+    def _fail(self, exc: BaseException) -> None:
+        if not self._failed:
+            self._failed = True
+            self._error = f"disk error writing {self.part_path}: {_describe(exc)}"
+        self._errors += 1
+
+    def _finish(self) -> None:
+        if self._writer is None:
+            return
+        if not self._failed:
+            self._write_status(final=True)
+            try:
+                self._writer.finish()
+                self._fsync()
+                self._bytes = self._stream.tell()
+                self._finished_ok = not self._failed
+            except OSError as exc:
+                self._fail(exc)
+        self._close_stream_quietly()
+        if self._failed:
+            self._cut_back()
+
+    def _cut_back(self) -> None:
+        """After a disk error, cut the file back to the last complete, flushed record.
+
+        ``finish()`` is not attempted after a failed write: the write may have left a partial record, and a
+        summary written after it would index data that never reached the disk (a corrupt file). Cut back,
+        the ``.part`` file is a clean truncated MCAP that the streaming reader reads to its end.
+        """
+        try:
+            fd = os.open(self.part_path, os.O_WRONLY)
+        except OSError:
+            return
+        try:
+            if os.fstat(fd).st_size > self._good_offset:
+                os.ftruncate(fd, self._good_offset)
+            os.fsync(fd)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+
+    def _close_stream_quietly(self) -> None:
+        if self._stream is not None:
+            try:
+                self._stream.close()
+            except OSError as exc:
+                if not self._failed:
+                    self._fail(exc)
+            self._stream = None
+
+    @staticmethod
+    def _fsync_dir(directory: Path) -> None:
+        try:
+            fd = os.open(directory, os.O_RDONLY)
+        except OSError:
+            return
+        try:
+            os.fsync(fd)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
