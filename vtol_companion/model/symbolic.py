@@ -1,0 +1,317 @@
+"""Symbolic equations of motion of a generic N-rotor VTOL airframe (paper §2-4, eq. 1-8, 11-15).
+
+Everything here is sympy and runs once, at start-up or ahead of time (see :mod:`.codegen`); nothing in
+this module may be called inside a control loop.
+
+Frames and conventions (docs/conventions.md): world NED, body FRD, ZYX Euler angles (psi, theta, phi).
+The physically correct model ("physics") is
+
+* kinematics: position rate = NED velocity; body rates ``omega = W(eta) eta_dot``;
+* rotor i at ``r_i`` (body FRD) with spin sign ``s_i`` (+1 = CW seen from above = angular velocity along
+  body +z) and speed ``Omega_i``: thrust ``-k_T Omega_i^2 z_b``, hub force
+  ``-k_H Omega_i (v_hub,i)_inplane`` with ``v_hub,i = v_body + omega x r_i``, reaction torque
+  ``-s_i k_Q Omega_i^2 z_b``, rotor momentum ``h_r = I_r sum s_i Omega_i z_b``;
+* rotation: ``I omega_dot = tau - omega x (I omega + h_r) - I_r sum s_i Omega_dot_i z_b``;
+  Euler accelerations ``eta_ddot = W^-1 (omega_dot - W_dot eta_dot)`` (no ``p = phi_dot`` assumption);
+* translation: ``m v_dot_ned = R_body2ned F_body + m g z_ned - c_d v_ned``;
+* optional rotor lag (eq. 14): ``Omega_dot_i = (sqrt(u_i) - Omega_i) / tau`` with input ``u_i = Omega_sp,i^2``;
+  without lag ``Omega_i = sqrt(u_i)``.
+
+``paper_form=True`` gives the paper's simplified eq. 15 instead (body-axis velocities identified with
+x_dot.., eq. 9-10), with Omega^2 where the printed equation has Omega; docs/model.md lists every deviation.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import sympy as sp
+
+from vtol_companion.errors import ModelError
+from vtol_companion.model.names import (  # noqa: F401  (re-exported for users of the symbolic model)
+    ANGLE_RATE_STATES,
+    ANGLE_STATES,
+    OUTPUTS,
+    POSITION_STATES,
+    VELOCITY_STATES,
+    input_names,
+    param_names,
+    state_names,
+)
+
+
+@dataclass(frozen=True, eq=False)  # identity hash: one instance per derive() options (cached)
+class SymbolicModel:
+    """The derived model: ``x_dot = f(x, u; params)``, outputs ``y = h(x, u; params)``."""
+
+    n_rotors: int
+    rotor_lag: bool
+    paper_form: bool
+    full_inertia: bool
+    states: tuple[sp.Symbol, ...]
+    inputs: tuple[sp.Symbol, ...]
+    params: tuple[sp.Symbol, ...]
+    f: sp.Matrix
+    h: sp.Matrix
+    # Readable intermediate equations (label, lhs, rhs) in terms of p, q, r, body velocities, Omega_i.
+    blocks: tuple[tuple[str, sp.Basic, sp.Basic], ...]
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.states)
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.inputs)
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.params)
+
+    def jacobians(self) -> tuple[sp.Matrix, sp.Matrix, sp.Matrix, sp.Matrix]:
+        """Symbolic A = df/dx, B = df/du, C = dh/dx, D = dh/du (eq. 16-17 before substitution)."""
+        return _jacobians(self)
+
+    def substitute(self, values: dict[str, float]) -> dict[sp.Symbol, float]:
+        """A substitution dict from parameter names to numbers (for printing a numeric model)."""
+        by_name = {s.name: s for s in self.params}
+        unknown = sorted(set(values) - set(by_name))
+        if unknown:
+            raise ModelError(f"unknown model parameter {unknown[0]!r}")
+        return {by_name[k]: v for k, v in values.items()}
+
+
+def dcm_ned2body(psi: sp.Expr, theta: sp.Expr, phi: sp.Expr) -> sp.Matrix:
+    """Eq. 1: DCM_GB, maps NED vectors into body FRD axes (ZYX Euler angles)."""
+    c, s = sp.cos, sp.sin
+    return sp.Matrix(
+        [
+            [c(theta) * c(psi), c(theta) * s(psi), -s(theta)],
+            [
+                s(phi) * s(theta) * c(psi) - c(phi) * s(psi),
+                c(phi) * c(psi) + s(phi) * s(theta) * s(psi),
+                s(phi) * c(theta),
+            ],
+            [
+                s(phi) * s(psi) + c(phi) * s(theta) * c(psi),
+                c(phi) * s(theta) * s(psi) - s(phi) * c(psi),
+                c(phi) * c(theta),
+            ],
+        ]
+    )
+
+
+def euler_rate_matrix(theta: sp.Expr, phi: sp.Expr) -> sp.Matrix:
+    """W with [p, q, r] = W [psi_dot, theta_dot, phi_dot] (ZYX, state order psi, theta, phi)."""
+    c, s = sp.cos, sp.sin
+    return sp.Matrix([[-s(theta), 0, 1], [s(phi) * c(theta), c(phi), 0], [c(phi) * c(theta), -s(phi), 0]])
+
+
+def euler_rate_matrix_inv(theta: sp.Expr, phi: sp.Expr) -> sp.Matrix:
+    """W^-1 in closed form (singular at theta = +-90 deg, the ZYX gimbal lock)."""
+    c, s = sp.cos, sp.sin
+    return sp.Matrix(
+        [
+            [0, s(phi) / c(theta), c(phi) / c(theta)],
+            [0, c(phi), -s(phi)],
+            [1, s(phi) * sp.tan(theta), c(phi) * sp.tan(theta)],
+        ]
+    )
+
+
+def _cross(a: sp.Matrix, b: sp.Matrix) -> sp.Matrix:
+    return sp.Matrix([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+@functools.cache
+def derive(
+    n_rotors: int, rotor_lag: bool = True, paper_form: bool = False, full_inertia: bool = False
+) -> SymbolicModel:
+    """Derive the equations of motion for ``n_rotors`` rotors, symbolic in every parameter.
+
+    ``full_inertia`` keeps the products of inertia (I_xy, I_xz, I_yz); otherwise the inertia is diagonal
+    (the paper's two-plane symmetry). The paper form requires a diagonal inertia.
+    """
+    if not isinstance(n_rotors, int) or n_rotors < 1:
+        raise ModelError(f"n_rotors must be a positive integer, got {n_rotors!r}")
+    if paper_form and full_inertia:
+        raise ModelError("paper_form (eq. 15) assumes a diagonal inertia; got full_inertia=True")
+    xs = sp.symbols(state_names(n_rotors, rotor_lag), real=True)
+    us = sp.symbols(input_names(n_rotors), real=True)
+    ps = sp.symbols(param_names(n_rotors, full_inertia), real=True)
+    P = dict(zip(param_names(n_rotors, full_inertia), ps, strict=True))
+    S = dict(zip(state_names(n_rotors, rotor_lag), xs, strict=True))
+
+    m, g = P["m"], P["g"]
+    if full_inertia:
+        Ib = sp.Matrix(
+            [
+                [P["I_xx"], P["I_xy"], P["I_xz"]],
+                [P["I_xy"], P["I_yy"], P["I_yz"]],
+                [P["I_xz"], P["I_yz"], P["I_zz"]],
+            ]
+        )
+    else:
+        Ib = sp.diag(P["I_xx"], P["I_yy"], P["I_zz"])
+    k_T, k_Q, k_H, I_r, tau, c_d = (P[k] for k in ("k_T", "k_Q", "k_H", "I_r", "tau", "c_d"))
+    r_pos = [sp.Matrix([P[f"r_x{i}"], P[f"r_y{i}"], P[f"r_z{i}"]]) for i in range(1, n_rotors + 1)]
+    spin = [P[f"s{i}"] for i in range(1, n_rotors + 1)]
+
+    psi, theta, phi = (S[k] for k in ANGLE_STATES)
+    eta_dot = sp.Matrix([S[k] for k in ANGLE_RATE_STATES])
+    vel = sp.Matrix([S[k] for k in VELOCITY_STATES])
+    u_in = sp.Matrix(us)
+
+    # Rotor speeds and their rates: states with lag (eq. 14), the setpoints themselves without.
+    Om_sp = [sp.sqrt(u) for u in us]
+    if rotor_lag:
+        Om = [S[f"omega{i}"] for i in range(1, n_rotors + 1)]
+        Om_dot = [(Om_sp[i] - Om[i]) / tau for i in range(n_rotors)]
+    else:
+        Om = Om_sp
+        Om_dot = [sp.Integer(0)] * n_rotors
+    Om_sym = sp.symbols(f"Omega1:{n_rotors + 1}", nonnegative=True)  # for readable printing only
+
+    z_b = sp.Matrix([0, 0, 1])
+    R_n2b = dcm_ned2body(psi, theta, phi)
+    W = euler_rate_matrix(theta, phi)
+    W_inv = euler_rate_matrix_inv(theta, phi)
+    p, q, r = sp.symbols("p q r", real=True)
+    ub, vb, wb = sp.symbols("u_b v_b w_b", real=True)
+    omega = sp.Matrix([p, q, r])
+    v_body = sp.Matrix([ub, vb, wb])
+
+    blocks: list[tuple[str, sp.Basic, sp.Basic]] = []
+    if paper_form:
+        f, h = _paper_form(S, xs, P, Ib, Om, Om_dot, r_pos, spin, Om_sym, blocks, n_rotors, rotor_lag)
+        return SymbolicModel(n_rotors, rotor_lag, True, full_inertia, tuple(xs), tuple(us), tuple(ps), f, h,
+                             tuple(blocks))
+
+    # Forces and torques in body axes, written in p, q, r, u_b, v_b, w_b and Omega_i (readable), then
+    # the definitions omega = W eta_dot and v_body = R_ned2body v_ned are substituted.
+    F_b = sp.zeros(3, 1)
+    tau_b = sp.zeros(3, 1)
+    h_r = sp.zeros(3, 1)
+    spin_accel = sp.Integer(0)
+    for i in range(n_rotors):
+        Oi = Om_sym[i]
+        f_T = -k_T * Oi**2 * z_b
+        v_hub = v_body + _cross(omega, r_pos[i])
+        v_inplane = v_hub - (v_hub.dot(z_b)) * z_b
+        f_H = -k_H * Oi * v_inplane
+        F_b += f_T + f_H
+        tau_b += _cross(r_pos[i], f_T + f_H) - spin[i] * k_Q * Oi**2 * z_b
+        h_r += I_r * spin[i] * Oi * z_b
+        spin_accel += spin[i] * sp.Symbol(f"Omega{i + 1}_dot", real=True)
+    omega_dot_sym = sp.Matrix(sp.symbols("p_dot q_dot r_dot", real=True))
+    rhs_rot = tau_b - _cross(omega, Ib * omega + h_r) - I_r * spin_accel * z_b
+    omega_dot = Ib.inv() * rhs_rot if full_inertia else sp.Matrix([rhs_rot[k] / Ib[k, k] for k in range(3)])
+
+    blocks.append(("eq. 1: DCM_GB = R_ned2body", sp.Symbol("DCM_GB"), R_n2b))
+    blocks.append(("body rates from Euler rates", omega, W * eta_dot))
+    blocks.append(("body velocity", v_body, R_n2b * vel))
+    F_sym = sp.Matrix(sp.symbols("F_x F_y F_z", real=True))
+    blocks.append(("body force: thrust + hub force (eq. 11-12)", F_sym, F_b))
+    blocks.append(("body torque: arms x forces + reaction torque (eq. 13)",
+                   sp.Matrix(sp.symbols("L M N", real=True)), tau_b))
+    blocks.append(("rotor angular momentum", sp.Matrix(sp.symbols("h_rx h_ry h_rz", real=True)), h_r))
+    blocks.append(("Newton-Euler rotation (eq. 4-8, corrected)", Ib * omega_dot_sym, rhs_rot))
+    g_ned = sp.Matrix([0, 0, g])
+    v_dot_sym = sp.Matrix(sp.symbols("x_ddot y_ddot z_ddot", real=True))
+    blocks.append(("translation in NED (eq. 2-3, corrected)", v_dot_sym,
+                   (R_n2b.T * F_sym) / m + g_ned - c_d * vel / m))
+    blocks.append(("Euler accelerations", sp.Matrix(sp.symbols("psi_ddot theta_ddot phi_ddot", real=True)),
+                   W_inv * (omega_dot_sym - sp.MatrixSymbol("W_dot", 3, 3).as_explicit() * eta_dot)))
+    if rotor_lag:
+        blocks.append(("rotor lag (eq. 14)", sp.Matrix(sp.symbols(f"Omega1:{n_rotors + 1}_dot")),
+                       sp.Matrix([(Om_sp[i] - Om_sym[i]) / tau for i in range(n_rotors)])))
+
+    to_states = {p: (W * eta_dot)[0], q: (W * eta_dot)[1], r: (W * eta_dot)[2]}
+    v_b_expr = R_n2b * vel
+    to_states.update({ub: v_b_expr[0], vb: v_b_expr[1], wb: v_b_expr[2]})
+    to_states.update({Om_sym[i]: Om[i] for i in range(n_rotors)})
+    to_states.update({sp.Symbol(f"Omega{i + 1}_dot", real=True): Om_dot[i] for i in range(n_rotors)})
+    F_b_x = F_b.xreplace(to_states)
+    omega_dot_x = omega_dot.xreplace(to_states)
+
+    W_dot = sum((W.diff(a) * S[a + "_dot"] for a in ("theta", "phi")), sp.zeros(3, 3))
+    eta_ddot = W_inv * (omega_dot_x - W_dot * eta_dot)
+    v_dot = (R_n2b.T * F_b_x) / m + g_ned - c_d * vel / m
+
+    rows = [*vel, *eta_dot, *v_dot, *eta_ddot]
+    if rotor_lag:
+        rows += Om_dot
+    f = sp.Matrix(rows)
+    rates = W * eta_dot
+    thrust = sum((k_T * Om[i] ** 2 for i in range(n_rotors)), sp.Integer(0)) / (m * g)
+    h = sp.Matrix([rates[0], rates[1], rates[2], thrust])
+    _ = u_in
+    return SymbolicModel(n_rotors, rotor_lag, False, full_inertia, tuple(xs), tuple(us), tuple(ps), f, h,
+                         tuple(blocks))
+
+
+def _paper_form(S, xs, P, Ib, Om, Om_dot, r_pos, spin, Om_sym, blocks, n_rotors, rotor_lag):
+    """Eq. 15 as printed, with Omega^2 in the thrust and torque terms (the print has Omega).
+
+    Kept as printed: the translational rows are body-axis equations with x_dot.. standing for u, v, w
+    (eq. 10) and the Coriolis sign of eq. 15; the gyroscopic/inertia-coupling signs of eq. 15; p = phi_dot
+    etc. (eq. 9). Rows are assigned by content: eq. 15 lists roll, pitch, yaw right-hand sides under the
+    labels psi_ddot, theta_ddot, phi_ddot. Omega_T = sum_i s_i Omega_i. The yaw coefficient is k_Q (eq. 15
+    prints k_h l). Thrust torques come from the geometry, which for the '+' layout is eq. 13 exactly.
+    """
+    g, m = P["g"], P["m"]
+    I11, I22, I33 = Ib[0, 0], Ib[1, 1], Ib[2, 2]
+    k_T, k_Q, I_r = P["k_T"], P["k_Q"], P["I_r"]
+    theta, phi = S["theta"], S["phi"]
+    xd, yd, zd = S["x_dot"], S["y_dot"], S["z_dot"]
+    psid, thd, phid = S["psi_dot"], S["theta_dot"], S["phi_dot"]
+    z_b = sp.Matrix([0, 0, 1])
+    tau_T = sp.zeros(3, 1)
+    for i in range(n_rotors):
+        tau_T += _cross(r_pos[i], -k_T * Om_sym[i] ** 2 * z_b)
+    L, M = tau_T[0], tau_T[1]
+    N = -sum((spin[i] * k_Q * Om_sym[i] ** 2 for i in range(n_rotors)), sp.Integer(0))
+    Om_T = sum((spin[i] * Om_sym[i] for i in range(n_rotors)), sp.Integer(0))
+    T = sum((k_T * Om_sym[i] ** 2 for i in range(n_rotors)), sp.Integer(0))
+    xdd = thd * zd - psid * yd - g * sp.sin(theta)
+    ydd = psid * xd - phid * zd + g * sp.cos(theta) * sp.sin(phi)
+    zdd = phid * yd - thd * xd + g * sp.cos(phi) * sp.cos(theta) - T / m
+    phidd = (I33 - I22) * thd * psid / I11 + I_r * Om_T * thd / I11 + L / I11
+    thdd = (I11 - I33) * phid * psid / I22 - I_r * Om_T * phid / I22 + M / I22
+    psidd = (I22 - I11) * phid * thd / I33 + N / I33
+    lhs = sp.Matrix(sp.symbols("x_ddot y_ddot z_ddot psi_ddot theta_ddot phi_ddot", real=True))
+    rhs = sp.Matrix([xdd, ydd, zdd, psidd, thdd, phidd])
+    blocks.append(("eq. 15 (paper form, Omega -> Omega^2)", lhs, rhs))
+    if rotor_lag:
+        blocks.append(("rotor lag (eq. 14)", sp.Matrix(sp.symbols(f"Omega1:{n_rotors + 1}_dot")),
+                       sp.Matrix([(sp.sqrt(sp.Symbol(f"omega{i + 1}_sq")) - Om_sym[i]) / P["tau"]
+                                  for i in range(n_rotors)])))
+    to_states = {Om_sym[i]: Om[i] for i in range(n_rotors)}
+    rhs_x = rhs.xreplace(to_states)
+    rows = [xd, yd, zd, psid, thd, phid, *rhs_x]
+    if rotor_lag:
+        rows += Om_dot
+    f = sp.Matrix(rows)
+    h = sp.Matrix([phid, thd, psid, T.xreplace(to_states) / (m * g)])  # eq. 9: p = phi_dot, ...
+    return f, h
+
+
+@functools.cache
+def _jacobians(model: SymbolicModel) -> tuple[sp.Matrix, sp.Matrix, sp.Matrix, sp.Matrix]:
+    x = sp.Matrix(model.states)
+    u = sp.Matrix(model.inputs)
+    return model.f.jacobian(x), model.f.jacobian(u), model.h.jacobian(x), model.h.jacobian(u)
+
+
+def equations_text(model: SymbolicModel, subs: dict[sp.Symbol, float] | None = None, latex: bool = False) -> str:
+    """The model's equations as pretty text (or LaTeX), optionally with some parameters substituted."""
+    subs = subs or {}
+    out = []
+    for label, lhs, rhs in model.blocks:
+        rhs_s = rhs.xreplace(subs) if subs else rhs
+        if latex:
+            out.append(f"% {label}\n\\begin{{equation}}\n{sp.latex(lhs)} = {sp.latex(rhs_s)}\n\\end{{equation}}")
+        else:
+            out.append(f"# {label}\n{sp.pretty(sp.Eq(lhs, rhs_s, evaluate=False), use_unicode=True, wrap_line=False)}")
+    return "\n\n".join(out)
