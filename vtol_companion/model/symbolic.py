@@ -221,8 +221,12 @@ def derive(
     v_dot_sym = sp.Matrix(sp.symbols("x_ddot y_ddot z_ddot", real=True))
     blocks.append(("translation in NED (eq. 2-3, corrected)", v_dot_sym,
                    (R_n2b.T * F_sym) / m + g_ned - c_d * vel / m))
-    blocks.append(("Euler accelerations", sp.Matrix(sp.symbols("psi_ddot theta_ddot phi_ddot", real=True)),
-                   W_inv * (omega_dot_sym - sp.MatrixSymbol("W_dot", 3, 3).as_explicit() * eta_dot)))
+    W_dot = sum((W.diff(a) * S[a + "_dot"] for a in ("theta", "phi")), sp.zeros(3, 3))
+    wdot_sym = sp.Matrix(sp.symbols("a_p a_q a_r", real=True))
+    blocks.append(("Euler-rate kinematics term a = W_dot eta_dot", wdot_sym, W_dot * eta_dot))
+    blocks.append(("Euler accelerations eta_ddot = W^-1 (omega_dot - a)",
+                   sp.Matrix(sp.symbols("psi_ddot theta_ddot phi_ddot", real=True)),
+                   W_inv * (omega_dot_sym - wdot_sym)))
     if rotor_lag:
         blocks.append(("rotor lag (eq. 14)", sp.Matrix(sp.symbols(f"Omega1:{n_rotors + 1}_dot")),
                        sp.Matrix([(Om_sp[i] - Om_sym[i]) / tau for i in range(n_rotors)])))
@@ -235,7 +239,6 @@ def derive(
     F_b_x = F_b.xreplace(to_states)
     omega_dot_x = omega_dot.xreplace(to_states)
 
-    W_dot = sum((W.diff(a) * S[a + "_dot"] for a in ("theta", "phi")), sp.zeros(3, 3))
     eta_ddot = W_inv * (omega_dot_x - W_dot * eta_dot)
     v_dot = (R_n2b.T * F_b_x) / m + g_ned - c_d * vel / m
 
@@ -304,12 +307,40 @@ def _jacobians(model: SymbolicModel) -> tuple[sp.Matrix, sp.Matrix, sp.Matrix, s
     return model.f.jacobian(x), model.f.jacobian(u), model.h.jacobian(x), model.h.jacobian(u)
 
 
+def _display_symbols(model: SymbolicModel) -> dict[sp.Symbol, sp.Symbol]:
+    """Readable symbols for printing: x_dot -> x-dot accent, omega_i -> Omega_i, omega_i_sq -> u_i."""
+    disp: dict[sp.Symbol, sp.Symbol] = {}
+    for s in (*model.states, *sp.symbols("x_ddot y_ddot z_ddot psi_ddot theta_ddot phi_ddot p_dot q_dot r_dot",
+                                         real=True)):
+        name = s.name
+        if name.endswith("_ddot"):
+            disp[s] = sp.Symbol(name[:-5] + "ddot", real=True)
+        elif name.endswith("_dot"):
+            disp[s] = sp.Symbol(name[:-4] + "dot", real=True)
+        elif name.startswith("omega"):
+            disp[s] = sp.Symbol(f"Omega_{name[5:]}", real=True)
+    for i, u in enumerate(model.inputs, start=1):
+        disp[u] = sp.Symbol(f"u_{i}", real=True)
+    for i in range(1, model.n_rotors + 1):
+        disp[sp.Symbol(f"Omega{i}", nonnegative=True)] = sp.Symbol(f"Omega_{i}", real=True)
+        disp[sp.Symbol(f"Omega{i}_dot", real=True)] = sp.Symbol(f"Omegadot_{i}", real=True)
+        disp[sp.Symbol(f"Omega{i}_dot")] = sp.Symbol(f"Omegadot_{i}", real=True)
+        disp[sp.Symbol(f"omega{i}_sq")] = sp.Symbol(f"u_{i}", real=True)
+    return disp
+
+
 def equations_text(model: SymbolicModel, subs: dict[sp.Symbol, float] | None = None, latex: bool = False) -> str:
-    """The model's equations as pretty text (or LaTeX), optionally with some parameters substituted."""
-    subs = subs or {}
+    """The model's equations as pretty text (or LaTeX), optionally with some parameters substituted.
+
+    Display names: dotted symbols are time derivatives, Omega_i rotor speeds (rad/s), u_i = Omega_sp,i^2
+    the inputs ``omega{i}_sq``; p, q, r body rates; u_b, v_b, w_b body velocity.
+    """
+    subs = dict(subs or {})
+    disp = _display_symbols(model)
     out = []
-    for label, lhs, rhs in model.blocks:
-        rhs_s = rhs.xreplace(subs) if subs else rhs
+    for label, lhs0, rhs0 in model.blocks:
+        lhs = lhs0.xreplace(disp)
+        rhs_s = rhs0.xreplace(subs).xreplace(disp)
         if latex:
             out.append(f"% {label}\n\\begin{{equation}}\n{sp.latex(lhs)} = {sp.latex(rhs_s)}\n\\end{{equation}}")
         else:

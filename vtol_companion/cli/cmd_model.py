@@ -1,0 +1,105 @@
+"""`vtol-companion model`: the symbolic equations and the hover linearisation of an airframe."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+NAME = "model"
+HELP = "print the symbolic equations of motion and the linearised A, B, C, D at hover"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--airframe", default="f450", metavar="F",
+                        help="built-in airframe name (f450, f450-x) or path to an airframe TOML (default f450)")
+    fmt = parser.add_mutually_exclusive_group()
+    fmt.add_argument("--json", action="store_true", help="machine-readable hover linearisation (no equations)")
+    fmt.add_argument("--latex", action="store_true", help="equations and matrices as LaTeX")
+    parser.add_argument("--paper-form", action="store_true",
+                        help="use the paper's simplified eq. 15 (with Omega^2) instead of the full model")
+    parser.add_argument("--no-lag", action="store_true",
+                        help="no rotor-lag states: rotor speed = setpoint (eq. 14 dropped)")
+
+
+def _matrix_text(M, rows, cols) -> str:
+    width = max(10, *(len(c) for c in cols))
+    head = " " * 12 + "".join(f"{c:>{width + 1}}" for c in cols)
+    lines = [head]
+    for name, row in zip(rows, M, strict=True):
+        lines.append(f"{name:>12}" + "".join(f" {v:>{width}.4g}" for v in row))
+    return "\n".join(lines)
+
+
+def _matrix_latex(M) -> str:
+    body = " \\\\\n".join(" & ".join(f"{v:.6g}" for v in row) for row in M)
+    return "\\begin{bmatrix}\n" + body + "\n\\end{bmatrix}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from vtol_companion.airframe import load_airframe
+    from vtol_companion.model import build_model
+
+    af = load_airframe(args.airframe)
+    model = build_model(af, rotor_lag=not args.no_lag, paper_form=args.paper_form)
+    x0, u0 = model.hover_trim()
+    lin = model.linearize(x0, u0)
+    rotors = [
+        {"index": i + 1, "position_m_frd": list(r.position_m_frd), "spin": r.spin}
+        for i, r in enumerate(af.rotors)
+    ]
+    if args.json:
+        doc = {
+            "airframe": af.name,
+            "rotor_lag": model.rotor_lag,
+            "paper_form": model.paper_form,
+            "states": list(lin.states),
+            "inputs": list(lin.inputs),
+            "outputs": list(lin.outputs),
+            "A": lin.A.tolist(),
+            "B": lin.B.tolist(),
+            "C": lin.C.tolist(),
+            "D": lin.D.tolist(),
+            "trim": {"x": lin.x0.tolist(), "u": lin.u0.tolist(), "y": lin.y0.tolist()},
+            "limits": {"omega_max_radps": af.omega_max_radps, "attitude_max_rad": af.attitude_max_rad},
+            "rotors": rotors,
+        }
+        json.dump(doc, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+        return 0
+
+    from vtol_companion.model.symbolic import equations_text
+
+    sym = model.symbolic()
+    # Show the airframe's geometry as numbers so the motor map reads like eq. 13; keep physics symbolic.
+    geo = {}
+    for i, r in enumerate(af.rotors, start=1):
+        geo.update({f"r_x{i}": r.position_m_frd[0], f"r_y{i}": r.position_m_frd[1],
+                    f"r_z{i}": r.position_m_frd[2], f"s{i}": r.spin_sign_z_frd})
+    subs = sym.substitute(geo)
+    form = "paper eq. 15 (Omega^2)" if model.paper_form else "full Newton-Euler"
+    lag = "with rotor lag" if model.rotor_lag else "without rotor lag"
+    out = sys.stdout
+    if args.latex:
+        out.write(f"% airframe {af.name}: {form}, {lag}\n")
+        out.write(equations_text(sym, subs, latex=True) + "\n\n")
+        for name, M in (("A", lin.A), ("B", lin.B), ("C", lin.C), ("D", lin.D)):
+            out.write(f"% hover linearisation\n\\begin{{equation}}\n{name} = {_matrix_latex(M)}\n\\end{{equation}}\n")
+        out.write("% states: " + ", ".join(lin.states) + "\n% inputs: " + ", ".join(lin.inputs) + "\n")
+        return 0
+    out.write(f"airframe {af.name} ({af.layout} layout): {form}, {lag}\n")
+    out.write("rotors (body FRD, m; spin seen from above):\n")
+    for r in rotors:
+        x, y, z = r["position_m_frd"]
+        out.write(f"  {r['index']}: ({x:+.4f}, {y:+.4f}, {z:+.4f})  {r['spin']}\n")
+    out.write("\n" + equations_text(sym, subs) + "\n\n")
+    out.write(f"hover trim: Omega = {', '.join(f'{v:.2f}' for v in u0**0.5)} rad/s "
+              f"(omega_max {af.omega_max_radps:g} rad/s, attitude limit {af.attitude_max_rad:.4f} rad)\n\n")
+    for name, M, rows, cols in (
+        ("A", lin.A, lin.states, lin.states),
+        ("B", lin.B, lin.states, lin.inputs),
+        ("C", lin.C, lin.outputs, lin.states),
+        ("D", lin.D, lin.outputs, lin.inputs),
+    ):
+        out.write(f"{name} =\n{_matrix_text(M, rows, cols)}\n\n")
+    return 0
