@@ -67,6 +67,13 @@ def test_raw_key_file_loads_and_fingerprint_matches_sha256sum(tmp_path):
     assert key.fingerprint == out.split()[0] == hashlib.sha256(KEY).hexdigest()
 
 
+def test_px4_sd_card_key_file_loads(tmp_path):
+    # PX4 v1.17+ /mavlink/mavlink-signing-key.bin: 32-byte key then a uint64 little-endian timestamp.
+    p = _private(tmp_path / "mavlink-signing-key.bin", KEY + (123456789).to_bytes(8, "little"))
+    key = load_signing_key(p)
+    assert key.secret == KEY and key.fingerprint == hashlib.sha256(KEY).hexdigest()
+
+
 def test_hex_key_file_with_newline_loads(tmp_path):
     p = _private(tmp_path / "k.hex", KEY.hex().encode() + b"\n")
     assert load_signing_key(p).secret == KEY

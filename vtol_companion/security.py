@@ -5,9 +5,11 @@ No pymavlink here (the MAVLink faces import it and plug these helpers in), no lo
 only clock is injected (``now_10us``) so the replay checks are testable.
 
 Key files hold exactly 32 bytes, either raw or as 64 hexadecimal digits (an optional trailing newline is
-allowed). The key itself never leaves this module in text form: ``repr``/``str`` and :meth:`SigningKey.to_dict`
-show only its SHA-256 fingerprint, which is what goes into logs and MCAP metadata. The fingerprint of a raw
-key file equals ``sha256sum FILE``.
+allowed); PX4's own 40-byte ``/mavlink/mavlink-signing-key.bin`` (key, then a uint64 timestamp) is read too,
+so the key on the flight controller's SD card can be copied to the companion as is. The key itself never
+leaves this module in text form: ``repr``/``str`` and :meth:`SigningKey.to_dict` show only its SHA-256
+fingerprint, which is what goes into logs and MCAP metadata. The fingerprint of a raw key file equals
+``sha256sum FILE``.
 
 Signature checking follows the MAVLink 2 signing spec (mavlink.io/en/guide/message_signing.html): a frame is
 accepted when its 48-bit SHA-256 signature matches, and its timestamp is newer than the last one accepted on
@@ -42,7 +44,8 @@ PX4_UNSIGNED_ALLOWED_MSG_IDS = frozenset({0, 109, 246, 247})
 # Of those, only HEARTBEAT matters to the controller (link liveness); telemetry must be signed.
 CONTROLLER_UNSIGNED_ALLOWED_MSG_IDS = frozenset({0})
 
-_MAX_KEY_FILE_BYTES = 4096  # a key file is 32 or 65 bytes; refuse to read anything large
+_MAX_KEY_FILE_BYTES = 4096  # a key file is 32, 40 or 65 bytes; refuse to read anything large
+_PX4_KEY_FILE_LEN = 40  # PX4 v1.17+ SD-card file: 32-byte key + uint64 little-endian timestamp
 _V2_MAGIC = 0xFD
 _V2_HEADER_LEN = 10
 _CRC_LEN = 2
@@ -95,7 +98,9 @@ class SigningKey:
 
 
 def load_signing_key(path: str | os.PathLike[str], *, require_private: bool = True) -> SigningKey:
-    """Read a key file: 32 raw bytes or 64 hex digits. Every problem is one ConfigError naming the file.
+    """Read a key file: 32 raw bytes, 64 hex digits or PX4's 40-byte key file.
+
+    Every problem is one ConfigError naming the file.
 
     With ``require_private`` (the default) a file readable or writable by group or others is refused, as
     ssh does for private keys: a key anyone on the companion can read protects nothing.
@@ -129,6 +134,8 @@ def load_signing_key(path: str | os.PathLike[str], *, require_private: bool = Tr
 def _decode_key_bytes(data: bytes, source: str) -> bytes:
     if len(data) == SIGNING_KEY_LEN:
         return data
+    if len(data) == _PX4_KEY_FILE_LEN:
+        return data[:SIGNING_KEY_LEN]
     stripped = data.strip()
     if len(stripped) == 2 * SIGNING_KEY_LEN:
         try:
@@ -137,8 +144,8 @@ def _decode_key_bytes(data: bytes, source: str) -> bytes:
             pass
         raise ConfigError(f"signing key {source}: 64 characters but not hexadecimal digits")
     raise ConfigError(
-        f"signing key {source}: must hold exactly {SIGNING_KEY_LEN} raw bytes or {2 * SIGNING_KEY_LEN} hex digits, "
-        f"found {len(data)} bytes"
+        f"signing key {source}: must hold exactly {SIGNING_KEY_LEN} raw bytes, {2 * SIGNING_KEY_LEN} hex digits "
+        f"or PX4's {_PX4_KEY_FILE_LEN}-byte key file, found {len(data)} bytes"
     )
 
 
