@@ -241,13 +241,27 @@ class FrameDecoder:
     are returned (so they are recorded) with ``telemetry=None`` and ``rejected="nonfinite"``.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, datagrams: bool = False) -> None:
         self._mav = mavlink2.MAVLink(None, 0, 0)
         self._mav.robust_parsing = True
+        # A UDP datagram carries whole frames: a partial frame at its end is garbage, and keeping it would
+        # swallow the start of the next (genuine) datagram. Streams (serial, TCP) must keep it.
+        self.datagrams = datagrams
         self.counters: dict[str, int] = {"frames": 0, "bad_data": 0, "nonfinite": 0}
+
+    def _reset(self) -> None:
+        mav = self._mav
+        if mav.buf_len() > 0:
+            self.counters["bad_data"] += 1
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
 
     def feed(self, data: bytes) -> list[DecodedFrame]:
         out: list[DecodedFrame] = []
+        if self.datagrams:
+            self._reset()
         try:
             msgs = self._mav.parse_buffer(data) or []
         except Exception:  # pymavlink raises on some malformed input even in robust mode
@@ -682,7 +696,7 @@ class MavlinkAdapter:
         self.link = link
         self.config = config
         self.airframe = airframe
-        self.decoder = FrameDecoder()
+        self.decoder = FrameDecoder(datagrams=isinstance(link, _UdpLink))
         self._tx_log: list[bytes] = []
         self._stream_queue: list[tuple[str, float]] = []
         self.vehicle_sysid = config.sysid or 0
