@@ -221,7 +221,7 @@ def derive(
     v_dot_sym = sp.Matrix(sp.symbols("x_ddot y_ddot z_ddot", real=True))
     blocks.append(("translation in NED (eq. 2-3, corrected)", v_dot_sym,
                    (R_n2b.T * F_sym) / m + g_ned - c_d * vel / m))
-    W_dot = sum((W.diff(a) * S[a + "_dot"] for a in ("theta", "phi")), sp.zeros(3, 3))
+    W_dot = sum((W.diff(S[a]) * S[a + "_dot"] for a in ("theta", "phi")), sp.zeros(3, 3))
     wdot_sym = sp.Matrix(sp.symbols("a_p a_q a_r", real=True))
     blocks.append(("Euler-rate kinematics term a = W_dot eta_dot", wdot_sym, W_dot * eta_dot))
     blocks.append(("Euler accelerations eta_ddot = W^-1 (omega_dot - a)",
