@@ -1,0 +1,87 @@
+"""`vtol-companion run`: the deployed controller (fixed-rate MAVLink loop with the flight recorder)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+
+NAME = "run"
+HELP = "run the controller against a vehicle or SITL over MAVLink (SIGINT/SIGTERM end it cleanly)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", metavar="URL", help="udpin:/udpout:/tcp:HOST:PORT or /dev/ttyAMA0,921600")
+    p.add_argument("--config", metavar="FILE", help="run config TOML (default: the embedded default.toml)")
+    p.add_argument("--controller", choices=("mpc", "lqr"), help="mpc (LQR fallback) or lqr")
+    p.add_argument("--rate", type=float, metavar="HZ", help="control rate (default 250)")
+    p.add_argument("--output", choices=("hil", "px4", "px4-legacy"), help="motor-command profile")
+    p.add_argument("--reference", metavar="SPEC", help='e.g. "roll_rate=0.5@1.0,roll_rate=0@1.5"')
+    p.add_argument("--duration", type=float, metavar="S", help="seconds of control (0: until a signal)")
+    p.add_argument("--record", metavar="FILE.mcap", help="log file (default: recorder.directory/flight-*.mcap)")
+    p.add_argument("--no-record", action="store_true", help="do not record")
+    p.add_argument("--airframe", metavar="F", help="airframe name or TOML file")
+    p.add_argument("--sysid", type=int, metavar="N", help="vehicle system id (default: learn from HEARTBEAT)")
+    p.add_argument("--no-arm", action="store_true", help="do not arm/disarm (someone else arms the vehicle)")
+    p.add_argument("--quiet", action="store_true", help="print only the final summary")
+
+
+def config_from_args(args: argparse.Namespace):
+    from vtol_companion.runtime.config import load_config, with_overrides
+
+    cfg = load_config(args.config)
+    return with_overrides(
+        cfg,
+        link__connect=args.connect,
+        run__controller=args.controller,
+        loop__rate_hz=args.rate,
+        link__output=args.output,
+        run__reference=args.reference,
+        run__duration_s=args.duration,
+        recorder__path=args.record,
+        recorder__enabled=False if args.no_record else None,
+        run__airframe=args.airframe,
+        link__sysid=args.sysid,
+        link__arm=False if args.no_arm else None,
+    )
+
+
+def format_summary(result, log_path) -> str:
+    s = result.stats.summary()
+    lines = [
+        f"stopped by {result.stopped_by}: {s['ticks']} ticks, {s['motor_commands']} motor commands, "
+        f"{s['deadline_misses']} deadline misses ({100 * s['miss_fraction']:.3f} %)",
+        f"jitter |p99| {s['jitter_abs_p99_us']:.0f} us, compute p99 {s['compute_p99_us']:.0f} us, "
+        f"rx->tx p99 {s['rx_to_tx_p99_us']:.0f} us, telemetry age p99 {s['telemetry_age_p99_us']:.0f} us",
+        "modes: " + ", ".join(f"{k} {v}" for k, v in sorted(s["modes"].items())),
+    ]
+    if log_path:
+        lines.append(f"log: {log_path}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vtol_companion.runtime.session import open_session
+
+    cfg = config_from_args(args)
+
+    def event(msg: str) -> None:
+        if not args.quiet:
+            print(f"vtol-companion run: {msg}", file=sys.stderr, flush=True)
+
+    session = open_session(cfg, on_event=event)
+    old = {}
+
+    def on_signal(signum, _frame) -> None:
+        session.loop.stop(f"signal {signal.Signals(signum).name}")
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        old[sig] = signal.signal(sig, on_signal)
+    try:
+        result = session.run()
+    finally:
+        final = session.close()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    print(format_summary(result, final))
+    return 0

@@ -1,0 +1,274 @@
+"""The run configuration: one TOML file (``vtol_companion/configs/default.toml`` documents every field).
+
+Tables: ``[run]`` (airframe, controller, reference, duration), ``[link]``, ``[loop]``, ``[failsafe]``,
+``[altitude_hold]``, ``[recorder]`` and ``[controller]`` (handed to
+:meth:`vtol_companion.control.config.ControllerConfig.from_dict`). Each table is a frozen dataclass checked
+once here; a missing field takes its default, an unknown or ill-typed field is a :class:`ConfigError` that
+names ``table.field`` and the value. CLI options override single fields through :func:`with_overrides`.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from vtol_companion.control.config import ControllerConfig
+from vtol_companion.errors import ConfigError
+
+CONTROLLERS = ("mpc", "lqr")
+PROFILES = ("hil", "px4", "px4-legacy")
+
+
+def _coerce(table: str, key: str, value: Any, default: Any) -> Any:
+    where = f"{table}.{key}"
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: must be true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: must be an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: must be finite, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: unsupported value {value!r}")  # pragma: no cover - every field is typed
+
+
+def _table(cls: type, table: str, d: Any) -> Any:
+    if d is None:
+        return cls()
+    if not isinstance(d, dict):
+        raise ConfigError(f"{table}: must be a table, got {d!r}")
+    known = {f.name: f for f in fields(cls)}
+    for key in d:
+        if key not in known:
+            raise ConfigError(f"{table}.{key}: is not a known field (known: {', '.join(known)})")
+    return cls(**{k: _coerce(table, k, v, known[k].default) for k, v in d.items()})
+
+
+def _require(cond: bool, table: str, name: str, value: Any, why: str) -> None:
+    if not cond:
+        raise ConfigError(f"{table}.{name}: {why}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class RunSection:
+    airframe: str = "f450"  # built-in name or path of an airframe TOML file
+    controller: str = "mpc"  # "mpc" (with LQR fallback) or "lqr" (LQR only)
+    reference: str = ""  # reference spec, DESIGN.md §3 (empty: hover)
+    duration_s: float = 0.0  # seconds of control; 0 = until SIGINT/SIGTERM
+
+    def __post_init__(self) -> None:
+        _require(self.controller in CONTROLLERS, "run", "controller", self.controller, "must be mpc or lqr")
+        _require(self.duration_s >= 0, "run", "duration_s", self.duration_s, "must be >= 0")
+        _require(bool(self.airframe), "run", "airframe", self.airframe, "must not be empty")
+
+
+@dataclass(frozen=True)
+class LinkSection:
+    connect: str = ""  # connection string: udpin:/udpout:/tcp:HOST:PORT or /dev/DEVICE,BAUD
+    sysid: int = 0  # the vehicle's MAVLink system id; 0 = learn it from the autopilot's HEARTBEAT
+    output: str = "hil"  # output profile: hil | px4 | px4-legacy
+    arm: bool = True  # arm before control and disarm after; false = someone else arms (bench, RC)
+    connect_timeout_s: float = 10.0  # wait this long for the autopilot's HEARTBEAT and first ATTITUDE
+    command_timeout_s: float = 0.5  # COMMAND_ACK wait per attempt
+    command_retries: int = 3  # attempts per COMMAND_LONG before giving up
+    local_position_rate_hz: float = 50.0  # LOCAL_POSITION_NED request (altitude hold); 0 = do not request
+    rate_check_window_s: float = 2.0  # window of the ATTITUDE rate check
+    rate_min_fraction: float = 0.9  # re-request ATTITUDE when the measured rate stays below this fraction
+
+    def __post_init__(self) -> None:
+        _require(self.output in PROFILES, "link", "output", self.output, f"must be one of {', '.join(PROFILES)}")
+        _require(0 <= self.sysid <= 255, "link", "sysid", self.sysid, "must be in 0..255")
+        _require(self.connect_timeout_s > 0, "link", "connect_timeout_s", self.connect_timeout_s, "must be > 0")
+        _require(self.command_timeout_s > 0, "link", "command_timeout_s", self.command_timeout_s, "must be > 0")
+        _require(self.command_retries >= 1, "link", "command_retries", self.command_retries, "must be >= 1")
+        _require(
+            self.local_position_rate_hz >= 0,
+            "link",
+            "local_position_rate_hz",
+            self.local_position_rate_hz,
+            "must be >= 0",
+        )
+        _require(self.rate_check_window_s > 0, "link", "rate_check_window_s", self.rate_check_window_s, "must be > 0")
+        _require(
+            0 < self.rate_min_fraction <= 1, "link", "rate_min_fraction", self.rate_min_fraction, "must be in (0, 1]"
+        )
+
+
+@dataclass(frozen=True)
+class LoopSection:
+    rate_hz: float = 250.0  # control rate; ATTITUDE is requested at this rate
+    spin_margin_s: float = 0.0003  # sleep until this long before each deadline, then spin (sleep overshoot)
+    max_late_ticks: int = 2  # when the loop falls this many periods behind, skip to the next deadline
+
+    def __post_init__(self) -> None:
+        _require(10.0 <= self.rate_hz <= 2000.0, "loop", "rate_hz", self.rate_hz, "must be in [10, 2000]")
+        _require(
+            0 <= self.spin_margin_s < 1.0 / self.rate_hz,
+            "loop",
+            "spin_margin_s",
+            self.spin_margin_s,
+            "must be in [0, period)",
+        )
+        _require(self.max_late_ticks >= 1, "loop", "max_late_ticks", self.max_late_ticks, "must be >= 1")
+
+
+@dataclass(frozen=True)
+class FailsafeSection:
+    telemetry_timeout_s: float = 0.1  # no ATTITUDE for longer than this -> failsafe
+    hold_s: float = 2.0  # first hold a level hover command this long (telemetry may come back)...
+    disarm: bool = True  # ...then command idle and, if true, request disarm
+
+    def __post_init__(self) -> None:
+        _require(
+            self.telemetry_timeout_s > 0, "failsafe", "telemetry_timeout_s", self.telemetry_timeout_s, "must be > 0"
+        )
+        _require(self.hold_s >= 0, "failsafe", "hold_s", self.hold_s, "must be >= 0")
+
+
+@dataclass(frozen=True)
+class AltitudeHoldSection:
+    enabled: bool = True  # hold the altitude at which control started while the thrust reference is 1 (hover)
+    natural_frequency_radps: float = 1.0  # of the altitude PD loop (well below the rotor lag's 1/tau ~ 9 rad/s)
+    damping: float = 1.0  # damping ratio of that loop
+    max_correction: float = 0.3  # clamp on the thrust correction, fraction of hover thrust
+    tilt_compensation: bool = True  # divide the collective by cos(roll) cos(pitch) (clamped at the tilt limit)
+    position_timeout_s: float = 0.5  # LOCAL_POSITION_NED older than this is not used
+
+    def __post_init__(self) -> None:
+        t = "altitude_hold"
+        _require(self.natural_frequency_radps > 0, t, "natural_frequency_radps", self.natural_frequency_radps, "> 0")
+        _require(self.damping > 0, t, "damping", self.damping, "must be > 0")
+        _require(0 <= self.max_correction <= 1, t, "max_correction", self.max_correction, "must be in [0, 1]")
+        _require(self.position_timeout_s > 0, t, "position_timeout_s", self.position_timeout_s, "must be > 0")
+
+
+@dataclass(frozen=True)
+class RecorderSection:
+    enabled: bool = True
+    path: str = ""  # explicit file (FILE.mcap); empty = DIRECTORY/flight-YYYYmmdd-HHMMSS.mcap
+    directory: str = "logs"  # where per-flight logs go when path is empty
+    keep: int = 20  # rotation: keep the newest N flight logs in directory (0 = keep all)
+    queue_size: int = 65536  # recorder queue; overflow drops are counted in the log
+    flush_interval_s: float = 1.0  # close the open chunk this often: a SIGKILL loses at most about this much
+
+    def __post_init__(self) -> None:
+        _require(self.keep >= 0, "recorder", "keep", self.keep, "must be >= 0")
+        _require(self.queue_size >= 64, "recorder", "queue_size", self.queue_size, "must be >= 64")
+        _require(self.flush_interval_s > 0, "recorder", "flush_interval_s", self.flush_interval_s, "must be > 0")
+
+
+_SECTIONS = {
+    "run": RunSection,
+    "link": LinkSection,
+    "loop": LoopSection,
+    "failsafe": FailsafeSection,
+    "altitude_hold": AltitudeHoldSection,
+    "recorder": RecorderSection,
+}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    run: RunSection = field(default_factory=RunSection)
+    link: LinkSection = field(default_factory=LinkSection)
+    loop: LoopSection = field(default_factory=LoopSection)
+    failsafe: FailsafeSection = field(default_factory=FailsafeSection)
+    altitude_hold: AltitudeHoldSection = field(default_factory=AltitudeHoldSection)
+    recorder: RecorderSection = field(default_factory=RecorderSection)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RunConfig:
+        if not isinstance(d, dict):
+            raise ConfigError(f"config: must be a table, got {d!r}")
+        known = [*_SECTIONS, "controller"]
+        for key in d:
+            if key not in known:
+                raise ConfigError(f"{key}: is not a known table (known: {', '.join(known)})")
+        kwargs: dict[str, Any] = {name: _table(sec, name, d.get(name)) for name, sec in _SECTIONS.items()}
+        kwargs["controller"] = ControllerConfig.from_dict(d.get("controller"))
+        return cls(**kwargs)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {name: asdict(getattr(self, name)) for name in _SECTIONS}
+        out["controller"] = self.controller.to_dict()
+        return out
+
+    def to_toml(self) -> str:
+        """The effective config as TOML (embedded in every log so replay needs nothing else)."""
+        lines: list[str] = []
+        for table, values in self.to_dict().items():
+            lines.append(f"[{table}]")
+            lines.extend(f"{k} = {_toml_value(v)}" for k, v in values.items())
+            lines.append("")
+        return "\n".join(lines)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ConfigError(f"config: cannot write {v!r} as TOML")  # pragma: no cover
+
+
+def default_config_text() -> str:
+    return resources.files("vtol_companion.configs").joinpath("default.toml").read_text(encoding="utf-8")
+
+
+def loads_config(text: str, source: str = "config") -> RunConfig:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML ({exc})") from None
+    return RunConfig.from_dict(data)
+
+
+def load_config(path: str | Path | None = None) -> RunConfig:
+    """The embedded default (documented in default.toml) or a file; a file overrides only what it sets."""
+    if path is None:
+        return loads_config(default_config_text(), "default.toml")
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"--config {p}: file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"--config {p}: cannot read ({exc.strerror})") from None
+    return loads_config(text, str(p))
+
+
+def with_overrides(cfg: RunConfig, **overrides: Any) -> RunConfig:
+    """Override single fields: keys are ``table__field`` (e.g. ``loop__rate_hz=500``); None means 'not given'."""
+    by_table: dict[str, dict[str, Any]] = {}
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        table, _, name = key.partition("__")
+        if table not in _SECTIONS or name not in {f.name for f in fields(_SECTIONS[table])}:
+            raise ConfigError(f"override {key}: unknown field")
+        by_table.setdefault(table, {})[name] = value
+    out = cfg
+    for table, values in by_table.items():
+        sec = getattr(out, table)
+        coerced = {k: _coerce(table, k, v, getattr(_SECTIONS[table](), k)) for k, v in values.items()}
+        out = replace(out, **{table: replace(sec, **coerced)})
+    return out

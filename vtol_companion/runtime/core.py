@@ -1,0 +1,262 @@
+"""The pure control core: telemetry in, one motor command out, per tick. No socket, no clock, no logging.
+
+:meth:`ControlCore.tick` is called once per control period with the tick instant (integer ns, any fixed
+epoch) and every frame received since the previous tick. It
+
+1. keeps the latest ATTITUDE and LOCAL_POSITION_NED from the vehicle (frames from other senders, and
+   frames whose telemetry was rejected as non-finite, are ignored),
+2. evaluates the reference schedule at the time since the first tick,
+3. sets the collective thrust from the reference, with altitude hold from LOCAL_POSITION_NED when the
+   thrust reference is hover and a recent position is available,
+4. runs the supervisor (MPC with LQR fallback, or LQR) on the state formed from the latest ATTITUDE and the
+   rotor speeds estimated from the commands already sent through the lag model,
+5. or, when no ATTITUDE has arrived for longer than the failsafe timeout, holds a level hover command for
+   ``hold_s`` and then commands idle and asks for a disarm; fresh ATTITUDE resumes control.
+
+Everything depends only on the arguments, so log replay that feeds the recorded frames with the recorded
+tick instants reproduces the commands exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, replace
+from typing import Any, Protocol
+
+import numpy as np
+
+from vtol_companion.airframe import GRAVITY_MPS2, Airframe
+from vtol_companion.control.rotor_estimator import RotorEstimator
+from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState
+from vtol_companion.mavlink_adapter import AUTOPILOT_COMPID, Attitude, DecodedFrame, Heartbeat, LocalPosition
+from vtol_companion.recorder import payloads
+from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
+from vtol_companion.runtime.reference import ReferenceSchedule
+
+MODE_FAILSAFE = "failsafe"  # stale telemetry: level hover command
+MODE_IDLE = "idle"  # stale for longer than hold_s: idle command, disarm requested
+
+
+class Controller(Protocol):
+    def update(self, state: VehicleState, ref: Reference) -> Command: ...
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    """What one tick decided, plus the controller-topic payloads to record (in order)."""
+
+    tick: int
+    tick_ns: int
+    motor_cmd_norm: np.ndarray
+    command: Command
+    state: VehicleState | None
+    reference: Reference  # as handed to the controller (thrust after altitude hold)
+    mode: str
+    reason: str
+    mode_changed: bool
+    request_disarm: bool
+    attitude_fresh: bool  # a new ATTITUDE arrived with this tick's frames
+    records: tuple[tuple[str, dict], ...]
+
+
+class ControlCore:
+    def __init__(
+        self,
+        airframe: Airframe,
+        rate_hz: float,
+        controller: Controller,
+        schedule: ReferenceSchedule,
+        *,
+        failsafe: FailsafeSection | None = None,
+        altitude_hold: AltitudeHoldSection | None = None,
+        vehicle_sysid: int = 0,
+        vehicle_compid: int = AUTOPILOT_COMPID,
+        initial_rotor_omega_radps: float | None = None,
+        controller_name: str = "mpc",
+    ) -> None:
+        self.airframe = airframe
+        self.rate_hz = float(rate_hz)
+        self.controller = controller
+        self.controller_name = controller_name
+        self.schedule = schedule
+        self.failsafe = failsafe or FailsafeSection()
+        self.alt = altitude_hold or AltitudeHoldSection()
+        self.vehicle_sysid = vehicle_sysid
+        self.vehicle_compid = vehicle_compid
+        omega0 = airframe.hover_omega_radps if initial_rotor_omega_radps is None else initial_rotor_omega_radps
+        self.estimator = RotorEstimator(
+            airframe.n_rotors, airframe.rotor_time_constant_s, 1.0 / self.rate_hz, airframe.omega_max_radps, omega0
+        )
+        self._timeout_ns = round(self.failsafe.telemetry_timeout_s * 1e9)
+        self._hold_ns = round(self.failsafe.hold_s * 1e9)
+        self._pos_timeout_ns = round(self.alt.position_timeout_s * 1e9)
+        n = airframe.n_rotors
+        self._u_hover = np.full(n, airframe.hover_omega_radps**2)
+        self._u_idle = np.zeros(n)
+        self._cos_tilt_min = math.cos(airframe.attitude_max_rad) ** 2
+        self.tick_index = -1
+        self.t0_ns: int | None = None
+        self.attitude: Attitude | None = None
+        self.attitude_tick_ns: int | None = None
+        self.position: LocalPosition | None = None
+        self.position_tick_ns: int | None = None
+        self.altitude_setpoint_m: float | None = None
+        self.mode = ""
+        self._failsafe_since_ns: int | None = None
+        self._disarm_requested = False
+        self.counters: dict[str, int] = {"ticks": 0, "failsafe_entries": 0, "rejected_frames": 0, "foreign_frames": 0}
+
+    # ---- telemetry ------------------------------------------------------------------------------
+    def _ingest(self, tick_ns: int, items: Iterable[Any]) -> bool:
+        fresh = False
+        for item in items:
+            tel = item
+            if isinstance(item, DecodedFrame):
+                if item.rejected:
+                    self.counters["rejected_frames"] += 1
+                    continue
+                if item.compid != self.vehicle_compid:
+                    continue
+                if not self.vehicle_sysid and isinstance(item.telemetry, Heartbeat):
+                    self.vehicle_sysid = item.sysid  # the same rule the adapter uses to learn the vehicle
+                if item.sysid != self.vehicle_sysid:
+                    self.counters["foreign_frames"] += 1
+                    continue
+                tel = item.telemetry
+            if isinstance(tel, Attitude):
+                self.attitude, self.attitude_tick_ns, fresh = tel, tick_ns, True
+            elif isinstance(tel, LocalPosition):
+                self.position, self.position_tick_ns = tel, tick_ns
+        return fresh
+
+    # ---- thrust ---------------------------------------------------------------------------------
+    def _thrust(self, tick_ns: int, ref: Reference) -> tuple[float, dict]:
+        thrust = ref.thrust_frac
+        info: dict[str, Any] = {"altitude_hold": False, "altitude_m": None, "altitude_setpoint_m": None}
+        pos_ok = self.position is not None and tick_ns - (self.position_tick_ns or 0) <= self._pos_timeout_ns
+        if pos_ok:
+            assert self.position is not None
+            info["altitude_m"] = -self.position.z_m
+        if self.alt.enabled and pos_ok and ref.thrust_frac == 1.0:
+            assert self.position is not None
+            alt_m, climb_mps = -self.position.z_m, -self.position.vz_mps
+            if self.altitude_setpoint_m is None:
+                self.altitude_setpoint_m = alt_m
+            wn, zeta = self.alt.natural_frequency_radps, self.alt.damping
+            accel = wn * wn * (self.altitude_setpoint_m - alt_m) - 2.0 * zeta * wn * climb_mps
+            corr = max(-self.alt.max_correction, min(self.alt.max_correction, accel / GRAVITY_MPS2))
+            thrust = 1.0 + corr
+            info.update(altitude_hold=True, altitude_setpoint_m=self.altitude_setpoint_m)
+        elif ref.thrust_frac != 1.0:
+            self.altitude_setpoint_m = None  # re-captured when the reference returns to hover
+        if self.alt.enabled and self.alt.tilt_compensation and self.attitude is not None:
+            tilt = math.cos(self.attitude.roll_rad) * math.cos(self.attitude.pitch_rad)
+            thrust /= max(tilt, self._cos_tilt_min)
+        thrust = max(0.0, min(thrust, self.airframe.thrust_to_weight))
+        return thrust, info
+
+    # ---- the tick -------------------------------------------------------------------------------
+    def _fixed_command(self, u: np.ndarray, mode: str, reason: str) -> Command:
+        c = np.sqrt(u) / self.airframe.omega_max_radps
+        solve = SolveResult(u_radps2=u.copy(), ok=False, status="not_run")
+        return Command(u_radps2=u.copy(), motor_cmd_norm=c, mode=mode, reason=reason, solve=solve)
+
+    def tick(self, tick_ns: int, telemetry: Iterable[Any] = ()) -> TickOutput:
+        """One control period. ``telemetry``: DecodedFrames (or bare Attitude/LocalPosition values)."""
+        self.tick_index += 1
+        k = self.tick_index
+        self.counters["ticks"] += 1
+        if self.t0_ns is None:
+            self.t0_ns = tick_ns
+        t_s = (tick_ns - self.t0_ns) / 1e9
+        fresh = self._ingest(tick_ns, telemetry)
+        ref = self.schedule.at(t_s)
+        thrust, alt_info = self._thrust(tick_ns, ref)
+        ref_ctrl = replace(ref, thrust_frac=thrust)
+        age_ns = None if self.attitude_tick_ns is None else tick_ns - self.attitude_tick_ns
+        stale = age_ns is None or age_ns > self._timeout_ns
+        request_disarm = False
+        state: VehicleState | None = None
+        omega_est = self.estimator.omega_radps
+        if stale:
+            if self._failsafe_since_ns is None:
+                self._failsafe_since_ns = tick_ns
+                self.counters["failsafe_entries"] += 1
+            if tick_ns - self._failsafe_since_ns < self._hold_ns:
+                what = "no ATTITUDE yet" if age_ns is None else f"no ATTITUDE for {age_ns / 1e6:.0f} ms"
+                cmd = self._fixed_command(self._u_hover, MODE_FAILSAFE, f"telemetry_stale: {what}, level hover")
+            else:
+                cmd = self._fixed_command(self._u_idle, MODE_IDLE, "telemetry_stale: hold expired, idle")
+                if self.failsafe.disarm and not self._disarm_requested:
+                    self._disarm_requested = request_disarm = True
+        else:
+            resumed = self._failsafe_since_ns is not None
+            self._failsafe_since_ns = None
+            self._disarm_requested = False
+            att = self.attitude
+            assert att is not None
+            state = VehicleState(
+                att.roll_rad, att.pitch_rad, att.yaw_rad, att.p_radps, att.q_radps, att.r_radps, omega_est
+            )
+            cmd = self.controller.update(state, ref_ctrl)
+            if resumed and cmd.reason == "ok":
+                cmd = replace(cmd, reason="telemetry_resumed")
+        self.estimator.update(cmd.u_radps2)
+        previous = self.mode
+        changed = cmd.mode != previous
+        self.mode = cmd.mode
+
+        extra_state = {
+            "t_s": t_s,
+            "valid": state is not None,
+            "attitude_age_ns": -1 if age_ns is None else int(age_ns),
+            "altitude_m": alt_info["altitude_m"],
+        }
+        shown = state or VehicleState(
+            *(
+                (0.0,) * 6
+                if self.attitude is None
+                else (
+                    self.attitude.roll_rad,
+                    self.attitude.pitch_rad,
+                    self.attitude.yaw_rad,
+                    self.attitude.p_radps,
+                    self.attitude.q_radps,
+                    self.attitude.r_radps,
+                )
+            ),
+            omega_est,
+        )
+        records: list[tuple[str, dict]] = [
+            ("/ctrl/state", payloads.state_payload(k, shown, **extra_state)),
+            (
+                "/ctrl/reference",
+                payloads.reference_payload(
+                    k,
+                    ref_ctrl,
+                    t_s=t_s,
+                    thrust_ref_frac=float(ref.thrust_frac),
+                    altitude_hold=alt_info["altitude_hold"],
+                    altitude_setpoint_m=alt_info["altitude_setpoint_m"],
+                ),
+            ),
+            ("/ctrl/command", payloads.command_payload(k, cmd, t_s=t_s)),
+            ("/ctrl/solve", payloads.solve_payload(k, cmd.solve, self.controller_name if state else "none", t_s=t_s)),
+        ]
+        if changed:
+            records.append(("/ctrl/mode", payloads.mode_payload(k, cmd.mode, previous, cmd.reason, t_s=t_s)))
+        return TickOutput(
+            tick=k,
+            tick_ns=tick_ns,
+            motor_cmd_norm=np.asarray(cmd.motor_cmd_norm, dtype=float),
+            command=cmd,
+            state=state,
+            reference=ref_ctrl,
+            mode=cmd.mode,
+            reason=cmd.reason,
+            mode_changed=changed,
+            request_disarm=request_disarm,
+            attitude_fresh=fresh,
+            records=tuple(records),
+        )

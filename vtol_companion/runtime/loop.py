@@ -1,0 +1,424 @@
+"""The fixed-rate loop: absolute monotonic deadlines, drain -> core -> one motor command -> record.
+
+Tick k is due at ``t_start + k * period`` on the monotonic clock, so timing errors never accumulate
+(no drift). The wait sleeps until ``spin_margin`` before the deadline and spins the rest, because a
+``sleep`` on Linux overshoots by 50-100 µs and more on a busy machine. Each tick then
+
+1. drains every pending frame without blocking (the adapter decodes them),
+2. runs the pure :class:`~vtol_companion.runtime.core.ControlCore` on them,
+3. sends exactly one motor command in the configured output profile,
+4. does the link housekeeping that is due (heartbeat, TIMESYNC, retries, rate re-requests),
+5. hands every rx/tx frame, decoded message, controller topic and its own timing to the recorder
+   (non-blocking; the recorder's writer thread does the disk work).
+
+Before control starts the same loop identifies the vehicle (HEARTBEAT from compid 1), requests the streams,
+waits for the first ATTITUDE and arms; after it, it disarms. ``stop()`` (wired to SIGINT/SIGTERM by the
+CLI) ends control at the next tick and goes through the same disarm and recorder close.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from vtol_companion.errors import LinkError
+from vtol_companion.mavlink_adapter import (
+    MAV_CMD_COMPONENT_ARM_DISARM,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    Attitude,
+    CommandOutcome,
+    MavlinkAdapter,
+    RxFrame,
+)
+from vtol_companion.recorder import payloads
+from vtol_companion.runtime.core import ControlCore, TickOutput
+
+
+class Clock(Protocol):
+    def monotonic_ns(self) -> int: ...
+
+    def sleep_ns(self, duration_ns: int) -> None: ...
+
+    def unix_ns(self) -> int: ...
+
+
+class SystemClock:
+    """The real clocks. ``unix_ns`` is only used to compare with kernel receive stamps (CLOCK_REALTIME)."""
+
+    monotonic_ns = staticmethod(time.monotonic_ns)
+    unix_ns = staticmethod(time.time_ns)
+
+    @staticmethod
+    def sleep_ns(duration_ns: int) -> None:
+        time.sleep(duration_ns / 1e9)
+
+
+class Recorder(Protocol):
+    def raw(self, direction: str, frame: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None: ...
+
+    def decoded(
+        self,
+        sysid: int,
+        compid: int,
+        msg_name: str,
+        message: dict,
+        seq: int,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None: ...
+
+    def record(self, topic: str, payload: dict, log_time_ns: int, publish_time_ns: int | None = None) -> None: ...
+
+    def stats(self) -> dict: ...
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    rate_hz: float = 250.0
+    spin_margin_ns: int = 300_000
+    max_late_ticks: int = 2
+    duration_ns: int = 0  # 0: until stop()
+    arm: bool = True
+    connect_timeout_ns: int = 10_000_000_000
+    disarm_timeout_ns: int = 2_000_000_000
+
+    @property
+    def period_ns(self) -> int:
+        return round(1e9 / self.rate_hz)
+
+
+@dataclass
+class LoopStats:
+    """Per-tick timing of the control phase (ns), kept for the summary and the benchmark."""
+
+    period_ns: list[int] = field(default_factory=list)
+    jitter_ns: list[int] = field(default_factory=list)
+    compute_ns: list[int] = field(default_factory=list)
+    rx_to_tx_ns: list[int] = field(default_factory=list)
+    telemetry_age_ns: list[int] = field(default_factory=list)
+    cpu_ns: list[int] = field(default_factory=list)
+    ticks: int = 0
+    deadline_misses: int = 0
+    skipped_ticks: int = 0
+    motor_commands: int = 0
+    modes: dict[str, int] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        def pct(xs: list[int], q: float) -> float:
+            return float(np.percentile(np.asarray(xs, dtype=float), q)) if xs else float("nan")
+
+        return {
+            "ticks": self.ticks,
+            "motor_commands": self.motor_commands,
+            "deadline_misses": self.deadline_misses,
+            "skipped_ticks": self.skipped_ticks,
+            "miss_fraction": self.deadline_misses / self.ticks if self.ticks else 0.0,
+            "jitter_abs_p50_us": pct([abs(j) for j in self.jitter_ns], 50) / 1e3,
+            "jitter_abs_p99_us": pct([abs(j) for j in self.jitter_ns], 99) / 1e3,
+            "period_p50_us": pct(self.period_ns, 50) / 1e3,
+            "compute_p50_us": pct(self.compute_ns, 50) / 1e3,
+            "compute_p99_us": pct(self.compute_ns, 99) / 1e3,
+            "rx_to_tx_p50_us": pct(self.rx_to_tx_ns, 50) / 1e3,
+            "rx_to_tx_p99_us": pct(self.rx_to_tx_ns, 99) / 1e3,
+            "telemetry_age_p50_us": pct(self.telemetry_age_ns, 50) / 1e3,
+            "telemetry_age_p99_us": pct(self.telemetry_age_ns, 99) / 1e3,
+            "cpu_per_tick_p50_us": pct(self.cpu_ns, 50) / 1e3,
+            "modes": dict(self.modes),
+        }
+
+
+@dataclass
+class RunResult:
+    stats: LoopStats
+    stopped_by: str  # "duration", "stop", "link"
+    outcomes: list[str]
+    ticks: list[TickOutput] = field(default_factory=list)  # only when keep_ticks=True
+
+
+class ControlLoop:
+    def __init__(
+        self,
+        core: ControlCore,
+        adapter: MavlinkAdapter,
+        settings: LoopSettings,
+        *,
+        recorder: Recorder | None = None,
+        clock: Clock | None = None,
+        keep_ticks: bool = False,
+        on_event: Callable[[str], None] | None = None,
+    ) -> None:
+        self.core = core
+        self.adapter = adapter
+        self.s = settings
+        self.rec = recorder
+        self.clock = clock or SystemClock()
+        # Log epoch: Unix time anchored once, advanced by the monotonic clock (docs/conventions.md).
+        self._epoch_ns = self.clock.unix_ns() - self.clock.monotonic_ns()
+        self.keep_ticks = keep_ticks
+        self.on_event = on_event or (lambda _msg: None)
+        self.stats = LoopStats()
+        self._stop = False
+        self._stop_reason = ""
+        self._pending: list[RxFrame] = []  # drained but not yet handed to the core
+        self.rx_frames_total = 0  # frames handed to the core, in /mavlink/rx order
+        self._outcomes: list[str] = []
+        self._next_status_ns = 0
+
+    # ---- public ---------------------------------------------------------------------------------
+    def stop(self, reason: str = "stop") -> None:
+        """Async-signal-safe: only sets a flag, the loop acts on it at the next tick."""
+        self._stop = True
+        self._stop_reason = reason
+
+    def log_ns(self, mono_ns: int) -> int:
+        return self._epoch_ns + mono_ns
+
+    def run(self) -> RunResult:
+        ticks: list[TickOutput] = []
+        stopped_by = "stop"
+        try:
+            if not self._prepare():
+                return RunResult(self.stats, self._stop_reason or "stop", self._outcomes, ticks)
+            stopped_by = self._control(ticks)
+        finally:
+            self._finish()
+        return RunResult(self.stats, stopped_by, self._outcomes, ticks)
+
+    # ---- helpers --------------------------------------------------------------------------------
+    def _wait_until(self, deadline_mono: int) -> int:
+        clock = self.clock
+        remaining = deadline_mono - clock.monotonic_ns()
+        if remaining > self.s.spin_margin_ns:
+            clock.sleep_ns(remaining - self.s.spin_margin_ns)
+        now = clock.monotonic_ns()
+        while now < deadline_mono:
+            now = clock.monotonic_ns()
+        return now
+
+    def _drain(self, now_mono: int) -> list[RxFrame]:
+        log_now = self.log_ns(now_mono)
+        frames = self.adapter.drain(log_now)
+        rec = self.rec
+        if rec is not None:
+            for rx in frames:
+                f = rx.frame
+                rec.raw("rx", f.raw, log_now, log_now)
+                rec.decoded(f.sysid, f.compid, f.msg_name, f.fields, f.seq, log_now, log_now)
+        self._flush_tx(log_now)
+        return frames
+
+    def _flush_tx(self, log_now: int) -> None:
+        sent = self.adapter.take_tx()
+        if self.rec is not None:
+            for buf in sent:
+                self.rec.raw("tx", buf, log_now, log_now)
+
+    def _service(self, now_mono: int) -> list[CommandOutcome]:
+        log_now = self.log_ns(now_mono)
+        self.adapter.service(log_now)
+        self._flush_tx(log_now)
+        outs = self.adapter.take_outcomes()
+        for o in outs:
+            self._outcomes.append(o.describe())
+            self.on_event(o.describe())
+            if self.rec is not None:
+                self.rec.record(
+                    "/link/command",
+                    {
+                        "command": o.command,
+                        "result": -1 if o.result is None else o.result,
+                        "text": o.describe(),
+                        "attempts": o.attempts,
+                        "elapsed_ns": o.elapsed_ns,
+                    },
+                    log_now,
+                    log_now,
+                )
+        if self.rec is not None and log_now >= self._next_status_ns:
+            self._next_status_ns = log_now + 1_000_000_000
+            status = self.adapter.status(log_now)
+            status.update({f"core_{k}": v for k, v in self.core.counters.items()})
+            status["deadline_misses"] = self.stats.deadline_misses
+            self.rec.record("/link/status", status, log_now, log_now)
+        return outs
+
+    def _prepare(self) -> bool:
+        """Identify the vehicle, request streams, wait for ATTITUDE, arm. False if stopped meanwhile."""
+        period = self.s.period_ns
+        t_begin = self.clock.monotonic_ns()
+        deadline = t_begin
+        phase = "identify"
+        arm_sent = False
+        while not self._stop:
+            deadline += period
+            now = self._wait_until(deadline)
+            self._pending.extend(self._drain(now))
+            outs = self._service(now)
+            waited = now - t_begin
+            if phase == "identify":
+                if self.adapter.identified:
+                    self.on_event(f"vehicle sysid {self.adapter.vehicle_sysid} found")
+                    self.adapter.request_streams(self.log_ns(now))
+                    phase, t_phase = "streams", now
+                elif waited > self.s.connect_timeout_ns:
+                    raise LinkError(
+                        f"{self.adapter.link.url}: no HEARTBEAT from an autopilot (compid "
+                        f"{self.adapter.config.target_compid}) within {self.s.connect_timeout_ns / 1e9:.0f} s"
+                    )
+            elif phase == "streams":
+                has_att = any(
+                    isinstance(rx.frame.telemetry, Attitude) and self.adapter.is_vehicle(rx.frame)
+                    for rx in self._pending
+                )
+                if has_att and self.adapter.streams_requested():
+                    phase, t_phase = "arm", now
+                elif now - t_phase > self.s.connect_timeout_ns:
+                    raise LinkError(
+                        f"{self.adapter.link.url}: no ATTITUDE from sysid {self.adapter.vehicle_sysid} within "
+                        f"{self.s.connect_timeout_ns / 1e9:.0f} s of requesting it"
+                    )
+                for o in outs:
+                    if o.command == MAV_CMD_SET_MESSAGE_INTERVAL and not o.accepted:
+                        self.on_event(f"warning: {o.describe()}")
+            elif phase == "arm":
+                if not self.s.arm:
+                    return True
+                if not arm_sent:
+                    self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, [1.0], self.log_ns(now))
+                    self._flush_tx(self.log_ns(now))
+                    arm_sent = True
+                for o in outs:
+                    if o.command == MAV_CMD_COMPONENT_ARM_DISARM:
+                        if o.accepted:
+                            self.on_event("armed")
+                            return True
+                        raise LinkError(f"arming refused: {o.describe()}")
+        return False
+
+    def _control(self, ticks: list[TickOutput]) -> str:
+        period = self.s.period_ns
+        clock = self.clock
+        t_start = clock.monotonic_ns() + period
+        k = 0
+        prev_wake: int | None = None
+        end_ns = t_start + self.s.duration_ns if self.s.duration_ns else None
+        st = self.stats
+        rec = self.rec
+        self.on_event("control started")
+        while True:
+            if self._stop:
+                return self._stop_reason or "stop"
+            deadline = t_start + k * period
+            if end_ns is not None and deadline >= end_ns:
+                return "duration"
+            wake = self._wait_until(deadline)
+            cpu0 = time.thread_time_ns()
+            late = (wake - deadline) // period
+            if late >= self.s.max_late_ticks:
+                # Far behind (the machine stalled): skip to the next deadline instead of a burst of ticks.
+                st.skipped_ticks += int(late)
+                st.deadline_misses += int(late)
+                k += int(late)
+                deadline = t_start + k * period
+            frames = self._drain(wake)
+            batch = self._pending + frames
+            self._pending = []
+            self.rx_frames_total += len(batch)
+            tick_log_ns = self.log_ns(deadline)
+            out = self.core.tick(tick_log_ns, [rx.frame for rx in batch])
+            armed = self.adapter.vehicle_heartbeat.armed if self.adapter.vehicle_heartbeat else True
+            self.adapter.send_motor_command(out.motor_cmd_norm, tick_log_ns, armed=armed or not self.s.arm)
+            sent = clock.monotonic_ns()
+            sent_unix = clock.unix_ns()
+            st.motor_commands += 1
+            # rx->tx: from the start of this tick's drain (which read the newest ATTITUDE) to the command leaving;
+            # telemetry age: from the kernel's receive stamp of that frame (UDP only) to the command leaving.
+            newest_att = None
+            for rx in reversed(frames):
+                if isinstance(rx.frame.telemetry, Attitude):
+                    newest_att = rx
+                    break
+            rx_to_tx = None
+            if newest_att is not None:
+                rx_to_tx = sent - wake
+                if newest_att.kernel_rx_unix_ns is not None:
+                    st.telemetry_age_ns.append(sent_unix - newest_att.kernel_rx_unix_ns)
+            if out.request_disarm:
+                self.on_event(f"failsafe: {out.reason}; requesting disarm")
+                self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, [0.0], self.log_ns(sent))
+            if out.mode_changed:
+                self.on_event(f"mode {out.mode}: {out.reason}")
+            log_now = self.log_ns(sent)
+            self._flush_tx(log_now)
+            if rec is not None:
+                for topic, payload in out.records:
+                    rec.record(topic, payload, log_now, tick_log_ns)
+            self._service(sent)
+            done = clock.monotonic_ns()
+            jitter = wake - deadline
+            period_meas = 0 if prev_wake is None else wake - prev_wake
+            miss = sent > deadline + period
+            st.ticks += 1
+            if miss:
+                st.deadline_misses += 1
+            if prev_wake is not None:
+                st.period_ns.append(period_meas)
+            st.jitter_ns.append(jitter)
+            st.compute_ns.append(sent - wake)
+            if rx_to_tx is not None:
+                st.rx_to_tx_ns.append(rx_to_tx)
+            st.modes[out.mode] = st.modes.get(out.mode, 0) + 1
+            cpu = time.thread_time_ns() - cpu0
+            st.cpu_ns.append(cpu)
+            if rec is not None:
+                rec.record(
+                    "/ctrl/loop",
+                    payloads.loop_payload(
+                        out.tick,
+                        period_ns=period_meas,
+                        jitter_ns=jitter,
+                        compute_ns=sent - wake,
+                        deadline_miss=miss,
+                        deadline_misses_total=st.deadline_misses,
+                        rx_to_tx_ns=rx_to_tx,
+                        rx_frames_total=self.rx_frames_total,
+                        tick_ns=tick_log_ns,
+                        skipped_ticks_total=st.skipped_ticks,
+                        housekeeping_ns=done - sent,
+                        cpu_ns=cpu,
+                    ),
+                    self.log_ns(done),
+                    tick_log_ns,
+                )
+            if self.keep_ticks:
+                ticks.append(out)
+            prev_wake = wake
+            k += 1
+
+    def _finish(self) -> None:
+        """Disarm (when we armed) with ACK handling and a timeout; keep recording while waiting."""
+        if not (self.s.arm and self.adapter.identified):
+            return
+        try:
+            now = self.clock.monotonic_ns()
+            self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, [0.0], self.log_ns(now))
+            self._flush_tx(self.log_ns(now))
+            t_end = now + self.s.disarm_timeout_ns
+            deadline = now
+            while True:
+                deadline += self.s.period_ns
+                now = self._wait_until(deadline)
+                self._drain(now)
+                for o in self._service(now):
+                    if o.command == MAV_CMD_COMPONENT_ARM_DISARM:
+                        self.on_event("disarmed" if o.accepted else f"disarm: {o.describe()}")
+                        return
+                if now > t_end:
+                    self.on_event("disarm: no COMMAND_ACK before the timeout")
+                    return
+        except LinkError as exc:
+            self.on_event(f"disarm failed: {exc}")

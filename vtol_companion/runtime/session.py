@@ -1,0 +1,178 @@
+"""Wiring: a RunConfig -> airframe, controllers, core, link, adapter, recorder and loop (and back down).
+
+``vtol-companion run``, ``demo`` and the loop benchmark all go through :func:`open_session`; log replay
+rebuilds the identical core with :func:`build_core` from the config embedded in the log
+(:data:`METADATA_NAME` metadata, ``config.toml`` attachment).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from vtol_companion import __version__
+from vtol_companion.airframe import Airframe, load_airframe
+from vtol_companion.errors import ConfigError
+from vtol_companion.runtime.config import RunConfig
+from vtol_companion.runtime.core import ControlCore
+from vtol_companion.runtime.loop import ControlLoop, LoopSettings, RunResult
+from vtol_companion.runtime.reference import ReferenceSchedule
+
+METADATA_NAME = "vtol_companion.run"  # MCAP metadata record: version, config (TOML), airframe, controller...
+CONFIG_ATTACHMENT = "config.toml"
+AIRFRAME_ATTACHMENT = "airframe.toml"
+LOG_PREFIX = "flight-"
+
+
+def build_core(cfg: RunConfig, airframe: Airframe | None = None, controller: Any = None) -> ControlCore:
+    """The pure control core exactly as a run with ``cfg`` builds it (replay calls this too)."""
+    from vtol_companion.control.factory import build_controllers  # sympy at start-up only
+
+    airframe = airframe or load_airframe(cfg.run.airframe)
+    rate_hz = cfg.loop.rate_hz
+    if controller is None:
+        controller = build_controllers(airframe, rate_hz, cfg.controller, primary=cfg.run.controller)
+    return ControlCore(
+        airframe,
+        rate_hz,
+        controller,
+        ReferenceSchedule.from_spec(cfg.run.reference),
+        failsafe=cfg.failsafe,
+        altitude_hold=cfg.altitude_hold,
+        vehicle_sysid=cfg.link.sysid,
+        controller_name=cfg.run.controller,
+    )
+
+
+def log_path_for(cfg: RunConfig, now_s: float | None = None) -> Path:
+    if cfg.recorder.path:
+        return Path(cfg.recorder.path)
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(time.time() if now_s is None else now_s))
+    return Path(cfg.recorder.directory) / f"{LOG_PREFIX}{stamp}.mcap"
+
+
+def rotate_logs(directory: Path, keep: int) -> list[Path]:
+    """Delete all but the newest ``keep`` flight logs (``flight-*.mcap``) in ``directory``; returns deleted."""
+    if keep <= 0 or not directory.is_dir():
+        return []
+    logs = sorted(directory.glob(f"{LOG_PREFIX}*.mcap"), key=lambda p: (p.stat().st_mtime, p.name))
+    doomed = logs[:-keep] if len(logs) > keep else []
+    for p in doomed:
+        p.unlink(missing_ok=True)
+    return doomed
+
+
+def run_metadata(cfg: RunConfig, airframe: Airframe) -> dict[str, dict[str, str]]:
+    return {
+        METADATA_NAME: {
+            "version": __version__,
+            "config_toml": cfg.to_toml(),
+            "airframe": airframe.name,
+            "controller": cfg.run.controller,
+            "rate_hz": repr(cfg.loop.rate_hz),
+            "reference": cfg.run.reference,
+            "output": cfg.link.output,
+            "connect": cfg.link.connect,
+        }
+    }
+
+
+def _airframe_bytes(airframe: Airframe) -> bytes:
+    if airframe.path:
+        try:
+            return Path(airframe.path).read_bytes()
+        except OSError:
+            pass
+    import json
+
+    return json.dumps(airframe.to_dict(), indent=2).encode()
+
+
+@dataclass
+class Session:
+    cfg: RunConfig
+    airframe: Airframe
+    core: ControlCore
+    adapter: Any
+    loop: ControlLoop
+    recorder: Any
+    log_path: Path | None
+
+    def run(self) -> RunResult:
+        return self.loop.run()
+
+    def close(self) -> Path | None:
+        """Close link and recorder (idempotent); rotate the log directory. Returns the finished log."""
+        final = None
+        with contextlib.suppress(OSError):
+            self.adapter.close()
+        if self.recorder is not None:
+            final = self.recorder.close()
+            if not self.cfg.recorder.path:
+                rotate_logs(Path(self.cfg.recorder.directory), self.cfg.recorder.keep)
+            self.recorder = None
+        return final
+
+
+def open_session(
+    cfg: RunConfig,
+    *,
+    on_event: Callable[[str], None] | None = None,
+    keep_ticks: bool = False,
+    controller: Any = None,
+) -> Session:
+    """Build everything for one run; raises ConfigError/LinkError/LogError with one clear line."""
+    from vtol_companion.mavlink_adapter import AdapterConfig, MavlinkAdapter, open_link, parse_connection
+
+    if not cfg.link.connect:
+        raise ConfigError("link.connect: no connection given (use --connect URL)")
+    parse_connection(cfg.link.connect)  # a bad URL fails before the (slower) controller build
+    airframe = load_airframe(cfg.run.airframe)
+    core = build_core(cfg, airframe, controller)
+    link = open_link(cfg.link.connect)
+    try:
+        adapter_cfg = AdapterConfig(
+            sysid=cfg.link.sysid,
+            profile=cfg.link.output,
+            rate_hz=cfg.loop.rate_hz,
+            command_timeout_ns=round(cfg.link.command_timeout_s * 1e9),
+            command_retries=cfg.link.command_retries,
+            rate_check_window_ns=round(cfg.link.rate_check_window_s * 1e9),
+            rate_min_fraction=cfg.link.rate_min_fraction,
+            extra_streams_hz=(
+                {"LOCAL_POSITION_NED": cfg.link.local_position_rate_hz} if cfg.link.local_position_rate_hz > 0 else {}
+            ),
+        )
+        adapter = MavlinkAdapter(link, airframe, adapter_cfg)
+        recorder = None
+        log_path = None
+        if cfg.recorder.enabled:
+            from vtol_companion.recorder import FlightRecorder
+
+            log_path = log_path_for(cfg)
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+            recorder = FlightRecorder(
+                log_path,
+                metadata=run_metadata(cfg, airframe),
+                attachments={CONFIG_ATTACHMENT: cfg.to_toml().encode(), AIRFRAME_ATTACHMENT: _airframe_bytes(airframe)},
+                queue_size=cfg.recorder.queue_size,
+                flush_interval_ns=round(cfg.recorder.flush_interval_s * 1e9),
+            )
+            recorder.start()
+    except BaseException:
+        link.close()
+        raise
+    settings = LoopSettings(
+        rate_hz=cfg.loop.rate_hz,
+        spin_margin_ns=round(cfg.loop.spin_margin_s * 1e9),
+        max_late_ticks=cfg.loop.max_late_ticks,
+        duration_ns=round(cfg.run.duration_s * 1e9),
+        arm=cfg.link.arm,
+        connect_timeout_ns=round(cfg.link.connect_timeout_s * 1e9),
+    )
+    loop = ControlLoop(core, adapter, settings, recorder=recorder, keep_ticks=keep_ticks, on_event=on_event)
+    return Session(cfg, airframe, core, adapter, loop, recorder, log_path)
