@@ -36,6 +36,7 @@ class PlantConfig:
     - ``attitude_noise_std_rad``: added to each reported Euler angle (roll, pitch, yaw) per measurement.
     - ``disturbances``: a tuple of :class:`Disturbance` or a spec string (see ``sitl_plant.disturbance``).
     - ``linear_drag``: airframe drag in N/(m/s); None takes the airframe file's value.
+    - ``seed``: seeds every random draw (process noise and, through a spawned stream, sensor noise).
     """
 
     physics_rate_hz: float = 1000.0
@@ -229,7 +230,11 @@ class Plant:
         self.linear_drag_N_per_mps = float(drag)
         self.n_rotors = airframe.n_rotors
         self.physics_step_ns = self.config.physics_step_ns
-        self.rng = np.random.default_rng(self.config.seed)
+        # One seed, two independent streams: process noise must not depend on how often the sensors are
+        # read (telemetry rates differ between runs), so sensor noise draws from its own spawned stream.
+        process_ss, sensor_ss = np.random.SeedSequence(self.config.seed).spawn(2)
+        self.rng = np.random.default_rng(process_ss)
+        self.sensor_rng = np.random.default_rng(sensor_ss)
         self._f = _make_derivative(airframe, self.linear_drag_N_per_mps)
         self._omega_max = airframe.omega_max_radps
         self._kT = airframe.k_thrust_N_per_radps2
@@ -238,6 +243,7 @@ class Plant:
         self._zero_ext = (0.0,) * 15
         self._x: list[float] = []
         self._t_ns = 0
+        self._w_sp: list[float] = [0.0] * self.n_rotors  # rotor-speed setpoints of the last step
         self.on_ground = False
         self.reset_ground()
 
@@ -259,6 +265,7 @@ class Plant:
         """At rest on the ground (z = 0), level, rotors stopped; simulated time back to 0."""
         qw, qx, qy, qz = quat_from_euler_zyx(0.0, 0.0, yaw_rad)
         self._x = [0.0] * 6 + [qw, qx, qy, qz] + [0.0] * 3 + [0.0] * self.n_rotors
+        self._w_sp = [0.0] * self.n_rotors
         self._t_ns = 0
         self.on_ground = True
 
@@ -270,6 +277,7 @@ class Plant:
         w_h = self.airframe.hover_omega_radps
         self._x = [0.0, 0.0, -float(altitude_m), 0.0, 0.0, 0.0, qw, qx, qy, qz, 0.0, 0.0, 0.0]
         self._x += [w_h] * self.n_rotors
+        self._w_sp = [w_h] * self.n_rotors
         self._t_ns = 0
         self.on_ground = False
 
@@ -331,6 +339,7 @@ class Plant:
         w_sp = self._setpoints(motor_cmd_norm)
         if isinstance(duration_ns, bool) or not isinstance(duration_ns, int | np.integer) or duration_ns < 0:
             raise ConfigError(f"step duration_ns must be an integer >= 0, got {duration_ns!r}")
+        self._w_sp = w_sp
         remaining = int(duration_ns)
         h_ns = self.physics_step_ns
         while remaining > 0:
@@ -338,6 +347,48 @@ class Plant:
             self._physics_step(w_sp, dt)
             remaining -= dt
         return self.state
+
+    def hold(self, duration_ns: int) -> PlantState:
+        """Advance time by ``duration_ns`` with the state frozen: the vehicle clamped on a test stand."""
+        if isinstance(duration_ns, bool) or not isinstance(duration_ns, int | np.integer) or duration_ns < 0:
+            raise ConfigError(f"hold duration_ns must be an integer >= 0, got {duration_ns!r}")
+        self._t_ns += int(duration_ns)
+        return self.state
+
+    @property
+    def motor_setpoints_radps(self) -> tuple[float, ...]:
+        """Rotor-speed setpoints Omega_sp held during the last step (what the motors were told)."""
+        return tuple(self._w_sp)
+
+    def specific_force_body_mps2(self) -> tuple[float, float, float]:
+        """What an accelerometer at the CG reads (body FRD, m/s^2): (a - g) in body axes, -g z_b at rest.
+
+        Evaluated with the last motor setpoints and no process noise or disturbance force (an IMU model).
+        """
+        x = self._x
+        qw, qx, qy, qz = x[6:10]
+        g = GRAVITY_MPS2
+        if self.on_ground:
+            a_n, a_e, a_d = 0.0, 0.0, 0.0
+        else:
+            dx = self._f(x, self._w_sp, self._zero_ext)
+            a_n, a_e, a_d = dx[3], dx[4], dx[5]
+        f_n, f_e, f_d = a_n, a_e, a_d - g
+        # R_ned2body = R_body2ned^T: body components are the columns of R_body2ned dotted with f
+        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        r01 = 2.0 * (qx * qy - qw * qz)
+        r02 = 2.0 * (qx * qz + qw * qy)
+        r10 = 2.0 * (qx * qy + qw * qz)
+        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        r12 = 2.0 * (qy * qz - qw * qx)
+        r20 = 2.0 * (qx * qz - qw * qy)
+        r21 = 2.0 * (qy * qz + qw * qx)
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        return (
+            r00 * f_n + r10 * f_e + r20 * f_d,
+            r01 * f_n + r11 * f_e + r21 * f_d,
+            r02 * f_n + r12 * f_e + r22 * f_d,
+        )
 
     def _setpoints(self, motor_cmd_norm: Any) -> list[float]:
         try:
@@ -421,16 +472,20 @@ class Plant:
     # -- sensors -------------------------------------------------------------------------------------------
 
     def measure(self) -> Measurement:
-        """Attitude and body rates with sensor noise (per call: gyro std, attitude std); exact position."""
+        """Attitude and body rates with sensor noise (per call: gyro std, attitude std); exact position.
+
+        Sensor noise comes from its own stream (``sensor_rng``), so reading the sensors more or less often
+        does not change the process-noise sequence and hence the trajectory.
+        """
         x = self._x
         roll, pitch, yaw = euler_zyx_from_quat(*x[6:10])
         p, q, r = x[10:13]
         cfg = self.config
         if cfg.gyro_noise_std_radps > 0.0:
-            n = self.rng.normal(0.0, cfg.gyro_noise_std_radps, 3).tolist()
+            n = self.sensor_rng.normal(0.0, cfg.gyro_noise_std_radps, 3).tolist()
             p, q, r = p + n[0], q + n[1], r + n[2]
         if cfg.attitude_noise_std_rad > 0.0:
-            n = self.rng.normal(0.0, cfg.attitude_noise_std_rad, 3).tolist()
+            n = self.sensor_rng.normal(0.0, cfg.attitude_noise_std_rad, 3).tolist()
             roll, pitch = roll + n[0], pitch + n[1]
             yaw = math.remainder(yaw + n[2], 2.0 * math.pi)
             quat = quat_from_euler_zyx(roll, pitch, yaw)

@@ -1,0 +1,147 @@
+"""``vtol-sitl``: run the bundled plant with its MAVLink face on a UDP socket.
+
+Prints exactly one line on stdout when ready (``vtol-sitl: listening on udpin:HOST:PORT seed=N``, with the
+real bound port when PORT was 0); everything else goes to stderr. SIGINT/SIGTERM end it with exit 0; a bad
+argument prints one ``vtol-sitl: error: ...`` line and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+
+from vtol_companion.errors import VtolError
+
+PROG = "vtol-sitl"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse prints the usage block otherwise)
+        print(f"{PROG}: error: {message}", file=sys.stderr, flush=True)
+        raise SystemExit(2)
+
+
+def _seconds_to_ns(name: str, value: float, allow_zero: bool = False) -> int:
+    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        raise VtolError(f"{name} must be a positive number of seconds, got {value!r}")
+    return round(value * 1e9)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description="Nonlinear multirotor SITL plant with the MAVLink face of a PX4 autopilot.")
+    p.add_argument(
+        "--listen", default="udpin:127.0.0.1:14560", help="udpin:HOST:PORT (port 0: any) or udpout:HOST:PORT"
+    )
+    p.add_argument("--airframe", default="f450", help="built-in airframe name (f450, f450-x) or a TOML file")
+    p.add_argument("--physics-rate", type=float, default=1000.0, metavar="HZ", help="RK4 rate (default 1000)")
+    p.add_argument("--lockstep", action="store_true", help="advance simulated time per motor command received")
+    p.add_argument("--lockstep-period", type=float, default=1 / 250, metavar="S", help="time per command (1/250)")
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        metavar="STD",
+        help="process noise std per physics step (rad/s^2 angular, m/s^2 linear)",
+    )
+    p.add_argument("--gyro-noise", type=float, default=0.0, metavar="STD", help="reported body-rate noise std, rad/s")
+    p.add_argument(
+        "--attitude-noise", type=float, default=0.0, metavar="STD", help="reported Euler angle noise std, rad"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of every random draw (reported on the ready line)")
+    p.add_argument(
+        "--initial",
+        choices=("ground", "hover"),
+        default="ground",
+        help="on the ground, or held at --altitude (rotors at hover speed) until armed",
+    )
+    p.add_argument("--altitude", type=float, default=10.0, metavar="M", help="altitude of --initial hover (m)")
+    p.add_argument(
+        "--disturbance",
+        default="",
+        metavar="SPEC",
+        help="e.g. torque_roll=0.05@1.0,gust_north=3@2.0~1.0 (docs/sitl.md)",
+    )
+    p.add_argument("--linear-drag", type=float, default=None, metavar="N_PER_MPS", help="override airframe drag")
+    p.add_argument(
+        "--command-timeout", type=float, default=0.2, metavar="S", help="idle motors after S without commands"
+    )
+    p.add_argument(
+        "--profile",
+        choices=("any", "hil", "px4", "px4-legacy"),
+        default="any",
+        help="which motor-command messages are accepted (default: all three)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no status lines on stderr")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return _run(args)
+    except VtolError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    from sitl_plant.dynamics import PlantConfig
+    from sitl_plant.mavlink_face import debug_log, parse_endpoint
+    from sitl_plant.server import ServerConfig, SitlServer
+    from vtol_companion.airframe import load_airframe
+
+    endpoint = parse_endpoint(args.listen)
+    airframe = load_airframe(args.airframe)
+    if not math.isfinite(args.altitude) or args.altitude <= 0:
+        raise VtolError(f"--altitude must be a positive number of metres, got {args.altitude!r}")
+    noises = (("--noise", args.noise), ("--gyro-noise", args.gyro_noise), ("--attitude-noise", args.attitude_noise))
+    for opt, v in noises:
+        if not math.isfinite(v) or v < 0:
+            raise VtolError(f"{opt} must be a finite number >= 0, got {v!r}")
+    if args.seed < 0:
+        raise VtolError(f"--seed must be >= 0, got {args.seed}")
+    if not math.isfinite(args.physics_rate) or args.physics_rate <= 0:
+        raise VtolError(f"--physics-rate must be a positive number of Hz, got {args.physics_rate!r}")
+    plant_config = PlantConfig(
+        physics_rate_hz=args.physics_rate,
+        process_noise_std=args.noise,
+        gyro_noise_std_radps=args.gyro_noise,
+        attitude_noise_std_rad=args.attitude_noise,
+        seed=args.seed,
+        disturbances=args.disturbance,
+        linear_drag=args.linear_drag,
+    )
+    config = ServerConfig(
+        endpoint=endpoint,
+        lockstep=args.lockstep,
+        lockstep_period_ns=_seconds_to_ns("--lockstep-period", args.lockstep_period),
+        command_timeout_ns=_seconds_to_ns("--command-timeout", args.command_timeout),
+        initial=args.initial,
+        altitude_m=args.altitude,
+        profile=args.profile,
+    )
+    log = debug_log(args.quiet)
+    server = SitlServer(airframe, plant_config, config, log=log)
+
+    stopping = {"flag": False}
+
+    def _stop(signum, _frame):
+        stopping["flag"] = True
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    host, port = server.local_address
+    extra = f" udpout={endpoint.host}:{endpoint.port}" if endpoint.mode == "udpout" else ""
+    mode = "lockstep" if args.lockstep else "realtime"
+    print(f"{PROG}: listening on udpin:{host}:{port} seed={args.seed}{extra}", flush=True)
+    log(f"airframe={airframe.name} physics={args.physics_rate:g}Hz mode={mode} initial={args.initial}")
+    server.run(lambda: stopping["flag"])
+    stats = server.face.stats.as_dict()
+    log("stopped: " + " ".join(f"{k}={v}" for k, v in stats.items()) + f" sim_t={server.plant.t_ns / 1e9:.3f}s")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

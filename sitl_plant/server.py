@@ -1,0 +1,139 @@
+"""The SITL loop: the plant plus its MAVLink face, paced by the wall clock or in lockstep.
+
+- Real time: simulated time follows the monotonic clock; the physics is stepped up to "now" on its grid,
+  telemetry goes out when due, and the loop sleeps in ``select`` until the next physics step or message.
+- Lockstep: simulated time advances by ``lockstep_period_ns`` for every motor command received (any of the
+  three profiles, armed or not), then the telemetry that became due is sent, stamped with simulated time.
+  A client that waits for ATTITUDE before it sends its next command runs as fast as both sides can, and
+  the run is deterministic (same seed, same commands: same telemetry).
+
+Initial state ``ground`` rests on the ground; ``hover`` holds the vehicle level at the altitude with its
+rotors at hover speed, frozen as on a test stand (time runs, the physics does not) until it is armed, so a
+controller can connect first. On arming from the stand the motors are told the hover command, which the
+controller then replaces.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import select
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from sitl_plant.dynamics import Plant, PlantConfig
+from sitl_plant.mavlink_face import Endpoint, MavlinkFace
+from vtol_companion.airframe import Airframe
+from vtol_companion.errors import ConfigError
+
+_IDLE_WAIT_S = 0.05  # longest select() sleep: bounds the reaction time to a stop request
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    endpoint: Endpoint
+    lockstep: bool = False
+    lockstep_period_ns: int = 4_000_000
+    command_timeout_ns: int = 200_000_000
+    initial: str = "ground"
+    altitude_m: float = 10.0
+    profile: str = "any"
+
+    def __post_init__(self) -> None:
+        if self.initial not in ("ground", "hover"):
+            raise ConfigError(f"--initial {self.initial!r}: must be 'ground' or 'hover'")
+        if self.lockstep_period_ns <= 0:
+            raise ConfigError(f"--lockstep-period must be > 0 s, got {self.lockstep_period_ns / 1e9!r}")
+        if self.command_timeout_ns <= 0:
+            raise ConfigError(f"--command-timeout must be > 0 s, got {self.command_timeout_ns / 1e9!r}")
+
+
+class SitlServer:
+    """Owns the plant and the face; :meth:`run` loops until ``stop()`` returns True."""
+
+    def __init__(
+        self,
+        airframe: Airframe,
+        plant_config: PlantConfig,
+        config: ServerConfig,
+        *,
+        wall_clock_ns: Callable[[], int] = time.monotonic_ns,
+        log: Callable[[str], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.plant = Plant(airframe, plant_config)
+        self.on_stand = config.initial == "hover"
+        if self.on_stand:
+            self.plant.reset_hover(config.altitude_m)
+            arm_command = self.plant.hover_command().tolist()
+        else:
+            self.plant.reset_ground()
+            arm_command = [0.0] * self.plant.n_rotors
+        self.wall_clock_ns = wall_clock_ns
+        self.face = MavlinkFace(
+            config.endpoint,
+            self.plant,
+            command_timeout_ns=config.command_timeout_ns,
+            profile=config.profile,
+            arm_command=arm_command,
+            wall_clock_ns=wall_clock_ns,
+            on_arm=self._on_arm,
+            log=log,
+        )
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        return self.face.local_address
+
+    def _on_arm(self, armed: bool) -> None:
+        if armed and self.on_stand:
+            self.on_stand = False  # released from the stand: the physics starts now
+
+    def advance(self, duration_ns: int) -> None:
+        if self.on_stand:
+            self.plant.hold(duration_ns)
+        else:
+            self.plant.step(self.face.motor_cmd, duration_ns)
+
+    def run(self, stop: Callable[[], bool]) -> None:
+        try:
+            if self.config.lockstep:
+                self._run_lockstep(stop)
+            else:
+                self._run_realtime(stop)
+        finally:
+            self.face.close()
+
+    def _wait(self, timeout_s: float) -> None:
+        # PEP 475 retries select() after a signal; suppress covers a handler that lands mid-call anyway
+        with contextlib.suppress(InterruptedError):
+            select.select([self.face], [], [], max(0.0, min(timeout_s, _IDLE_WAIT_S)))
+
+    def _run_lockstep(self, stop: Callable[[], bool]) -> None:
+        face, period = self.face, self.config.lockstep_period_ns
+        face.send_due()
+        while not stop():
+            self._wait(_IDLE_WAIT_S)
+            for _tick in face.poll():
+                self.advance(period)
+                face.check_timeout()
+                face.send_due()
+            face.send_due()  # new clients get their first telemetry; HEARTBEAT on the wall clock
+
+    def _run_realtime(self, stop: Callable[[], bool]) -> None:
+        face, plant = self.face, self.plant
+        h = plant.physics_step_ns
+        t0 = self.wall_clock_ns() - plant.t_ns
+        while not stop():
+            for _tick in face.poll():
+                pass  # commands take effect at the current simulated time
+            behind = self.wall_clock_ns() - t0 - plant.t_ns
+            if behind >= h:
+                self.advance(behind - behind % h)
+            face.check_timeout()
+            face.send_due()
+            nxt = plant.t_ns + h
+            due = face.next_due_ns()
+            if due is not None and due < nxt:
+                nxt = due
+            self._wait((t0 + nxt - self.wall_clock_ns()) / 1e9)
