@@ -218,7 +218,9 @@ def _from_dict(data: dict[str, Any], origin: str) -> Airframe:
     _check_keys(origin, "inertia", inertia_t, {"value", "unit", "source"}, {"value", "unit", "source"})
     if inertia_t["unit"] != "kg*m^2":
         raise _err(origin, "inertia.unit", f"must be 'kg*m^2', got {inertia_t['unit']!r}")
-    sources["inertia"] = str(inertia_t["source"])
+    if not isinstance(inertia_t["source"], str) or not inertia_t["source"].strip():
+        raise _err(origin, "inertia.source", f"must be a non-empty string, got {inertia_t['source']!r}")
+    sources["inertia"] = inertia_t["source"]
     rows = inertia_t["value"]
     if not (isinstance(rows, list) and len(rows) == 3 and all(isinstance(r, list) and len(r) == 3 for r in rows)):
         raise _err(origin, "inertia.value", f"must be a 3x3 list of numbers, got {rows!r}")
@@ -247,7 +249,9 @@ def _from_dict(data: dict[str, Any], origin: str) -> Airframe:
         if not (isinstance(pos, list) and len(pos) == 3):
             raise _err(origin, f"{where}.position", f"must be [x, y, z] in metres (body FRD), got {pos!r}")
         pos_t = tuple(_number(origin, f"{where}.position[{j}]", v) for j, v in enumerate(pos))
-        if r["spin"] not in _SPINS:
+        if not isinstance(r["source"], str) or not r["source"].strip():
+            raise _err(origin, f"{where}.source", f"must be a non-empty string, got {r['source']!r}")
+        if not isinstance(r["spin"], str) or r["spin"] not in _SPINS:
             raise _err(origin, f"{where}.spin", f"must be 'cw' or 'ccw', got {r['spin']!r}")
         rotors.append(Rotor(position_m_frd=pos_t, spin=r["spin"]))  # type: ignore[arg-type]
 
