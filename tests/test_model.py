@@ -151,7 +151,7 @@ def test_x_layout_has_the_px4_quad_x_structure():
     a = 0.225 / math.sqrt(2)
     # motors: 1 front-right CCW, 2 back-left CCW, 3 front-left CW, 4 back-right CW
     expected = np.array([
-        [-kT * a, kT * a, kT * a, -kT * a],   # roll: left rotors (2, 3) push right wing down... roll right
+        [-kT * a, kT * a, kT * a, -kT * a],   # left rotors (2, 3) roll the body right (+)
         [kT * a, -kT * a, kT * a, -kT * a],   # pitch up from the front rotors (1, 3)
         [kQ, kQ, -kQ, -kQ],                   # CCW rotors yaw the body right (positive)
         [kT, kT, kT, kT],
