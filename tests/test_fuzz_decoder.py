@@ -121,7 +121,7 @@ def test_stream_split_anywhere_reassembles_the_same_frames(cuts):
 
 def test_bulk_hostile_frames_never_raise_and_rejections_are_counted():
     """The hostile corpus (FUZZ_N datagrams; 100,000 for the full run) through one long-lived decoder."""
-    dec = ma.FrameDecoder()
+    dec = ma.FrameDecoder(datagrams=True)  # as the adapter decodes UDP
     accepted = Counter()
     for _cat, data in hostile_frames(FUZZ_N, seed=11):
         frames = dec.feed(data)
@@ -149,17 +149,24 @@ def _leftover_attack_datagrams() -> list[bytes]:
     return [b"\xfd", b"\xfd\xff\x00", text[:20], struct.pack("<BBB", 0xFD, 250, 0) + bytes(5)]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUGS.md (hardening): FrameDecoder keeps a partial frame across UDP datagrams, so a 1-byte datagram "
-    "0xFD swallows the next ~6 genuine ATTITUDE datagrams; fix: reset the parser per datagram",
-)
 @pytest.mark.parametrize("attack", _leftover_attack_datagrams(), ids=["fd", "fd_len255", "truncated", "len250"])
 def test_one_hostile_datagram_does_not_swallow_the_next_genuine_datagrams(attack):
+    """Regression (found by this fuzzing): a 1-byte datagram 0xFD used to swallow the next ~6 ATTITUDEs."""
     mav = _vehicle()
-    dec = ma.FrameDecoder()
+    dec = ma.FrameDecoder(datagrams=True)
     dec.feed(attack)
     got = []
     for k in range(5):
         got += dec.feed(_attitude(mav, 0.01 * k, 0, 0, 0, 0, 0))
     assert len(got) == 5
+
+
+def test_the_adapter_decodes_udp_per_datagram():
+    from vtol_companion.airframe import load_airframe
+
+    link = ma.open_link("udpin:127.0.0.1:0")
+    try:
+        adapter = ma.MavlinkAdapter(link, load_airframe("f450"), ma.AdapterConfig())
+        assert adapter.decoder.datagrams
+    finally:
+        link.close()
