@@ -36,6 +36,7 @@ from vtol_companion.runtime.reference import ReferenceSchedule
 
 MODE_FAILSAFE = "failsafe"  # stale telemetry: level hover command
 MODE_IDLE = "idle"  # stale for longer than hold_s: idle command, disarm requested
+MAX_CATCH_UP_TICKS = 1000  # beyond a few tau (0.1 s) more steps change nothing; bound the work after a stall
 
 
 class Controller(Protocol):
@@ -105,7 +106,16 @@ class ControlCore:
         self.mode = ""
         self._failsafe_since_ns: int | None = None
         self._disarm_requested = False
-        self.counters: dict[str, int] = {"ticks": 0, "failsafe_entries": 0, "rejected_frames": 0, "foreign_frames": 0}
+        self._period_ns = 1e9 / self.rate_hz
+        self._last_tick_ns: int | None = None
+        self._last_u: np.ndarray | None = None
+        self.counters: dict[str, int] = {
+            "ticks": 0,
+            "failsafe_entries": 0,
+            "rejected_frames": 0,
+            "foreign_frames": 0,
+            "skipped_ticks": 0,
+        }
 
     # ---- telemetry ------------------------------------------------------------------------------
     def _ingest(self, tick_ns: int, items: Iterable[Any]) -> bool:
@@ -157,6 +167,18 @@ class ControlCore:
         return thrust, info
 
     # ---- the tick -------------------------------------------------------------------------------
+    def _catch_up(self, tick_ns: int) -> None:
+        """Advance the rotor estimate over ticks the loop skipped (a stalled machine), holding the last
+        command as the vehicle did, so the estimate stays on wall time and the controller's rotor states
+        stay right."""
+        if self._last_tick_ns is not None and self._last_u is not None:
+            missed = round((tick_ns - self._last_tick_ns) / self._period_ns) - 1
+            for _ in range(min(max(missed, 0), MAX_CATCH_UP_TICKS)):
+                self.estimator.update(self._last_u)
+            if missed > 0:
+                self.counters["skipped_ticks"] += missed
+        self._last_tick_ns = tick_ns
+
     def _fixed_command(self, u: np.ndarray, mode: str, reason: str) -> Command:
         c = np.sqrt(u) / self.airframe.omega_max_radps
         solve = SolveResult(u_radps2=u.copy(), ok=False, status="not_run")
@@ -171,6 +193,7 @@ class ControlCore:
             self.t0_ns = tick_ns
         t_s = (tick_ns - self.t0_ns) / 1e9
         fresh = self._ingest(tick_ns, telemetry)
+        self._catch_up(tick_ns)
         ref = self.schedule.at(t_s)
         thrust, alt_info = self._thrust(tick_ns, ref)
         ref_ctrl = replace(ref, thrust_frac=thrust)
@@ -203,6 +226,7 @@ class ControlCore:
             if resumed and cmd.reason == "ok":
                 cmd = replace(cmd, reason="telemetry_resumed")
         self.estimator.update(cmd.u_radps2)
+        self._last_u = np.asarray(cmd.u_radps2, dtype=float).copy()
         previous = self.mode
         changed = cmd.mode != previous
         self.mode = cmd.mode

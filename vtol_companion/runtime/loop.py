@@ -18,6 +18,7 @@ CLI) ends control at the next tick and goes through the same disarm and recorder
 
 from __future__ import annotations
 
+import gc
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -308,6 +309,10 @@ class ControlLoop:
         end_ns = t_start + self.s.duration_ns if self.s.duration_ns else None
         st = self.stats
         rec = self.rec
+        # Start-up (sympy, the controller build) leaves ~10^6 objects; a gen-2 collection walking them during
+        # control takes tens of ms. Collect once now and move the survivors out of the collector's reach.
+        gc.collect()
+        gc.freeze()
         self.on_event("control started")
         while True:
             if self._stop:

@@ -1,0 +1,253 @@
+"""The demo: fly the three 0.5 rad/s rate steps against a fresh bundled SITL per controller, over UDP.
+
+For each controller (MPC, then LQR) a new ``vtol-sitl`` subprocess is started on an ephemeral loopback port
+(held level at 10 m until armed, so both controllers start from the same state), the companion connects,
+arms, flies :data:`DEMO_REFERENCE`, records one MCAP per controller, disarms, and the SITL is stopped and
+reaped (always: ``try/finally``, also on Ctrl-C / SIGTERM). Then a metrics table is printed and a
+Figure-4-like PNG written.
+
+After each 0.5 s rate step (the paper's Table-1 hold) the tilt it left is levelled by an attitude target
+(``roll=0`` / ``pitch=0``) and released again, so each step starts from a level vehicle.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import select
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vtol_companion.errors import LinkError
+from vtol_companion.runtime.config import RunConfig, load_config
+
+STEP_RADPS = 0.5
+HOLD_S = 0.5
+# (axis, rate reference name, attitude name or None, step time s)
+DEMO_STEPS = (("roll", "roll_rate", "roll", 1.0), ("pitch", "pitch_rate", "pitch", 3.0), ("yaw", "yaw_rate", None, 5.0))
+DEMO_DURATION_S = 6.5
+_READY = re.compile(r"listening on udpin:([^:\s]+):(\d+)")
+
+
+def demo_reference() -> str:
+    parts = []
+    for _axis, rate_name, att_name, t in DEMO_STEPS:
+        parts += [f"{rate_name}={STEP_RADPS}@{t}", f"{rate_name}=0@{t + HOLD_S}"]
+        if att_name:
+            parts += [f"{att_name}=0@{t + 2 * HOLD_S}", f"{att_name}=none@{t + 4 * HOLD_S - 0.1}"]
+    return ",".join(parts)
+
+
+DEMO_REFERENCE = demo_reference()
+
+
+def sitl_argv(seed: int, extra: tuple[str, ...] = ()) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "sitl_plant",
+        "--listen",
+        "udpin:127.0.0.1:0",
+        "--initial",
+        "hover",
+        "--altitude",
+        "10",
+        "--seed",
+        str(seed),
+        "--quiet",
+        *extra,
+    ]
+
+
+@contextlib.contextmanager
+def sitl_subprocess(argv: list[str], ready_timeout_s: float = 30.0) -> Iterator[tuple[int, subprocess.Popen]]:
+    """Start the SITL, wait for its ready line, yield (port, process); always stop and reap it."""
+    err = tempfile.TemporaryFile()  # noqa: SIM115 - closed in the finally below, after the process is reaped
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        assert proc.stdout is not None
+        deadline = time.monotonic() + ready_timeout_s
+        line = b""
+        while b"\n" not in line and proc.poll() is None and time.monotonic() < deadline:
+            r, _, _ = select.select([proc.stdout], [], [], max(0.0, deadline - time.monotonic()))
+            if r:
+                chunk = os.read(proc.stdout.fileno(), 4096)
+                if not chunk:
+                    break
+                line += chunk
+        m = _READY.search(line.decode(errors="replace"))
+        if not m:
+            err.seek(0)
+            tail = err.read().decode(errors="replace").strip().splitlines()[-1:] or ["no output"]
+            raise LinkError(f"vtol-sitl did not start (exit {proc.poll()}): {tail[0]}")
+        yield int(m.group(2)), proc
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+        if proc.stdout is not None:
+            proc.stdout.close()
+        err.close()
+
+
+@dataclass
+class Flight:
+    controller: str
+    t_s: np.ndarray
+    rates: np.ndarray  # (n, 3) measured p, q, r
+    refs: np.ndarray  # (n, 3) references
+    angles: np.ndarray  # (n, 2) roll, pitch
+    modes: dict[str, int]
+    summary: dict[str, Any]
+    log_path: Path | None
+
+
+def fly(cfg: RunConfig, controller: str, seed: int, on_event: Callable[[str], None], stop_flag: list) -> Flight:
+    from vtol_companion.runtime.session import open_session
+
+    with sitl_subprocess(sitl_argv(seed)) as (port, _proc):
+        c = replace(
+            cfg,
+            run=replace(cfg.run, controller=controller),
+            link=replace(cfg.link, connect=f"udpout:127.0.0.1:{port}"),
+        )
+        session = open_session(c, on_event=lambda m: on_event(f"{controller}: {m}"), keep_ticks=True)
+        stop_flag.append(session.loop)
+        try:
+            result = session.run()
+        finally:
+            stop_flag.remove(session.loop)
+            log = session.close()
+    ticks = [t for t in result.ticks if t.state is not None]
+    t0 = result.ticks[0].tick_ns if result.ticks else 0
+    t_s = np.array([(t.tick_ns - t0) / 1e9 for t in ticks])
+    rates = np.array([[t.state.p_radps, t.state.q_radps, t.state.r_radps] for t in ticks]).reshape(-1, 3)
+    refs = np.array(
+        [[t.reference.roll_rate_radps, t.reference.pitch_rate_radps, t.reference.yaw_rate_radps] for t in ticks]
+    ).reshape(-1, 3)
+    angles = np.array([[t.state.roll_rad, t.state.pitch_rad] for t in ticks]).reshape(-1, 2)
+    return Flight(controller, t_s, rates, refs, angles, result.stats.modes, result.stats.summary(), log)
+
+
+def step_metrics(flight: Flight) -> list[dict[str, Any]]:
+    """Per axis: the metrics of vtol_companion.metrics on the 0.5 s hold after each step."""
+    from vtol_companion import metrics
+
+    rows = []
+    for i, (axis, _rate, _att, t_step) in enumerate(DEMO_STEPS):
+        sel = (flight.t_s >= t_step) & (flight.t_s < t_step + HOLD_S)
+        t = flight.t_s[sel] - t_step
+        y = flight.rates[sel, i]
+        m = metrics.step_metrics(t, y, STEP_RADPS, y0=0.0)
+        rows.append({"controller": flight.controller, "axis": axis, **m})
+    return rows
+
+
+def plot(flights: list[Flight], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True)
+    styles = {"mpc": ("tab:blue", "-"), "lqr": ("tab:red", "--")}
+    for i, (axis, _r, _a, t_step) in enumerate(DEMO_STEPS):
+        ax = axes[i]
+        for fl in flights:
+            sel = (fl.t_s >= t_step - 0.1) & (fl.t_s < t_step + HOLD_S + 0.4)
+            color, ls = styles.get(fl.controller, ("k", "-"))
+            ax.plot(fl.t_s[sel] - t_step, fl.rates[sel, i], color=color, ls=ls, label=fl.controller.upper())
+        ref_fl = flights[0]
+        sel = (ref_fl.t_s >= t_step - 0.1) & (ref_fl.t_s < t_step + HOLD_S + 0.4)
+        ax.step(ref_fl.t_s[sel] - t_step, ref_fl.refs[sel, i], where="post", color="k", lw=1, label="reference")
+        ax.set_title(f"{axis} rate step {STEP_RADPS} rad/s")
+        ax.set_xlabel("time after step (s)")
+        ax.grid(True, alpha=0.3)
+    axes[0].set_ylabel("body rate (rad/s)")
+    axes[0].legend(loc="lower right")
+    fig.suptitle("vtol-companion demo: MPC vs LQR against the bundled SITL over UDP (cf. the paper's Fig. 4)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    head = (
+        f"{'controller':<10} {'axis':<6} {'settle 2% s':>11} {'settle 5% s':>11} {'rise s':>7} "
+        f"{'overshoot':>9} {'ss err':>8}"
+    )
+    lines = [head, "-" * len(head)]
+
+    def f(v: Any, fmt: str) -> str:
+        return format(v, fmt) if isinstance(v, float) and np.isfinite(v) else "  n/a"
+
+    for r in rows:
+        lines.append(
+            f"{r['controller']:<10} {r['axis']:<6} {f(r.get('settling_time_s'), '11.3f')} "
+            f"{f(r.get('settling_time_5pct_s'), '11.3f')} {f(r.get('rise_time_s'), '7.3f')} "
+            f"{f(r.get('overshoot'), '9.3f')} {f(r.get('steady_state_error'), '8.4f')}"
+        )
+    return "\n".join(lines)
+
+
+def run_demo(
+    out_dir: Path,
+    rate_hz: float = 250.0,
+    controllers: tuple[str, ...] = ("mpc", "lqr"),
+    seed: int = 0,
+    on_event: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    on_event = on_event or (lambda _m: None)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    base = load_config()
+    stop_targets: list = []
+    interrupted: list[str] = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        interrupted.append(signal.Signals(signum).name)
+        for loop in list(stop_targets):
+            loop.stop(f"signal {signal.Signals(signum).name}")
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    flights: list[Flight] = []
+    try:
+        for ctrl in controllers:
+            if interrupted:
+                break
+            cfg = replace(
+                base,
+                run=replace(base.run, reference=DEMO_REFERENCE, duration_s=DEMO_DURATION_S),
+                loop=replace(base.loop, rate_hz=rate_hz),
+                recorder=replace(base.recorder, path=str(out_dir / f"demo-{ctrl}.mcap")),
+            )
+            on_event(f"{ctrl}: starting a fresh vtol-sitl")
+            flights.append(fly(cfg, ctrl, seed, on_event, stop_targets))
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if interrupted:
+        raise KeyboardInterrupt(interrupted[0])
+    png = plot(flights, out_dir / "demo-rate-steps.png")
+    rows = [r for fl in flights for r in step_metrics(fl)]
+    return {
+        "rows": rows,
+        "png": str(png),
+        "logs": {fl.controller: str(fl.log_path) for fl in flights},
+        "loop": {fl.controller: fl.summary for fl in flights},
+    }
