@@ -150,6 +150,7 @@ class FlightRecorder:
         self._failed = False
         self._flush_supported = hasattr(Writer, "flush")
         self._finished_ok = False
+        self._last_log_time_ns: int | None = None
 
         self._stream: IO[bytes] | None = None
         self._writer: Writer | None = None
@@ -394,6 +395,8 @@ class FlightRecorder:
             return
         if count:
             self._written += 1
+            if self._last_log_time_ns is None or log_time_ns > self._last_log_time_ns:
+                self._last_log_time_ns = int(log_time_ns)
 
     def _channel(self, topic: str, encoding: str, first_payload: dict | None) -> int:
         channel_id = self._channels.get(topic)
@@ -425,7 +428,9 @@ class FlightRecorder:
         }
 
     def _write_status(self, final: bool) -> None:
-        now = self._clock()
+        # Stamp the status with the newest log time written so far, so it sits on the caller's time axis
+        # (whatever epoch the caller uses); before any message, the recorder's own clock.
+        now = self._last_log_time_ns if self._last_log_time_ns is not None else self._clock()
         # Status is written directly (not queued) so it is present even when the queue is full.
         self._write_item((_KIND_JSON, STATUS_TOPIC, self._status_payload(final), now, now), count=False)
 

@@ -1,0 +1,159 @@
+"""vtol-log on synthetic logs written by the real recorder: summary, export, plot, and the truncated, corrupt
+and non-MCAP inputs of every command."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from logtools_synthetic import RATE_HZ, write_synthetic_log
+
+from vtol_companion.logtools.cli import main
+from vtol_companion.recorder import open_log
+
+COMMANDS = ("summary", "metrics", "plot", "replay", "export")
+
+
+@pytest.fixture(scope="module")
+def flight_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path, _rec = write_synthetic_log(tmp_path_factory.mktemp("logs") / "flight.mcap")
+    return path
+
+
+@pytest.fixture(scope="module")
+def truncated_log(flight_log: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The finished log cut at 60 % of its bytes: what a crash mid-chunk-write leaves."""
+    data = flight_log.read_bytes()
+    path = tmp_path_factory.mktemp("trunc") / "crashed.mcap.part"
+    path.write_bytes(data[: int(len(data) * 0.6)])
+    return path
+
+
+def run(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]:
+    code = main(argv)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_summary_text_reports_topics_modes_fallbacks_and_loop(flight_log: Path, capsys) -> None:
+    code, out, err = run(["summary", str(flight_log)], capsys)
+    assert code == 0 and err == ""
+    assert "finished" in out and "TRUNCATED" not in out
+    assert "/ctrl/state" in out and " 500 " in out
+    assert "mpc -> lqr  (mpc:time_limit)" in out and "mpc:time_limit x3" in out
+    assert "deadline misses 1 (0.20 %)" in out
+    assert "airframe    f450" in out
+
+
+def test_summary_json_is_machine_readable(flight_log: Path, capsys) -> None:
+    code, out, _ = run(["summary", str(flight_log), "--json"], capsys)
+    assert code == 0
+    s = json.loads(out)
+    assert s["truncated"] is False
+    assert s["topics"]["/ctrl/command"]["count"] == 500
+    assert s["topics"]["/ctrl/command"]["rate_hz"] == pytest.approx(RATE_HZ)
+    assert s["duration_s"] == pytest.approx(499 / RATE_HZ, abs=1e-3)
+    assert s["modes"]["durations_s"]["lqr"] == pytest.approx(3 / RATE_HZ)
+    assert s["modes"]["switch_reasons"] == {"mpc->lqr: mpc:time_limit": 1, "lqr->mpc: ok": 1}
+    assert s["loop"]["deadline_misses"] == 1 and s["loop"]["jitter_us"]["max"] == pytest.approx(40.0)
+    assert s["solve"]["mpc"]["status"] == {"solved": 497, "time_limit": 3}
+    assert s["recorder"]["dropped"] == 0 and s["recorder"]["final"] is True
+
+
+def test_export_csv_one_file_per_decoded_topic_with_exact_values(flight_log: Path, tmp_path: Path, capsys) -> None:
+    out_dir = tmp_path / "csv"
+    code, _out, _ = run(["export", str(flight_log), "--format", "csv", "-o", str(out_dir)], capsys)
+    assert code == 0
+    names = sorted(p.name for p in out_dir.iterdir())
+    assert names == ["ctrl_command.csv", "ctrl_loop.csv", "ctrl_mode.csv", "ctrl_reference.csv", "ctrl_solve.csv",
+                     "ctrl_state.csv", "recorder_status.csv"]  # raw /mavlink/rx is bytes: not a decoded topic
+    with open(out_dir / "ctrl_state.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 500
+    assert {"log_time_ns", "publish_time_ns", "p_radps", "rotor_omega_radps[3]", "tick"} <= set(rows[0])
+    recorded = [p for *_x, p in open_log(flight_log).messages("/ctrl/state")]
+    assert [float(r["p_radps"]) for r in rows] == [p["p_radps"] for p in recorded]  # round-trip exact
+    with open(out_dir / "ctrl_reference.csv", newline="") as f:
+        ref = next(csv.DictReader(f))
+    assert ref["roll_rad"] == ""  # null attitude target -> empty cell
+
+
+def test_export_default_directory_next_to_the_log(flight_log: Path, tmp_path: Path, capsys) -> None:
+    copy = tmp_path / "copy.mcap"
+    shutil.copy(flight_log, copy)
+    code, _out, _ = run(["export", str(copy)], capsys)
+    assert code == 0 and (tmp_path / "copy_csv" / "ctrl_command.csv").exists()
+
+
+def test_plot_writes_a_png(flight_log: Path, tmp_path: Path, capsys) -> None:
+    png = tmp_path / "f.png"
+    code, out, _ = run(["plot", str(flight_log), "-o", str(png)], capsys)
+    assert code == 0 and str(png) in out
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+
+@pytest.mark.parametrize("command", ["summary", "export", "plot", "metrics"])
+def test_truncated_log_is_read_by_streaming_and_says_so(truncated_log: Path, tmp_path: Path, command: str,
+                                                        capsys) -> None:
+    argv = [command, str(truncated_log)]
+    if command in ("plot", "export"):
+        argv += ["-o", str(tmp_path / ("out.png" if command == "plot" else "csv"))]
+    code, out, err = run(argv, capsys)
+    assert code == 0, err
+    assert "truncated" in err.lower()
+    if command == "summary":
+        assert "TRUNCATED" in out
+
+
+def test_truncated_summary_counts_a_prefix(truncated_log: Path, capsys) -> None:
+    code, out, _ = run(["summary", str(truncated_log), "--json"], capsys)
+    s = json.loads(out)
+    assert code == 0 and s["truncated"] is True
+    n = s["topics"]["/ctrl/state"]["count"]
+    assert 0 < n < 500
+    ticks = [p["tick"] for *_x, p in open_log(truncated_log).messages("/ctrl/state")]
+    assert ticks == list(range(n))
+
+
+def _corrupt_copy(src: Path, dst: Path) -> Path:
+    data = bytearray(src.read_bytes())
+    mid = len(data) // 2
+    for i in range(mid, mid + 64):
+        data[i] ^= 0xA5
+    dst.write_bytes(bytes(data))
+    return dst
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_corrupt_non_mcap_missing_and_empty_inputs_give_one_line_and_exit_2(flight_log: Path, tmp_path: Path,
+                                                                            command: str, capsys) -> None:
+    corrupt = _corrupt_copy(flight_log, tmp_path / "corrupt.mcap")
+    text = tmp_path / "notes.mcap"
+    text.write_text("this is not an MCAP file\n")
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    cases = {corrupt: "corrupt", text: "not an MCAP file", empty: "empty", tmp_path / "missing.mcap": "no such"}
+    for path, words in cases.items():
+        argv = [command, str(path)]
+        if command in ("plot", "export", "replay"):
+            argv += ["-o", str(tmp_path / f"out_{command}")]
+        code, out, err = run(argv, capsys)
+        assert code == 2, (path, out, err)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith(f"vtol-log {command}: error: ") and words in lines[0], err
+        assert str(path) in lines[0]
+
+
+def test_console_script_entry_point(flight_log: Path) -> None:
+    exe = Path(sys.executable).with_name("vtol-log")
+    argv = [str(exe)] if exe.exists() else [sys.executable, "-m", "vtol_companion.logtools.cli"]
+    res = subprocess.run([*argv, "summary", str(flight_log), "--json"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["topics"]["/ctrl/loop"]["count"] == 500
+    bad = subprocess.run([*argv, "summary", "/nonexistent/x.mcap"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1

@@ -1,0 +1,150 @@
+"""`vtol-log`: summary, metrics, plot, replay and export of vtol-companion MCAP flight logs.
+
+Every command reads finished and truncated logs alike (truncated ones by streaming, and says so on stderr);
+a corrupt or non-MCAP file gives one line ``vtol-log CMD: error: ...`` and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from vtol_companion import __version__
+from vtol_companion.errors import VtolError
+
+PROG = "vtol-log"
+
+
+def _open(path: str):
+    from vtol_companion.recorder import open_log
+
+    log = open_log(path)
+    if log.truncated:
+        why = f" ({log.truncation_reason})" if log.truncation_reason else ""
+        print(f"{PROG}: warning: {path} is truncated (the recorder did not finish it){why}; "
+              f"read by streaming up to the cut", file=sys.stderr)
+    return log
+
+
+def _print_json(obj: object) -> None:
+    print(json.dumps(obj, indent=2, sort_keys=False, default=str, allow_nan=False))
+
+
+def cmd_summary(args: argparse.Namespace) -> int:
+    from vtol_companion.logtools.summary import build_summary, format_summary
+
+    summary = build_summary(_open(args.file))
+    if args.json:
+        _print_json(summary)
+    else:
+        print(format_summary(summary))
+    return 0
+
+
+def cmd_metrics(args: argparse.Namespace) -> int:
+    log = _open(args.file)
+    from vtol_companion.logtools.flight import load_flight
+    from vtol_companion.logtools.stepmetrics import flight_metrics, format_metrics
+
+    result = flight_metrics(load_flight(log), min_step=args.min_step)
+    if args.json:
+        _print_json(result)
+    else:
+        print(format_metrics(result))
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from vtol_companion.logtools.flight import load_flight
+    from vtol_companion.logtools.plot import plot_flight
+
+    src = Path(args.file)
+    out = Path(args.output) if args.output else src.with_name(src.name.removesuffix(".part").removesuffix(".mcap")
+                                                               + ".png")
+    path = plot_flight(load_flight(_open(args.file)), out)
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from vtol_companion.logtools.export import export_csv
+
+    src = Path(args.file)
+    out_dir = Path(args.output) if args.output else src.with_name(
+        src.name.removesuffix(".part").removesuffix(".mcap") + "_csv")
+    result = export_csv(_open(args.file), out_dir)
+    for topic, info in result.items():
+        print(f"{info['path']}  {info['rows']} rows x {info['columns']} columns  ({topic})")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from vtol_companion.logtools.replay import format_replay, replay_log
+
+    result = replay_log(_open(args.file), controller=args.controller, config_path=args.config,
+                        output=Path(args.output) if args.output else None)
+    if args.json:
+        _print_json(result)
+    else:
+        print(format_replay(result))
+    return 0
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argparse.Namespace], int]]]:
+    parser = argparse.ArgumentParser(prog=PROG, description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("summary", help="topics, counts, rates, gaps, duration, modes, fallbacks, loop statistics")
+    p.add_argument("file", help="flight log (.mcap, or a .mcap.part left by a crash)")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+
+    p = sub.add_parser("metrics", help="step metrics (settling, rise, overshoot, steady-state error), "
+                       "constraint violations, solve times")
+    p.add_argument("file")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--min-step", type=float, default=0.05, metavar="RAD_S",
+                   help="ignore reference changes smaller than this (default 0.05 rad/s or rad)")
+
+    p = sub.add_parser("plot", help="rates vs references, motor commands, attitude with bounds, solve time, modes")
+    p.add_argument("file")
+    p.add_argument("-o", "--output", metavar="PNG", help="output image (default: next to the log)")
+
+    p = sub.add_parser("replay", help="re-run a controller on the recorded rx frames and compare the commands")
+    p.add_argument("file")
+    p.add_argument("--controller", choices=("mpc", "lqr"), help="controller to replay (default: the recorded one)")
+    p.add_argument("--config", metavar="FILE", help="run config TOML to use instead of the one in the log")
+    p.add_argument("-o", "--output", metavar="OUT.mcap", help="write the replayed (counterfactual) commands here")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+
+    p = sub.add_parser("export", help="one CSV per decoded topic")
+    p.add_argument("file")
+    p.add_argument("--format", choices=("csv",), default="csv", help="output format (csv)")
+    p.add_argument("-o", "--output", metavar="DIR", help="output directory (default: <log>_csv next to the log)")
+
+    table = {"summary": cmd_summary, "metrics": cmd_metrics, "plot": cmd_plot, "replay": cmd_replay,
+             "export": cmd_export}
+    return parser, table
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser, table = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(table[args.command](args) or 0)
+    except VtolError as exc:
+        print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

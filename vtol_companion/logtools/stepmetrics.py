@@ -1,0 +1,198 @@
+"""`vtol-log metrics`: for every reference step in a log, the step-response metrics of
+:mod:`vtol_companion.metrics` (the same functions the evaluation uses, so the numbers agree), plus
+constraint violations and solve-time statistics.
+
+A *step* is a change of a rate reference (``/ctrl/reference`` ``roll|pitch|yaw_rate_radps``) or of an
+attitude target (``roll|pitch|yaw_rad``, when set) by at least ``min_step``; it is held until the next
+change of that reference or the end of the log. The response is the matching ``/ctrl/state`` field on the
+same ticks (joined on the tick instant).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from vtol_companion.errors import LogError
+from vtol_companion.logtools.flight import AXES, RATE_FIELDS, REF_FIELDS, Flight, percentiles, require_controller_topics
+from vtol_companion.recorder import TOPIC_COMMAND, TOPIC_REFERENCE, TOPIC_SOLVE, TOPIC_STATE
+
+_ANGLE_FIELDS = {"roll": "roll_rad", "pitch": "pitch_rad", "yaw": "yaw_rad"}
+
+
+def _metrics_module():
+    try:
+        from vtol_companion import metrics
+    except ImportError as exc:  # pragma: no cover - metrics.py is part of the package
+        raise LogError(f"vtol_companion.metrics is not available: {exc}") from exc
+    return metrics
+
+
+def _joined(flight: Flight, state_field: str, ref_field: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t_s, response, reference) on the ticks that have both, in tick order; reference NaN when null."""
+    st, rf = flight.table(TOPIC_STATE), flight.table(TOPIC_REFERENCE)
+    if not len(st) or not len(rf):
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    ref_at = dict(zip(rf.publish_time_ns.tolist(), rf.number(ref_field).tolist(), strict=True))
+    valid = st.number("valid") if st.has("valid") else np.ones(len(st))
+    y = st.number(state_field)
+    t, yy, rr = [], [], []
+    for k, pt in enumerate(st.publish_time_ns.tolist()):
+        if pt in ref_at and math.isfinite(y[k]) and valid[k] != 0:
+            t.append((pt - flight.t0_ns) * 1e-9)
+            yy.append(y[k])
+            rr.append(ref_at[pt])
+    return np.asarray(t), np.asarray(yy), np.asarray(rr)
+
+
+def find_steps(t: np.ndarray, ref: np.ndarray, min_step: float) -> list[tuple[int, int, float, float]]:
+    """[(start index, end index exclusive, from, to)] for each change of ``ref`` by >= min_step.
+
+    NaN (no attitude target) is not a level: a target appearing counts as a step from the response's
+    own value at that tick only when the caller provides it; here NaN segments are skipped.
+    """
+    steps: list[tuple[int, int, float, float]] = []
+    n = len(ref)
+    change = [k for k in range(1, n)
+              if not (math.isnan(ref[k]) and math.isnan(ref[k - 1]))
+              and (math.isnan(ref[k]) != math.isnan(ref[k - 1]) or abs(ref[k] - ref[k - 1]) > 1e-12)]
+    bounds = [*change, n]
+    for i, k in enumerate(change):
+        end = bounds[i + 1]
+        before, after = ref[k - 1], ref[k]
+        if math.isnan(after) or math.isnan(before):
+            continue
+        if abs(after - before) >= min_step:
+            steps.append((k, end, float(before), float(after)))
+    return steps
+
+
+def _step_metrics(t: np.ndarray, y: np.ndarray, r: np.ndarray, k: int, end: int, before: float, after: float,
+                  kind: str, axis: str) -> dict[str, Any]:
+    m = _metrics_module()
+    t_step = float(t[k])
+    seg_t, seg_y, seg_r = t[k - 1:end], y[k - 1:end], r[k - 1:end]
+    res = m.step_metrics(seg_t, seg_y, seg_r, t_step=t_step, y0=before)
+    out = {
+        "axis": axis,
+        "kind": kind,
+        "t_step_s": t_step,
+        "from": before,
+        "to": after,
+        "hold_s": float(t[end - 1] - t_step) if end - 1 > k else 0.0,
+    }
+    out.update(res if isinstance(res, dict) else res.to_dict())
+    return out
+
+
+def step_results(flight: Flight, min_step: float = 0.05) -> list[dict[str, Any]]:
+    results: list[dict[str, Any]] = []
+    for axis in AXES:
+        for kind, state_field, ref_field in (("rate", RATE_FIELDS[axis], REF_FIELDS[axis]),
+                                             ("attitude", _ANGLE_FIELDS[axis], _ANGLE_FIELDS[axis])):
+            t, y, r = _joined(flight, state_field, ref_field)
+            if t.size < 3:
+                continue
+            for k, end, before, after in find_steps(t, r, min_step):
+                results.append(_step_metrics(t, y, r, k, end, before, after, kind, axis))
+    results.sort(key=lambda s: (s["t_step_s"], s["axis"]))
+    return results
+
+
+def constraint_section(flight: Flight) -> dict[str, Any]:
+    st = flight.table(TOPIC_STATE)
+    lim = flight.attitude_max_rad
+    out: dict[str, Any] = {"attitude_max_deg": math.degrees(lim), "airframe_source": flight.airframe_note}
+    if len(st):
+        valid = st.number("valid") if st.has("valid") else np.ones(len(st))
+        for axis in ("roll", "pitch"):
+            a = st.number(f"{axis}_rad")
+            a = a[np.isfinite(a) & (valid != 0)]
+            over = np.abs(a) > lim
+            out[f"{axis}_violation_ticks"] = int(over.sum())
+            out[f"{axis}_max_abs_deg"] = float(np.degrees(np.max(np.abs(a)))) if a.size else None
+            out[f"{axis}_max_excess_deg"] = float(np.degrees(np.max(np.abs(a[over]) - lim))) if over.any() else 0.0
+    cmd = flight.table(TOPIC_COMMAND)
+    if len(cmd):
+        c = cmd.vector("motor_cmd_norm")
+        finite = np.isfinite(c)
+        out["motor_cmd_out_of_range"] = int(np.sum(finite & ((c < 0.0) | (c > 1.0))))
+        out["motor_cmd_nonfinite"] = int(np.sum(~finite))
+        out["motor_saturated_ticks"] = int(np.sum(np.any(finite & ((c <= 0.0) | (c >= 1.0)), axis=1)))
+        out["guard_clamped_ticks"] = int(np.nansum(cmd.number("clamped"))) if cmd.has("clamped") else None
+    return out
+
+
+def solve_stats(flight: Flight) -> dict[str, Any]:
+    solve = flight.table(TOPIC_SOLVE)
+    if not len(solve):
+        return {}
+    ctrls = solve.text("controller") if solve.has("controller") else ["?"] * len(solve)
+    status = solve.text("status")
+    times_us = solve.number("solve_time_s") * 1e6
+    out: dict[str, Any] = {}
+    for ctrl in sorted(set(ctrls)):
+        idx = np.array([i for i, c in enumerate(ctrls) if c == ctrl])
+        sts = [status[i] for i in idx]
+        out[ctrl] = {
+            "solves": int(idx.size),
+            "not_ok": int(sum(1 for s in sts if s not in ("solved", "ok"))),
+            "statuses": {s: sts.count(s) for s in sorted(set(sts))},
+            "solve_time_us": percentiles(times_us[idx]),
+        }
+    return out
+
+
+def flight_metrics(flight: Flight, min_step: float = 0.05) -> dict[str, Any]:
+    require_controller_topics(flight, "metrics")
+    if not math.isfinite(min_step) or min_step <= 0:
+        raise LogError(f"--min-step {min_step}: must be a positive number")
+    return {
+        "file": str(flight.log.path),
+        "truncated": flight.log.truncated,
+        "steps": step_results(flight, min_step),
+        "constraints": constraint_section(flight),
+        "solve": solve_stats(flight),
+    }
+
+
+def _f(v: Any, scale: float = 1.0, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v * scale:.{digits}f}"
+
+
+def format_metrics(r: dict[str, Any]) -> str:
+    lines = [f"{r['file']}" + ("  (TRUNCATED: metrics up to the cut)" if r["truncated"] else "")]
+    if r["steps"]:
+        lines.append(f"  {'t [s]':>7} {'axis':<6} {'kind':<8} {'from':>6} {'to':>6} {'hold':>6} {'ts2% [s]':>9} "
+                     f"{'ts5% [s]':>9} {'rise [s]':>9} {'overshoot':>9} {'ss err':>9}")
+        for s in r["steps"]:
+            lines.append(f"  {s['t_step_s']:7.3f} {s['axis']:<6} {s['kind']:<8} {s['from']:6.2f} {s['to']:6.2f} "
+                         f"{s['hold_s']:6.2f} {_f(s.get('settling_time_2pct_s')):>9} "
+                         f"{_f(s.get('settling_time_5pct_s')):>9} {_f(s.get('rise_time_s')):>9} "
+                         f"{_f(s.get('overshoot_pct'), 1, 1) + ' %':>9} {_f(s.get('steady_state_error')):>9}")
+    else:
+        lines.append("  no reference steps in the log")
+    c = r["constraints"]
+    lines.append("")
+    lines.append(f"constraints (|roll|, |pitch| <= {c['attitude_max_deg']:.0f} deg; {c['airframe_source']}):")
+    for axis in ("roll", "pitch"):
+        if f"{axis}_violation_ticks" in c:
+            lines.append(f"  {axis:<5} max |angle| {_f(c[f'{axis}_max_abs_deg'], 1, 1)} deg, "
+                         f"{c[f'{axis}_violation_ticks']} ticks beyond the limit "
+                         f"(max excess {_f(c[f'{axis}_max_excess_deg'], 1, 2)} deg)")
+    if "motor_cmd_out_of_range" in c:
+        lines.append(f"  motor commands: {c['motor_cmd_out_of_range']} out of [0, 1], {c['motor_cmd_nonfinite']} "
+                     f"non-finite, {c['motor_saturated_ticks']} ticks with a rotor at a limit, guard clamped "
+                     f"{c['guard_clamped_ticks']} ticks")
+    if r["solve"]:
+        lines.append("")
+        for ctrl, s in r["solve"].items():
+            t = s["solve_time_us"]
+            lines.append(f"solve {ctrl}: {s['solves']} solves, {s['not_ok']} not solved "
+                         f"({', '.join(f'{k} x{v}' for k, v in s['statuses'].items())}); solve time p50 "
+                         f"{_f(t['p50'], 1, 1)} us, p99 {_f(t['p99'], 1, 1)} us, max {_f(t['max'], 1, 1)} us")
+    return "\n".join(lines)
