@@ -137,9 +137,9 @@ def derive(
         raise ModelError(f"n_rotors must be a positive integer, got {n_rotors!r}")
     if paper_form and full_inertia:
         raise ModelError("paper_form (eq. 15) assumes a diagonal inertia; got full_inertia=True")
-    xs = sp.symbols(state_names(n_rotors, rotor_lag), real=True)
-    us = sp.symbols(input_names(n_rotors), real=True)
-    ps = sp.symbols(param_names(n_rotors, full_inertia), real=True)
+    xs = sp.symbols(state_names(n_rotors, rotor_lag))
+    us = sp.symbols(input_names(n_rotors))
+    ps = sp.symbols(param_names(n_rotors, full_inertia))
     P = dict(zip(param_names(n_rotors, full_inertia), ps, strict=True))
     S = dict(zip(state_names(n_rotors, rotor_lag), xs, strict=True))
 
@@ -171,14 +171,14 @@ def derive(
     else:
         Om = Om_sp
         Om_dot = [sp.Integer(0)] * n_rotors
-    Om_sym = sp.symbols(f"Omega1:{n_rotors + 1}", nonnegative=True)  # for readable printing only
+    Om_sym = sp.symbols(f"Omega1:{n_rotors + 1}")  # for readable printing only
 
     z_b = sp.Matrix([0, 0, 1])
     R_n2b = dcm_ned2body(psi, theta, phi)
     W = euler_rate_matrix(theta, phi)
     W_inv = euler_rate_matrix_inv(theta, phi)
-    p, q, r = sp.symbols("p q r", real=True)
-    ub, vb, wb = sp.symbols("u_b v_b w_b", real=True)
+    p, q, r = sp.symbols("p q r")
+    ub, vb, wb = sp.symbols("u_b v_b w_b")
     omega = sp.Matrix([p, q, r])
     v_body = sp.Matrix([ub, vb, wb])
 
@@ -203,29 +203,29 @@ def derive(
         F_b += f_T + f_H
         tau_b += _cross(r_pos[i], f_T + f_H) - spin[i] * k_Q * Oi**2 * z_b
         h_r += I_r * spin[i] * Oi * z_b
-        spin_accel += spin[i] * sp.Symbol(f"Omega{i + 1}_dot", real=True)
-    omega_dot_sym = sp.Matrix(sp.symbols("p_dot q_dot r_dot", real=True))
+        spin_accel += spin[i] * sp.Symbol(f"Omega{i + 1}_dot")
+    omega_dot_sym = sp.Matrix(sp.symbols("p_dot q_dot r_dot"))
     rhs_rot = tau_b - _cross(omega, Ib * omega + h_r) - I_r * spin_accel * z_b
     omega_dot = Ib.inv() * rhs_rot if full_inertia else sp.Matrix([rhs_rot[k] / Ib[k, k] for k in range(3)])
 
     blocks.append(("eq. 1: DCM_GB = R_ned2body", sp.Symbol("DCM_GB"), R_n2b))
     blocks.append(("body rates from Euler rates", omega, W * eta_dot))
     blocks.append(("body velocity", v_body, R_n2b * vel))
-    F_sym = sp.Matrix(sp.symbols("F_x F_y F_z", real=True))
+    F_sym = sp.Matrix(sp.symbols("F_x F_y F_z"))
     blocks.append(("body force: thrust + hub force (eq. 11-12)", F_sym, F_b))
     blocks.append(("body torque: arms x forces + reaction torque (eq. 13)",
-                   sp.Matrix(sp.symbols("L M N", real=True)), tau_b))
-    blocks.append(("rotor angular momentum", sp.Matrix(sp.symbols("h_rx h_ry h_rz", real=True)), h_r))
+                   sp.Matrix(sp.symbols("L M N")), tau_b))
+    blocks.append(("rotor angular momentum", sp.Matrix(sp.symbols("h_rx h_ry h_rz")), h_r))
     blocks.append(("Newton-Euler rotation (eq. 4-8, corrected)", Ib * omega_dot_sym, rhs_rot))
     g_ned = sp.Matrix([0, 0, g])
-    v_dot_sym = sp.Matrix(sp.symbols("x_ddot y_ddot z_ddot", real=True))
+    v_dot_sym = sp.Matrix(sp.symbols("x_ddot y_ddot z_ddot"))
     blocks.append(("translation in NED (eq. 2-3, corrected)", v_dot_sym,
                    (R_n2b.T * F_sym) / m + g_ned - c_d * vel / m))
     W_dot = sum((W.diff(S[a]) * S[a + "_dot"] for a in ("theta", "phi")), sp.zeros(3, 3))
-    wdot_sym = sp.Matrix(sp.symbols("a_p a_q a_r", real=True))
+    wdot_sym = sp.Matrix(sp.symbols("a_p a_q a_r"))
     blocks.append(("Euler-rate kinematics term a = W_dot eta_dot", wdot_sym, W_dot * eta_dot))
     blocks.append(("Euler accelerations eta_ddot = W^-1 (omega_dot - a)",
-                   sp.Matrix(sp.symbols("psi_ddot theta_ddot phi_ddot", real=True)),
+                   sp.Matrix(sp.symbols("psi_ddot theta_ddot phi_ddot")),
                    W_inv * (omega_dot_sym - wdot_sym)))
     if rotor_lag:
         blocks.append(("rotor lag (eq. 14)", sp.Matrix(sp.symbols(f"Omega1:{n_rotors + 1}_dot")),
@@ -235,7 +235,7 @@ def derive(
     v_b_expr = R_n2b * vel
     to_states.update({ub: v_b_expr[0], vb: v_b_expr[1], wb: v_b_expr[2]})
     to_states.update({Om_sym[i]: Om[i] for i in range(n_rotors)})
-    to_states.update({sp.Symbol(f"Omega{i + 1}_dot", real=True): Om_dot[i] for i in range(n_rotors)})
+    to_states.update({sp.Symbol(f"Omega{i + 1}_dot"): Om_dot[i] for i in range(n_rotors)})
     F_b_x = F_b.xreplace(to_states)
     omega_dot_x = omega_dot.xreplace(to_states)
 
@@ -283,7 +283,7 @@ def _paper_form(S, xs, P, Ib, Om, Om_dot, r_pos, spin, Om_sym, blocks, n_rotors,
     phidd = (I33 - I22) * thd * psid / I11 + I_r * Om_T * thd / I11 + L / I11
     thdd = (I11 - I33) * phid * psid / I22 - I_r * Om_T * phid / I22 + M / I22
     psidd = (I22 - I11) * phid * thd / I33 + N / I33
-    lhs = sp.Matrix(sp.symbols("x_ddot y_ddot z_ddot psi_ddot theta_ddot phi_ddot", real=True))
+    lhs = sp.Matrix(sp.symbols("x_ddot y_ddot z_ddot psi_ddot theta_ddot phi_ddot"))
     rhs = sp.Matrix([xdd, ydd, zdd, psidd, thdd, phidd])
     blocks.append(("eq. 15 (paper form, Omega -> Omega^2)", lhs, rhs))
     if rotor_lag:
@@ -310,22 +310,20 @@ def _jacobians(model: SymbolicModel) -> tuple[sp.Matrix, sp.Matrix, sp.Matrix, s
 def _display_symbols(model: SymbolicModel) -> dict[sp.Symbol, sp.Symbol]:
     """Readable symbols for printing: x_dot -> x-dot accent, omega_i -> Omega_i, omega_i_sq -> u_i."""
     disp: dict[sp.Symbol, sp.Symbol] = {}
-    for s in (*model.states, *sp.symbols("x_ddot y_ddot z_ddot psi_ddot theta_ddot phi_ddot p_dot q_dot r_dot",
-                                         real=True)):
+    for s in (*model.states, *sp.symbols("x_ddot y_ddot z_ddot psi_ddot theta_ddot phi_ddot p_dot q_dot r_dot")):
         name = s.name
         if name.endswith("_ddot"):
-            disp[s] = sp.Symbol(name[:-5] + "ddot", real=True)
+            disp[s] = sp.Symbol(name[:-5] + "ddot")
         elif name.endswith("_dot"):
-            disp[s] = sp.Symbol(name[:-4] + "dot", real=True)
+            disp[s] = sp.Symbol(name[:-4] + "dot")
         elif name.startswith("omega"):
-            disp[s] = sp.Symbol(f"Omega_{name[5:]}", real=True)
+            disp[s] = sp.Symbol(f"Omega_{name[5:]}")
     for i, u in enumerate(model.inputs, start=1):
-        disp[u] = sp.Symbol(f"u_{i}", real=True)
+        disp[u] = sp.Symbol(f"u_{i}")
     for i in range(1, model.n_rotors + 1):
-        disp[sp.Symbol(f"Omega{i}", nonnegative=True)] = sp.Symbol(f"Omega_{i}", real=True)
-        disp[sp.Symbol(f"Omega{i}_dot", real=True)] = sp.Symbol(f"Omegadot_{i}", real=True)
-        disp[sp.Symbol(f"Omega{i}_dot")] = sp.Symbol(f"Omegadot_{i}", real=True)
-        disp[sp.Symbol(f"omega{i}_sq")] = sp.Symbol(f"u_{i}", real=True)
+        disp[sp.Symbol(f"Omega{i}")] = sp.Symbol(f"Omega_{i}")
+        disp[sp.Symbol(f"Omega{i}_dot")] = sp.Symbol(f"Omegadot_{i}")
+        disp[sp.Symbol(f"omega{i}_sq")] = sp.Symbol(f"u_{i}")
     return disp
 
 
