@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from sitl_plant.codegen import make_rk4_step
 from sitl_plant.disturbance import Disturbance, parse_disturbances
 from sitl_plant.rotation import euler_zyx_from_quat, quat_from_euler_zyx
 from vtol_companion.airframe import GRAVITY_MPS2, Airframe
@@ -220,6 +221,27 @@ def _make_derivative(af: Airframe, linear_drag: float):
     return derivative
 
 
+def reference_rk4_step(f, x: list[float], w_sp: list[float], ext: tuple[float, ...], h: float) -> list[float]:
+    """One classical RK4 step of the reference derivative ``f`` (the oracle for the generated step)."""
+    h2 = 0.5 * h
+    k1 = f(x, w_sp, ext)
+    k2 = f([a + h2 * b for a, b in zip(x, k1, strict=True)], w_sp, ext)
+    k3 = f([a + h2 * b for a, b in zip(x, k2, strict=True)], w_sp, ext)
+    k4 = f([a + h * b for a, b in zip(x, k3, strict=True)], w_sp, ext)
+    h6 = h / 6.0
+    return [a + h6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+
+
+def project(x: list[float], omega_max_radps: float) -> list[float]:
+    """Back onto the constraint set after a step: unit quaternion, rotor speeds within [0, omega_max]."""
+    y = list(x)
+    qw, qx, qy, qz = y[6:10]
+    inv_n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    y[6:10] = [qw * inv_n, qx * inv_n, qy * inv_n, qz * inv_n]
+    y[_N_RIGID:] = [min(max(w, 0.0), omega_max_radps) for w in y[_N_RIGID:]]
+    return y
+
+
 class Plant:
     """The simulated vehicle. Drive it with :meth:`step`; read :attr:`state` or :meth:`measure`."""
 
@@ -235,7 +257,8 @@ class Plant:
         process_ss, sensor_ss = np.random.SeedSequence(self.config.seed).spawn(2)
         self.rng = np.random.default_rng(process_ss)
         self.sensor_rng = np.random.default_rng(sensor_ss)
-        self._f = _make_derivative(airframe, self.linear_drag_N_per_mps)
+        self._f = _make_derivative(airframe, self.linear_drag_N_per_mps)  # readable reference
+        self._rk4 = make_rk4_step(airframe, self.linear_drag_N_per_mps)  # the same equations, generated
         self._omega_max = airframe.omega_max_radps
         self._kT = airframe.k_thrust_N_per_radps2
         self._sigma = float(self.config.process_noise_std)
@@ -336,6 +359,11 @@ class Plant:
         The time is integrated in physics steps of ``physics_step_ns``; a remainder shorter than one step
         is integrated as one shorter step, so ``t_ns`` advances by exactly ``duration_ns``.
         """
+        self.advance(motor_cmd_norm, duration_ns)
+        return self.state
+
+    def advance(self, motor_cmd_norm: Any, duration_ns: int) -> None:
+        """:meth:`step` without building the returned snapshot (the SITL loop's fast path)."""
         w_sp = self._setpoints(motor_cmd_norm)
         if isinstance(duration_ns, bool) or not isinstance(duration_ns, int | np.integer) or duration_ns < 0:
             raise ConfigError(f"step duration_ns must be an integer >= 0, got {duration_ns!r}")
@@ -346,7 +374,6 @@ class Plant:
             dt = h_ns if remaining >= h_ns else remaining
             self._physics_step(w_sp, dt)
             remaining -= dt
-        return self.state
 
     def hold(self, duration_ns: int) -> PlantState:
         """Advance time by ``duration_ns`` with the state frozen: the vehicle clamped on a test stand."""
@@ -419,31 +446,13 @@ class Plant:
         return tuple(ext)
 
     def _physics_step(self, w_sp: list[float], dt_ns: int) -> None:
-        f = self._f
-        x = self._x
         ext = self._external(self._t_ns)
-        h = dt_ns * 1e-9
-        h2 = 0.5 * h
-        k1 = f(x, w_sp, ext)
-        k2 = f([a + h2 * b for a, b in zip(x, k1, strict=True)], w_sp, ext)
-        k3 = f([a + h2 * b for a, b in zip(x, k2, strict=True)], w_sp, ext)
-        k4 = f([a + h * b for a, b in zip(x, k3, strict=True)], w_sp, ext)
-        h6 = h / 6.0
-        xn = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
-        # keep the quaternion on the unit sphere (RK4 drifts off it slowly)
-        qw, qx, qy, qz = xn[6:10]
-        inv_n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        xn[6:10] = [qw * inv_n, qx * inv_n, qy * inv_n, qz * inv_n]
-        om = self._omega_max
-        for i in range(_N_RIGID, len(xn)):
-            w = xn[i]
-            if w < 0.0:
-                xn[i] = 0.0
-            elif w > om:
-                xn[i] = om
+        # the generated step also renormalises the quaternion and clamps the rotor speeds (see project())
+        xn = self._rk4(self._x, w_sp, ext, dt_ns * 1e-9)
         self._x = xn
         self._t_ns += dt_ns
-        self._ground_contact(ext)
+        if xn[2] >= 0.0 or self.on_ground:
+            self._ground_contact(ext)
 
     def _ground_contact(self, ext: tuple[float, ...]) -> None:
         """The ground (z = 0) is a floor: no penetration; resting (no bounce) while thrust cannot lift."""

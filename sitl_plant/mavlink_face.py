@@ -16,6 +16,7 @@ import contextlib
 import math
 import os
 import socket
+import struct
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -52,6 +53,29 @@ STREAMS: dict[str, tuple[int, int, str]] = {
     "HIGHRES_IMU": (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, -1, "sim"),
 }
 _STREAM_BY_ID = {v[0]: k for k, v in STREAMS.items()}
+
+
+# -- fast framing of the hot telemetry messages ------------------------------------------------------------
+
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+
+
+def fast_pack(mav, msg_cls, *wire_values) -> bytes:
+    """Frame one unsigned MAVLink 2 message from its payload values in wire order (arrays flattened).
+
+    Byte-identical to ``msg_cls(...).pack(mav)`` (a test checks it) for the fixed-layout messages sent at
+    the loop rate, at a fraction of the cost: pymavlink builds a message object, a header object and
+    three buffers per frame. Uses pymavlink's own layout (``unpacker``, ``crc_extra``, ``id``) and CRC.
+    Does not advance ``mav.seq``.
+    """
+    payload = msg_cls.unpacker.pack(*wire_values).rstrip(b"\0") or b"\0"  # MAVLink 2 zero truncation
+    mid = msg_cls.id
+    header = _HEADER_V2.pack(
+        0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
+    )
+    crc = mavlink.x25crc(header[1:] + payload + bytes((msg_cls.crc_extra,))).crc
+    return header + payload + _CRC.pack(crc)
 
 
 # -- connection URLs ---------------------------------------------------------------------------------------
@@ -243,9 +267,13 @@ class MavlinkFace:
         self.log(f"client {addr[0]}:{addr[1]} {'(udpout)' if permanent else 'learned'}")
         return c
 
-    def _send(self, msg, addrs) -> None:
+    def _pack(self, msg) -> bytes:
         buf = msg.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) % 256
+        return buf
+
+    def _send(self, msg, addrs) -> None:
+        buf = self._pack(msg)
         for a in addrs:
             # a vanished client (ICMP unreachable, full buffer) must not stop the vehicle
             with contextlib.suppress(OSError):
@@ -508,8 +536,9 @@ class MavlinkFace:
         name = _STREAM_BY_ID.get(mid)
         if name is None:
             return R.MAV_RESULT_DENIED
-        meas = self.plant.measure() if name in ("ATTITUDE", "ATTITUDE_QUATERNION") else None
-        self._send(self._build(name, meas), [client.addr])
+        meas = self.plant.measure() if STREAMS[name][2] == "sim" else None
+        with contextlib.suppress(OSError):
+            self._sock.sendto(self._frame(name, meas), client.addr)
         return R.MAV_RESULT_ACCEPTED
 
     # -- timeout and telemetry -----------------------------------------------------------------------------
@@ -559,9 +588,50 @@ class MavlinkFace:
             del self._clients[addr]
         if not due:
             return
-        meas = self.plant.measure() if ("ATTITUDE" in due or "ATTITUDE_QUATERNION" in due) else None
+        # one sensor sample per instant: ATTITUDE and ATTITUDE_QUATERNION carry the same noisy reading
+        meas = self.plant.measure() if any(STREAMS[name][2] == "sim" for name in due) else None
+        # One datagram per client with all its due frames (as PX4 does): one sendto and one wake-up of
+        # the client per tick instead of one per message, which is most of the cost on loopback.
+        per_client: dict[tuple[str, int], list[bytes]] = {}
         for name, addrs in due.items():
-            self._send(self._build(name, meas), addrs)
+            buf = self._frame(name, meas)
+            for a in addrs:
+                per_client.setdefault(a, []).append(buf)
+        for a, bufs in per_client.items():
+            with contextlib.suppress(OSError):
+                self._sock.sendto(b"".join(bufs), a)
+
+    def _frame(self, name: str, meas: Measurement | None) -> bytes:
+        """The wire bytes of one telemetry message (the loop-rate ones through :func:`fast_pack`)."""
+        R, mav = mavlink, self._mav
+        t_ns = self.plant.t_ns
+        t_ms = (t_ns // 1_000_000) & 0xFFFFFFFF
+        m = meas
+        if name == "ATTITUDE":
+            buf = fast_pack(
+                mav,
+                R.MAVLink_attitude_message,
+                t_ms,
+                m.roll_rad,
+                m.pitch_rad,
+                m.yaw_rad,
+                m.p_radps,
+                m.q_radps,
+                m.r_radps,
+            )
+        elif name == "ATTITUDE_QUATERNION":
+            w, x, y, z = m.quat_wxyz
+            cls = R.MAVLink_attitude_quaternion_message
+            buf = fast_pack(mav, cls, t_ms, w, x, y, z, m.p_radps, m.q_radps, m.r_radps, 0.0, 0.0, 0.0, 0.0)
+        elif name == "LOCAL_POSITION_NED":
+            buf = fast_pack(mav, R.MAVLink_local_position_ned_message, t_ms, *m.position_ned_m, *m.velocity_ned_mps)
+        elif name == "ACTUATOR_OUTPUT_STATUS":
+            cls = R.MAVLink_actuator_output_status_message
+            buf = fast_pack(mav, cls, t_ns // 1000, self.n, *self.actuator_outputs_us())
+        else:
+            return self._pack(self._build(name, meas))
+        mav.seq = (mav.seq + 1) % 256
+        return buf
 
     def _build(self, name: str, meas: Measurement | None):
         R = mavlink
@@ -577,16 +647,13 @@ class MavlinkFace:
                 t_ms, w, x, y, z, m.p_radps, m.q_radps, m.r_radps, [0.0, 0.0, 0.0, 0.0]
             )
         if name == "LOCAL_POSITION_NED":
-            s = self.plant.state
-            (x, y, z), (vx, vy, vz) = s.position_ned_m.tolist(), s.velocity_ned_mps.tolist()
+            (x, y, z), (vx, vy, vz) = meas.position_ned_m, meas.velocity_ned_mps
             return R.MAVLink_local_position_ned_message(t_ms, x, y, z, vx, vy, vz)
         if name == "ACTUATOR_OUTPUT_STATUS":
             return R.MAVLink_actuator_output_status_message(t_ns // 1000, self.n, self.actuator_outputs_us())
         if name == "HIGHRES_IMU":
             ax, ay, az = self.plant.specific_force_body_mps2()
-            s = self.plant.state
-            p, q, r = s.omega_body_radps.tolist()
-            alt = s.altitude_m
+            p, q, r, alt = meas.p_radps, meas.q_radps, meas.r_radps, -meas.position_ned_m[2]
             # fields_updated: acc (0-2), gyro (3-5), pressure_alt (11)
             return R.MAVLink_highres_imu_message(
                 t_ns // 1000, ax, ay, az, p, q, r, 0.0, 0.0, 0.0, 0.0, 0.0, alt, 25.0, 0b1000_0011_1111, 0
@@ -679,9 +746,12 @@ class ProbeClient:
     def set_interval(self, message_name: str, interval_us: float) -> None:
         self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, STREAMS[message_name][0], interval_us)
 
-    def hil_controls(self, c: list[float]) -> None:
+    def hil_controls(self, c: list[float], time_usec: int = 0) -> None:
         controls = [float(v) for v in c] + [0.0] * (16 - len(c))
-        self.send(mavlink.MAVLink_hil_actuator_controls_message(0, controls, 0, 0))
+        # wire order of HIL_ACTUATOR_CONTROLS: time_usec, flags, controls[16], mode
+        buf = fast_pack(self._mav, mavlink.MAVLink_hil_actuator_controls_message, time_usec, 0, *controls, 0)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        self._sock.sendto(buf, self.addr)
 
     def receive(self) -> list:
         """One datagram's decoded messages (blocks up to the timeout; [] on timeout)."""

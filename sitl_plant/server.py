@@ -93,7 +93,7 @@ class SitlServer:
         if self.on_stand:
             self.plant.hold(duration_ns)
         else:
-            self.plant.step(self.face.motor_cmd, duration_ns)
+            self.plant.advance(self.face.motor_cmd, duration_ns)
 
     def run(self, stop: Callable[[], bool]) -> None:
         try:

@@ -270,3 +270,25 @@ def test_quaternion_euler_round_trip():
     for roll, pitch, yaw in [(0.1, -0.2, 0.3), (-1.0, 0.5, -2.9), (0.0, 0.0, math.pi - 1e-3)]:
         got = euler_zyx_from_quat(*quat_from_euler_zyx(roll, pitch, yaw))
         assert got == pytest.approx((roll, pitch, yaw), abs=1e-12)
+
+
+@pytest.mark.parametrize("airframe_name", ["f450", "f450-x"])
+@pytest.mark.parametrize("drag", [0.0, 0.3])
+def test_generated_rk4_step_equals_the_reference_derivative_under_rk4(airframe_name, drag):
+    # Guards the code generator: the hot path must be the readable equations, term for term.
+    from sitl_plant.codegen import make_rk4_step
+    from sitl_plant.dynamics import _make_derivative, project, reference_rk4_step
+
+    af = load_airframe(airframe_name)
+    f = _make_derivative(af, drag)
+    step = make_rk4_step(af, drag)
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        x = [*rng.normal(size=3), *rng.normal(size=3) * 3, *q, *rng.normal(size=3) * 2, *rng.uniform(-5, 590, 4)]
+        w_sp = rng.uniform(0, 580, 4).tolist()
+        ext = tuple(rng.normal(size=15).tolist())
+        got = step(x, w_sp, ext, 1e-3)
+        want = project(reference_rk4_step(f, x, w_sp, ext, 1e-3), af.omega_max_radps)
+        assert np.allclose(got, want, rtol=1e-12, atol=1e-12)

@@ -1,0 +1,169 @@
+"""A generated, airframe-specialised RK4 step: the plant's hot path.
+
+The plant's equations (``dynamics._make_derivative``, the readable reference) are re-emitted here as
+straight-line Python with the airframe's constants folded in, zero terms dropped (rotors in the body's
+xy-plane have rz = 0; '+' layouts have rx or ry = 0) and the four RK4 stages inlined, so one physics step
+is one function call on local floats. A test checks it against the reference derivative under a plain
+RK4 to rounding error. This is the same idea as lambdify: generate once at start-up, call in the loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from vtol_companion.airframe import GRAVITY_MPS2, Airframe
+
+RK4Step = Callable[[list[float], list[float], tuple[float, ...], float], list[float]]
+
+
+def _lin(terms: list[tuple[float, str]], const: str | None = None) -> str:
+    """'c1*e1 + c2*e2 (+ const)' with zero coefficients dropped; '0.0' if nothing is left."""
+    parts = [] if const is None else [const]
+    for c, e in terms:
+        if c == 0.0:
+            continue
+        if c == 1.0:
+            parts.append(e)
+        elif c == -1.0:
+            parts.append(f"-{e}")
+        else:
+            parts.append(f"{c!r}*{e}")
+    return " + ".join(parts) if parts else "0.0"
+
+
+def _derivative_lines(af: Airframe, linear_drag: float, s: str, k: str) -> list[str]:
+    """Lines computing k{i} (i = 0..n_state-1) from state variables s{i}, setpoints ws{j}, ext e{j}."""
+    n = af.n_rotors
+    kT = af.k_thrust_N_per_radps2
+    kQ = af.k_torque_Nm_per_radps2
+    kH = af.k_hub_N_per_radps_mps
+    Ir = af.rotor_inertia_kgm2
+    inv_tau = 1.0 / af.rotor_time_constant_s
+    m_inv = 1.0 / af.mass_kg
+    cd = float(linear_drag)
+    I = af.inertia
+    J = np.linalg.inv(I)
+    qw, qx, qy, qz = f"{s}6", f"{s}7", f"{s}8", f"{s}9"
+    p, q, r = f"{s}10", f"{s}11", f"{s}12"
+    W = [f"{s}{13 + i}" for i in range(n)]
+    L: list[str] = [
+        f"r00 = 1.0 - 2.0*({qy}*{qy} + {qz}*{qz})",
+        f"r01 = 2.0*({qx}*{qy} - {qw}*{qz})",
+        f"r02 = 2.0*({qx}*{qz} + {qw}*{qy})",
+        f"r10 = 2.0*({qx}*{qy} + {qw}*{qz})",
+        f"r11 = 1.0 - 2.0*({qx}*{qx} + {qz}*{qz})",
+        f"r12 = 2.0*({qy}*{qz} - {qw}*{qx})",
+        f"r20 = 2.0*({qx}*{qz} - {qw}*{qy})",
+        f"r21 = 2.0*({qy}*{qz} + {qw}*{qx})",
+        f"r22 = 1.0 - 2.0*({qx}*{qx} + {qy}*{qy})",
+        f"an = {s}3 - e6",
+        f"ae = {s}4 - e7",
+        f"ad = {s}5 - e8",
+    ]
+    for i in range(n):
+        L.append(f"w2_{i} = {W[i]}*{W[i]}")
+    fx_terms: list[str] = []
+    fy_terms: list[str] = []
+    mx: list[tuple[float, str]] = []
+    my: list[tuple[float, str]] = []
+    mz: list[tuple[float, str]] = []
+    if kH != 0.0:
+        L.append("ub = r00*an + r10*ae + r20*ad")
+        L.append("vb = r01*an + r11*ae + r21*ad")
+    for i, rot in enumerate(af.rotors):
+        rx, ry, rz = (float(v) for v in rot.position_m_frd)
+        sg = float(rot.spin_sign_z_frd)
+        if kH != 0.0:
+            # hub velocity in-plane part: (ub + q rz - r ry, vb + r rx - p rz); f_H = -kH W (that)
+            L.append(f"kw_{i} = {-kH!r}*{W[i]}")
+            L.append(f"fx_{i} = kw_{i}*({_lin([(1.0, 'ub'), (rz, q), (-ry, r)])})")
+            L.append(f"fy_{i} = kw_{i}*({_lin([(1.0, 'vb'), (rx, r), (-rz, p)])})")
+            fx_terms.append(f"fx_{i}")
+            fy_terms.append(f"fy_{i}")
+            mx.append((-rz, f"fy_{i}"))
+            my.append((rz, f"fx_{i}"))
+            mz += [(rx, f"fy_{i}"), (-ry, f"fx_{i}")]
+        # thrust f_z = -kT W^2: torque r x f = (ry fz, -rx fz, 0); reaction torque -s kQ W^2 on z
+        mx.append((-ry * kT, f"w2_{i}"))
+        my.append((rx * kT, f"w2_{i}"))
+        mz.append((-sg * kQ, f"w2_{i}"))
+        L.append(f"dw_{i} = (ws{i} - {W[i]})*{inv_tau!r}")
+    spins = [float(rot.spin_sign_z_frd) for rot in af.rotors]
+    L.append(f"Fx = {_lin([(1.0, t) for t in fx_terms])}")
+    L.append(f"Fy = {_lin([(1.0, t) for t in fy_terms])}")
+    L.append(f"Fz = {-kT!r}*({' + '.join(f'w2_{i}' for i in range(n))})")
+    L.append(f"Mx = {_lin(mx, 'e0')}")
+    L.append(f"My = {_lin(my, 'e1')}")
+    L.append(f"Mz = {_lin(mz, 'e2')}")
+    L.append(f"hz = {_lin([(Ir * sg, W[i]) for i, sg in enumerate(spins)])}")
+    L.append(f"sdw = {_lin([(Ir * sg, f'dw_{i}') for i, sg in enumerate(spins)])}")
+    # L_total = I omega + h_r z_b; I omega_dot = M - omega x L_total - sdw z_b
+    for a in range(3):
+        row = _lin([(float(I[a, 0]), p), (float(I[a, 1]), q), (float(I[a, 2]), r)], "hz" if a == 2 else None)
+        L.append(f"L{a} = {row}")
+    L.append(f"bx = Mx - ({q}*L2 - {r}*L1)")
+    L.append(f"by = My - ({r}*L0 - {p}*L2)")
+    L.append(f"bz = Mz - ({p}*L1 - {q}*L0) - sdw")
+    for a, e in enumerate(("e9", "e10", "e11")):
+        L.append(f"{k}{10 + a} = {_lin([(float(J[a, 0]), 'bx'), (float(J[a, 1]), 'by'), (float(J[a, 2]), 'bz')], e)}")
+    L.append(f"{k}0 = {s}3")
+    L.append(f"{k}1 = {s}4")
+    L.append(f"{k}2 = {s}5")
+    for a, (ext_f, rel, noise) in enumerate((("e3", "an", "e12"), ("e4", "ae", "e13"), ("e5", "ad", "e14"))):
+        force = f"r{a}0*Fx + r{a}1*Fy + r{a}2*Fz + {ext_f}"
+        if cd != 0.0:
+            force += f" - {cd!r}*{rel}"  # linear drag on the air-relative velocity
+        grav = f" + {GRAVITY_MPS2!r}" if a == 2 else ""
+        L.append(f"{k}{3 + a} = ({force})*{m_inv!r}{grav} + {noise}")
+    L.append(f"{k}6 = 0.5*(-{qx}*{p} - {qy}*{q} - {qz}*{r})")
+    L.append(f"{k}7 = 0.5*({qw}*{p} + {qy}*{r} - {qz}*{q})")
+    L.append(f"{k}8 = 0.5*({qw}*{q} - {qx}*{r} + {qz}*{p})")
+    L.append(f"{k}9 = 0.5*({qw}*{r} + {qx}*{q} - {qy}*{p})")
+    for i in range(n):
+        L.append(f"{k}{13 + i} = dw_{i}")
+    return L
+
+
+def generate_rk4_source(af: Airframe, linear_drag: float) -> str:
+    """Python source of ``rk4_step(x, w_sp, ext, h) -> x_next`` for this airframe.
+
+    One classical RK4 step of the plant's derivative, then the quaternion renormalised and the rotor
+    speeds clamped to [0, omega_max] (what ``dynamics.reference_rk4_step`` + ``dynamics.project`` do).
+    """
+    n_state = 13 + af.n_rotors
+    xs = [f"x{i}" for i in range(n_state)]
+    ws = [f"ws{j}" for j in range(af.n_rotors)]
+    es = [f"e{j}" for j in range(15)]
+    body = [
+        f"{', '.join(xs)}, = x",
+        f"{', '.join(ws)}, = w_sp",
+        f"{', '.join(es)}, = ext",
+        "h2 = 0.5*h",
+    ]
+    for stage in range(1, 5):
+        if stage == 1:
+            body += [f"s{i} = x{i}" for i in range(n_state)]
+        else:
+            step = "h" if stage == 4 else "h2"
+            body += [f"s{i} = x{i} + {step}*k{stage - 1}_{i}" for i in range(n_state)]
+        body += _derivative_lines(af, linear_drag, "s", f"k{stage}_")
+    body.append("h6 = h/6.0")
+    body += [f"y{i} = x{i} + h6*(k1_{i} + 2.0*(k2_{i} + k3_{i}) + k4_{i})" for i in range(n_state)]
+    # back onto the unit quaternion sphere (RK4 drifts off it slowly); rotor speeds within [0, omega_max]
+    body.append("qn = 1.0/(y6*y6 + y7*y7 + y8*y8 + y9*y9)**0.5")
+    body += [f"y{i} *= qn" for i in range(6, 10)]
+    om = float(af.omega_max_radps)
+    for i in range(13, n_state):
+        body += [f"if y{i} < 0.0:", f"    y{i} = 0.0", f"elif y{i} > {om!r}:", f"    y{i} = {om!r}"]
+    body.append(f"return [{', '.join(f'y{i}' for i in range(n_state))}]")
+    return "def rk4_step(x, w_sp, ext, h):\n" + "\n".join("    " + line for line in body) + "\n"
+
+
+def make_rk4_step(af: Airframe, linear_drag: float) -> RK4Step:
+    """Compile the generated RK4 step (done once per Plant)."""
+    src = generate_rk4_source(af, linear_drag)
+    namespace: dict[str, object] = {}
+    exec(compile(src, f"<sitl_plant rk4 {af.name}>", "exec"), namespace)  # generated from numbers only
+    return namespace["rk4_step"]  # type: ignore[return-value]
