@@ -1,0 +1,179 @@
+"""The pure control core: failsafe on stale telemetry, telemetry filtering, altitude hold, determinism,
+rotor-estimate catch-up, and a closed loop against the in-process SITL dynamics (no sockets)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink.dialects.v20 import common as mavlink2
+
+from vtol_companion.airframe import load_airframe
+from vtol_companion.control.factory import build_controllers
+from vtol_companion.mavlink_adapter import Attitude, FrameDecoder, LocalPosition
+from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
+from vtol_companion.runtime.core import MODE_FAILSAFE, MODE_IDLE, ControlCore
+from vtol_companion.runtime.reference import ReferenceSchedule
+
+RATE = 250.0
+DT_NS = 4_000_000
+
+
+@pytest.fixture(scope="module")
+def f450():
+    return load_airframe("f450")
+
+
+@pytest.fixture(scope="module")
+def lqr_factory(f450):
+    from vtol_companion.control.config import ControllerConfig
+    from vtol_companion.control.factory import build_rate_model
+
+    model = build_rate_model(f450, RATE, ControllerConfig())
+    return lambda: build_controllers(f450, RATE, primary="lqr", model=model)
+
+
+def level(t_ns=0, p=0.0):
+    return Attitude(t_ns, 0.0, 0.0, 0.0, p, 0.0, 0.0)
+
+
+def make_core(f450, lqr_factory, spec="", **kw):
+    kw.setdefault("failsafe", FailsafeSection(telemetry_timeout_s=0.1, hold_s=0.5, disarm=True))
+    return ControlCore(f450, RATE, lqr_factory(), ReferenceSchedule.from_spec(spec), controller_name="lqr", **kw)
+
+
+def test_stale_telemetry_holds_hover_then_idles_disarms_once_and_resumes(f450, lqr_factory):
+    core = make_core(f450, lqr_factory)
+    t = 0
+    for _ in range(10):
+        out = core.tick(t, [level(t)])
+        t += DT_NS
+    assert out.mode == "lqr"
+    last_att = t - DT_NS
+    outs = []
+    while t - last_att <= 1_000_000_000:
+        outs.append(core.tick(t, []))
+        t += DT_NS
+    ages = [o.tick_ns - last_att for o in outs]
+    first_fs = next(i for i, o in enumerate(outs) if o.mode != "lqr")
+    # failsafe exactly when the age first exceeds the timeout (100 ms), not a tick earlier
+    assert ages[first_fs] > 100_000_000 >= ages[first_fs - 1]
+    fs = outs[first_fs]
+    assert fs.mode == MODE_FAILSAFE and fs.mode_changed and "telemetry_stale" in fs.reason
+    c_hover = f450.hover_omega_radps / f450.omega_max_radps
+    assert fs.motor_cmd_norm == pytest.approx(np.full(4, c_hover))
+    assert any(topic == "/ctrl/mode" for topic, _ in fs.records)
+    idle = [o for o in outs if o.mode == MODE_IDLE]
+    assert idle and idle[0].tick_ns - fs.tick_ns >= 500_000_000
+    assert np.all(idle[0].motor_cmd_norm == 0.0)
+    assert [o.request_disarm for o in outs].count(True) == 1 and idle[0].request_disarm
+    back = core.tick(t, [level(t)])
+    assert back.mode == "lqr" and back.reason == "telemetry_resumed" and back.mode_changed
+
+
+def test_no_attitude_yet_is_failsafe_from_the_first_tick(f450, lqr_factory):
+    out = make_core(f450, lqr_factory).tick(0, [])
+    assert out.mode == MODE_FAILSAFE and "no ATTITUDE yet" in out.reason and out.state is None
+
+
+def _frames(*msgs, sysid=1, compid=1):
+    mav = mavlink2.MAVLink(None, sysid, compid)
+    dec = FrameDecoder()
+    out = []
+    for build in msgs:
+        out += dec.feed(bytes(build(mav).pack(mav)))
+    return out
+
+
+def test_non_finite_and_foreign_frames_never_reach_the_controller(f450, lqr_factory):
+    core = make_core(f450, lqr_factory)
+    hb = _frames(lambda m: m.heartbeat_encode(2, 12, 0, 0, 4))
+    good = _frames(lambda m: m.attitude_encode(0, 0.0, 0.0, 0.0, 0.2, 0.0, 0.0))
+    nan = _frames(lambda m: m.attitude_encode(4, 0.0, float("nan"), 0.0, 0.2, 0.0, 0.0))
+    foreign = _frames(lambda m: m.attitude_encode(4, 0.5, 0.0, 0.0, 3.0, 0.0, 0.0), sysid=2)
+    out = core.tick(0, hb + good)
+    assert out.state is not None and out.state.p_radps == pytest.approx(0.2)
+    t = DT_NS
+    while t <= 200_000_000:
+        out = core.tick(t, nan + foreign)
+        assert out.state is None or out.state.p_radps == pytest.approx(0.2)
+        t += DT_NS
+    assert out.mode == MODE_FAILSAFE  # neither the NaN frame nor another vehicle refreshed the telemetry
+    assert core.counters["rejected_frames"] > 0 and core.counters["foreign_frames"] > 0
+
+
+def test_altitude_hold_pushes_thrust_towards_the_setpoint(f450, lqr_factory):
+    core = make_core(f450, lqr_factory, altitude_hold=AltitudeHoldSection(natural_frequency_radps=1.0, damping=1.0))
+    out = core.tick(0, [level(), LocalPosition(0, 0, 0, -10.0, 0, 0, 0)])  # setpoint captured at 10 m
+    assert out.reference.thrust_frac == pytest.approx(1.0)
+    out = core.tick(DT_NS, [level(), LocalPosition(0, 0, 0, -9.0, 0, 0, 0)])  # 1 m low
+    assert out.reference.thrust_frac == pytest.approx(1.0 + 1.0 / 9.80665)
+    out = core.tick(2 * DT_NS, [level(), LocalPosition(0, 0, 0, -10.0, 0, 0, -1.0)])  # climbing 1 m/s
+    assert out.reference.thrust_frac == pytest.approx(1.0 - 2.0 / 9.80665)
+    tilted = Attitude(0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0)
+    out = core.tick(3 * DT_NS, [tilted, LocalPosition(0, 0, 0, -10.0, 0, 0, 0)])
+    assert out.reference.thrust_frac == pytest.approx(1.0 / np.cos(0.3))  # tilt compensation
+
+
+def test_thrust_reference_off_hover_disables_the_hold(f450, lqr_factory):
+    core = make_core(f450, lqr_factory, spec="thrust=1.2@0.008")
+    core.tick(0, [level(), LocalPosition(0, 0, 0, -10.0, 0, 0, 0)])
+    out = core.tick(2 * DT_NS, [level(), LocalPosition(0, 0, 0, -8.0, 0, 0, 0)])
+    assert out.reference.thrust_frac == pytest.approx(1.2)
+    assert core.altitude_setpoint_m is None
+
+
+def test_same_inputs_same_commands(f450, lqr_factory):
+    """Replay relies on it: the core is a function of (tick instants, frames)."""
+    rng = np.random.default_rng(3)
+    seq = []
+    for k in range(300):
+        tel = [] if 100 <= k < 140 else [Attitude(k, *rng.normal(0, 0.05, 3), *rng.normal(0, 0.3, 3))]
+        seq.append(((k + 3 * (k >= 200)) * DT_NS, tel))  # a stall of 3 ticks at k = 200
+    runs = []
+    for _ in range(2):
+        core = make_core(f450, lqr_factory, spec="roll_rate=0.5@0.2,roll_rate=0@0.7,yaw_rate=0.3@0.9")
+        runs.append(np.array([core.tick(t, tel).motor_cmd_norm for t, tel in seq]))
+    assert np.array_equal(runs[0], runs[1])
+
+
+def test_rotor_estimate_catches_up_over_skipped_ticks(f450, lqr_factory):
+    a = make_core(f450, lqr_factory)
+    b = make_core(f450, lqr_factory)
+    a.tick(0, [level()])
+    b.tick(0, [level()])
+    u_last = b._last_u.copy()
+    b.tick(10 * DT_NS, [level()])  # the loop stalled for 9 ticks
+    assert b.counters["skipped_ticks"] == 9
+    for _ in range(9):
+        a.estimator.update(u_last)
+    a.tick(10 * DT_NS, [level()])
+    assert a.estimator.omega_radps == pytest.approx(b.estimator.omega_radps)
+
+
+def test_closed_loop_roll_rate_step_settles_on_the_sitl_dynamics(f450):
+    """The core with the MPC flies a 0.5 rad/s roll-rate step on the plant's own equations (in-process)."""
+    from sitl_plant.dynamics import Plant, PlantConfig
+
+    core = ControlCore(
+        f450, RATE, build_controllers(f450, RATE, primary="mpc"), ReferenceSchedule.from_spec("roll_rate=0.5@0.2")
+    )
+    plant = Plant(f450, PlantConfig())
+    plant.reset_hover(10.0)
+    p = []
+    for k in range(int(0.8 * RATE)):
+        s = plant.state
+        roll, pitch, yaw = s.euler_zyx_rad
+        tel = [Attitude(s.t_ns, roll, pitch, yaw, *s.omega_body_radps)]
+        tel.append(LocalPosition(s.t_ns, *s.position_ned_m, *s.velocity_ned_mps))
+        out = core.tick(k * DT_NS, tel)
+        assert out.mode in ("mpc", "lqr")
+        plant.step(out.motor_cmd_norm, DT_NS)
+        p.append(s.omega_body_radps[0])
+    p = np.array(p)
+    t = np.arange(len(p)) / RATE
+    assert np.all(np.abs(p[t < 0.2]) < 1e-6)  # hover holds before the step
+    assert np.abs(p[(t > 0.5) & (t < 0.8)] - 0.5).max() < 0.02  # settled within 4 % of the step
