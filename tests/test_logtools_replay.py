@@ -1,0 +1,110 @@
+"""A real flight (vtol-companion run against the vtol-sitl subprocess over UDP loopback, recorded to MCAP),
+then vtol-log on it: replay determinism, counterfactual replay, truncated replay, summary/plot on real data."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import start_sitl
+
+from vtol_companion.logtools.cli import main
+from vtol_companion.logtools.replay import RecordedOutcomes, replay_log
+from vtol_companion.recorder import open_log
+
+pytestmark = pytest.mark.e2e
+
+REFERENCE = "roll_rate=0.5@0.5,roll_rate=0@1.0,pitch_rate=0.5@1.2,pitch_rate=0@1.7"
+DURATION_S = 2.2
+_RUN_CLI = "import sys; from vtol_companion.cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+@pytest.fixture(scope="module")
+def sitl_flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One recorded MPC flight with roll- and pitch-rate steps (shared by the tests of this module)."""
+    path = tmp_path_factory.mktemp("flight") / "flight.mcap"
+    with start_sitl(initial="hover", altitude=10, seed=5) as (port, _proc):
+        res = subprocess.run(
+            [sys.executable, "-c", _RUN_CLI, "run", "--connect", f"udpout:127.0.0.1:{port}",
+             "--controller", "mpc", "--reference", REFERENCE, "--duration", str(DURATION_S),
+             "--record", str(path), "--quiet"],
+            capture_output=True, text=True, timeout=90,
+        )
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert path.exists()
+    return path
+
+
+def test_replay_with_the_recorded_controller_and_config_is_identical(sitl_flight: Path) -> None:
+    r = replay_log(open_log(sitl_flight))
+    assert r["same_control"] and not r["truncated"]
+    assert r["ticks_compared"] >= 0.5 * DURATION_S * 250  # a loaded machine may skip ticks; most are there
+    assert r["ticks_compared"] == r["ticks_replayed"]
+    assert r["max_abs_diff"] == 0.0 and r["ticks_differing"] == 0 and r["mode_mismatches"] == 0
+    assert r["identical"] is True and r["output"] is None
+
+
+def test_replay_cli_counterfactual_lqr_writes_a_new_mcap(sitl_flight: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "cf.mcap"
+    code = main(["replay", str(sitl_flight), "--controller", "lqr", "-o", str(out), "--json"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    r = json.loads(captured.out)
+    assert r["controller"] == "lqr" and r["recorded_controller"] == "mpc" and not r["same_control"]
+    assert r["mode_mismatches"] == r["ticks_compared"]  # every tick: lqr instead of mpc
+    assert r["output"] == str(out)
+    log = open_log(out)
+    assert not log.truncated and log.metadata["vtol_companion.replay"]["controller"] == "lqr"
+    replayed = [p for *_x, p in log.messages("/replay/ctrl/command")]
+    recorded = [p for *_x, p in log.messages("/ctrl/command")]
+    diffs = [p for *_x, p in log.messages("/replay/diff")]
+    assert len(replayed) == r["ticks_replayed"] and len(recorded) == len(diffs) == r["ticks_compared"]
+    assert {p["mode"] for p in replayed} == {"lqr"} and diffs[0]["recorded_mode"] == "mpc"
+    worst = max(d["max_abs_diff"] for d in diffs)
+    assert worst == pytest.approx(r["max_abs_diff"])
+
+
+def test_replay_of_a_truncated_flight_is_identical_up_to_the_cut(sitl_flight: Path, tmp_path: Path) -> None:
+    data = sitl_flight.read_bytes()
+    cut = tmp_path / "cut.mcap.part"
+    cut.write_bytes(data[: int(len(data) * 0.5)])
+    r = replay_log(open_log(cut))
+    full = replay_log(open_log(sitl_flight))
+    assert r["truncated"] and 0 < r["ticks_compared"] < full["ticks_compared"]
+    assert r["max_abs_diff"] == 0.0 and r["identical"]
+
+
+def test_summary_and_plot_on_the_real_flight(sitl_flight: Path, tmp_path: Path, capsys) -> None:
+    assert main(["summary", str(sitl_flight), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    ticks = s["topics"]["/ctrl/command"]["count"]
+    assert s["topics"]["/ctrl/loop"]["count"] == ticks == s["loop"]["ticks"]
+    assert s["topics"]["/mavlink/1/1/ATTITUDE"]["count"] > 0.5 * ticks
+    assert s["modes"]["switches"][0]["mode"] == "mpc" and s["recorder"]["dropped"] == 0
+    png = tmp_path / "flight.png"
+    assert main(["plot", str(sitl_flight), "-o", str(png)]) == 0
+    assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+class _FakeMpc:
+    def __init__(self) -> None:
+        self.resets = 0
+
+    def reset(self) -> None:
+        self.resets += 1
+
+
+def test_recorded_time_outs_are_reimposed_and_drop_the_next_warm_start() -> None:
+    mpc = _FakeMpc()
+    outcomes = RecordedOutcomes({3, 4, 9}, mpc)
+    drawn = []
+    for tick in range(12):
+        outcomes.core_tick = tick
+        drawn.append(outcomes.draw())
+    assert [t for t, f in enumerate(drawn) if f == "time_limit"] == [3, 4, 9]
+    assert set(drawn) == {None, "time_limit"}
+    assert mpc.resets == 3  # before the solves of ticks 4, 5 and 10
+    assert outcomes.injected == {"time_limit": 3}
