@@ -332,3 +332,23 @@ def test_zoh_matches_integrating_the_continuous_system():
     assert Ad @ x0 + Bd @ u == pytest.approx(x1, rel=1e-9, abs=1e-12)
     with pytest.raises(ModelError, match="dt_s"):
         discretize_zoh(A, B, 0.0)
+
+
+def test_symbolic_hover_linearisation_is_the_numeric_one_with_parameters_left_symbolic(models, f450):
+    import sympy as sp
+
+    from vtol_companion.model.symbolic import OMEGA_HOVER, hover_linearization
+
+    m = models[(True, False)]
+    sym = m.symbolic()
+    A_s, B_s, C_s, D_s = hover_linearization(sym)
+    P = {s.name: s for s in sym.params}
+    i, j = m.states.index("theta_dot"), m.states.index("omega1")
+    # eq. 16's pitch row, symbolically: d(theta_ddot)/d(Omega_1) = 2 Omega_h k_T r_x1 / I_yy
+    assert sp.simplify(A_s[i, j] - 2 * OMEGA_HOVER * P["k_T"] * P["r_x1"] / P["I_yy"]) == 0
+    values = dict(zip(sym.params, m.params, strict=True))
+    values[OMEGA_HOVER] = f450.hover_omega_radps
+    lin = m.linearize()
+    for M_s, M in ((A_s, lin.A), (B_s, lin.B), (C_s, lin.C), (D_s, lin.D)):
+        M_num = np.array(M_s.xreplace(values).evalf(), dtype=float)
+        assert M_num == pytest.approx(M, rel=1e-12, abs=1e-12 * max(1.0, np.max(np.abs(M))))

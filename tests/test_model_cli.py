@@ -52,6 +52,7 @@ def test_text_output_shows_equations_rotors_and_matrices(capsys):
     for name in ("A =", "B =", "C =", "D ="):
         assert name in out
     assert "408.85" in out  # hover rotor speed
+    assert "A[theta_dot, omega1] = 0.45*Omega_h*k_T/I_yy" in out  # symbolic hover linearisation
 
 
 def test_latex_output(capsys):

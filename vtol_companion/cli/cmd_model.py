@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
         return 0
 
-    from vtol_companion.model.symbolic import equations_text
+    from vtol_companion.model.symbolic import equations_text, hover_linearization, nonzero_entries_text
 
     sym = model.symbolic()
     # Show the airframe's geometry as numbers so the motor map reads like eq. 13; keep physics symbolic.
@@ -93,6 +93,15 @@ def run(args: argparse.Namespace) -> int:
         x, y, z = r["position_m_frd"]
         out.write(f"  {r['index']}: ({x:+.4f}, {y:+.4f}, {z:+.4f})  {r['spin']}\n")
     out.write("\n" + equations_text(sym, subs) + "\n\n")
+    A_s, B_s, C_s, D_s = hover_linearization(sym, subs)
+    out.write("symbolic hover linearisation (level, at rest, every rotor at Omega_h, u = Omega_h^2; "
+              "this airframe's geometry substituted), nonzero entries:\n")
+    for name, M, rows, cols in (("A", A_s, lin.states, lin.states), ("B", B_s, lin.states, lin.inputs),
+                                ("C", C_s, lin.outputs, lin.states), ("D", D_s, lin.outputs, lin.inputs)):
+        text = nonzero_entries_text(M, rows, cols, name)
+        if text:
+            out.write(text + "\n")
+    out.write("\n")
     out.write(f"hover trim: Omega = {', '.join(f'{v:.2f}' for v in u0**0.5)} rad/s "
               f"(omega_max {af.omega_max_radps:g} rad/s, attitude limit {af.attitude_max_rad:.4f} rad)\n\n")
     for name, M, rows, cols in (

@@ -307,6 +307,43 @@ def _jacobians(model: SymbolicModel) -> tuple[sp.Matrix, sp.Matrix, sp.Matrix, s
     return model.f.jacobian(x), model.f.jacobian(u), model.h.jacobian(x), model.h.jacobian(u)
 
 
+OMEGA_HOVER = sp.Symbol("Omega_h", positive=True)
+
+
+def hover_linearization(
+    model: SymbolicModel, subs: dict[sp.Symbol, float] | None = None
+) -> tuple[sp.Matrix, sp.Matrix, sp.Matrix, sp.Matrix]:
+    """Symbolic A, B, C, D at level hover at rest with every rotor at ``OMEGA_HOVER`` (u_i = Omega_h^2).
+
+    This is the paper's "symbolic application of small perturbation theory" about hover: the Jacobians are
+    taken symbolically, then the trim is substituted, leaving the parameters symbolic (``subs`` may fix
+    some, e.g. the rotor geometry). Equal rotor speeds are the hover trim only for balanced layouts
+    (sum of arms and of spins zero), which the generic result shows as the terms that must vanish.
+    """
+    trim: dict[sp.Symbol, sp.Expr] = {x: sp.Integer(0) for x in model.states}
+    for x in model.states:
+        if x.name.startswith("omega"):
+            trim[x] = OMEGA_HOVER
+    trim.update({u: OMEGA_HOVER**2 for u in model.inputs})
+    out = []
+    for M in model.jacobians():
+        M = M.xreplace(trim)
+        if subs:
+            M = M.xreplace(subs)
+        out.append(M.applyfunc(sp.simplify))
+    return out[0], out[1], out[2], out[3]
+
+
+def nonzero_entries_text(M: sp.Matrix, rows: tuple[str, ...], cols: tuple[str, ...], name: str) -> str:
+    """``name[row, col] = expr`` for every nonzero entry (a readable form of a sparse symbolic matrix)."""
+    lines = []
+    for i in range(M.rows):
+        for j in range(M.cols):
+            if M[i, j] != 0:
+                lines.append(f"{name}[{rows[i]}, {cols[j]}] = {sp.sstr(M[i, j])}")
+    return "\n".join(lines)
+
+
 def _display_symbols(model: SymbolicModel) -> dict[sp.Symbol, sp.Symbol]:
     """Readable symbols for printing: x_dot -> x-dot accent, omega_i -> Omega_i, omega_i_sq -> u_i."""
     disp: dict[sp.Symbol, sp.Symbol] = {}
