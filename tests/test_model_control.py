@@ -136,3 +136,11 @@ def test_rotors_below_the_body_plane_break_the_decoupling_and_say_so():
 def test_bad_rate_is_refused(rate):
     with pytest.raises(ModelError, match="rate_hz"):
         control_model(load_airframe("f450"), rate)
+
+
+def test_arrays_are_read_only():
+    cm = control_model(load_airframe("f450"), 500.0)
+    with pytest.raises(ValueError):
+        cm.A_d[0, 0] = 1.0
+    with pytest.raises(ValueError):
+        cm.u_max[:] = 0.0

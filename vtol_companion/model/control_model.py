@@ -56,6 +56,12 @@ class ControlModel:
     omega_max_radps: float
     rotor_lag: bool
 
+    def __post_init__(self) -> None:
+        # Frozen means frozen: one ControlModel is shared by the MPC, the LQR and the estimator, so its
+        # arrays are made read-only rather than trusting every user not to modify them in place.
+        for name in ("A_c", "B_c", "A_d", "B_d", "C", "D", "x_trim", "u_trim", "y_trim", "u_min", "u_max"):
+            getattr(self, name).flags.writeable = False
+
     @property
     def n_x(self) -> int:
         return len(self.states)
