@@ -54,7 +54,9 @@ def test_replay_cli_counterfactual_lqr_writes_a_new_mcap(sitl_flight: Path, tmp_
     assert code == 0, captured.err
     r = json.loads(captured.out)
     assert r["controller"] == "lqr" and r["recorded_controller"] == "mpc" and not r["same_control"]
-    assert r["mode_mismatches"] == r["ticks_compared"]  # every tick: lqr instead of mpc
+    live_modes = [p["mode"] for *_x, p in open_log(sitl_flight).messages("/ctrl/command")]
+    # every tick the MPC flew is an LQR tick now; failsafe ticks (late telemetry on a loaded machine) stay
+    assert r["mode_mismatches"] == live_modes.count("mpc") > 0
     assert r["output"] == str(out)
     log = open_log(out)
     assert not log.truncated and log.metadata["vtol_companion.replay"]["controller"] == "lqr"
@@ -62,7 +64,7 @@ def test_replay_cli_counterfactual_lqr_writes_a_new_mcap(sitl_flight: Path, tmp_
     recorded = [p for *_x, p in log.messages("/ctrl/command")]
     diffs = [p for *_x, p in log.messages("/replay/diff")]
     assert len(replayed) == r["ticks_replayed"] and len(recorded) == len(diffs) == r["ticks_compared"]
-    assert {p["mode"] for p in replayed} == {"lqr"} and diffs[0]["recorded_mode"] == "mpc"
+    assert {p["mode"] for p in replayed} - {"failsafe", "idle"} == {"lqr"}
     worst = max(d["max_abs_diff"] for d in diffs)
     assert worst == pytest.approx(r["max_abs_diff"])
 
@@ -108,3 +110,18 @@ def test_recorded_time_outs_are_reimposed_and_drop_the_next_warm_start() -> None
     assert set(drawn) == {None, "time_limit"}
     assert mpc.resets == 3  # before the solves of ticks 4, 5 and 10
     assert outcomes.injected == {"time_limit": 3}
+
+
+def test_replay_with_another_config_file_reports_the_difference(sitl_flight: Path, tmp_path: Path, capsys) -> None:
+    text = open_log(sitl_flight).metadata["vtol_companion.run"]["config_toml"]
+    assert "r_input = 1.0" in text
+    cfg = tmp_path / "heavier_r.toml"
+    cfg.write_text(text.replace("r_input = 1.0", "r_input = 10.0"))
+    code = main(["replay", str(sitl_flight), "--config", str(cfg)])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "differs" in out and f"config {cfg}" in out
+    written = sitl_flight.with_name("flight-replay-mpc.mcap")
+    assert f"wrote {written}" in out and written.exists()
+    diffs = [p["max_abs_diff"] for *_x, p in open_log(written).messages("/replay/diff")]
+    assert max(diffs) > 1e-3  # a 10x input weight changes the commands during the steps
