@@ -1,0 +1,285 @@
+"""Hostile and malformed input sent over UDP to live processes: the plant (vtol-sitl) and the controller
+(vtol-companion run). Neither may crash, hang or act on an invalid value; rejections are counted.
+
+CI sends VTOL_FUZZ_FRAMES (default 3000) datagrams to each; the full run uses 100000:
+``VTOL_FUZZ_FRAMES=100000 .venv/bin/pytest -s tests/test_fuzz_live.py``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+from test_fuzz_frames import hostile_frames
+from test_hardening_harness import controller, free_udp_port, read_flight, sitl, wait_for_line
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink.dialects.v20 import common as mavlink2
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+
+N_FRAMES = int(os.environ.get("VTOL_FUZZ_FRAMES", "3000"))
+SEND_RATE = float(os.environ.get("VTOL_FUZZ_RATE", "3000"))  # datagrams per second (paced, not a flood)
+C_HOVER = 408.85059229281035 / 580.0  # f450 hover speed / omega_max
+
+
+class Pilot:
+    """A well-behaved client of the plant (sysid 255/190): arms, streams a hover command, reads telemetry."""
+
+    def __init__(self, port: int):
+        self.addr = ("127.0.0.1", port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+        self.parser = mavlink2.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.seen = Counter()
+        self.bad_values: list[str] = []
+        self.outputs: list[list[float]] = []
+        self.acks: list[tuple[int, int]] = []
+
+    def send(self, msg) -> None:
+        self.sock.sendto(bytes(msg.pack(self.mav)), self.addr)
+
+    def arm(self) -> None:
+        self.send(mavlink2.MAVLink_command_long_message(1, 1, 400, 0, 1.0, 0, 0, 0, 0, 0, 0))
+
+    def hover(self, c: float = C_HOVER) -> None:
+        self.send(mavlink2.MAVLink_hil_actuator_controls_message(0, [c] * 4 + [0.0] * 12, 128, 0))
+
+    def drain(self) -> None:
+        while True:
+            try:
+                data = self.sock.recv(65535)
+            except BlockingIOError:
+                return
+            self.parser.buf = bytearray()
+            self.parser.buf_index = 0
+            for m in self.parser.parse_buffer(data) or []:
+                self._check(m)
+
+    def _check(self, m) -> None:
+        t = m.get_type()
+        self.seen[t] += 1
+        if t == "ATTITUDE":
+            vals = (m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed)
+            if not all(math.isfinite(v) for v in vals):
+                self.bad_values.append(f"ATTITUDE {vals}")
+        elif t == "ACTUATOR_OUTPUT_STATUS":
+            vals = list(m.actuator[:4])
+            self.outputs.append(vals)
+            if not all(v == 900.0 or 1000.0 <= v <= 2000.0 for v in vals):
+                self.bad_values.append(f"ACTUATOR_OUTPUT_STATUS {vals}")
+        elif t == "COMMAND_ACK":
+            self.acks.append((m.command, m.result))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _send_paced(sock: socket.socket, addr, frames, rate: float, each=None) -> Counter:
+    """Send the datagrams at ``rate`` per second; call ``each()`` about every 10 ms (the pilot's tick)."""
+    sent = Counter()
+    t0 = time.monotonic()
+    next_each = t0
+    for i, (cat, data) in enumerate(frames):
+        target = t0 + i / rate
+        now = time.monotonic()
+        if target > now:
+            time.sleep(target - now)
+        try:
+            sock.sendto(data, addr)
+            sent[cat] += 1
+        except OSError as exc:  # e.g. EMSGSIZE for the oversized category
+            sent[f"unsendable:{exc.errno}"] += 1
+        if each is not None and time.monotonic() >= next_each:
+            each()
+            next_each = time.monotonic() + 0.01
+    return sent
+
+
+def test_plant_survives_hostile_frames_and_never_acts_on_an_invalid_value():
+    with sitl(initial="hover", altitude=50, command_timeout=0.5) as plant:
+        pilot = Pilot(plant.port)
+        fuzz = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            pilot.arm()
+            for _ in range(20):
+                pilot.hover()
+                time.sleep(0.01)
+                pilot.drain()
+            assert (400, 0) in pilot.acks, pilot.acks
+
+            def tick():
+                pilot.hover()
+                pilot.drain()
+
+            t0 = time.monotonic()
+            sent = _send_paced(fuzz, ("127.0.0.1", plant.port), hostile_frames(N_FRAMES, seed=21), SEND_RATE, tick)
+            fuzz_s = time.monotonic() - t0
+            # still alive and still obeying a valid client afterwards
+            pilot.acks.clear()
+            pilot.arm()
+            t_end = time.monotonic() + 2.0
+            while time.monotonic() < t_end and (400, 0) not in pilot.acks:
+                tick()
+                time.sleep(0.01)
+            assert plant.proc.poll() is None, "the plant died"
+            assert (400, 0) in pilot.acks, "no COMMAND_ACK after the fuzzing: hung or deaf"
+            att_before = pilot.seen["ATTITUDE"]
+            for _ in range(30):
+                tick()
+                time.sleep(0.01)
+            assert pilot.seen["ATTITUDE"] > att_before, "telemetry stopped"
+        finally:
+            pilot.close()
+            fuzz.close()
+    stats = plant.stats()
+    print(f"\nplant: {sum(sent.values())} hostile datagrams in {fuzz_s:.1f} s, by category {dict(sent)}")
+    print(f"plant counters: {stats}")
+    print(f"pilot saw {dict(pilot.seen)}")
+    assert not pilot.bad_values, pilot.bad_values[:5]
+    assert stats["datagrams"] >= 0.9 * N_FRAMES  # (the kernel may drop a few under load)
+    assert stats["bad_frames"] > N_FRAMES // 5
+    assert stats["bad_motor_commands"] > 0  # NaN / out-of-range motor commands were refused and counted
+    assert pilot.seen["ACTUATOR_OUTPUT_STATUS"] > 0
+
+
+_CLAMPS = pytest.mark.xfail(strict=True, reason="BUGS.md (hardening -> B): mavlink_face._motor_command clamps finite "
+                            "out-of-range commands to [0, 1] instead of refusing them")
+
+
+@pytest.mark.parametrize(
+    "values",
+    [
+        pytest.param([math.nan] * 4, id="nan"),
+        pytest.param([math.inf, C_HOVER, C_HOVER, C_HOVER], id="inf"),
+        pytest.param([5.0] * 4, id="five", marks=_CLAMPS),
+        pytest.param([-3.0, C_HOVER, C_HOVER, C_HOVER], id="negative", marks=_CLAMPS),
+        pytest.param([1.5] * 4, id="one_and_a_half", marks=_CLAMPS),
+    ],
+)
+def test_plant_refuses_an_invalid_motor_command(values):
+    """c must be in [0, 1]: a command outside it is invalid and must not move the motors (not even clamped)."""
+    with sitl(initial="hover", altitude=50, command_timeout=0.5) as plant:
+        pilot = Pilot(plant.port)
+        try:
+            pilot.arm()
+            for _ in range(30):
+                pilot.hover()
+                time.sleep(0.01)
+                pilot.drain()
+            pilot.outputs.clear()
+            for _ in range(20):
+                pilot.send(mavlink2.MAVLink_hil_actuator_controls_message(0, values + [0.0] * 12, 128, 0))
+                time.sleep(0.01)
+                pilot.drain()
+            time.sleep(0.1)
+            pilot.drain()
+        finally:
+            pilot.close()
+    hover_us = 1000.0 + 1000.0 * C_HOVER
+    assert pilot.outputs, "no ACTUATOR_OUTPUT_STATUS"
+    for out in pilot.outputs:
+        np.testing.assert_allclose(out, [hover_us] * 4, atol=1.0)
+
+
+# ----------------------------------------------------------------------------------------------- controller
+
+
+@pytest.fixture(scope="module")
+def fuzzed_controller_flight(tmp_path_factory):
+    """One flight: SITL pushes to a listening controller (udpin), the fuzzer aims at the controller's port."""
+    log = tmp_path_factory.mktemp("fuzz") / "fuzzed.mcap"
+    cport = free_udp_port()
+    duration = N_FRAMES / SEND_RATE + 4.0
+    fuzz = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    fuzz.bind(("127.0.0.1", 0))
+    fuzz.setblocking(False)
+    got_from_controller = Counter()
+
+    def drain_fuzz_socket():
+        while True:
+            try:
+                data = fuzz.recv(65535)
+            except BlockingIOError:
+                return
+            got_from_controller["datagrams"] += 1
+            got_from_controller["bytes"] += len(data)
+
+    try:
+        with (
+            sitl(initial="hover", altitude=50, listen=f"udpout:127.0.0.1:{cport}") as plant,
+            controller(f"udpin:127.0.0.1:{cport}", log, "--duration", str(duration)) as ctl,
+        ):
+            assert wait_for_line(ctl.stderr_path, "control started", 60), ctl.stderr_path.read_text()[-3000:]
+            time.sleep(1.0)
+            t0 = time.monotonic()
+            frames = hostile_frames(N_FRAMES, seed=22, trusted=(1, 1), foreign=(66, 66))
+            sent = _send_paced(fuzz, ("127.0.0.1", cport), frames, SEND_RATE, drain_fuzz_socket)
+            fuzz_s = time.monotonic() - t0
+            rc = ctl.wait(timeout_s=duration + 60)
+            drain_fuzz_socket()
+        alive_until_end = rc == 0
+    finally:
+        fuzz.close()
+    flight = read_flight(log)
+    result = {
+        "rc": rc,
+        "alive": alive_until_end,
+        "stderr": ctl.stderr,
+        "stdout": ctl.stdout,
+        "sent": sent,
+        "fuzz_s": fuzz_s,
+        "flight": flight,
+        "plant": plant.stats(),
+        "got_from_controller": got_from_controller,
+    }
+    last = flight.link_status[-1] if flight.link_status else {}
+    print(f"\ncontroller: {sum(sent.values())} hostile datagrams in {fuzz_s:.1f} s; rc {rc}")
+    print("controller rejections (last /link/status): "
+          + str({k: last.get(k) for k in ("rx_frames", "rx_bad_data", "rx_nonfinite", "core_rejected_frames",
+                                          "core_foreign_frames")}))
+    print(f"controller modes: {flight.modes}; plant counters {result['plant']}")
+    print(f"datagrams the controller sent to the fuzzer: {dict(got_from_controller)}")
+    return result
+
+
+def test_controller_neither_crashes_nor_hangs_and_counts_rejections(fuzzed_controller_flight):
+    r = fuzzed_controller_flight
+    f = r["flight"]
+    assert r["rc"] == 0, r["stderr"][-3000:]
+    assert "stopped by duration" in r["stdout"]
+    assert not f.truncated
+    last = f.link_status[-1]
+    assert last["rx_bad_data"] > N_FRAMES // 5
+    assert last["rx_nonfinite"] + last["core_rejected_frames"] > 0
+    assert last["core_foreign_frames"] > 0  # frames from 66/66 and from the companion's own ids were ignored
+
+
+def test_no_nan_reaches_a_motor_command_or_the_controller_state(fuzzed_controller_flight):
+    f = fuzzed_controller_flight["flight"]
+    assert len(f.motor_cmd) > 100
+    assert np.all(np.isfinite(f.motor_cmd)) and np.all((f.motor_cmd >= 0) & (f.motor_cmd <= 1))
+    assert np.all(np.isfinite(f.rates))
+
+
+@pytest.mark.xfail(strict=True, reason="BUGS.md (hardening -> D2): _to_telemetry passes finite but impossible "
+                   "ATTITUDE/LOCAL_POSITION_NED values (roll 1e9 rad, z 3e38 m) to the controller")
+def test_spoofed_impossible_telemetry_never_reaches_the_controller(fuzzed_controller_flight):
+    f = fuzzed_controller_flight["flight"]
+    assert np.all(np.abs(f.rates) <= 35.0), np.max(np.abs(f.rates))
+
+
+@pytest.mark.xfail(strict=True, reason="BUGS.md (hardening -> D2): udpin adopts the source of any datagram as its "
+                   "peer, so the fuzzer receives the motor commands and the vehicle times out")
+def test_fuzz_datagrams_do_not_redirect_the_controllers_commands(fuzzed_controller_flight):
+    r = fuzzed_controller_flight
+    assert r["got_from_controller"]["datagrams"] == 0, dict(r["got_from_controller"])
+    assert r["plant"].get("command_timeouts", 0) == 0
