@@ -145,9 +145,10 @@ def format_summary(s: dict[str, Any]) -> str:
     if s["attachments"]:
         lines.append("attachments " + ", ".join(f"{k} ({v} B)" for k, v in s["attachments"].items()))
     lines.append("")
-    lines.append(f"  {'topic':<32} {'count':>8} {'rate Hz':>9} {'max gap s':>10}  encoding")
+    lines.append(f"  {'topic':<36} {'count':>7} {'rate Hz':>8} {'max gap s':>10} {'gaps>3x':>7}  encoding")
     for name, t in s["topics"].items():
-        lines.append(f"  {name:<32} {t['count']:>8} {t['rate_hz']:>9.1f} {t['max_gap_s']:>10.3f}  {t['encoding']}")
+        lines.append(f"  {name:<36} {t['count']:>7} {t['rate_hz']:>8.1f} {t['max_gap_s']:>10.3f} "
+                     f"{t['gaps_over_3x_median']:>7}  {t['encoding']}")
     modes = s["modes"]
     if modes["durations_s"]:
         lines.append("")

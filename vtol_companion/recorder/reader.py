@@ -13,6 +13,7 @@ one alike, so the tools behave the same on both:
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import struct
@@ -47,29 +48,18 @@ class TopicInfo:
     topic: str
     message_encoding: str
     schema_name: str
-    count: int = 0
-    first_log_time_ns: int | None = None
-    last_log_time_ns: int | None = None
-    max_gap_ns: int = 0
-    log_times_sorted: bool = True
+    log_times_ns: list[int] = field(default_factory=list)
 
     def add(self, log_time_ns: int) -> None:
-        if self.first_log_time_ns is None:
-            self.first_log_time_ns = log_time_ns
-        else:
-            gap = log_time_ns - self.last_log_time_ns
-            if gap < 0:
-                self.log_times_sorted = False
-            elif gap > self.max_gap_ns:
-                self.max_gap_ns = gap
-        self.last_log_time_ns = log_time_ns
-        self.count += 1
+        self.log_times_ns.append(log_time_ns)
+
+    @property
+    def count(self) -> int:
+        return len(self.log_times_ns)
 
     @property
     def duration_ns(self) -> int:
-        if self.first_log_time_ns is None:
-            return 0
-        return self.last_log_time_ns - self.first_log_time_ns
+        return self.log_times_ns[-1] - self.log_times_ns[0] if self.log_times_ns else 0
 
     @property
     def rate_hz(self) -> float:
@@ -78,16 +68,28 @@ class TopicInfo:
         return (self.count - 1) / (self.duration_ns * 1e-9)
 
     def to_dict(self) -> dict[str, Any]:
+        times = self.log_times_ns
+        intervals = sorted(b - a for a, b in itertools.pairwise(times))
+        median = intervals[len(intervals) // 2] if intervals else 0
+        max_gap, max_gap_at = 0, None
+        for a, b in itertools.pairwise(times):
+            if b - a > max_gap:
+                max_gap, max_gap_at = b - a, a
+        # A gap: an interval longer than three typical ones (a dropout, a stalled loop, a paused vehicle).
+        gaps = sum(1 for x in intervals if median > 0 and x > 3 * median)
         return {
             "topic": self.topic,
             "encoding": self.message_encoding,
             "schema": self.schema_name,
             "count": self.count,
-            "first_log_time_ns": self.first_log_time_ns,
-            "last_log_time_ns": self.last_log_time_ns,
+            "first_log_time_ns": times[0] if times else None,
+            "last_log_time_ns": times[-1] if times else None,
             "duration_s": self.duration_ns * 1e-9,
             "rate_hz": self.rate_hz,
-            "max_gap_s": self.max_gap_ns * 1e-9,
+            "median_interval_s": median * 1e-9,
+            "max_gap_s": max_gap * 1e-9,
+            "max_gap_at_log_time_ns": max_gap_at,
+            "gaps_over_3x_median": gaps,
         }
 
 
