@@ -352,3 +352,32 @@ def test_symbolic_hover_linearisation_is_the_numeric_one_with_parameters_left_sy
     for M_s, M in ((A_s, lin.A), (B_s, lin.B), (C_s, lin.C), (D_s, lin.D)):
         M_num = np.array(M_s.xreplace(values).evalf(), dtype=float)
         assert M_num == pytest.approx(M, rel=1e-12, abs=1e-12 * max(1.0, np.max(np.abs(M))))
+
+
+def _hexarotor():
+    """A flat hexarotor (alternating spins, 0.25 m arms) built from the F450 file: the model is generic in N."""
+    from vtol_companion.airframe import builtin_airframes
+
+    head, _, _ = builtin_airframes()["f450"].read_text().partition("[[rotor]]")
+    rotors = ""
+    for i in range(6):
+        a = math.radians(60 * i)
+        rotors += (f"[[rotor]]\nposition = [{0.25 * math.cos(a)!r}, {0.25 * math.sin(a)!r}, 0.0]\nunit = \"m\"\n"
+                   f"spin = \"{'cw' if i % 2 == 0 else 'ccw'}\"\nsource = \"test hexarotor\"\n\n")
+    return parse_airframe(head + rotors, origin="hexarotor")
+
+
+def test_six_rotors_trim_jacobians_and_rate_model():
+    from vtol_companion.model import control_model
+
+    af = _hexarotor()
+    m = build_model(af)
+    assert m.states[-6:] == tuple(f"omega{i}" for i in range(1, 7)) and m.n_u == 6
+    x0, u0 = m.hover_trim()
+    assert np.max(np.abs(m.f(x0, u0))) < 1e-9
+    assert np.allclose(np.sqrt(u0), af.hover_omega_radps)
+    A, B = m.jacobians(x0, u0)
+    assert rel_err(A, central_jacobian(lambda x: m.f(x, u0), x0)) < 1e-6
+    assert rel_err(B, central_jacobian(lambda u: m.f(x0, u), u0)) < 1e-6
+    cm = control_model(af, 400.0)
+    assert cm.A_d.shape == (11, 11) and cm.B_d.shape == (11, 6)

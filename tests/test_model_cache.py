@@ -84,3 +84,11 @@ def test_two_processes_building_at_once_both_succeed(cache_home, tmp_path):
     assert outs[0][0] == outs[1][0]
     assert len(list(cache_home.glob("model_*.py"))) == 1
     assert not list(cache_home.glob("*.tmp"))
+
+
+def test_an_unusable_cache_directory_only_costs_time(tmp_path, monkeypatch):
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("a file where the cache folder should be")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))
+    fn = codegen.load_functions(**OPTS)
+    assert fn.f(X, U, P)[0].shape == (12,)
