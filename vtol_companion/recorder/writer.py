@@ -3,8 +3,8 @@
 Design (DESIGN.md §5, notes/mcap.md):
 
 * Every public call made from the loop (:meth:`FlightRecorder.raw`, :meth:`~FlightRecorder.decoded`,
-  :meth:`~FlightRecorder.record`) only appends a tuple to a bounded deque. ``len()`` + ``append()`` never
-  block and never wait for the writer; when the deque is full the message is dropped and counted.
+  :meth:`~FlightRecorder.record`) only appends a tuple to a bounded deque: no lock, no wait, ~0.3-1 us.
+  When the deque is full the message is dropped and counted.
 * The writer thread pops in small batches (so it does not hold the GIL for long stretches while the loop
   wants to run), does ``json.dumps`` and ``Writer.add_message``, closes the open chunk with
   ``Writer.flush()`` about every ``flush_interval_ns`` (a SIGKILL loses at most ~1 s) and fsyncs every
@@ -137,7 +137,6 @@ class FlightRecorder:
         self._opener: Opener = opener or (lambda p: open(p, "wb"))  # noqa: SIM115 - closed by the writer thread
 
         self._queue: collections.deque = collections.deque()
-        self._counter_lock = threading.Lock()  # producers only; held for a few increments, never for I/O
         self._enqueued = 0
         self._dropped = 0
         self._high_water = 0
@@ -272,16 +271,17 @@ class FlightRecorder:
 
     # ------------------------------------------------------------------ producer side (non-blocking)
     def _put(self, item: tuple) -> None:
+        # No lock: deque.append/len are atomic under the GIL and only producers write these counters (exact
+        # with one producer thread, the control loop; approximate if several threads record concurrently).
         q = self._queue
-        with self._counter_lock:
-            if not self._accepting or len(q) >= self._queue_size:
-                self._dropped += 1
-                return
-            q.append(item)
-            self._enqueued += 1
-            depth = len(q)
-            if depth > self._high_water:
-                self._high_water = depth
+        if not self._accepting or len(q) >= self._queue_size:
+            self._dropped += 1
+            return
+        q.append(item)
+        self._enqueued += 1
+        depth = len(q)
+        if depth > self._high_water:
+            self._high_water = depth
 
     def raw(self, direction: str, frame: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Record one MAVLink frame exactly as on the wire; ``direction`` is ``"rx"`` or ``"tx"``."""
@@ -305,8 +305,7 @@ class FlightRecorder:
 
     def stats(self) -> dict[str, Any]:
         """Counters: enqueued, written, dropped, high_water, queue_depth, bytes, errors, failed, error."""
-        with self._counter_lock:
-            enqueued, dropped, high_water = self._enqueued, self._dropped, self._high_water
+        enqueued, dropped, high_water = self._enqueued, self._dropped, self._high_water
         return {
             "enqueued": enqueued,
             "written": self._written,
