@@ -44,7 +44,10 @@ _KIND_RAW = 0
 _KIND_JSON = 1
 _KIND_DECODED = 2
 
-_BATCH = 64  # items per GIL-holding burst of the writer thread (~0.3-0.6 ms of work)
+_BATCH = 16  # items per GIL-holding burst of the writer thread (~0.1-0.2 ms: bounds how long the loop can
+# wait for the GIL after waking; ~50k items/s throughput, 10x a 500 Hz loop's load)
+_BACKLOG = 4096  # queue depth above which the writer works in larger bursts
+_BATCH_BACKLOG = 256
 _POLL_S = 0.005  # writer wake-up period when idle
 _UINT32 = 1 << 32
 
@@ -349,7 +352,9 @@ class FlightRecorder:
     def _write_batch(self) -> bool:
         """Write up to _BATCH queued items; return True when more are waiting."""
         q = self._queue
-        for _ in range(_BATCH):
+        # Small bursts normally; when a backlog builds up, catch up faster (dropping is worse than jitter).
+        batch = _BATCH if len(q) < _BACKLOG else _BATCH_BACKLOG
+        for _ in range(batch):
             try:
                 item = q.popleft()
             except IndexError:
