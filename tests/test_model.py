@@ -381,3 +381,19 @@ def test_six_rotors_trim_jacobians_and_rate_model():
     assert rel_err(B, central_jacobian(lambda u: m.f(x0, u), u0)) < 1e-6
     cm = control_model(af, 400.0)
     assert cm.A_d.shape == (11, 11) and cm.B_d.shape == (11, 6)
+
+
+def test_symbolic_linearisation_at_a_user_trim_matches_the_numeric_one(models):
+    from vtol_companion.model.symbolic import symbolic_linearization
+
+    m = models[(False, False)]
+    sym = m.symbolic()
+    x, u = non_hover_point(m, np.random.default_rng(2))
+    trim = dict(zip(m.states, x.tolist(), strict=True)) | dict(zip(m.inputs, u.tolist(), strict=True))
+    values = dict(zip(sym.params, m.params, strict=True))
+    A_s, B_s, _, _ = symbolic_linearization(sym, trim, values)
+    A, B = m.jacobians(x, u)
+    assert np.array(A_s.evalf(), dtype=float) == pytest.approx(A, rel=1e-9, abs=1e-12)
+    assert np.array(B_s.evalf(), dtype=float) == pytest.approx(B, rel=1e-9, abs=1e-15)
+    with pytest.raises(ModelError, match="'speed'"):
+        symbolic_linearization(sym, {"speed": 1.0})

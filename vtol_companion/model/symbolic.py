@@ -310,6 +310,28 @@ def _jacobians(model: SymbolicModel) -> tuple[sp.Matrix, sp.Matrix, sp.Matrix, s
 OMEGA_HOVER = sp.Symbol("Omega_h", positive=True)
 
 
+def symbolic_linearization(
+    model: SymbolicModel, trim: dict[str, sp.Expr | float], subs: dict[sp.Symbol, float] | None = None
+) -> tuple[sp.Matrix, sp.Matrix, sp.Matrix, sp.Matrix]:
+    """Symbolic A, B, C, D at a user trim: ``trim`` maps state/input names to numbers or expressions.
+
+    Names not in ``trim`` stay symbolic. The Jacobians are taken symbolically first, then the trim (and
+    ``subs``, e.g. the rotor geometry) is substituted and each entry simplified.
+    """
+    by_name = {s.name: s for s in (*model.states, *model.inputs)}
+    unknown = sorted(set(trim) - set(by_name))
+    if unknown:
+        raise ModelError(f"trim names unknown state or input {unknown[0]!r} (known: {', '.join(by_name)})")
+    point = {by_name[k]: sp.sympify(v) for k, v in trim.items()}
+    out = []
+    for M in model.jacobians():
+        M = M.xreplace(point)
+        if subs:
+            M = M.xreplace(subs)
+        out.append(M.applyfunc(sp.simplify))
+    return out[0], out[1], out[2], out[3]
+
+
 def hover_linearization(
     model: SymbolicModel, subs: dict[sp.Symbol, float] | None = None
 ) -> tuple[sp.Matrix, sp.Matrix, sp.Matrix, sp.Matrix]:
@@ -320,18 +342,12 @@ def hover_linearization(
     some, e.g. the rotor geometry). Equal rotor speeds are the hover trim only for balanced layouts
     (sum of arms and of spins zero), which the generic result shows as the terms that must vanish.
     """
-    trim: dict[sp.Symbol, sp.Expr] = {x: sp.Integer(0) for x in model.states}
+    trim: dict[str, sp.Expr | float] = {x.name: 0 for x in model.states}
     for x in model.states:
         if x.name.startswith("omega"):
-            trim[x] = OMEGA_HOVER
-    trim.update({u: OMEGA_HOVER**2 for u in model.inputs})
-    out = []
-    for M in model.jacobians():
-        M = M.xreplace(trim)
-        if subs:
-            M = M.xreplace(subs)
-        out.append(M.applyfunc(sp.simplify))
-    return out[0], out[1], out[2], out[3]
+            trim[x.name] = OMEGA_HOVER
+    trim.update({u.name: OMEGA_HOVER**2 for u in model.inputs})
+    return symbolic_linearization(model, trim, subs)
 
 
 def nonzero_entries_text(M: sp.Matrix, rows: tuple[str, ...], cols: tuple[str, ...], name: str) -> str:
