@@ -161,7 +161,6 @@ def derive(
     psi, theta, phi = (S[k] for k in ANGLE_STATES)
     eta_dot = sp.Matrix([S[k] for k in ANGLE_RATE_STATES])
     vel = sp.Matrix([S[k] for k in VELOCITY_STATES])
-    u_in = sp.Matrix(us)
 
     # Rotor speeds and their rates: states with lag (eq. 14), the setpoints themselves without.
     Om_sp = [sp.sqrt(u) for u in us]
@@ -249,7 +248,6 @@ def derive(
     rates = W * eta_dot
     thrust = sum((k_T * Om[i] ** 2 for i in range(n_rotors)), sp.Integer(0)) / (m * g)
     h = sp.Matrix([rates[0], rates[1], rates[2], thrust])
-    _ = u_in
     return SymbolicModel(n_rotors, rotor_lag, False, full_inertia, tuple(xs), tuple(us), tuple(ps), f, h,
                          tuple(blocks))
 
