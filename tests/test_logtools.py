@@ -157,3 +157,20 @@ def test_console_script_entry_point(flight_log: Path) -> None:
     assert json.loads(res.stdout)["topics"]["/ctrl/loop"]["count"] == 500
     bad = subprocess.run([*argv, "summary", "/nonexistent/x.mcap"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1
+
+
+@pytest.mark.parametrize("command", ["plot", "metrics", "replay"])
+def test_commands_that_need_controller_topics_say_so(tmp_path: Path, command: str, capsys) -> None:
+    from vtol_companion.recorder import FlightRecorder
+
+    rec = FlightRecorder(tmp_path / "raw_only.mcap")
+    rec.start()
+    rec.raw("rx", b"\xfd\x00", 1_000)
+    rec.record("/other/topic", {"x": 1}, 2_000)
+    path = rec.close()
+    argv = [command, str(path)] + (["-o", str(tmp_path / "o.png")] if command == "plot" else [])
+    code, _out, err = run(argv, capsys)
+    assert code == 2 and err.count("\n") == 1 and "vtol-companion" in err
+    # summary and export work on any MCAP file
+    assert run(["summary", str(path)], capsys)[0] == 0
+    assert run(["export", str(path), "-o", str(tmp_path / "csv")], capsys)[0] == 0
