@@ -25,6 +25,7 @@ from vtol_companion.airframe import GRAVITY_MPS2, Airframe
 from vtol_companion.errors import ConfigError
 
 _N_RIGID = 13  # position 3, velocity 3, quaternion 4, body rates 3; rotor speeds follow
+_SENSOR_BLOCK = 256  # sensor-noise samples drawn at once (one per physics step)
 
 
 @dataclass(frozen=True)
@@ -257,6 +258,9 @@ class Plant:
         process_ss, sensor_ss = np.random.SeedSequence(self.config.seed).spawn(2)
         self.rng = np.random.default_rng(process_ss)
         self.sensor_rng = np.random.default_rng(sensor_ss)
+        self._sensor_on = self.config.gyro_noise_std_radps > 0.0 or self.config.attitude_noise_std_rad > 0.0
+        self._sensor_block: list[list[float]] = self._draw_sensor_block()
+        self._sensor_index = 0
         self._f = _make_derivative(airframe, self.linear_drag_N_per_mps)  # readable reference
         self._rk4 = make_rk4_step(airframe, self.linear_drag_N_per_mps)  # the same equations, generated
         self._omega_max = airframe.omega_max_radps
@@ -277,6 +281,21 @@ class Plant:
     @property
     def t_ns(self) -> int:
         return self._t_ns
+
+    def _draw_sensor_block(self) -> list[list[float]]:
+        # standard normals for _SENSOR_BLOCK physics steps x 6 axes (gyro p, q, r; roll, pitch, yaw)
+        if not self._sensor_on:
+            return [[0.0] * 6]
+        return self.sensor_rng.standard_normal((_SENSOR_BLOCK, 6)).tolist()
+
+    def _advance_sensors(self, n_steps: int) -> None:
+        if not self._sensor_on:
+            return
+        i = self._sensor_index + n_steps
+        while i >= _SENSOR_BLOCK:
+            i -= _SENSOR_BLOCK
+            self._sensor_block = self._draw_sensor_block()
+        self._sensor_index = i
 
     def hover_command(self) -> np.ndarray:
         """Normalised command c per rotor that holds level hover (Omega_sp = hover speed)."""
@@ -380,6 +399,7 @@ class Plant:
         if isinstance(duration_ns, bool) or not isinstance(duration_ns, int | np.integer) or duration_ns < 0:
             raise ConfigError(f"hold duration_ns must be an integer >= 0, got {duration_ns!r}")
         self._t_ns += int(duration_ns)
+        self._advance_sensors(int(duration_ns) // self.physics_step_ns)  # the sensors keep sampling
         return self.state
 
     @property
@@ -451,6 +471,8 @@ class Plant:
         xn = self._rk4(self._x, w_sp, ext, dt_ns * 1e-9)
         self._x = xn
         self._t_ns += dt_ns
+        if self._sensor_on:
+            self._advance_sensors(1)
         if xn[2] >= 0.0 or self.on_ground:
             self._ground_contact(ext)
 
@@ -481,22 +503,24 @@ class Plant:
     # -- sensors -------------------------------------------------------------------------------------------
 
     def measure(self) -> Measurement:
-        """Attitude and body rates with sensor noise (per call: gyro std, attitude std); exact position.
+        """Attitude and body rates with sensor noise; exact position and velocity.
 
-        Sensor noise comes from its own stream (``sensor_rng``), so reading the sensors more or less often
-        does not change the process-noise sequence and hence the trajectory.
+        The sensors sample once per physics step (a new i.i.d. N(0, std^2) draw per axis each step, from
+        its own stream ``sensor_rng``); reading them twice within a step gives the same sample. So how
+        often telemetry reads the sensors changes neither the trajectory nor the noise sequence, and a
+        lockstep run is reproducible whatever its message intervals.
         """
         x = self._x
         roll, pitch, yaw = euler_zyx_from_quat(*x[6:10])
         p, q, r = x[10:13]
         cfg = self.config
-        if cfg.gyro_noise_std_radps > 0.0:
-            n = self.sensor_rng.normal(0.0, cfg.gyro_noise_std_radps, 3).tolist()
-            p, q, r = p + n[0], q + n[1], r + n[2]
+        if self._sensor_on:
+            n = self._sensor_block[self._sensor_index]
+            g, a = cfg.gyro_noise_std_radps, cfg.attitude_noise_std_rad
+            p, q, r = p + g * n[0], q + g * n[1], r + g * n[2]
         if cfg.attitude_noise_std_rad > 0.0:
-            n = self.sensor_rng.normal(0.0, cfg.attitude_noise_std_rad, 3).tolist()
-            roll, pitch = roll + n[0], pitch + n[1]
-            yaw = math.remainder(yaw + n[2], 2.0 * math.pi)
+            roll, pitch = roll + a * n[3], pitch + a * n[4]
+            yaw = math.remainder(yaw + a * n[5], 2.0 * math.pi)
             quat = quat_from_euler_zyx(roll, pitch, yaw)
         else:
             quat = (x[6], x[7], x[8], x[9])

@@ -175,6 +175,7 @@ class _Client:
     compid: int = 0
     interval_ns: dict[str, int | None] = field(default_factory=dict)  # None: stream off
     next_due_ns: dict[str, int] = field(default_factory=dict)
+    last_sent_ns: dict[str, int] = field(default_factory=dict)
 
 
 class MavlinkFace:
@@ -310,6 +311,9 @@ class MavlinkFace:
                 except Exception as exc:  # a decodable but hostile message must never stop the plant
                     self.stats.handler_errors += 1
                     self.log(f"dropped {msg.get_type()}: {type(exc).__name__}: {exc}")
+                    if msg.get_type() == "COMMAND_LONG":  # never leave a command unanswered
+                        with contextlib.suppress(Exception):
+                            self._ack(msg.command, mavlink.MAV_RESULT_FAILED, client)
                     continue
                 if tick:
                     yield True
@@ -578,11 +582,14 @@ class MavlinkFace:
                     continue
                 now = now_sim if STREAMS[name][2] == "sim" else now_wall
                 t = c.next_due_ns[name]
-                if now >= t:
+                if now >= t and c.last_sent_ns.get(name) != now:  # never twice with one timestamp
+                    c.last_sent_ns[name] = now
                     due.setdefault(name, []).append(addr)
+                    # Keep the schedule's grid through small delays (a late wake-up on a busy machine must
+                    # not cost a message: the next one follows one physics step later); after a real
+                    # stall, or when the lockstep period exceeds the interval, resynchronise instead.
                     t += iv
-                    # after a stall (or a big lockstep period) resynchronise instead of bursting
-                    c.next_due_ns[name] = t if t > now else now + iv
+                    c.next_due_ns[name] = t if t > now - 2 * iv else now + iv
         for addr in expired:
             self.log(f"client {addr[0]}:{addr[1]} silent for {CLIENT_EXPIRY_NS // 1_000_000_000} s: forgotten")
             del self._clients[addr]
@@ -689,7 +696,7 @@ class MavlinkFace:
 
     def _autopilot_version(self):
         R = mavlink
-        caps = R.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | R.MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET
+        caps = R.MAV_PROTOCOL_CAPABILITY_MAVLINK2
         zero8 = [0] * 8
         return R.MAVLink_autopilot_version_message(caps, 0x01000000, 0, 0, 0, zero8, zero8, zero8, 0, 0, 1)
 

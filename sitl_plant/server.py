@@ -27,6 +27,7 @@ from vtol_companion.airframe import Airframe
 from vtol_companion.errors import ConfigError
 
 _IDLE_WAIT_S = 0.05  # longest select() sleep: bounds the reaction time to a stop request
+_MAX_CATCH_UP_NS = 100_000_000  # after a longer stall of this process, telemetry resynchronises (drops)
 
 
 @dataclass(frozen=True)
@@ -125,15 +126,39 @@ class SitlServer:
         h = plant.physics_step_ns
         t0 = self.wall_clock_ns() - plant.t_ns
         while not stop():
+            # integrate up to "now" with the command that held until now, then apply what arrived
+            self._catch_up(self.wall_clock_ns() - t0)
             for _tick in face.poll():
-                pass  # commands take effect at the current simulated time
-            behind = self.wall_clock_ns() - t0 - plant.t_ns
-            if behind >= h:
-                self.advance(behind - behind % h)
+                pass
             face.check_timeout()
             face.send_due()
-            nxt = plant.t_ns + h
+            # sleep until the next telemetry instant or the command-timeout deadline (or a datagram)
+            nxt = plant.t_ns + 50 * h
             due = face.next_due_ns()
-            if due is not None and due < nxt:
-                nxt = due
-            self._wait((t0 + nxt - self.wall_clock_ns()) / 1e9)
+            if due is not None:
+                nxt = min(nxt, due)
+            if face.armed and not face.timed_out:
+                nxt = min(nxt, face.last_cmd_t_ns + face.command_timeout_ns + h)
+            self._wait((t0 + max(nxt, plant.t_ns + h) - self.wall_clock_ns()) / 1e9)
+
+    def _catch_up(self, target_ns: int) -> None:
+        """Advance on the physics grid to ``target_ns``, stopping at every telemetry instant on the way.
+
+        When the operating system stalls this process for a few milliseconds, the samples that fell due
+        meanwhile are still sent, late but each with its own simulated time and state, instead of being
+        lost; the simulated vehicle itself never stalls. Longer stalls than ``_MAX_CATCH_UP_NS`` skip ahead.
+        """
+        plant, face, h = self.plant, self.face, self.plant.physics_step_ns
+        end = target_ns - (target_ns - plant.t_ns) % h
+        if end - plant.t_ns > _MAX_CATCH_UP_NS:
+            self.advance(end - plant.t_ns)
+            return
+        while plant.t_ns < end:
+            stop_at = end
+            due = face.next_due_ns()
+            if due is not None and due < end:
+                # the first grid point at or after the due instant
+                stop_at = max(plant.t_ns + h, due + (-(due - plant.t_ns)) % h)
+            self.advance(stop_at - plant.t_ns)
+            if stop_at < end:
+                face.send_due()

@@ -184,7 +184,11 @@ def test_process_noise_has_the_configured_std_per_step(f450):
 def test_sensor_noise_enters_the_measurement_not_the_state(f450):
     plant = Plant(f450, PlantConfig(gyro_noise_std_radps=0.05, attitude_noise_std_rad=0.01, seed=1))
     plant.reset_hover()
-    ms = [plant.measure() for _ in range(2000)]
+    ms = []
+    for _ in range(2000):
+        ms.append(plant.measure())
+        assert plant.measure() == ms[-1]  # one sample per physics step, however often it is read
+        plant.hold(1_000_000)
     assert np.std([m.p_radps for m in ms]) == pytest.approx(0.05, rel=0.08)
     assert np.std([m.roll_rad for m in ms]) == pytest.approx(0.01, rel=0.08)
     assert np.all(plant.state.omega_body_radps == 0)
