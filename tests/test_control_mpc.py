@@ -1,0 +1,112 @@
+"""MPC: equals the LQR when no constraint is active, holds the constraints when they are, never raises."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from vtol_companion.airframe import load_airframe
+from vtol_companion.control.config import FORMULATIONS, ControllerConfig
+from vtol_companion.control.factory import build_rate_model
+from vtol_companion.control.lqr import LqrController
+from vtol_companion.control.mpc import InjectedFaultError, MpcController
+
+RATE_HZ = 250.0
+# Tight tolerances and polishing: the comparison is about the QP's construction, not ADMM accuracy.
+EXACT = dict(unconstrained_shortcut=False, osqp_polish=True, osqp_eps_abs=1e-9, osqp_eps_rel=1e-9, osqp_max_iter=20000)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build_rate_model(load_airframe("f450"), RATE_HZ, ControllerConfig())
+
+
+def _small_state(model, rng):
+    """A state near hover (rates ~0.01 rad/s, rotors ~1 rad/s off trim): no constraint active."""
+    x = np.zeros(model.n)
+    for i, name in enumerate(model.state_names):
+        if name in ("phi", "theta"):
+            x[i] = rng.normal(0, 0.01) / model.x_scale[i]
+        elif name.endswith("_dot"):
+            x[i] = rng.normal(0, 0.01)
+        else:
+            x[i] = rng.normal(0, 1.0) / model.x_scale[i]
+    return x
+
+
+@pytest.mark.parametrize("formulation", FORMULATIONS)
+def test_unconstrained_mpc_equals_lqr(model, formulation):
+    cfg = dataclasses.replace(ControllerConfig(), formulation=formulation, time_limit_fraction=1.0, **EXACT)
+    mpc = MpcController(model, cfg)
+    mpc._solver.update_settings(time_limit=10.0)  # accuracy test, not a timing test
+    lqr = LqrController(model, cfg)
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        x = _small_state(model, rng)
+        r = model.reference_vector(*rng.normal(0, 0.01, 3), 1.0 + rng.normal(0, 0.002))
+        res = mpc.solve(x, r)
+        assert res.status == "solved" and res.iterations > 0  # OSQP really ran
+        u_lqr = lqr.control(x, r)
+        u_mpc = model.u_scaled(res.u_radps2)
+        np.testing.assert_allclose(u_mpc, u_lqr, rtol=1e-4, atol=1e-4 * np.max(np.abs(u_lqr)))
+
+
+@pytest.mark.parametrize("formulation", FORMULATIONS)
+def test_shortcut_gives_the_qp_solution(model, formulation):
+    base = dataclasses.replace(ControllerConfig(), formulation=formulation, **EXACT)
+    with_sc = MpcController(model, dataclasses.replace(base, unconstrained_shortcut=True))
+    without = MpcController(model, base)
+    without._solver.update_settings(time_limit=10.0)
+    x = _small_state(model, np.random.default_rng(1))
+    r = model.reference_vector(0.01, 0.0, -0.01, 1.0)
+    a, b = with_sc.solve(x, r), without.solve(x, r)
+    assert a.iterations == 0 and a.ok and b.ok
+    np.testing.assert_allclose(a.u_radps2, b.u_radps2, rtol=1e-6, atol=1e-3)
+
+
+def _linear_closed_loop(model, cfg, steps, step_radps=0.5, axis=0):
+    mpc = MpcController(model, cfg)
+    mpc._solver.update_settings(time_limit=10.0)  # lockstep: wall-clock limits are the supervisor's business
+    x = np.zeros(model.n)
+    us, angles, statuses = [], [], []
+    ai = [model.state_names.index("phi"), model.state_names.index("theta")]
+    for k in range(steps):
+        ref = [0.0, 0.0, 0.0]
+        ref[axis] = step_radps if k >= 25 else 0.0
+        res = mpc.solve(x, model.reference_vector(*ref, 1.0))
+        statuses.append(res.status)
+        us.append(res.u_radps2)
+        x = model.A @ x + model.B @ model.u_scaled(res.u_radps2)
+        angles.append(x[ai] * model.x_scale[ai])
+    return np.array(us), np.array(angles), statuses
+
+
+@pytest.mark.parametrize("formulation", FORMULATIONS)
+def test_attitude_limit_and_rotor_range_hold_on_the_linear_model(model, formulation):
+    cfg = dataclasses.replace(ControllerConfig(), formulation=formulation)
+    us, angles, statuses = _linear_closed_loop(model, cfg, steps=400)
+    assert all(s == "solved" for s in statuses)
+    a_max = model.attitude_max_rad
+    assert np.max(np.abs(angles)) <= a_max + np.radians(0.5)
+    assert np.max(np.abs(angles[:, 0])) > a_max - np.radians(1.0)  # it did reach the limit (the test bites)
+    tol = 2 * cfg.osqp_eps_abs * model.u_scale  # ADMM tolerance, scaled back to (rad/s)^2
+    assert us.min() >= -tol and us.max() <= model.u_scale + tol
+
+
+def test_faults_corrupt_the_result_without_raising(model):
+    mpc = MpcController(model, ControllerConfig())
+    x, r = np.zeros(model.n), model.reference_vector(0.1, 0, 0, 1.0)
+    for fault, status in (("time_limit", "time_limit"), ("infeasible", "infeasible"), ("nonfinite", "nonfinite")):
+        res = mpc.solve(x, r, fault=fault)
+        assert not res.ok and res.status == status
+    with pytest.raises(InjectedFaultError):
+        mpc.solve(x, r, fault="exception")
+    assert mpc.solve(x, r).ok  # and it recovers at once
+
+
+def test_nonfinite_input_is_a_status_not_an_exception(model):
+    mpc = MpcController(model, ControllerConfig())
+    x = np.zeros(model.n)
+    x[0] = np.nan
+    res = mpc.solve(x, model.reference_vector(0, 0, 0, 1.0))
+    assert not res.ok and res.status == "nonfinite_input"

@@ -1,0 +1,156 @@
+"""Controller configuration: one frozen dataclass, validated once at the edge.
+
+The runtime embeds :meth:`ControllerConfig.to_dict` as the ``[controller]`` table of the run config, and
+:meth:`ControllerConfig.from_dict` turns that table back into a validated value. Every bad field raises one
+:class:`~vtol_companion.errors.ConfigError` naming the field and the value.
+
+Weights are in *scaled units*: rates in rad/s, thrust as a fraction of hover thrust, and the input
+``u = Omega^2`` divided by ``omega_max^2`` (so a rotor's whole range is 1). That keeps ``Q`` and ``R`` of
+similar magnitude, so the Riccati equations and the QP are well conditioned.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from vtol_companion.errors import ConfigError
+
+FORMULATIONS = ("prestabilised", "condensed", "sparse")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Parameters of the LQR, the MPC, the supervisor and the outer attitude loop.
+
+    The defaults are the tuned values documented in ``docs/control.md`` (F450 at 250 Hz): the paper's
+    ``Q = C^T C, R = I`` start, re-weighted per output until a 0.5 rad/s rate step is critically damped.
+    """
+
+    # --- cost (shared by LQR and MPC, so that the unconstrained MPC equals the LQR) ---
+    q_roll_rate: float = 100.0  # weight on (p - p_ref)^2, (rad/s)^-2
+    q_pitch_rate: float = 100.0  # weight on (q - q_ref)^2
+    q_yaw_rate: float = 100.0  # weight on (r - r_ref)^2
+    q_thrust: float = 100.0  # weight on (thrust fraction - reference)^2
+    q_rotor: float = 0.0  # weight on each scaled rotor-speed deviation from its target (damps the response)
+    q_accel: float = 0.01  # weight on the angular accelerations (rad/s^2)^-2 the state implies (damping)
+    r_input: float = 1.0  # weight on each scaled input deviation (u - u_ss) / omega_max^2
+    # --- LQR ---
+    integral_action: bool = False  # LQR only: integrate the rate errors (removes model-mismatch offsets)
+    q_integral: float = 1.0  # weight on the integrated rate errors, (rad)^-2
+    # --- MPC ---
+    horizon: int = 20  # prediction steps H_N
+    formulation: str = "sparse"  # QP layout: "sparse" (states and inputs), "condensed" or "prestabilised"
+    rotor_lag: bool = True  # predict with the rotor lag (must match the plant: the paper's eq. 14)
+    slack_l1_weight: float = 1.0e2  # exact-penalty weight on the attitude slack (per scaled unit, dt*rad)
+    slack_l2_weight: float = 1.0  # quadratic weight on the slack (per scaled unit^2)
+    time_limit_fraction: float = 0.5  # OSQP time limit as a fraction of the control period
+    osqp_eps_abs: float = 1.0e-3  # scaled units: 1e-3 of the rotor range
+    osqp_eps_rel: float = 1.0e-3
+    osqp_max_iter: int = 400
+    osqp_polish: bool = False  # polish the ADMM solution on the active set (exact, but costs a factorisation)
+    osqp_check_termination: int = 5  # check convergence every k ADMM iterations (OSQP's default is 25)
+    osqp_rho: float = 0.03  # ADMM step size (fixed unless adaptive; measured best of 0.03/0.1/0.3)
+    osqp_adaptive_rho: bool = False  # OSQP re-tuning rho re-factorises the KKT: ms-long outliers
+    osqp_sigma: float = 1e-6  # ADMM primal regularisation
+    osqp_alpha: float = 1.6  # ADMM over-relaxation, in (0, 2)
+    unconstrained_shortcut: bool = True  # skip OSQP when the QP's unconstrained minimiser is feasible (exact)
+    # --- supervisor ---
+    recovery_solves: int = 10  # consecutive good MPC solves needed to leave the LQR fallback
+    # --- outer attitude loop (only when a Reference carries roll/pitch/yaw targets) ---
+    attitude_kp_per_s: float = 4.0  # roll/pitch angle error (rad) -> rate reference (rad/s)
+    yaw_kp_per_s: float = 2.0  # yaw angle error -> yaw-rate reference
+    max_rate_ref_radps: float = 2.0  # clamp of the outer loop's rate references
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None) -> ControllerConfig:
+        """Validate a ``[controller]`` table; missing fields take their defaults, unknown ones are errors."""
+        if d is None:
+            return cls()
+        if not isinstance(d, dict):
+            raise ConfigError(f"controller: must be a table, got {d!r}")
+        known = {f.name: f for f in fields(cls)}
+        for key in d:
+            if key not in known:
+                raise ConfigError(f"controller.{key}: is not a known field (known: {', '.join(known)})")
+        defaults = cls.__dataclass_fields__
+        values: dict[str, Any] = {}
+        for key, value in d.items():
+            default = defaults[key].default
+            values[key] = _coerce(key, value, default)
+        return cls(**values)
+
+
+def _coerce(key: str, value: Any, default: Any) -> Any:
+    """Type-check one field against the type of its default (TOML gives int for whole floats)."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"controller.{key}: must be true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"controller.{key}: must be an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"controller.{key}: must be a number, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"controller.{key}: must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"controller.{key}: unsupported value {value!r}")  # pragma: no cover - all fields typed
+
+
+def _validate(c: ControllerConfig) -> None:
+    def bad(name: str, why: str) -> ConfigError:
+        return ConfigError(f"controller.{name}: {why}, got {getattr(c, name)!r}")
+
+    for f in fields(c):
+        v = getattr(c, f.name)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise bad(f.name, "must be finite")
+    nonneg = ("q_roll_rate", "q_pitch_rate", "q_yaw_rate", "q_thrust", "q_rotor", "q_accel", "q_integral")
+    for name in (*nonneg, "slack_l2_weight"):
+        if getattr(c, name) < 0:
+            raise bad(name, "must not be negative")
+    for name in ("r_input", "slack_l1_weight", "attitude_kp_per_s", "yaw_kp_per_s", "max_rate_ref_radps"):
+        if getattr(c, name) <= 0:
+            raise bad(name, "must be positive")
+    for name in ("osqp_eps_abs", "osqp_eps_rel"):
+        if not 0 < getattr(c, name) < 1:
+            raise bad(name, "must be in (0, 1)")
+    if min(c.q_roll_rate, c.q_pitch_rate, c.q_yaw_rate) <= 0:
+        name = next(n for n in ("q_roll_rate", "q_pitch_rate", "q_yaw_rate") if getattr(c, n) <= 0)
+        raise bad(name, "must be positive (an unweighted rate cannot be regulated)")
+    if not isinstance(c.horizon, int) or isinstance(c.horizon, bool) or not 1 <= c.horizon <= 400:
+        raise bad("horizon", "must be an integer in [1, 400]")
+    if c.formulation not in FORMULATIONS:
+        raise bad("formulation", f"must be one of {', '.join(FORMULATIONS)}")
+    if not 0 < c.time_limit_fraction <= 1:
+        raise bad("time_limit_fraction", "must be in (0, 1]")
+    if not isinstance(c.osqp_max_iter, int) or isinstance(c.osqp_max_iter, bool) or c.osqp_max_iter < 1:
+        raise bad("osqp_max_iter", "must be a positive integer")
+    if not isinstance(c.recovery_solves, int) or isinstance(c.recovery_solves, bool) or c.recovery_solves < 1:
+        raise bad("recovery_solves", "must be a positive integer")
+    if (
+        not isinstance(c.osqp_check_termination, int)
+        or isinstance(c.osqp_check_termination, bool)
+        or c.osqp_check_termination < 1
+    ):
+        raise bad("osqp_check_termination", "must be a positive integer")
+    for name in ("osqp_rho", "osqp_sigma"):
+        if getattr(c, name) <= 0:
+            raise bad(name, "must be positive")
+    if not 0 < c.osqp_alpha < 2:
+        raise bad("osqp_alpha", "must be in (0, 2)")
+    for name in ("integral_action", "rotor_lag", "osqp_polish", "osqp_adaptive_rho", "unconstrained_shortcut"):
+        if not isinstance(getattr(c, name), bool):
+            raise bad(name, "must be true or false")

@@ -1,0 +1,44 @@
+"""Rotor-speed estimate from the commands through the first-order lag of eq. 14 (pure, no clock).
+
+Flight controllers do not report rotor speed, but the lag model does: with the setpoint
+``Omega_sp = sqrt(clamp(u, 0, omega_max^2))`` held over one control period ``dt`` (zero-order hold), the
+exact discretisation of ``dOmega/dt = (Omega_sp - Omega) / tau`` is
+``Omega_{k+1} = a Omega_k + (1 - a) Omega_sp_k`` with ``a = exp(-dt / tau)``. This is the same
+discretisation the controllers' sampled model uses for its rotor states.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from vtol_companion.errors import ConfigError
+
+
+class RotorEstimator:
+    """Estimated rotor speeds (rad/s). ``update`` advances one control period with the command sent."""
+
+    def __init__(self, n_rotors: int, tau_s: float, dt_s: float, omega_max_radps: float, omega0_radps: float = 0.0):
+        for name, v in (("tau_s", tau_s), ("dt_s", dt_s), ("omega_max_radps", omega_max_radps)):
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"rotor estimator: {name} must be positive and finite, got {v!r}")
+        if n_rotors < 1:
+            raise ConfigError(f"rotor estimator: n_rotors must be at least 1, got {n_rotors!r}")
+        self.a = math.exp(-dt_s / tau_s)
+        self.omega_max_radps = omega_max_radps
+        self._omega = np.full(n_rotors, float(omega0_radps))
+
+    @property
+    def omega_radps(self) -> np.ndarray:
+        return self._omega.copy()
+
+    def reset(self, omega_radps: float | np.ndarray) -> None:
+        self._omega[:] = omega_radps
+
+    def update(self, u_radps2: np.ndarray) -> np.ndarray:
+        """Advance by one period with the rotor-speed-squared setpoints that were sent; returns the estimate."""
+        u = np.clip(np.asarray(u_radps2, float), 0.0, self.omega_max_radps**2)
+        u = np.where(np.isfinite(u), u, 0.0)  # a non-finite command never reaches a motor (guard); nor here
+        self._omega = self.a * self._omega + (1.0 - self.a) * np.sqrt(u)
+        return self._omega.copy()

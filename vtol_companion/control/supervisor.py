@@ -1,0 +1,171 @@
+"""The supervisor: MPC first, LQR in the same tick when the MPC cannot be trusted, a guard on the way out.
+
+Each tick the (cheap) LQR is always evaluated, so its command is ready and its integrator stays current;
+then the MPC is solved. The MPC's answer is rejected when the QP status is not ``solved`` (including the
+solver's time limit, which is tied to the loop deadline), the output is not finite, or anything raises.
+A rejection switches to the LQR *in that tick*; the supervisor returns to the MPC after
+``recovery_solves`` consecutive good solves (the MPC keeps being solved meanwhile, warm-started).
+
+The final guard clamps every rotor to ``[0, omega_max^2]`` and never lets a non-finite number out: a
+non-finite state or reference, or a non-finite LQR output, gives the failsafe hover command.
+
+Pure code: no clock, socket or logging. Why each tick's command is what it is travels in
+``Command.mode``/``Command.reason``; the counters say how often each reason occurred.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import numpy as np
+
+from vtol_companion.control.config import ControllerConfig
+from vtol_companion.control.faults import FaultInjector
+from vtol_companion.control.lqr import LqrController
+from vtol_companion.control.mpc import MpcController
+from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _clamp(v: float, lim: float) -> float:
+    return max(-lim, min(lim, v))
+
+
+class Supervisor:
+    """``update(state, reference) -> Command``. ``mpc=None`` gives a plain LQR controller (same guard)."""
+
+    def __init__(
+        self,
+        mpc: MpcController | None,
+        lqr: LqrController,
+        config: ControllerConfig,
+        injector: FaultInjector | None = None,
+    ):
+        self.mpc = mpc
+        self.lqr = lqr
+        self.config = config
+        self.model = lqr.model
+        self.injector = injector
+        self.u_max_radps2 = self.model.omega_max_radps**2
+        self.hover_u_radps2 = np.clip(self.model.u_trim, 0.0, self.u_max_radps2)
+        self.counters: Counter[str] = Counter()
+        self.last_exception: str = ""
+        self.reset()
+
+    @property
+    def primary(self) -> str:
+        return "mpc" if self.mpc is not None else "lqr"
+
+    @property
+    def mode(self) -> str:
+        return self._mode
+
+    def reset(self) -> None:
+        """Back to the primary controller with a clean LQR integrator (counters are kept)."""
+        self._mode = self.primary
+        self._good_streak = 0
+        self.lqr.reset()
+
+    # --- the tick ---
+
+    def rate_references(self, state: VehicleState, ref: Reference) -> tuple[float, float, float]:
+        """Rate references: the given rates plus an outer P loop on any attitude target, clamped."""
+        c = self.config
+        p, q, r = ref.roll_rate_radps, ref.pitch_rate_radps, ref.yaw_rate_radps
+        if ref.roll_rad is not None:
+            p = _clamp(p + c.attitude_kp_per_s * (ref.roll_rad - state.roll_rad), c.max_rate_ref_radps)
+        if ref.pitch_rad is not None:
+            q = _clamp(q + c.attitude_kp_per_s * (ref.pitch_rad - state.pitch_rad), c.max_rate_ref_radps)
+        if ref.yaw_rad is not None:
+            r = _clamp(r + c.yaw_kp_per_s * _wrap_pi(ref.yaw_rad - state.yaw_rad), c.max_rate_ref_radps)
+        return p, q, r
+
+    def update(self, state: VehicleState, ref: Reference) -> Command:
+        self.counters["ticks"] += 1
+        if not state.is_finite():
+            return self._failsafe("failsafe:nonfinite_state")
+        p, q, r = self.rate_references(state, ref)
+        if not all(math.isfinite(v) for v in (p, q, r, ref.thrust_frac)):
+            return self._failsafe("failsafe:nonfinite_reference")
+        x_s = self.model.state_vector(state)
+        r_dev = self.model.reference_vector(p, q, r, ref.thrust_frac)
+        try:
+            lqr_res = self.lqr.update(x_s, r_dev)
+        except Exception as exc:  # a bug in the fallback must still not let anything bad out
+            self.last_exception = f"lqr: {exc!r}"
+            lqr_res = SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="exception")
+
+        extra: dict = {}
+        if self.mpc is None:
+            chosen, reason = lqr_res, "ok"
+        else:
+            fault = self.injector.draw() if self.injector is not None else None
+            try:
+                mpc_res = self.mpc.solve(x_s, r_dev, fault=fault)
+            except Exception as exc:  # anything at all: fall back in this tick
+                self.last_exception = f"mpc: {exc!r}"
+                mpc_res = SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="exception")
+            good = mpc_res.ok and bool(np.all(np.isfinite(mpc_res.u_radps2)))
+            if fault is not None:
+                extra["fault"] = fault
+            if good:
+                self._good_streak += 1
+            else:
+                self._good_streak = 0
+                self.counters[f"mpc:{mpc_res.status}"] += 1
+            if self._mode == "mpc":
+                if good:
+                    reason = "ok"
+                else:
+                    self._switch("lqr", extra)
+                    reason = f"mpc:{mpc_res.status}"
+            elif good and self._good_streak >= self.config.recovery_solves:
+                self._switch("mpc", extra)
+                reason = "recovered"
+            else:
+                reason = f"mpc:{mpc_res.status}" if not good else f"recovering:{self._good_streak}"
+            chosen = mpc_res if self._mode == "mpc" else lqr_res
+            extra["mpc"] = mpc_res
+        if not np.all(np.isfinite(chosen.u_radps2)):
+            return self._failsafe(f"failsafe:{self._mode}_nonfinite", chosen)
+        return self._guard(chosen, self._mode, reason, extra)
+
+    # --- helpers ---
+
+    def _switch(self, to: str, extra: dict) -> None:
+        extra["switch"] = f"{self._mode}->{to}"
+        self.counters[f"switch:{self._mode}->{to}"] += 1
+        self._mode = to
+
+    def _guard(self, res: SolveResult, mode: str, reason: str, extra: dict) -> Command:
+        u = np.asarray(res.u_radps2, float)
+        u_c = np.clip(u, 0.0, self.u_max_radps2)
+        clamped = bool(np.any(u_c != u))
+        if clamped:
+            self.counters["clamped"] += 1
+        self.counters[f"mode:{mode}"] += 1
+        return Command(
+            u_radps2=u_c,
+            motor_cmd_norm=np.sqrt(u_c) / self.model.omega_max_radps,
+            mode=mode,
+            reason=reason,
+            solve=res,
+            clamped=clamped,
+            extra=extra,
+        )
+
+    def _failsafe(self, reason: str, res: SolveResult | None = None) -> Command:
+        self.counters[reason] += 1
+        self.counters["mode:failsafe"] += 1
+        u = self.hover_u_radps2.copy()
+        return Command(
+            u_radps2=u,
+            motor_cmd_norm=np.sqrt(u) / self.model.omega_max_radps,
+            mode="failsafe",
+            reason=reason,
+            solve=res if res is not None else SolveResult(u_radps2=u, ok=False, status="failsafe"),
+        )
