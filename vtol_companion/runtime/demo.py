@@ -1,7 +1,10 @@
 """The demo: fly the three 0.5 rad/s rate steps against a fresh bundled SITL per controller, over UDP.
 
 For each controller (MPC, then LQR) a new ``vtol-sitl`` subprocess is started on an ephemeral loopback port
-(held level at 10 m until armed, so both controllers start from the same state), the companion connects,
+(held level at 10 m until armed, so both controllers start from the same state) in lockstep with the loop:
+the plant advances one control period per motor command, so a stall of this shared machine freezes plant
+and controller alike instead of letting the plant fly on a stale command (which in real-time mode made
+results depend on the machine's load, not on the controllers). The companion connects,
 arms, flies :data:`DEMO_REFERENCE`, records one MCAP per controller, disarms, and the SITL is stopped and
 reaped (always: ``try/finally``, also on Ctrl-C / SIGTERM). Then a metrics table is printed and a
 Figure-4-like PNG written.
@@ -36,6 +39,7 @@ HOLD_S = 0.5
 # (axis, rate reference name, attitude name or None, step time s)
 DEMO_STEPS = (("roll", "roll_rate", "roll", 1.0), ("pitch", "pitch_rate", "pitch", 3.0), ("yaw", "yaw_rate", None, 5.0))
 DEMO_DURATION_S = 6.5
+LOCKSTEP_MAX_LATE_TICKS = 1_000_000
 _READY = re.compile(r"listening on udpin:([^:\s]+):(\d+)")
 
 
@@ -51,22 +55,13 @@ def demo_reference() -> str:
 DEMO_REFERENCE = demo_reference()
 
 
-def sitl_argv(seed: int, extra: tuple[str, ...] = ()) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "sitl_plant",
-        "--listen",
-        "udpin:127.0.0.1:0",
-        "--initial",
-        "hover",
-        "--altitude",
-        "10",
-        "--seed",
-        str(seed),
-        "--quiet",
-        *extra,
-    ]
+def sitl_argv(seed: int, lockstep_period_s: float | None = None) -> list[str]:
+    """vtol-sitl held level at 10 m until armed; in lockstep when a period is given."""
+    argv = [sys.executable, "-m", "sitl_plant", "--listen", "udpin:127.0.0.1:0", "--initial", "hover"]
+    argv += ["--altitude", "10", "--seed", str(seed), "--quiet"]
+    if lockstep_period_s is not None:
+        argv += ["--lockstep", "--lockstep-period", repr(lockstep_period_s)]
+    return argv
 
 
 @contextlib.contextmanager
@@ -119,7 +114,7 @@ class Flight:
 def fly(cfg: RunConfig, controller: str, seed: int, on_event: Callable[[str], None], stop_flag: list) -> Flight:
     from vtol_companion.runtime.session import open_session
 
-    with sitl_subprocess(sitl_argv(seed)) as (port, _proc):
+    with sitl_subprocess(sitl_argv(seed, 1.0 / cfg.loop.rate_hz)) as (port, _proc):
         c = replace(
             cfg,
             run=replace(cfg.run, controller=controller),
@@ -144,16 +139,16 @@ def fly(cfg: RunConfig, controller: str, seed: int, on_event: Callable[[str], No
 
 
 def step_metrics(flight: Flight) -> list[dict[str, Any]]:
-    """Per axis: the metrics of vtol_companion.metrics on the 0.5 s hold after each step."""
+    """Per axis: :func:`vtol_companion.metrics.step_metrics` on the 0.5 s hold after each step."""
     from vtol_companion import metrics
 
     rows = []
+    half_tick = 0.5 * float(np.median(np.diff(flight.t_s))) if len(flight.t_s) > 1 else 0.0
     for i, (axis, _rate, _att, t_step) in enumerate(DEMO_STEPS):
-        sel = (flight.t_s >= t_step) & (flight.t_s < t_step + HOLD_S)
-        t = flight.t_s[sel] - t_step
-        y = flight.rates[sel, i]
-        m = metrics.step_metrics(t, y, STEP_RADPS, y0=0.0)
-        rows.append({"controller": flight.controller, "axis": axis, **m})
+        m = metrics.step_metrics(
+            flight.t_s, flight.rates[:, i], STEP_RADPS, t_step, r_initial=0.0, t_end_s=t_step + HOLD_S - half_tick
+        )
+        rows.append({"controller": flight.controller, "axis": axis, **m.to_dict()})
     return rows
 
 
@@ -233,7 +228,9 @@ def run_demo(
             cfg = replace(
                 base,
                 run=replace(base.run, reference=DEMO_REFERENCE, duration_s=DEMO_DURATION_S),
-                loop=replace(base.loop, rate_hz=rate_hz),
+                # lockstep: the plant advances one period per command, so a tick must never be skipped
+                # (after a stall the loop catches up in a burst instead)
+                loop=replace(base.loop, rate_hz=rate_hz, max_late_ticks=LOCKSTEP_MAX_LATE_TICKS),
                 recorder=replace(base.recorder, path=str(out_dir / f"demo-{ctrl}.mcap")),
             )
             on_event(f"{ctrl}: starting a fresh vtol-sitl")

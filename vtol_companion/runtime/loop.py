@@ -303,16 +303,16 @@ class ControlLoop:
     def _control(self, ticks: list[TickOutput]) -> str:
         period = self.s.period_ns
         clock = self.clock
+        # Start-up (sympy, the controller build) leaves ~10^5 objects; a gen-2 collection walking them during
+        # control takes tens to hundreds of ms. Collect once now and move the survivors out of its reach.
+        gc.collect()
+        gc.freeze()
         t_start = clock.monotonic_ns() + period
         k = 0
         prev_wake: int | None = None
         end_ns = t_start + self.s.duration_ns if self.s.duration_ns else None
         st = self.stats
         rec = self.rec
-        # Start-up (sympy, the controller build) leaves ~10^6 objects; a gen-2 collection walking them during
-        # control takes tens of ms. Collect once now and move the survivors out of the collector's reach.
-        gc.collect()
-        gc.freeze()
         self.on_event("control started")
         while True:
             if self._stop:
