@@ -78,6 +78,47 @@ def fast_pack(mav, msg_cls, *wire_values) -> bytes:
     return header + payload + _CRC.pack(crc)
 
 
+_HIL_ID = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+_HIL_CLS = mavlink.MAVLink_hil_actuator_controls_message
+
+
+class _FastHil:
+    """HIL_ACTUATOR_CONTROLS decoded without pymavlink's generic decoder (the lockstep hot path).
+
+    Checks the CRC (with the message's CRC extra) and unpacks the zero-truncated payload with pymavlink's
+    own layout; offers the attributes and accessors the face uses. A test checks it against pymavlink.
+    """
+
+    __slots__ = ("controls", "flags", "mode", "src_component", "src_system", "time_usec")
+
+    @staticmethod
+    def get_type() -> str:
+        return "HIL_ACTUATOR_CONTROLS"
+
+    def get_srcSystem(self) -> int:
+        return self.src_system
+
+    def get_srcComponent(self) -> int:
+        return self.src_component
+
+    @classmethod
+    def decode(cls, frame: bytes) -> _FastHil | None:
+        """None if the CRC is wrong (the caller then lets pymavlink reject it and count it)."""
+        plen = frame[1]
+        end = 10 + plen
+        (crc,) = _CRC.unpack_from(frame, end)
+        if mavlink.x25crc(frame[1:end] + bytes((_HIL_CLS.crc_extra,))).crc != crc:
+            return None
+        size = _HIL_CLS.unpacker.size
+        payload = frame[10:end]
+        payload = payload + bytes(size - plen) if plen < size else payload[:size]
+        vals = _HIL_CLS.unpacker.unpack(payload)  # wire order: time_usec, flags, controls[16], mode
+        m = cls()
+        m.time_usec, m.flags, m.controls, m.mode = vals[0], vals[1], vals[2:18], vals[18]
+        m.src_system, m.src_component = frame[5], frame[6]
+        return m
+
+
 # -- connection URLs ---------------------------------------------------------------------------------------
 
 
@@ -318,8 +359,12 @@ class MavlinkFace:
                 if tick:
                     yield True
 
-    def _decode_datagram(self, data: bytes) -> list:
-        """Split a datagram into MAVLink 1/2 frames and decode each; count and skip anything invalid."""
+    def _decode_datagram(self, data: bytes, only_ids: frozenset[int] | None = None) -> list:
+        """Split a datagram into MAVLink 1/2 frames and decode each; count and skip anything invalid.
+
+        ``only_ids``: decode only these message ids and skip the other frames unchecked (a client that
+        needs one message need not pay for decoding the rest).
+        """
         out = []
         i, n = 0, len(data)
         while i < n:
@@ -347,6 +392,20 @@ class MavlinkFace:
             if len(frame) < length or bad_flags:
                 self.stats.bad_frames += 1
                 i += 1 if bad_flags else length
+                continue
+            if magic == 0xFD:
+                msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
+                if msg_id == _HIL_ID and not frame[2] & 0x01:
+                    fast = _FastHil.decode(frame)
+                    if fast is not None:
+                        i += length
+                        self.stats.frames += 1
+                        out.append(fast)
+                        continue
+            else:
+                msg_id = frame[5]
+            if only_ids is not None and msg_id not in only_ids:
+                i += length
                 continue
             try:
                 msg = self._mav.decode(bytearray(frame))
@@ -760,19 +819,20 @@ class ProbeClient:
         self._mav.seq = (self._mav.seq + 1) % 256
         self._sock.sendto(buf, self.addr)
 
-    def receive(self) -> list:
+    def receive(self, only_ids: frozenset[int] | None = None) -> list:
         """One datagram's decoded messages (blocks up to the timeout; [] on timeout)."""
         try:
             data, _ = self._sock.recvfrom(65535)
         except TimeoutError:
             return []
-        return self._splitter._decode_datagram(data)
+        return self._splitter._decode_datagram(data, only_ids)
 
     def wait_for(self, mtype: str, timeout_s: float | None = None):
-        """Return the next message of type ``mtype`` (others are dropped); None on timeout."""
+        """Return the next message of type ``mtype`` (others are dropped undecoded); None on timeout."""
+        wanted = frozenset({getattr(mavlink, f"MAVLINK_MSG_ID_{mtype}")})
         deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
         while time.monotonic() < deadline:
-            for msg in self.receive():
+            for msg in self.receive(wanted):
                 if msg.get_type() == mtype:
                     return msg
         return None

@@ -152,3 +152,18 @@ def test_nonfinite_and_disarmed_motor_commands_do_not_reach_the_motors():
     finally:
         client.close()
         face.close()
+
+
+def test_fast_hil_decoder_matches_pymavlink_and_rejects_bad_crc():
+    from sitl_plant.mavlink_face import _FastHil
+
+    tx = mavlink.MAVLink(None, 42, 191)
+    for controls in ([0.0] * 16, [0.1, 0.2, 0.3, 0.4] + [0.0] * 12, [float(i) / 16 for i in range(16)]):
+        frame = mavlink.MAVLink_hil_actuator_controls_message(123, controls, 7, 5).pack(tx)
+        ref = mavlink.MAVLink(None).decode(bytearray(frame))
+        got = _FastHil.decode(frame)
+        assert list(got.controls) == ref.controls
+        assert (got.time_usec, got.mode, got.flags) == (ref.time_usec, ref.mode, ref.flags)
+        assert (got.get_srcSystem(), got.get_srcComponent()) == (42, 191)
+        bad = frame[:-1] + bytes([frame[-1] ^ 1])
+        assert _FastHil.decode(bad) is None

@@ -1,0 +1,189 @@
+"""SITL benchmark: lockstep speed over UDP at 1 kHz physics, beside the bare in-process physics.
+
+Lockstep: ``vtol-sitl --lockstep --initial hover`` as a subprocess on loopback, default telemetry streams
+(ATTITUDE and ATTITUDE_QUATERNION at 250 Hz, LOCAL_POSITION_NED and ACTUATOR_OUTPUT_STATUS at 50 Hz), and
+a client that answers every ATTITUDE with one HIL_ACTUATOR_CONTROLS. Each answer advances simulated time
+by one lockstep period, so speed = simulated time / wall time (and, robust to stalls of a shared machine,
+the speed a median round trip implies). A round trip is measured from sending a command to receiving the
+ATTITUDE it produced.
+
+Baseline: the same plant in-process (``Plant.advance`` for one lockstep period per call), half measured
+before and half after the UDP run so that a shared machine's load affects both alike.
+
+The SITL process's CPU time per simulated second is reported too: on a loaded machine the wall-clock
+speed also counts the time the two processes wait for a CPU, the CPU figure does not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+NAME = "sitl"
+DESCRIPTION = "SITL lockstep over UDP at 1 kHz physics, client answering every ATTITUDE, beside in-process physics"
+TARGET_SPEED_X = 20.0
+_READY = re.compile(r"listening on udpin:[^:]+:(\d+) ")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sitl-seconds", type=float, default=20.0, metavar="S", help="simulated seconds per run (20)")
+    p.add_argument("--sitl-physics-rate", type=float, default=1000.0, metavar="HZ", help="physics rate (1000)")
+    p.add_argument("--sitl-period", type=float, default=0.004, metavar="S", help="lockstep period (0.004)")
+    p.add_argument("--sitl-airframe", default="f450", help="airframe (f450)")
+
+
+def _stats_us(samples_ns: list[int]) -> dict[str, float]:
+    a = np.asarray(samples_ns, dtype=float) / 1e3
+    return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+def _proc_cpu_s(pid: int) -> float | None:
+    """utime + stime of a process (Linux /proc), None elsewhere."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            fields = f.read().rpartition(")")[2].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _inprocess(airframe, physics_rate_hz: float, period_ns: int, ticks: int) -> tuple[list[int], float]:
+    from sitl_plant.dynamics import Plant, PlantConfig
+
+    plant = Plant(airframe, PlantConfig(physics_rate_hz=physics_rate_hz))
+    plant.reset_hover()
+    cmd = plant.hover_command().tolist()
+    times = []
+    t_start = time.perf_counter_ns()
+    for _ in range(ticks):
+        t0 = time.perf_counter_ns()
+        plant.advance(cmd, period_ns)
+        times.append(time.perf_counter_ns() - t0)
+    return times, (time.perf_counter_ns() - t_start) / 1e9
+
+
+def _lockstep_udp(args: argparse.Namespace, airframe, period_ns: int, ticks: int) -> dict[str, Any]:
+    from sitl_plant.mavlink_face import ProbeClient
+    from vtol_companion.errors import VtolError
+
+    argv = [
+        sys.executable, "-m", "sitl_plant", "--listen", "udpin:127.0.0.1:0", "--lockstep", "--quiet",
+        "--lockstep-period", repr(period_ns / 1e9), "--physics-rate", repr(args.sitl_physics_rate),
+        "--initial", "hover", "--airframe", args.sitl_airframe, "--command-timeout", "10",
+    ]  # fmt: skip
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    client = None
+    try:
+        line = proc.stdout.readline()
+        m = _READY.search(line)
+        if not m:
+            raise VtolError(f"bench sitl: vtol-sitl did not start: {line!r} {proc.stderr.read()[-500:]!r}")
+        client = ProbeClient("127.0.0.1", int(m.group(1)), timeout_s=5.0)
+        client.heartbeat()
+        client.arm()
+        if client.wait_for("COMMAND_ACK") is None:
+            raise VtolError("bench sitl: no COMMAND_ACK for arming")
+        c_hover = [airframe.hover_omega_radps / airframe.omega_max_radps] * airframe.n_rotors
+        period_ms = period_ns / 1e6
+
+        def round_trip(k: int) -> int:
+            t0 = time.perf_counter_ns()
+            client.hil_controls(c_hover)
+            want_ms = int(k * period_ms)
+            while True:
+                att = client.wait_for("ATTITUDE")
+                if att is None:
+                    raise VtolError(f"bench sitl: no ATTITUDE for tick {k}")
+                if att.time_boot_ms >= want_ms:
+                    return time.perf_counter_ns() - t0
+
+        warm = 50
+        for k in range(1, warm + 1):
+            round_trip(k)
+        cpu0, ccpu0 = _proc_cpu_s(proc.pid), time.process_time()
+        t_start = time.perf_counter_ns()
+        rtts = [round_trip(k) for k in range(warm + 1, warm + 1 + ticks)]
+        wall_s = (time.perf_counter_ns() - t_start) / 1e9
+        cpu1, ccpu1 = _proc_cpu_s(proc.pid), time.process_time()
+        sim_s = ticks * period_ns / 1e9
+        sitl_cpu = None if cpu0 is None or cpu1 is None else cpu1 - cpu0
+        return {
+            "speed_x": sim_s / wall_s,
+            "speed_at_median_x": period_ns / float(np.median(rtts)),
+            "wall_s": wall_s,
+            "round_trip": _stats_us(rtts),
+            "sitl_cpu_s": sitl_cpu,
+            "sitl_cpu_speed_x": (sim_s / sitl_cpu) if sitl_cpu else None,
+            "client_cpu_s": ccpu1 - ccpu0,
+        }
+    finally:
+        if client is not None:
+            client.close()
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from vtol_companion.airframe import load_airframe
+    from vtol_companion.errors import ConfigError
+
+    if not args.sitl_seconds > 0 or not args.sitl_period > 0 or not args.sitl_physics_rate > 0:
+        raise ConfigError("--sitl-seconds, --sitl-period and --sitl-physics-rate must be positive")
+    airframe = load_airframe(args.sitl_airframe)
+    period_ns = round(args.sitl_period * 1e9)
+    ticks = max(10, round(args.sitl_seconds * 1e9 / period_ns))
+    half = ticks // 2
+    base_a, wall_a = _inprocess(airframe, args.sitl_physics_rate, period_ns, half)
+    udp = _lockstep_udp(args, airframe, period_ns, ticks)
+    base_b, wall_b = _inprocess(airframe, args.sitl_physics_rate, period_ns, ticks - half)
+    base_sim_s = ticks * period_ns / 1e9
+    base = base_a + base_b
+    inproc = {
+        "speed_x": base_sim_s / (wall_a + wall_b),
+        "speed_at_median_x": period_ns / float(np.median(base)),
+        "tick": _stats_us(base),
+    }
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    return {
+        "physics_rate_hz": args.sitl_physics_rate,
+        "lockstep_period_s": period_ns / 1e9,
+        "simulated_s": base_sim_s,
+        "airframe": airframe.name,
+        "lockstep_udp": udp,
+        "baseline_inprocess_physics": inproc,
+        "udp_overhead_per_tick_us": udp["round_trip"]["median_us"] - inproc["tick"]["median_us"],
+        "target_speed_x": TARGET_SPEED_X,
+        "meets_target": udp["speed_x"] >= TARGET_SPEED_X,
+        "load_average_1m": None if load is None else load[0],
+    }
+
+
+def format_text(r: dict[str, Any]) -> str:
+    u, b = r["lockstep_udp"], r["baseline_inprocess_physics"]
+    cpu = "n/a" if u["sitl_cpu_speed_x"] is None else f"{u['sitl_cpu_speed_x']:.1f}x"
+    lines = [
+        f"SITL {r['airframe']}, physics {r['physics_rate_hz']:g} Hz, lockstep period"
+        f" {r['lockstep_period_s'] * 1e3:g} ms, {r['simulated_s']:g} s simulated (load average {r['load_average_1m']})",
+        f"  {'':32} {'speed':>8} {'at median':>10} {'tick median':>12} {'tick p99':>10}",
+        f"  {'lockstep over UDP (round trip)':32} {u['speed_x']:>7.1f}x {u['speed_at_median_x']:>9.1f}x"
+        f" {u['round_trip']['median_us']:>10.0f}us {u['round_trip']['p99_us']:>8.0f}us",
+        f"  {'baseline: in-process physics':32} {b['speed_x']:>7.1f}x {b['speed_at_median_x']:>9.1f}x"
+        f" {b['tick']['median_us']:>10.0f}us {b['tick']['p99_us']:>8.0f}us",
+        f"  SITL CPU per simulated second -> {cpu} real time if it had a core to itself;"
+        f" client CPU {u['client_cpu_s']:.2f} s",
+        f"  target >= {r['target_speed_x']:g}x real time over UDP: {'met' if r['meets_target'] else 'NOT met'}",
+    ]
+    return "\n".join(lines)
