@@ -22,8 +22,10 @@ from vtol_companion.security import (
     AllowList,
     SignatureVerifier,
     SigningKey,
+    install_signing,
     key_from_passphrase,
     load_signing_key,
+    signing_stats,
     signing_timestamp_10us,
     unsigned_filter,
     write_key_file,
@@ -267,6 +269,31 @@ def test_unsigned_command_through_pymavlink_with_filter_is_refused():
     hb = r.parse_buffer(bytes(plain.heartbeat_encode(6, 8, 0, 0, 0).pack(plain)))
     assert hb[0].get_type() == "HEARTBEAT"
     assert r.signing.reject_count == 1 and r.signing.unsigned_count == 1
+
+
+def test_install_signing_round_trip_between_two_pymavlink_objects():
+    key = SigningKey(KEY)
+    plant = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    ctl = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+    v_plant = install_signing(plant, key, allowed_unsigned_msg_ids=PX4_UNSIGNED_ALLOWED_MSG_IDS, now_10us=lambda: T0)
+    v_ctl = install_signing(ctl, key, allowed_unsigned_msg_ids=(), link_id=1, now_10us=lambda: T0)
+    att = bytes(plant.attitude_encode(1, 0.1, 0, 0, 0, 0, 0).pack(plant))
+    assert att[2] & 0x01  # signed
+    assert ctl.parse_buffer(att)[0].get_type() == "ATTITUDE"
+    arm = bytes(ctl.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(ctl))
+    assert plant.parse_buffer(arm)[0].command == 400
+    with pytest.raises(mavlink2.MAVError):
+        plant.parse_buffer(arm)  # the same frame again: a replay
+    stranger = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)  # unsigned telemetry
+    with pytest.raises(mavlink2.MAVError):
+        ctl.parse_buffer(bytes(stranger.attitude_encode(1, 0.5, 0, 0, 0, 0, 0).pack(stranger)))
+    with pytest.raises(mavlink2.MAVError):  # the controller takes nothing unsigned, not even HEARTBEAT
+        ctl.parse_buffer(bytes(stranger.heartbeat_encode(2, 12, 0, 0, 3).pack(stranger)))
+    assert signing_stats(plant, v_plant) == {"signed_ok": 1, "bad_signature": 0, "replayed": 1, "stale": 0,
+                                             "rejected": 1, "unsigned_accepted": 0}
+    assert signing_stats(ctl, v_ctl)["rejected"] == 2 and signing_stats(ctl, v_ctl)["signed_ok"] == 1
+    with pytest.raises(ConfigError):
+        install_signing(ctl, key, allowed_unsigned_msg_ids=(), link_id=300)
 
 
 # ----------------------------------------------------------------------------------------------- allow list

@@ -41,8 +41,9 @@ REPLAY_WINDOW_10US = 6_000_000
 # Messages PX4 (v1.17+) accepts unsigned even with signing on: HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE,
 # COLLISION. Numeric ids because this module does not import pymavlink.
 PX4_UNSIGNED_ALLOWED_MSG_IDS = frozenset({0, 109, 246, 247})
-# Of those, only HEARTBEAT matters to the controller (link liveness); telemetry must be signed.
-CONTROLLER_UNSIGNED_ALLOWED_MSG_IDS = frozenset({0})
+# The controller accepts nothing unsigned: a signing autopilot (PX4 v1.17+, the SITL) signs everything it
+# sends, HEARTBEAT included, and an unsigned HEARTBEAT could still steal the learned sysid.
+CONTROLLER_UNSIGNED_ALLOWED_MSG_IDS: frozenset[int] = frozenset()
 
 _MAX_KEY_FILE_BYTES = 4096  # a key file is 32, 40 or 65 bytes; refuse to read anything large
 _PX4_KEY_FILE_LEN = 40  # PX4 v1.17+ SD-card file: 32-byte key + uint64 little-endian timestamp
@@ -180,6 +181,48 @@ def unsigned_filter(allowed_msg_ids: Iterable[int]) -> Callable[[object, int], b
         return msg_id in allowed
 
     return accept
+
+
+def install_signing(
+    mav: object,
+    key: SigningKey,
+    *,
+    allowed_unsigned_msg_ids: Iterable[int],
+    link_id: int = 0,
+    now_10us: Callable[[], int] | None = None,
+) -> SignatureVerifier:
+    """Turn signing on for a pymavlink ``MAVLink`` object (passed in: this module does not import pymavlink).
+
+    Everything it packs afterwards is signed (timestamps from the wall clock, then +1 per frame, as
+    pymavlink does); everything it decodes must carry a good signature checked by a
+    :class:`SignatureVerifier` (not pymavlink's own check, see the module docstring), except the given
+    message ids, which are also accepted unsigned. Returns the verifier (its counters say what was refused).
+    """
+    if not 0 <= link_id <= 255:
+        raise ConfigError(f"signing link_id {link_id} out of range 0..255")
+    clock = now_10us or wall_clock_10us
+    verifier = SignatureVerifier(key, now_10us=clock)
+    signing = mav.signing  # type: ignore[attr-defined]
+    signing.secret_key = key.secret
+    signing.sign_outgoing = True
+    signing.link_id = link_id
+    signing.timestamp = clock()
+    signing.allow_unsigned_callback = unsigned_filter(allowed_unsigned_msg_ids)
+    mav.check_signature = verifier.pymavlink_check  # type: ignore[attr-defined]
+    return verifier
+
+
+def signing_stats(mav: object, verifier: SignatureVerifier) -> dict[str, int]:
+    """Counters of a MAVLink object set up by :func:`install_signing` (for logs and status messages)."""
+    signing = mav.signing  # type: ignore[attr-defined]
+    return {
+        "signed_ok": verifier.counters["ok"],
+        "bad_signature": verifier.counters["bad_signature"],
+        "replayed": verifier.counters["replayed"],
+        "stale": verifier.counters["stale"],
+        "rejected": int(signing.reject_count),  # every frame refused: unsigned or badly signed, not allowed
+        "unsigned_accepted": int(signing.unsigned_count),  # allowed unsigned (e.g. HEARTBEAT on the plant)
+    }
 
 
 # --------------------------------------------------------------------------------------------- signatures
