@@ -174,3 +174,35 @@ def test_commands_that_need_controller_topics_say_so(tmp_path: Path, command: st
     # summary and export work on any MCAP file
     assert run(["summary", str(path)], capsys)[0] == 0
     assert run(["export", str(path), "-o", str(tmp_path / "csv")], capsys)[0] == 0
+
+
+def test_metrics_of_a_first_order_lag_match_the_known_answers(flight_log: Path, capsys) -> None:
+    import math
+
+    from logtools_synthetic import BACK_T_S, STEP_T_S, TAU_S
+
+    code, out, _ = run(["metrics", str(flight_log), "--json"], capsys)
+    assert code == 0
+    r = json.loads(out)
+    steps = r["steps"]
+    assert [(s["axis"], s["kind"], s["from"], s["to"]) for s in steps] == [("roll", "rate", 0.0, 0.5),
+                                                                           ("roll", "rate", 0.5, 0.0)]
+    dt = 1.0 / RATE_HZ
+    a = math.exp(-dt / TAU_S)  # per-sample decay of the error
+    for s, t_step in zip(steps, (STEP_T_S, BACK_T_S), strict=True):
+        assert s["t_step_s"] == pytest.approx(t_step)
+        # the error after n samples is a**n of the step: first n inside the band, on the tick grid
+        assert s["settling_time_5pct_s"] == pytest.approx(math.ceil(math.log(0.05) / math.log(a)) * dt, abs=1e-9)
+        assert s["settling_time_s"] == pytest.approx(math.ceil(math.log(0.02) / math.log(a)) * dt, abs=1e-9)
+        assert s["rise_time_s"] == pytest.approx(TAU_S * math.log(9), abs=dt)  # 10-90 % of a lag, interpolated
+        assert s["overshoot"] == 0.0 and abs(s["steady_state_error"]) < 1e-6
+    c = r["constraints"]
+    assert c["roll_violation_ticks"] == 0 and c["motor_cmd_out_of_range"] == 0
+    assert r["solve"]["mpc"]["not_ok"] == 3 and r["solve"]["mpc"]["solve_time_us"]["max"] == pytest.approx(700.0)
+    code, text, _ = run(["metrics", str(flight_log)], capsys)
+    assert code == 0 and "roll   rate" in text and "time_limit x3" in text
+
+
+def test_metrics_rejects_a_bad_min_step(flight_log: Path, capsys) -> None:
+    code, _out, err = run(["metrics", str(flight_log), "--min-step", "-1"], capsys)
+    assert code == 2 and "--min-step" in err

@@ -91,25 +91,37 @@ def test_summary_and_plot_on_the_real_flight(sitl_flight: Path, tmp_path: Path, 
     assert png.read_bytes()[:4] == b"\x89PNG"
 
 
+class _FakeSolver:
+    def __init__(self) -> None:
+        self.max_iter_calls: list[int] = []
+
+    def update_settings(self, **kw) -> None:
+        self.max_iter_calls.append(kw["max_iter"])
+
+
 class _FakeMpc:
     def __init__(self) -> None:
         self.resets = 0
+        self._solver = _FakeSolver()
+        self.config = type("Cfg", (), {"osqp_max_iter": 200})()
 
     def reset(self) -> None:
         self.resets += 1
 
 
-def test_recorded_time_outs_are_reimposed_and_drop_the_next_warm_start() -> None:
+def test_live_clock_dependent_outcomes_are_reproduced_per_tick() -> None:
     mpc = _FakeMpc()
-    outcomes = RecordedOutcomes({3, 4, 9}, mpc)
+    live = {3: ("time_limit", 17), 4: ("solved_inaccurate", 40), 9: ("time_limit", None)}
+    outcomes = RecordedOutcomes(live, mpc)
     drawn = []
     for tick in range(12):
         outcomes.core_tick = tick
         drawn.append(outcomes.draw())
-    assert [t for t, f in enumerate(drawn) if f == "time_limit"] == [3, 4, 9]
-    assert set(drawn) == {None, "time_limit"}
-    assert mpc.resets == 3  # before the solves of ticks 4, 5 and 10
-    assert outcomes.injected == {"time_limit": 3}
+    assert [t for t, f in enumerate(drawn) if f == "time_limit"] == [3, 9]  # the status is re-imposed
+    # ticks 3 and 4 run with max_iter = the live iteration count, restored to 200 on the next tick
+    assert mpc._solver.max_iter_calls == [17, 200, 40, 200]
+    assert mpc.resets == 1  # no iteration count for tick 9 (older log): drop the warm start before tick 10
+    assert outcomes.iteration_limited == 2 and outcomes.injected == {"time_limit": 2}
 
 
 def test_replay_with_another_config_file_reports_the_difference(sitl_flight: Path, tmp_path: Path, capsys) -> None:
@@ -125,3 +137,42 @@ def test_replay_with_another_config_file_reports_the_difference(sitl_flight: Pat
     assert f"wrote {written}" in out and written.exists()
     diffs = [p["max_abs_diff"] for *_x, p in open_log(written).messages("/replay/diff")]
     assert max(diffs) > 1e-3  # a 10x input weight changes the commands during the steps
+
+
+def test_metrics_from_the_log_agree_with_the_metrics_of_the_flight_in_memory(tmp_path: Path) -> None:
+    """Fly in-process (keep every TickOutput), then compare vtol-log metrics on the recorded MCAP with
+    vtol_companion.metrics applied, as the evaluation does, to the flight's own arrays."""
+    import numpy as np
+
+    from vtol_companion import metrics
+    from vtol_companion.logtools.flight import load_flight
+    from vtol_companion.logtools.stepmetrics import flight_metrics
+    from vtol_companion.runtime.config import load_config, with_overrides
+    from vtol_companion.runtime.session import open_session
+
+    path = tmp_path / "inproc.mcap"
+    with start_sitl(initial="hover", altitude=10, seed=11) as (port, _proc):
+        cfg = with_overrides(load_config(), link__connect=f"udpout:127.0.0.1:{port}", run__controller="mpc",
+                             run__reference="roll_rate=0.5@0.4,roll_rate=0@0.9", run__duration_s=1.4,
+                             recorder__path=str(path))
+        session = open_session(cfg, keep_ticks=True)
+        try:
+            result = session.run()
+        finally:
+            final = session.close()
+    assert final == path
+    ticks = [t for t in result.ticks if t.state is not None]
+    t0 = result.ticks[0].tick_ns
+    t = np.array([(x.tick_ns - t0) / 1e9 for x in ticks])
+    p = np.array([x.state.p_radps for x in ticks])
+    ref = np.array([x.reference.roll_rate_radps for x in ticks])
+    on = np.nonzero(ref == 0.5)[0]
+    t_step, t_end = t[on[0]], t[on[-1]]
+    expected = metrics.step_metrics(t, p, 0.5, t_step, r_initial=0.0, t_end_s=t_end).to_dict()
+
+    logged = flight_metrics(load_flight(open_log(path)))
+    step = next(s for s in logged["steps"] if s["axis"] == "roll" and s["kind"] == "rate" and s["to"] == 0.5)
+    assert step["t_step_s"] == t_step and step["hold_s"] == pytest.approx(t_end - t_step)
+    for key, value in expected.items():
+        assert step[key] == value, key  # identical: same samples, same definitions
+    assert expected["rise_time_s"] is not None  # the flight really responded

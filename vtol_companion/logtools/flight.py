@@ -92,7 +92,7 @@ class Flight:
         return self.tables.get(topic) or _empty(topic)
 
     def t_s(self, topic: str) -> np.ndarray:
-        return (self.table(topic).publish_time_ns - self.t0_ns) * 1e-9
+        return (self.table(topic).publish_time_ns - self.t0_ns) / 1e9  # division: exact for grid ticks
 
     @property
     def attitude_max_rad(self) -> float:

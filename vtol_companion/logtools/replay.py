@@ -9,11 +9,12 @@ them. Everything the core does depends only on these inputs, so the same control
 same commands.
 
 One input is not in the frames: the wall clock. OSQP's time limit makes a live solve's outcome depend on how
-fast the machine was. Replay therefore removes the time limit and re-imposes the recorded outcome: at
-every tick where the live MPC hit its time limit (command reason ``mpc:time_limit``) the replayed MPC is
-told it did (the supervisor's fault-injection hook), and its warm start is dropped afterwards, as live.
-OSQP's internal iterate after a live time-out is not in the log, so the solve right after one can differ
-within the solver tolerance; the report names such ticks.
+fast the machine was (``time_limit``, or ``solved_inaccurate`` when the cut-off iterate is nearly
+converged). Replay removes the time limit and reproduces each such live solve from the log instead:
+``/ctrl/command`` records the MPC's status and iteration count every tick (also when the LQR flew), and
+the replayed solve runs with ``max_iter`` = that count, which stops OSQP on the same iterate (ADMM is
+deterministic); a ``time_limit`` status is re-imposed through the supervisor's fault-injection hook. Status,
+fallback, solution and the solver's warm start then all match the live run.
 
 With another controller (``--controller``) or config (``--config``) the replay is a one-step
 counterfactual: the other controller sees the recorded states (which came from the plant flying the
@@ -42,22 +43,51 @@ CONFIG_ATTACHMENT = "config.toml"
 AIRFRAME_ATTACHMENT = "airframe.toml"
 
 
-class RecordedOutcomes:
-    """Fault-injector stand-in for the supervisor: replays the live MPC time-limit outcomes per core tick."""
+# MPC outcomes that depend on the wall clock (OSQP's time limit); max_iter is deterministic but reproducing
+# it the same way is harmless.
+CLOCK_DEPENDENT = ("time_limit", "solved_inaccurate", "max_iter")
 
-    def __init__(self, time_limited_ticks: set[int], mpc: Any) -> None:
-        self.ticks = time_limited_ticks
+
+class RecordedOutcomes:
+    """Fault-injector stand-in for the supervisor: replays the live MPC outcomes that depended on the clock.
+
+    ``live`` maps a core tick to ``(mpc_status, mpc_iterations)``. With the iteration count (recorded in
+    ``/ctrl/command`` as ``mpc_iterations``) that solve is run with ``max_iter`` = that count, which stops
+    OSQP on the very iterate the live time-out stopped on (ADMM is deterministic), so the status, the
+    solution and the solver's internal warm start all match; a live ``time_limit`` status is re-imposed on
+    top (the injector's "time_limit" fault). Without the count (older logs) the outcome is re-imposed and the
+    warm start dropped afterwards, which matches the live decision but not the solver's internal iterate.
+    """
+
+    def __init__(self, live: dict[int, tuple[str, int | None]], mpc: Any) -> None:
+        self.live = live
         self.mpc = mpc
+        self.solver = getattr(mpc, "_solver", None)
+        self.max_iter = int(mpc.config.osqp_max_iter) if mpc is not None and hasattr(mpc, "config") else None
         self.core_tick = -1
-        self._dropped_warm_start_due = False
+        self._restore_max_iter = False
+        self._reset_due = False
         self.injected: dict[str, int] = {}
+        self.iteration_limited = 0
 
     def draw(self) -> str | None:
-        if self._dropped_warm_start_due and self.mpc is not None:
+        if self._restore_max_iter and self.solver is not None:
+            self.solver.update_settings(max_iter=self.max_iter)
+        self._restore_max_iter = False
+        if self._reset_due and self.mpc is not None:
             self.mpc.reset()  # live, a timed-out solve leaves no warm start for the next tick
-        self._dropped_warm_start_due = False
-        if self.core_tick in self.ticks:
-            self._dropped_warm_start_due = True
+        self._reset_due = False
+        entry = self.live.get(self.core_tick)
+        if entry is None:
+            return None
+        status, iterations = entry
+        if iterations is not None and iterations > 0 and self.solver is not None:
+            self.solver.update_settings(max_iter=int(iterations))
+            self._restore_max_iter = True
+            self.iteration_limited += 1
+        else:
+            self._reset_due = True
+        if status == "time_limit":
             self.injected["time_limit"] = self.injected.get("time_limit", 0) + 1
             return "time_limit"
         return None
@@ -135,7 +165,15 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
     airframe = _airframe(log, recorded_cfg) if cfg.run.airframe == recorded_cfg.run.airframe else None
 
     rx, loop, recorded = _read_inputs(log)
-    time_limited = {t for t, c in recorded.items() if c.get("reason") == "mpc:time_limit"} if same_control else set()
+    live: dict[int, tuple[str, int | None]] = {}
+    if same_control:
+        for t, c in recorded.items():
+            status = c.get("mpc_status")
+            if status is None and str(c.get("reason", "")).startswith("mpc:"):
+                status = str(c["reason"])[4:]  # older logs: only the fallback reason carries the MPC status
+                c = {**c, "mpc_iterations": None}
+            if status in CLOCK_DEPENDENT:
+                live[t] = (status, c.get("mpc_iterations"))
 
     supervisor = build_controllers(airframe or _airframe(log, cfg), cfg.loop.rate_hz, cfg.controller,
                                    primary=cfg.run.controller)
@@ -143,7 +181,7 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
     solver = getattr(mpc, "_solver", None)
     if solver is not None:
         solver.update_settings(time_limit=1e10)  # the wall clock is not an input of a replay (see module doc)
-    outcomes = RecordedOutcomes(time_limited, mpc)
+    outcomes = RecordedOutcomes(live, mpc)
     if mpc is not None:
         supervisor.injector = outcomes
     core = build_core(cfg, airframe, controller=supervisor)
@@ -184,7 +222,7 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
 
     d = np.asarray(diffs)
     differing = [t for t, x in zip(ticks, diffs, strict=True) if x > 0]
-    after_timeout = [t for t in differing if any(t - 1 - j in time_limited for j in range(3))]
+    after_timeout = [t for t in differing if any(t - j in live for j in range(1, 12))]
     result: dict[str, Any] = {
         "file": str(log.path),
         "truncated": log.truncated,
@@ -200,6 +238,8 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
         "ticks_differing": len(differing),
         "first_differing_tick": differing[0] if differing else None,
         "differing_after_live_time_limit": len(after_timeout),
+        "live_clock_dependent_outcomes": len(live),
+        "reproduced_by_iteration_count": outcomes.iteration_limited,
         "live_time_limits_reimposed": outcomes.injected.get("time_limit", 0),
         "mode_mismatches": len(mode_mismatch),
         "identical": bool(d.size) and float(d.max()) == 0.0 and not mode_mismatch,
@@ -261,10 +301,12 @@ def format_replay(r: dict[str, Any]) -> str:
                      f"{r['mode_mismatches']} mode mismatches")
         if r["same_control"] and r["ticks_differing"]:
             lines.append(f"  first differing tick {r['first_differing_tick']}; "
-                         f"{r['differing_after_live_time_limit']} of the differing ticks follow a live OSQP time-out "
-                         f"(its truncated iterate, the next warm start, is not in the log)")
-    if r["live_time_limits_reimposed"]:
-        lines.append(f"live MPC time-outs re-imposed: {r['live_time_limits_reimposed']}")
+                         f"{r['differing_after_live_time_limit']} of the differing ticks follow a live clock-dependent "
+                         f"MPC outcome")
+    if r["live_clock_dependent_outcomes"]:
+        lines.append(f"live MPC outcomes that depended on the clock: {r['live_clock_dependent_outcomes']} "
+                     f"({r['reproduced_by_iteration_count']} reproduced at the recorded iteration count, "
+                     f"{r['live_time_limits_reimposed']} time-outs re-imposed)")
     if r["output"]:
         lines.append(f"wrote {r['output']}")
     return "\n".join(lines)

@@ -41,7 +41,7 @@ def _joined(flight: Flight, state_field: str, ref_field: str) -> tuple[np.ndarra
     t, yy, rr = [], [], []
     for k, pt in enumerate(st.publish_time_ns.tolist()):
         if pt in ref_at and math.isfinite(y[k]) and valid[k] != 0:
-            t.append((pt - flight.t0_ns) * 1e-9)
+            t.append((pt - flight.t0_ns) / 1e9)
             yy.append(y[k])
             rr.append(ref_at[pt])
     return np.asarray(t), np.asarray(yy), np.asarray(rr)
@@ -69,22 +69,22 @@ def find_steps(t: np.ndarray, ref: np.ndarray, min_step: float) -> list[tuple[in
     return steps
 
 
-def _step_metrics(t: np.ndarray, y: np.ndarray, r: np.ndarray, k: int, end: int, before: float, after: float,
+def _step_metrics(t: np.ndarray, y: np.ndarray, k: int, end: int, before: float, after: float,
                   kind: str, axis: str) -> dict[str, Any]:
+    """Metrics of the step at sample k held through sample end-1, by vtol_companion.metrics.step_metrics."""
     m = _metrics_module()
-    t_step = float(t[k])
-    seg_t, seg_y, seg_r = t[k - 1:end], y[k - 1:end], r[k - 1:end]
-    res = m.step_metrics(seg_t, seg_y, seg_r, t_step=t_step, y0=before)
-    out = {
+    t_step, t_end = float(t[k]), float(t[end - 1])
+    res = m.step_metrics(t, y, after, t_step, r_initial=before, t_end_s=t_end)
+    return {
         "axis": axis,
         "kind": kind,
         "t_step_s": t_step,
         "from": before,
         "to": after,
-        "hold_s": float(t[end - 1] - t_step) if end - 1 > k else 0.0,
+        "hold_s": t_end - t_step,
+        "samples": int(end - k),
+        **res.to_dict(),
     }
-    out.update(res if isinstance(res, dict) else res.to_dict())
-    return out
 
 
 def step_results(flight: Flight, min_step: float = 0.05) -> list[dict[str, Any]]:
@@ -96,7 +96,7 @@ def step_results(flight: Flight, min_step: float = 0.05) -> list[dict[str, Any]]
             if t.size < 3:
                 continue
             for k, end, before, after in find_steps(t, r, min_step):
-                results.append(_step_metrics(t, y, r, k, end, before, after, kind, axis))
+                results.append(_step_metrics(t, y, k, end, before, after, kind, axis))
     results.sort(key=lambda s: (s["t_step_s"], s["axis"]))
     return results
 
@@ -171,9 +171,11 @@ def format_metrics(r: dict[str, Any]) -> str:
                      f"{'ts5% [s]':>9} {'rise [s]':>9} {'overshoot':>9} {'ss err':>9}")
         for s in r["steps"]:
             lines.append(f"  {s['t_step_s']:7.3f} {s['axis']:<6} {s['kind']:<8} {s['from']:6.2f} {s['to']:6.2f} "
-                         f"{s['hold_s']:6.2f} {_f(s.get('settling_time_2pct_s')):>9} "
+                         f"{s['hold_s']:6.2f} {_f(s.get('settling_time_s')):>9} "
                          f"{_f(s.get('settling_time_5pct_s')):>9} {_f(s.get('rise_time_s')):>9} "
-                         f"{_f(s.get('overshoot_pct'), 1, 1) + ' %':>9} {_f(s.get('steady_state_error')):>9}")
+                         f"{_f(s.get('overshoot'), 100, 1) + ' %':>9} {_f(s.get('steady_state_error'), 1, 4):>9}")
+        lines.append("  (settling: 2 % / 5 % band of the step, '-' = not settled within the hold; overshoot in % of"
+                     " the step; ss err: mean error over the last 20 % of the hold, signed)")
     else:
         lines.append("  no reference steps in the log")
     c = r["constraints"]

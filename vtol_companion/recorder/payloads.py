@@ -55,16 +55,29 @@ def reference_payload(tick: int, ref: Reference, **extra: Any) -> dict[str, Any]
 
 
 def command_payload(tick: int, cmd: Command, **extra: Any) -> dict[str, Any]:
-    """/ctrl/command: what was sent (normalised motor commands c in [0, 1] and u = Omega^2)."""
-    return {
+    """/ctrl/command: what was sent (normalised motor commands c in [0, 1] and u = Omega^2).
+
+    When the supervisor ran the MPC this tick, its own outcome is included (``mpc_status``,
+    ``mpc_iterations``, ``mpc_solve_time_s``) even when the LQR flew: replay needs the iteration count at
+    which a live solve was cut off by the wall-clock time limit to reproduce it exactly.
+    """
+    out: dict[str, Any] = {
         "tick": int(tick),
         "mode": str(cmd.mode),
         "reason": str(cmd.reason),
         "motor_cmd_norm": _floats(cmd.motor_cmd_norm),
         "u_radps2": _floats(cmd.u_radps2),
         "clamped": bool(cmd.clamped),
-        **extra,
     }
+    mpc = cmd.extra.get("mpc") if isinstance(cmd.extra, dict) else None
+    if isinstance(mpc, SolveResult):
+        out["mpc_status"] = str(mpc.status)
+        out["mpc_iterations"] = int(mpc.iterations)
+        out["mpc_solve_time_s"] = float(mpc.solve_time_s)
+    if isinstance(cmd.extra, dict) and cmd.extra.get("fault"):
+        out["fault"] = str(cmd.extra["fault"])
+    out.update(extra)
+    return out
 
 
 def solve_payload(tick: int, solve: SolveResult, controller: str, **extra: Any) -> dict[str, Any]:
