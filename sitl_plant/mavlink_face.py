@@ -41,6 +41,7 @@ PX4_MAIN_MODE_OFFBOARD = 6  # PX4 custom_mode bits 16-23
 MAX_CLIENTS = 32
 CLIENT_EXPIRY_NS = 30_000_000_000  # forget a learned client silent this long (wall clock)
 PROFILES = ("any", "hil", "px4", "px4-legacy")
+RANGE_TOL = 1e-6  # motor commands this far outside their range are rounding, clamped; further out: refused
 
 # Telemetry streams: name -> (message id, default interval in us or -1 = off, clock).
 STREAMS: dict[str, tuple[int, int, str]] = {
@@ -435,7 +436,9 @@ class MavlinkFace:
                 self.stats.bad_motor_commands += 1
                 return False
             wrench = [float(v) for v in msg.controls[:4]]
-            if not all(math.isfinite(v) for v in wrench):
+            lim = 1.0 + RANGE_TOL  # group 0: roll, pitch, yaw in [-1, 1], thrust in [0, 1]
+            if not (all(-lim <= v <= lim for v in wrench[:3]) and -RANGE_TOL <= wrench[3] <= lim):
+                self.stats.motor_commands += 1
                 self.stats.bad_motor_commands += 1
                 return True
             return self._motor_command(self.mixer.commands(wrench))
@@ -459,9 +462,14 @@ class MavlinkFace:
         return msg.target_system in (0, SYSID) and msg.target_component in (0, COMPID)
 
     def _motor_command(self, values: list[float]) -> bool:
-        """Apply normalised commands c (clamped to [0, 1]) if armed. Always a lockstep tick."""
+        """Apply normalised commands c in [0, 1] if armed. Always a lockstep tick.
+
+        A command with any value non-finite or outside [0, 1] (beyond a rounding tolerance) is invalid: it
+        is refused whole and counted, the motors keep the previous command (and the command timeout keeps
+        running), so a broken or hostile sender cannot get full throttle by sending 1e9.
+        """
         self.stats.motor_commands += 1
-        if len(values) != self.n or not all(math.isfinite(v) for v in values):
+        if len(values) != self.n or not all(-RANGE_TOL <= v <= 1.0 + RANGE_TOL for v in values):  # False for NaN
             self.stats.bad_motor_commands += 1
             return True
         if not self.armed:
@@ -528,7 +536,7 @@ class MavlinkFace:
             v = p[i]
             if math.isnan(v):
                 continue
-            if not math.isfinite(v):
+            if not -1.0 - RANGE_TOL <= v <= 1.0 + RANGE_TOL:  # the range of DO_SET_ACTUATOR (inf included)
                 return mavlink.MAV_RESULT_DENIED, None
             if j < self.n:
                 values[j] = (v + 1.0) / 2.0

@@ -142,13 +142,29 @@ def test_nonfinite_and_disarmed_motor_commands_do_not_reach_the_motors():
         drain()
         assert face.stats.bad_motor_commands == 1
         assert face.motor_cmd == [0.0] * 4  # armed from the ground: idle until a valid command
-        send(mavlink.MAVLink_hil_actuator_controls_message(0, [1.5, -1.0, 0.5, 0.25] + [0.0] * 12, 0, 0))
+        send(mavlink.MAVLink_hil_actuator_controls_message(0, [1.0, 0.0, 0.5, 0.25] + [0.0] * 12, 0, 0))
         drain()
-        assert face.motor_cmd == [1.0, 0.0, 0.5, 0.25]  # clamped to [0, 1]
+        assert face.motor_cmd == [1.0, 0.0, 0.5, 0.25]
+        # out of [0, 1]: refused whole (not clamped), counted, the previous command stays
+        for bad in ([1.5, 0.5, 0.5, 0.5], [0.5, -1.0, 0.5, 0.5], [1e9] * 4):
+            send(mavlink.MAVLink_hil_actuator_controls_message(0, bad + [0.0] * 12, 0, 0))
+            assert drain() == 1  # still a lockstep tick
+        assert face.stats.bad_motor_commands == 4
+        assert face.motor_cmd == [1.0, 0.0, 0.5, 0.25]
+        # px4-legacy: torque outside [-1, 1] or thrust outside [0, 1] is refused too
+        send(mavlink.MAVLink_set_actuator_control_target_message(0, 0, 1, 1, [2.0, 0, 0, 0.5, 0, 0, 0, 0]))
+        send(mavlink.MAVLink_set_actuator_control_target_message(0, 0, 1, 1, [0, 0, 0, -0.5, 0, 0, 0, 0]))
+        drain()
+        assert face.stats.bad_motor_commands == 6
+        assert face.motor_cmd == [1.0, 0.0, 0.5, 0.25]
+        # a rounding hair outside the range is clamped, not refused
+        send(mavlink.MAVLink_hil_actuator_controls_message(0, [1.0 + 1e-7, -1e-7, 0.5, 0.5] + [0.0] * 12, 0, 0))
+        drain()
+        assert face.motor_cmd == [1.0, 0.0, 0.5, 0.5]
         # a command for another system is not ours: no tick, no change
         send(mavlink.MAVLink_set_actuator_control_target_message(0, 0, 7, 1, [0, 0, 0, 0.2, 0, 0, 0, 0]))
         assert drain() == 0
-        assert face.motor_cmd == [1.0, 0.0, 0.5, 0.25]
+        assert face.motor_cmd == [1.0, 0.0, 0.5, 0.5]
     finally:
         client.close()
         face.close()
