@@ -272,3 +272,34 @@ def test_signals_end_the_process_cleanly(sitl_process, sig):
     with sitl_process(lockstep=True) as (_, proc):
         proc.send_signal(sig)
         assert proc.wait(timeout=10) == 0
+
+
+def test_udpout_pushes_telemetry_to_a_known_client_without_hearing_from_it(sitl_process):
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(5.0)
+    try:
+        with sitl_process(listen=f"udpout:127.0.0.1:{sock.getsockname()[1]}") as _:
+            parser = mav.MAVLink(None)
+            parser.robust_parsing = True
+            types = set()
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline and not {"HEARTBEAT", "ATTITUDE"} <= types:
+                data, _addr = sock.recvfrom(65535)
+                types |= {m.get_type() for m in parser.parse_buffer(data) or []}
+            assert {"HEARTBEAT", "ATTITUDE"} <= types
+    finally:
+        sock.close()
+
+
+def test_highres_imu_on_request_reads_minus_g_on_the_stand(sitl_process):
+    with sitl_process(initial="hover") as (port, _):
+        conn = _connect(port)
+        _wait(conn, "HEARTBEAT")
+        ack = _command(conn, mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_HIGHRES_IMU, 20000)
+        assert ack.result == mav.MAV_RESULT_ACCEPTED
+        imu = _wait(conn, "HIGHRES_IMU")
+        # held level with rotors at hover speed: the accelerometer reads -g along body z (FRD)
+        assert (imu.xacc, imu.yacc) == pytest.approx((0.0, 0.0), abs=1e-9)
+        assert imu.zacc == pytest.approx(-9.80665, rel=1e-6)
+        assert imu.pressure_alt == pytest.approx(10.0)
