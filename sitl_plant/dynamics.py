@@ -5,9 +5,10 @@ This is an implementation of THE PHYSICS of the project independent of ``vtol_co
 shares only the airframe file). State: NED position and velocity, quaternion [w, x, y, z] body->NED,
 body rates (FRD), rotor speeds.
 
-The hot path (``_derivative`` and the RK4 step) works on Python floats in lists: for a 17-element state
-numpy's per-call overhead costs more than the arithmetic, and the plant must run many times faster than
-real time.
+Everything works on Python floats in lists: for a 17-element state numpy's per-call overhead costs more
+than the arithmetic, and the plant must run many times faster than real time. ``_make_derivative`` is the
+readable statement of the equations; the step actually integrated is the same equations generated
+straight-line for the airframe (``sitl_plant.codegen``), checked against it by a test.
 """
 
 from __future__ import annotations
@@ -34,8 +35,8 @@ class PlantConfig:
 
     - ``process_noise_std``: i.i.d. N(0, std^2) added to the three body angular accelerations (rad/s^2) and
       the three NED linear accelerations (m/s^2), drawn once per physics step and held over it.
-    - ``gyro_noise_std_radps``: added to each reported body rate (p, q, r) per measurement.
-    - ``attitude_noise_std_rad``: added to each reported Euler angle (roll, pitch, yaw) per measurement.
+    - ``gyro_noise_std_radps``: added to each reported body rate (p, q, r); a new sample per physics step.
+    - ``attitude_noise_std_rad``: added to each reported Euler angle (roll, pitch, yaw); likewise.
     - ``disturbances``: a tuple of :class:`Disturbance` or a spec string (see ``sitl_plant.disturbance``).
     - ``linear_drag``: airframe drag in N/(m/s); None takes the airframe file's value.
     - ``seed``: seeds every random draw (process noise and, through a spawned stream, sensor noise).
