@@ -481,6 +481,11 @@ class MpcController:
         self.osqp_solves = 0
         self.shortcut_solves = 0
 
+    def set_time_limit(self, seconds: float | None) -> None:
+        """Override the solver time limit (None: no limit, for bit-reproducible lockstep evaluation)."""
+        self.time_limit_s = 1e10 if seconds is None else float(seconds)
+        self._solver.update_settings(time_limit=self.time_limit_s)
+
     def reset(self) -> None:
         """Start the next OSQP solve from hover (e.g. after a long pause)."""
         self._warm_from_shortcut = np.zeros(self.qp.n_vars)

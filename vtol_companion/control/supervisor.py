@@ -64,11 +64,19 @@ class Supervisor:
     def mode(self) -> str:
         return self._mode
 
-    def reset(self) -> None:
-        """Back to the primary controller with a clean LQR integrator (counters are kept)."""
+    def reset(self, clear_counters: bool = False) -> None:
+        """Back to the primary controller with a clean LQR integrator and MPC warm start.
+
+        Counters are kept unless ``clear_counters`` (a new run reusing the same controllers).
+        """
         self._mode = self.primary
         self._good_streak = 0
         self.lqr.reset()
+        if self.mpc is not None:
+            self.mpc.reset()
+        if clear_counters:
+            self.counters.clear()
+            self.last_exception = ""
 
     # --- the tick ---
 

@@ -1,0 +1,139 @@
+"""One closed-loop run: the supervisor against the in-process SITL plant, in lockstep (one control period
+per tick). Workers call :func:`run_batch`; controllers are built once per process and reset between runs."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from vtol_companion.evaluation.scenarios import (
+    ANGLE_MARGIN_RAD,
+    AXES,
+    COMMAND_MARGIN_FRAC,
+    STEP_TIME_S,
+    CampaignSettings,
+    RunSpec,
+)
+from vtol_companion.metrics import step_metrics
+
+HOVER_ALTITUDE_M = 100.0  # high enough that no run reaches the ground
+
+
+@dataclass(frozen=True)
+class RunResult:
+    spec: RunSpec
+    metrics: dict  # StepMetrics.to_dict() of the stepped rate
+    max_angle_rad: float  # largest |roll| or |pitch| in the run
+    angle_violation: bool
+    command_out_of_range: bool  # the controller asked for a rotor command beyond the range (before the guard)
+    fallbacks: int  # ticks whose MPC solve was rejected
+    clamped_ticks: int
+    osqp_ticks: int  # ticks that needed OSQP (the rest took the exact unconstrained shortcut)
+    solve_time_p50_s: float  # OSQP-reported, over ticks that ran OSQP (nan if none)
+    solve_time_p99_s: float
+    tick_time_p50_s: float  # wall time of supervisor.update per tick (this process)
+    tick_time_p99_s: float
+    t_s: np.ndarray  # sample times (float32)
+    rate: np.ndarray  # stepped-axis body rate per tick
+    roll_rad: np.ndarray
+    pitch_rad: np.ndarray
+
+    @property
+    def violation(self) -> bool:
+        return self.angle_violation or self.command_out_of_range
+
+
+@lru_cache(maxsize=8)
+def _controllers(airframe_name: str, rate_hz: float, config_json: str, controller: str, time_limit: bool):
+    from vtol_companion.airframe import load_airframe
+    from vtol_companion.control.config import ControllerConfig
+    from vtol_companion.control.factory import build_controllers, build_rate_model
+
+    airframe = load_airframe(airframe_name)
+    config = ControllerConfig.from_dict(json.loads(config_json))
+    model = build_rate_model(airframe, rate_hz, config)
+    sup = build_controllers(airframe, rate_hz, config, primary=controller, model=model)
+    if sup.mpc is not None and not time_limit:
+        sup.mpc.set_time_limit(None)
+    return airframe, sup
+
+
+def run_one(spec: RunSpec) -> RunResult:
+    from sitl_plant.dynamics import Plant, PlantConfig
+    from vtol_companion.control.factory import build_rotor_estimator
+    from vtol_companion.control.types import Reference, VehicleState
+
+    st: CampaignSettings = spec.settings
+    airframe, sup = _controllers(
+        st.airframe, st.rate_hz, json.dumps(st.controller_config, sort_keys=True), spec.controller, st.solver_time_limit
+    )
+    sup.reset(clear_counters=True)
+    est = build_rotor_estimator(airframe, st.rate_hz)
+    plant = Plant(airframe, PlantConfig(physics_rate_hz=st.physics_rate_hz, process_noise_std=st.noise, seed=spec.seed))
+    plant.reset_hover(HOVER_ALTITUDE_M)
+    dt_ns = round(1e9 / st.rate_hz)
+    dt_s = dt_ns * 1e-9
+    t_end = STEP_TIME_S + spec.hold_s
+    n = round(t_end / dt_s) + 1  # samples t = 0 .. t_end inclusive
+    k_step = round(STEP_TIME_S / dt_s)
+    ai = AXES.index(spec.axis)
+    u_max = airframe.omega_max_radps**2
+    margin = COMMAND_MARGIN_FRAC * u_max
+    t_s = np.arange(n) * dt_s
+    rates = np.empty((n, 3))
+    angles = np.empty((n, 2))
+    out_of_range = False
+    osqp_times: list[float] = []
+    tick_times = np.empty(n)
+    for k in range(n):
+        m = plant.measure()
+        rates[k] = (m.p_radps, m.q_radps, m.r_radps)
+        angles[k] = (m.roll_rad, m.pitch_rad)
+        state = VehicleState(m.roll_rad, m.pitch_rad, m.yaw_rad, m.p_radps, m.q_radps, m.r_radps, est.omega_radps)
+        ref_rates = [0.0, 0.0, 0.0]
+        if k >= k_step:
+            ref_rates[ai] = st.step_radps
+        ref = Reference(roll_rate_radps=ref_rates[0], pitch_rate_radps=ref_rates[1], yaw_rate_radps=ref_rates[2])
+        t0 = time.perf_counter()
+        cmd = sup.update(state, ref)
+        tick_times[k] = time.perf_counter() - t0
+        u_asked = cmd.solve.u_radps2
+        if cmd.mode != "failsafe" and (np.min(u_asked) < -margin or np.max(u_asked) > u_max + margin):
+            out_of_range = True
+        if cmd.mode == "mpc" and cmd.solve.iterations > 0:
+            osqp_times.append(cmd.solve.solve_time_s)
+        est.update(cmd.u_radps2)
+        plant.step(cmd.motor_cmd_norm, dt_ns)
+    y = rates[:, ai]
+    metrics = step_metrics(t_s, y, st.step_radps, STEP_TIME_S, t_end_s=t_end).to_dict()
+    max_angle = float(np.max(np.abs(angles)))
+    counters = sup.counters
+    fallbacks = sum(v for k_, v in counters.items() if k_.startswith("mpc:"))
+    ot = np.array(osqp_times)
+    return RunResult(
+        spec=spec,
+        metrics=metrics,
+        max_angle_rad=max_angle,
+        angle_violation=max_angle > airframe.attitude_max_rad + ANGLE_MARGIN_RAD,
+        command_out_of_range=out_of_range,
+        fallbacks=int(fallbacks),
+        clamped_ticks=int(counters.get("clamped", 0)),
+        osqp_ticks=len(osqp_times),
+        solve_time_p50_s=float(np.median(ot)) if ot.size else float("nan"),
+        solve_time_p99_s=float(np.percentile(ot, 99)) if ot.size else float("nan"),
+        tick_time_p50_s=float(np.median(tick_times)),
+        tick_time_p99_s=float(np.percentile(tick_times, 99)),
+        t_s=t_s.astype(np.float32),
+        rate=y.astype(np.float32),
+        roll_rad=angles[:, 0].astype(np.float32),
+        pitch_rad=angles[:, 1].astype(np.float32),
+    )
+
+
+def run_batch(specs: list[RunSpec]) -> list[RunResult]:
+    """A chunk of runs in one worker (amortises task overhead; controllers are cached per process)."""
+    return [run_one(s) for s in specs]
