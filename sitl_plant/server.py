@@ -71,6 +71,7 @@ class SitlServer:
             self.plant.reset_ground()
             arm_command = [0.0] * self.plant.n_rotors
         self.wall_clock_ns = wall_clock_ns
+        self.log = log or (lambda _msg: None)
         self.face = MavlinkFace(
             config.endpoint,
             self.plant,
@@ -125,9 +126,14 @@ class SitlServer:
         face, plant = self.face, self.plant
         h = plant.physics_step_ns
         t0 = self.wall_clock_ns() - plant.t_ns
+        warned = False
         while not stop():
             # integrate up to "now" with the command that held until now, then apply what arrived
             self._catch_up(self.wall_clock_ns() - t0)
+            lag_ns = self.wall_clock_ns() - t0 - plant.t_ns
+            if lag_ns > 1_000_000_000 and not warned:
+                warned = True  # e.g. a physics rate this machine cannot integrate in real time
+                self.log(f"cannot keep real time: simulated time is {lag_ns / 1e9:.1f} s behind the wall clock")
             for _tick in face.poll():
                 pass
             face.check_timeout()
@@ -151,7 +157,9 @@ class SitlServer:
         plant, face, h = self.plant, self.face, self.plant.physics_step_ns
         end = target_ns - (target_ns - plant.t_ns) % h
         if end - plant.t_ns > _MAX_CATCH_UP_NS:
-            self.advance(end - plant.t_ns)
+            # skip the telemetry in between; at most _MAX_CATCH_UP_NS per call, so that a plant slower than
+            # real time still serves the socket and stop requests between chunks
+            self.advance(_MAX_CATCH_UP_NS - _MAX_CATCH_UP_NS % h)
             return
         while plant.t_ns < end:
             stop_at = end
