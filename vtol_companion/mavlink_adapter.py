@@ -35,7 +35,7 @@ import numpy as np
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2
 
-from vtol_companion.errors import LinkError
+from vtol_companion.errors import ConfigError, LinkError
 
 COMPANION_COMPID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 AUTOPILOT_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1  # 1
@@ -55,6 +55,14 @@ MAV_CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
 MAV_CMD_DO_SET_ACTUATOR = mavlink2.MAV_CMD_DO_SET_ACTUATOR
 MAV_RESULT_ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 MAV_RESULT_IN_PROGRESS = mavlink2.MAV_RESULT_IN_PROGRESS
+
+
+def message_id(name: str) -> int:
+    """MAVLink message id of a common-dialect message name (ConfigError naming it if there is none)."""
+    mid = MSG_ID.get(name, getattr(mavlink2, f"MAVLINK_MSG_ID_{name}", None))
+    if not isinstance(mid, int):
+        raise ConfigError(f"MAVLink message {name!r}: not in the common dialect")
+    return mid
 
 
 def mav_result_name(result: int) -> str:
@@ -218,8 +226,23 @@ def _to_telemetry(msg: Any) -> tuple[Any, str]:
     return None, ""
 
 
+def _fields(msg: Any) -> dict:
+    """JSON-safe field dict (this runs for every frame at the loop rate: plain types take the fast path)."""
+    out = {}
+    for k, v in msg.to_dict().items():
+        t = type(v)
+        if t is float:
+            out[k] = v if v - v == 0.0 else None  # v - v is nan exactly for nan and +-inf
+        elif t is int or t is str:
+            out[k] = v
+        else:
+            out[k] = _finite_json(v)
+    del out["mavpackettype"]
+    return out
+
+
 def _frame_from_msg(msg: Any) -> DecodedFrame:
-    fields = {k: _finite_json(v) for k, v in msg.to_dict().items() if k != "mavpackettype"}
+    fields = _fields(msg)
     telemetry, rejected = _to_telemetry(msg)
     return DecodedFrame(
         raw=bytes(msg.get_msgbuf()),
@@ -675,6 +698,7 @@ class AdapterConfig:
     command_retries: int = 3
     rate_check_window_ns: int = 2_000_000_000
     rate_min_fraction: float = 0.9
+    # further streams to request after ATTITUDE (rate 0 = switch the stream off)
     extra_streams_hz: dict = field(default_factory=lambda: {"LOCAL_POSITION_NED": 50.0})
     follow_tolerance: float = 0.02
     follow_timeout_ns: int = 1_000_000_000
@@ -827,7 +851,7 @@ class MavlinkAdapter:
     def request_stream(self, msg_name: str, rate_hz: float, now_ns: int) -> None:
         interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
         self._stream_rates[msg_name] = rate_hz
-        self.send_command(MAV_CMD_SET_MESSAGE_INTERVAL, [MSG_ID[msg_name], interval_us], now_ns)
+        self.send_command(MAV_CMD_SET_MESSAGE_INTERVAL, [message_id(msg_name), interval_us], now_ns)
 
     def request_streams(self, now_ns: int) -> None:
         """ATTITUDE at the loop rate, plus LOCAL_POSITION_NED and (px4) ACTUATOR_OUTPUT_STATUS.

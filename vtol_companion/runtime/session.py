@@ -92,6 +92,24 @@ def _airframe_bytes(airframe: Airframe) -> bytes:
     return json.dumps(airframe.to_dict(), indent=2).encode()
 
 
+def _extra_streams(cfg: RunConfig) -> dict[str, float]:
+    from vtol_companion.mavlink_adapter import message_id
+
+    streams: dict[str, float] = {}
+    if cfg.link.local_position_rate_hz > 0:
+        streams["LOCAL_POSITION_NED"] = cfg.link.local_position_rate_hz
+    for name in (n.strip() for n in cfg.link.disable_streams.split(",")):
+        if name:
+            try:
+                message_id(name)
+            except ConfigError:
+                raise ConfigError(f"link.disable_streams: {name!r} is not a MAVLink message") from None
+            if name == "ATTITUDE":
+                raise ConfigError("link.disable_streams: ATTITUDE is what the controller flies on")
+            streams[name] = 0.0
+    return streams
+
+
 @dataclass
 class Session:
     cfg: RunConfig
@@ -143,9 +161,7 @@ def open_session(
             command_retries=cfg.link.command_retries,
             rate_check_window_ns=round(cfg.link.rate_check_window_s * 1e9),
             rate_min_fraction=cfg.link.rate_min_fraction,
-            extra_streams_hz=(
-                {"LOCAL_POSITION_NED": cfg.link.local_position_rate_hz} if cfg.link.local_position_rate_hz > 0 else {}
-            ),
+            extra_streams_hz=_extra_streams(cfg),
         )
         adapter = MavlinkAdapter(link, airframe, adapter_cfg)
         recorder = None
