@@ -190,12 +190,14 @@ def test_px4_and_px4_legacy_profiles_drive_the_motors(sitl_process):
 
 def test_every_client_gets_telemetry_and_timesync_is_answered(sitl_process):
     with sitl_process() as (port, _):
-        a, b = _connect(port), _connect(port)
+        a = _connect(port)
         assert _wait(a, "ATTITUDE").get_srcComponent() == 1
-        assert _wait(b, "ATTITUDE").get_srcComponent() == 1
         a.mav.timesync_send(0, 123456789)
         ts = _wait(a, "TIMESYNC", cond=lambda m: m.ts1 == 123456789)
         assert ts.tc1 > 0
+        b = _connect(port)  # a second client (a ground station watching): both get the stream
+        assert _wait(b, "ATTITUDE").get_srcComponent() == 1
+        assert _wait(a, "ATTITUDE").get_srcComponent() == 1
 
 
 def test_garbage_and_bad_crc_are_dropped_and_counted(sitl_process):
