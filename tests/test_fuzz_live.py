@@ -151,22 +151,19 @@ def test_plant_survives_hostile_frames_and_never_acts_on_an_invalid_value():
     assert pilot.seen["ACTUATOR_OUTPUT_STATUS"] > 0
 
 
-_CLAMPS = pytest.mark.xfail(strict=True, reason="BUGS.md (hardening -> B): mavlink_face._motor_command clamps finite "
-                            "out-of-range commands to [0, 1] instead of refusing them")
-
-
 @pytest.mark.parametrize(
     "values",
     [
         pytest.param([math.nan] * 4, id="nan"),
         pytest.param([math.inf, C_HOVER, C_HOVER, C_HOVER], id="inf"),
-        pytest.param([5.0] * 4, id="five", marks=_CLAMPS),
-        pytest.param([-3.0, C_HOVER, C_HOVER, C_HOVER], id="negative", marks=_CLAMPS),
-        pytest.param([1.5] * 4, id="one_and_a_half", marks=_CLAMPS),
+        pytest.param([5.0] * 4, id="five"),
+        pytest.param([-3.0, C_HOVER, C_HOVER, C_HOVER], id="negative"),
+        pytest.param([1.5] * 4, id="one_and_a_half"),
     ],
 )
 def test_plant_refuses_an_invalid_motor_command(values):
-    """c must be in [0, 1]: a command outside it is invalid and must not move the motors (not even clamped)."""
+    """c must be in [0, 1]: a command outside it is invalid and must not move the motors (not even clamped).
+    Regression: the plant used to clamp [5, 5, 5, 5] to full throttle (found here, fixed in mavlink_face)."""
     with sitl(initial="hover", altitude=50, command_timeout=0.5) as plant:
         pilot = Pilot(plant.port)
         try:
