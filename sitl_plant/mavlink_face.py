@@ -396,7 +396,8 @@ class MavlinkFace:
                 continue
             if magic == 0xFD:
                 msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
-                if msg_id == _HIL_ID and not frame[2] & 0x01:
+                # fast path only without signing: with a key, every frame must pass pymavlink's checks
+                if msg_id == _HIL_ID and not frame[2] & 0x01 and self._mav.signing.secret_key is None:
                     fast = _FastHil.decode(frame)
                     if fast is not None:
                         i += length
@@ -678,6 +679,8 @@ class MavlinkFace:
     def _frame(self, name: str, meas: Measurement | None) -> bytes:
         """The wire bytes of one telemetry message (the loop-rate ones through :func:`fast_pack`)."""
         R, mav = mavlink, self._mav
+        if mav.signing.sign_outgoing:  # fast_pack writes unsigned frames only
+            return self._pack(self._build(name, meas))
         t_ns = self.plant.t_ns
         t_ms = (t_ns // 1_000_000) & 0xFFFFFFFF
         m = meas
@@ -822,6 +825,9 @@ class ProbeClient:
 
     def hil_controls(self, c: list[float], time_usec: int = 0) -> None:
         controls = [float(v) for v in c] + [0.0] * (16 - len(c))
+        if self._mav.signing.sign_outgoing:
+            self.send(mavlink.MAVLink_hil_actuator_controls_message(time_usec, controls, 0, 0))
+            return
         # wire order of HIL_ACTUATOR_CONTROLS: time_usec, flags, controls[16], mode
         buf = fast_pack(self._mav, mavlink.MAVLink_hil_actuator_controls_message, time_usec, 0, *controls, 0)
         self._mav.seq = (self._mav.seq + 1) % 256

@@ -183,3 +183,26 @@ def test_fast_hil_decoder_matches_pymavlink_and_rejects_bad_crc():
         assert (got.get_srcSystem(), got.get_srcComponent()) == (42, 191)
         bad = frame[:-1] + bytes([frame[-1] ^ 1])
         assert _FastHil.decode(bad) is None
+
+
+def test_every_stream_frames_identically_on_the_fast_and_the_pymavlink_path_and_signs_when_asked():
+    from sitl_plant.dynamics import PlantConfig
+    from sitl_plant.mavlink_face import STREAMS
+
+    plant = Plant(load_airframe("f450"), PlantConfig(gyro_noise_std_radps=0.1, attitude_noise_std_rad=0.01))
+    plant.reset_hover()
+    face = MavlinkFace(parse_endpoint("udpin:127.0.0.1:0"), plant)
+    try:
+        meas = plant.measure()
+        for name in STREAMS:
+            face._mav.seq = 9
+            fast = face._frame(name, meas)
+            face._mav.seq = 9
+            assert fast == face._pack(face._build(name, meas)), name
+        # with outgoing signing on (as a signing extension would set it) frames carry a signature
+        face._mav.signing.secret_key = bytes(range(32))
+        face._mav.signing.sign_outgoing = True
+        framed = face._frame("ATTITUDE", meas)
+        assert framed[2] & 0x01 and len(framed) == 12 + framed[1] + 13
+    finally:
+        face.close()
