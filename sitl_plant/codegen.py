@@ -143,12 +143,10 @@ def generate_rk4_source(af: Airframe, linear_drag: float) -> str:
         "h2 = 0.5*h",
     ]
     for stage in range(1, 5):
-        if stage == 1:
-            body += [f"s{i} = x{i}" for i in range(n_state)]
-        else:
+        if stage > 1:
             step = "h" if stage == 4 else "h2"
             body += [f"s{i} = x{i} + {step}*k{stage - 1}_{i}" for i in range(n_state)]
-        body += _derivative_lines(af, linear_drag, "s", f"k{stage}_")
+        body += _derivative_lines(af, linear_drag, "x" if stage == 1 else "s", f"k{stage}_")
     body.append("h6 = h/6.0")
     body += [f"y{i} = x{i} + h6*(k1_{i} + 2.0*(k2_{i} + k3_{i}) + k4_{i})" for i in range(n_state)]
     # back onto the unit quaternion sphere (RK4 drifts off it slowly); rotor speeds within [0, omega_max]

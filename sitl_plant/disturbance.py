@@ -45,9 +45,7 @@ class Disturbance:
 
     def __post_init__(self) -> None:
         if self.name not in DISTURBANCE_NAMES:
-            raise ConfigError(
-                f"disturbance name {self.name!r} is not known (known: {', '.join(DISTURBANCE_NAMES)})"
-            )
+            raise ConfigError(f"disturbance name {self.name!r} is not known (known: {', '.join(DISTURBANCE_NAMES)})")
         if not math.isfinite(self.value):
             raise ConfigError(f"disturbance {self.name}: value must be finite, got {self.value!r}")
         if self.start_ns < 0:
@@ -95,9 +93,7 @@ def parse_disturbances(spec: str) -> tuple[Disturbance, ...]:
             raise ConfigError(f"disturbance {entry!r}: expected NAME=VALUE@T or NAME=VALUE@T~D")
         name = name.strip()
         if name not in DISTURBANCE_NAMES:
-            raise ConfigError(
-                f"disturbance {entry!r}: unknown name {name!r} (known: {', '.join(DISTURBANCE_NAMES)})"
-            )
+            raise ConfigError(f"disturbance {entry!r}: unknown name {name!r} (known: {', '.join(DISTURBANCE_NAMES)})")
         value_s, at, when = rest.partition("@")
         if not at:
             raise ConfigError(f"disturbance {entry!r}: missing '@T' (start time in seconds)")
