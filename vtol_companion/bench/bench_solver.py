@@ -1,0 +1,304 @@
+"""Solver benchmark: one MPC tick (build the QP vectors, solve, extract u_0) at several horizons, beside a
+naive baseline that re-builds and re-factorises the QP every tick and, when available, TinyMPC on the same
+problem. All solvers replay the same recorded closed-loop sequence of (state, reference) pairs: hover, a
+0.5 rad/s roll-rate step, the approach to the 35 deg roll limit and 1 s held at it, so unconstrained,
+input-saturated and attitude-constrained ticks are all in it.
+
+Figures: wall time per tick (perf_counter_ns around ``MpcController.solve``), p50 / p99 / max over the
+sequence, plus the same over only the ticks that needed OSQP (the rest take the exact unconstrained
+shortcut), for the default formulation at each horizon, every formulation at the default horizon and the
+shortcut switched off. No time limit is applied here (the distribution is what is measured); the count of
+ticks that would have exceeded the deployed limit is reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+NAME = "solver"
+DESCRIPTION = "MPC tick (QP vectors + OSQP solve + extract) at H_N = 10/20/40 beside a naive rebuild and TinyMPC"
+TINYMPC_PYTHON = Path(".venv-bench/bin/python")
+TINYMPC_SCRIPT = Path(__file__).resolve().parents[2] / "tools" / "bench_tinympc.py"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--solver-horizons", default="10,20,40", metavar="LIST", help="horizons (default 10,20,40)")
+    p.add_argument("--solver-rate", type=float, default=250.0, metavar="HZ", help="loop rate (default 250)")
+    p.add_argument("--solver-repeat", type=int, default=3, metavar="N", help="replays of the sequence (default 3)")
+    p.add_argument(
+        "--solver-tinympc",
+        default=str(TINYMPC_PYTHON),
+        metavar="PYTHON",
+        help="interpreter with tinympc installed (default .venv-bench/bin/python; 'off' to skip)",
+    )
+
+
+def _pcts(ns: list[int] | np.ndarray) -> dict[str, float | None]:
+    a = np.asarray(ns, dtype=float) / 1e3  # us
+    if a.size == 0:
+        return {"p50_us": None, "p99_us": None, "max_us": None, "n": 0}
+    return {
+        "p50_us": float(np.percentile(a, 50)),
+        "p99_us": float(np.percentile(a, 99)),
+        "max_us": float(a.max()),
+        "n": int(a.size),
+    }
+
+
+def record_sequence(model, config, steps_hold: int = 525, k_step: int = 25) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(x_s, r_dev) per tick of a linear closed loop under the MPC (hover, roll-rate step, 35 deg limit)."""
+    from vtol_companion.control.mpc import MpcController
+
+    mpc = MpcController(model, config)
+    mpc.set_time_limit(None)
+    x = np.zeros(model.n)
+    seq = []
+    for k in range(k_step + steps_hold):
+        r = model.reference_vector(0.5 if k >= k_step else 0.0, 0.0, 0.0, 1.0)
+        seq.append((x.copy(), r))
+        res = mpc.solve(x, r)
+        u = np.clip(res.u_radps2, 0.0, model.u_scale)
+        x = model.A @ x + model.B @ model.u_scaled(u)
+    return seq
+
+
+def time_mpc(model, config, seq, repeat: int, deadline_s: float) -> dict[str, Any]:
+    from vtol_companion.control.mpc import MpcController
+
+    mpc = MpcController(model, config)
+    mpc.set_time_limit(None)
+    all_ns, osqp_ns, iters, bad = [], [], [], 0
+    over = 0
+    for _ in range(repeat):
+        mpc.reset()
+        for x, r in seq:
+            t0 = time.perf_counter_ns()
+            res = mpc.solve(x, r)
+            dt = time.perf_counter_ns() - t0
+            all_ns.append(dt)
+            if res.iterations > 0:
+                osqp_ns.append(dt)
+                iters.append(res.iterations)
+            bad += not res.ok
+            over += dt > deadline_s * 1e9
+    return {
+        "tick": _pcts(all_ns),
+        "osqp_ticks": _pcts(osqp_ns),
+        "osqp_fraction": len(osqp_ns) / max(len(all_ns), 1),
+        "iterations_p50": float(np.median(iters)) if iters else 0.0,
+        "iterations_max": int(max(iters)) if iters else 0,
+        "not_solved": bad,
+        "over_time_limit": over,
+        "n_vars": mpc.qp.n_vars,
+        "n_constraints": mpc.qp.n_cons,
+    }
+
+
+def time_naive(model, config, seq, every: int = 1) -> dict[str, Any]:
+    """Per tick: a new OSQP instance set up (and so factorised) from the QP data, cold solve, extract."""
+    import osqp
+
+    from vtol_companion.control.lqr import design_lqr
+    from vtol_companion.control.mpc import BUILDERS
+
+    qp = BUILDERS[config.formulation](model, config, design_lqr(model, config))
+    ns = []
+    for x, r in seq[::every]:
+        t0 = time.perf_counter_ns()
+        q = qp.q_x @ x + qp.q_r @ r + qp.q_const
+        lo, hi = qp.l0.copy(), qp.u0.copy()
+        b = qp.lu_x @ x + qp.lu_r @ r
+        lo[qp.x_rows] += b
+        hi[qp.x_rows] += b
+        s = osqp.OSQP()
+        s.setup(
+            qp.P.copy(),
+            q,
+            qp.A.copy(),
+            lo,
+            hi,
+            verbose=False,
+            eps_abs=config.osqp_eps_abs,
+            eps_rel=config.osqp_eps_rel,
+            max_iter=config.osqp_max_iter,
+            polishing=config.osqp_polish,
+            check_termination=config.osqp_check_termination,
+            rho=config.osqp_rho,
+            adaptive_rho=config.osqp_adaptive_rho,
+        )
+        res = s.solve(raise_error=False)
+        _ = res.x[qp.u_first] + qp.u0_x @ x + qp.u0_r @ r
+        ns.append(time.perf_counter_ns() - t0)
+    return {"tick": _pcts(ns), "sampled_every": every}
+
+
+def time_tinympc(python: str, model, config, seq, horizon: int) -> dict[str, Any]:
+    """TinyMPC on the same model, weights, input box and attitude box, via a subprocess in its own venv.
+
+    TinyMPC is kept out of .venv on purpose (it pins scipy<1.12); ``tools/bench_tinympc.py`` runs there.
+    """
+    if python == "off":
+        return {"status": "unavailable", "reason": "disabled with --solver-tinympc off"}
+    if not Path(python).exists():
+        return {
+            "status": "unavailable",
+            "reason": f"{python} not found: create it with `python3 -m venv .venv-bench && "
+            ".venv-bench/bin/pip install tinympc numpy` (kept out of .venv: tinympc pins scipy<1.12)",
+        }
+    from vtol_companion.control.lqr import stage_weights
+
+    Qr, _, R = stage_weights(model, config)
+    Q = np.zeros((model.n, model.n))
+    ri = list(model.rate_idx)
+    Q[np.ix_(ri, ri)] = Qr
+    x_min = np.full(model.n, -1e9)
+    x_max = np.full(model.n, 1e9)
+    for i in model.constrained_idx:
+        x_min[i] = (-model.attitude_max_rad - model.x_trim[i]) / model.x_scale[i]
+        x_max[i] = (model.attitude_max_rad - model.x_trim[i]) / model.x_scale[i]
+    targets = [model.target(r) for _, r in seq]
+    from vtol_companion.control.mpc import MpcController
+
+    ref_mpc = MpcController(model, config)
+    ref_mpc.set_time_limit(None)
+    mpc_u0 = np.array([model.u_scaled(ref_mpc.solve(x, r).u_radps2) for x, r in seq])
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = Path(tmp) / "problem.npz"
+        np.savez(
+            npz,
+            A=model.A,
+            B=model.B,
+            Q=Q,
+            R=R,
+            horizon=horizon,
+            u_min=model.u_lo_s,
+            u_max=model.u_hi_s,
+            x_min=x_min,
+            x_max=x_max,
+            xs=np.array([x for x, _ in seq]),
+            x_ref=np.array([t[0] for t in targets]),
+            u_ref=np.array([t[1] for t in targets]),
+            mpc_u0=mpc_u0,
+        )
+        try:
+            proc = subprocess.run(
+                [python, str(TINYMPC_SCRIPT), str(npz)], capture_output=True, text=True, timeout=300, check=False
+            )
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            return {"status": "unavailable", "reason": f"TinyMPC subprocess failed: {exc}"}
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+        return {"status": "unavailable", "reason": f"TinyMPC run failed: {tail[0]}"}
+    try:  # TinyMPC's extension prints its own banner on stdout; the result is the last line
+        out = json.loads(proc.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        return {"status": "unavailable", "reason": f"TinyMPC run printed no result: {proc.stdout[-200:]!r}"}
+    return {"status": "ok", **out}
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from vtol_companion.airframe import load_airframe
+    from vtol_companion.control.config import FORMULATIONS, ControllerConfig
+    from vtol_companion.control.factory import build_rate_model
+    from vtol_companion.errors import ConfigError
+
+    try:
+        horizons = [int(h) for h in args.solver_horizons.split(",") if h.strip()]
+    except ValueError as exc:
+        raise ConfigError(f"--solver-horizons: must be comma-separated integers, got {args.solver_horizons!r}") from exc
+    if not horizons or min(horizons) < 1:
+        raise ConfigError(f"--solver-horizons: must be positive integers, got {args.solver_horizons!r}")
+    if args.solver_repeat < 1:
+        raise ConfigError(f"--solver-repeat: must be at least 1, got {args.solver_repeat!r}")
+    base = ControllerConfig()
+    model = build_rate_model(load_airframe("f450"), args.solver_rate, base)
+    seq = record_sequence(model, base)
+    deadline = base.time_limit_fraction / args.solver_rate
+    result: dict[str, Any] = {
+        "rate_hz": args.solver_rate,
+        "ticks_per_replay": len(seq),
+        "replays": args.solver_repeat,
+        "default_formulation": base.formulation,
+        "deployed_time_limit_us": deadline * 1e6,
+        "cpu_count": os.cpu_count(),
+        "load_avg_1min": os.getloadavg()[0],
+        "target_p99_us_at_H20": 250.0,
+        "horizons": {},
+        "formulations_at_H20": {},
+    }
+    for h in horizons:
+        cfg = dataclasses.replace(base, horizon=h)
+        entry = {
+            "mpc": time_mpc(model, cfg, seq, args.solver_repeat, deadline),
+            "mpc_no_shortcut": time_mpc(
+                model, dataclasses.replace(cfg, unconstrained_shortcut=False), seq, 1, deadline
+            ),
+            "naive_rebuild": time_naive(model, cfg, seq, every=1 if h <= 20 else 3),
+            "tinympc": time_tinympc(args.solver_tinympc, model, cfg, seq, h),
+        }
+        result["horizons"][str(h)] = entry
+    for form in FORMULATIONS:
+        cfg = dataclasses.replace(base, horizon=20, formulation=form)
+        result["formulations_at_H20"][form] = time_mpc(model, cfg, seq, 1, deadline)
+    result["load_avg_1min_after"] = os.getloadavg()[0]
+    return result
+
+
+def format_text(result: dict[str, Any]) -> str:
+    def f(v):
+        return "-" if v is None else f"{v:8.1f}"
+
+    lines = [
+        f"MPC tick at {result['rate_hz']:g} Hz over {result['ticks_per_replay']} ticks x {result['replays']} "
+        f"(hover, roll step, 35 deg limit), default formulation {result['default_formulation']}, "
+        f"load {result['load_avg_1min']:.1f} -> {result['load_avg_1min_after']:.1f} on {result['cpu_count']} CPUs",
+        f"{'H':>3} {'solver':16} {'p50 us':>8} {'p99 us':>8} {'max us':>8}   {'OSQP-tick p50':>13} {'p99':>8}  notes",
+    ]
+    for h, e in result["horizons"].items():
+        for name in ("mpc", "mpc_no_shortcut", "naive_rebuild"):
+            r = e[name]
+            t = r["tick"]
+            o = r.get("osqp_ticks", {})
+            note = ""
+            if "osqp_fraction" in r:
+                note = (
+                    f"OSQP on {r['osqp_fraction']:.0%} of ticks, iters p50 {r['iterations_p50']:.0f} max "
+                    f"{r['iterations_max']}, over limit {r['over_time_limit']}, not solved {r['not_solved']}"
+                )
+            lines.append(
+                f"{h:>3} {name:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   "
+                f"{f(o.get('p50_us')):>13} {f(o.get('p99_us'))}  {note}"
+            )
+        tm = e["tinympc"]
+        if tm.get("status") == "ok":
+            t = tm["tick"]
+            lines.append(
+                f"{h:>3} {'tinympc':16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {'':>13} {'':>8}  "
+                f"{tm.get('note', '')}"
+            )
+        else:
+            lines.append(f"{h:>3} {'tinympc':16} unavailable: {tm.get('reason')}")
+    lines.append("formulations at H_N = 20 (one replay):")
+    for form, r in result["formulations_at_H20"].items():
+        t, o = r["tick"], r["osqp_ticks"]
+        lines.append(
+            f"    {form:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {f(o['p50_us']):>13} "
+            f"{f(o['p99_us'])}  {r['n_vars']} vars, {r['n_constraints']} rows, iters max {r['iterations_max']}"
+        )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # pragma: no cover - convenience
+    ns = argparse.Namespace(solver_horizons="10,20,40", solver_rate=250.0, solver_repeat=1, solver_tinympc="off")
+    print(format_text(run(ns)), file=sys.stdout)
