@@ -40,8 +40,9 @@ def test_only_the_mavlink_face_imports_pymavlink_in_sitl_plant():
 
 
 def test_plant_is_independent_of_the_controller_model():
-    # The SITL may share the airframe loader and the error root, never the equations or controllers.
-    allowed = {"vtol_companion.airframe", "vtol_companion.errors"}
+    # The SITL may share the airframe loader, the error root and the signing-key helpers, never the
+    # equations or the controllers.
+    allowed = {"vtol_companion.airframe", "vtol_companion.errors", "vtol_companion.security"}
     bad = []
     for p in _modules("sitl_plant"):
         for n in _imports(p):
