@@ -32,6 +32,7 @@ def test_toml_integers_are_accepted_for_float_fields():
         ({"formulation": "dense"}, "controller.formulation"),
         ({"time_limit_fraction": 1.5}, "controller.time_limit_fraction"),
         ({"recovery_solves": 0}, "controller.recovery_solves"),
+        ({"delay_ticks": -1}, "controller.delay_ticks"),
         ({"integral_action": "yes"}, "controller.integral_action"),
         ({"osqp_alpha": 2.0}, "controller.osqp_alpha"),
         ({"osqp_eps_abs": 0.0}, "controller.osqp_eps_abs"),

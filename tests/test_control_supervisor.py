@@ -141,3 +141,48 @@ def test_unknown_primary_and_bad_injector_are_config_errors(airframe, model):
         FaultInjector(probabilities={"meteor": 0.1})
     with pytest.raises(ConfigError, match="sum above 1"):
         FaultInjector(probabilities={"exception": 0.6, "nonfinite": 0.6})
+
+
+@pytest.mark.parametrize("field", ["roll_rad", "pitch_rad", "yaw_rad"])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_nonfinite_attitude_target_gives_the_failsafe(airframe, model, field, bad):
+    """Regression (BUGS.md hardening -> C): a NaN/inf attitude target used to clamp to the max rate reference."""
+    sup = build_controllers(airframe, RATE_HZ, ControllerConfig(), model=model)
+    cmd = sup.update(_hover_state(airframe), Reference(**{field: bad}))
+    assert cmd.mode == "failsafe" and cmd.reason == "failsafe:nonfinite_reference"
+
+
+def _delayed_loop(delay_ticks: int, d_meas: int = 2, d_cmd: int = 1, ticks: int = 400) -> np.ndarray:
+    """Plant + supervisor with measurements d_meas ticks old and commands applied d_cmd ticks late."""
+    from collections import deque
+
+    from sitl_plant.dynamics import Plant, PlantConfig
+    from vtol_companion.control.factory import build_rotor_estimator
+
+    af = load_airframe("f450")
+    sup = build_controllers(af, RATE_HZ, ControllerConfig(delay_ticks=delay_ticks))
+    est = build_rotor_estimator(af, RATE_HZ)
+    plant = Plant(af, PlantConfig(seed=1))
+    plant.reset_hover(50.0)
+    meas, cmds, rates = deque(), deque(), []
+    for k in range(ticks):
+        meas.append(plant.measure())
+        m = meas.popleft() if len(meas) > d_meas else meas[0]
+        ref = Reference(roll_rate_radps=0.5 if 50 <= k < 175 else 0.0)
+        state = VehicleState(m.roll_rad, m.pitch_rad, m.yaw_rad, m.p_radps, m.q_radps, m.r_radps, est.omega_radps)
+        cmd = sup.update(state, ref)
+        est.update(cmd.u_radps2)
+        cmds.append(cmd.motor_cmd_norm)
+        plant.step(cmds.popleft() if len(cmds) > d_cmd else plant.hover_command(), 4_000_000)
+        s = plant.measure()
+        rates.append((s.p_radps, s.q_radps, s.r_radps))
+    return np.array(rates)
+
+
+def test_delay_prediction_removes_the_oscillation_of_a_three_tick_round_trip():
+    tail = slice(300, None)
+    without = _delayed_loop(delay_ticks=0)
+    with_pred = _delayed_loop(delay_ticks=3)
+    assert np.sqrt(np.mean(without[tail] ** 2)) > 0.05  # the problem is real at 12 ms round trip
+    assert np.sqrt(np.mean(with_pred[tail] ** 2)) < 1e-3
+    assert np.max(np.abs(with_pred)) < 0.55  # no overshoot beyond the step either

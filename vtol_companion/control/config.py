@@ -58,6 +58,7 @@ class ControllerConfig:
     unconstrained_shortcut: bool = True  # skip OSQP when the QP's unconstrained minimiser is feasible (exact)
     # --- supervisor ---
     recovery_solves: int = 10  # consecutive good MPC solves needed to leave the LQR fallback
+    delay_ticks: int = 0  # round-trip delay (telemetry age + command latency) in ticks, predicted out
     # --- outer attitude loop (only when a Reference carries roll/pitch/yaw targets) ---
     attitude_kp_per_s: float = 4.0  # roll/pitch angle error (rad) -> rate reference (rad/s)
     yaw_kp_per_s: float = 2.0  # yaw angle error -> yaw-rate reference
@@ -138,6 +139,8 @@ def _validate(c: ControllerConfig) -> None:
         raise bad("time_limit_fraction", "must be in (0, 1]")
     if not isinstance(c.osqp_max_iter, int) or isinstance(c.osqp_max_iter, bool) or c.osqp_max_iter < 1:
         raise bad("osqp_max_iter", "must be a positive integer")
+    if not isinstance(c.delay_ticks, int) or isinstance(c.delay_ticks, bool) or not 0 <= c.delay_ticks <= 50:
+        raise bad("delay_ticks", "must be an integer in [0, 50]")
     if not isinstance(c.recovery_solves, int) or isinstance(c.recovery_solves, bool) or c.recovery_solves < 1:
         raise bad("recovery_solves", "must be a positive integer")
     if (

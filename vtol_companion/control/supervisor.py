@@ -16,7 +16,7 @@ Pure code: no clock, socket or logging. Why each tick's command is what it is tr
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, deque
 
 import numpy as np
 
@@ -71,6 +71,9 @@ class Supervisor:
         """
         self._mode = self.primary
         self._good_streak = 0
+        d = self.config.delay_ticks
+        self._u_hist: deque[np.ndarray] = deque(maxlen=d)  # scaled commands sent, oldest first
+        self._rotor_hist: deque[np.ndarray] = deque(maxlen=d + 1)  # rotor estimates seen, oldest first
         self.lqr.reset()
         if self.mpc is not None:
             self.mpc.reset()
@@ -92,14 +95,47 @@ class Supervisor:
             r = _clamp(r + c.yaw_kp_per_s * _wrap_pi(ref.yaw_rad - state.yaw_rad), c.max_rate_ref_radps)
         return p, q, r
 
+    def predict(self, state: VehicleState) -> np.ndarray:
+        """Scaled state at the instant the command will act, ``delay_ticks`` after the measurement.
+
+        The attitude and rates are ``delay_ticks`` old when the command reaches the motors; the rotor
+        estimator (updated with each command as it is sent) is already "current". So the model is started
+        from the measurement with the rotor estimate of ``delay_ticks`` ago and advanced with the commands
+        sent since (exact ZOH, the same model the controllers use). Without enough history: no prediction.
+        """
+        x_s = self.model.state_vector(state)
+        d = self.config.delay_ticks
+        if d == 0 or len(self._u_hist) < d or len(self._rotor_hist) < d + 1:
+            return x_s
+        rot = list(self.model.rotor_idx)
+        if rot:
+            past = self._rotor_hist[0]
+            x_s[rot] = (past[[self.model._state_fields[i][1] for i in rot]] - self.model.x_trim[rot]) / (
+                self.model.x_scale[rot]
+            )
+        for u_s in self._u_hist:
+            x_s = self.model.A @ x_s + self.model.B @ u_s
+        return x_s
+
     def update(self, state: VehicleState, ref: Reference) -> Command:
         self.counters["ticks"] += 1
+        cmd = self._update(state, ref)
+        if self.config.delay_ticks:
+            self._u_hist.append(self.model.u_scaled(cmd.u_radps2))
+        return cmd
+
+    def _update(self, state: VehicleState, ref: Reference) -> Command:
         if not state.is_finite():
             return self._failsafe("failsafe:nonfinite_state")
+        if self.config.delay_ticks:
+            self._rotor_hist.append(np.array(state.rotor_omega_radps, dtype=float))
+        targets = (ref.roll_rad, ref.pitch_rad, ref.yaw_rad)
+        if not all(v is None or math.isfinite(v) for v in targets):
+            return self._failsafe("failsafe:nonfinite_reference")
         p, q, r = self.rate_references(state, ref)
         if not all(math.isfinite(v) for v in (p, q, r, ref.thrust_frac)):
             return self._failsafe("failsafe:nonfinite_reference")
-        x_s = self.model.state_vector(state)
+        x_s = self.predict(state)
         r_dev = self.model.reference_vector(p, q, r, ref.thrust_frac)
         try:
             lqr_res = self.lqr.update(x_s, r_dev)
