@@ -109,19 +109,32 @@ class _FakeMpc:
         self.resets += 1
 
 
-def test_live_clock_dependent_outcomes_are_reproduced_per_tick() -> None:
+def test_clock_ended_solves_are_found_by_solve_time_and_rerun_to_the_same_iterate() -> None:
+    from vtol_companion.logtools.replay import LiveSolve, clock_ended_solves
+
+    recorded = {
+        1: {"mpc_status": "solved", "mpc_iterations": 35, "mpc_solve_time_s": 0.0006},  # converged in time
+        3: {"mpc_status": "time_limit", "mpc_iterations": 17, "mpc_solve_time_s": 0.0021},
+        4: {"mpc_status": "solved_inaccurate", "mpc_iterations": 40, "mpc_solve_time_s": 0.0030},
+        5: {"mpc_status": "solved", "mpc_iterations": 23, "mpc_solve_time_s": 0.0025},  # passed the check at the cut
+        6: {"mpc_status": "max_iter", "mpc_iterations": 200, "mpc_solve_time_s": 0.0015},  # deterministic
+        9: {"reason": "mpc:time_limit"},  # an older log: no MPC outcome recorded
+    }
+    live = clock_ended_solves(recorded, time_limit_s=0.002)
+    assert live == {3: LiveSolve("time_limit", 17), 4: LiveSolve("solved_inaccurate", 40),
+                    5: LiveSolve("solved", 23), 9: LiveSolve("time_limit", None)}
     mpc = _FakeMpc()
-    live = {3: ("time_limit", 17), 4: ("solved_inaccurate", 40), 9: ("time_limit", None)}
     outcomes = RecordedOutcomes(live, mpc)
     drawn = []
     for tick in range(12):
         outcomes.core_tick = tick
         drawn.append(outcomes.draw())
-    assert [t for t, f in enumerate(drawn) if f == "time_limit"] == [3, 9]  # the status is re-imposed
-    # ticks 3 and 4 run with max_iter = the live iteration count, restored to 200 on the next tick
-    assert mpc._solver.max_iter_calls == [17, 200, 40, 200]
-    assert mpc.resets == 1  # no iteration count for tick 9 (older log): drop the warm start before tick 10
-    assert outcomes.iteration_limited == 2 and outcomes.injected == {"time_limit": 2}
+    # a failed live outcome is re-imposed; a live "solved" at the cut is left to the solver (same iterate)
+    assert [t for t, f in enumerate(drawn) if f == "time_limit"] == [3, 4, 9]
+    # OSQP reports n for a time-out in iteration n + 1: rerun to n + 1, restore the configured 200 after
+    assert mpc._solver.max_iter_calls == [18, 200, 41, 200, 24, 200]
+    assert mpc.resets == 1  # no iteration count for tick 9 (older log): warm start dropped before tick 10
+    assert outcomes.iteration_limited == 3 and outcomes.injected == {"time_limit": 3}
 
 
 def test_replay_with_another_config_file_reports_the_difference(sitl_flight: Path, tmp_path: Path, capsys) -> None:

@@ -8,13 +8,14 @@ exactly frames ``[total_{k-1}, total_k)``, decoded by the adapter's pure decoder
 them. Everything the core does depends only on these inputs, so the same controller and config give the
 same commands.
 
-One input is not in the frames: the wall clock. OSQP's time limit makes a live solve's outcome depend on how
-fast the machine was (``time_limit``, or ``solved_inaccurate`` when the cut-off iterate is nearly
-converged). Replay removes the time limit and reproduces each such live solve from the log instead:
-``/ctrl/command`` records the MPC's status and iteration count every tick (also when the LQR flew), and
-the replayed solve runs with ``max_iter`` = that count, which stops OSQP on the same iterate (ADMM is
-deterministic); a ``time_limit`` status is re-imposed through the supervisor's fault-injection hook. Status,
-fallback, solution and the solver's warm start then all match the live run.
+One input is not in the frames: the wall clock. OSQP's time limit ends a live solve at whatever iteration
+the machine reached, so its status (``time_limit``, ``solved_inaccurate``, even ``solved``) and iterate
+depend on the machine's speed. ``/ctrl/command`` records the MPC's own status, iteration count and solve
+time every tick (also when the LQR flew); replay disables the time limit and reruns each live solve that
+ended at or over the limit with ``max_iter`` = reported count + 1 (OSQP 1.x reports ``n`` for a time-out in
+iteration ``n + 1``), which reaches the live iterate bit for bit, and re-imposes a live failure through the
+supervisor's fault-injection hook. Commands, modes and the solver's warm start then match the live run;
+only the status text of such ticks may read ``time_limit`` where the live one read ``solved_inaccurate``.
 
 With another controller (``--controller``) or config (``--config``) the replay is a one-step
 counterfactual: the other controller sees the recorded states (which came from the plant flying the
@@ -23,6 +24,7 @@ recorded commands) and its commands are written to a new MCAP beside the recorde
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,23 +45,32 @@ CONFIG_ATTACHMENT = "config.toml"
 AIRFRAME_ATTACHMENT = "airframe.toml"
 
 
-# MPC outcomes that depend on the wall clock (OSQP's time limit); max_iter is deterministic but reproducing
-# it the same way is harmless.
-CLOCK_DEPENDENT = ("time_limit", "solved_inaccurate", "max_iter")
+# Statuses a live solve can only have got from the clock when no solve time is recorded (older logs).
+CLOCK_STATUSES = ("time_limit",)
+
+
+@dataclass(frozen=True)
+class LiveSolve:
+    """A live MPC solve that OSQP's time limit ended (so its outcome depended on the machine's speed)."""
+
+    status: str
+    iterations: int | None  # as OSQP reported it; None in logs that did not record it
 
 
 class RecordedOutcomes:
-    """Fault-injector stand-in for the supervisor: replays the live MPC outcomes that depended on the clock.
+    """Fault-injector stand-in for the supervisor: reproduces the live MPC solves the clock ended.
 
-    ``live`` maps a core tick to ``(mpc_status, mpc_iterations)``. With the iteration count (recorded in
-    ``/ctrl/command`` as ``mpc_iterations``) that solve is run with ``max_iter`` = that count, which stops
-    OSQP on the very iterate the live time-out stopped on (ADMM is deterministic), so the status, the
-    solution and the solver's internal warm start all match; a live ``time_limit`` status is re-imposed on
-    top (the injector's "time_limit" fault). Without the count (older logs) the outcome is re-imposed and the
-    warm start dropped afterwards, which matches the live decision but not the solver's internal iterate.
+    ``live`` maps a core tick to a :class:`LiveSolve`. OSQP 1.x reports ``iter = n`` for a solve its time
+    limit stopped in iteration ``n + 1`` (measured: that iterate equals the ``max_iter = n + 1`` one bit for
+    bit, whatever the status, ``time_limit``, ``solved_inaccurate`` or ``solved``). So the replayed solve
+    runs with ``max_iter = n + 1``: same iterate, same solution, same internal warm start for the next tick.
+    The two exits check convergence differently, so when the live status was not ``solved`` the replayed
+    one is forced to fail too (the injector's ``time_limit`` fault): the supervisor makes the live decision.
+    Without the count (older logs) the failure is re-imposed and the warm start dropped afterwards, which
+    reproduces the decision but not the solver's internal iterate.
     """
 
-    def __init__(self, live: dict[int, tuple[str, int | None]], mpc: Any) -> None:
+    def __init__(self, live: dict[int, LiveSolve], mpc: Any) -> None:
         self.live = live
         self.mpc = mpc
         self.solver = getattr(mpc, "_solver", None)
@@ -75,22 +86,41 @@ class RecordedOutcomes:
             self.solver.update_settings(max_iter=self.max_iter)
         self._restore_max_iter = False
         if self._reset_due and self.mpc is not None:
-            self.mpc.reset()  # live, a timed-out solve leaves no warm start for the next tick
+            self.mpc.reset()  # live, a failed solve leaves no warm start for the next tick
         self._reset_due = False
-        entry = self.live.get(self.core_tick)
-        if entry is None:
+        solve = self.live.get(self.core_tick)
+        if solve is None:
             return None
-        status, iterations = entry
-        if iterations is not None and iterations > 0 and self.solver is not None:
-            self.solver.update_settings(max_iter=int(iterations))
+        if solve.iterations is not None and self.solver is not None:
+            self.solver.update_settings(max_iter=int(solve.iterations) + 1)
             self._restore_max_iter = True
             self.iteration_limited += 1
         else:
-            self._reset_due = True
-        if status == "time_limit":
+            self._reset_due = solve.status != "solved"
+        if solve.status != "solved":
             self.injected["time_limit"] = self.injected.get("time_limit", 0) + 1
             return "time_limit"
         return None
+
+
+def clock_ended_solves(recorded: dict[int, dict], time_limit_s: float | None) -> dict[int, LiveSolve]:
+    """The live MPC solves the time limit ended: reported solve time at or over the limit (or, in logs
+    without the MPC's own outcome, a ``mpc:time_limit`` fallback reason)."""
+    out: dict[int, LiveSolve] = {}
+    for tick, c in recorded.items():
+        status = c.get("mpc_status")
+        if status is None:
+            reason = str(c.get("reason", ""))
+            if reason.startswith("mpc:") and reason[4:] in CLOCK_STATUSES:
+                out[tick] = LiveSolve(reason[4:], None)
+            continue
+        t = c.get("mpc_solve_time_s")
+        iterations = c.get("mpc_iterations")
+        ended_by_clock = status == "time_limit" or (
+            time_limit_s is not None and isinstance(t, int | float) and iterations and t >= time_limit_s)
+        if ended_by_clock:
+            out[tick] = LiveSolve(str(status), None if iterations is None else int(iterations))
+    return out
 
 
 def _config_from_log(log: LogReader):
@@ -165,22 +195,12 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
     airframe = _airframe(log, recorded_cfg) if cfg.run.airframe == recorded_cfg.run.airframe else None
 
     rx, loop, recorded = _read_inputs(log)
-    live: dict[int, tuple[str, int | None]] = {}
-    if same_control:
-        for t, c in recorded.items():
-            status = c.get("mpc_status")
-            if status is None and str(c.get("reason", "")).startswith("mpc:"):
-                status = str(c["reason"])[4:]  # older logs: only the fallback reason carries the MPC status
-                c = {**c, "mpc_iterations": None}
-            if status in CLOCK_DEPENDENT:
-                live[t] = (status, c.get("mpc_iterations"))
-
     supervisor = build_controllers(airframe or _airframe(log, cfg), cfg.loop.rate_hz, cfg.controller,
                                    primary=cfg.run.controller)
     mpc = getattr(supervisor, "mpc", None)
-    solver = getattr(mpc, "_solver", None)
-    if solver is not None:
-        solver.update_settings(time_limit=1e10)  # the wall clock is not an input of a replay (see module doc)
+    live = clock_ended_solves(recorded, getattr(mpc, "time_limit_s", None)) if same_control else {}
+    if mpc is not None:
+        mpc.set_time_limit(None)  # the wall clock is not an input of a replay (see the module doc)
     outcomes = RecordedOutcomes(live, mpc)
     if mpc is not None:
         supervisor.injector = outcomes
@@ -304,9 +324,9 @@ def format_replay(r: dict[str, Any]) -> str:
                          f"{r['differing_after_live_time_limit']} of the differing ticks follow a live clock-dependent "
                          f"MPC outcome")
     if r["live_clock_dependent_outcomes"]:
-        lines.append(f"live MPC outcomes that depended on the clock: {r['live_clock_dependent_outcomes']} "
-                     f"({r['reproduced_by_iteration_count']} reproduced at the recorded iteration count, "
-                     f"{r['live_time_limits_reimposed']} time-outs re-imposed)")
+        lines.append(f"live MPC solves ended by the time limit: {r['live_clock_dependent_outcomes']} "
+                     f"({r['reproduced_by_iteration_count']} rerun to the live iterate, "
+                     f"{r['live_time_limits_reimposed']} failures re-imposed)")
     if r["output"]:
         lines.append(f"wrote {r['output']}")
     return "\n".join(lines)
