@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import os
 import select
+import socket
 import time
 
 import numpy as np
@@ -43,7 +44,7 @@ class MemLink:
         return -1
 
     def read_available(self):
-        out, self.inbox = [(b, None) for b in self.inbox], []
+        out, self.inbox = [(b, None, None) for b in self.inbox], []
         return out
 
     def write(self, data: bytes) -> bool:
@@ -115,6 +116,8 @@ def test_udp_links_talk_over_loopback_with_kernel_timestamps():
             got = server.read_available()
             assert got and got[0][0] == b"hello"
             assert got[0][1] is None or abs(got[0][1] - time.time_ns()) < 5e9  # kernel stamp, Unix ns
+            assert not server.write(b"still nobody")  # hearing a datagram does not make its sender the peer
+            server.set_peer(got[0][2])
             assert server.write(b"back")
             assert select.select([client.fileno()], [], [], 2.0)[0]
             back = client.read_available()
@@ -326,3 +329,60 @@ def test_vehicle_sysid_is_learned_from_the_autopilot_heartbeat(f450):
 def test_unknown_profile_is_refused(f450):
     with pytest.raises(LinkError, match="profile 'pwm'"):
         ma.MavlinkAdapter(MemLink(), f450, ma.AdapterConfig(sysid=1, profile="pwm"))
+
+
+def test_udpin_locks_onto_the_autopilot_and_ignores_other_senders(f450):
+    """A stray or hostile sender can neither inject telemetry nor redirect the motor commands."""
+    link = ma.open_link("udpin:127.0.0.1:0")
+    ad = ma.MavlinkAdapter(link, f450, ma.AdapterConfig(sysid=0))
+    vsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    hsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vsock.bind(("127.0.0.1", 0))
+    hsock.bind(("127.0.0.1", 0))
+    try:
+        dest = ("127.0.0.1", link.local_port)
+        v, h = vehicle(1, 1), vehicle(1, 1)  # the hostile sender even claims the vehicle's identity
+        vsock.sendto(pack(v, v.heartbeat_encode(2, 12, 0, 0, 4)), dest)
+        time.sleep(0.05)
+        ad.drain(1_000)
+        assert ad.identified
+        hsock.sendto(
+            pack(h, h.heartbeat_encode(2, 12, 0, 0, 4)) + pack(h, h.attitude_encode(9, 1, 1, 1, 9, 9, 9)), dest
+        )
+        vsock.sendto(pack(v, v.attitude_encode(10, 0.1, 0, 0, 0, 0, 0)), dest)
+        time.sleep(0.05)
+        frames = ad.drain(2_000)
+        assert [f.frame.telemetry.roll_rad for f in frames] == [pytest.approx(0.1)]
+        assert ad.foreign_source_datagrams == 1
+        ad.send_motor_command(np.full(4, 0.5), 3_000)
+        vsock.settimeout(1.0)
+        assert ma.decode_frame(vsock.recv(2048)).msg_name == "HIL_ACTUATOR_CONTROLS"
+        hsock.setblocking(False)
+        with pytest.raises(BlockingIOError):
+            hsock.recv(2048)
+        # the vehicle falls silent for longer than peer_relock: its HEARTBEAT from elsewhere re-locks
+        hsock.sendto(pack(h, h.heartbeat_encode(2, 12, 0, 0, 4)), dest)
+        time.sleep(0.05)
+        ad.drain(2_000 + ad.config.peer_relock_ns + 1)
+        assert ad.foreign_source_datagrams == 1 and link.peer == hsock.getsockname()
+    finally:
+        vsock.close()
+        hsock.close()
+        link.close()
+
+
+def test_implausible_finite_telemetry_is_rejected():
+    mav = vehicle()
+    dec = ma.FrameDecoder()
+    bad = [
+        mav.attitude_encode(1, 1e9, 0, 0, 0, 0, 0),
+        mav.attitude_encode(1, 0, 1.7, 0, 0, 0, 0),
+        mav.attitude_encode(1, 0, 0, 0, 0, 40.0, 0),
+        mav.local_position_ned_encode(1, 0, 0, 3e38, 0, 0, 0),
+        mav.local_position_ned_encode(1, 0, 0, -10, 0, 0, 400.0),
+    ]
+    frames = dec.feed(b"".join(pack(mav, m) for m in bad))
+    assert [f.rejected for f in frames] == ["implausible"] * 5 and all(f.telemetry is None for f in frames)
+    assert dec.counters["implausible"] == 5
+    ok = dec.feed(pack(mav, mav.attitude_encode(1, 3.1, 1.5, 6.0, 30.0, -30.0, 0)))  # extreme but possible
+    assert isinstance(ok[0].telemetry, ma.Attitude)

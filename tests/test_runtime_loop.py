@@ -80,7 +80,7 @@ class FakeVehicle:
         while now >= self.next_att:
             out.append(self._pack(self.mav.attitude_encode(self.next_att // 1_000_000, 0, 0, 0, 0, 0, 0)))
             self.next_att += PERIOD
-        return [(b, None) for b in out]
+        return [(b, None, None) for b in out]
 
     def write(self, data: bytes) -> bool:
         for f in self.dec.feed(data):

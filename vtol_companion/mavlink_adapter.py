@@ -164,7 +164,7 @@ class DecodedFrame:
     """One complete MAVLink frame: the exact bytes, who sent it, and what it says.
 
     ``telemetry`` is the project-typed value for the messages the runtime uses, or None (other messages,
-    and messages rejected because a field was not finite: ``rejected`` says why).
+    and messages rejected because a field was not finite or not physically plausible: ``rejected`` says why).
     """
 
     raw: bytes
@@ -193,18 +193,42 @@ def _all_finite(values: Iterable[float]) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+# Physical plausibility of what the controller flies on. A finite but impossible value (roll 1e9 rad, a rate
+# beyond any MEMS gyro's range, z 3e38 m) is a corrupt or spoofed frame, never a state to act on.
+MAX_ANGLE_RAD = math.pi + 1e-3  # roll, yaw in [-pi, pi] (yaw also accepted in [0, 2 pi], see below)
+MAX_PITCH_RAD = math.pi / 2 + 1e-3
+MAX_RATE_RADPS = 35.0  # 2000 deg/s, the largest common gyro range
+MAX_POSITION_M = 1.0e6
+MAX_SPEED_MPS = 300.0
+
+
+def _attitude_plausible(roll: float, pitch: float, yaw: float, p: float, q: float, r: float) -> bool:
+    return (
+        abs(roll) <= MAX_ANGLE_RAD
+        and abs(pitch) <= MAX_PITCH_RAD
+        and -MAX_ANGLE_RAD <= yaw <= 2 * MAX_ANGLE_RAD
+        and abs(p) <= MAX_RATE_RADPS
+        and abs(q) <= MAX_RATE_RADPS
+        and abs(r) <= MAX_RATE_RADPS
+    )
+
+
 def _to_telemetry(msg: Any) -> tuple[Any, str]:
-    """pymavlink message -> (telemetry value or None, rejection reason or "")."""
+    """pymavlink message -> (telemetry value or None, rejection reason "nonfinite"/"implausible" or "")."""
     name = msg.get_type()
     if name == "ATTITUDE":
         vals = (msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         if not _all_finite(vals):
             return None, "nonfinite"
+        if not _attitude_plausible(*vals):
+            return None, "implausible"
         return Attitude(int(msg.time_boot_ms) * 1_000_000, *vals), ""
     if name == "LOCAL_POSITION_NED":
         vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
         if not _all_finite(vals):
             return None, "nonfinite"
+        if max(abs(v) for v in vals[:3]) > MAX_POSITION_M or max(abs(v) for v in vals[3:]) > MAX_SPEED_MPS:
+            return None, "implausible"
         return LocalPosition(int(msg.time_boot_ms) * 1_000_000, *vals), ""
     if name == "ACTUATOR_OUTPUT_STATUS":
         active = int(msg.active)
@@ -261,7 +285,8 @@ class FrameDecoder:
     """Stream decoder: bytes in (datagrams or serial chunks), complete frames out. Pure, no I/O.
 
     Bad CRCs and garbage are skipped and counted, never raised; frames with non-finite telemetry fields
-    are returned (so they are recorded) with ``telemetry=None`` and ``rejected="nonfinite"``.
+    are returned (so they are recorded) with ``telemetry=None`` and ``rejected="nonfinite"``; so are finite
+    but impossible ATTITUDE / LOCAL_POSITION_NED values (``rejected="implausible"``).
     """
 
     def __init__(self, datagrams: bool = False) -> None:
@@ -270,7 +295,7 @@ class FrameDecoder:
         # A UDP datagram carries whole frames: a partial frame at its end is garbage, and keeping it would
         # swallow the start of the next (genuine) datagram. Streams (serial, TCP) must keep it.
         self.datagrams = datagrams
-        self.counters: dict[str, int] = {"frames": 0, "bad_data": 0, "nonfinite": 0}
+        self.counters: dict[str, int] = {"frames": 0, "bad_data": 0, "nonfinite": 0, "implausible": 0}
 
     def _reset(self) -> None:
         mav = self._mav
@@ -297,7 +322,7 @@ class FrameDecoder:
             frame = _frame_from_msg(msg)
             self.counters["frames"] += 1
             if frame.rejected:
-                self.counters["nonfinite"] += 1
+                self.counters[frame.rejected] += 1
             out.append(frame)
         return out
 
@@ -385,8 +410,8 @@ class Link(Protocol):
 
     def fileno(self) -> int: ...
 
-    def read_available(self) -> list[tuple[bytes, int | None]]:
-        """Every pending chunk with its kernel receive time (Unix ns) when the link knows it."""
+    def read_available(self) -> list[tuple[bytes, int | None, Any]]:
+        """Every pending chunk: (bytes, kernel receive time in Unix ns or None, source address or None)."""
         ...
 
     def write(self, data: bytes) -> bool: ...
@@ -464,7 +489,8 @@ _TIMESPEC = struct.Struct("@qq")
 
 
 class _UdpLink:
-    """UDP socket. udpin listens and answers the peer it last heard from; udpout sends to a fixed peer."""
+    """UDP socket. udpout sends to a fixed peer; udpin listens and sends to the peer the adapter locked onto
+    (:meth:`set_peer`: the source of the autopilot's HEARTBEAT), never to whoever sent the last datagram."""
 
     def __init__(self, spec: ConnectionSpec, url: str) -> None:
         self.url = url
@@ -502,8 +528,11 @@ class _UdpLink:
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def read_available(self) -> list[tuple[bytes, int | None]]:
-        out: list[tuple[bytes, int | None]] = []
+    def set_peer(self, addr: tuple[str, int]) -> None:
+        self.peer = (addr[0], addr[1])
+
+    def read_available(self) -> list[tuple[bytes, int | None, Any]]:
+        out: list[tuple[bytes, int | None, Any]] = []
         while True:
             try:
                 data, anc, _flags, addr = self.sock.recvmsg(65535, 64)
@@ -516,9 +545,7 @@ class _UdpLink:
                 if level == socket.SOL_SOCKET and typ == _SO_TIMESTAMPNS and len(cdata) >= _TIMESPEC.size:
                     sec, nsec = _TIMESPEC.unpack_from(cdata)
                     stamp = sec * 1_000_000_000 + nsec
-            if self.listen:
-                self.peer = addr[:2]
-            out.append((data, stamp))
+            out.append((data, stamp, addr[:2]))
 
     def write(self, data: bytes) -> bool:
         if self.peer is None:
@@ -551,8 +578,8 @@ class _TcpLink:
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def read_available(self) -> list[tuple[bytes, int | None]]:
-        out: list[tuple[bytes, int | None]] = []
+    def read_available(self) -> list[tuple[bytes, int | None, Any]]:
+        out: list[tuple[bytes, int | None, Any]] = []
         while True:
             try:
                 data = self.sock.recv(65536)
@@ -562,7 +589,7 @@ class _TcpLink:
                 raise LinkError(f"{self.url}: receive failed: {exc.strerror or exc}") from None
             if not data:
                 raise LinkError(f"{self.url}: connection closed by the vehicle")
-            out.append((data, None))
+            out.append((data, None, None))
 
     def write(self, data: bytes) -> bool:
         try:
@@ -610,8 +637,8 @@ class _SerialLink:
     def fileno(self) -> int:
         return self.fd
 
-    def read_available(self) -> list[tuple[bytes, int | None]]:
-        out: list[tuple[bytes, int | None]] = []
+    def read_available(self) -> list[tuple[bytes, int | None, Any]]:
+        out: list[tuple[bytes, int | None, Any]] = []
         while True:
             try:
                 data = os.read(self.fd, 4096)
@@ -621,7 +648,7 @@ class _SerialLink:
                 raise LinkError(f"{self.url}: serial read failed: {exc.strerror}") from None
             if not data:
                 return out
-            out.append((data, None))
+            out.append((data, None, None))
 
     def write(self, data: bytes) -> bool:
         try:
@@ -701,6 +728,7 @@ class AdapterConfig:
     # further streams to request after ATTITUDE (rate 0 = switch the stream off)
     extra_streams_hz: dict = field(default_factory=lambda: {"LOCAL_POSITION_NED": 50.0})
     follow_tolerance: float = 0.02
+    peer_relock_ns: int = 3_000_000_000  # udpin: a peer silent this long may be replaced (vehicle restart)
     follow_timeout_ns: int = 1_000_000_000
 
 
@@ -721,6 +749,10 @@ class MavlinkAdapter:
         self.config = config
         self.airframe = airframe
         self.decoder = FrameDecoder(datagrams=isinstance(link, _UdpLink))
+        self._locks_peer = isinstance(link, _UdpLink) and link.listen
+        self._peer: Any = None
+        self._peer_heard_ns = 0
+        self.foreign_source_datagrams = 0
         self._tx_log: list[bytes] = []
         self._stream_queue: list[tuple[str, float]] = []
         self.vehicle_sysid = config.sysid or 0
@@ -781,13 +813,56 @@ class MavlinkAdapter:
 
     # ---- rx --------------------------------------------------------------------------------------
     def drain(self, now_ns: int) -> list[RxFrame]:
-        """Read and decode every pending frame (never blocks) and update link state from them."""
+        """Read and decode every pending frame (never blocks) and update link state from them.
+
+        On a listening UDP link the adapter locks onto the source address of the first datagram carrying
+        the autopilot's HEARTBEAT: commands go there only, and datagrams from any other address are
+        dropped and counted (``foreign_source_datagrams``), so a stray or hostile sender can neither inject
+        telemetry nor redirect the motor commands. If the locked peer stays silent for
+        ``peer_relock_ns`` the next autopilot HEARTBEAT from anywhere re-locks (the vehicle restarted).
+        """
         out: list[RxFrame] = []
-        for data, kstamp in self.link.read_available():
-            for frame in self.decoder.feed(data):
-                out.append(RxFrame(frame, now_ns, kstamp))
-                self._observe(frame, now_ns)
+        for data, kstamp, source in self.link.read_available():
+            if self._locks_peer and source is not None:
+                if self._peer is not None and source != self._peer:
+                    if now_ns - self._peer_heard_ns < self.config.peer_relock_ns:
+                        self.foreign_source_datagrams += 1
+                        continue
+                    frames = self.decoder.feed(data)
+                    if not any(self._is_autopilot_heartbeat(f) for f in frames):
+                        self.foreign_source_datagrams += 1
+                        continue
+                    self._lock_peer(source, now_ns)
+                else:
+                    frames = self.decoder.feed(data)
+                    if self._peer is None:
+                        if not any(self._is_autopilot_heartbeat(f) for f in frames):
+                            # not locked yet: keep the frames (they are recorded) but send nothing back
+                            self._record_frames(out, frames, now_ns, kstamp)
+                            continue
+                        self._lock_peer(source, now_ns)
+                    self._peer_heard_ns = now_ns
+            else:
+                frames = self.decoder.feed(data)
+            self._record_frames(out, frames, now_ns, kstamp)
         return out
+
+    def _record_frames(self, out: list[RxFrame], frames: list[DecodedFrame], now_ns: int, kstamp: int | None) -> None:
+        for frame in frames:
+            out.append(RxFrame(frame, now_ns, kstamp))
+            self._observe(frame, now_ns)
+
+    def _is_autopilot_heartbeat(self, f: DecodedFrame) -> bool:
+        return (
+            isinstance(f.telemetry, Heartbeat)
+            and f.compid == self.config.target_compid
+            and (not self.config.sysid or f.sysid == self.config.sysid)
+        )
+
+    def _lock_peer(self, source: Any, now_ns: int) -> None:
+        self._peer = source
+        self._peer_heard_ns = now_ns
+        self.link.set_peer(source)  # type: ignore[attr-defined]
 
     def _observe(self, frame: DecodedFrame, now_ns: int) -> None:
         tel = frame.telemetry
@@ -973,6 +1048,8 @@ class MavlinkAdapter:
             "rx_frames": self.decoder.counters["frames"],
             "rx_bad_data": self.decoder.counters["bad_data"],
             "rx_nonfinite": self.decoder.counters["nonfinite"],
+            "rx_implausible": self.decoder.counters["implausible"],
+            "rx_foreign_source": self.foreign_source_datagrams,
             "tx_bytes": self.tx_bytes,
             "tx_failed": self.tx_failed,
             "pending_commands": [mav_cmd_name(c) for c in self.pending],
