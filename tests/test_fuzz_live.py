@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import struct
 import time
 from collections import Counter
 
@@ -190,12 +191,34 @@ def test_plant_refuses_an_invalid_motor_command(values):
 # ----------------------------------------------------------------------------------------------- controller
 
 
+class SpoofedUdp:
+    """Sends UDP datagrams with a forged source address (raw socket, IP_HDRINCL; needs root): the attacker
+    on a shared network who pretends to be the vehicle. UDP checksum 0 (none) is legal on IPv4."""
+
+    def __init__(self, src: tuple[str, int]):
+        self.src = src
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_RAW, socket.IPPROTO_RAW)
+        self.sock.setsockopt(socket.IPPROTO_IP, socket.IP_HDRINCL, 1)
+
+    def sendto(self, data: bytes, dst: tuple[str, int]) -> None:
+        udp = struct.pack("!HHHH", self.src[1], dst[1], 8 + len(data), 0)
+        # version/IHL, TOS, total length, id, flags/fragment, TTL, protocol, checksum (kernel fills), src, dst
+        ip = struct.pack("!BBHHHBBH4s4s", 0x45, 0, 20 + len(udp) + len(data), 0, 0, 64, socket.IPPROTO_UDP, 0,
+                         socket.inet_aton(self.src[0]), socket.inet_aton(dst[0]))
+        self.sock.sendto(ip + udp + data, (dst[0], 0))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 @pytest.fixture(scope="module")
 def fuzzed_controller_flight(tmp_path_factory):
-    """One flight: SITL pushes to a listening controller (udpin), the fuzzer aims at the controller's port."""
+    """One flight: the SITL pushes to a listening controller (udpin). Phase 1 fuzzes the controller's port
+    from another address; phase 2 forges the SITL's own source address (raw socket) so the hostile frames
+    get past the adapter's peer lock into the decoder and the core."""
     log = tmp_path_factory.mktemp("fuzz") / "fuzzed.mcap"
     cport = free_udp_port()
-    duration = N_FRAMES / SEND_RATE + 4.0
+    duration = 2 * N_FRAMES / SEND_RATE + 5.0
     fuzz = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     fuzz.bind(("127.0.0.1", 0))
     fuzz.setblocking(False)
@@ -210,6 +233,7 @@ def fuzzed_controller_flight(tmp_path_factory):
             got_from_controller["datagrams"] += 1
             got_from_controller["bytes"] += len(data)
 
+    spoofed = sent_spoofed = None
     try:
         with (
             sitl(initial="hover", altitude=50, listen=f"udpout:127.0.0.1:{cport}") as plant,
@@ -220,31 +244,31 @@ def fuzzed_controller_flight(tmp_path_factory):
             t0 = time.monotonic()
             frames = hostile_frames(N_FRAMES, seed=22, trusted=(1, 1), foreign=(66, 66))
             sent = _send_paced(fuzz, ("127.0.0.1", cport), frames, SEND_RATE, drain_fuzz_socket)
+            try:
+                spoofed = SpoofedUdp(("127.0.0.1", plant.port))
+            except PermissionError:
+                spoofed = None
+            if spoofed is not None:
+                frames = hostile_frames(N_FRAMES, seed=23, trusted=(1, 1), foreign=(66, 66))
+                sent_spoofed = _send_paced(spoofed, ("127.0.0.1", cport), frames, SEND_RATE, drain_fuzz_socket)
             fuzz_s = time.monotonic() - t0
             rc = ctl.wait(timeout_s=duration + 60)
             drain_fuzz_socket()
-        alive_until_end = rc == 0
     finally:
         fuzz.close()
+        if spoofed is not None:
+            spoofed.close()
     flight = read_flight(log)
-    result = {
-        "rc": rc,
-        "alive": alive_until_end,
-        "stderr": ctl.stderr,
-        "stdout": ctl.stdout,
-        "sent": sent,
-        "fuzz_s": fuzz_s,
-        "flight": flight,
-        "plant": plant.stats(),
-        "got_from_controller": got_from_controller,
-    }
+    result = {"rc": rc, "stderr": ctl.stderr, "stdout": ctl.stdout, "sent": sent, "sent_spoofed": sent_spoofed,
+              "fuzz_s": fuzz_s, "flight": flight, "plant": plant.stats(), "got_from_controller": got_from_controller}
     last = flight.link_status[-1] if flight.link_status else {}
-    print(f"\ncontroller: {sum(sent.values())} hostile datagrams in {fuzz_s:.1f} s; rc {rc}")
+    print(f"\ncontroller: {sum(sent.values())} hostile datagrams from another address + "
+          f"{sum(sent_spoofed.values()) if sent_spoofed else 'no (no raw socket)'} with the vehicle's forged source "
+          f"address, in {fuzz_s:.1f} s; rc {rc}")
     print("controller rejections (last /link/status): "
-          + str({k: last.get(k) for k in ("rx_frames", "rx_bad_data", "rx_nonfinite", "core_rejected_frames",
-                                          "core_foreign_frames")}))
-    print(f"controller modes: {flight.modes}; plant counters {result['plant']}")
-    print(f"datagrams the controller sent to the fuzzer: {dict(got_from_controller)}")
+          + str({k: v for k, v in last.items() if k.startswith(("rx_", "core_"))}))
+    print(f"controller modes: {[(round(t, 3), m, why) for t, _, m, why in flight.modes]}")
+    print(f"plant counters {result['plant']}; datagrams the controller sent to the fuzzer: {dict(got_from_controller)}")
     return result
 
 
@@ -255,28 +279,24 @@ def test_controller_neither_crashes_nor_hangs_and_counts_rejections(fuzzed_contr
     assert "stopped by duration" in r["stdout"]
     assert not f.truncated
     last = f.link_status[-1]
-    assert last["rx_bad_data"] > N_FRAMES // 5
-    assert last["rx_nonfinite"] + last["core_rejected_frames"] > 0
-    assert last["core_foreign_frames"] > 0  # frames from 66/66 and from the companion's own ids were ignored
+    assert last["rx_foreign_source"] >= 0.9 * N_FRAMES  # phase 1: dropped by the peer lock, counted
+    if r["sent_spoofed"] is None:
+        pytest.skip("no raw socket (not root): the forged-source phase did not run")
+    assert last["rx_bad_data"] > N_FRAMES // 5  # phase 2: CRC, length, garbage ... rejected by the decoder
+    assert last["rx_nonfinite"] > 0 and last["rx_implausible"] > 0
+    assert last["core_foreign_frames"] > 0  # frames from 66/66 on the vehicle's address were ignored
 
 
-def test_no_nan_reaches_a_motor_command_or_the_controller_state(fuzzed_controller_flight):
+def test_no_invalid_value_reaches_a_motor_command_or_the_controller_state(fuzzed_controller_flight):
     f = fuzzed_controller_flight["flight"]
     assert len(f.motor_cmd) > 100
     assert np.all(np.isfinite(f.motor_cmd)) and np.all((f.motor_cmd >= 0) & (f.motor_cmd <= 1))
     assert np.all(np.isfinite(f.rates))
+    assert np.all(np.abs(f.rates) <= 35.0), np.max(np.abs(f.rates))  # nothing impossible was believed
 
 
-@pytest.mark.xfail(strict=True, reason="BUGS.md (hardening -> D2): _to_telemetry passes finite but impossible "
-                   "ATTITUDE/LOCAL_POSITION_NED values (roll 1e9 rad, z 3e38 m) to the controller")
-def test_spoofed_impossible_telemetry_never_reaches_the_controller(fuzzed_controller_flight):
-    f = fuzzed_controller_flight["flight"]
-    assert np.all(np.abs(f.rates) <= 35.0), np.max(np.abs(f.rates))
-
-
-@pytest.mark.xfail(strict=True, reason="BUGS.md (hardening -> D2): udpin adopts the source of any datagram as its "
-                   "peer, so the fuzzer receives the motor commands and the vehicle times out")
 def test_fuzz_datagrams_do_not_redirect_the_controllers_commands(fuzzed_controller_flight):
+    """Regression (found here): udpin used to adopt the source of any datagram as its peer."""
     r = fuzzed_controller_flight
     assert r["got_from_controller"]["datagrams"] == 0, dict(r["got_from_controller"])
     assert r["plant"].get("command_timeouts", 0) == 0
