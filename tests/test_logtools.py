@@ -206,3 +206,55 @@ def test_metrics_of_a_first_order_lag_match_the_known_answers(flight_log: Path, 
 def test_metrics_rejects_a_bad_min_step(flight_log: Path, capsys) -> None:
     code, _out, err = run(["metrics", str(flight_log), "--min-step", "-1"], capsys)
     assert code == 2 and "--min-step" in err
+
+
+@pytest.mark.parametrize("axis", ["roll", "yaw"])
+def test_metrics_of_a_logged_evaluation_run_agree_with_the_evaluation(tmp_path: Path, axis: str, capsys) -> None:
+    """Run one evaluation run (paper Table 1 scenario, noise 0.2), record every tick the supervisor saw and
+    decided to MCAP through the recorder, then `vtol-log metrics` must report the evaluation's numbers."""
+    from vtol_companion.control.types import Command
+    from vtol_companion.evaluation import runner
+    from vtol_companion.evaluation.scenarios import CampaignSettings, RunSpec, run_seed
+    from vtol_companion.recorder import FlightRecorder, payloads
+
+    settings = CampaignSettings()
+    spec = RunSpec(controller="mpc", axis=axis, scenario="table1", run_index=0,
+                   seed=run_seed(7, "table1", axis, 0), settings=settings)
+    _airframe, sup = runner._controllers(settings.airframe, settings.rate_hz, json.dumps(settings.controller_config,
+                                         sort_keys=True), spec.controller, settings.solver_time_limit)
+    seen: list[tuple] = []
+    original = sup.update
+
+    def recording_update(state, ref) -> Command:
+        cmd = original(state, ref)
+        seen.append((state, ref, cmd))
+        return cmd
+
+    sup.update = recording_update
+    try:
+        result = runner.run_one(spec)
+    finally:
+        del sup.update  # back to the class method (the supervisor is cached for other tests)
+    dt_ns = round(1e9 / settings.rate_hz)
+    rec = FlightRecorder(tmp_path / "eval.mcap", metadata={"airframe": {"name": settings.airframe}})
+    rec.start()
+    t0 = 1_700_000_000_000_000_000
+    for k, (state, ref, cmd) in enumerate(seen):
+        t = t0 + k * dt_ns
+        rec.record("/ctrl/state", payloads.state_payload(k, state), t, t)
+        rec.record("/ctrl/reference", payloads.reference_payload(k, ref), t, t)
+        rec.record("/ctrl/command", payloads.command_payload(k, cmd), t, t)
+    path = rec.close()
+
+    code, out, _ = run(["metrics", str(path), "--json"], capsys)
+    assert code == 0
+    steps = [s for s in json.loads(out)["steps"] if s["axis"] == axis and s["kind"] == "rate"]
+    assert len(steps) == 1
+    step = steps[0]
+    assert step["t_step_s"] == pytest.approx(0.1) and step["to"] == settings.step_radps
+    for key, value in result.metrics.items():
+        if value is None:
+            assert step[key] is None, key
+        else:  # same samples and definitions; the time axis differs by float rounding only (k*dt vs k*dt_ns/1e9)
+            assert step[key] == pytest.approx(value, abs=1e-12), key
+    assert result.metrics["settling_time_s"] is not None  # a real, settled response was compared
