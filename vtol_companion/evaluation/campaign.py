@@ -262,7 +262,7 @@ def format_table(summary: dict, campaign: Campaign, elapsed_s: float) -> str:
     lines.append("")
     lines.append(
         "t_set: 2 % settling time (s), mean over settled runs; uns. = runs not settled within the hold; viol = runs "
-        "with |roll|/|pitch| > 35 deg (+0.5 deg) or a rotor command out of range; fallb = MPC solves rejected; "
+        "with |roll|/|pitch| > 35 deg (+0.1 deg) or a rotor command out of range; fallb = MPC solves rejected; "
         "paper = Table 1; bound = time-optimal settling on the linear model; ratio = mean / bound."
     )
     return "\n".join(lines)

@@ -17,8 +17,8 @@ PAPER_TABLE1_S = {
     "mpc": {"roll": 0.09, "pitch": 0.20, "yaw": 0.05},
 }
 # Allowance on the attitude limit for what process noise alone explains (measured in docs/evaluation.md:
-# the noise-only attitude spread over a 2 s hold is well under 0.1 deg), plus the ADMM tolerance.
-ANGLE_MARGIN_RAD = math.radians(0.5)
+# the noise-only attitude spread over a 2.1 s run at noise 0.2 is at most 0.03 deg), plus the ADMM tolerance.
+ANGLE_MARGIN_RAD = math.radians(0.1)
 # A rotor command counts as out of range beyond this fraction of omega_max^2 past either end (ADMM
 # tolerance is 1e-3 of the range; LQR saturation asks for far more).
 COMMAND_MARGIN_FRAC = 0.005

@@ -1,0 +1,40 @@
+"""The solver benchmark runs end to end on a short horizon and reports every side it promises."""
+
+import argparse
+
+import pytest
+
+from vtol_companion.bench import bench_solver
+from vtol_companion.errors import ConfigError
+
+
+def _args(**kw):
+    base = dict(solver_horizons="5", solver_rate=250.0, solver_repeat=1, solver_tinympc="off")
+    base.update(kw)
+    return argparse.Namespace(**base)
+
+
+@pytest.mark.timeout(180)
+def test_bench_reports_mpc_naive_and_formulations():
+    res = bench_solver.run(_args())
+    h = res["horizons"]["5"]
+    for side in ("mpc", "mpc_no_shortcut", "naive_rebuild"):
+        assert h[side]["tick"]["n"] > 0 and h[side]["tick"]["p99_us"] >= h[side]["tick"]["p50_us"] > 0
+    assert h["mpc"]["not_solved"] == 0
+    assert 0 < h["mpc"]["osqp_fraction"] < 1  # the sequence has constrained and unconstrained ticks
+    assert h["mpc_no_shortcut"]["osqp_fraction"] == 1.0
+    assert h["tinympc"]["status"] == "unavailable" and "disabled" in h["tinympc"]["reason"]
+    assert set(res["formulations_at_H20"]) == {"prestabilised", "condensed", "sparse"}
+    text = bench_solver.format_text(res)
+    assert "naive_rebuild" in text and "tinympc" in text
+
+
+def test_missing_tinympc_interpreter_is_reported_not_raised(tmp_path):
+    out = bench_solver.time_tinympc(str(tmp_path / "no-python"), None, None, [], 5)
+    assert out["status"] == "unavailable" and "not found" in out["reason"]
+
+
+@pytest.mark.parametrize("kw", [dict(solver_horizons="ten"), dict(solver_horizons="0"), dict(solver_repeat=0)])
+def test_bad_options(kw):
+    with pytest.raises(ConfigError, match="--solver-"):
+        bench_solver.run(_args(**kw))
