@@ -298,3 +298,13 @@ def test_bad_config_field_one_line_exit_2(capsys, tmp_path):
     assert main(["run", "--connect", "udpout:127.0.0.1:9", "--config", str(cfg)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "loop.ratehz: is not a known field" in err[0], err
+
+
+def test_unwritable_record_path_one_line_exit_2(capsys, tmp_path):
+    from vtol_companion.cli import main
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    assert main(["run", "--connect", "udpout:127.0.0.1:9", "--record", str(blocker / "x.mcap")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot create the log directory" in err[0] and str(blocker) in err[0], err

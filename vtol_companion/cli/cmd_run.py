@@ -80,8 +80,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = session.run()
     finally:
+        rec_stats = session.recorder.stats() if session.recorder is not None else None
         final = session.close()
         for sig, handler in old.items():
             signal.signal(sig, handler)
     print(format_summary(result, final))
+    if rec_stats is not None:
+        line = f"recorder: {rec_stats.get('written', 0)} messages written, {rec_stats.get('dropped', 0)} dropped"
+        if rec_stats.get("error"):
+            line += f", FAILED: {rec_stats['error']}"
+        print(line)
     return 0

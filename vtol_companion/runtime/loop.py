@@ -168,6 +168,7 @@ class ControlLoop:
         self.rx_frames_total = 0  # frames handed to the core, in /mavlink/rx order
         self._outcomes: list[str] = []
         self._next_status_ns = 0
+        self.recorder_error = ""
 
     # ---- public ---------------------------------------------------------------------------------
     def stop(self, reason: str = "stop") -> None:
@@ -241,11 +242,21 @@ class ControlLoop:
                 )
         if self.rec is not None and log_now >= self._next_status_ns:
             self._next_status_ns = log_now + 1_000_000_000
+            self._check_recorder()
             status = self.adapter.status(log_now)
             status.update({f"core_{k}": v for k, v in self.core.counters.items()})
             status["deadline_misses"] = self.stats.deadline_misses
             self.rec.record("/link/status", status, log_now, log_now)
         return outs
+
+    def _check_recorder(self) -> None:
+        """Say once (and keep flying) when the recorder failed, e.g. disk full or an I/O error."""
+        if self.rec is None or self.recorder_error:
+            return
+        err = self.rec.stats().get("error") or ""
+        if err:
+            self.recorder_error = str(err)
+            self.on_event(f"warning: recorder failed ({err}); flying on without a log from here")
 
     def _prepare(self) -> bool:
         """Identify the vehicle, request streams, wait for ATTITUDE, arm. False if stopped meanwhile."""

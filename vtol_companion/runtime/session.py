@@ -16,7 +16,7 @@ from typing import Any
 
 from vtol_companion import __version__
 from vtol_companion.airframe import Airframe, load_airframe
-from vtol_companion.errors import ConfigError
+from vtol_companion.errors import ConfigError, LogError
 from vtol_companion.runtime.config import RunConfig
 from vtol_companion.runtime.core import ControlCore
 from vtol_companion.runtime.loop import ControlLoop, LoopSettings, RunResult
@@ -170,7 +170,12 @@ def open_session(
             from vtol_companion.recorder import FlightRecorder
 
             log_path = log_path_for(cfg)
-            log_path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                log_path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise LogError(
+                    f"recorder: cannot create the log directory {log_path.parent} ({exc.strerror or exc})"
+                ) from None
             recorder = FlightRecorder(
                 log_path,
                 metadata=run_metadata(cfg, airframe),
