@@ -92,16 +92,27 @@ def plot_flight(flight: Flight, out: Path, title: str | None = None) -> Path:
     ax_att.legend(ncol=3, fontsize=8, loc="upper right")
     ax_att.grid(alpha=0.3)
 
-    solve = flight.table(TOPIC_SOLVE)
-    if len(solve):
-        t_sv = flight.t_s(TOPIC_SOLVE)
-        ms = solve.number("solve_time_s") * 1e3
-        ctrls = solve.text("controller") if solve.has("controller") else [""] * len(solve)
-        for ctrl in sorted(set(ctrls)):
-            idx = np.array([i for i, c in enumerate(ctrls) if c == ctrl])
-            ax_solve.plot(t_sv[idx], ms[idx], ".", ms=2, color=_MODE_COLOURS.get(ctrl), label=ctrl or "solve")
+    if len(cmd) and cmd.has("mpc_solve_time_s"):
+        # The MPC's own solve every tick (also while the LQR flew); failed solves (time-outs) in red.
+        t_cmd = flight.t_s(TOPIC_COMMAND)
+        ms = cmd.number("mpc_solve_time_s") * 1e3
+        ok = np.array([s == "solved" for s in cmd.text("mpc_status")])
+        ax_solve.plot(t_cmd[ok], ms[ok], ".", ms=2, color=_MODE_COLOURS["mpc"], label="MPC solve")
+        if (~ok).any():
+            ax_solve.plot(t_cmd[~ok], ms[~ok], "x", ms=4, color="tab:red", label="MPC solve failed")
         ax_solve.legend(fontsize=8, loc="upper right")
+    else:
+        solve = flight.table(TOPIC_SOLVE)
+        if len(solve):
+            t_sv = flight.t_s(TOPIC_SOLVE)
+            ms = solve.number("solve_time_s") * 1e3
+            ctrls = solve.text("controller") if solve.has("controller") else [""] * len(solve)
+            for ctrl in sorted(set(ctrls)):
+                idx = np.array([i for i, c in enumerate(ctrls) if c == ctrl])
+                ax_solve.plot(t_sv[idx], ms[idx], ".", ms=2, color=_MODE_COLOURS.get(ctrl), label=ctrl or "solve")
+            ax_solve.legend(fontsize=8, loc="upper right")
     ax_solve.set_ylabel("solve [ms]")
+    ax_solve.set_yscale("symlog", linthresh=0.1)  # sub-ms solves and multi-ms stalls on one axis
     ax_solve.grid(alpha=0.3)
 
     segs = _mode_segments(flight)
