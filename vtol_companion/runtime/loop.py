@@ -279,7 +279,7 @@ class ControlLoop:
                 elif waited > self.s.connect_timeout_ns:
                     raise LinkError(
                         f"{self.adapter.link.url}: no HEARTBEAT from an autopilot (compid "
-                        f"{self.adapter.config.target_compid}) within {self.s.connect_timeout_ns / 1e9:.0f} s"
+                        f"{self.adapter.config.target_compid}) within {self.s.connect_timeout_ns / 1e9:g} s"
                     )
             elif phase == "streams":
                 has_att = any(
@@ -291,7 +291,7 @@ class ControlLoop:
                 elif now - t_phase > self.s.connect_timeout_ns:
                     raise LinkError(
                         f"{self.adapter.link.url}: no ATTITUDE from sysid {self.adapter.vehicle_sysid} within "
-                        f"{self.s.connect_timeout_ns / 1e9:.0f} s of requesting it"
+                        f"{self.s.connect_timeout_ns / 1e9:g} s of requesting it"
                     )
                 for o in outs:
                     if o.command == MAV_CMD_SET_MESSAGE_INTERVAL and not o.accepted:
