@@ -86,6 +86,11 @@ def test_summary_and_plot_on_the_real_flight(sitl_flight: Path, tmp_path: Path, 
     assert s["topics"]["/ctrl/loop"]["count"] == ticks == s["loop"]["ticks"]
     assert s["topics"]["/mavlink/1/1/ATTITUDE"]["count"] > 0.5 * ticks
     assert s["modes"]["switches"][0]["mode"] == "mpc" and s["recorder"]["dropped"] == 0
+    assert main(["metrics", str(sitl_flight), "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    rate_steps = [(x["axis"], x["to"]) for x in m["steps"] if x["kind"] == "rate"]
+    assert rate_steps == [("roll", 0.5), ("roll", 0.0), ("pitch", 0.5), ("pitch", 0.0)]
+    assert m["mpc"]["ticks"] > 0.5 * ticks and m["constraints"]["motor_cmd_out_of_range"] == 0
     png = tmp_path / "flight.png"
     assert main(["plot", str(sitl_flight), "-o", str(png)]) == 0
     assert png.read_bytes()[:4] == b"\x89PNG"

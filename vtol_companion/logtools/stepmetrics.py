@@ -125,6 +125,27 @@ def constraint_section(flight: Flight) -> dict[str, Any]:
     return out
 
 
+def mpc_stats(flight: Flight) -> dict[str, Any] | None:
+    """The MPC's own outcome every tick it ran (from /ctrl/command, also while the LQR flew)."""
+    cmd = flight.table(TOPIC_COMMAND)
+    if not len(cmd) or not cmd.has("mpc_status"):
+        return None
+    idx = [i for i, r in enumerate(cmd.rows) if "mpc_status" in r]
+    status = [cmd.rows[i]["mpc_status"] for i in idx]
+    iters = cmd.number("mpc_iterations")[idx]
+    times_us = cmd.number("mpc_solve_time_s")[idx] * 1e6
+    osqp = iters > 0  # the rest took the exact unconstrained shortcut (no QP solve)
+    return {
+        "ticks": len(idx),
+        "osqp_solves": int(osqp.sum()),
+        "shortcut_solves": int((~osqp).sum()),
+        "not_solved": int(sum(1 for x in status if x != "solved")),
+        "statuses": {x: status.count(x) for x in sorted(set(status))},
+        "osqp_solve_time_us": percentiles(times_us[osqp]),
+        "osqp_iterations": percentiles(iters[osqp]),
+    }
+
+
 def solve_stats(flight: Flight) -> dict[str, Any]:
     solve = flight.table(TOPIC_SOLVE)
     if not len(solve):
@@ -155,6 +176,7 @@ def flight_metrics(flight: Flight, min_step: float = 0.05) -> dict[str, Any]:
         "steps": step_results(flight, min_step),
         "constraints": constraint_section(flight),
         "solve": solve_stats(flight),
+        "mpc": mpc_stats(flight),
     }
 
 
@@ -190,8 +212,18 @@ def format_metrics(r: dict[str, Any]) -> str:
         lines.append(f"  motor commands: {c['motor_cmd_out_of_range']} out of [0, 1], {c['motor_cmd_nonfinite']} "
                      f"non-finite, {c['motor_saturated_ticks']} ticks with a rotor at a limit, guard clamped "
                      f"{c['guard_clamped_ticks']} ticks")
+    mpc = r.get("mpc")
+    if mpc:
+        t = mpc["osqp_solve_time_us"]
+        lines.append("")
+        lines.append(f"MPC (its own outcome, every tick it ran): {mpc['ticks']} ticks, {mpc['osqp_solves']} OSQP "
+                     f"solves, {mpc['shortcut_solves']} unconstrained shortcuts, {mpc['not_solved']} not solved "
+                     f"({', '.join(f'{k} x{v}' for k, v in mpc['statuses'].items())})")
+        lines.append(f"  OSQP solve time p50 {_f(t['p50'], 1, 1)} us, p99 {_f(t['p99'], 1, 1)} us, "
+                     f"max {_f(t['max'], 1, 1)} us")
     if r["solve"]:
         lines.append("")
+        lines.append("/ctrl/solve (the solve of the controller that flew; 'controller' names the configured primary):")
         for ctrl, s in r["solve"].items():
             t = s["solve_time_us"]
             lines.append(f"solve {ctrl}: {s['solves']} solves, {s['not_ok']} not solved "
