@@ -194,3 +194,29 @@ def test_metrics_from_the_log_agree_with_the_metrics_of_the_flight_in_memory(tmp
     for key, value in expected.items():
         assert step[key] == value, key  # identical: same samples, same definitions
     assert expected["rise_time_s"] is not None  # the flight really responded
+
+
+def test_replay_is_identical_through_many_live_solver_time_outs(tmp_path: Path) -> None:
+    """A run whose OSQP time limit is a few percent of the period: most constrained solves are cut off by the
+    wall clock at a machine-dependent iteration. Replay must still give identical commands (it reruns each
+    such solve to the live iterate from the recorded iteration count)."""
+    from dataclasses import replace
+
+    from vtol_companion.runtime.config import load_config
+
+    base = load_config()
+    cfg = tmp_path / "tight.toml"
+    cfg.write_text(replace(base, controller=replace(base.controller, time_limit_fraction=0.03)).to_toml())
+    path = tmp_path / "timeouts.mcap"
+    with start_sitl(initial="hover", altitude=10, seed=3, noise=0.2) as (port, _proc):
+        res = subprocess.run(
+            [sys.executable, "-c", _RUN_CLI, "run", "--connect", f"udpout:127.0.0.1:{port}", "--config", str(cfg),
+             "--reference", "roll_rate=1.5@0.3,roll_rate=0@0.9,pitch_rate=-1.5@1.0,pitch_rate=0@1.5",
+             "--duration", "1.8", "--record", str(path), "--quiet"],
+            capture_output=True, text=True, timeout=90,
+        )
+    assert res.returncode == 0, res.stderr[-2000:]
+    r = replay_log(open_log(path))
+    assert r["live_clock_dependent_outcomes"] >= 5, r  # the machinery was exercised
+    assert r["reproduced_by_iteration_count"] == r["live_clock_dependent_outcomes"]
+    assert r["max_abs_diff"] == 0.0 and r["mode_mismatches"] == 0 and r["identical"], r
