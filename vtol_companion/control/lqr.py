@@ -153,5 +153,5 @@ class LqrController:
                 y = self.model.C @ x_s + self.model.D @ u_s
                 self._z += self.model.dt_s * (y[: self.design.n_integral] - r_dev[: self.design.n_integral])
         u = self.model.u_physical(u_s)
-        finite = bool(np.all(np.isfinite(u)))
+        finite = bool(np.isfinite(u).all())
         return SolveResult(u_radps2=u, ok=finite, status="solved" if finite else "nonfinite")

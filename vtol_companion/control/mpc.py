@@ -500,7 +500,7 @@ class MpcController:
         ``fault`` (from a FaultInjector) makes this solve fail in a chosen way: ``exception`` raises
         :class:`InjectedFaultError` from inside the solve path; the others corrupt the outcome as OSQP would.
         """
-        if not (np.all(np.isfinite(x_s)) and np.all(np.isfinite(r_dev))):
+        if not (np.isfinite(x_s).all() and np.isfinite(r_dev).all()):
             return SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="nonfinite_input")
         qp = self.qp
         bx = qp.lu_x @ x_s + qp.lu_r @ r_dev
@@ -513,7 +513,7 @@ class MpcController:
         if self.shortcut:
             z_star = self.unconstrained(x_s, r_dev)
             az = qp.A @ z_star
-            if np.all(az >= self._l - _FEAS_TOL) and np.all(az <= self._u + _FEAS_TOL):
+            if (az >= self._l - _FEAS_TOL).all() and (az <= self._u + _FEAS_TOL).all():
                 z, status = z_star, "solved"
                 self.shortcut_solves += 1
                 self._warm_from_shortcut = z_star
@@ -538,11 +538,11 @@ class MpcController:
         elif fault == "nonfinite":
             z = np.full_like(z, np.nan)
         u = self.model.u_physical(z[qp.u_first] + qp.u0_x @ x_s + qp.u0_r @ r_dev)
-        finite = bool(np.all(np.isfinite(u)))
+        finite = bool(np.isfinite(u).all())
         if status == "solved" and not finite:
             status = "nonfinite"
         slack = z[qp.slack]
-        slack_max = float(np.max(slack)) if slack.size and np.all(np.isfinite(slack)) else float("nan")
+        slack_max = float(slack.max()) if slack.size and np.isfinite(slack).all() else float("nan")
         return SolveResult(
             u_radps2=u,
             ok=status == "solved" and finite,

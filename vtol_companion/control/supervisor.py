@@ -153,7 +153,7 @@ class Supervisor:
             except Exception as exc:  # anything at all: fall back in this tick
                 self.last_exception = f"mpc: {exc!r}"
                 mpc_res = SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="exception")
-            good = mpc_res.ok and bool(np.all(np.isfinite(mpc_res.u_radps2)))
+            good = mpc_res.ok and bool(np.isfinite(mpc_res.u_radps2).all())
             if fault is not None:
                 extra["fault"] = fault
             if good:
@@ -174,7 +174,7 @@ class Supervisor:
                 reason = f"mpc:{mpc_res.status}" if not good else f"recovering:{self._good_streak}"
             chosen = mpc_res if self._mode == "mpc" else lqr_res
             extra["mpc"] = mpc_res
-        if not np.all(np.isfinite(chosen.u_radps2)):
+        if not np.isfinite(chosen.u_radps2).all():
             return self._failsafe(f"failsafe:{self._mode}_nonfinite", chosen)
         return self._guard(chosen, self._mode, reason, extra)
 
@@ -188,7 +188,7 @@ class Supervisor:
     def _guard(self, res: SolveResult, mode: str, reason: str, extra: dict) -> Command:
         u = np.asarray(res.u_radps2, float)
         u_c = np.clip(u, 0.0, self.u_max_radps2)
-        clamped = bool(np.any(u_c != u))
+        clamped = bool((u_c != u).any())
         if clamped:
             self.counters["clamped"] += 1
         self.counters[f"mode:{mode}"] += 1
