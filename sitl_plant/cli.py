@@ -73,6 +73,18 @@ def build_parser() -> argparse.ArgumentParser:
         default="any",
         help="which motor-command messages are accepted (default: all three)",
     )
+    p.add_argument(
+        "--signing-key",
+        default="",
+        metavar="FILE",
+        help="MAVLink 2 signing key file (32 bytes, mode 0600): sign everything, obey only signed frames",
+    )
+    p.add_argument(
+        "--allow",
+        default="",
+        metavar="SYS:COMP[,..]",
+        help="only these senders may command (arm, motors, message intervals); * is a wildcard, e.g. 255:*",
+    )
     p.add_argument("--quiet", action="store_true", help="no status lines on stderr")
     return p
 
@@ -113,6 +125,10 @@ def _run(args: argparse.Namespace) -> int:
         disturbances=args.disturbance,
         linear_drag=args.linear_drag,
     )
+    from vtol_companion.security import AllowList, load_signing_key
+
+    signing_key = load_signing_key(args.signing_key) if args.signing_key else None
+    allow = AllowList.parse(args.allow) if args.allow else None
     config = ServerConfig(
         endpoint=endpoint,
         lockstep=args.lockstep,
@@ -121,6 +137,8 @@ def _run(args: argparse.Namespace) -> int:
         initial=args.initial,
         altitude_m=args.altitude,
         profile=args.profile,
+        signing_key=signing_key,
+        allow=allow,
     )
     log = debug_log(args.quiet)
     server = SitlServer(airframe, plant_config, config, log=log)
@@ -134,11 +152,15 @@ def _run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop)
     host, port = server.local_address
     extra = f" udpout={endpoint.host}:{endpoint.port}" if endpoint.mode == "udpout" else ""
+    if signing_key is not None:
+        extra += f" signing={signing_key.fingerprint_short}"  # the fingerprint only, never the key
+    if allow is not None:
+        extra += f" allow={allow}"
     mode = "lockstep" if args.lockstep else "realtime"
     print(f"{PROG}: listening on udpin:{host}:{port} seed={args.seed}{extra}", flush=True)
     log(f"airframe={airframe.name} physics={args.physics_rate:g}Hz mode={mode} initial={args.initial}")
     server.run(lambda: stopping["flag"])
-    stats = server.face.stats.as_dict()
+    stats = server.face.stats.as_dict() | server.face.security_stats()
     log("stopped: " + " ".join(f"{k}={v}" for k, v in stats.items()) + f" sim_t={server.plant.t_ns / 1e9:.3f}s")
     return 0
 

@@ -27,6 +27,14 @@ import numpy as np
 from sitl_plant.dynamics import Measurement, Plant
 from vtol_companion.airframe import Airframe
 from vtol_companion.errors import ConfigError, LinkError
+from vtol_companion.security import (
+    PX4_UNSIGNED_ALLOWED_MSG_IDS,
+    AllowList,
+    SignatureVerifier,
+    SigningKey,
+    install_signing,
+    signing_stats,
+)
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 framing
 from pymavlink.dialects.v20 import common as mavlink
@@ -187,6 +195,10 @@ class TorqueMixer:
 
 # -- the face ----------------------------------------------------------------------------------------------
 
+# What --allow restricts: everything that changes the vehicle. Telemetry requests ride on COMMAND_LONG too, so
+# a sender outside the list gets the default streams but cannot change them (nor arm, nor drive the motors).
+_COMMAND_TYPES = frozenset({"HIL_ACTUATOR_CONTROLS", "SET_ACTUATOR_CONTROL_TARGET", "COMMAND_LONG", "COMMAND_INT"})
+
 
 @dataclass
 class FaceStats:
@@ -203,6 +215,8 @@ class FaceStats:
     command_timeouts: int = 0
     commands_long: int = 0
     clients_learned: int = 0
+    not_allowed: int = 0  # a command from a sender outside --allow (ignored, not answered)
+    signature_rejected: int = 0  # --signing-key: unsigned (and not exempt), wrongly signed or replayed frames
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -235,6 +249,8 @@ class MavlinkFace:
         wall_clock_ns: Callable[[], int] = time.monotonic_ns,
         on_arm: Callable[[bool], None] | None = None,
         log: Callable[[str], None] | None = None,
+        signing_key: SigningKey | None = None,
+        allow: AllowList | None = None,
     ) -> None:
         if profile not in PROFILES:
             raise ConfigError(f"--profile {profile!r}: must be one of {', '.join(PROFILES)}")
@@ -258,6 +274,15 @@ class MavlinkFace:
         self.timed_out = False
         self._mav = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
         self._mav.robust_parsing = True
+        # Signing (docs/signing.md): everything sent is signed; only correctly signed, fresh frames are
+        # decoded, except PX4's always-unsigned messages (HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE, COLLISION).
+        self.signing_key = signing_key
+        self.verifier: SignatureVerifier | None = None
+        if signing_key is not None:
+            self.verifier = install_signing(
+                self._mav, signing_key, allowed_unsigned_msg_ids=PX4_UNSIGNED_ALLOWED_MSG_IDS
+            )
+        self.allow = allow  # None: every sender may command (the default, as an unsigned PX4 link)
         self._clients: dict[tuple[str, int], _Client] = {}
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -411,7 +436,12 @@ class MavlinkFace:
                 continue
             try:
                 msg = self._mav.decode(bytearray(frame))
-            except Exception:
+            except Exception as exc:
+                if self.verifier is not None and "signature" in str(exc):
+                    # the CRC was good (pymavlink checks it first), so the frame boundary is right: skip it whole
+                    self.stats.signature_rejected += 1
+                    i += length
+                    continue
                 # bad CRC or payload: skip one byte and look for the next frame start
                 self.stats.bad_frames += 1
                 i += 1
@@ -426,6 +456,14 @@ class MavlinkFace:
 
     def _handle(self, msg, client: _Client) -> bool:
         mtype = msg.get_type()
+        if (
+            self.allow is not None
+            and mtype in _COMMAND_TYPES
+            and not self.allow.permits(msg.get_srcSystem(), msg.get_srcComponent())
+        ):
+            # not ours to obey: no effect, no ACK (an ACK would only tell a stranger we listen), counted
+            self.stats.not_allowed += 1
+            return False
         if mtype == "HIL_ACTUATOR_CONTROLS":
             if self.profile not in ("any", "hil"):
                 return False
@@ -752,9 +790,16 @@ class MavlinkFace:
             drop = u16(10000 * st.bad_frames / max(1, st.frames + st.bad_frames))
             return R.MAVLink_sys_status_message(
                 sensors, sensors, sensors, 0, 12600, -1, -1, drop,
-                u16(st.bad_frames), u16(st.ignored_disarmed), u16(st.command_timeouts), u16(st.bad_motor_commands), 0,
+                u16(st.bad_frames), u16(st.ignored_disarmed), u16(st.command_timeouts), u16(st.bad_motor_commands),
+                u16(st.signature_rejected + st.not_allowed),
             )  # fmt: skip
         raise KeyError(name)  # pragma: no cover - STREAMS and _build list the same names
+
+    def security_stats(self) -> dict[str, int]:
+        """Signing counters (empty without --signing-key): signed_ok, bad_signature, replayed, stale, ..."""
+        if self.verifier is None:
+            return {}
+        return signing_stats(self._mav, self.verifier)
 
     def actuator_outputs_us(self) -> list[float]:
         """PX4-style PWM: 900 us disarmed, 1000 + 1000 c armed (c = 0 is idle); 32 entries."""

@@ -25,6 +25,7 @@ from sitl_plant.dynamics import Plant, PlantConfig
 from sitl_plant.mavlink_face import Endpoint, MavlinkFace
 from vtol_companion.airframe import Airframe
 from vtol_companion.errors import ConfigError
+from vtol_companion.security import AllowList, SigningKey
 
 _IDLE_WAIT_S = 0.05  # longest select() sleep: bounds the reaction time to a stop request
 _MAX_CATCH_UP_NS = 100_000_000  # after a longer stall of this process, telemetry resynchronises (drops)
@@ -39,6 +40,8 @@ class ServerConfig:
     initial: str = "ground"
     altitude_m: float = 10.0
     profile: str = "any"
+    signing_key: SigningKey | None = None  # docs/signing.md
+    allow: AllowList | None = None  # who may command; None: everyone
 
     def __post_init__(self) -> None:
         if self.initial not in ("ground", "hover"):
@@ -81,6 +84,8 @@ class SitlServer:
             wall_clock_ns=wall_clock_ns,
             on_arm=self._on_arm,
             log=log,
+            signing_key=config.signing_key,
+            allow=config.allow,
         )
 
     @property
