@@ -300,4 +300,10 @@ def test_fuzz_datagrams_do_not_redirect_the_controllers_commands(fuzzed_controll
     """Regression (found here): udpin used to adopt the source of any datagram as its peer."""
     r = fuzzed_controller_flight
     assert r["got_from_controller"]["datagrams"] == 0, dict(r["got_from_controller"])
-    assert r["plant"].get("command_timeouts", 0) == 0
+
+
+def test_the_vehicle_keeps_getting_commands_during_the_flood(fuzzed_controller_flight):
+    """At CI scale (3,000 + 3,000 datagrams at 3 kHz) the loop keeps up. The 100,000 run does not: see
+    docs/safety.md (decoding a sustained forged-source flood costs more CPU than a 2-core machine has)."""
+    r = fuzzed_controller_flight
+    assert r["plant"].get("command_timeouts", 0) == 0, r["plant"]
