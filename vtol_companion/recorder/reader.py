@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.exceptions import McapError
+from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
@@ -170,7 +170,14 @@ class LogReader:
 
     def _stopped(self, exc: BaseException, offset: int) -> str:
         """Handle a stream error: a cut-off tail of an unfinished file, or corruption of a finished one."""
-        what = f"{type(exc).__name__}: {exc}".rstrip(": ")
+        if isinstance(exc, EndOfFile):
+            what = "the file ends (cut at or inside its last record)"
+        elif isinstance(exc, struct.error):
+            what = "the file ends inside a record"
+        elif isinstance(exc, _ZstdError):
+            what = f"a compressed chunk is cut off or damaged ({exc})"
+        else:
+            what = f"{type(exc).__name__}: {exc}".rstrip(": ")
         if self._has_footer:
             raise LogError(f"{self.path}: corrupt MCAP file (error at byte ~{offset}: {what})") from exc
         return what
