@@ -216,3 +216,33 @@ def test_silent_vehicle_times_out_with_a_clear_error(f450, model):
     veh = FakeVehicle(clock, heartbeat=False)
     with pytest.raises(LinkError, match="no HEARTBEAT from an autopilot"):
         make_loop(f450, model, clock, veh, connect_timeout_ns=2_000_000_000).run()
+
+
+class ExplodingController:
+    """A controller double that works for ``good`` ticks and then raises (a bug in the core's path)."""
+
+    def __init__(self, inner, good: int) -> None:
+        self.inner, self.good, self.calls = inner, good, 0
+
+    def update(self, state, ref):
+        self.calls += 1
+        if self.calls > self.good:
+            raise ZeroDivisionError("boom")
+        return self.inner.update(state, ref)
+
+
+def test_a_raising_core_gets_the_hover_command_then_ends_the_run(f450, model):
+    clock = FakeClock()
+    veh = FakeVehicle(clock)
+    ctrl = ExplodingController(build_controllers(f450, RATE, primary="lqr", model=model), good=25)
+    core = ControlCore(f450, RATE, ctrl, ReferenceSchedule.from_spec(""))
+    adapter = MavlinkAdapter(veh, f450, AdapterConfig(sysid=0, rate_hz=RATE, extra_streams_hz={}))
+    events: list[str] = []
+    s = LoopSettings(rate_hz=RATE, duration_ns=0, core_error_hold_ns=200_000_000)
+    res = ControlLoop(core, adapter, s, clock=clock, on_event=events.append).run()
+    assert res.stopped_by == "core_error"
+    assert res.stats.core_errors == res.stats.ticks - 25 and 50 <= res.stats.core_errors <= 52
+    c_hover = f450.hover_omega_radps / f450.omega_max_radps
+    assert veh.motor_cmds[30][1] == pytest.approx([c_hover] * 4, abs=1e-6)  # never left uncommanded
+    assert sum("control core raised ZeroDivisionError: boom" in e for e in events) == 1
+    assert veh.commands[-1] == (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)

@@ -184,6 +184,34 @@ class ControlCore:
         solve = SolveResult(u_radps2=u.copy(), ok=False, status="not_run")
         return Command(u_radps2=u.copy(), motor_cmd_norm=c, mode=mode, reason=reason, solve=solve)
 
+    def fault_tick(self, tick_ns: int, error: str) -> TickOutput:
+        """The output for a tick whose normal path raised (a bug, never expected): the level hover command
+        of the failsafe, recorded with the error as the reason, so the vehicle is never left uncommanded."""
+        cmd = self._fixed_command(self._u_hover, MODE_FAILSAFE, f"core_error: {error}"[:200])
+        self.estimator.update(cmd.u_radps2)
+        self._last_u = cmd.u_radps2.copy()
+        self._last_tick_ns = tick_ns
+        previous, changed = self.mode, self.mode != MODE_FAILSAFE
+        self.mode = MODE_FAILSAFE
+        k = self.tick_index
+        records: list[tuple[str, dict]] = [("/ctrl/command", payloads.command_payload(k, cmd))]
+        if changed:
+            records.append(("/ctrl/mode", payloads.mode_payload(k, cmd.mode, previous, cmd.reason)))
+        return TickOutput(
+            tick=k,
+            tick_ns=tick_ns,
+            motor_cmd_norm=np.asarray(cmd.motor_cmd_norm, dtype=float),
+            command=cmd,
+            state=None,
+            reference=Reference(),
+            mode=cmd.mode,
+            reason=cmd.reason,
+            mode_changed=changed,
+            request_disarm=False,
+            attitude_fresh=False,
+            records=tuple(records),
+        )
+
     def tick(self, tick_ns: int, telemetry: Iterable[Any] = ()) -> TickOutput:
         """One control period. ``telemetry``: DecodedFrames (or bare Attitude/LocalPosition values)."""
         self.tick_index += 1

@@ -86,6 +86,7 @@ class LoopSettings:
     arm: bool = True
     connect_timeout_ns: int = 10_000_000_000
     disarm_timeout_ns: int = 2_000_000_000
+    core_error_hold_ns: int = 2_000_000_000  # a core that keeps raising this long ends the run (then disarm)
 
     @property
     def period_ns(self) -> int:
@@ -106,6 +107,7 @@ class LoopStats:
     deadline_misses: int = 0
     skipped_ticks: int = 0
     motor_commands: int = 0
+    core_errors: int = 0
     modes: dict[str, int] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
@@ -117,6 +119,7 @@ class LoopStats:
             "motor_commands": self.motor_commands,
             "deadline_misses": self.deadline_misses,
             "skipped_ticks": self.skipped_ticks,
+            "core_errors": self.core_errors,
             "miss_fraction": self.deadline_misses / self.ticks if self.ticks else 0.0,
             "jitter_abs_p50_us": pct([abs(j) for j in self.jitter_ns], 50) / 1e3,
             "jitter_abs_p99_us": pct([abs(j) for j in self.jitter_ns], 99) / 1e3,
@@ -169,6 +172,7 @@ class ControlLoop:
         self._outcomes: list[str] = []
         self._next_status_ns = 0
         self.recorder_error = ""
+        self._core_error_since: int | None = None
 
     # ---- public ---------------------------------------------------------------------------------
     def stop(self, reason: str = "stop") -> None:
@@ -345,7 +349,17 @@ class ControlLoop:
             self._pending = []
             self.rx_frames_total += len(batch)
             tick_log_ns = self.log_ns(deadline)
-            out = self.core.tick(tick_log_ns, [rx.frame for rx in batch])
+            try:
+                out = self.core.tick(tick_log_ns, [rx.frame for rx in batch])
+                self._core_error_since = None
+            except Exception as exc:  # a bug in the core must not leave the vehicle without commands
+                out = self.core.fault_tick(tick_log_ns, f"{type(exc).__name__}: {exc}")
+                st.core_errors += 1
+                if self._core_error_since is None:
+                    self._core_error_since = deadline
+                    self.on_event(f"error: control core raised {type(exc).__name__}: {exc}; level hover command")
+                elif deadline - self._core_error_since > self.s.core_error_hold_ns:
+                    self.stop("core_error")
             armed = self.adapter.vehicle_heartbeat.armed if self.adapter.vehicle_heartbeat else True
             self.adapter.send_motor_command(out.motor_cmd_norm, tick_log_ns, armed=armed or not self.s.arm)
             sent = clock.monotonic_ns()

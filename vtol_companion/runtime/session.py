@@ -194,6 +194,7 @@ def open_session(
         duration_ns=round(cfg.run.duration_s * 1e9),
         arm=cfg.link.arm,
         connect_timeout_ns=round(cfg.link.connect_timeout_s * 1e9),
+        core_error_hold_ns=round(cfg.failsafe.hold_s * 1e9),
     )
     loop = ControlLoop(core, adapter, settings, recorder=recorder, keep_ticks=keep_ticks, on_event=on_event)
     return Session(cfg, airframe, core, adapter, loop, recorder, log_path)
