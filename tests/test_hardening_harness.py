@@ -117,6 +117,7 @@ class Sitl:
     proc: subprocess.Popen
     port: int
     stderr_path: Path
+    ready_line: str = ""
 
     def stats(self) -> dict[str, float]:
         """The counters of the ``vtol-sitl: stopped: k=v ...`` line (after it exited; needs quiet=False)."""
@@ -143,7 +144,7 @@ def sitl(ready_timeout_s: float = 30.0, **opts) -> Iterator[Sitl]:
         m = READY_RE.match(line)
         if not m:
             raise RuntimeError(f"vtol-sitl did not start: {line!r} {err_path.read_text()[-2000:]}")
-        yield Sitl(proc, int(m.group(2)), err_path)
+        yield Sitl(proc, int(m.group(2)), err_path, line)
     finally:
         reap(proc)
         proc.stdout.close()
