@@ -850,7 +850,7 @@ class MavlinkAdapter:
     def _record_frames(self, out: list[RxFrame], frames: list[DecodedFrame], now_ns: int, kstamp: int | None) -> None:
         for frame in frames:
             out.append(RxFrame(frame, now_ns, kstamp))
-            self._observe(frame, now_ns)
+            self._observe(frame, now_ns, kstamp)
 
     def _is_autopilot_heartbeat(self, f: DecodedFrame) -> bool:
         return (
@@ -864,7 +864,7 @@ class MavlinkAdapter:
         self._peer_heard_ns = now_ns
         self.link.set_peer(source)  # type: ignore[attr-defined]
 
-    def _observe(self, frame: DecodedFrame, now_ns: int) -> None:
+    def _observe(self, frame: DecodedFrame, now_ns: int, kernel_rx_ns: int | None = None) -> None:
         tel = frame.telemetry
         if isinstance(tel, Heartbeat):
             self._adopt_vehicle(frame, now_ns)
@@ -886,7 +886,10 @@ class MavlinkAdapter:
             if tel.tc1 == 0 and self.encoder is not None:  # the vehicle asks: answer with our time
                 self._send_raw("TIMESYNC", self.encoder.timesync(now_ns, tel.ts1))
             elif tel.ts1 in self._timesync_sent:
-                self.link_latency_ns = (now_ns - tel.ts1) // 2
+                # The kernel's receive stamp (UDP) is when the reply arrived; the drain can be up to a tick
+                # later. Both it and ts1 are Unix-epoch ns (the log epoch is anchored to it once).
+                arrived = kernel_rx_ns if kernel_rx_ns is not None and kernel_rx_ns >= tel.ts1 else now_ns
+                self.link_latency_ns = (arrived - tel.ts1) // 2
                 self._timesync_sent.remove(tel.ts1)
         elif isinstance(tel, StatusText):
             self.status_texts.append(tel)
