@@ -10,6 +10,7 @@ from vtol_companion.control.config import FORMULATIONS, ControllerConfig
 from vtol_companion.control.factory import build_rate_model
 from vtol_companion.control.lqr import LqrController
 from vtol_companion.control.mpc import InjectedFaultError, MpcController
+from vtol_companion.evaluation.scenarios import COMMAND_MARGIN_FRAC
 
 RATE_HZ = 250.0
 # Tight tolerances and polishing: the comparison is about the QP's construction, not ADMM accuracy.
@@ -89,7 +90,8 @@ def test_attitude_limit_and_rotor_range_hold_on_the_linear_model(model, formulat
     a_max = model.attitude_max_rad
     assert np.max(np.abs(angles)) <= a_max + np.radians(0.5)
     assert np.max(np.abs(angles[:, 0])) > a_max - np.radians(1.0)  # it did reach the limit (the test bites)
-    tol = 2 * cfg.osqp_eps_abs * model.u_scale  # ADMM tolerance, scaled back to (rad/s)^2
+    # ADMM's tolerance (eps_abs + eps_rel * |Az|) allows small excursions; the evaluation's margin (0.5 %)
+    tol = COMMAND_MARGIN_FRAC * model.u_scale
     assert us.min() >= -tol and us.max() <= model.u_scale + tol
 
 

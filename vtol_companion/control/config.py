@@ -41,7 +41,7 @@ class ControllerConfig:
     q_integral: float = 1.0  # weight on the integrated rate errors, (rad)^-2
     # --- MPC ---
     horizon: int = 20  # prediction steps H_N
-    formulation: str = "sparse"  # QP layout: "sparse" (states and inputs), "condensed" or "prestabilised"
+    formulation: str = "condensed"  # QP layout: "condensed" (inputs only), "sparse" or "prestabilised"
     rotor_lag: bool = True  # predict with the rotor lag (must match the plant: the paper's eq. 14)
     slack_l1_weight: float = 1.0e2  # exact-penalty weight on the attitude slack (per scaled unit, dt*rad)
     slack_l2_weight: float = 1.0  # quadratic weight on the slack (per scaled unit^2)
@@ -51,7 +51,7 @@ class ControllerConfig:
     osqp_max_iter: int = 400
     osqp_polish: bool = False  # polish the ADMM solution on the active set (exact, but costs a factorisation)
     osqp_check_termination: int = 5  # check convergence every k ADMM iterations (OSQP's default is 25)
-    osqp_rho: float = 0.03  # ADMM step size (fixed unless adaptive; measured best of 0.03/0.1/0.3)
+    osqp_rho: float = 0.1  # ADMM step size (fixed unless adaptive; fewest iterations of 0.03/0.1/0.3/1)
     osqp_adaptive_rho: bool = False  # OSQP re-tuning rho re-factorises the KKT: ms-long outliers
     osqp_sigma: float = 1e-6  # ADMM primal regularisation
     osqp_alpha: float = 1.6  # ADMM over-relaxation, in (0, 2)
