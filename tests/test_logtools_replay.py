@@ -220,3 +220,13 @@ def test_replay_is_identical_through_many_live_solver_time_outs(tmp_path: Path) 
     assert r["live_clock_dependent_outcomes"] >= 5, r  # the machinery was exercised
     assert r["reproduced_by_iteration_count"] == r["live_clock_dependent_outcomes"]
     assert r["max_abs_diff"] == 0.0 and r["mode_mismatches"] == 0 and r["identical"], r
+
+
+def test_replay_refuses_a_config_with_another_loop_rate(sitl_flight: Path, tmp_path: Path, capsys) -> None:
+    text = open_log(sitl_flight).metadata["vtol_companion.run"]["config_toml"]
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text(text.replace("rate_hz = 250.0", "rate_hz = 500.0"))
+    assert "rate_hz = 500.0" in cfg.read_text()
+    code = main(["replay", str(sitl_flight), "--config", str(cfg)])
+    err = capsys.readouterr().err
+    assert code == 2 and "loop.rate_hz = 500.0" in err and err.count("\n") == 1

@@ -185,6 +185,9 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
     cfg = load_config(config_path) if config_path else recorded_cfg
     if controller:
         cfg = with_overrides(cfg, run__controller=controller)
+    if cfg.loop.rate_hz != recorded_cfg.loop.rate_hz:
+        raise ConfigError(f"--config {config_path}: loop.rate_hz = {cfg.loop.rate_hz} but the log was recorded at "
+                          f"{recorded_cfg.loop.rate_hz} Hz; replay feeds the recorded ticks, so the rate must match")
     same = cfg == recorded_cfg
     # Only what shapes the commands matters for "same": the link/recorder sections do not.
     same_control = (cfg.run.controller, cfg.run.reference, cfg.run.airframe, cfg.loop.rate_hz, cfg.controller,
