@@ -269,12 +269,18 @@ class ControlLoop:
         deadline = t_begin
         phase = "identify"
         arm_sent = False
+        has_att = False
         while not self._stop:
             deadline += period
             now = self._wait_until(deadline)
-            self._pending.extend(self._drain(now))
+            frames = self._drain(now)
+            self._pending.extend(frames)
             outs = self._service(now)
             waited = now - t_begin
+            # (a lockstep plant sends its first ATTITUDE only once, before any command: remember it)
+            has_att = has_att or any(
+                isinstance(rx.frame.telemetry, Attitude) and self.adapter.is_vehicle(rx.frame) for rx in frames
+            )
             if phase == "identify":
                 if self.adapter.identified:
                     self.on_event(f"vehicle sysid {self.adapter.vehicle_sysid} found")
@@ -286,10 +292,6 @@ class ControlLoop:
                         f"{self.adapter.config.target_compid}) within {self.s.connect_timeout_ns / 1e9:g} s"
                     )
             elif phase == "streams":
-                has_att = any(
-                    isinstance(rx.frame.telemetry, Attitude) and self.adapter.is_vehicle(rx.frame)
-                    for rx in self._pending
-                )
                 if has_att and self.adapter.streams_requested():
                     phase, t_phase = "arm", now
                 elif now - t_phase > self.s.connect_timeout_ns:
