@@ -219,11 +219,10 @@ def test_nonfinite_state_or_rate_reference_gives_the_failsafe_command_never_nan(
         assert np.all(np.isfinite(cmd.motor_cmd_norm)) and np.all((cmd.motor_cmd_norm >= 0) & (cmd.motor_cmd_norm <= 1))
 
 
-@pytest.mark.xfail(strict=True, reason="BUGS.md (hardening -> C): supervisor.rate_references clamps a NaN/inf "
-                   "attitude target to the max rate reference instead of refusing it")
 @pytest.mark.parametrize("field", ["roll_rad", "pitch_rad", "yaw_rad"])
 @pytest.mark.parametrize("bad", BAD)
 def test_nonfinite_attitude_target_gives_the_failsafe_command(airframe, rate_model, bad, field):
+    """Regression (found here): a NaN attitude target used to be clamped to the maximum rate reference."""
     sup = build_controllers(airframe, RATE_HZ, ControllerConfig(), model=rate_model)
     state = VehicleState(0, 0, 0, 0, 0, 0, np.full(4, airframe.hover_omega_radps))
     cmd = sup.update(state, Reference(**{field: bad}))
