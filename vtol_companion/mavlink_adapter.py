@@ -289,13 +289,36 @@ class FrameDecoder:
     but impossible ATTITUDE / LOCAL_POSITION_NED values (``rejected="implausible"``).
     """
 
-    def __init__(self, datagrams: bool = False) -> None:
+    def __init__(self, datagrams: bool = False, signing_key: Any = None) -> None:
         self._mav = mavlink2.MAVLink(None, 0, 0)
         self._mav.robust_parsing = True
+        # With a signing key (docs/signing.md) only correctly signed, fresh frames are decoded; the rest
+        # become BAD_DATA "Invalid signature" inside pymavlink and are counted as signature_rejected.
+        self.verifier = None
+        if signing_key is not None:
+            from vtol_companion.security import CONTROLLER_UNSIGNED_ALLOWED_MSG_IDS, install_signing
+
+            self.verifier = install_signing(
+                self._mav, signing_key, allowed_unsigned_msg_ids=CONTROLLER_UNSIGNED_ALLOWED_MSG_IDS
+            )
         # A UDP datagram carries whole frames: a partial frame at its end is garbage, and keeping it would
         # swallow the start of the next (genuine) datagram. Streams (serial, TCP) must keep it.
         self.datagrams = datagrams
-        self.counters: dict[str, int] = {"frames": 0, "bad_data": 0, "nonfinite": 0, "implausible": 0}
+        self.counters: dict[str, int] = {
+            "frames": 0,
+            "bad_data": 0,
+            "nonfinite": 0,
+            "implausible": 0,
+            "signature_rejected": 0,
+        }
+
+    def signing_stats(self) -> dict[str, int]:
+        """Signature counters (empty without a key): signed_ok, bad_signature, replayed, stale, rejected."""
+        if self.verifier is None:
+            return {}
+        from vtol_companion.security import signing_stats
+
+        return signing_stats(self._mav, self.verifier)
 
     def _reset(self) -> None:
         mav = self._mav
@@ -317,7 +340,10 @@ class FrameDecoder:
             return out
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
-                self.counters["bad_data"] += 1
+                if self.verifier is not None and "signature" in str(getattr(msg, "reason", "")):
+                    self.counters["signature_rejected"] += 1
+                else:
+                    self.counters["bad_data"] += 1
                 continue
             frame = _frame_from_msg(msg)
             self.counters["frames"] += 1
@@ -353,12 +379,16 @@ def legacy_mixer_matrix(rotor_positions_m_frd: Sequence[Sequence[float]], spin_s
 class FrameEncoder:
     """Packs the companion's outgoing frames with its identity (sysid of the vehicle, compid 191)."""
 
-    def __init__(self, sysid: int, compid: int = COMPANION_COMPID) -> None:
+    def __init__(self, sysid: int, compid: int = COMPANION_COMPID, signing_key: Any = None) -> None:
         if not 1 <= sysid <= 255:
             raise LinkError(f"sysid: {sysid} out of range 1..255")
         self._mav = mavlink2.MAVLink(None, sysid, compid)
         self.sysid = sysid
         self.compid = compid
+        if signing_key is not None:  # every frame packed from here on is signed
+            from vtol_companion.security import CONTROLLER_UNSIGNED_ALLOWED_MSG_IDS, install_signing
+
+            install_signing(self._mav, signing_key, allowed_unsigned_msg_ids=CONTROLLER_UNSIGNED_ALLOWED_MSG_IDS)
 
     def _pack(self, msg: Any) -> bytes:
         buf = msg.pack(self._mav)
@@ -729,6 +759,7 @@ class AdapterConfig:
     extra_streams_hz: dict = field(default_factory=lambda: {"LOCAL_POSITION_NED": 50.0})
     follow_tolerance: float = 0.02
     peer_relock_ns: int = 3_000_000_000  # udpin: a peer silent this long may be replaced (vehicle restart)
+    signing_key: Any = None  # vtol_companion.security.SigningKey: sign everything, accept only signed frames
     follow_timeout_ns: int = 1_000_000_000
 
 
@@ -748,7 +779,7 @@ class MavlinkAdapter:
         self.link = link
         self.config = config
         self.airframe = airframe
-        self.decoder = FrameDecoder(datagrams=isinstance(link, _UdpLink))
+        self.decoder = FrameDecoder(datagrams=isinstance(link, _UdpLink), signing_key=config.signing_key)
         self._locks_peer = isinstance(link, _UdpLink) and link.listen
         self._peer: Any = None
         self._peer_heard_ns = 0
@@ -756,7 +787,10 @@ class MavlinkAdapter:
         self._tx_log: list[bytes] = []
         self._stream_queue: list[tuple[str, float]] = []
         self.vehicle_sysid = config.sysid or 0
-        self.encoder: FrameEncoder | None = FrameEncoder(config.sysid) if config.sysid else None
+        self.encoder: FrameEncoder | None = (
+            FrameEncoder(config.sysid, signing_key=config.signing_key) if config.sysid else None
+        )
+        self._anon_encoder: FrameEncoder | None = None  # HEARTBEAT before the vehicle's sysid is known
         self.vehicle_heartbeat: Heartbeat | None = None
         self.last_heartbeat_rx_ns: int | None = None
         self.pending: dict[int, PendingCommand] = {}
@@ -804,7 +838,7 @@ class MavlinkAdapter:
         if not self.vehicle_sysid:
             self.vehicle_sysid = frame.sysid
         if self.encoder is None:
-            self.encoder = FrameEncoder(self.vehicle_sysid)
+            self.encoder = FrameEncoder(self.vehicle_sysid, signing_key=self.config.signing_key)
         self.vehicle_heartbeat = frame.telemetry
         self.last_heartbeat_rx_ns = now_ns
 
@@ -912,7 +946,11 @@ class MavlinkAdapter:
         return out
 
     def send_heartbeat(self) -> None:
-        enc = self.encoder or FrameEncoder(255)
+        enc = self.encoder
+        if enc is None:
+            if self._anon_encoder is None:
+                self._anon_encoder = FrameEncoder(255, signing_key=self.config.signing_key)
+            enc = self._anon_encoder
         self._send_raw("HEARTBEAT", enc.heartbeat())
 
     def send_command(self, command: int, params: Sequence[float], now_ns: int) -> None:
@@ -1053,6 +1091,8 @@ class MavlinkAdapter:
             "rx_nonfinite": self.decoder.counters["nonfinite"],
             "rx_implausible": self.decoder.counters["implausible"],
             "rx_foreign_source": self.foreign_source_datagrams,
+            "rx_signature_rejected": self.decoder.counters["signature_rejected"],
+            **{f"signing_{k}": v for k, v in self.decoder.signing_stats().items()},
             "tx_bytes": self.tx_bytes,
             "tx_failed": self.tx_failed,
             "pending_commands": [mav_cmd_name(c) for c in self.pending],

@@ -23,6 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--airframe", metavar="F", help="airframe name or TOML file")
     p.add_argument("--sysid", type=int, metavar="N", help="vehicle system id (default: learn from HEARTBEAT)")
     p.add_argument("--no-arm", action="store_true", help="do not arm/disarm (someone else arms the vehicle)")
+    p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (docs/signing.md)")
     p.add_argument("--quiet", action="store_true", help="print only the final summary")
 
 
@@ -43,6 +44,7 @@ def config_from_args(args: argparse.Namespace):
         run__airframe=args.airframe,
         link__sysid=args.sysid,
         link__arm=False if args.no_arm else None,
+        link__signing_key=args.signing_key,
     )
 
 

@@ -86,6 +86,7 @@ class LinkSection:
     command_timeout_s: float = 0.5  # COMMAND_ACK wait per attempt
     command_retries: int = 3  # attempts per COMMAND_LONG before giving up
     local_position_rate_hz: float = 50.0  # LOCAL_POSITION_NED request (altitude hold); 0 = do not request
+    signing_key: str = ""  # MAVLink 2 signing key file (docs/signing.md); empty = no signing
     disable_streams: str = "ATTITUDE_QUATERNION"  # comma-separated streams to switch off (unused, cost CPU/link)
     rate_check_window_s: float = 2.0  # window of the ATTITUDE rate check
     rate_min_fraction: float = 0.9  # re-request ATTITUDE when the measured rate stays below this fraction

@@ -269,7 +269,8 @@ class ControlLoop:
         deadline = t_begin
         phase = "identify"
         arm_sent = False
-        has_att = False
+        attitude_request_done = False
+        att_senders: set[int] = set()  # sysids that sent ATTITUDE as the autopilot, before or after identification
         while not self._stop:
             deadline += period
             now = self._wait_until(deadline)
@@ -277,10 +278,14 @@ class ControlLoop:
             self._pending.extend(frames)
             outs = self._service(now)
             waited = now - t_begin
-            # (a lockstep plant sends its first ATTITUDE only once, before any command: remember it)
-            has_att = has_att or any(
-                isinstance(rx.frame.telemetry, Attitude) and self.adapter.is_vehicle(rx.frame) for rx in frames
+            # (a lockstep plant sends its first ATTITUDE only once, possibly before its HEARTBEAT: remember it)
+            target_compid = self.adapter.config.target_compid
+            att_senders.update(
+                rx.frame.sysid
+                for rx in frames
+                if isinstance(rx.frame.telemetry, Attitude) and rx.frame.compid == target_compid
             )
+            has_att = self.adapter.vehicle_sysid in att_senders
             if phase == "identify":
                 if self.adapter.identified:
                     self.on_event(f"vehicle sysid {self.adapter.vehicle_sysid} found")
@@ -292,16 +297,20 @@ class ControlLoop:
                         f"{self.adapter.config.target_compid}) within {self.s.connect_timeout_ns / 1e9:g} s"
                     )
             elif phase == "streams":
-                if has_att and self.adapter.streams_requested():
+                for o in outs:
+                    if o.command == MAV_CMD_SET_MESSAGE_INTERVAL:
+                        attitude_request_done = True  # the first request is ATTITUDE's (answered or given up)
+                        if not o.accepted:
+                            self.on_event(f"warning: {o.describe()}")
+                # Arm once ATTITUDE flows and its rate request is settled; the other stream requests go on in
+                # the background (a refused request is not fatal: the rate check asks again later).
+                if has_att and attitude_request_done:
                     phase, t_phase = "arm", now
                 elif now - t_phase > self.s.connect_timeout_ns:
                     raise LinkError(
                         f"{self.adapter.link.url}: no ATTITUDE from sysid {self.adapter.vehicle_sysid} within "
                         f"{self.s.connect_timeout_ns / 1e9:g} s of requesting it"
                     )
-                for o in outs:
-                    if o.command == MAV_CMD_SET_MESSAGE_INTERVAL and not o.accepted:
-                        self.on_event(f"warning: {o.describe()}")
             elif phase == "arm":
                 if not self.s.arm:
                     return True

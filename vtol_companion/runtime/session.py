@@ -149,6 +149,11 @@ def open_session(
     if not cfg.link.connect:
         raise ConfigError("link.connect: no connection given (use --connect URL)")
     parse_connection(cfg.link.connect)  # a bad URL fails before the (slower) controller build
+    signing_key = None
+    if cfg.link.signing_key:
+        from vtol_companion.security import load_signing_key
+
+        signing_key = load_signing_key(cfg.link.signing_key)  # ConfigError naming the file and the problem
     airframe = load_airframe(cfg.run.airframe)
     core = build_core(cfg, airframe, controller)
     link = open_link(cfg.link.connect)
@@ -162,6 +167,7 @@ def open_session(
             rate_check_window_ns=round(cfg.link.rate_check_window_s * 1e9),
             rate_min_fraction=cfg.link.rate_min_fraction,
             extra_streams_hz=_extra_streams(cfg),
+            signing_key=signing_key,
         )
         adapter = MavlinkAdapter(link, airframe, adapter_cfg)
         recorder = None
@@ -176,9 +182,12 @@ def open_session(
                 raise LogError(
                     f"recorder: cannot create the log directory {log_path.parent} ({exc.strerror or exc})"
                 ) from None
+            metadata = run_metadata(cfg, airframe)
+            if signing_key is not None:  # the fingerprint only: the key never goes into a log
+                metadata[METADATA_NAME]["signing_key_fingerprint_sha256"] = signing_key.fingerprint
             recorder = FlightRecorder(
                 log_path,
-                metadata=run_metadata(cfg, airframe),
+                metadata=metadata,
                 attachments={CONFIG_ATTACHMENT: cfg.to_toml().encode(), AIRFRAME_ATTACHMENT: _airframe_bytes(airframe)},
                 queue_size=cfg.recorder.queue_size,
                 flush_interval_ns=round(cfg.recorder.flush_interval_s * 1e9),
