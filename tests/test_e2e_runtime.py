@@ -169,6 +169,40 @@ def test_lockstep_flight_rate_settles_on_the_reference(sitl_process, tmp_path):
     assert np.abs(p[after]).max() < 0.05, p[after]
 
 
+@pytest.mark.parametrize(("profile", "msg_id"), [("px4", 76), ("px4-legacy", 139)])
+def test_px4_output_profiles_fly_the_sitl(sitl_process, tmp_path, profile, msg_id):
+    """COMMAND_LONG DO_SET_ACTUATOR (#76) and SET_ACTUATOR_CONTROL_TARGET (#139) instead of HIL_ACTUATOR_CONTROLS:
+    the same step is flown (lockstep), one motor command per tick, and for px4 the outputs are seen to follow
+    (ACTUATOR_OUTPUT_STATUS), since the ACK of DO_SET_ACTUATOR proves nothing."""
+    path = tmp_path / f"{profile}.mcap"
+    cfg = tmp_path / "lockstep.toml"
+    cfg.write_text("[loop]\nmax_late_ticks = 1000000\n")
+    with sitl_process(initial="hover", altitude=10, lockstep=True, lockstep_period=1 / RATE) as (port, _sitl):
+        proc = companion(
+            ["run", "--connect", f"udpout:127.0.0.1:{port}", "--output", profile, "--reference",
+             "roll_rate=0.5@0.5,roll_rate=0@1.0", "--duration", "1.6", "--config", str(cfg), "--record", str(path)]
+        )  # fmt: skip
+        try:
+            rc, _out, err = finish(proc)
+        finally:
+            reap(proc)
+    assert rc == 0, err[-3000:]
+    log = read_log(path)
+    loops = payloads(log, "/ctrl/loop")
+    motor = [d for _, _, d in log["/mavlink/tx"] if msgid(d) == msg_id]
+    if profile == "px4":  # COMMAND_LONG also carries the housekeeping commands: count DO_SET_ACTUATOR only
+        motor = [d for d in motor if struct.unpack_from("<H", d, 10 + 28)[0] == 187]
+    else:  # SET_ACTUATOR_CONTROL_TARGET carries the tick instant, like HIL_ACTUATOR_CONTROLS
+        assert sorted(struct.unpack_from("<Q", d, 10)[0] for d in motor) == [lp["tick_ns"] // 1000 for lp in loops]
+    assert len(motor) == len(loops) and not [d for _, _, d in log["/mavlink/tx"] if msgid(d) == 93]
+    states = payloads(log, "/ctrl/state")
+    t = np.array([s["t_s"] for s in states])
+    p = np.array([s["p_radps"] for s in states])
+    assert np.abs(p[(t >= 0.8) & (t < 1.0)] - 0.5).max() < 0.05
+    if profile == "px4":
+        assert payloads(log, "/link/status")[-1]["outputs_following"] == "yes"
+
+
 def test_stale_telemetry_failsafe_and_resume(sitl_process, tmp_path):
     path = tmp_path / "stale.mcap"
     with sitl_process(initial="hover", altitude=10) as (port, sitl):
