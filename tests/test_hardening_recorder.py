@@ -172,16 +172,15 @@ def test_the_recorder_stops_cleanly_and_keeps_what_it_wrote(faulted):
     assert r["wall_s"] < DURATION_S + 30  # the failed disk did not hang the shutdown
 
 
-@pytest.mark.xfail(strict=True, reason="BUGS.md (hardening -> D2): the runtime never reports a recorder failure")
 def test_the_recorder_failure_is_reported(faulted):
+    """Regression (found here): the runtime used to fly on silently when the recorder failed."""
     text = (faulted["stdout"] + faulted["stderr"]).lower()
     assert "recorder" in text and ("enospc" in text or "eio" in text or "failed" in text), text[-2000:]
 
 
-@pytest.mark.xfail(strict=True, reason="BUGS.md (hardening -> D2): session.py creates the log directory outside any "
-                   "handler, so an unwritable --record path gives a traceback and exit 1")
 def test_an_unwritable_log_path_is_refused_before_arming(tmp_path):
-    """Bad input at start (the user's --record path cannot be created): one clear line, exit 2, no arming."""
+    """Bad input at start (the user's --record path cannot be created): one clear line, exit 2, no arming.
+    Regression (found here): it was a traceback and exit 1."""
     blocker = tmp_path / "not-a-dir"
     blocker.write_text("a file where the log directory should be")
     log = blocker / "flight.mcap"

@@ -228,3 +228,41 @@ def test_nonfinite_attitude_target_gives_the_failsafe_command(airframe, rate_mod
     cmd = sup.update(state, Reference(**{field: bad}))
     assert np.all(np.isfinite(cmd.motor_cmd_norm))
     assert cmd.mode == "failsafe", cmd.reason
+
+
+@pytest.mark.e2e
+def test_faults_through_the_runtime_fall_back_in_the_same_tick_and_are_in_the_log(tmp_path, airframe):
+    """The real loop (open_session: adapter, core, recorder) against vtol-sitl over UDP, with the fault
+    injector in the supervisor: every faulted tick's command is the LQR's, and the log says so per tick."""
+    from test_hardening_harness import sitl
+
+    from vtol_companion.recorder import open_log
+    from vtol_companion.runtime.config import load_config, with_overrides
+    from vtol_companion.runtime.session import open_session
+
+    log = tmp_path / "faults.mcap"
+    injector = FaultInjector(seed=5, probabilities=dict.fromkeys(FAULTS, 0.1))  # ~40 % of the ticks
+    sup = build_controllers(airframe, RATE_HZ, ControllerConfig(), injector=injector)
+    with sitl(initial="hover", altitude=20, command_timeout=0.5) as plant:
+        cfg = with_overrides(load_config(None), link__connect=f"udpout:127.0.0.1:{plant.port}",
+                             run__duration_s=4.0, recorder__path=str(log), loop__rate_hz=RATE_HZ)
+        session = open_session(cfg, controller=sup)
+        try:
+            result = session.run()
+        finally:
+            final = session.close()
+    faulted = wrong = 0
+    reasons = Counter()
+    for _topic, _log_ns, _pub_ns, p in open_log(final).messages(topics=["/ctrl/command"]):
+        if "fault" in p:
+            faulted += 1
+            reasons[p["reason"]] += 1
+            wrong += not (p["mode"] == "lqr" and p["reason"].startswith("mpc:"))
+            assert all(0.0 <= c <= 1.0 for c in p["motor_cmd_norm"])
+    injected = sum(injector.injected.values())
+    print(f"\nthrough the runtime: {result.stats.ticks} ticks, {injected} faults injected {injector.injected}, "
+          f"{faulted} faulted ticks in /ctrl/command, reasons {dict(reasons)}")
+    assert injected > 300
+    assert faulted == injected  # every fault is in the log, on its tick
+    assert wrong == 0  # and each of those ticks flew the LQR
+    assert plant.stats()["command_timeouts"] == 0
