@@ -212,3 +212,62 @@ def test_unreadable_or_bad_key_is_one_clear_error(tmp_path):
     r = subprocess.run([sys.executable, "-m", "sitl_plant", "--listen", "udpin:127.0.0.1:0", "--allow", "1:x"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "allow list" in r.stderr and r.stderr.count("\n") == 1
+
+
+# ------------------------------------------------------------------------------------------------ controller
+
+
+def _short_timeouts(tmp_path) -> str:
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text("[link]\nconnect_timeout_s = 2.0\ncommand_timeout_s = 0.3\n")
+    return str(cfg)
+
+
+def test_signed_controller_flies_a_signed_plant_and_never_logs_the_key(tmp_path, key_file):
+    from test_hardening_harness import controller, read_flight
+
+    from vtol_companion.recorder import open_log
+
+    log = tmp_path / "signed.mcap"
+    with sitl(initial="hover", altitude=20, signing_key=str(key_file)) as plant, controller(
+        f"udpout:127.0.0.1:{plant.port}", log, "--signing-key", str(key_file), "--duration", "2"
+    ) as ctl:
+        rc = ctl.wait(timeout_s=90)
+    assert rc == 0, ctl.stderr[-2000:]
+    flight = read_flight(log)
+    assert len(flight.t_s) > 200 and "mpc" in flight.tick_modes
+    status = flight.link_status[-1]
+    assert status["signing_signed_ok"] > 200 and status["rx_signature_rejected"] == 0
+    assert plant.stats()["signature_rejected"] == 0 and plant.stats()["signed_ok"] > 200
+    blob = log.read_bytes() + (ctl.stdout + ctl.stderr).encode()
+    assert KEY not in blob and KEY.hex().encode() not in blob and KEY.hex().upper().encode() not in blob
+    meta = open_log(log).metadata["vtol_companion.run"]
+    assert meta["signing_key_fingerprint_sha256"] == SigningKey(KEY).fingerprint
+    print(f"\nsigned flight: {len(flight.t_s)} ticks, controller signing counters "
+          f"{ {k: v for k, v in status.items() if 'sign' in k} }")
+
+
+def test_signed_controller_ignores_an_unsigned_vehicle(tmp_path, key_file):
+    from test_hardening_harness import controller
+
+    with sitl(initial="hover", altitude=20) as plant, controller(
+        f"udpout:127.0.0.1:{plant.port}", tmp_path / "x.mcap", "--signing-key", str(key_file), "--no-record",
+        "--config", _short_timeouts(tmp_path), "--duration", "2"
+    ) as ctl:
+        rc = ctl.wait(timeout_s=90)
+    errors = [ln for ln in ctl.stderr.splitlines() if "error" in ln]
+    assert rc == 2 and len(errors) == 1 and "no HEARTBEAT from an autopilot" in errors[0], ctl.stderr[-2000:]
+    assert plant.stats()["motor_commands"] == 0 and plant.stats()["commands_long"] == 0
+
+
+def test_unsigned_controller_cannot_arm_a_signed_plant(tmp_path, key_file):
+    from test_hardening_harness import controller
+
+    with sitl(initial="hover", altitude=20, signing_key=str(key_file)) as plant, controller(
+        f"udpout:127.0.0.1:{plant.port}", tmp_path / "x.mcap", "--no-record", "--config", _short_timeouts(tmp_path),
+        "--duration", "2"
+    ) as ctl:
+        rc = ctl.wait(timeout_s=90)
+    assert rc == 2 and "arming refused" in ctl.stderr, ctl.stderr[-2000:]
+    stats = plant.stats()
+    assert stats["signature_rejected"] >= 3 and stats["commands_long"] == 0 and stats["motor_commands"] == 0
