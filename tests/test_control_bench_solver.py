@@ -5,6 +5,7 @@ import argparse
 import pytest
 
 from vtol_companion.bench import bench_solver
+from vtol_companion.control.config import FORMULATIONS
 from vtol_companion.errors import ConfigError
 
 
@@ -24,7 +25,7 @@ def test_bench_reports_mpc_naive_and_formulations():
     assert 0 < h["mpc"]["osqp_fraction"] < 1  # the sequence has constrained and unconstrained ticks
     assert h["mpc_no_shortcut"]["osqp_fraction"] == 1.0
     assert h["tinympc"]["status"] == "unavailable" and "disabled" in h["tinympc"]["reason"]
-    assert set(res["formulations_at_H20"]) == {"prestabilised", "condensed", "sparse"}
+    assert set(res["formulations_at_H20"]) == set(FORMULATIONS)
     text = bench_solver.format_text(res)
     assert "naive_rebuild" in text and "tinympc" in text
 

@@ -56,16 +56,26 @@ def _pcts(ns: list[int] | np.ndarray) -> dict[str, float | None]:
     }
 
 
-def record_sequence(model, config, steps_hold: int = 525, k_step: int = 25) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(x_s, r_dev) per tick of a linear closed loop under the MPC (hover, roll-rate step, 35 deg limit)."""
+# (tick, roll, pitch, yaw rate reference rad/s): a roll step to the +35 deg limit and a hold there, a
+# reversal through level to the -35 deg limit, then pitch and yaw steps together up to the pitch limit (with
+# roll still held at its limit) and back, so saturation onsets, limit approaches and holds recur.
+SCHEDULE = ((0, 0.0, 0.0, 0.0), (25, 0.5, 0.0, 0.0), (550, -1.0, 0.0, 0.0), (1000, 0.0, 0.8, 0.5),
+            (1400, 0.0, -0.8, -0.5), (1800, 0.0, 0.0, 0.0))
+SEQUENCE_TICKS = 2000
+
+
+def record_sequence(model, config, ticks: int = SEQUENCE_TICKS) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(x_s, r_dev) per tick of a linear closed loop under the MPC following :data:`SCHEDULE`."""
     from vtol_companion.control.mpc import MpcController
 
     mpc = MpcController(model, config)
     mpc.set_time_limit(None)
     x = np.zeros(model.n)
     seq = []
-    for k in range(k_step + steps_hold):
-        r = model.reference_vector(0.5 if k >= k_step else 0.0, 0.0, 0.0, 1.0)
+    ref = SCHEDULE[0][1:]
+    for k in range(ticks):
+        ref = next((s[1:] for s in SCHEDULE if s[0] == k), ref)
+        r = model.reference_vector(*ref, 1.0)
         seq.append((x.copy(), r))
         res = mpc.solve(x, r)
         u = np.clip(res.u_radps2, 0.0, model.u_scale)

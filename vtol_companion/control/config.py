@@ -17,7 +17,7 @@ from typing import Any
 
 from vtol_companion.errors import ConfigError
 
-FORMULATIONS = ("prestabilised", "condensed", "sparse")
+FORMULATIONS = ("prestabilised", "condensed", "sparse", "blocked")
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,11 @@ class ControllerConfig:
     q_integral: float = 1.0  # weight on the integrated rate errors, (rad)^-2
     # --- MPC ---
     horizon: int = 20  # prediction steps H_N
-    formulation: str = "condensed"  # QP layout: "condensed" (inputs only), "sparse" or "prestabilised"
+    formulation: str = "blocked"  # QP layout: "blocked", "prestabilised", "condensed" or "sparse" (docs/control.md)
+    # "blocked" only (pre-stabilised with move blocking; each count capped at the horizon): 13x cheaper ADMM
+    # iterations than "condensed" at H_N = 20, fewer of them, and still equal to the LQR when unconstrained
+    input_blocks: int = 4  # free input moves (block lengths grow; the rotor box at each block's first step)
+    angle_constraint_steps: int = 5  # horizon steps with the attitude limit (step 1 always, the last always)
     rotor_lag: bool = True  # predict with the rotor lag (must match the plant: the paper's eq. 14)
     slack_l1_weight: float = 1.0e2  # exact-penalty weight on the attitude slack (per scaled unit, dt*rad)
     slack_l2_weight: float = 1.0  # quadratic weight on the slack (per scaled unit^2)
@@ -87,6 +91,12 @@ class ControllerConfig:
             default = defaults[key].default
             values[key] = _coerce(key, value, default)
         return cls(**values)
+
+
+_BLOCKED_DEFAULTS = {
+    name: ControllerConfig.__dataclass_fields__[name].default
+    for name in ("input_blocks", "angle_constraint_steps")
+}
 
 
 def _coerce(key: str, value: Any, default: Any) -> Any:
@@ -135,6 +145,12 @@ def _validate(c: ControllerConfig) -> None:
         raise bad("horizon", "must be an integer in [1, 400]")
     if c.formulation not in FORMULATIONS:
         raise bad("formulation", f"must be one of {', '.join(FORMULATIONS)}")
+    for name in ("input_blocks", "angle_constraint_steps"):
+        v = getattr(c, name)
+        if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 400:
+            raise bad(name, "must be an integer in [1, 400]")
+        if c.formulation != "blocked" and v != _BLOCKED_DEFAULTS[name]:
+            raise bad(name, f'is only used by formulation = "blocked" (formulation is {c.formulation!r})')
     if not 0 < c.time_limit_fraction <= 1:
         raise bad("time_limit_fraction", "must be in (0, 1]")
     if not isinstance(c.osqp_max_iter, int) or isinstance(c.osqp_max_iter, bool) or c.osqp_max_iter < 1:

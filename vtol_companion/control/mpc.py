@@ -297,13 +297,59 @@ def build_sparse(model: RateModel, config: ControllerConfig, design: LqrDesign) 
     )
 
 
-def build_prestabilised(model: RateModel, config: ControllerConfig, design: LqrDesign) -> QpData:
-    """Condensed in the LQR-pre-stabilised inputs: u_k = u_ss - K (x_k - x_ss) + v_k, variables v (and slacks).
+def _spaced(count: int, k: int) -> list[int]:
+    """``k`` distinct indices of ``0..count-1``, denser at the start (quadratic spacing), always 0 and count-1."""
+    if k >= count:
+        return list(range(count))
+    if k <= 1:
+        return [0]
+    out: list[int] = []
+    for j in range(k):
+        v = round((count - 1) * (j / (k - 1)) ** 2)
+        v = max(v, out[-1] + 1 if out else 0)
+        out.append(min(v, count - 1 - (k - 1 - j)))  # leave room for the indices still to come
+    return out
 
-    With the DARE terminal weight the cost in v is (to rounding) sum v_k'(R + B'PB)v_k: block-diagonal
-    and well conditioned, so ADMM converges in far fewer iterations than on the plain condensed QP (where
-    the Hessian's condition number is ~1e3). The input box becomes dense lower-triangular rows. The
-    Hessian is still computed by condensing (nothing is assumed), then entries at rounding level dropped.
+
+def block_starts(horizon: int, blocks: int) -> list[int]:
+    """First step of each input move block: lengths grow quadratically (short blocks where the inputs act)."""
+    if blocks >= horizon:
+        return list(range(horizon))
+    starts = [0]
+    for j in range(1, blocks):
+        v = max(round(horizon * (j / blocks) ** 2), starts[-1] + 1)
+        starts.append(min(v, horizon - (blocks - j)))
+    return starts
+
+
+def constraint_steps(horizon: int, count: int, first: int) -> list[int]:
+    """Horizon steps ``first .. first + horizon - 1`` carrying a constraint: ``count`` of them, the first and the
+    last always, denser near the start (where the prediction is most accurate and the next input acts)."""
+    return [first + i for i in _spaced(horizon, count)]
+
+
+def _prestabilised(
+    model: RateModel,
+    config: ControllerConfig,
+    design: LqrDesign,
+    starts: list[int],
+    a_steps: list[int],
+) -> QpData:
+    """Condensed in LQR-pre-stabilised inputs ``u_k = u_ss - K (x_k - x_ss) + v_k``, with ``v`` held constant over
+    move blocks (first steps ``starts``), the input box at the first step of each block and the attitude rows
+    at steps ``a_steps``.
+
+    Why the box only at block starts: inside a block the feedback term ``-K x_k`` moves while ``v`` cannot, so
+    a box at two steps of one block can be unsatisfiable (measured: ``infeasible`` with two blocks at H_N = 20).
+    At block starts each boxed input has its own ``v`` that no earlier boxed input depends on (the rows are
+    block-triangular), so the hard box is always feasible, and the attitude rows are soft.
+
+    Why it stays exact when no constraint is active: with the DARE terminal weight the LQR policy is the
+    optimum of the unconstrained finite-horizon problem, i.e. ``v = 0``; ``v = 0`` lies in every blocked
+    subspace, so it is also the optimum of the blocked QP and the first input is the LQR input, whatever the
+    blocking. The cost in ``v`` is (to rounding) ``sum_k v_k'(R + B'PB) v_k``, block-diagonal and well
+    conditioned; blocking sums those blocks, so it stays block-diagonal. The Hessian is computed by condensing
+    (nothing is assumed), then entries at rounding level are dropped.
     """
     n, m, N, p = model.n, model.m, config.horizon, model.p
     A, B = model.A, model.B
@@ -333,6 +379,15 @@ def build_prestabilised(model: RateModel, config: ControllerConfig, design: LqrD
     Mu = np.eye(nu) - Kbar @ Gam[: N * n]  # U = Mu V + Ux x0 + Ur r
     Ux = -Kbar @ Phi[: N * n]
     Ur = Ff - Kbar @ Psi[: N * n]
+    # Move blocking: V = Tb W, one free v per block.
+    nb = len(starts)
+    steps_to_blocks = np.zeros((N, nb))
+    for j, s0 in enumerate(starts):
+        steps_to_blocks[s0 : starts[j + 1] if j + 1 < nb else N, j] = 1.0
+    Tb = np.kron(steps_to_blocks, np.eye(m))
+    Gam = Gam @ Tb
+    Mu = Mu @ Tb
+    nw = nb * m
     Qbar = sla.block_diag(*([Q] * N + [Pt]))
     Sbar = np.zeros(((N + 1) * n, nu))
     for k in range(N):
@@ -340,52 +395,53 @@ def build_prestabilised(model: RateModel, config: ControllerConfig, design: LqrD
     Rbar = np.kron(np.eye(N), R)
     Ex = np.tile(T_x, (N + 1, 1))
     Eu = np.tile(T_u, (N, 1))
-    # e_X = Gam V + Phi x0 + (Psi - Ex) r ;  e_U = Mu V + Ux x0 + (Ur - Eu) r
+    # e_X = Gam W + Phi x0 + (Psi - Ex) r ;  e_U = Mu W + Ux x0 + (Ur - Eu) r
     H = Gam.T @ Qbar @ Gam + Gam.T @ Sbar @ Mu + Mu.T @ Sbar.T @ Gam + Mu.T @ Rbar @ Mu
     H = 0.5 * (H + H.T)
     H[np.abs(H) < 1e-10 * np.abs(H).max()] = 0.0
     Lx = Gam.T @ Qbar + Mu.T @ Sbar.T  # multiplies e_X
     Lu = Gam.T @ Sbar + Mu.T @ Rbar  # multiplies e_U
     nc = len(model.constrained_idx)
-    nz = nu + 2 * nc
+    nz = nw + 2 * nc
     E, P_s, q_s = _slack_blocks(nc, config)
     P = np.zeros((nz, nz))
-    P[:nu, :nu] = 2.0 * H
-    P[nu:, nu:] = P_s
+    P[:nw, :nw] = 2.0 * H
+    P[nw:, nw:] = P_s
     q_x = np.zeros((nz, n))
     q_r = np.zeros((nz, p))
-    q_x[:nu] = 2.0 * (Lx @ Phi + Lu @ Ux)
-    q_r[:nu] = 2.0 * (Lx @ (Psi - Ex) + Lu @ (Ur - Eu))
+    q_x[:nw] = 2.0 * (Lx @ Phi + Lu @ Ux)
+    q_r[:nw] = 2.0 * (Lx @ (Psi - Ex) + Lu @ (Ur - Eu))
     q_const = np.zeros(nz)
-    q_const[nu:] = q_s
+    q_const[nw:] = q_s
     hi, lo = _angle_bounds(model)
+    u_rows = [k * m + i for k in starts for i in range(m)]
     g_rows, phi_rows, psi_rows, sel = [], [], [], []
-    for k in range(1, N + 1):
+    for k in a_steps:
         for j, idx in enumerate(model.constrained_idx):
             g_rows.append(Gam[k * n + idx])
             phi_rows.append(Phi[k * n + idx])
             psi_rows.append(Psi[k * n + idx])
             sel.append(j)
-    na = len(sel)
-    Mu_s = Mu.copy()
+    na, nur = len(sel), len(u_rows)
+    Mu_s = Mu[u_rows]
     Mu_s[np.abs(Mu_s) < 1e-12] = 0.0
     Acon = sp.vstack(
         [
-            sp.hstack([sp.csc_matrix(Mu_s), sp.csc_matrix((nu, 2 * nc))]),
-            sp.hstack([sp.csc_matrix(np.array(g_rows).reshape(na, nu)), sp.csc_matrix(E[sel])]),
-            sp.hstack([sp.csc_matrix((2 * nc, nu)), sp.eye(2 * nc)]),
+            sp.hstack([sp.csc_matrix(Mu_s), sp.csc_matrix((nur, 2 * nc))]),
+            sp.hstack([sp.csc_matrix(np.array(g_rows).reshape(na, nw)), sp.csc_matrix(E[sel])]),
+            sp.hstack([sp.csc_matrix((2 * nc, nw)), sp.eye(2 * nc)]),
         ]
     ).tocsc()
-    l0 = np.concatenate([np.tile(model.u_lo_s, N), lo[sel], np.zeros(2 * nc)])
-    u0 = np.concatenate([np.tile(model.u_hi_s, N), hi[sel], np.full(2 * nc, INF)])
-    x_rows = np.arange(nu + na)
-    lu_x = -np.vstack([Ux, np.array(phi_rows).reshape(na, n)])
-    lu_r = -np.vstack([Ur, np.array(psi_rows).reshape(na, p)])
+    l0 = np.concatenate([np.tile(model.u_lo_s, nb), lo[sel], np.zeros(2 * nc)])
+    u0 = np.concatenate([np.tile(model.u_hi_s, nb), hi[sel], np.full(2 * nc, INF)])
+    x_rows = np.arange(nur + na)
+    lu_x = -np.vstack([Ux[u_rows], np.array(phi_rows).reshape(na, n)])
+    lu_r = -np.vstack([Ur[u_rows], np.array(psi_rows).reshape(na, p)])
     Hinv = np.linalg.inv(2.0 * H)
     z_x = np.zeros((nz, n))
     z_r = np.zeros((nz, p))
-    z_x[:nu] = -Hinv @ q_x[:nu]
-    z_r[:nu] = -Hinv @ q_r[:nu]
+    z_x[:nw] = -Hinv @ q_x[:nw]
+    z_r[:nw] = -Hinv @ q_r[:nw]
     return _finish(
         P,
         Acon,
@@ -397,12 +453,36 @@ def build_prestabilised(model: RateModel, config: ControllerConfig, design: LqrD
         lu_x,
         x_rows,
         slice(0, m),
-        slice(nu, nz),
+        slice(nw, nz),
         lu_r=lu_r,
         u0_x=-K,
         u0_r=ff,
         z_x=z_x,
         z_r=z_r,
+    )
+
+
+def build_prestabilised(model: RateModel, config: ControllerConfig, design: LqrDesign) -> QpData:
+    """Pre-stabilised condensed QP with a free input at every step and every constraint at every step."""
+    N = config.horizon
+    return _prestabilised(model, config, design, list(range(N)), list(range(1, N + 1)))
+
+
+def build_blocked(model: RateModel, config: ControllerConfig, design: LqrDesign) -> QpData:
+    """Pre-stabilised QP with ``input_blocks`` input moves (the rotor box at each block's first step) and the
+    attitude limit at ``angle_constraint_steps`` steps (both capped at the horizon).
+
+    The input applied (step 0) is always boxed and the attitude after it (step 1) always limited; the
+    other rows only shape the prediction. Fewer variables and rows make each ADMM iteration cheaper (the KKT
+    factor is nearly dense) and, measured, need fewer iterations too (docs/control.md).
+    """
+    N = config.horizon
+    return _prestabilised(
+        model,
+        config,
+        design,
+        block_starts(N, config.input_blocks),
+        constraint_steps(N, config.angle_constraint_steps, 1),
     )
 
 
@@ -428,7 +508,12 @@ def _finish(P, Acon, q_x, q_r, q_const, l0, u0, lu_x, x_rows, u_first, slack, **
     )
 
 
-BUILDERS = {"condensed": build_condensed, "sparse": build_sparse, "prestabilised": build_prestabilised}
+BUILDERS = {
+    "condensed": build_condensed,
+    "sparse": build_sparse,
+    "prestabilised": build_prestabilised,
+    "blocked": build_blocked,
+}
 
 
 class MpcController:
@@ -477,7 +562,40 @@ class MpcController:
             self._solver.update_settings(time_limit=self.time_limit_s)
         except (ValueError, osqp.OSQPException) as exc:
             raise ControllerError(f"MPC: OSQP setup failed for the {self.formulation} QP: {exc!r}") from exc
-        self._warm_from_shortcut: np.ndarray | None = None
+        # Per-tick overhead (measured: ~45 us of Python/numpy around a ~10 us OSQP solve, docs/control.md).
+        # Everything a tick needs is one matrix-vector product with xr = [x_s; r_dev] per path, and OSQP's
+        # extension object is called directly (the wrapper's update/solve re-clip the bounds and copy every info
+        # field into a namespace per call: ~15 us). Same C calls, so the same iterates.
+        qp = self.qp
+        nxr = model.n + model.p
+        shift = np.zeros((qp.n_cons, nxr))  # the bounds' dependence on xr
+        shift[qp.x_rows] = np.hstack([qp.lu_x, qp.lu_r])
+        z_map = np.hstack([qp.z_x, qp.z_r])  # unconstrained minimiser z* = z_map @ xr (slacks 0)
+        u0_map = np.hstack([qp.u0_x, qp.u0_r])
+        margin = qp.A.toarray() @ z_map - shift  # A z* minus the bound shift
+        # shortcut feasible iff sc_map @ xr >= sc_bound: l0 <= margin @ xr <= u0, to _FEAS_TOL
+        self._sc_map = np.ascontiguousarray(np.vstack([margin, -margin]))
+        self._sc_bound = np.concatenate([qp.l0 - _FEAS_TOL, -(qp.u0 + _FEAS_TOL)])
+        self._sc_u_map = np.ascontiguousarray(z_map[qp.u_first] + u0_map)  # first input of z*, scaled
+        self._z_map = np.ascontiguousarray(z_map)
+        # OSQP ticks: [q - q_const; bound shift; first-input offset] = osqp_map @ xr
+        self._osqp_map = np.ascontiguousarray(np.vstack([np.hstack([qp.q_x, qp.q_r]), shift[qp.x_rows], u0_map]))
+        nv, nb = qp.n_vars, len(qp.x_rows)
+        self._q_part, self._b_part, self._u_part = slice(0, nv), slice(nv, nv + nb), slice(nv + nb, None)
+        if not np.array_equal(qp.x_rows, np.arange(qp.x_rows[0], qp.x_rows[-1] + 1)):
+            raise ControllerError("MPC: the state-dependent constraint rows must be contiguous")  # every layout's are
+        self._xs = slice(int(qp.x_rows[0]), int(qp.x_rows[-1]) + 1)
+        self._x_lo = qp.l0[qp.x_rows]
+        self._x_hi = qp.u0[qp.x_rows]
+        # |bound shift| <= row_sum * max|xr| <= row_sum * sqrt(xr.xr): below this xr.xr no bound can reach OSQP's
+        # infinity (1e30), so the clip the wrapper would do is provably a no-op and is skipped
+        row_sum = float(np.abs(shift).sum(axis=1).max()) + float(np.abs(np.concatenate([self._x_lo, self._x_hi])).max())
+        self._clip_free_ss = (1e29 / max(row_sum, 1.0)) ** 2
+        self._y0 = np.zeros(qp.n_cons)
+        ext = getattr(self._solver, "_solver", None)
+        self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "warm_start", "solve", "info")) else None
+        self._warm_xr: np.ndarray | None = None  # xr of the last shortcut tick (OSQP's iterate is stale after it)
+        self._warm_zero = False  # set by reset(): start the next OSQP solve from hover
         self.osqp_solves = 0
         self.shortcut_solves = 0
 
@@ -488,7 +606,7 @@ class MpcController:
 
     def reset(self) -> None:
         """Start the next OSQP solve from hover (e.g. after a long pause)."""
-        self._warm_from_shortcut = np.zeros(self.qp.n_vars)
+        self._warm_xr, self._warm_zero = None, True
 
     def unconstrained(self, x_s: np.ndarray, r_dev: np.ndarray) -> np.ndarray:
         """The QP's unconstrained minimiser z* (slacks zero) for this state and reference."""
@@ -500,49 +618,64 @@ class MpcController:
         ``fault`` (from a FaultInjector) makes this solve fail in a chosen way: ``exception`` raises
         :class:`InjectedFaultError` from inside the solve path; the others corrupt the outcome as OSQP would.
         """
-        if not (np.isfinite(x_s).all() and np.isfinite(r_dev).all()):
+        xr = np.concatenate((x_s, r_dev))
+        ss = float(xr @ xr)  # one dot product instead of an isfinite scan: a NaN or inf makes it non-finite
+        if not math.isfinite(ss) and not np.isfinite(xr).all():  # (finite but huge: decided exactly)
             return SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="nonfinite_input")
         qp = self.qp
-        bx = qp.lu_x @ x_s + qp.lu_r @ r_dev
-        self._l[qp.x_rows] = qp.l0[qp.x_rows] + bx
-        self._u[qp.x_rows] = qp.u0[qp.x_rows] + bx
         if fault == "exception":
             raise InjectedFaultError("injected fault: exception in the MPC solve path")
         iterations, run_time, cost = 0, 0.0, float("nan")
-        z = None
-        if self.shortcut:
-            z_star = self.unconstrained(x_s, r_dev)
-            az = qp.A @ z_star
-            if (az >= self._l - _FEAS_TOL).all() and (az <= self._u + _FEAS_TOL).all():
-                z, status = z_star, "solved"
-                self.shortcut_solves += 1
-                self._warm_from_shortcut = z_star
-        if z is None:
-            q = qp.q_x @ x_s + qp.q_r @ r_dev + qp.q_const
-            self._solver.update(q=q, l=self._l, u=self._u)
-            if self._warm_from_shortcut is not None:
-                # after shortcut ticks OSQP's own iterate is stale; start from the unconstrained minimiser
-                self._solver.warm_start(x=self._warm_from_shortcut, y=np.zeros(qp.n_cons))
-                self._warm_from_shortcut = None
-            res = self._solver.solve(raise_error=False)
+        if self.shortcut and not (self._sc_map @ xr < self._sc_bound).any():
+            u_s, status, slack_max = self._sc_u_map @ xr, "solved", 0.0  # z*'s slacks are zero
+            self.shortcut_solves += 1
+            self._warm_xr, self._warm_zero = xr, False
+        else:
+            part = self._osqp_map @ xr
+            bx = part[self._b_part]
+            lo, hi = self._l, self._u
+            np.add(self._x_lo, bx, out=lo[self._xs])
+            np.add(self._x_hi, bx, out=hi[self._xs])
+            if ss > self._clip_free_ss or not math.isfinite(ss):  # OSQP's infinity, as its wrapper clips
+                np.clip(lo, -INF, INF, out=lo)
+                np.clip(hi, -INF, INF, out=hi)
+            q = part[self._q_part] + qp.q_const
+            warm = None
+            if self._warm_zero:
+                warm = np.zeros(qp.n_vars)
+            elif self._warm_xr is not None:
+                warm = self._z_map @ self._warm_xr  # the last shortcut tick's solution
+            self._warm_xr, self._warm_zero = None, False
+            if self._ext is not None:
+                ext = self._ext
+                ext.update_data_vec(q=q, l=lo, u=hi)
+                if warm is not None:
+                    ext.warm_start(warm, self._y0)
+                ext.solve()
+                info, z = ext.info, ext.solution.x
+            else:  # pragma: no cover - an OSQP build without the extension attribute
+                self._solver.update(q=q, l=lo, u=hi)
+                if warm is not None:
+                    self._solver.warm_start(x=warm, y=self._y0)
+                res = self._solver.solve(raise_error=False)
+                info, z = res.info, res.x
             self.osqp_solves += 1
-            info = res.info
             status = _STATUS.get(int(info.status_val), f"status_{int(info.status_val)}")
-            z = res.x
             iterations, run_time = int(info.iter), float(info.run_time)
             cost = float(info.obj_val) if math.isfinite(info.obj_val) else float("nan")
+            u_s = z[qp.u_first] + part[self._u_part]
+            slack = z[qp.slack]
+            slack_max = float(slack.max()) if slack.size else 0.0  # NaN if OSQP returned NaN
         if fault == "time_limit":
             status = "time_limit"
         elif fault == "infeasible":
             status = "infeasible"
         elif fault == "nonfinite":
-            z = np.full_like(z, np.nan)
-        u = self.model.u_physical(z[qp.u_first] + qp.u0_x @ x_s + qp.u0_r @ r_dev)
+            u_s, slack_max = np.full(self.model.m, np.nan), float("nan")
+        u = self.model.u_physical(u_s)
         finite = bool(np.isfinite(u).all())
         if status == "solved" and not finite:
             status = "nonfinite"
-        slack = z[qp.slack]
-        slack_max = float(slack.max()) if slack.size and np.isfinite(slack).all() else float("nan")
         return SolveResult(
             u_radps2=u,
             ok=status == "solved" and finite,
