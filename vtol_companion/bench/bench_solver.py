@@ -1,14 +1,16 @@
 """Solver benchmark: one MPC tick (build the QP vectors, solve, extract u_0) at several horizons, beside a
 naive baseline that re-builds and re-factorises the QP every tick and, when available, TinyMPC on the same
-problem. All solvers replay the same recorded closed-loop sequence of (state, reference) pairs: hover, a
-0.5 rad/s roll-rate step, the approach to the 35 deg roll limit and 1 s held at it, so unconstrained,
-input-saturated and attitude-constrained ticks are all in it.
+problem. All solvers replay the same recorded closed-loop sequence of (state, reference) pairs
+(:data:`SCHEDULE`, 2000 ticks: roll to +35 deg and held, reversed to -35 deg, pitch and yaw steps with the
+roll still at its limit), so unconstrained, input-saturated and attitude-constrained ticks are all in it.
 
 Figures: wall time per tick (perf_counter_ns around ``MpcController.solve``), p50 / p99 / max over the
-sequence, plus the same over only the ticks that needed OSQP (the rest take the exact unconstrained
-shortcut), for the default formulation at each horizon, every formulation at the default horizon and the
-shortcut switched off. No time limit is applied here (the distribution is what is measured); the count of
-ticks that would have exceeded the deployed limit is reported.
+sequence and its replays, the same for the per-tick best of the (identical) replays (machine noise mostly
+removed) and over only the ticks that needed OSQP (the rest take the exact unconstrained shortcut), for
+the default formulation at each horizon, every formulation at the default horizon and the shortcut
+switched off; beside them a fixed numpy workload timed in the same loop (what the machine adds) and the
+load average. No time limit is applied here (the distribution is what is measured); the count of ticks
+that would have exceeded the deployed limit is reported.
 """
 
 from __future__ import annotations
@@ -83,36 +85,67 @@ def record_sequence(model, config, ticks: int = SEQUENCE_TICKS) -> list[tuple[np
     return seq
 
 
-def time_mpc(model, config, seq, repeat: int, deadline_s: float) -> dict[str, Any]:
+_FIXED_W = np.random.default_rng(0).normal(size=(60, 60))
+
+
+def fixed_workload() -> None:
+    """A deterministic numpy workload of the order of an OSQP tick (~30-90 us here): timed beside each tick,
+    its spread is what the machine (preemption by other processes, frequency changes) adds to any figure."""
+    v = np.ones(60)
+    for _ in range(20):
+        v = _FIXED_W @ v
+        v /= np.abs(v).max()
+
+
+def time_mpc(model, config, seq, repeat: int, deadline_s: float, baseline: bool = False) -> dict[str, Any]:
+    """Every tick of ``seq``, ``repeat`` times. The replays are identical computations (OSQP is deterministic
+    and each replay starts from :meth:`MpcController.reset`), so the per-tick minimum over replays is the
+    tick's cost with most machine noise removed: its percentiles are reported beside the raw ones. With
+    ``baseline`` the fixed workload is timed after every tick too (same run, same load)."""
     from vtol_companion.control.mpc import MpcController
 
     mpc = MpcController(model, config)
     mpc.set_time_limit(None)
-    all_ns, osqp_ns, iters, bad = [], [], [], 0
-    over = 0
-    for _ in range(repeat):
+    per_tick = np.zeros((repeat, len(seq)), dtype=np.int64)
+    fixed_ns: list[int] = []
+    osqp_ticks = np.zeros(len(seq), dtype=bool)
+    iters: list[int] = []
+    bad = 0
+    for rep in range(repeat):
         mpc.reset()
-        for x, r in seq:
+        for k, (x, r) in enumerate(seq):
             t0 = time.perf_counter_ns()
             res = mpc.solve(x, r)
-            dt = time.perf_counter_ns() - t0
-            all_ns.append(dt)
-            if res.iterations > 0:
-                osqp_ns.append(dt)
-                iters.append(res.iterations)
+            t1 = time.perf_counter_ns()
+            per_tick[rep, k] = t1 - t0
+            if baseline:
+                fixed_workload()
+                fixed_ns.append(time.perf_counter_ns() - t1)
+            if rep == 0:
+                osqp_ticks[k] = res.iterations > 0
+                if res.iterations > 0:
+                    iters.append(res.iterations)
             bad += not res.ok
-            over += dt > deadline_s * 1e9
-    return {
+    all_ns = per_tick.ravel()
+    best = per_tick.min(axis=0)
+    out = {
         "tick": _pcts(all_ns),
-        "osqp_ticks": _pcts(osqp_ns),
-        "osqp_fraction": len(osqp_ns) / max(len(all_ns), 1),
+        "tick_best_of_replays": _pcts(best),
+        "osqp_ticks": _pcts(per_tick[:, osqp_ticks].ravel()),
+        "osqp_fraction": float(osqp_ticks.mean()) if len(seq) else 0.0,
         "iterations_p50": float(np.median(iters)) if iters else 0.0,
+        "iterations_p99": float(np.percentile(iters, 99)) if iters else 0.0,
         "iterations_max": int(max(iters)) if iters else 0,
+        "iterations_per_replay": int(sum(iters)),
         "not_solved": bad,
-        "over_time_limit": over,
+        "over_time_limit": int((all_ns > deadline_s * 1e9).sum()),
+        "over_250us": int((all_ns > 250e3).sum()),
         "n_vars": mpc.qp.n_vars,
         "n_constraints": mpc.qp.n_cons,
     }
+    if baseline:
+        out["fixed_workload"] = _pcts(fixed_ns)
+    return out
 
 
 def time_naive(model, config, seq, every: int = 1) -> dict[str, Any]:
@@ -250,7 +283,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for h in horizons:
         cfg = dataclasses.replace(base, horizon=h)
         entry = {
-            "mpc": time_mpc(model, cfg, seq, args.solver_repeat, deadline),
+            "mpc": time_mpc(model, cfg, seq, args.solver_repeat, deadline, baseline=True),
             "mpc_no_shortcut": time_mpc(
                 model, dataclasses.replace(cfg, unconstrained_shortcut=False), seq, 1, deadline
             ),
@@ -260,7 +293,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         result["horizons"][str(h)] = entry
     for form in FORMULATIONS:
         cfg = dataclasses.replace(base, horizon=20, formulation=form)
-        result["formulations_at_H20"][form] = time_mpc(model, cfg, seq, 1, deadline)
+        result["formulations_at_H20"][form] = time_mpc(model, cfg, seq, args.solver_repeat, deadline)
     result["load_avg_1min_after"] = os.getloadavg()[0]
     return result
 
@@ -271,44 +304,53 @@ def format_text(result: dict[str, Any]) -> str:
 
     lines = [
         f"MPC tick at {result['rate_hz']:g} Hz over {result['ticks_per_replay']} ticks x {result['replays']} "
-        f"(hover, roll step, 35 deg limit), default formulation {result['default_formulation']}, "
+        f"(roll to +/-35 deg, pitch+yaw to the pitch limit), default formulation {result['default_formulation']}, "
         f"load {result['load_avg_1min']:.1f} -> {result['load_avg_1min_after']:.1f} on {result['cpu_count']} CPUs",
-        f"{'H':>3} {'solver':16} {'p50 us':>8} {'p99 us':>8} {'max us':>8}   {'OSQP-tick p50':>13} {'p99':>8}  notes",
+        f"{'H':>3} {'solver':16} {'p50 us':>8} {'p99 us':>8} {'max us':>8}   {'best-of-replays p50':>19} {'p99':>8}"
+        f"   {'OSQP-tick p50':>13} {'p99':>8}  notes",
     ]
     for h, e in result["horizons"].items():
         for name in ("mpc", "mpc_no_shortcut", "naive_rebuild"):
             r = e[name]
             t = r["tick"]
             o = r.get("osqp_ticks", {})
+            b = r.get("tick_best_of_replays", {})
             note = ""
             if "osqp_fraction" in r:
                 note = (
-                    f"OSQP on {r['osqp_fraction']:.0%} of ticks, iters p50 {r['iterations_p50']:.0f} max "
-                    f"{r['iterations_max']}, over limit {r['over_time_limit']}, not solved {r['not_solved']}"
+                    f"OSQP on {r['osqp_fraction']:.0%} of ticks, iters p50 {r['iterations_p50']:.0f} p99 "
+                    f"{r['iterations_p99']:.0f} max {r['iterations_max']}, > 250 us {r['over_250us']}, over limit "
+                    f"{r['over_time_limit']}, not solved {r['not_solved']}"
                 )
             lines.append(
-                f"{h:>3} {name:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   "
-                f"{f(o.get('p50_us')):>13} {f(o.get('p99_us'))}  {note}"
+                f"{h:>3} {name:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {f(b.get('p50_us')):>19} "
+                f"{f(b.get('p99_us'))}   {f(o.get('p50_us')):>13} {f(o.get('p99_us'))}  {note}"
+            )
+        if "fixed_workload" in e["mpc"]:
+            w = e["mpc"]["fixed_workload"]
+            lines.append(
+                f"{h:>3} {'fixed workload':16} {f(w['p50_us'])} {f(w['p99_us'])} {f(w['max_us'])}   "
+                f"machine noise baseline (same loop): p99/p50 = {w['p99_us'] / w['p50_us']:.1f}"
             )
         tm = e["tinympc"]
         if tm.get("status") == "ok":
             t = tm["tick"]
             lines.append(
-                f"{h:>3} {'tinympc':16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {'':>13} {'':>8}  "
-                f"{tm.get('note', '')}"
+                f"{h:>3} {'tinympc':16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {tm.get('note', '')}"
             )
         else:
             lines.append(f"{h:>3} {'tinympc':16} unavailable: {tm.get('reason')}")
-    lines.append("formulations at H_N = 20 (one replay):")
+    lines.append(f"formulations at H_N = 20 ({result['replays']} replays each):")
     for form, r in result["formulations_at_H20"].items():
-        t, o = r["tick"], r["osqp_ticks"]
+        t, o, b = r["tick"], r["osqp_ticks"], r["tick_best_of_replays"]
         lines.append(
-            f"    {form:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {f(o['p50_us']):>13} "
-            f"{f(o['p99_us'])}  {r['n_vars']} vars, {r['n_constraints']} rows, iters max {r['iterations_max']}"
+            f"    {form:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {f(b['p50_us']):>19} "
+            f"{f(b['p99_us'])}   {f(o['p50_us']):>13} {f(o['p99_us'])}  {r['n_vars']} vars, {r['n_constraints']} "
+            f"rows, iters/replay {r['iterations_per_replay']}, p99 {r['iterations_p99']:.0f}, max {r['iterations_max']}"
         )
     return "\n".join(lines)
 
 
 if __name__ == "__main__":  # pragma: no cover - convenience
-    ns = argparse.Namespace(solver_horizons="10,20,40", solver_rate=250.0, solver_repeat=1, solver_tinympc="off")
+    ns = argparse.Namespace(solver_horizons="10,20,40", solver_rate=250.0, solver_repeat=3, solver_tinympc="off")
     print(format_text(run(ns)), file=sys.stdout)
