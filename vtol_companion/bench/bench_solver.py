@@ -335,8 +335,10 @@ def format_text(result: dict[str, Any]) -> str:
         tm = e["tinympc"]
         if tm.get("status") == "ok":
             t = tm["tick"]
+            unsolved = f"not converged in {tm['not_solved']}/{t['n']} ticks; " if "not_solved" in tm else ""
             lines.append(
-                f"{h:>3} {'tinympc':16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {tm.get('note', '')}"
+                f"{h:>3} {'tinympc':16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {unsolved}"
+                f"{tm.get('note', '')}"
             )
         else:
             lines.append(f"{h:>3} {'tinympc':16} unavailable: {tm.get('reason')}")

@@ -7,22 +7,27 @@ Cost over the horizon H_N, in scaled deviation coordinates (see :mod:`vtol_compa
 
 with ``(x_ss, u_ss)`` the steady-state target of eq. 20 and ``P`` the discrete-ARE solution of the LQR with
 the same weights, so that with no constraint active the first MPC input *is* the LQR input (a test checks
-it). Constraints (eq. 27): ``0 <= u <= omega_max^2`` on every rotor at every step (hard), and
-``-a_max <= phi_k - s+ + s- <= a_max`` (same for theta) for k = 1..N with slacks ``s+, s- >= 0`` shared by
-the horizon. When the limit can be met the slacks are zero (the L1 weight makes the penalty exact); when
-noise has already pushed the vehicle past it, the window shifts by the penalised amount instead of the QP
-becoming infeasible. One row per angle and step (instead of two) halves the dense rows of the condensed QP.
+it). Constraints (eq. 27): ``0 <= u <= omega_max^2`` on every rotor at every step (hard; the ``blocked``
+layout at its move starts, step 0 included), and ``-a_max <= phi_k - s+ + s- <= a_max`` (same for theta)
+for k = 1..N (``blocked``: at ``angle_constraint_steps`` of them, k = 1 included) with slacks
+``s+, s- >= 0`` shared by the horizon. When the limit can be met the slacks are zero (the L1 weight makes
+the penalty exact); when noise has already pushed the vehicle past it, the window shifts by the penalised
+amount instead of the QP becoming infeasible. One row per angle and step (instead of two) halves the
+dense rows of the condensed QP.
 
 Differences from the paper: OSQP instead of MATLAB's quadprog; a terminal weight (the paper drops N);
 the attitude constraint is softened; the prediction includes the rotor lag of eq. 14.
 
-Per tick: ``q``, ``l`` and ``u`` are fixed linear maps of the state and reference (precomputed). If the
-QP's unconstrained minimiser (also a precomputed linear map) satisfies every constraint it *is* the QP's
-solution and OSQP is skipped (``unconstrained_shortcut``; ``iterations == 0``); otherwise OSQP re-solves,
-warm-started from its previous solution (measured better than shifting it by one step: at the attitude
-limit the solution is nearly stationary, and the shifted duals misplace the large terminal multiplier).
-Two layouts: ``condensed`` (inputs and slacks only, dense Hessian) and ``sparse`` (states as variables,
-dynamics as equality rows); ``docs/control.md`` records the measurement that chose the default.
+Per tick: ``q``, ``l`` and ``u`` are fixed linear maps of the state and reference (precomputed, stacked so
+that each path costs one matrix-vector product). If the QP's unconstrained minimiser (also a precomputed
+linear map) satisfies every constraint it *is* the QP's solution and OSQP is skipped
+(``unconstrained_shortcut``; ``iterations == 0``); otherwise OSQP re-solves, warm-started from its previous
+solution (measured better than shifting it by one step: at the attitude limit the solution is nearly
+stationary, and the shifted duals misplace the large terminal multiplier). Layouts: ``blocked`` (default:
+LQR-pre-stabilised inputs, 4 input moves, the rotor box at each move's first step, the attitude rows at 5
+steps; 20 variables and 30 rows at H_N = 20), ``prestabilised`` (the same with every step free and
+constrained), ``condensed`` (inputs and slacks only, dense Hessian) and ``sparse`` (states as variables,
+dynamics as equality rows); ``docs/control.md`` records the measurements that chose the default.
 """
 
 from __future__ import annotations
