@@ -93,16 +93,61 @@ class LoopSettings:
         return round(1e9 / self.rate_hz)
 
 
+SAMPLE_WINDOW = 1 << 16  # per-tick samples kept for the summary percentiles: 131 s at 500 Hz, 262 s at 250 Hz
+
+
+class TickSamples:
+    """The last ``capacity`` per-tick samples (ns) in a preallocated ring buffer: constant memory however long
+    the flight. (Plain lists grew ~6.5 MB a minute at 500 Hz, found by tools/soak.py.) Iterates oldest
+    first, converts to a numpy array; ``total`` counts every sample ever appended."""
+
+    __slots__ = ("_buf", "_i", "_n", "total")
+
+    def __init__(self, capacity: int = SAMPLE_WINDOW) -> None:
+        # np.full, not np.zeros: the pages are paid for at start-up, not a few at a time during the flight
+        self._buf = np.full(capacity, 0, dtype=np.int64)
+        self._i = 0
+        self._n = 0
+        self.total = 0
+
+    def append(self, value: int) -> None:
+        self._buf[self._i] = value
+        self._i = (self._i + 1) % self._buf.size
+        if self._n < self._buf.size:
+            self._n += 1
+        self.total += 1
+
+    def values(self) -> np.ndarray:
+        if self._n < self._buf.size:
+            return self._buf[: self._n].copy()
+        return np.concatenate((self._buf[self._i :], self._buf[: self._i]))
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __iter__(self):
+        return iter(self.values().tolist())
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        v = self.values()
+        return v if dtype is None else v.astype(dtype)
+
+
 @dataclass
 class LoopStats:
-    """Per-tick timing of the control phase (ns), kept for the summary and the benchmark."""
+    """Per-tick timing of the control phase (ns) for the summary and the benchmark.
 
-    period_ns: list[int] = field(default_factory=list)
-    jitter_ns: list[int] = field(default_factory=list)
-    compute_ns: list[int] = field(default_factory=list)
-    rx_to_tx_ns: list[int] = field(default_factory=list)
-    telemetry_age_ns: list[int] = field(default_factory=list)
-    cpu_ns: list[int] = field(default_factory=list)
+    The sample series keep the last :data:`SAMPLE_WINDOW` ticks (so the percentiles of a long flight describe
+    its last minutes; every tick is in ``/ctrl/loop`` of the log for exact offline figures); the counters
+    cover the whole run.
+    """
+
+    period_ns: TickSamples = field(default_factory=TickSamples)
+    jitter_ns: TickSamples = field(default_factory=TickSamples)
+    compute_ns: TickSamples = field(default_factory=TickSamples)
+    rx_to_tx_ns: TickSamples = field(default_factory=TickSamples)
+    telemetry_age_ns: TickSamples = field(default_factory=TickSamples)
+    cpu_ns: TickSamples = field(default_factory=TickSamples)
     ticks: int = 0
     deadline_misses: int = 0
     skipped_ticks: int = 0
@@ -111,8 +156,8 @@ class LoopStats:
     modes: dict[str, int] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
-        def pct(xs: list[int], q: float) -> float:
-            return float(np.percentile(np.asarray(xs, dtype=float), q)) if xs else float("nan")
+        def pct(xs, q: float) -> float:
+            return float(np.percentile(np.asarray(xs, dtype=float), q)) if len(xs) else float("nan")
 
         return {
             "ticks": self.ticks,
@@ -121,8 +166,8 @@ class LoopStats:
             "skipped_ticks": self.skipped_ticks,
             "core_errors": self.core_errors,
             "miss_fraction": self.deadline_misses / self.ticks if self.ticks else 0.0,
-            "jitter_abs_p50_us": pct([abs(j) for j in self.jitter_ns], 50) / 1e3,
-            "jitter_abs_p99_us": pct([abs(j) for j in self.jitter_ns], 99) / 1e3,
+            "jitter_abs_p50_us": pct(np.abs(self.jitter_ns.values()), 50) / 1e3,
+            "jitter_abs_p99_us": pct(np.abs(self.jitter_ns.values()), 99) / 1e3,
             "period_p50_us": pct(self.period_ns, 50) / 1e3,
             "compute_p50_us": pct(self.compute_ns, 50) / 1e3,
             "compute_p99_us": pct(self.compute_ns, 99) / 1e3,
