@@ -73,8 +73,9 @@ def test_attitude_from_anyone_but_the_vehicle_is_ignored_and_counted(core_and_co
     for k in range(1, 50):
         core.tick(k * PERIOD_NS, dec.feed(_frame(sysid, compid, 1.0)))  # 1 rad roll from the wrong sender
     assert all(s.roll_rad == pytest.approx(0.1) for s in ctl.states), who
-    if compid == 1:
-        assert core.counters["foreign_frames"] - foreign_before == 49, who
+    counter = "foreign_frames" if compid == 1 else "other_component_frames"
+    before = foreign_before if compid == 1 else 0
+    assert core.counters[counter] - before == 49, who
     # and the vehicle's own telemetry keeps being used: the foreign flood did not mask it
     core.tick(50 * PERIOD_NS, dec.feed(_frame(1, 1, 0.2)))
     assert ctl.states[-1].roll_rad == pytest.approx(0.2)

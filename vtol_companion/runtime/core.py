@@ -113,7 +113,8 @@ class ControlCore:
             "ticks": 0,
             "failsafe_entries": 0,
             "rejected_frames": 0,
-            "foreign_frames": 0,
+            "foreign_frames": 0,  # another system's autopilot (sysid is not the vehicle's)
+            "other_component_frames": 0,  # not an autopilot (a GCS, a camera, a spoofer on another compid)
             "skipped_ticks": 0,
         }
 
@@ -127,6 +128,7 @@ class ControlCore:
                     self.counters["rejected_frames"] += 1
                     continue
                 if item.compid != self.vehicle_compid:
+                    self.counters["other_component_frames"] += 1  # ignored, but visible in /link/status
                     continue
                 if not self.vehicle_sysid and isinstance(item.telemetry, Heartbeat):
                     self.vehicle_sysid = item.sysid  # the same rule the adapter uses to learn the vehicle
