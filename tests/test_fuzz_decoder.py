@@ -12,6 +12,7 @@ import os
 import struct
 from collections import Counter
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -36,6 +37,7 @@ def _attitude(mav, *vals) -> bytes:
 
 
 def _telemetry_is_finite(tel) -> bool:
+    """Finite, and (for ATTITUDE) physically possible: what may reach the controller."""
     if isinstance(tel, ma.Attitude):
         vals = (tel.roll_rad, tel.pitch_rad, tel.yaw_rad, tel.p_radps, tel.q_radps, tel.r_radps)
     elif isinstance(tel, ma.LocalPosition):
@@ -44,6 +46,8 @@ def _telemetry_is_finite(tel) -> bool:
         vals = tel.actuator
     else:
         return True
+    if isinstance(tel, ma.Attitude) and max(abs(v) for v in vals[3:]) > 35.0:
+        return False
     return all(math.isfinite(v) for v in vals)
 
 
@@ -64,17 +68,22 @@ def test_arbitrary_bytes_never_raise_nor_yield_nonfinite_telemetry(data):
 
 @given(any_float, any_float, any_float, any_float, any_float, any_float)
 @_SETTINGS
-def test_attitude_is_passed_on_exactly_when_every_field_is_finite(roll, pitch, yaw, p, q, r):
+def test_attitude_is_passed_on_exactly_when_every_field_is_finite_and_possible(roll, pitch, yaw, p, q, r):
     dec = ma.FrameDecoder()
     frames = dec.feed(_attitude(_vehicle(), roll, pitch, yaw, p, q, r))
     assert len(frames) == 1
     finite = all(math.isfinite(v) for v in (roll, pitch, yaw, p, q, r))
-    if finite:
+    # the limits, written out independently of the adapter: angles within a turn, 2000 deg/s gyro range
+    rnd = [float(np.float32(v)) for v in (roll, pitch, yaw, p, q, r)]  # what survives float32 on the wire
+    possible = finite and (abs(rnd[0]) <= math.pi + 1e-3 and abs(rnd[1]) <= math.pi / 2 + 1e-3
+                           and -math.pi - 1e-3 <= rnd[2] <= 2 * math.pi + 2e-3 and max(map(abs, rnd[3:])) <= 35.0)
+    if possible:
         assert isinstance(frames[0].telemetry, ma.Attitude)
         assert frames[0].telemetry.roll_rad == pytest.approx(roll, rel=1e-6, abs=1e-30)
     else:
-        assert frames[0].telemetry is None and frames[0].rejected == "nonfinite"
-        assert dec.counters["nonfinite"] == 1
+        assert frames[0].telemetry is None
+        assert frames[0].rejected == ("implausible" if finite else "nonfinite")
+        assert dec.counters[frames[0].rejected] == 1
     # the recorded field copy is JSON-safe: no NaN/inf leaks into the log either
     assert all(v is None or math.isfinite(v) for k, v in frames[0].fields.items() if isinstance(v, float))
 
@@ -88,7 +97,9 @@ def test_position_and_actuator_status_reject_nonfinite(pos, outputs):
     padded = outputs + [0.0] * (32 - len(outputs))
     f2 = dec.feed(bytes(mav.actuator_output_status_encode(7, len(outputs), padded).pack(mav)))
     _check_frames(f1 + f2)
-    assert (f1[0].telemetry is None) == (not all(math.isfinite(v) for v in pos))
+    wire = [float(np.float32(v)) for v in pos]
+    possible = all(math.isfinite(v) for v in wire) and max(map(abs, wire[:3])) <= 1e6 and max(map(abs, wire[3:])) <= 300
+    assert (f1[0].telemetry is None) == (not possible)
     assert (f2[0].telemetry is None) == (not all(math.isfinite(v) for v in outputs))
 
 

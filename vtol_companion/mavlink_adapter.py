@@ -281,6 +281,26 @@ def _frame_from_msg(msg: Any) -> DecodedFrame:
     )
 
 
+def _frames_tile(data: bytes) -> bool:
+    """True when ``data`` is a sequence of complete MAVLink 1/2 frames by their length fields (CRC unchecked)."""
+    i, n = 0, len(data)
+    if n == 0:
+        return False
+    while i < n:
+        magic = data[i]
+        if magic == 0xFD:
+            if n - i < 12:
+                return False
+            i += 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+        elif magic == 0xFE:
+            if n - i < 8:
+                return False
+            i += 8 + data[i + 1]
+        else:
+            return False
+    return i == n
+
+
 class FrameDecoder:
     """Stream decoder: bytes in (datagrams or serial chunks), complete frames out. Pure, no I/O.
 
@@ -333,6 +353,12 @@ class FrameDecoder:
         out: list[DecodedFrame] = []
         if self.datagrams:
             self._reset()
+            if not _frames_tile(data):
+                # An autopilot's datagram is whole frames back to back; anything else is dropped whole and
+                # counted once. (pymavlink walks garbage byte by byte in Python, ~1 ms per 1.5 kB: a forged-
+                # source flood of it starved the loop -- tests/test_fuzz_live.py with 100,000 datagrams.)
+                self.counters["bad_data"] += 1
+                return out
         try:
             msgs = self._mav.parse_buffer(data) or []
         except Exception:  # pymavlink raises on some malformed input even in robust mode
