@@ -184,3 +184,23 @@ def test_solves_cut_by_max_iter_are_deterministic_and_so_is_what_follows(model):
 def test_blocking_fields_are_validated(kw, field):
     with pytest.raises(ConfigError, match=field):
         ControllerConfig(**kw)
+
+
+@pytest.mark.parametrize(("airframe", "rate_hz", "horizon"), [("f450-x", 250.0, 20), ("f450-x", 500.0, 40)])
+def test_blocked_layout_holds_the_attitude_limit_over_an_80ms_horizon(airframe, rate_hz, horizon):
+    """Roll, pitch and yaw steps together on the linear model: the limit holds and is reached. (At 500 Hz the
+    default 20 steps are only 40 ms, too short to brake through the rotor lag: 36.2 deg measured; hence 40.)"""
+    cfg = ControllerConfig(horizon=horizon)
+    m = build_rate_model(load_airframe(airframe), rate_hz, cfg)
+    mpc = MpcController(m, cfg)
+    mpc.set_time_limit(None)
+    ai = [m.state_names.index("phi"), m.state_names.index("theta")]
+    x = np.zeros(m.n)
+    worst = 0.0
+    for k in range(int(2.5 * rate_hz)):
+        on = 0.5 if k >= 25 else 0.0
+        res = mpc.solve(x, m.reference_vector(on, on, 0.6 * on, 1.0))
+        assert res.ok, (k, res.status)
+        x = m.A @ x + m.B @ m.u_scaled(np.clip(res.u_radps2, 0.0, m.u_scale))
+        worst = max(worst, float(np.abs(x[ai] * m.x_scale[ai]).max()))
+    assert m.attitude_max_rad - np.radians(1.0) < worst <= m.attitude_max_rad + np.radians(0.1)
