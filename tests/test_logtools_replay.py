@@ -197,8 +197,9 @@ def test_metrics_from_the_log_agree_with_the_metrics_of_the_flight_in_memory(tmp
 
 
 def test_replay_is_identical_through_many_live_solver_time_outs(tmp_path: Path) -> None:
-    """A run whose OSQP time limit is a few percent of the period: most constrained solves are cut off by the
-    wall clock at a machine-dependent iteration. Replay must still give identical commands (it reruns each
+    """A run whose OSQP time limit is half a percent of the period (20 us at 250 Hz, below the cost of most
+    constrained solves of the blocked layout): most constrained solves are cut off by the wall clock at a
+    machine-dependent iteration. Replay must still give identical commands (it reruns each
     such solve to the live iterate from the recorded iteration count)."""
     from dataclasses import replace
 
@@ -206,7 +207,7 @@ def test_replay_is_identical_through_many_live_solver_time_outs(tmp_path: Path) 
 
     base = load_config()
     cfg = tmp_path / "tight.toml"
-    cfg.write_text(replace(base, controller=replace(base.controller, time_limit_fraction=0.03)).to_toml())
+    cfg.write_text(replace(base, controller=replace(base.controller, time_limit_fraction=0.005)).to_toml())
     path = tmp_path / "timeouts.mcap"
     with start_sitl(initial="hover", altitude=10, seed=3, noise=0.2) as (port, _proc):
         res = subprocess.run(

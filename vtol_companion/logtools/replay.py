@@ -117,7 +117,7 @@ def clock_ended_solves(recorded: dict[int, dict], time_limit_s: float | None) ->
         t = c.get("mpc_solve_time_s")
         iterations = c.get("mpc_iterations")
         ended_by_clock = status == "time_limit" or (
-            time_limit_s is not None and isinstance(t, int | float) and iterations and t >= time_limit_s)
+            time_limit_s is not None and isinstance(t, int | float) and iterations is not None and t >= time_limit_s)
         if ended_by_clock:
             out[tick] = LiveSolve(str(status), None if iterations is None else int(iterations))
     return out
