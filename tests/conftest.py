@@ -9,19 +9,15 @@ port is read from its ready line.
 
 from __future__ import annotations
 
-import contextlib
-import os
-import re
-import select
 import subprocess
 import sys
-import tempfile
-import time
-from collections.abc import Iterator
+from contextlib import AbstractContextManager
 
 import pytest
 
-READY_RE = re.compile(r"^vtol-sitl: listening on udpin:([^:]+):(\d+) seed=(\d+)")
+from vtol_companion.runtime.demo import READY_RE, sitl_subprocess
+
+__all__ = ["READY_RE", "sitl_command", "start_sitl"]  # READY_RE: for tests that read the ready line themselves
 
 
 def sitl_command(**opts) -> list[str]:
@@ -40,48 +36,13 @@ def sitl_command(**opts) -> list[str]:
     return argv
 
 
-@contextlib.contextmanager
-def start_sitl(ready_timeout_s: float = 20.0, **opts) -> Iterator[tuple[int, subprocess.Popen]]:
-    """Start ``vtol-sitl`` as a subprocess; yield (port, proc); always terminate and reap it."""
-    with tempfile.TemporaryFile(mode="w+b") as err:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen(sitl_command(**opts), stdout=subprocess.PIPE, stderr=err, env=env)
-        try:
-            yield _wait_ready(proc, err, ready_timeout_s), proc
-        finally:
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(timeout=5)
-            if proc.stdout is not None:
-                proc.stdout.close()
+def start_sitl(ready_timeout_s: float = 20.0, **opts) -> AbstractContextManager[tuple[int, subprocess.Popen]]:
+    """Start ``vtol-sitl`` as a subprocess; yield (port, proc); always terminate and reap it.
 
-
-def _wait_ready(proc: subprocess.Popen, err, timeout_s: float) -> int:
-    """Read the ready line; return the bound port (RuntimeError with the stderr tail if it never comes)."""
-    deadline = time.monotonic() + timeout_s
-    line = b""
-    while not line.endswith(b"\n"):
-        left = deadline - time.monotonic()
-        if left <= 0 or proc.poll() is not None:
-            break
-        r, _, _ = select.select([proc.stdout], [], [], left)
-        if r:
-            chunk = os.read(proc.stdout.fileno(), 4096)
-            if not chunk:
-                break
-            line += chunk
-    m = READY_RE.match(line.decode(errors="replace"))
-    if not m:
-        err.seek(0)
-        raise RuntimeError(
-            f"vtol-sitl did not become ready (stdout {line!r}, rc {proc.poll()}): "
-            f"{err.read().decode(errors='replace')[-2000:]}"
-        )
-    return int(m.group(2))
+    The product's own spawner (:func:`vtol_companion.runtime.demo.sitl_subprocess`), so the tests start the
+    SITL exactly as the demo and the benchmarks do (LinkError with its last stderr line if it never gets ready).
+    """
+    return sitl_subprocess(sitl_command(**opts), ready_timeout_s)
 
 
 @pytest.fixture

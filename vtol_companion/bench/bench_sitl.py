@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
-import subprocess
 import sys
 import time
 from typing import Any
@@ -29,7 +27,6 @@ import numpy as np
 NAME = "sitl"
 DESCRIPTION = "SITL lockstep over UDP at 1 kHz physics, client answering every ATTITUDE, beside in-process physics"
 TARGET_SPEED_X = 20.0
-_READY = re.compile(r"listening on udpin:[^:]+:(\d+) ")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -72,68 +69,55 @@ def _inprocess(airframe, physics_rate_hz: float, period_ns: int, ticks: int) -> 
 def _lockstep_udp(args: argparse.Namespace, airframe, period_ns: int, ticks: int) -> dict[str, Any]:
     from sitl_plant.mavlink_face import ProbeClient
     from vtol_companion.errors import VtolError
+    from vtol_companion.runtime.demo import sitl_subprocess
 
     argv = [
         sys.executable, "-m", "sitl_plant", "--listen", "udpin:127.0.0.1:0", "--lockstep", "--quiet",
         "--lockstep-period", repr(period_ns / 1e9), "--physics-rate", repr(args.sitl_physics_rate),
         "--initial", "hover", "--airframe", args.sitl_airframe, "--command-timeout", "10",
     ]  # fmt: skip
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    client = None
-    try:
-        line = proc.stdout.readline()
-        m = _READY.search(line)
-        if not m:
-            raise VtolError(f"bench sitl: vtol-sitl did not start: {line!r} {proc.stderr.read()[-500:]!r}")
-        client = ProbeClient("127.0.0.1", int(m.group(1)), timeout_s=5.0)
-        client.heartbeat()
-        client.arm()
-        if client.wait_for("COMMAND_ACK") is None:
-            raise VtolError("bench sitl: no COMMAND_ACK for arming")
-        c_hover = [airframe.hover_omega_radps / airframe.omega_max_radps] * airframe.n_rotors
-        period_ms = period_ns / 1e6
-
-        def round_trip(k: int) -> int:
-            t0 = time.perf_counter_ns()
-            client.hil_controls(c_hover)
-            want_ms = int(k * period_ms)
-            while True:
-                att = client.wait_for("ATTITUDE")
-                if att is None:
-                    raise VtolError(f"bench sitl: no ATTITUDE for tick {k}")
-                if att.time_boot_ms >= want_ms:
-                    return time.perf_counter_ns() - t0
-
-        warm = 50
-        for k in range(1, warm + 1):
-            round_trip(k)
-        cpu0, ccpu0 = _proc_cpu_s(proc.pid), time.process_time()
-        t_start = time.perf_counter_ns()
-        rtts = [round_trip(k) for k in range(warm + 1, warm + 1 + ticks)]
-        wall_s = (time.perf_counter_ns() - t_start) / 1e9
-        cpu1, ccpu1 = _proc_cpu_s(proc.pid), time.process_time()
-        sim_s = ticks * period_ns / 1e9
-        sitl_cpu = None if cpu0 is None or cpu1 is None else cpu1 - cpu0
-        return {
-            "speed_x": sim_s / wall_s,
-            "speed_at_median_x": period_ns / float(np.median(rtts)),
-            "wall_s": wall_s,
-            "round_trip": _stats_us(rtts),
-            "sitl_cpu_s": sitl_cpu,
-            "sitl_cpu_speed_x": (sim_s / sitl_cpu) if sitl_cpu else None,
-            "client_cpu_s": ccpu1 - ccpu0,
-        }
-    finally:
-        if client is not None:
-            client.close()
-        proc.terminate()
+    with sitl_subprocess(argv) as (port, proc):
+        client = ProbeClient("127.0.0.1", port, timeout_s=5.0)
         try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-        proc.stdout.close()
-        proc.stderr.close()
+            client.heartbeat()
+            client.arm()
+            if client.wait_for("COMMAND_ACK") is None:
+                raise VtolError("bench sitl: no COMMAND_ACK for arming")
+            c_hover = [airframe.hover_omega_radps / airframe.omega_max_radps] * airframe.n_rotors
+            period_ms = period_ns / 1e6
+
+            def round_trip(k: int) -> int:
+                t0 = time.perf_counter_ns()
+                client.hil_controls(c_hover)
+                want_ms = int(k * period_ms)
+                while True:
+                    att = client.wait_for("ATTITUDE")
+                    if att is None:
+                        raise VtolError(f"bench sitl: no ATTITUDE for tick {k}")
+                    if att.time_boot_ms >= want_ms:
+                        return time.perf_counter_ns() - t0
+
+            warm = 50
+            for k in range(1, warm + 1):
+                round_trip(k)
+            cpu0, ccpu0 = _proc_cpu_s(proc.pid), time.process_time()
+            t_start = time.perf_counter_ns()
+            rtts = [round_trip(k) for k in range(warm + 1, warm + 1 + ticks)]
+            wall_s = (time.perf_counter_ns() - t_start) / 1e9
+            cpu1, ccpu1 = _proc_cpu_s(proc.pid), time.process_time()
+            sim_s = ticks * period_ns / 1e9
+            sitl_cpu = None if cpu0 is None or cpu1 is None else cpu1 - cpu0
+            return {
+                "speed_x": sim_s / wall_s,
+                "speed_at_median_x": period_ns / float(np.median(rtts)),
+                "wall_s": wall_s,
+                "round_trip": _stats_us(rtts),
+                "sitl_cpu_s": sitl_cpu,
+                "sitl_cpu_speed_x": (sim_s / sitl_cpu) if sitl_cpu else None,
+                "client_cpu_s": ccpu1 - ccpu0,
+            }
+        finally:
+            client.close()
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:

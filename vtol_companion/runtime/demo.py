@@ -40,7 +40,8 @@ HOLD_S = 0.5
 DEMO_STEPS = (("roll", "roll_rate", "roll", 1.0), ("pitch", "pitch_rate", "pitch", 3.0), ("yaw", "yaw_rate", None, 5.0))
 DEMO_DURATION_S = 6.5
 LOCKSTEP_MAX_LATE_TICKS = 1_000_000
-_READY = re.compile(r"listening on udpin:([^:\s]+):(\d+)")
+# vtol-sitl's ready line, its only stdout line (docs/sitl.md): groups host, port, seed
+READY_RE = re.compile(r"^vtol-sitl: listening on udpin:([^:\s]+):(\d+) seed=(\d+)")
 
 
 def demo_reference() -> str:
@@ -66,7 +67,12 @@ def sitl_argv(seed: int, lockstep_period_s: float | None = None) -> list[str]:
 
 @contextlib.contextmanager
 def sitl_subprocess(argv: list[str], ready_timeout_s: float = 30.0) -> Iterator[tuple[int, subprocess.Popen]]:
-    """Start the SITL, wait for its ready line, yield (port, process); always stop and reap it."""
+    """Start the SITL, wait for its ready line, yield (port, process); always stop and reap it.
+
+    The one place that spawns ``vtol-sitl`` and parses its ready line: the demo, the benchmarks and the
+    tests' ``start_sitl`` fixture all come through here. A SITL that exits or stays silent for
+    ``ready_timeout_s`` is a :class:`LinkError` carrying the last line of its stderr.
+    """
     err = tempfile.TemporaryFile()  # noqa: SIM115 - closed in the finally below, after the process is reaped
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     try:
@@ -80,7 +86,7 @@ def sitl_subprocess(argv: list[str], ready_timeout_s: float = 30.0) -> Iterator[
                 if not chunk:
                     break
                 line += chunk
-        m = _READY.search(line.decode(errors="replace"))
+        m = READY_RE.match(line.decode(errors="replace"))
         if not m:
             err.seek(0)
             tail = err.read().decode(errors="replace").strip().splitlines()[-1:] or ["no output"]
