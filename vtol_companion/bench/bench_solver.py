@@ -153,9 +153,10 @@ def time_naive(model, config, seq, every: int = 1) -> dict[str, Any]:
     import osqp
 
     from vtol_companion.control.lqr import design_lqr
-    from vtol_companion.control.mpc import BUILDERS
+    from vtol_companion.control.mpc import BUILDERS, osqp_settings
 
     qp = BUILDERS[config.formulation](model, config, design_lqr(model, config))
+    settings = osqp_settings(config)  # the controller's own (sigma and alpha included)
     ns = []
     for x, r in seq[::every]:
         t0 = time.perf_counter_ns()
@@ -165,21 +166,7 @@ def time_naive(model, config, seq, every: int = 1) -> dict[str, Any]:
         lo[qp.x_rows] += b
         hi[qp.x_rows] += b
         s = osqp.OSQP()
-        s.setup(
-            qp.P.copy(),
-            q,
-            qp.A.copy(),
-            lo,
-            hi,
-            verbose=False,
-            eps_abs=config.osqp_eps_abs,
-            eps_rel=config.osqp_eps_rel,
-            max_iter=config.osqp_max_iter,
-            polishing=config.osqp_polish,
-            check_termination=config.osqp_check_termination,
-            rho=config.osqp_rho,
-            adaptive_rho=config.osqp_adaptive_rho,
-        )
+        s.setup(qp.P.copy(), q, qp.A.copy(), lo, hi, **settings)
         res = s.solve(raise_error=False)
         _ = res.x[qp.u_first] + qp.u0_x @ x + qp.u0_r @ r
         ns.append(time.perf_counter_ns() - t0)

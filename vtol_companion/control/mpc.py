@@ -513,6 +513,22 @@ def _finish(P, Acon, q_x, q_r, q_const, l0, u0, lu_x, x_rows, u_first, slack, **
     )
 
 
+def osqp_settings(config: ControllerConfig) -> dict:
+    """OSQP's settings from the ``[controller]`` table (shared with the benchmark's per-tick re-setup baseline)."""
+    return {
+        "verbose": False,
+        "eps_abs": config.osqp_eps_abs,
+        "eps_rel": config.osqp_eps_rel,
+        "max_iter": config.osqp_max_iter,
+        "polishing": config.osqp_polish,
+        "check_termination": config.osqp_check_termination,
+        "rho": config.osqp_rho,
+        "adaptive_rho": config.osqp_adaptive_rho,
+        "sigma": config.osqp_sigma,
+        "alpha": config.osqp_alpha,
+    }
+
+
 BUILDERS = {
     "condensed": build_condensed,
     "sparse": build_sparse,
@@ -548,16 +564,7 @@ class MpcController:
                 self.qp.A,
                 self._l,
                 self._u,
-                verbose=False,
-                eps_abs=config.osqp_eps_abs,
-                eps_rel=config.osqp_eps_rel,
-                max_iter=config.osqp_max_iter,
-                polishing=config.osqp_polish,
-                check_termination=config.osqp_check_termination,
-                rho=config.osqp_rho,
-                adaptive_rho=config.osqp_adaptive_rho,
-                sigma=config.osqp_sigma,
-                alpha=config.osqp_alpha,
+                **osqp_settings(config),
                 warm_starting=True,
                 time_limit=1e10,  # OSQP requires a positive limit; the real one is armed after the warm-up
             )
