@@ -21,7 +21,7 @@ import numpy as np
 
 from sitl_plant.codegen import make_rk4_step
 from sitl_plant.disturbance import Disturbance, parse_disturbances
-from sitl_plant.rotation import euler_zyx_from_quat, quat_from_euler_zyx
+from sitl_plant.rotation import euler_zyx_from_quat, quat_from_euler_zyx, rotation_body2ned
 from vtol_companion.airframe import GRAVITY_MPS2, Airframe
 from vtol_companion.errors import ConfigError
 
@@ -164,16 +164,7 @@ def _make_derivative(af: Airframe, linear_drag: float):
     def derivative(x: list[float], w_sp: list[float], ext: tuple[float, ...]) -> list[float]:
         _, _, _, vn, ve, vd, qw, qx, qy, qz, p, q, r = x[:_N_RIGID]
         tx, ty, tz, fn, fe, fd, wn, we, wd, np_, nq, nr, nn, ne, nd = ext
-        # R_body2ned from the quaternion (rows r0*, r1*, r2*)
-        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        r01 = 2.0 * (qx * qy - qw * qz)
-        r02 = 2.0 * (qx * qz + qw * qy)
-        r10 = 2.0 * (qx * qy + qw * qz)
-        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-        r12 = 2.0 * (qy * qz - qw * qx)
-        r20 = 2.0 * (qx * qz - qw * qy)
-        r21 = 2.0 * (qy * qz + qw * qx)
-        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation_body2ned(qw, qx, qy, qz)
         # air-relative velocity in body axes (R_ned2body = R_body2ned^T); only x, y matter for the hub force
         an, ae, ad = vn - wn, ve - we, vd - wd
         ub = r00 * an + r10 * ae + r20 * ad
@@ -423,15 +414,7 @@ class Plant:
             a_n, a_e, a_d = dx[3], dx[4], dx[5]
         f_n, f_e, f_d = a_n, a_e, a_d - g
         # R_ned2body = R_body2ned^T: body components are the columns of R_body2ned dotted with f
-        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        r01 = 2.0 * (qx * qy - qw * qz)
-        r02 = 2.0 * (qx * qz + qw * qy)
-        r10 = 2.0 * (qx * qy + qw * qz)
-        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-        r12 = 2.0 * (qy * qz - qw * qx)
-        r20 = 2.0 * (qx * qz - qw * qy)
-        r21 = 2.0 * (qy * qz + qw * qx)
-        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation_body2ned(qw, qx, qy, qz)
         return (
             r00 * f_n + r10 * f_e + r20 * f_d,
             r01 * f_n + r11 * f_e + r21 * f_d,
