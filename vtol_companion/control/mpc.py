@@ -133,6 +133,31 @@ def _slack_blocks(nc: int, config: ControllerConfig) -> tuple[np.ndarray, np.nda
     return E, 2.0 * config.slack_l2_weight * np.eye(2 * nc), np.full(2 * nc, config.slack_l1_weight)
 
 
+def _stacked_weights(Q, S, R, Pt, T_x, T_u, N: int):
+    """Horizon-stacked weights and targets: (Qbar = diag(Q.., Pt), Sbar, Rbar, Ex, Eu) with the stacked
+    deviations e_X = X - Ex r over x_0..x_N and e_U = U - Eu r over u_0..u_{N-1}."""
+    n, m = S.shape
+    Qbar = sla.block_diag(*([Q] * N + [Pt]))
+    Sbar = np.zeros(((N + 1) * n, N * m))
+    for k in range(N):
+        Sbar[k * n : (k + 1) * n, k * m : (k + 1) * m] = S
+    Rbar = np.kron(np.eye(N), R)
+    Ex = np.tile(T_x, (N + 1, 1))
+    Eu = np.tile(T_u, (N, 1))
+    return Qbar, Sbar, Rbar, Ex, Eu
+
+
+def _unconstrained_map(H: np.ndarray, q_x: np.ndarray, q_r: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """(z_x, z_r): the unconstrained minimiser z* = z_x x0 + z_r r of a condensed QP whose first ``nv``
+    variables have Hessian 2H (z* = -(2H)^-1 q there; the slacks after them at 0)."""
+    Hinv = np.linalg.inv(2.0 * H)
+    z_x = np.zeros_like(q_x)
+    z_r = np.zeros_like(q_r)
+    z_x[:nv] = -Hinv @ q_x[:nv]
+    z_r[:nv] = -Hinv @ q_r[:nv]
+    return z_x, z_r
+
+
 def build_condensed(model: RateModel, config: ControllerConfig, design: LqrDesign) -> QpData:
     """Inputs (and slacks) as the only variables: X = Phi x0 + Gam U (eq. 18)."""
     n, m, N = model.n, model.m, config.horizon
@@ -147,13 +172,7 @@ def build_condensed(model: RateModel, config: ControllerConfig, design: LqrDesig
     for k in range(1, N + 1):
         for j in range(k):
             Gam[k * n : (k + 1) * n, j * m : (j + 1) * m] = powers[k - 1 - j] @ B
-    Qbar = sla.block_diag(*([Q] * N + [Pt]))
-    Sbar = np.zeros(((N + 1) * n, N * m))
-    for k in range(N):
-        Sbar[k * n : (k + 1) * n, k * m : (k + 1) * m] = S
-    Rbar = np.kron(np.eye(N), R)
-    Ex = np.tile(T_x, (N + 1, 1))
-    Eu = np.tile(T_u, (N, 1))
+    Qbar, Sbar, Rbar, Ex, Eu = _stacked_weights(Q, S, R, Pt, T_x, T_u, N)
     GQS = Gam.T @ Qbar + Sbar.T  # (Nm, (N+1)n)
     H = GQS @ Gam + Gam.T @ Sbar + Rbar
     H = 0.5 * (H + H.T)
@@ -192,12 +211,7 @@ def build_condensed(model: RateModel, config: ControllerConfig, design: LqrDesig
     l0 = np.concatenate([np.tile(model.u_lo_s, N), lo[sel], np.zeros(2 * nc)])
     u0 = np.concatenate([np.tile(model.u_hi_s, N), hi[sel], np.full(2 * nc, INF)])
     x_rows = np.arange(nu, nu + na)
-    # Unconstrained minimiser (slacks at 0): U* = -(2H)^-1 q_U.
-    Hinv = np.linalg.inv(2.0 * H)
-    z_x = np.zeros((nz, n))
-    z_r = np.zeros((nz, model.p))
-    z_x[:nu] = -Hinv @ q_x[:nu]
-    z_r[:nu] = -Hinv @ q_r[:nu]
+    z_x, z_r = _unconstrained_map(H, q_x, q_r, nu)
     return _finish(
         P,
         Acon,
@@ -393,13 +407,7 @@ def _prestabilised(
     Gam = Gam @ Tb
     Mu = Mu @ Tb
     nw = nb * m
-    Qbar = sla.block_diag(*([Q] * N + [Pt]))
-    Sbar = np.zeros(((N + 1) * n, nu))
-    for k in range(N):
-        Sbar[k * n : (k + 1) * n, k * m : (k + 1) * m] = S
-    Rbar = np.kron(np.eye(N), R)
-    Ex = np.tile(T_x, (N + 1, 1))
-    Eu = np.tile(T_u, (N, 1))
+    Qbar, Sbar, Rbar, Ex, Eu = _stacked_weights(Q, S, R, Pt, T_x, T_u, N)
     # e_X = Gam W + Phi x0 + (Psi - Ex) r ;  e_U = Mu W + Ux x0 + (Ur - Eu) r
     H = Gam.T @ Qbar @ Gam + Gam.T @ Sbar @ Mu + Mu.T @ Sbar.T @ Gam + Mu.T @ Rbar @ Mu
     H = 0.5 * (H + H.T)
@@ -442,11 +450,7 @@ def _prestabilised(
     x_rows = np.arange(nur + na)
     lu_x = -np.vstack([Ux[u_rows], np.array(phi_rows).reshape(na, n)])
     lu_r = -np.vstack([Ur[u_rows], np.array(psi_rows).reshape(na, p)])
-    Hinv = np.linalg.inv(2.0 * H)
-    z_x = np.zeros((nz, n))
-    z_r = np.zeros((nz, p))
-    z_x[:nw] = -Hinv @ q_x[:nw]
-    z_r[:nw] = -Hinv @ q_r[:nw]
+    z_x, z_r = _unconstrained_map(H, q_x, q_r, nw)
     return _finish(
         P,
         Acon,
