@@ -107,7 +107,7 @@ def run_one(spec: RunSpec) -> RunResult:
         if cmd.mode == "mpc" and cmd.solve.iterations > 0:
             osqp_times.append(cmd.solve.solve_time_s)
         est.update(cmd.u_radps2)
-        plant.step(cmd.motor_cmd_norm, dt_ns)
+        plant.advance(cmd.motor_cmd_norm, dt_ns)  # step() without the unused state snapshot
     y = rates[:, ai]
     metrics = step_metrics(t_s, y, st.step_radps, STEP_TIME_S, t_end_s=t_end).to_dict()
     max_angle = float(np.max(np.abs(angles)))
