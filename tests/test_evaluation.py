@@ -115,6 +115,7 @@ def test_cli_json_end_to_end(capsys, tmp_path):
         (["--runs", "0"], "--runs"),
         (["--noise", "-1"], "--noise"),
         (["--scheduler", "tcp://127.0.0.1:1"], "--scheduler"),
+        (["--executor", "dask", "--scheduler", "bad:addr"], "--scheduler: cannot connect to 'bad:addr'"),
         (["--airframe", "nope"], "airframe 'nope'"),
     ],
 )

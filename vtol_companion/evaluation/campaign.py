@@ -140,7 +140,7 @@ def _execute_dask(specs, chunks, results, bar, n_workers, scheduler) -> None:
         if scheduler:
             try:
                 client = Client(scheduler, timeout="10s")
-            except OSError as exc:
+            except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address (ValueError)
                 raise ConfigError(f"--scheduler: cannot connect to {scheduler!r}: {exc}") from exc
         else:
             cluster = LocalCluster(
