@@ -189,8 +189,14 @@ RATIO_KEYS = ("miss_fraction", "jitter_p99_us", "rx_to_tx_p99_us", "cpu_per_tick
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    from vtol_companion.errors import ConfigError
+
     rate = float(args.loop_rate)
     dur = float(args.loop_duration)
+    if not 10 <= rate <= 2000:  # the run config's loop.rate_hz range, checked before the floor loop uses it
+        raise ConfigError(f"--loop-rate: must be in [10, 2000] Hz, got {args.loop_rate!r}")
+    if not 0 < dur <= 3600:
+        raise ConfigError(f"--loop-duration: must be in (0, 3600] s, got {args.loop_duration!r}")
     spin_margin_ns = 300_000
     load_before = os.getloadavg()
     echo, port = _echo_server()

@@ -30,12 +30,17 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--controllers: {bad[0] if bad else args.controllers!r} is not mpc or lqr")
     if not 10 <= args.rate <= 2000:
         raise ConfigError(f"--rate: {args.rate} Hz out of range [10, 2000]")
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {args.out!r}: cannot create directory: {exc.strerror or exc}") from exc
 
     def event(msg: str) -> None:
         if not args.quiet:
             print(f"vtol-companion demo: {msg}", file=sys.stderr, flush=True)
 
-    res = run_demo(Path(args.out), rate_hz=args.rate, controllers=ctrls, seed=args.seed, on_event=event)
+    res = run_demo(out, rate_hz=args.rate, controllers=ctrls, seed=args.seed, on_event=event)
     if args.json:
         print(json.dumps(res, indent=2, default=float))
         return 0
