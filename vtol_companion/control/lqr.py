@@ -124,6 +124,7 @@ class LqrController:
         self.design = design if design is not None else design_lqr(model, config)
         self._ri = np.array(model.rate_idx)
         nr = len(model.rate_idx)
+        self._nr = nr
         self._Kx = self.design.K_d[:, :nr]
         self._Kz = self.design.K_d[:, nr:]
         self._z = np.zeros(self.design.n_integral)
@@ -137,9 +138,11 @@ class LqrController:
 
     def control(self, x_s: np.ndarray, r_dev: np.ndarray) -> np.ndarray:
         """Scaled input deviation for a scaled state and an output reference deviation (no state change)."""
-        x_ss, u_ss = self.model.target(r_dev)
-        e = x_s[self._ri] - x_ss[self._ri]
-        u = u_ss - self._Kx @ e
+        # eq. 20's target on the rate states and the inputs, straight from its map (RateModel.target would
+        # scatter it into a full-state vector only for this to gather it back)
+        ss = self.model.target_map @ r_dev
+        e = x_s[self._ri] - ss[: self._nr]
+        u = ss[self._nr :] - self._Kx @ e
         if self.design.n_integral:
             u = u - self._Kz @ self._z
         return u
