@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,6 +37,15 @@ def test_key_depends_on_every_structural_option():
         codegen.cache_key(1, False, False, True),
     }
     assert len(keys) == 5
+
+
+def test_key_changes_with_the_parameter_order_source(monkeypatch):
+    # names.py orders the parameter vector the generated code unpacks: a cached module from another order
+    # would silently mis-assign every parameter, so its source must be part of the key.
+    before = codegen.cache_key(1, False, False, False)
+    real = Path.read_bytes
+    monkeypatch.setattr(Path, "read_bytes", lambda self: real(self) + (b"#" if self.name == "names.py" else b""))
+    assert codegen.cache_key(1, False, False, False) != before
 
 
 def test_second_load_comes_from_disk_without_sympy(cache_home, monkeypatch):

@@ -32,10 +32,13 @@ def cache_dir() -> Path:
 
 
 def cache_key(n_rotors: int, rotor_lag: bool, paper_form: bool, full_inertia: bool) -> str:
-    """Hash of the model's source code, this generator, sympy's version and the structural options."""
+    """Hash of the model's source code, this generator, sympy's version and the structural options.
+
+    ``names.py`` is part of the source: it orders the parameter vector that the generated code unpacks.
+    """
     h = hashlib.sha256()
     here = Path(__file__).parent
-    for name in ("symbolic.py", "codegen.py"):
+    for name in ("symbolic.py", "codegen.py", "names.py"):
         h.update((here / name).read_bytes())
     h.update(f"{CODEGEN_VERSION}|{metadata.version('sympy')}|{n_rotors}|{rotor_lag}|{paper_form}|{full_inertia}".encode())
     return h.hexdigest()[:24]
