@@ -173,6 +173,12 @@ def _read_inputs(log: LogReader) -> tuple[list[bytes], list[tuple[int, int, int]
     return rx, loop, commands
 
 
+def _control_key(cfg) -> tuple:
+    """What of a run config shapes the commands (the link and recorder sections otherwise do not)."""
+    return (cfg.run.controller, cfg.run.reference, cfg.run.airframe, cfg.loop.rate_hz, cfg.controller,
+            cfg.failsafe, cfg.altitude_hold, cfg.link.sysid)
+
+
 def replay_log(log: LogReader, controller: str | None = None, config_path: str | None = None,
                output: Path | None = None) -> dict[str, Any]:
     """Replay a log; returns the comparison (and writes ``output`` when given or when counterfactual)."""
@@ -189,12 +195,7 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
         raise ConfigError(f"--config {config_path}: loop.rate_hz = {cfg.loop.rate_hz} but the log was recorded at "
                           f"{recorded_cfg.loop.rate_hz} Hz; replay feeds the recorded ticks, so the rate must match")
     same = cfg == recorded_cfg
-    # Only what shapes the commands matters for "same": the link/recorder sections do not.
-    same_control = (cfg.run.controller, cfg.run.reference, cfg.run.airframe, cfg.loop.rate_hz, cfg.controller,
-                    cfg.failsafe, cfg.altitude_hold, cfg.link.sysid) == (
-        recorded_cfg.run.controller, recorded_cfg.run.reference, recorded_cfg.run.airframe,
-        recorded_cfg.loop.rate_hz, recorded_cfg.controller, recorded_cfg.failsafe, recorded_cfg.altitude_hold,
-        recorded_cfg.link.sysid)
+    same_control = _control_key(cfg) == _control_key(recorded_cfg)
     airframe = _airframe(log, recorded_cfg) if cfg.run.airframe == recorded_cfg.run.airframe else None
 
     rx, loop, recorded = _read_inputs(log)
