@@ -26,6 +26,10 @@ METADATA_NAME = "vtol_companion.run"  # MCAP metadata record: version, config (T
 CONFIG_ATTACHMENT = "config.toml"
 AIRFRAME_ATTACHMENT = "airframe.toml"
 LOG_PREFIX = "flight-"
+# The flush interval (1 s) closes the flight recorder's chunks, not their size: at 500 Hz 256 KiB chunks
+# closed ~4 times a second, and the MCAP writer keeps one ~1.5 KB chunk index per chunk in memory until the
+# summary is written at close (0.36 MiB/min of RSS growth in tools/soak.py). 4 MiB holds > 1 s of a flight.
+RECORDER_CHUNK_SIZE = 4 << 20
 
 
 def build_core(cfg: RunConfig, airframe: Airframe | None = None, controller: Any = None) -> ControlCore:
@@ -191,6 +195,7 @@ def open_session(
                 attachments={CONFIG_ATTACHMENT: cfg.to_toml().encode(), AIRFRAME_ATTACHMENT: _airframe_bytes(airframe)},
                 queue_size=cfg.recorder.queue_size,
                 flush_interval_ns=round(cfg.recorder.flush_interval_s * 1e9),
+                chunk_size=RECORDER_CHUNK_SIZE,
             )
             recorder.start()
     except BaseException:
