@@ -17,17 +17,10 @@ import numpy as np
 
 from vtol_companion.errors import LogError
 from vtol_companion.logtools.flight import AXES, RATE_FIELDS, REF_FIELDS, Flight, percentiles, require_controller_topics
+from vtol_companion.metrics import step_metrics
 from vtol_companion.recorder import TOPIC_COMMAND, TOPIC_REFERENCE, TOPIC_SOLVE, TOPIC_STATE
 
 _ANGLE_FIELDS = {"roll": "roll_rad", "pitch": "pitch_rad", "yaw": "yaw_rad"}
-
-
-def _metrics_module():
-    try:
-        from vtol_companion import metrics
-    except ImportError as exc:  # pragma: no cover - metrics.py is part of the package
-        raise LogError(f"vtol_companion.metrics is not available: {exc}") from exc
-    return metrics
 
 
 def _joined(flight: Flight, state_field: str, ref_field: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -72,9 +65,8 @@ def find_steps(t: np.ndarray, ref: np.ndarray, min_step: float) -> list[tuple[in
 def _step_metrics(t: np.ndarray, y: np.ndarray, k: int, end: int, before: float, after: float,
                   kind: str, axis: str) -> dict[str, Any]:
     """Metrics of the step at sample k held through sample end-1, by vtol_companion.metrics.step_metrics."""
-    m = _metrics_module()
     t_step, t_end = float(t[k]), float(t[end - 1])
-    res = m.step_metrics(t, y, after, t_step, r_initial=before, t_end_s=t_end)
+    res = step_metrics(t, y, after, t_step, r_initial=before, t_end_s=t_end)
     return {
         "axis": axis,
         "kind": kind,
