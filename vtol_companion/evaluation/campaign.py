@@ -14,7 +14,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -415,7 +415,3 @@ def run_campaign(
     results = execute(campaign.specs(), executor=executor, workers=workers, scheduler=scheduler, progress=progress)
     summary = aggregate(results, campaign, bounds)
     return results, summary, time.perf_counter() - t0
-
-
-def with_settings(campaign: Campaign, **kw) -> Campaign:
-    return replace(campaign, settings=replace(campaign.settings, **kw))

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from vtol_companion.errors import LogError
@@ -301,16 +301,3 @@ class LogReader:
 def open_log(path: str | os.PathLike) -> LogReader:
     """Open a flight log (finished, or truncated by a crash). Raises :class:`LogError` for anything else."""
     return LogReader(Path(path))
-
-
-def iter_chunks_count(path: str | os.PathLike) -> int:
-    """Number of chunk records that reached the file (diagnostics for the crash tests)."""
-    count = 0
-    with open(path, "rb") as f:
-        try:
-            for record in StreamReader(f, emit_chunks=True).records:
-                if isinstance(record, Chunk):
-                    count += 1
-        except _STREAM_ERRORS:
-            pass
-    return count
