@@ -27,6 +27,8 @@ from vtol_companion.errors import ConfigError
 
 _N_RIGID = 13  # position 3, velocity 3, quaternion 4, body rates 3; rotor speeds follow
 _SENSOR_BLOCK = 256  # sensor-noise samples drawn at once (one per physics step)
+_NOISE_BLOCK = 256  # process-noise steps drawn at once: the same numbers as one draw of 6 per step, ~10x cheaper
+_EXT_OFFSET = {"torque_body_Nm": 0, "force_ned_N": 3, "wind_ned_mps": 6}  # disturbance kind -> index in ext
 
 
 @dataclass(frozen=True)
@@ -258,6 +260,8 @@ class Plant:
         self._omega_max = airframe.omega_max_radps
         self._kT = airframe.k_thrust_N_per_radps2
         self._sigma = float(self.config.process_noise_std)
+        self._noise_block: list[list[float]] = []  # process noise of the next physics steps, drawn ahead
+        self._noise_index = 0
         self._disturbances = self.config.disturbances
         self._zero_ext = (0.0,) * 15
         self._x: list[float] = []
@@ -441,12 +445,16 @@ class Plant:
         if not self._disturbances and self._sigma == 0.0:
             return self._zero_ext
         ext = [0.0] * 15
-        offsets = {"torque_body_Nm": 0, "force_ned_N": 3, "wind_ned_mps": 6}
         for d in self._disturbances:
             if d.active(t_ns):
-                ext[offsets[d.kind] + d.axis] += d.value
+                ext[_EXT_OFFSET[d.kind] + d.axis] += d.value
         if self._sigma > 0.0:
-            ext[9:15] = self.rng.normal(0.0, self._sigma, 6).tolist()
+            if self._noise_index == len(self._noise_block):
+                # one (block, 6) draw gives exactly the numbers of `block` successive draws of 6
+                self._noise_block = self.rng.normal(0.0, self._sigma, (_NOISE_BLOCK, 6)).tolist()
+                self._noise_index = 0
+            ext[9:15] = self._noise_block[self._noise_index]
+            self._noise_index += 1
         return tuple(ext)
 
     def _physics_step(self, w_sp: list[float], dt_ns: int) -> None:
