@@ -51,15 +51,26 @@ def test_plant_is_independent_of_the_controller_model():
     assert bad == []
 
 
+PURE_FILES = [  # docs/architecture.md: "pure computation has no clock, socket or logger", besides the packages
+    "vtol_companion/metrics.py",
+    "vtol_companion/runtime/core.py",
+    "sitl_plant/dynamics.py",
+    "sitl_plant/codegen.py",
+    "sitl_plant/rotation.py",
+    "sitl_plant/disturbance.py",
+]
+
+
 def test_pure_packages_touch_no_sockets_or_clocks():
     # Controllers, model and metrics are pure: clock and link are injected by the runtime.
-    forbidden = {"socket", "select", "threading", "pymavlink", "logging", "subprocess"}
+    forbidden = {"socket", "select", "threading", "pymavlink", "logging", "subprocess", "time"}
+    paths = [p for pkg in ("vtol_companion/control", "vtol_companion/model") for p in _modules(pkg)]
+    paths += [ROOT / f for f in PURE_FILES]
     bad = []
-    for pkg in ("vtol_companion/control", "vtol_companion/model"):
-        for p in _modules(pkg):
-            hits = {n for n in _imports(p) if n.split(".")[0] in forbidden}
-            if hits:
-                bad.append(f"{p.relative_to(ROOT)}: {sorted(hits)}")
+    for p in paths:
+        hits = {n for n in _imports(p) if n.split(".")[0] in forbidden}
+        if hits:
+            bad.append(f"{p.relative_to(ROOT)}: {sorted(hits)}")
     assert bad == []
 
 
