@@ -1,6 +1,10 @@
-"""Bad options of `demo` and `bench loop` are one error line and exit 2, refused before anything starts."""
+"""Bad options of `demo` and `bench loop` are one error line and exit 2, refused before anything starts; the
+shared dispatcher of the console scripts maps errors, Ctrl-C and a closed pipe to exit codes."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
 
 import pytest
 
@@ -33,3 +37,34 @@ def test_demo_unwritable_out_directory(capsys, tmp_path):
 def test_bench_loop_bad_options(capsys, argv, needle):
     assert main(["bench", "--only", "loop", *argv]) == 2
     assert needle in _one_error_line(capsys, "bench")
+
+
+def test_dispatch_maps_errors_to_exit_codes(capsys):
+    from vtol_companion.cli import dispatch
+    from vtol_companion.errors import ConfigError
+
+    def fails():
+        raise ConfigError("x.y: must be positive, got -1")
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    assert dispatch("prog", "cmd", lambda: None) == 0
+    assert dispatch("prog", "cmd", lambda: 3) == 3
+    assert dispatch("prog", "cmd", fails) == 2
+    assert capsys.readouterr().err == "prog cmd: error: x.y: must be positive, got -1\n"
+    assert dispatch("prog", "cmd", interrupted) == 130
+    assert capsys.readouterr().err == "prog cmd: interrupted\n"
+
+
+def test_a_reader_leaving_the_pipe_ends_quietly():
+    # In a subprocess: the broken-pipe branch points the process's stdout at /dev/null.
+    code = (
+        "import sys\n"
+        "from vtol_companion.cli import dispatch\n"
+        "def write():\n"
+        "    raise BrokenPipeError\n"
+        "sys.exit(dispatch('prog', 'cmd', write))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert (r.returncode, r.stderr) == (0, "")

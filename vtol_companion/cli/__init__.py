@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from vtol_companion import __version__
 from vtol_companion.errors import VtolError
@@ -40,17 +41,30 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
     return parser, table
 
 
+def dispatch(prog: str, command: str, call: Callable[[], int | None]) -> int:
+    """Run one subcommand as every console script of the project does (``vtol-companion``, ``vtol-log``).
+
+    A :class:`VtolError` is one line ``PROG CMD: error: ...`` and exit 2; Ctrl-C is exit 130; a reader that
+    left the pipe (``| head``) ends the command quietly with exit 0.
+    """
+    try:
+        return int(call() or 0)
+    except VtolError as exc:
+        print(f"{prog} {command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog} {command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        # stdout goes to /dev/null so that the interpreter's final flush does not report the broken pipe
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser, table = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return int(table[args.command].run(args) or 0)
-    except VtolError as exc:
-        print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
-        return 130
+    return dispatch(PROG, args.command, lambda: table[args.command].run(args))
 
 
 if __name__ == "__main__":

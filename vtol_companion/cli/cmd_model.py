@@ -36,18 +36,7 @@ def _matrix_latex(M) -> str:
     return "\\begin{bmatrix}\n" + body + "\n\\end{bmatrix}"
 
 
-def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except BrokenPipeError:
-        # `vtol-companion model | head`: the reader left; stop quietly instead of a traceback.
-        import os
-
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
-
-
-def _run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:  # `| head` (a broken pipe) is handled by cli.dispatch
     from vtol_companion.airframe import load_airframe
     from vtol_companion.model import build_model
 

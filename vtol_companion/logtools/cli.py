@@ -13,7 +13,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from vtol_companion import __version__
-from vtol_companion.errors import VtolError
 
 PROG = "vtol-log"
 
@@ -132,18 +131,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpars
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from vtol_companion.cli import dispatch
+
     parser, table = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return int(table[args.command](args) or 0)
-    except VtolError as exc:
-        print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
-        return 0
+    return dispatch(PROG, args.command, lambda: table[args.command](args))
 
 
 if __name__ == "__main__":
