@@ -158,6 +158,53 @@ def _unconstrained_map(H: np.ndarray, q_x: np.ndarray, q_r: np.ndarray, nv: int)
     return z_x, z_r
 
 
+def _with_slacks(H: np.ndarray, q_x_v: np.ndarray, q_r_v: np.ndarray, model: RateModel, config: ControllerConfig):
+    """(P, q_x, q_r, q_const) of a condensed QP: its variables v (Hessian 2H, linear term q_x_v x0 + q_r_v r)
+    followed by the 2 nc attitude slacks (their L2 weight in P, their L1 weight in q_const)."""
+    nv, nc = H.shape[0], len(model.constrained_idx)
+    nz = nv + 2 * nc
+    _, P_s, q_s = _slack_blocks(nc, config)
+    P = np.zeros((nz, nz))
+    P[:nv, :nv] = 2.0 * H
+    P[nv:, nv:] = P_s
+    q_x = np.zeros((nz, q_x_v.shape[1]))
+    q_r = np.zeros((nz, q_r_v.shape[1]))
+    q_x[:nv] = q_x_v
+    q_r[:nv] = q_r_v
+    q_const = np.zeros(nz)
+    q_const[nv:] = q_s
+    return P, q_x, q_r, q_const
+
+
+def _angle_rows(model: RateModel, steps, *stacked: np.ndarray) -> tuple[list[int], list[np.ndarray]]:
+    """The rows of each horizon-stacked matrix (block k = step k) that predict a constrained angle at ``steps``,
+    and for each row which constrained angle it is (index into the bounds and slacks)."""
+    n = model.n
+    rows = [k * n + idx for k in steps for idx in model.constrained_idx]
+    sel = [j for _ in steps for j in range(len(model.constrained_idx))]
+    return sel, [M[rows] for M in stacked]
+
+
+def _box_angle_slack_rows(U_box, n_boxes: int, G_ang: np.ndarray, sel: list[int], model: RateModel,
+                          config: ControllerConfig):
+    """(A, l0, u0) of the rows shared by the condensed layouts: the rotor box (``U_box`` maps the variables to
+    ``n_boxes`` boxed inputs), the attitude rows with their slack shift (``G_ang``), and the slacks >= 0."""
+    nc = len(model.constrained_idx)
+    nv = G_ang.shape[1]
+    E, _, _ = _slack_blocks(nc, config)
+    hi, lo = _angle_bounds(model)
+    Acon = sp.vstack(
+        [
+            sp.hstack([sp.csc_matrix(U_box), sp.csc_matrix((U_box.shape[0], 2 * nc))]),
+            sp.hstack([sp.csc_matrix(G_ang), sp.csc_matrix(E[sel])]),
+            sp.hstack([sp.csc_matrix((2 * nc, nv)), sp.eye(2 * nc)]),
+        ]
+    ).tocsc()
+    l0 = np.concatenate([np.tile(model.u_lo_s, n_boxes), lo[sel], np.zeros(2 * nc)])
+    u0 = np.concatenate([np.tile(model.u_hi_s, n_boxes), hi[sel], np.full(2 * nc, INF)])
+    return Acon, l0, u0
+
+
 def build_condensed(model: RateModel, config: ControllerConfig, design: LqrDesign) -> QpData:
     """Inputs (and slacks) as the only variables: X = Phi x0 + Gam U (eq. 18)."""
     n, m, N = model.n, model.m, config.horizon
@@ -176,41 +223,14 @@ def build_condensed(model: RateModel, config: ControllerConfig, design: LqrDesig
     GQS = Gam.T @ Qbar + Sbar.T  # (Nm, (N+1)n)
     H = GQS @ Gam + Gam.T @ Sbar + Rbar
     H = 0.5 * (H + H.T)
-    nc = len(model.constrained_idx)
     nu = N * m
-    nz = nu + 2 * nc
-    E, P_s, q_s = _slack_blocks(nc, config)
-    P = np.zeros((nz, nz))
-    P[:nu, :nu] = 2.0 * H
-    P[nu:, nu:] = P_s
-    q_x = np.zeros((nz, n))
-    q_r = np.zeros((nz, model.p))
-    q_x[:nu] = 2.0 * GQS @ Phi
-    q_r[:nu] = -2.0 * (GQS @ Ex + (Gam.T @ Sbar + Rbar) @ Eu)
-    q_const = np.zeros(nz)
-    q_const[nu:] = q_s
-
+    q_r_u = -2.0 * (GQS @ Ex + (Gam.T @ Sbar + Rbar) @ Eu)
+    P, q_x, q_r, q_const = _with_slacks(H, 2.0 * GQS @ Phi, q_r_u, model, config)
+    nz = P.shape[0]
     # Rows: inputs (hard box), angles with the slack shift, slacks >= 0.
-    hi, lo = _angle_bounds(model)
-    g_rows, phi_rows, sel = [], [], []
-    for k in range(1, N + 1):
-        for j, idx in enumerate(model.constrained_idx):
-            g_rows.append(Gam[k * n + idx])
-            phi_rows.append(Phi[k * n + idx])
-            sel.append(j)
-    na = len(sel)
-    G_ang = np.array(g_rows).reshape(na, nu)
-    Phi_ang = np.array(phi_rows).reshape(na, n)
-    Acon = sp.vstack(
-        [
-            sp.hstack([sp.eye(nu), sp.csc_matrix((nu, 2 * nc))]),
-            sp.hstack([sp.csc_matrix(G_ang), sp.csc_matrix(E[sel])]),
-            sp.hstack([sp.csc_matrix((2 * nc, nu)), sp.eye(2 * nc)]),
-        ]
-    ).tocsc()
-    l0 = np.concatenate([np.tile(model.u_lo_s, N), lo[sel], np.zeros(2 * nc)])
-    u0 = np.concatenate([np.tile(model.u_hi_s, N), hi[sel], np.full(2 * nc, INF)])
-    x_rows = np.arange(nu, nu + na)
+    sel, (G_ang, Phi_ang) = _angle_rows(model, range(1, N + 1), Gam, Phi)
+    Acon, l0, u0 = _box_angle_slack_rows(sp.eye(nu), N, G_ang, sel, model, config)
+    x_rows = np.arange(nu, nu + len(sel))
     z_x, z_r = _unconstrained_map(H, q_x, q_r, nu)
     return _finish(
         P,
@@ -414,42 +434,17 @@ def _prestabilised(
     H[np.abs(H) < 1e-10 * np.abs(H).max()] = 0.0
     Lx = Gam.T @ Qbar + Mu.T @ Sbar.T  # multiplies e_X
     Lu = Gam.T @ Sbar + Mu.T @ Rbar  # multiplies e_U
-    nc = len(model.constrained_idx)
-    nz = nw + 2 * nc
-    E, P_s, q_s = _slack_blocks(nc, config)
-    P = np.zeros((nz, nz))
-    P[:nw, :nw] = 2.0 * H
-    P[nw:, nw:] = P_s
-    q_x = np.zeros((nz, n))
-    q_r = np.zeros((nz, p))
-    q_x[:nw] = 2.0 * (Lx @ Phi + Lu @ Ux)
-    q_r[:nw] = 2.0 * (Lx @ (Psi - Ex) + Lu @ (Ur - Eu))
-    q_const = np.zeros(nz)
-    q_const[nw:] = q_s
-    hi, lo = _angle_bounds(model)
+    P, q_x, q_r, q_const = _with_slacks(H, 2.0 * (Lx @ Phi + Lu @ Ux), 2.0 * (Lx @ (Psi - Ex) + Lu @ (Ur - Eu)),
+                                        model, config)
+    nz = P.shape[0]
     u_rows = [k * m + i for k in starts for i in range(m)]
-    g_rows, phi_rows, psi_rows, sel = [], [], [], []
-    for k in a_steps:
-        for j, idx in enumerate(model.constrained_idx):
-            g_rows.append(Gam[k * n + idx])
-            phi_rows.append(Phi[k * n + idx])
-            psi_rows.append(Psi[k * n + idx])
-            sel.append(j)
-    na, nur = len(sel), len(u_rows)
+    sel, (G_ang, Phi_ang, Psi_ang) = _angle_rows(model, a_steps, Gam, Phi, Psi)
     Mu_s = Mu[u_rows]
     Mu_s[np.abs(Mu_s) < 1e-12] = 0.0
-    Acon = sp.vstack(
-        [
-            sp.hstack([sp.csc_matrix(Mu_s), sp.csc_matrix((nur, 2 * nc))]),
-            sp.hstack([sp.csc_matrix(np.array(g_rows).reshape(na, nw)), sp.csc_matrix(E[sel])]),
-            sp.hstack([sp.csc_matrix((2 * nc, nw)), sp.eye(2 * nc)]),
-        ]
-    ).tocsc()
-    l0 = np.concatenate([np.tile(model.u_lo_s, nb), lo[sel], np.zeros(2 * nc)])
-    u0 = np.concatenate([np.tile(model.u_hi_s, nb), hi[sel], np.full(2 * nc, INF)])
-    x_rows = np.arange(nur + na)
-    lu_x = -np.vstack([Ux[u_rows], np.array(phi_rows).reshape(na, n)])
-    lu_r = -np.vstack([Ur[u_rows], np.array(psi_rows).reshape(na, p)])
+    Acon, l0, u0 = _box_angle_slack_rows(Mu_s, nb, G_ang, sel, model, config)
+    x_rows = np.arange(len(u_rows) + len(sel))
+    lu_x = -np.vstack([Ux[u_rows], Phi_ang])
+    lu_r = -np.vstack([Ur[u_rows], Psi_ang])
     z_x, z_r = _unconstrained_map(H, q_x, q_r, nw)
     return _finish(
         P,
