@@ -107,7 +107,12 @@ def test_full_cut_fails_safe_within_the_timeout_and_control_resumes(flights):
     assert why.startswith("telemetry_stale"), why
     k = int(np.searchsorted(lossy.t_s, t_fs))
     age_s = lossy.attitude_age_ns[k] / 1e9  # age of the newest ATTITUDE at the failsafe tick (tick clock)
-    assert TIMEOUT_S < age_s <= TIMEOUT_S + 3 * PERIOD_S, age_s
+    prev_age_s = lossy.attitude_age_ns[k - 1] / 1e9
+    # it fired at the first tick that ran with the telemetry older than the timeout (on a loaded machine the
+    # loop may have skipped ticks in between: then that tick comes later, and is still the first)
+    assert age_s > TIMEOUT_S >= prev_age_s, (prev_age_s, age_s)
+    if age_s > TIMEOUT_S + 3 * PERIOD_S:
+        print(f"  (the loop skipped ticks around the cut: failsafe tick at telemetry age {age_s * 1e3:.0f} ms)")
     latency_s = (lossy.tick_log_ns[k] - cut_ns) / 1e9  # and on the wall clock, from the cut
     print(f"\nfailsafe: tick age of the last ATTITUDE {age_s * 1e3:.1f} ms; {latency_s * 1e3:.0f} ms after the cut")
     assert latency_s < TIMEOUT_S + 0.25, latency_s  # 0.25 s of slack for a loaded 2-core machine
