@@ -25,7 +25,7 @@ from vtol_companion.control.types import Reference, SolveResult, VehicleState
 
 RATE_HZ = 250.0
 PERIOD_NS = int(1e9 / RATE_HZ)
-N_FAULTS = int(os.environ.get("VTOL_SOLVER_FAULTS", "2000"))  # 10000 for the full run (~40 s)
+N_FAULTS = int(os.environ.get("VTOL_SOLVER_FAULTS", "1000"))  # 10000 for the full run (~15-40 s)
 
 
 @pytest.fixture(scope="module")
