@@ -158,9 +158,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def format_text(r: dict[str, Any]) -> str:
     u, b = r["lockstep_udp"], r["baseline_inprocess_physics"]
     cpu = "n/a" if u["sitl_cpu_speed_x"] is None else f"{u['sitl_cpu_speed_x']:.1f}x"
+    load = "n/a" if r["load_average_1m"] is None else f"{r['load_average_1m']:.2f}"
     lines = [
         f"SITL {r['airframe']}, physics {r['physics_rate_hz']:g} Hz, lockstep period"
-        f" {r['lockstep_period_s'] * 1e3:g} ms, {r['simulated_s']:g} s simulated (load average {r['load_average_1m']})",
+        f" {r['lockstep_period_s'] * 1e3:g} ms, {r['simulated_s']:g} s simulated (load average {load})",
         f"  {'':32} {'speed':>8} {'at median':>10} {'tick median':>12} {'tick p99':>10}",
         f"  {'lockstep over UDP (round trip)':32} {u['speed_x']:>7.1f}x {u['speed_at_median_x']:>9.1f}x"
         f" {u['round_trip']['median_us']:>10.0f}us {u['round_trip']['p99_us']:>8.0f}us",
