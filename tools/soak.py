@@ -215,6 +215,10 @@ def main(argv: list[str] | None = None) -> int:
         result["rss_growth_after_warmup_mib"] = (base[-1]["controller_rss_kib"] - base[0]["controller_rss_kib"]) / 1024
         dt_min = (base[-1]["t_s"] - base[0]["t_s"]) / 60
         result["rss_growth_mib_per_min"] = result["rss_growth_after_warmup_mib"] / dt_min if dt_min > 0 else None
+        # end minus start is noisy (the recorder's open chunk comes and goes): the least-squares trend is not
+        slope = _slope([b["t_s"] / 60 for b in base], [b["controller_rss_kib"] / 1024 for b in base])
+        result["rss_trend_mib_per_min"] = slope
+        result["rss_trend_growth_mib"] = slope * dt_min
     final = log_path if log_path.exists() else log_path.with_name(log_path.name + ".part")
     if final.exists():
         result["log"] = str(final)
@@ -235,6 +239,8 @@ def format_text(r: dict) -> str:
             f"growth {r['rss_growth_after_warmup_mib']:.2f} MiB ({r['rss_growth_mib_per_min']:.3f} MiB/min; "
             "target < 5 MB over the run)"
         )
+        lines.append(f"RSS least-squares trend after warm-up: {r['rss_trend_mib_per_min']:.3f} MiB/min, "
+                     f"{r['rss_trend_growth_mib']:.2f} MiB over the run")
     if "loadavg_1min_mean" in r:
         lines.append(f"machine load (1-min average, 2 cores): mean {r['loadavg_1min_mean']:.2f}, "
                      f"max {r['loadavg_1min_max']:.2f}")
