@@ -19,6 +19,7 @@ CLI) ends control at the next tick and goes through the same disarm and recorder
 from __future__ import annotations
 
 import gc
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,6 +38,8 @@ from vtol_companion.mavlink_adapter import (
 )
 from vtol_companion.recorder import payloads
 from vtol_companion.runtime.core import ControlCore, TickOutput
+
+GIL_SWITCH_INTERVAL_S = 0.0002  # see ControlLoop.run
 
 
 class Clock(Protocol):
@@ -231,11 +234,16 @@ class ControlLoop:
     def run(self) -> RunResult:
         ticks: list[TickOutput] = []
         stopped_by = "stop"
+        # The recorder's writer thread runs Python (JSON encoding) under the GIL; with CPython's default 5 ms
+        # switch interval a tick waking from its sleep can wait that long for the GIL. 0.2 ms bounds the wait.
+        switch_interval_s = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch_interval_s, GIL_SWITCH_INTERVAL_S))
         try:
             if not self._prepare():
                 return RunResult(self.stats, self._stop_reason or "stop", self._outcomes, ticks)
             stopped_by = self._control(ticks)
         finally:
+            sys.setswitchinterval(switch_interval_s)
             self._finish()
         return RunResult(self.stats, stopped_by, self._outcomes, ticks)
 
