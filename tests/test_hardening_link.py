@@ -127,18 +127,19 @@ def test_full_cut_fails_safe_within_the_timeout_and_control_resumes(flights):
     assert all(m in ("mpc", "lqr") for m, sel in zip(lossy.tick_modes, tail, strict=True) if sel)
 
 
-def _delayed_loop(primary: str, d_meas: int, d_cmd: int, ticks: int = 500) -> np.ndarray:
+def _delayed_loop(primary: str, d_meas: int, d_cmd: int, ticks: int = 500, delay_ticks: int = 0) -> np.ndarray:
     """In-process closed loop (no machine noise): measurements d_meas ticks old, commands d_cmd ticks late.
     Returns the body rates (p, q, r) per tick; the roll-rate step excites yaw through the rotor speeds."""
     from collections import deque
 
     from sitl_plant.dynamics import Plant, PlantConfig
     from vtol_companion.airframe import load_airframe
+    from vtol_companion.control.config import ControllerConfig
     from vtol_companion.control.factory import build_controllers, build_rotor_estimator
     from vtol_companion.control.types import Reference, VehicleState
 
     af = load_airframe("f450")
-    sup = build_controllers(af, RATE_HZ, primary=primary)
+    sup = build_controllers(af, RATE_HZ, ControllerConfig(delay_ticks=delay_ticks), primary=primary)
     est = build_rotor_estimator(af, RATE_HZ)
     plant = Plant(af, PlantConfig(seed=1))
     plant.reset_hover(altitude_m=50.0)
@@ -163,8 +164,17 @@ def test_rate_loop_tolerates_two_ticks_of_round_trip_delay():
     assert np.max(np.abs(w)) < 1.5 * STEP
 
 
-@pytest.mark.xfail(strict=True, reason="BUGS.md (hardening -> C): the rate loop has no delay model; 12 ms of round-"
-                   "trip delay (a 5 ms link each way at 250 Hz) leaves a sustained oscillation")
+@pytest.mark.xfail(strict=True, reason="without delay compensation (delay_ticks = 0, the default) 12 ms of round-"
+                   "trip delay (a 5 ms link each way at 250 Hz) leaves a sustained oscillation; see the next test")
 def test_rate_loop_tolerates_the_round_trip_delay_of_a_5ms_link():
     w = _delayed_loop("mpc", 2, 1)  # 12 ms round trip
     assert np.sqrt(np.mean(w[400:] ** 2)) < 0.02, np.sqrt(np.mean(w[400:] ** 2))
+
+
+@pytest.mark.parametrize("primary", ["mpc", "lqr"])
+def test_delay_compensation_holds_the_round_trip_delay_of_a_5ms_link(primary):
+    """The same 12 ms round trip with the supervisor's delay prediction (`[controller] delay_ticks` = 3, the
+    measurement age plus the command latency in ticks): the oscillation of the uncompensated loop is gone."""
+    w = _delayed_loop(primary, 2, 1, delay_ticks=3)
+    assert np.sqrt(np.mean(w[400:] ** 2)) < 0.02, np.sqrt(np.mean(w[400:] ** 2))
+    assert np.max(np.abs(w)) < 1.5 * STEP
