@@ -38,7 +38,7 @@ class RotorEstimator:
 
     def update(self, u_radps2: np.ndarray) -> np.ndarray:
         """Advance by one period with the rotor-speed-squared setpoints that were sent; returns the estimate."""
-        u = np.clip(np.asarray(u_radps2, float), 0.0, self.omega_max_radps**2)
+        u = np.minimum(np.maximum(np.asarray(u_radps2, float), 0.0), self.omega_max_radps**2)  # np.clip, cheaper
         u = np.where(np.isfinite(u), u, 0.0)  # a non-finite command never reaches a motor (guard); nor here
         self._omega = self.a * self._omega + (1.0 - self.a) * np.sqrt(u)
         return self._omega.copy()

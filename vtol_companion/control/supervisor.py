@@ -1,9 +1,9 @@
 """The supervisor: MPC first, LQR in the same tick when the MPC cannot be trusted, a guard on the way out.
 
-Each tick the (cheap) LQR is always evaluated, so its command is ready and its integrator stays current;
-then the MPC is solved. The MPC's answer is rejected when the QP status is not ``solved`` (including the
-solver's time limit, which is tied to the loop deadline), the output is not finite, or anything raises.
-A rejection switches to the LQR *in that tick*; the supervisor returns to the MPC after
+Each tick the MPC is solved; the (cheap) LQR is evaluated in every tick it flies, and in every tick when it
+has integral action (so its integrator stays current). The MPC's answer is rejected when the QP status is
+not ``solved`` (including the solver's time limit, which is tied to the loop deadline), the output is not
+finite, or anything raises. A rejection switches to the LQR *in that tick*; the supervisor returns to the MPC after
 ``recovery_solves`` consecutive good solves (the MPC keeps being solved meanwhile, warm-started).
 
 The final guard clamps every rotor to ``[0, omega_max^2]`` and never lets a non-finite number out: a
@@ -137,14 +137,14 @@ class Supervisor:
             return self._failsafe("failsafe:nonfinite_reference")
         x_s = self.predict(state)
         r_dev = self.model.reference_vector(p, q, r, ref.thrust_frac)
-        try:
-            lqr_res = self.lqr.update(x_s, r_dev)
-        except Exception as exc:  # a bug in the fallback must still not let anything bad out
-            self.last_exception = f"lqr: {exc!r}"
-            lqr_res = SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="exception")
+        # An LQR with integral action is evaluated every tick (its integrator must stay current); a plain one is
+        # stateless, so it is evaluated only in the ticks it flies -- still in the same tick as the MPC's
+        # failure. (That saves ~25 us of a 500 Hz tick's rx->tx path while the MPC flies.)
+        lqr_res = self._lqr(x_s, r_dev) if self.lqr.design.n_integral or self.mpc is None else None
 
         extra: dict = {}
         if self.mpc is None:
+            assert lqr_res is not None
             chosen, reason = lqr_res, "ok"
         else:
             fault = self.injector.draw() if self.injector is not None else None
@@ -172,13 +172,22 @@ class Supervisor:
                 reason = "recovered"
             else:
                 reason = f"mpc:{mpc_res.status}" if not good else f"recovering:{self._good_streak}"
-            chosen = mpc_res if self._mode == "mpc" else lqr_res
+            chosen = mpc_res
+            if self._mode != "mpc":
+                chosen = lqr_res if lqr_res is not None else self._lqr(x_s, r_dev)
             extra["mpc"] = mpc_res
         if not np.isfinite(chosen.u_radps2).all():
             return self._failsafe(f"failsafe:{self._mode}_nonfinite", chosen)
         return self._guard(chosen, self._mode, reason, extra)
 
     # --- helpers ---
+
+    def _lqr(self, x_s: np.ndarray, r_dev: np.ndarray) -> SolveResult:
+        try:
+            return self.lqr.update(x_s, r_dev)
+        except Exception as exc:  # a bug in the fallback must still not let anything bad out
+            self.last_exception = f"lqr: {exc!r}"
+            return SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="exception")
 
     def _switch(self, to: str, extra: dict) -> None:
         extra["switch"] = f"{self._mode}->{to}"
@@ -187,7 +196,8 @@ class Supervisor:
 
     def _guard(self, res: SolveResult, mode: str, reason: str, extra: dict) -> Command:
         u = np.asarray(res.u_radps2, float)
-        u_c = np.clip(u, 0.0, self.u_max_radps2)
+        # (np.clip's Python-level wrapper costs ~5 us on a 4-vector; maximum/minimum give the same values)
+        u_c = np.minimum(np.maximum(u, 0.0), self.u_max_radps2)
         clamped = bool((u_c != u).any())
         if clamped:
             self.counters["clamped"] += 1

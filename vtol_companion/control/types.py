@@ -25,7 +25,7 @@ class VehicleState:
 
     def is_finite(self) -> bool:
         scalars = (self.roll_rad, self.pitch_rad, self.yaw_rad, self.p_radps, self.q_radps, self.r_radps)
-        return all(math.isfinite(v) for v in scalars) and bool(np.all(np.isfinite(self.rotor_omega_radps)))
+        return all(math.isfinite(v) for v in scalars) and bool(np.isfinite(self.rotor_omega_radps).all())
 
 
 @dataclass(frozen=True)

@@ -20,8 +20,9 @@ tick instants reproduces the commands exactly.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Any, Protocol
 
 import numpy as np
@@ -58,7 +59,15 @@ class TickOutput:
     mode_changed: bool
     request_disarm: bool
     attitude_fresh: bool  # a new ATTITUDE arrived with this tick's frames
-    records: tuple[tuple[str, dict], ...]
+    # Builds the controller-topic payloads. Deferred because the loop sends the motor command first and only
+    # then records: building the five dicts costs ~20-40 us of a 500 Hz tick's rx->tx path. Everything the
+    # builder reads is immutable or was made fresh for this tick, so building later gives the same payloads.
+    build_records: Callable[[], tuple[tuple[str, dict], ...]] = field(repr=False, compare=False)
+
+    @cached_property
+    def records(self) -> tuple[tuple[str, dict], ...]:
+        """The controller-topic payloads to record, in order (built once, on first access)."""
+        return self.build_records()
 
 
 class ControlCore:
@@ -196,9 +205,13 @@ class ControlCore:
         previous, changed = self.mode, self.mode != MODE_FAILSAFE
         self.mode = MODE_FAILSAFE
         k = self.tick_index
-        records: list[tuple[str, dict]] = [("/ctrl/command", payloads.command_payload(k, cmd))]
-        if changed:
-            records.append(("/ctrl/mode", payloads.mode_payload(k, cmd.mode, previous, cmd.reason)))
+
+        def build_records() -> tuple[tuple[str, dict], ...]:
+            records: list[tuple[str, dict]] = [("/ctrl/command", payloads.command_payload(k, cmd))]
+            if changed:
+                records.append(("/ctrl/mode", payloads.mode_payload(k, cmd.mode, previous, cmd.reason)))
+            return tuple(records)
+
         return TickOutput(
             tick=k,
             tick_ns=tick_ns,
@@ -211,7 +224,7 @@ class ControlCore:
             mode_changed=changed,
             request_disarm=False,
             attitude_fresh=False,
-            records=tuple(records),
+            build_records=build_records,
         )
 
     def tick(self, tick_ns: int, telemetry: Iterable[Any] = ()) -> TickOutput:
@@ -261,45 +274,52 @@ class ControlCore:
         changed = cmd.mode != previous
         self.mode = cmd.mode
 
-        extra_state = {
-            "t_s": t_s,
-            "valid": state is not None,
-            "attitude_age_ns": -1 if age_ns is None else int(age_ns),
-            "altitude_m": alt_info["altitude_m"],
-        }
-        shown = state or VehicleState(
-            *(
-                (0.0,) * 6
-                if self.attitude is None
-                else (
-                    self.attitude.roll_rad,
-                    self.attitude.pitch_rad,
-                    self.attitude.yaw_rad,
-                    self.attitude.p_radps,
-                    self.attitude.q_radps,
-                    self.attitude.r_radps,
-                )
-            ),
-            omega_est,
-        )
-        records: list[tuple[str, dict]] = [
-            ("/ctrl/state", payloads.state_payload(k, shown, **extra_state)),
-            (
-                "/ctrl/reference",
-                payloads.reference_payload(
-                    k,
-                    ref_ctrl,
-                    t_s=t_s,
-                    thrust_ref_frac=float(ref.thrust_frac),
-                    altitude_hold=alt_info["altitude_hold"],
-                    altitude_setpoint_m=alt_info["altitude_setpoint_m"],
+        # the closure below must not read self: the next tick replaces self.attitude
+        attitude = self.attitude
+        controller_name = self.controller_name if state else "none"
+
+        def build_records() -> tuple[tuple[str, dict], ...]:
+            extra_state = {
+                "t_s": t_s,
+                "valid": state is not None,
+                "attitude_age_ns": -1 if age_ns is None else int(age_ns),
+                "altitude_m": alt_info["altitude_m"],
+            }
+            shown = state or VehicleState(
+                *(
+                    (0.0,) * 6
+                    if attitude is None
+                    else (
+                        attitude.roll_rad,
+                        attitude.pitch_rad,
+                        attitude.yaw_rad,
+                        attitude.p_radps,
+                        attitude.q_radps,
+                        attitude.r_radps,
+                    )
                 ),
-            ),
-            ("/ctrl/command", payloads.command_payload(k, cmd, t_s=t_s)),
-            ("/ctrl/solve", payloads.solve_payload(k, cmd.solve, self.controller_name if state else "none", t_s=t_s)),
-        ]
-        if changed:
-            records.append(("/ctrl/mode", payloads.mode_payload(k, cmd.mode, previous, cmd.reason, t_s=t_s)))
+                omega_est,
+            )
+            records: list[tuple[str, dict]] = [
+                ("/ctrl/state", payloads.state_payload(k, shown, **extra_state)),
+                (
+                    "/ctrl/reference",
+                    payloads.reference_payload(
+                        k,
+                        ref_ctrl,
+                        t_s=t_s,
+                        thrust_ref_frac=float(ref.thrust_frac),
+                        altitude_hold=alt_info["altitude_hold"],
+                        altitude_setpoint_m=alt_info["altitude_setpoint_m"],
+                    ),
+                ),
+                ("/ctrl/command", payloads.command_payload(k, cmd, t_s=t_s)),
+                ("/ctrl/solve", payloads.solve_payload(k, cmd.solve, controller_name, t_s=t_s)),
+            ]
+            if changed:
+                records.append(("/ctrl/mode", payloads.mode_payload(k, cmd.mode, previous, cmd.reason, t_s=t_s)))
+            return tuple(records)
+
         return TickOutput(
             tick=k,
             tick_ns=tick_ns,
@@ -312,5 +332,5 @@ class ControlCore:
             mode_changed=changed,
             request_disarm=request_disarm,
             attitude_fresh=fresh,
-            records=tuple(records),
+            build_records=build_records,
         )

@@ -261,14 +261,21 @@ class ControlLoop:
     def _drain(self, now_mono: int) -> list[RxFrame]:
         log_now = self.log_ns(now_mono)
         frames = self.adapter.drain(log_now)
-        rec = self.rec
-        if rec is not None:
-            for rx in frames:
-                f = rx.frame
-                rec.raw("rx", f.raw, log_now, log_now)
-                rec.decoded(f.sysid, f.compid, f.msg_name, f.fields, f.seq, log_now, log_now)
+        if self.rec is not None:
+            self._record_rx(frames, [], log_now)
         self._flush_tx(log_now)
         return frames
+
+    def _record_rx(self, frames: list[RxFrame], drained_tx: list[bytes], log_ns: int) -> None:
+        """Record one drain: every rx frame (raw and decoded), then what the drain itself sent."""
+        rec = self.rec
+        assert rec is not None
+        for rx in frames:
+            f = rx.frame
+            rec.raw("rx", f.raw, log_ns, log_ns)
+            rec.decoded(f.sysid, f.compid, f.msg_name, f.fields, f.seq, log_ns, log_ns)
+        for buf in drained_tx:
+            rec.raw("tx", buf, log_ns, log_ns)
 
     def _flush_tx(self, log_now: int) -> None:
         sent = self.adapter.take_tx()
@@ -408,7 +415,11 @@ class ControlLoop:
                 st.deadline_misses += int(late)
                 k += int(late)
                 deadline = t_start + k * period
-            frames = self._drain(wake)
+            # The critical path, rx -> tx: drain, core, send. Recording the frames and building the controller
+            # payloads wait until the command is out (same log times as if done in place).
+            wake_log_ns = self.log_ns(wake)
+            frames = self.adapter.drain(wake_log_ns)
+            drain_tx = self.adapter.take_tx()  # e.g. TIMESYNC answers sent while draining
             batch = self._pending + frames
             self._pending = []
             self.rx_frames_total += len(batch)
@@ -447,6 +458,8 @@ class ControlLoop:
             if out.mode_changed:
                 self.on_event(f"mode {out.mode}: {out.reason}")
             log_now = self.log_ns(sent)
+            if rec is not None:
+                self._record_rx(frames, drain_tx, wake_log_ns)
             self._flush_tx(log_now)
             if rec is not None:
                 for topic, payload in out.records:
