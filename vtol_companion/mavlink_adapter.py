@@ -213,23 +213,45 @@ def _attitude_plausible(roll: float, pitch: float, yaw: float, p: float, q: floa
     )
 
 
+# The telemetry builders take the message's fields in pymavlink's ``fieldnames`` order, as decoded values
+# (NaN/inf kept), so the pymavlink path (_to_telemetry) and the struct fast path (FrameDecoder) share them.
+def _attitude_telemetry(
+    time_boot_ms: int, roll: float, pitch: float, yaw: float, p: float, q: float, r: float
+) -> tuple[Any, str]:
+    vals = (roll, pitch, yaw, p, q, r)
+    if not _all_finite(vals):
+        return None, "nonfinite"
+    if not _attitude_plausible(*vals):
+        return None, "implausible"
+    return Attitude(int(time_boot_ms) * 1_000_000, *vals), ""
+
+
+def _local_position_telemetry(
+    time_boot_ms: int, x: float, y: float, z: float, vx: float, vy: float, vz: float
+) -> tuple[Any, str]:
+    vals = (x, y, z, vx, vy, vz)
+    if not _all_finite(vals):
+        return None, "nonfinite"
+    if max(abs(v) for v in vals[:3]) > MAX_POSITION_M or max(abs(v) for v in vals[3:]) > MAX_SPEED_MPS:
+        return None, "implausible"
+    return LocalPosition(int(time_boot_ms) * 1_000_000, *vals), ""
+
+
+def _heartbeat_telemetry(
+    mav_type: int, autopilot: int, base_mode: int, custom_mode: int, system_status: int, mavlink_version: int = 0
+) -> tuple[Any, str]:
+    return Heartbeat(mav_type, autopilot, base_mode, custom_mode, system_status), ""
+
+
 def _to_telemetry(msg: Any) -> tuple[Any, str]:
     """pymavlink message -> (telemetry value or None, rejection reason "nonfinite"/"implausible" or "")."""
     name = msg.get_type()
     if name == "ATTITUDE":
-        vals = (msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-        if not _all_finite(vals):
-            return None, "nonfinite"
-        if not _attitude_plausible(*vals):
-            return None, "implausible"
-        return Attitude(int(msg.time_boot_ms) * 1_000_000, *vals), ""
+        return _attitude_telemetry(
+            msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed
+        )
     if name == "LOCAL_POSITION_NED":
-        vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
-        if not _all_finite(vals):
-            return None, "nonfinite"
-        if max(abs(v) for v in vals[:3]) > MAX_POSITION_M or max(abs(v) for v in vals[3:]) > MAX_SPEED_MPS:
-            return None, "implausible"
-        return LocalPosition(int(msg.time_boot_ms) * 1_000_000, *vals), ""
+        return _local_position_telemetry(msg.time_boot_ms, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
     if name == "ACTUATOR_OUTPUT_STATUS":
         active = int(msg.active)
         vals = tuple(float(v) for v in msg.actuator[: max(0, min(active, 32))])
@@ -237,7 +259,7 @@ def _to_telemetry(msg: Any) -> tuple[Any, str]:
             return None, "nonfinite"
         return ActuatorOutputStatus(int(msg.time_usec) * 1000, active, vals), ""
     if name == "HEARTBEAT":
-        return Heartbeat(msg.type, msg.autopilot, msg.base_mode, msg.custom_mode, msg.system_status), ""
+        return _heartbeat_telemetry(msg.type, msg.autopilot, msg.base_mode, msg.custom_mode, msg.system_status)
     if name == "COMMAND_ACK":
         return CommandAck(int(msg.command), int(msg.result)), ""
     if name == "TIMESYNC":
@@ -301,6 +323,62 @@ def _frames_tile(data: bytes) -> bool:
     return i == n
 
 
+def _crc16_mcrf4xx(data: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data`` (pymavlink's x25crc: fastcrc's C implementation when installed)."""
+    return mavlink2.x25crc(data).crc
+
+
+_crc16: Any = _crc16_mcrf4xx
+if getattr(mavlink2, "mcrf4xx", None) is not None:  # the function x25crc wraps: one Python call less per frame
+    _crc16 = mavlink2.mcrf4xx
+
+
+@dataclass(frozen=True)
+class _HotRx:
+    """What the decoder's fast path needs of one hot message type, taken from pymavlink's generated class."""
+
+    msg_id: int
+    msg_name: str
+    crc_extra: bytes  # one byte, appended to the CRC'd bytes
+    unpacker: struct.Struct  # wire order, full (untruncated) payload
+    wire_len: int
+    fieldnames: tuple[str, ...]  # to_dict() order
+    wire_index: tuple[int, ...] | None  # fieldnames[k] is unpacked[wire_index[k]]; None: the same order
+    float_fields: tuple[bool, ...]  # per fieldnames entry: a float (NaN/inf -> None in ``fields``)
+    telemetry: Any  # builder(*values in fieldnames order) -> (telemetry, rejected)
+
+
+def _hot_rx(cls: Any, telemetry: Any) -> _HotRx:
+    # Only array-free messages: pymavlink regroups array elements into lists, which this path does not do.
+    if any(n != 1 for n in cls.lengths):
+        raise AssertionError(f"{cls.msgname}: fast path supports array-free messages only")
+    wire = list(cls.ordered_fieldnames)
+    index = tuple(wire.index(f) for f in cls.fieldnames)
+    return _HotRx(
+        msg_id=cls.id,
+        msg_name=cls.msgname,
+        crc_extra=bytes([cls.crc_extra]),
+        unpacker=cls.unpacker,
+        wire_len=cls.unpacker.size,
+        fieldnames=tuple(cls.fieldnames),
+        wire_index=None if index == tuple(range(len(index))) else index,
+        float_fields=tuple(t in ("float", "double") for t in cls.fieldtypes),
+        telemetry=telemetry,
+    )
+
+
+# The frames that arrive every tick (ATTITUDE at the loop rate) or often; everything else takes pymavlink.
+_HOT_RX: dict[int, _HotRx] = {
+    h.msg_id: h
+    for h in (
+        _hot_rx(mavlink2.MAVLink_attitude_message, _attitude_telemetry),
+        _hot_rx(mavlink2.MAVLink_local_position_ned_message, _local_position_telemetry),
+        _hot_rx(mavlink2.MAVLink_heartbeat_message, _heartbeat_telemetry),
+    )
+}
+_BAD_CRC = object()  # marker in the fast path's per-datagram output list
+
+
 class FrameDecoder:
     """Stream decoder: bytes in (datagrams or serial chunks), complete frames out. Pure, no I/O.
 
@@ -309,7 +387,7 @@ class FrameDecoder:
     but impossible ATTITUDE / LOCAL_POSITION_NED values (``rejected="implausible"``).
     """
 
-    def __init__(self, datagrams: bool = False, signing_key: Any = None) -> None:
+    def __init__(self, datagrams: bool = False, signing_key: Any = None, fast_path: bool = True) -> None:
         self._mav = mavlink2.MAVLink(None, 0, 0)
         self._mav.robust_parsing = True
         # With a signing key (docs/signing.md) only correctly signed, fresh frames are decoded; the rest
@@ -331,6 +409,10 @@ class FrameDecoder:
             "implausible": 0,
             "signature_rejected": 0,
         }
+        # Unsigned UDP links decode the hot frames (ATTITUDE, LOCAL_POSITION_NED, HEARTBEAT) with struct
+        # instead of pymavlink's per-frame Python parser: same DecodedFrames and counters, ~1/3 of the time
+        # (tests/test_adapter_fastpath.py compares the two). ``fast_path=False`` forces pymavlink throughout.
+        self.fast_path = fast_path and datagrams and self.verifier is None
 
     def signing_stats(self) -> dict[str, int]:
         """Signature counters (empty without a key): signed_ok, bad_signature, replayed, stale, rejected."""
@@ -350,7 +432,6 @@ class FrameDecoder:
         mav.have_prefix_error = False
 
     def feed(self, data: bytes) -> list[DecodedFrame]:
-        out: list[DecodedFrame] = []
         if self.datagrams:
             self._reset()
             if not _frames_tile(data):
@@ -358,7 +439,98 @@ class FrameDecoder:
                 # counted once. (pymavlink walks garbage byte by byte in Python, ~1 ms per 1.5 kB: a forged-
                 # source flood of it starved the loop -- tests/test_fuzz_live.py with 100,000 datagrams.)
                 self.counters["bad_data"] += 1
-                return out
+                return []
+            if self.fast_path:
+                return self._feed_tiled_fast(data)
+        return self._feed_pymavlink(data)
+
+    def _feed_tiled_fast(self, data: bytes) -> list[DecodedFrame]:
+        """A tiled datagram, frame by frame in order: hot unsigned MAVLink 2 frames by struct, the rest (runs of
+        consecutive other frames) through pymavlink. Output and counters equal :meth:`_feed_pymavlink`'s."""
+        items: list[Any] = []  # DecodedFrame, pymavlink message or _BAD_CRC, in datagram order
+        mav = self._mav
+        hot = _HOT_RX
+        i, n = 0, len(data)
+        slow_from = -1  # start of the current run of frames for pymavlink
+        try:
+            while i < n:
+                if data[i] == 0xFD:
+                    flags = data[i + 2]
+                    end = i + 12 + data[i + 1] + (13 if flags & 0x01 else 0)
+                    spec = hot.get(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16) if flags == 0 else None
+                    if spec is not None:
+                        if slow_from >= 0:
+                            items.extend(mav.parse_buffer(data[slow_from:i]) or ())
+                            slow_from = -1
+                        items.append(self._decode_hot(data, i, end, spec))
+                        i = end
+                        continue
+                else:
+                    end = i + 8 + data[i + 1]
+                if slow_from < 0:
+                    slow_from = i
+                i = end
+            if slow_from >= 0:
+                items.extend(mav.parse_buffer(data[slow_from:]) or ())
+        except Exception:
+            # pymavlink raised on some frame: redo the whole datagram its way, so the outcome (everything of
+            # the datagram dropped, bad_data counted once) is exactly the slow path's.
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+            return self._feed_pymavlink(data)
+        out: list[DecodedFrame] = []
+        counters = self.counters
+        for item in items:
+            if item is _BAD_CRC:
+                counters["bad_data"] += 1
+                continue
+            if not isinstance(item, DecodedFrame):
+                if item.get_type() == "BAD_DATA":
+                    counters["bad_data"] += 1
+                    continue
+                item = _frame_from_msg(item)
+            counters["frames"] += 1
+            if item.rejected:
+                counters[item.rejected] += 1
+            out.append(item)
+        return out
+
+    def _decode_hot(self, data: bytes, i: int, end: int, spec: _HotRx) -> Any:
+        """One unsigned MAVLink 2 frame data[i:end] of a hot type -> DecodedFrame, or _BAD_CRC."""
+        mav = self._mav
+        mav.total_bytes_received += end - i  # pymavlink's own statistics, as its parser would keep them
+        mav.total_packets_received += 1
+        if _crc16(data[i + 1 : end - 2] + spec.crc_extra) != data[end - 2] | data[end - 1] << 8:
+            mav.total_receive_errors += 1
+            return _BAD_CRC
+        payload = data[i + 10 : end - 2]
+        short = spec.wire_len - len(payload)
+        if short > 0:  # MAVLink 2 drops trailing zero bytes of the payload: put them back
+            payload += bytes(short)
+        elif short < 0:  # longer than this dialect knows (newer extensions): pymavlink ignores the rest
+            payload = payload[: spec.wire_len]
+        vals = spec.unpacker.unpack(payload)
+        if spec.wire_index is not None:
+            vals = tuple([vals[k] for k in spec.wire_index])
+        fields = {}
+        for name, v, is_float in zip(spec.fieldnames, vals, spec.float_fields, strict=True):
+            fields[name] = (v if v - v == 0.0 else None) if is_float else v  # v - v is nan for nan and +-inf
+        telemetry, rejected = spec.telemetry(*vals)
+        return DecodedFrame(
+            raw=bytes(data[i:end]),
+            msg_name=spec.msg_name,
+            msg_id=spec.msg_id,
+            sysid=data[i + 5],
+            compid=data[i + 6],
+            seq=data[i + 4],
+            fields=fields,
+            telemetry=telemetry,
+            rejected=rejected,
+        )
+
+    def _feed_pymavlink(self, data: bytes) -> list[DecodedFrame]:
+        out: list[DecodedFrame] = []
         try:
             msgs = self._mav.parse_buffer(data) or []
         except Exception:  # pymavlink raises on some malformed input even in robust mode
@@ -402,10 +574,24 @@ def legacy_mixer_matrix(rotor_positions_m_frd: Sequence[Sequence[float]], spin_s
     return np.vstack([-pos[:, 1] / sy, pos[:, 0] / sx, -s / (n / 2.0), np.full(n, 1.0 / n)])
 
 
-class FrameEncoder:
-    """Packs the companion's outgoing frames with its identity (sysid of the vehicle, compid 191)."""
+_U16 = struct.Struct("<H")
+# Wire-order payload layouts (pymavlink's unpacker of each class: fields sorted by type size).
+_COMMAND_LONG = mavlink2.MAVLink_command_long_message.unpacker  # param1..7, command, target sys/comp, confirmation
+_HIL_ACTUATOR_CONTROLS = mavlink2.MAVLink_hil_actuator_controls_message.unpacker  # time_usec, flags, controls, mode
+_SET_ACTUATOR_CONTROL_TARGET = mavlink2.MAVLink_set_actuator_control_target_message.unpacker  # t, controls, grp, tgt
 
-    def __init__(self, sysid: int, compid: int = COMPANION_COMPID, signing_key: Any = None) -> None:
+
+class FrameEncoder:
+    """Packs the companion's outgoing frames with its identity (sysid of the vehicle, compid 191).
+
+    The per-tick frames (HIL_ACTUATOR_CONTROLS, COMMAND_LONG, SET_ACTUATOR_CONTROL_TARGET) are packed with
+    struct directly, byte-identical to pymavlink's MAVLink 2 packing and on the same sequence counter, unless
+    the link is signed or ``fast_path=False`` (tests/test_adapter_fastpath.py compares the two).
+    """
+
+    def __init__(
+        self, sysid: int, compid: int = COMPANION_COMPID, signing_key: Any = None, fast_path: bool = True
+    ) -> None:
         if not 1 <= sysid <= 255:
             raise LinkError(f"sysid: {sysid} out of range 1..255")
         self._mav = mavlink2.MAVLink(None, sysid, compid)
@@ -415,11 +601,31 @@ class FrameEncoder:
             from vtol_companion.security import CONTROLLER_UNSIGNED_ALLOWED_MSG_IDS, install_signing
 
             install_signing(self._mav, signing_key, allowed_unsigned_msg_ids=CONTROLLER_UNSIGNED_ALLOWED_MSG_IDS)
+        self.fast_path = fast_path and signing_key is None
+        # Header bytes 5..9 (sysid, compid, msg id) and the CRC-extra byte of each fast-packed message.
+        self._fast_tail = {
+            cls.id: (struct.pack("<BBHB", sysid, compid, cls.id & 0xFFFF, cls.id >> 16), bytes([cls.crc_extra]))
+            for cls in (
+                mavlink2.MAVLink_hil_actuator_controls_message,
+                mavlink2.MAVLink_command_long_message,
+                mavlink2.MAVLink_set_actuator_control_target_message,
+            )
+        }
 
     def _pack(self, msg: Any) -> bytes:
         buf = msg.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) % 256
         return bytes(buf)
+
+    def _pack_fast(self, msg_id: int, payload: bytes) -> bytes:
+        """An unsigned MAVLink 2 frame exactly as pymavlink's MAVLink_message._pack builds it, then seq + 1."""
+        mav = self._mav
+        tail, crc_extra = self._fast_tail[msg_id]
+        # MAVLink 2 drops trailing zero bytes of the payload, but pymavlink keeps at least one byte.
+        body = payload.rstrip(b"\x00") or payload[:1]
+        frame = bytes((0xFD, len(body), 0, 0, mav.seq)) + tail + body
+        mav.seq = (mav.seq + 1) % 256
+        return frame + _U16.pack(_crc16(frame[1:] + crc_extra))
 
     def heartbeat(self) -> bytes:
         return self._pack(
@@ -432,6 +638,9 @@ class FrameEncoder:
         self, target: tuple[int, int], command: int, params: Sequence[float], confirmation: int = 0
     ) -> bytes:
         p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        if self.fast_path:
+            payload = _COMMAND_LONG.pack(*p[:7], command, target[0], target[1], confirmation)
+            return self._pack_fast(mavlink2.MAVLINK_MSG_ID_COMMAND_LONG, payload)
         return self._pack(self._mav.command_long_encode(target[0], target[1], command, confirmation, *p[:7]))
 
     def timesync(self, tc1: int, ts1: int) -> bytes:
@@ -441,6 +650,9 @@ class FrameEncoder:
         controls = [0.0] * 16
         controls[: len(motor_cmd_norm)] = [float(v) for v in motor_cmd_norm]
         mode = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
+        if self.fast_path:
+            payload = _HIL_ACTUATOR_CONTROLS.pack(time_usec, 0, *controls[:16], mode)
+            return self._pack_fast(mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, payload)
         return self._pack(self._mav.hil_actuator_controls_encode(time_usec, controls, mode, 0))
 
     def do_set_actuator(self, target: tuple[int, int], motor_cmd_norm: np.ndarray) -> bytes:
@@ -451,6 +663,9 @@ class FrameEncoder:
     def set_actuator_control_target(self, target: tuple[int, int], wrench_norm: np.ndarray, time_usec: int) -> bytes:
         controls = [0.0] * 8
         controls[:4] = [float(v) for v in wrench_norm]
+        if self.fast_path and len(controls) >= 8:
+            payload = _SET_ACTUATOR_CONTROL_TARGET.pack(time_usec, *controls[:8], 0, target[0], target[1])
+            return self._pack_fast(mavlink2.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET, payload)
         return self._pack(self._mav.set_actuator_control_target_encode(time_usec, 0, target[0], target[1], controls))
 
 
