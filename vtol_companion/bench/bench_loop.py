@@ -10,11 +10,25 @@ deadline miss = the tick's datagram/command left after the next deadline, plus t
 rx->tx latency = from the start of the tick's non-blocking read (which got the newest datagram/ATTITUDE)
 to the send; CPU per tick = CPU time of the loop thread per tick (and of the whole process, recorder
 thread included, for the loop).
+
+The machine section (:func:`machine_stalls`, before the first floor half and after the second) shows this
+machine's own stall floor, below which no guest code can go: a pure spin loop on the monotonic clock (no
+syscalls besides the clock, garbage collector off) records every gap between consecutive clock reads longer
+than ``STALL_THRESHOLD_NS``. Such a gap is time the thread did not run. Beside it the thread's on-CPU and
+run-queue-wait time (``/proc/thread-self/schedstat``) and the machine's steal time (``/proc/stat``) are read
+before and after: a gap that the guest scheduler caused shows up as run-queue wait (or steal, if the hypervisor
+reports it); a gap that shows up in neither is the hypervisor descheduling the vCPU unseen. See
+:func:`gap_statistics` for the figures and the miss bound they imply.
+
+``--loop-repeat N`` repeats the whole machine/floor/loop/floor/machine sandwich N times; every figure and every
+ratio is reported per run and as the median over the runs (the top-level ``floor``, ``loop``, ``machine`` and
+``ratio_to_floor`` are those medians; with N = 1 they are the run's own figures).
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import resource
 import socket
@@ -22,6 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -46,11 +61,164 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop-duration", type=float, default=30.0, metavar="S", help="loop run length (default 30)")
     p.add_argument("--loop-rate", type=float, default=500.0, metavar="HZ", help="loop rate (default 500)")
     p.add_argument("--loop-controller", choices=("mpc", "lqr"), default="mpc", help="controller (default mpc)")
+    p.add_argument(
+        "--loop-stall-duration",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="machine stall spin per run, half before and half after (default 5; 0 skips it)",
+    )
+    p.add_argument(
+        "--loop-repeat",
+        type=int,
+        default=1,
+        metavar="N",
+        help="repeat the whole floor/loop/floor run N times and report the medians (default 1)",
+    )
 
 
 def _pct(xs: list[int] | np.ndarray, q: float) -> float:
     a = np.asarray(xs, dtype=float)
     return float(np.percentile(a, q)) if a.size else float("nan")
+
+
+# A gap between two clock reads of the spin loop longer than this is time the thread did not run: one
+# iteration of the loop takes ~0.1-0.3 us, so 20 us is far above its own cost and far below a loop period.
+STALL_THRESHOLD_NS = 20_000
+_SCHEDSTAT_PATHS = ("/proc/thread-self/schedstat", "/proc/self/schedstat")
+
+
+def spin_gaps(
+    duration_ns: int, threshold_ns: int = STALL_THRESHOLD_NS, clock: Callable[[], int] = time.monotonic_ns
+) -> tuple[list[int], int]:
+    """Spin on ``clock`` for ``duration_ns``; return (every gap > ``threshold_ns`` between reads, wall ns spun).
+
+    The collector is off during the spin so that its pauses are not counted as the machine's."""
+    gaps: list[int] = []
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        t0 = prev = clock()
+        end = t0 + duration_ns
+        while prev < end:
+            now = clock()
+            if now - prev > threshold_ns:
+                gaps.append(now - prev)
+            prev = now
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    return gaps, prev - t0
+
+
+def read_schedstat(paths: Sequence[str] = _SCHEDSTAT_PATHS) -> tuple[int, int] | None:
+    """(on-CPU ns, run-queue wait ns) of the calling thread from the first readable schedstat file, else None."""
+    for path in paths:
+        try:
+            fields = Path(path).read_text().split()
+            return int(fields[0]), int(fields[1])
+        except (OSError, ValueError, IndexError):
+            continue
+    return None
+
+
+def read_steal_ns(path: str = "/proc/stat") -> int | None:
+    """Steal time of all CPUs together in ns (the ``cpu`` line's 8th value, in clock ticks), else None."""
+    try:
+        for line in Path(path).read_text().splitlines():
+            fields = line.split()
+            if fields and fields[0] == "cpu":
+                return int(fields[8]) * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        pass
+    return None
+
+
+def machine_stalls(duration_s: float, threshold_ns: int = STALL_THRESHOLD_NS) -> dict[str, Any]:
+    """One spin of ``duration_s`` with the scheduler counters read around it (raw part; see _machine_figures)."""
+    sched0, steal0 = read_schedstat(), read_steal_ns()
+    gaps, wall_ns = spin_gaps(round(duration_s * 1e9), threshold_ns)
+    sched1, steal1 = read_schedstat(), read_steal_ns()
+    both = sched0 is not None and sched1 is not None
+    return {
+        "gaps_ns": gaps,
+        "wall_ns": wall_ns,
+        "on_cpu_ns": sched1[0] - sched0[0] if both else None,
+        "run_queue_wait_ns": sched1[1] - sched0[1] if both else None,
+        "steal_ns": steal1 - steal0 if steal0 is not None and steal1 is not None else None,
+    }
+
+
+def gap_statistics(gaps_ns: Sequence[int], wall_ns: int, period_ns: int) -> dict[str, Any]:
+    """Figures of the spin's gaps and the deadline misses they force on a loop of period P = ``period_ns``.
+
+    A tick k of a fixed-rate loop has the slot [d_k, d_k + P): it must wake after its deadline d_k and send
+    before the next one, else it is a deadline miss (a tick woken one or more periods late is counted as a
+    miss or as skipped-and-missed ticks by the loop and the floor alike). A slot that lies wholly inside a gap
+    is therefore a miss of *any* loop at that rate, whatever it does per tick. An interval of length g holds
+    at least floor(g/P) - 1 whole slots whatever its phase against the deadlines, and on average over a
+    uniform phase max(0, g/P - 1). With W = ``wall_ns`` (W/P slots):
+
+        stall_miss_bound_min  = sum_g max(0, floor(g/P) - 1) / (W/P)   (phase-independent: guaranteed)
+        stall_miss_bound_mean = sum_g max(0, g/P - 1)        / (W/P)   (expected at a random phase)
+
+    These are lower bounds for a loop that meets the same stalls: gaps shorter than a slot, or ones that hit a
+    tick's work rather than its wait, add misses on top. They hold for the window the spin measured; stalls
+    come in bursts, and a spinning vCPU may be descheduled differently from one that halts in a sleep, hence
+    the spin before and after the floor/loop sandwich and the medians over repeated runs.
+
+    ``gaps_over_period`` counts gaps g > P (one forces a miss when it starts late enough in a slot; from
+    g >= 2P on, always); ``gaps_over_2_periods`` those g > 2P.
+    """
+    g = np.asarray(gaps_ns, dtype=np.int64)
+    slots = wall_ns / period_ns if wall_ns > 0 else float("nan")
+    lost_ns = int(g.sum())
+
+    def pct_us(q: float) -> float | None:
+        return float(np.percentile(g, q)) / 1e3 if g.size else None
+
+    return {
+        "wall_s": wall_ns / 1e9,
+        "gaps": int(g.size),
+        "gaps_per_s": g.size / (wall_ns / 1e9) if wall_ns > 0 else float("nan"),
+        "lost_ns": lost_ns,
+        "lost_fraction": lost_ns / wall_ns if wall_ns > 0 else float("nan"),
+        "gap_p50_us": pct_us(50),
+        "gap_p90_us": pct_us(90),
+        "gap_p99_us": pct_us(99),
+        "gap_p99_9_us": pct_us(99.9),
+        "gap_max_us": int(g.max()) / 1e3 if g.size else None,
+        "gaps_over_period": int(np.count_nonzero(g > period_ns)),
+        "gaps_over_2_periods": int(np.count_nonzero(g > 2 * period_ns)),
+        "stall_miss_bound_min": int(np.maximum(g // period_ns - 1, 0).sum()) / slots,
+        "stall_miss_bound_mean": float(np.maximum(g / period_ns - 1.0, 0.0).sum()) / slots,
+    }
+
+
+def _sum_or_none(xs: Sequence[int | None]) -> int | None:
+    return None if any(x is None for x in xs) else sum(x for x in xs if x is not None)
+
+
+def _machine_figures(parts: list[dict[str, Any]], period_ns: int) -> dict[str, Any]:
+    """The spins' gap figures over all parts together, and whether the guest scheduler saw the lost time.
+
+    ``guest_visible_fraction`` = (run-queue wait + steal) / lost time (capped at 1; None if a counter is
+    missing). Steal is the machine's (all vCPUs), so this rather overstates what the guest saw. Near 0 means
+    the thread was "on CPU" to the guest all along: the hypervisor took the vCPU unseen."""
+    gaps = [x for p in parts for x in p["gaps_ns"]]
+    wall_ns = sum(p["wall_ns"] for p in parts)
+    fig = gap_statistics(gaps, wall_ns, period_ns)
+    on_cpu = _sum_or_none([p["on_cpu_ns"] for p in parts])
+    wait = _sum_or_none([p["run_queue_wait_ns"] for p in parts])
+    steal = _sum_or_none([p["steal_ns"] for p in parts])
+    fig["on_cpu_fraction"] = on_cpu / wall_ns if on_cpu is not None and wall_ns > 0 else None
+    fig["run_queue_wait_ms"] = wait / 1e6 if wait is not None else None
+    fig["steal_ms"] = steal / 1e6 if steal is not None else None
+    if wait is None or steal is None or fig["lost_ns"] == 0:
+        fig["guest_visible_fraction"] = None
+    else:
+        fig["guest_visible_fraction"] = min(1.0, (wait + steal) / fig["lost_ns"])
+    return fig
 
 
 def floor_loop(rate_hz: float, duration_s: float, spin_margin_ns: int, port: int) -> dict[str, Any]:
@@ -187,31 +355,159 @@ def control_loop(rate_hz: float, duration_s: float, controller: str, log_dir: Pa
 
 RATIO_KEYS = ("miss_fraction", "jitter_p99_us", "rx_to_tx_p99_us", "cpu_per_tick_us")
 
+# DESIGN.md's loop targets; the values of this block are reported unchanged under "targets".
+TARGETS: dict[str, float] = {
+    "jitter_p99_and_misses_within_x_floor": 1.5,
+    "quiet_miss_fraction": 0.001,
+    "quiet_jitter_p99_us": 300.0,
+    "rx_to_tx_p99_us": 1000.0,
+}
+
+
+def _ratios(floor: dict[str, Any], loop: dict[str, Any]) -> dict[str, float]:
+    ratio = {}
+    for k in RATIO_KEYS:
+        f, v = floor[k], loop[k]
+        ratio[k] = (v / f) if f and np.isfinite(f) and f > 0 else (1.0 if v == f else float("inf"))
+    return ratio
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def _median_value(xs: list[Any]) -> Any:
+    """Median of numbers, None and NaN left out (None if nothing is left: NaN if there were NaNs only)."""
+    vals = [x for x in xs if x is not None and not (isinstance(x, float) and np.isnan(x))]
+    if not vals:
+        return None if all(x is None for x in xs) else float("nan")
+    m = float(np.median(np.asarray(vals, dtype=float)))
+    # Counts stay integers where the median is one (an even number of runs can give a half).
+    return int(m) if all(isinstance(x, int) for x in vals) and m.is_integer() else m
+
+
+def median_over_runs(dicts: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per key the median over the runs' dicts (nested dicts key by key, a missing count as 0); one run: itself."""
+    if len(dicts) == 1:
+        return dict(dicts[0])
+    out: dict[str, Any] = {}
+    for k in dicts[0]:
+        vals = [d.get(k) for d in dicts]
+        if all(isinstance(v, dict) for v in vals):
+            keys = list(dict.fromkeys(kk for v in vals for kk in v))
+            out[k] = median_over_runs([{kk: v.get(kk, 0) for kk in keys} for v in vals])
+        elif all(v is None or _is_number(v) for v in vals):
+            out[k] = _median_value(vals)
+        else:
+            out[k] = vals[0]
+    return out
+
+
+def target_status(
+    floor: dict[str, Any],
+    loop: dict[str, Any],
+    ratio: dict[str, float],
+    machine: dict[str, Any] | None,
+    targets: dict[str, float] = TARGETS,
+) -> dict[str, dict[str, Any]]:
+    """For each target: its value, the figure it is judged on (the medians), met or not, and a verdict line.
+
+    The absolute miss target is also set against the machine's own stall bound (``stall_miss_bound_min`` of
+    :func:`gap_statistics`): if the bound reaches the target, no loop at this rate can meet it here."""
+    x = targets["jitter_p99_and_misses_within_x_floor"]
+    rel_met = bool(ratio["jitter_p99_us"] <= x and ratio["miss_fraction"] <= x)
+    out: dict[str, dict[str, Any]] = {
+        "jitter_p99_and_misses_within_x_floor": {
+            "target": x,
+            "value": {"jitter_p99_us": ratio["jitter_p99_us"], "miss_fraction": ratio["miss_fraction"]},
+            "met": rel_met,
+            "verdict": "met" if rel_met else "not met",
+        }
+    }
+    miss_t = targets["quiet_miss_fraction"]
+    bound = machine.get("stall_miss_bound_min") if machine else None
+    reachable = None if bound is None or not np.isfinite(bound) else bool(bound < miss_t)
+    met = bool(loop["miss_fraction"] < miss_t)
+    if met:
+        verdict = "met"
+    elif reachable is False:
+        verdict = (
+            f"not met; not reachable on this machine (its stalls alone force >= {100 * bound:.3f} % misses"
+            " at this rate)"
+        )
+    else:
+        verdict = "not met"
+    out["quiet_miss_fraction"] = {
+        "target": miss_t,
+        "value": loop["miss_fraction"],
+        "floor_value": floor["miss_fraction"],
+        "met": met,
+        "machine_stall_bound": bound,
+        "machine_stall_bound_mean": machine.get("stall_miss_bound_mean") if machine else None,
+        "reachable_on_this_machine": reachable,
+        "verdict": verdict,
+    }
+    for name, key in (("quiet_jitter_p99_us", "jitter_p99_us"), ("rx_to_tx_p99_us", "rx_to_tx_p99_us")):
+        met = bool(loop[key] < targets[name])
+        out[name] = {
+            "target": targets[name],
+            "value": loop[key],
+            "floor_value": floor[key],
+            "met": met,
+            "verdict": "met" if met else "not met",
+        }
+    return out
+
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from vtol_companion.errors import ConfigError
 
     rate = float(args.loop_rate)
     dur = float(args.loop_duration)
+    stall = float(args.loop_stall_duration)
+    repeat = args.loop_repeat
     if not 10 <= rate <= 2000:  # the run config's loop.rate_hz range, checked before the floor loop uses it
         raise ConfigError(f"--loop-rate: must be in [10, 2000] Hz, got {args.loop_rate!r}")
     if not 0 < dur <= 3600:
         raise ConfigError(f"--loop-duration: must be in (0, 3600] s, got {args.loop_duration!r}")
+    if not 0 <= stall <= 600:
+        raise ConfigError(f"--loop-stall-duration: must be in [0, 600] s, got {args.loop_stall_duration!r}")
+    if not 1 <= repeat <= 100:
+        raise ConfigError(f"--loop-repeat: must be in [1, 100], got {args.loop_repeat!r}")
     spin_margin_ns = 300_000
+    period_ns = round(1e9 / rate)
     load_before = os.getloadavg()
+    runs: list[dict[str, Any]] = []
     echo, port = _echo_server()
     try:
-        floor_a = floor_loop(rate, dur / 2, spin_margin_ns, port)
-        with tempfile.TemporaryDirectory() as tmp:
-            loop = control_loop(rate, dur, args.loop_controller, Path(tmp))
-        floor_b = floor_loop(rate, dur / 2, spin_margin_ns, port)
+        for _ in range(repeat):
+            run_load0 = os.getloadavg()
+            machine_a = machine_stalls(stall / 2) if stall > 0 else None
+            floor_a = floor_loop(rate, dur / 2, spin_margin_ns, port)
+            with tempfile.TemporaryDirectory() as tmp:
+                loop = control_loop(rate, dur, args.loop_controller, Path(tmp))
+            floor_b = floor_loop(rate, dur / 2, spin_margin_ns, port)
+            machine_b = machine_stalls(stall / 2) if stall > 0 else None
+            floor = _floor_figures([floor_a, floor_b])
+            halves = [m for m in (machine_a, machine_b) if m is not None]
+            runs.append(
+                {
+                    "loadavg_before": list(run_load0),
+                    "loadavg_after": list(os.getloadavg()),
+                    "machine": _machine_figures(halves, period_ns) if halves else None,
+                    "machine_before": _machine_figures([machine_a], period_ns) if machine_a else None,
+                    "machine_after": _machine_figures([machine_b], period_ns) if machine_b else None,
+                    "floor": floor,
+                    "loop": loop,
+                    "ratio_to_floor": _ratios(floor, loop),
+                }
+            )
     finally:
         _stop(echo, port)
-    floor = _floor_figures([floor_a, floor_b])
-    ratio = {}
-    for k in RATIO_KEYS:
-        f, v = floor[k], loop[k]
-        ratio[k] = (v / f) if f and np.isfinite(f) and f > 0 else (1.0 if v == f else float("inf"))
+    floor = median_over_runs([r["floor"] for r in runs])
+    loop = median_over_runs([r["loop"] for r in runs])
+    ratio = median_over_runs([r["ratio_to_floor"] for r in runs])
+    machine = median_over_runs([r["machine"] for r in runs]) if stall > 0 else None
     return {
         "rate_hz": rate,
         "duration_s": dur,
@@ -221,13 +517,48 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "floor": floor,
         "loop": loop,
         "ratio_to_floor": ratio,
-        "targets": {
-            "jitter_p99_and_misses_within_x_floor": 1.5,
-            "quiet_miss_fraction": 0.001,
-            "quiet_jitter_p99_us": 300.0,
-            "rx_to_tx_p99_us": 1000.0,
-        },
+        "targets": dict(TARGETS),
+        "repeat": repeat,
+        "stall_duration_s": stall,
+        "stall_threshold_us": STALL_THRESHOLD_NS / 1e3,
+        "machine": machine,
+        "target_status": target_status(floor, loop, ratio, machine),
+        "runs": runs,
     }
+
+
+def _f(x: Any, fmt: str, scale: float = 1.0) -> str:
+    return "-" if x is None else format(x * scale, fmt)
+
+
+def _machine_text(m: dict[str, Any], r: dict[str, Any]) -> list[str]:
+    period_ms = 1e3 / r["rate_hz"]
+    vis = m["guest_visible_fraction"]
+    if vis is None:
+        seen = "unknown (no /proc schedstat or stat)"
+    elif vis < 0.5:
+        seen = "mostly not: the hypervisor descheduled the vCPU"
+    else:
+        seen = "mostly yes: run-queue wait or steal"
+    pcts = " / ".join(_f(m[k], ".0f") for k in ("gap_p50_us", "gap_p90_us", "gap_p99_us", "gap_p99_9_us", "gap_max_us"))
+    rows = [
+        ("gaps per s", f"{m['gaps_per_s']:.0f}"),
+        ("lost wall time %", f"{100 * m['lost_fraction']:.2f}"),
+        ("gap p50 / p90 / p99 / p99.9 / max us", pcts),
+        (f"gaps > 1 / > 2 periods ({period_ms:.1f} ms)", f"{m['gaps_over_period']} / {m['gaps_over_2_periods']}"),
+        (
+            f"stall miss bound at {r['rate_hz']:.0f} Hz % (min / mean)",
+            f"{100 * m['stall_miss_bound_min']:.3f} / {100 * m['stall_miss_bound_mean']:.3f}",
+        ),
+        ("on-CPU % of spin time (guest view)", _f(m["on_cpu_fraction"], ".1f", 100)),
+        ("run-queue wait / steal ms", f"{_f(m['run_queue_wait_ms'], '.1f')} / {_f(m['steal_ms'], '.0f')}"),
+        ("lost time seen by the guest %", f"{_f(vis, '.1f', 100)} ({seen})"),
+    ]
+    head = (
+        f"machine: pure spin on the monotonic clock, {r['stall_duration_s'] / 2:g} s before and after per run, "
+        f"gaps > {r['stall_threshold_us']:.0f} us" + (f" (median of {r['repeat']} runs)" if r["repeat"] > 1 else "")
+    )
+    return [head] + [f"  {name:<44} {val}" for name, val in rows]
 
 
 def format_text(r: dict[str, Any]) -> str:
@@ -250,12 +581,43 @@ def format_text(r: dict[str, Any]) -> str:
         ("recorder drops", "-", f"{lp['recorder_dropped']}", ""),
         ("telemetry age p99 us", "-", f"{lp['telemetry_age_p99_us']:.1f}", ""),
     ]
+    n = r.get("repeat", 1)
     out = [
-        f"loop at {r['rate_hz']:.0f} Hz for {r['duration_s']:.0f} s ({r['controller']}), load average "
-        f"{r['loadavg_before'][0]:.2f} -> {r['loadavg_after'][0]:.2f}",
-        f"{'figure':<32} {'floor':>14} {'loop':>14} {'loop/floor':>11}",
+        f"loop at {r['rate_hz']:.0f} Hz for {r['duration_s']:g} s ({r['controller']})"
+        + (f", {n} runs" if n > 1 else "")
+        + f", load average {r['loadavg_before'][0]:.2f} -> {r['loadavg_after'][0]:.2f}",
+        f"{'figure' + (f' (median of {n} runs)' if n > 1 else ''):<32} {'floor':>14} {'loop':>14} {'loop/floor':>11}",
     ]
     for name, fv, lv, key in rows:
         rat = f"{ra[key]:.2f}" if key else ""
         out.append(f"{name:<32} {fv:>14} {lv:>14} {rat:>11}")
+    if n > 1:
+        out.append(
+            "per run: load | miss % floor, loop | jitter p99 us floor, loop | rx->tx p99 us loop | lost % | bound %"
+        )
+        for i, run_ in enumerate(r["runs"], 1):
+            rf, rl, m = run_["floor"], run_["loop"], run_["machine"]
+            out.append(
+                f"  {i:>2}: {run_['loadavg_before'][0]:.2f} | {100 * rf['miss_fraction']:.2f}, "
+                f"{100 * rl['miss_fraction']:.2f} | {rf['jitter_p99_us']:.0f}, {rl['jitter_p99_us']:.0f} | "
+                f"{rl['rx_to_tx_p99_us']:.0f} | {_f(m and m['lost_fraction'], '.2f', 100)} | "
+                f"{_f(m and m['stall_miss_bound_min'], '.3f', 100)}"
+            )
+    if r.get("machine"):
+        out += _machine_text(r["machine"], r)
+    ts = r.get("target_status")
+    if ts:
+        rel, miss = ts["jitter_p99_and_misses_within_x_floor"], ts["quiet_miss_fraction"]
+        jit, rxtx = ts["quiet_jitter_p99_us"], ts["rx_to_tx_p99_us"]
+        out += [
+            "targets" + (f" (on the medians of {n} runs)" if n > 1 else "") + ":",
+            f"  jitter p99 and misses <= {rel['target']:g} x floor: {rel['value']['jitter_p99_us']:.2f} x, "
+            f"{rel['value']['miss_fraction']:.2f} x -> {rel['verdict']}",
+            f"  miss fraction < {100 * miss['target']:g} % (quiet): loop {100 * miss['value']:.3f} %, floor "
+            f"{100 * miss['floor_value']:.3f} % -> {miss['verdict']}",
+            f"  jitter p99 < {jit['target']:g} us (quiet): loop {jit['value']:.0f}, floor {jit['floor_value']:.0f}"
+            f" -> {jit['verdict']}",
+            f"  rx->tx p99 < {rxtx['target']:g} us: loop {rxtx['value']:.0f}, floor {rxtx['floor_value']:.0f}"
+            f" -> {rxtx['verdict']}",
+        ]
     return "\n".join(out)

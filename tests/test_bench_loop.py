@@ -1,0 +1,155 @@
+"""The loop benchmark's machine-stall section (gap statistics, miss bound, /proc readers), medians over repeated
+runs, the targets block, and one short end-to-end run of `bench --only loop` with the new options."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from vtol_companion.bench import bench_loop as bl
+from vtol_companion.cli import main
+
+P_NS = 2_000_000  # 500 Hz
+GAPS_NS = [30_000, 50_000, 1_000_000, 2_500_000, 4_000_000, 9_000_000]
+
+
+def test_gap_statistics_exact():
+    s = bl.gap_statistics(GAPS_NS, wall_ns=1_000_000_000, period_ns=P_NS)  # 1 s = 500 slots
+    assert s["wall_s"] == 1.0
+    assert s["gaps"] == 6 and s["gaps_per_s"] == 6.0
+    assert s["lost_ns"] == 16_580_000 and s["lost_fraction"] == pytest.approx(0.01658)
+    # numpy's linear percentiles of the sorted six: p50 between 1.0 and 2.5 ms, p90 at 4.5 of 5 intervals, ...
+    assert s["gap_p50_us"] == pytest.approx(1750.0)
+    assert s["gap_p90_us"] == pytest.approx(6500.0)
+    assert s["gap_p99_us"] == pytest.approx(8750.0)
+    assert s["gap_p99_9_us"] == pytest.approx(8975.0)
+    assert s["gap_max_us"] == 9000.0
+    assert s["gaps_over_period"] == 3  # 2.5, 4 and 9 ms
+    assert s["gaps_over_2_periods"] == 1  # 9 ms (4 ms is not > 4 ms)
+    # whole slots for sure: floor(g/P) - 1 -> 2.5 ms: 0, 4 ms: 1, 9 ms: 3 = 4 of 500
+    assert s["stall_miss_bound_min"] == pytest.approx(4 / 500)
+    # on average over the phase: g/P - 1 -> 0.25 + 1 + 3.5 = 4.75 of 500
+    assert s["stall_miss_bound_mean"] == pytest.approx(4.75 / 500)
+
+
+def test_gap_statistics_no_gaps():
+    s = bl.gap_statistics([], wall_ns=500_000_000, period_ns=P_NS)
+    assert s["gaps"] == 0 and s["gaps_per_s"] == 0.0 and s["lost_fraction"] == 0.0
+    assert s["gap_p50_us"] is None and s["gap_max_us"] is None
+    assert s["gaps_over_period"] == 0 and s["stall_miss_bound_min"] == 0.0 and s["stall_miss_bound_mean"] == 0.0
+
+
+def test_spin_gaps_on_a_scripted_clock():
+    reads = iter([0, 10_000, 20_000, 100_000, 110_000, 250_000])
+    gaps, wall = bl.spin_gaps(200_000, threshold_ns=20_000, clock=lambda: next(reads))
+    assert gaps == [80_000, 140_000] and wall == 250_000
+
+
+def test_proc_readers(tmp_path):
+    sched = tmp_path / "schedstat"
+    sched.write_text("123456 789 10\n")
+    assert bl.read_schedstat([str(tmp_path / "missing"), str(sched)]) == (123456, 789)
+    assert bl.read_schedstat([str(tmp_path / "missing")]) is None
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  1 2 3 4 5 6 7 8 0 0\ncpu0 1 2 3 4 5 6 7 8 0 0\n")
+    assert bl.read_steal_ns(str(stat)) == 8 * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
+    assert bl.read_steal_ns(str(tmp_path / "missing")) is None
+    # the real files exist here (Linux) and parse
+    assert bl.read_schedstat() is not None and bl.read_steal_ns() is not None
+
+
+def test_machine_figures_merge_halves_and_visibility():
+    a = {"gaps_ns": [4_000_000], "wall_ns": 1_000_000_000, "on_cpu_ns": 990_000_000, "run_queue_wait_ns": 1_000_000}
+    b = {"gaps_ns": [9_000_000, 30_000], "wall_ns": 1_000_000_000, "on_cpu_ns": 980_000_000, "run_queue_wait_ns": 0}
+    a["steal_ns"], b["steal_ns"] = 0, 1_000_000
+    m = bl._machine_figures([a, b], P_NS)
+    assert m["gaps"] == 3 and m["lost_ns"] == 13_030_000 and m["wall_s"] == 2.0
+    assert m["stall_miss_bound_min"] == pytest.approx((1 + 3) / 1000)
+    assert m["on_cpu_fraction"] == pytest.approx(0.985)
+    assert m["run_queue_wait_ms"] == 1.0 and m["steal_ms"] == 1.0
+    assert m["guest_visible_fraction"] == pytest.approx(2_000_000 / 13_030_000)
+    b["run_queue_wait_ns"] = b["on_cpu_ns"] = None  # no schedstat (not Linux): reported as None
+    m = bl._machine_figures([a, b], P_NS)
+    assert m["on_cpu_fraction"] is None and m["run_queue_wait_ms"] is None and m["guest_visible_fraction"] is None
+
+
+def test_median_over_runs():
+    runs = [
+        {"ticks": 10, "miss_fraction": 0.1, "p": float("nan"), "modes": {"mpc": 5}, "name": "x"},
+        {"ticks": 13, "miss_fraction": 0.3, "p": 2.0, "modes": {"mpc": 3, "lqr": 2}, "name": "x"},
+        {"ticks": 11, "miss_fraction": 0.2, "p": 4.0, "modes": {"mpc": 4, "lqr": 4}, "name": "x"},
+    ]
+    m = bl.median_over_runs(runs)
+    assert m["ticks"] == 11 and isinstance(m["ticks"], int)
+    assert m["miss_fraction"] == pytest.approx(0.2)
+    assert m["p"] == 3.0  # NaN left out
+    assert m["modes"] == {"mpc": 4, "lqr": 2}  # a missing mode counts 0
+    assert m["name"] == "x"
+    assert bl.median_over_runs(runs[:2])["ticks"] == 11.5  # an even number of runs can give a half
+    assert bl.median_over_runs(runs[:1]) == runs[0]
+
+
+def _fig(miss: float, jitter: float, rxtx: float) -> dict:
+    return {"miss_fraction": miss, "jitter_p99_us": jitter, "rx_to_tx_p99_us": rxtx, "cpu_per_tick_us": 100.0}
+
+
+def test_target_status_says_not_reachable_when_the_machine_bound_exceeds_the_target():
+    floor, loop = _fig(0.05, 1000.0, 200.0), _fig(0.06, 1200.0, 1500.0)
+    ratio = bl._ratios(floor, loop)
+    ts = bl.target_status(floor, loop, ratio, {"stall_miss_bound_min": 0.008, "stall_miss_bound_mean": 0.0095})
+    miss = ts["quiet_miss_fraction"]
+    assert miss["met"] is False and miss["reachable_on_this_machine"] is False
+    assert miss["machine_stall_bound"] == 0.008 and "not reachable on this machine" in miss["verdict"]
+    assert "0.800 %" in miss["verdict"]
+    rel = ts["jitter_p99_and_misses_within_x_floor"]
+    assert rel["met"] is True and rel["value"]["miss_fraction"] == pytest.approx(1.2)
+    assert ts["quiet_jitter_p99_us"]["met"] is False and ts["quiet_jitter_p99_us"]["floor_value"] == 1000.0
+    assert ts["rx_to_tx_p99_us"]["met"] is False
+    # a quiet machine whose stalls stay below the target: not met, but not excluded either
+    ts = bl.target_status(floor, loop, ratio, {"stall_miss_bound_min": 0.0002, "stall_miss_bound_mean": 0.0003})
+    assert ts["quiet_miss_fraction"]["reachable_on_this_machine"] is True
+    assert ts["quiet_miss_fraction"]["verdict"] == "not met"
+    # no machine section (--loop-stall-duration 0)
+    ts = bl.target_status(floor, _fig(0.0005, 200.0, 500.0), ratio, None)
+    assert ts["quiet_miss_fraction"]["reachable_on_this_machine"] is None
+    assert all(ts[k]["met"] for k in ("quiet_miss_fraction", "quiet_jitter_p99_us", "rx_to_tx_p99_us"))
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--loop-repeat", "0"], "--loop-repeat: must be in [1, 100]"),
+        (["--loop-stall-duration", "-1"], "--loop-stall-duration: must be in [0, 600] s"),
+        (["--loop-stall-duration", "nan"], "--loop-stall-duration"),
+    ],
+)
+def test_bad_new_options(capsys, argv, needle):
+    assert main(["bench", "--only", "loop", *argv]) == 2
+    assert needle in capsys.readouterr().err
+
+
+@pytest.mark.e2e
+def test_bench_loop_short_repeated_run(capsys):
+    argv = ["--loop-duration", "0.4", "--loop-repeat", "2", "--loop-stall-duration", "0.2"]
+    assert main(["bench", "--only", "loop", "--json", *argv]) == 0
+    r = json.loads(capsys.readouterr().out)["benchmarks"]["loop"]
+    # the keys readers had before this section
+    for key in ("rate_hz", "duration_s", "controller", "loadavg_before", "loadavg_after", "floor", "loop"):
+        assert key in r
+    assert set(r["ratio_to_floor"]) == set(bl.RATIO_KEYS) and r["targets"] == bl.TARGETS
+    assert {"ticks", "deadline_misses", "miss_fraction", "jitter_p99_us", "cpu_per_tick_us"} <= set(r["floor"])
+    assert {"motor_commands", "rx_to_tx_p99_us", "recorder_dropped", "modes"} <= set(r["loop"])
+    # the new ones
+    assert r["repeat"] == 2 and len(r["runs"]) == 2 and r["stall_duration_s"] == 0.2
+    for run_ in r["runs"]:
+        assert run_["machine"]["wall_s"] == pytest.approx(0.2, abs=0.01)
+        assert run_["machine_before"]["wall_s"] == pytest.approx(0.1, abs=0.01)
+        assert run_["machine"]["on_cpu_fraction"] is not None
+    per_run = [run_["loop"]["miss_fraction"] for run_ in r["runs"]]
+    assert r["loop"]["miss_fraction"] == pytest.approx(sum(per_run) / 2)  # the median of two
+    assert 0 <= r["machine"]["lost_fraction"] < 1
+    assert set(r["target_status"]) == set(bl.TARGETS)
+    text = bl.format_text(r)
+    assert "per run:" in text and "machine: pure spin" in text and "targets (on the medians of 2 runs):" in text
