@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import errno
 import math
+import operator
 import os
 import re
 import socket
@@ -218,23 +219,23 @@ def _attitude_plausible(roll: float, pitch: float, yaw: float, p: float, q: floa
 def _attitude_telemetry(
     time_boot_ms: int, roll: float, pitch: float, yaw: float, p: float, q: float, r: float
 ) -> tuple[Any, str]:
-    vals = (roll, pitch, yaw, p, q, r)
-    if not _all_finite(vals):
+    # One float32 field each: their sum cannot overflow a double, so it is finite exactly when every field is
+    # (one addition chain instead of six isfinite calls: this runs for every ATTITUDE at the loop rate).
+    if not math.isfinite(roll + pitch + yaw + p + q + r):
         return None, "nonfinite"
-    if not _attitude_plausible(*vals):
+    if not _attitude_plausible(roll, pitch, yaw, p, q, r):
         return None, "implausible"
-    return Attitude(int(time_boot_ms) * 1_000_000, *vals), ""
+    return Attitude(int(time_boot_ms) * 1_000_000, roll, pitch, yaw, p, q, r), ""
 
 
 def _local_position_telemetry(
     time_boot_ms: int, x: float, y: float, z: float, vx: float, vy: float, vz: float
 ) -> tuple[Any, str]:
-    vals = (x, y, z, vx, vy, vz)
-    if not _all_finite(vals):
+    if not math.isfinite(x + y + z + vx + vy + vz):  # float32 fields: see _attitude_telemetry
         return None, "nonfinite"
-    if max(abs(v) for v in vals[:3]) > MAX_POSITION_M or max(abs(v) for v in vals[3:]) > MAX_SPEED_MPS:
+    if max(abs(x), abs(y), abs(z)) > MAX_POSITION_M or max(abs(vx), abs(vy), abs(vz)) > MAX_SPEED_MPS:
         return None, "implausible"
-    return LocalPosition(int(time_boot_ms) * 1_000_000, *vals), ""
+    return LocalPosition(int(time_boot_ms) * 1_000_000, x, y, z, vx, vy, vz), ""
 
 
 def _heartbeat_telemetry(
@@ -344,8 +345,17 @@ class _HotRx:
     wire_len: int
     fieldnames: tuple[str, ...]  # to_dict() order
     wire_index: tuple[int, ...] | None  # fieldnames[k] is unpacked[wire_index[k]]; None: the same order
-    float_fields: tuple[bool, ...]  # per fieldnames entry: a float (NaN/inf -> None in ``fields``)
+    float_fields: Any  # itemgetter of the float fields (values in fieldnames order), or None without any
+    float_names: tuple[str, ...]  # their names (NaN/inf -> None in ``fields``)
     telemetry: Any  # builder(*values in fieldnames order) -> (telemetry, rejected)
+
+
+def _tuple_getter(indices: list[int]) -> Any:
+    """values -> tuple of values[k] for k in indices (itemgetter returns a bare value for one index)."""
+    if len(indices) == 1:
+        k = indices[0]
+        return lambda values: (values[k],)
+    return operator.itemgetter(*indices)
 
 
 def _hot_rx(cls: Any, telemetry: Any) -> _HotRx:
@@ -354,6 +364,10 @@ def _hot_rx(cls: Any, telemetry: Any) -> _HotRx:
         raise AssertionError(f"{cls.msgname}: fast path supports array-free messages only")
     wire = list(cls.ordered_fieldnames)
     index = tuple(wire.index(f) for f in cls.fieldnames)
+    # float32 only: "double" fields could overflow the finiteness sum
+    if "double" in cls.fieldtypes:
+        raise AssertionError(f"{cls.msgname}: fast path supports float32 fields only")
+    floats = [k for k, t in enumerate(cls.fieldtypes) if t == "float"]
     return _HotRx(
         msg_id=cls.id,
         msg_name=cls.msgname,
@@ -362,7 +376,8 @@ def _hot_rx(cls: Any, telemetry: Any) -> _HotRx:
         wire_len=cls.unpacker.size,
         fieldnames=tuple(cls.fieldnames),
         wire_index=None if index == tuple(range(len(index))) else index,
-        float_fields=tuple(t in ("float", "double") for t in cls.fieldtypes),
+        float_fields=_tuple_getter(floats) if floats else None,
+        float_names=tuple(cls.fieldnames[k] for k in floats),
         telemetry=telemetry,
     )
 
@@ -513,21 +528,18 @@ class FrameDecoder:
         vals = spec.unpacker.unpack(payload)
         if spec.wire_index is not None:
             vals = tuple([vals[k] for k in spec.wire_index])
-        fields = {}
-        for name, v, is_float in zip(spec.fieldnames, vals, spec.float_fields, strict=True):
-            fields[name] = (v if v - v == 0.0 else None) if is_float else v  # v - v is nan for nan and +-inf
+        fields = dict(zip(spec.fieldnames, vals, strict=True))
+        if spec.float_fields and not math.isfinite(sum(spec.float_fields(vals))):  # float32s: no overflow
+            for name in spec.float_names:  # JSON-safe, as _fields: NaN/inf -> None (v - v is nan exactly then)
+                v = fields[name]
+                if v - v != 0.0:
+                    fields[name] = None
         telemetry, rejected = spec.telemetry(*vals)
+        # positional: raw, msg_name, msg_id, sysid, compid, seq, fields, telemetry, rejected
         return DecodedFrame(
-            raw=bytes(data[i:end]),
-            msg_name=spec.msg_name,
-            msg_id=spec.msg_id,
-            sysid=data[i + 5],
-            compid=data[i + 6],
-            seq=data[i + 4],
-            fields=fields,
-            telemetry=telemetry,
-            rejected=rejected,
-        )
+            bytes(data[i:end]), spec.msg_name, spec.msg_id, data[i + 5], data[i + 6], data[i + 4], fields, telemetry,
+            rejected,
+        )  # fmt: skip
 
     def _feed_pymavlink(self, data: bytes) -> list[DecodedFrame]:
         out: list[DecodedFrame] = []
