@@ -8,6 +8,7 @@ value types included) and counters for any datagram sequence, and byte-identical
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import struct
@@ -246,3 +247,33 @@ def test_fast_encoded_frames_decode_back():
     assert frames_out[0].fields["controls"][:3] == [0.25, 0.5, 0.0] and frames_out[0].sysid == 3
     assert frames_out[1].fields["command"] == ma.MAV_CMD_DO_SET_ACTUATOR and frames_out[1].fields["param2"] is None
     assert [f.seq for f in frames_out] == [0, 1]
+
+
+# ------------------------------------------------------------------------------------------------ bench
+
+
+def test_bench_codec_short_run(capsys):
+    from vtol_companion.cli import main
+
+    argv = ["--codec-calls", "100", "--codec-sleep-ms", "0", "--codec-profile", "px4"]
+    assert main(["bench", "--only", "codec", "--json", *argv]) == 0
+    r = json.loads(capsys.readouterr().out)["benchmarks"]["codec"]
+    assert set(r["hot"]) == {
+        "decode attitude", "decode attitude+local_position", "decode attitude+quaternion",
+        "encode hil", "encode px4", "encode px4-legacy",
+    }  # fmt: skip
+    assert set(r["after_sleep"]) == {"decode attitude", "encode px4"}
+    for table in (r["hot"], r["after_sleep"]):
+        for e in table.values():
+            assert e["fast"]["n"] == e["pymavlink"]["n"] == 100 and e["speedup_median_x"] > 0
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [(["--codec-calls", "5"], "--codec-calls"), (["--codec-profile", "nope"], "--codec-profile")],
+)
+def test_bench_codec_bad_options(capsys, argv, needle):
+    from vtol_companion.cli import main
+
+    assert main(["bench", "--only", "codec", *argv]) == 2
+    assert needle in capsys.readouterr().err
