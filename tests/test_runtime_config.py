@@ -35,6 +35,8 @@ def test_a_file_overrides_only_what_it_sets(tmp_path):
         ("[loop]\nrate_hz = 'fast'\n", "loop.rate_hz: must be a number, got 'fast'"),
         ("[loop]\nrate_hz = 5\n", "loop.rate_hz: must be in [10, 2000]"),
         ("[loop]\nfrequency = 5\n", "loop.frequency: is not a known field"),
+        ("[loop]\nrealtime_priority = 100\n", "loop.realtime_priority: must be in [0, 99]"),
+        ("[loop]\ntimer_slack_ns = -1\n", "loop.timer_slack_ns: must be in [0, 5e7]"),
         ("[links]\n", "links: is not a known table"),
         ("[link]\noutput = 'pwm'\n", "link.output: must be one of hil, px4, px4-legacy"),
         ("[link]\nsysid = 300\n", "link.sysid"),

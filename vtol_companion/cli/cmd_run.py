@@ -24,6 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sysid", type=int, metavar="N", help="vehicle system id (default: learn from HEARTBEAT)")
     p.add_argument("--no-arm", action="store_true", help="do not arm/disarm (someone else arms the vehicle)")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (docs/signing.md)")
+    p.add_argument(
+        "--realtime-priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 of the loop thread (0: normal)"
+    )
     p.add_argument("--quiet", action="store_true", help="print only the final summary")
 
 
@@ -45,6 +48,7 @@ def config_from_args(args: argparse.Namespace):
         link__sysid=args.sysid,
         link__arm=False if args.no_arm else None,
         link__signing_key=args.signing_key,
+        loop__realtime_priority=args.realtime_priority,
     )
 
 

@@ -37,6 +37,7 @@ from vtol_companion.mavlink_adapter import (
     RxFrame,
 )
 from vtol_companion.recorder import payloads
+from vtol_companion.runtime import realtime
 from vtol_companion.runtime.core import ControlCore, TickOutput
 
 GIL_SWITCH_INTERVAL_S = 0.0002  # see ControlLoop.run
@@ -85,6 +86,8 @@ class LoopSettings:
     rate_hz: float = 250.0
     spin_margin_ns: int = 300_000
     max_late_ticks: int = 2
+    timer_slack_ns: int = 0  # 0: leave the thread's timer slack alone (runtime/realtime.py)
+    realtime_priority: int = 0  # 0: normal scheduling; 1-99: SCHED_FIFO while controlling
     duration_ns: int = 0  # 0: until stop()
     arm: bool = True
     connect_timeout_ns: int = 10_000_000_000
@@ -238,13 +241,19 @@ class ControlLoop:
         # switch interval a tick waking from its sleep can wait that long for the GIL. 0.2 ms bounds the wait.
         switch_interval_s = sys.getswitchinterval()
         sys.setswitchinterval(min(switch_interval_s, GIL_SWITCH_INTERVAL_S))
+        sched = realtime.apply(self.s.timer_slack_ns, self.s.realtime_priority)
+        for note in sched.notes:
+            self.on_event(note)
         try:
             if not self._prepare():
                 return RunResult(self.stats, self._stop_reason or "stop", self._outcomes, ticks)
             stopped_by = self._control(ticks)
         finally:
             sys.setswitchinterval(switch_interval_s)
-            self._finish()
+            try:
+                self._finish()
+            finally:
+                realtime.restore(sched)
         return RunResult(self.stats, stopped_by, self._outcomes, ticks)
 
     # ---- helpers --------------------------------------------------------------------------------

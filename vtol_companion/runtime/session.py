@@ -205,6 +205,8 @@ def open_session(
         rate_hz=cfg.loop.rate_hz,
         spin_margin_ns=round(cfg.loop.spin_margin_s * 1e9),
         max_late_ticks=cfg.loop.max_late_ticks,
+        timer_slack_ns=cfg.loop.timer_slack_ns,
+        realtime_priority=cfg.loop.realtime_priority,
         duration_ns=round(cfg.run.duration_s * 1e9),
         arm=cfg.link.arm,
         connect_timeout_ns=round(cfg.link.connect_timeout_s * 1e9),
