@@ -43,8 +43,16 @@ def test_gap_statistics_no_gaps():
 
 def test_spin_gaps_on_a_scripted_clock():
     reads = iter([0, 10_000, 20_000, 100_000, 110_000, 250_000])
-    gaps, wall = bl.spin_gaps(200_000, threshold_ns=20_000, clock=lambda: next(reads))
-    assert gaps == [80_000, 140_000] and wall == 250_000
+    gaps, wall, waits = bl.spin_gaps(200_000, threshold_ns=20_000, clock=lambda: next(reads))
+    assert gaps == [80_000, 140_000] and wall == 250_000 and waits is None
+
+
+def test_spin_gaps_attributes_run_queue_wait_to_each_gap():
+    # after each gap the probe is read and the clock read again, so the probe's time is not a gap
+    reads = iter([0, 10_000, 100_000, 101_000, 110_000, 250_000, 251_000])
+    waits_cum = iter([5_000, 5_000, 135_000])
+    gaps, wall, waits = bl.spin_gaps(200_000, 20_000, clock=lambda: next(reads), wait_probe=lambda: next(waits_cum))
+    assert gaps == [90_000, 140_000] and waits == [0, 130_000] and wall == 251_000
 
 
 def test_proc_readers(tmp_path):
@@ -70,9 +78,15 @@ def test_machine_figures_merge_halves_and_visibility():
     assert m["on_cpu_fraction"] == pytest.approx(0.985)
     assert m["run_queue_wait_ms"] == 1.0 and m["steal_ms"] == 1.0
     assert m["guest_visible_fraction"] == pytest.approx(2_000_000 / 13_030_000)
-    b["run_queue_wait_ns"] = b["on_cpu_ns"] = None  # no schedstat (not Linux): reported as None
+    assert m["hypervisor"] is None  # no per-gap waits
+    # per-gap waits: the 9 ms gap was run-queue wait (the guest's own scheduler), the others were not
+    a["gap_waits_ns"], b["gap_waits_ns"] = [1_000_000], [8_000_000, 0]
+    h = bl._machine_figures([a, b], P_NS)["hypervisor"]
+    assert h["gaps"] == 2 and h["lost_ns"] == 4_030_000 and h["stall_miss_bound_min"] == pytest.approx(1 / 1000)
+    b["run_queue_wait_ns"] = b["on_cpu_ns"] = b["gap_waits_ns"] = None  # no schedstat (not Linux): None
     m = bl._machine_figures([a, b], P_NS)
     assert m["on_cpu_fraction"] is None and m["run_queue_wait_ms"] is None and m["guest_visible_fraction"] is None
+    assert m["hypervisor"] is None
 
 
 def test_median_over_runs():
@@ -102,7 +116,13 @@ def test_target_status_says_not_reachable_when_the_machine_bound_exceeds_the_tar
     miss = ts["quiet_miss_fraction"]
     assert miss["met"] is False and miss["reachable_on_this_machine"] is False
     assert miss["machine_stall_bound"] == 0.008 and "not reachable on this machine" in miss["verdict"]
-    assert "0.800 %" in miss["verdict"]
+    assert "0.800 %" in miss["verdict"] and miss["machine_stall_bound_source"] == "all gaps"
+    # with the hypervisor's gaps known, the bound is theirs (the guest's own waits could be removed)
+    hyp = {"stall_miss_bound_min": 0.004, "stall_miss_bound_mean": 0.005}
+    machine = {"stall_miss_bound_min": 0.008, "stall_miss_bound_mean": 0.0095, "hypervisor": hyp}
+    miss = bl.target_status(floor, loop, ratio, machine)["quiet_miss_fraction"]
+    assert miss["machine_stall_bound"] == 0.004 and miss["machine_stall_bound_all_gaps"] == 0.008
+    assert miss["machine_stall_bound_source"] == "hypervisor gaps" and "hypervisor gaps alone" in miss["verdict"]
     rel = ts["jitter_p99_and_misses_within_x_floor"]
     assert rel["met"] is True and rel["value"]["miss_fraction"] == pytest.approx(1.2)
     assert ts["quiet_jitter_p99_us"]["met"] is False and ts["quiet_jitter_p99_us"]["floor_value"] == 1000.0
@@ -146,7 +166,7 @@ def test_bench_loop_short_repeated_run(capsys):
     for run_ in r["runs"]:
         assert run_["machine"]["wall_s"] == pytest.approx(0.2, abs=0.01)
         assert run_["machine_before"]["wall_s"] == pytest.approx(0.1, abs=0.01)
-        assert run_["machine"]["on_cpu_fraction"] is not None
+        assert run_["machine"]["on_cpu_fraction"] is not None and run_["machine"]["hypervisor"] is not None
     per_run = [run_["loop"]["miss_fraction"] for run_ in r["runs"]]
     assert r["loop"]["miss_fraction"] == pytest.approx(sum(per_run) / 2)  # the median of two
     assert 0 <= r["machine"]["lost_fraction"] < 1

@@ -89,26 +89,40 @@ _SCHEDSTAT_PATHS = ("/proc/thread-self/schedstat", "/proc/self/schedstat")
 
 
 def spin_gaps(
-    duration_ns: int, threshold_ns: int = STALL_THRESHOLD_NS, clock: Callable[[], int] = time.monotonic_ns
-) -> tuple[list[int], int]:
-    """Spin on ``clock`` for ``duration_ns``; return (every gap > ``threshold_ns`` between reads, wall ns spun).
+    duration_ns: int,
+    threshold_ns: int = STALL_THRESHOLD_NS,
+    clock: Callable[[], int] = time.monotonic_ns,
+    wait_probe: Callable[[], int] | None = None,
+) -> tuple[list[int], int, list[int] | None]:
+    """Spin on ``clock`` for ``duration_ns``; return (every gap > ``threshold_ns`` between reads, wall ns spun,
+    the run-queue wait each gap added or None).
 
-    The collector is off during the spin so that its pauses are not counted as the machine's."""
+    ``wait_probe`` returns the thread's cumulative run-queue wait (ns). It is read after each gap, so the
+    increase since the last read is the wait of this gap (and of the sub-threshold ones since): the thread
+    can only wait in the run queue while it is not running, i.e. inside a gap. The probe's own time (~1 us)
+    is not counted as a gap. The collector is off during the spin so its pauses are not counted either."""
     gaps: list[int] = []
+    waits: list[int] | None = None if wait_probe is None else []
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
+        last_wait = wait_probe() if wait_probe is not None else 0
         t0 = prev = clock()
         end = t0 + duration_ns
         while prev < end:
             now = clock()
             if now - prev > threshold_ns:
                 gaps.append(now - prev)
+                if wait_probe is not None and waits is not None:
+                    w = wait_probe()
+                    waits.append(w - last_wait)
+                    last_wait = w
+                    now = clock()
             prev = now
     finally:
         if gc_was_enabled:
             gc.enable()
-    return gaps, prev - t0
+    return gaps, prev - t0, waits
 
 
 def read_schedstat(paths: Sequence[str] = _SCHEDSTAT_PATHS) -> tuple[int, int] | None:
@@ -134,14 +148,38 @@ def read_steal_ns(path: str = "/proc/stat") -> int | None:
     return None
 
 
+def _open_wait_probe(path: str = "/proc/thread-self/schedstat") -> tuple[int, Callable[[], int]] | None:
+    """(fd, probe) reading the calling thread's run-queue wait ns with one pread, or None if unavailable."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+
+    def probe() -> int:
+        return int(os.pread(fd, 128, 0).split()[1])
+
+    try:
+        probe()
+    except (OSError, ValueError, IndexError):
+        os.close(fd)
+        return None
+    return fd, probe
+
+
 def machine_stalls(duration_s: float, threshold_ns: int = STALL_THRESHOLD_NS) -> dict[str, Any]:
     """One spin of ``duration_s`` with the scheduler counters read around it (raw part; see _machine_figures)."""
+    opened = _open_wait_probe()
     sched0, steal0 = read_schedstat(), read_steal_ns()
-    gaps, wall_ns = spin_gaps(round(duration_s * 1e9), threshold_ns)
+    try:
+        gaps, wall_ns, waits = spin_gaps(round(duration_s * 1e9), threshold_ns, wait_probe=opened and opened[1])
+    finally:
+        if opened is not None:
+            os.close(opened[0])
     sched1, steal1 = read_schedstat(), read_steal_ns()
     both = sched0 is not None and sched1 is not None
     return {
         "gaps_ns": gaps,
+        "gap_waits_ns": waits,
         "wall_ns": wall_ns,
         "on_cpu_ns": sched1[0] - sched0[0] if both else None,
         "run_queue_wait_ns": sched1[1] - sched0[1] if both else None,
@@ -204,7 +242,12 @@ def _machine_figures(parts: list[dict[str, Any]], period_ns: int) -> dict[str, A
 
     ``guest_visible_fraction`` = (run-queue wait + steal) / lost time (capped at 1; None if a counter is
     missing). Steal is the machine's (all vCPUs), so this rather overstates what the guest saw. Near 0 means
-    the thread was "on CPU" to the guest all along: the hypervisor took the vCPU unseen."""
+    the thread was "on CPU" to the guest all along: the hypervisor took the vCPU unseen.
+
+    ``hypervisor`` = the :func:`gap_statistics` of the gaps of which less than half was run-queue wait (the
+    wait read after each gap): time taken from the vCPU outside the guest. No guest-side change (priority,
+    pinning, a quieter guest) removes these, so its ``stall_miss_bound_min`` is the floor for this machine.
+    None without the per-gap wait (no schedstat)."""
     gaps = [x for p in parts for x in p["gaps_ns"]]
     wall_ns = sum(p["wall_ns"] for p in parts)
     fig = gap_statistics(gaps, wall_ns, period_ns)
@@ -218,6 +261,13 @@ def _machine_figures(parts: list[dict[str, Any]], period_ns: int) -> dict[str, A
         fig["guest_visible_fraction"] = None
     else:
         fig["guest_visible_fraction"] = min(1.0, (wait + steal) / fig["lost_ns"])
+    if all(p.get("gap_waits_ns") is not None for p in parts):
+        pairs = [gw for p in parts for gw in zip(p["gaps_ns"], p["gap_waits_ns"], strict=True)]
+        hyp = gap_statistics([g for g, w in pairs if 2 * w < g], wall_ns, period_ns)
+        del hyp["wall_s"]
+        fig["hypervisor"] = hyp
+    else:
+        fig["hypervisor"] = None
     return fig
 
 
@@ -413,7 +463,8 @@ def target_status(
     """For each target: its value, the figure it is judged on (the medians), met or not, and a verdict line.
 
     The absolute miss target is also set against the machine's own stall bound (``stall_miss_bound_min`` of
-    :func:`gap_statistics`): if the bound reaches the target, no loop at this rate can meet it here."""
+    :func:`gap_statistics`), of the hypervisor's gaps where they are known (``machine["hypervisor"]``), else
+    of all gaps: if the bound reaches the target, no loop at this rate can meet it here."""
     x = targets["jitter_p99_and_misses_within_x_floor"]
     rel_met = bool(ratio["jitter_p99_us"] <= x and ratio["miss_fraction"] <= x)
     out: dict[str, dict[str, Any]] = {
@@ -425,15 +476,19 @@ def target_status(
         }
     }
     miss_t = targets["quiet_miss_fraction"]
-    bound = machine.get("stall_miss_bound_min") if machine else None
+    # The bound from the gaps outside the guest where they are known (no guest-side change removes those),
+    # else from all gaps (then a busy guest's own run-queue waits are in it too).
+    hyp = machine.get("hypervisor") if machine else None
+    src = machine and (hyp if hyp else machine)
+    bound = src.get("stall_miss_bound_min") if src else None
+    source = None if not machine else ("hypervisor gaps" if hyp else "all gaps")
     reachable = None if bound is None or not np.isfinite(bound) else bool(bound < miss_t)
     met = bool(loop["miss_fraction"] < miss_t)
     if met:
         verdict = "met"
     elif reachable is False:
         verdict = (
-            f"not met; not reachable on this machine (its stalls alone force >= {100 * bound:.3f} % misses"
-            " at this rate)"
+            f"not met; not reachable on this machine ({source} alone force >= {100 * bound:.3f} % misses at this rate)"
         )
     else:
         verdict = "not met"
@@ -443,7 +498,9 @@ def target_status(
         "floor_value": floor["miss_fraction"],
         "met": met,
         "machine_stall_bound": bound,
-        "machine_stall_bound_mean": machine.get("stall_miss_bound_mean") if machine else None,
+        "machine_stall_bound_mean": src.get("stall_miss_bound_mean") if src else None,
+        "machine_stall_bound_source": source,
+        "machine_stall_bound_all_gaps": machine.get("stall_miss_bound_min") if machine else None,
         "reachable_on_this_machine": reachable,
         "verdict": verdict,
     }
@@ -554,6 +611,18 @@ def _machine_text(m: dict[str, Any], r: dict[str, Any]) -> list[str]:
         ("run-queue wait / steal ms", f"{_f(m['run_queue_wait_ms'], '.1f')} / {_f(m['steal_ms'], '.0f')}"),
         ("lost time seen by the guest %", f"{_f(vis, '.1f', 100)} ({seen})"),
     ]
+    h = m.get("hypervisor")
+    if h:
+        hp = " / ".join(_f(h[k], ".0f") for k in ("gap_p50_us", "gap_p99_us", "gap_p99_9_us", "gap_max_us"))
+        rows += [
+            ("hypervisor gaps (< half run-queue wait): per s", f"{h['gaps_per_s']:.0f}"),
+            ("  lost wall time %", f"{100 * h['lost_fraction']:.2f}"),
+            ("  gap p50 / p99 / p99.9 / max us", hp),
+            (
+                "  stall miss bound % (min / mean)",
+                f"{100 * h['stall_miss_bound_min']:.3f} / {100 * h['stall_miss_bound_mean']:.3f}",
+            ),
+        ]
     head = (
         f"machine: pure spin on the monotonic clock, {r['stall_duration_s'] / 2:g} s before and after per run, "
         f"gaps > {r['stall_threshold_us']:.0f} us" + (f" (median of {r['repeat']} runs)" if r["repeat"] > 1 else "")
@@ -593,7 +662,8 @@ def format_text(r: dict[str, Any]) -> str:
         out.append(f"{name:<32} {fv:>14} {lv:>14} {rat:>11}")
     if n > 1:
         out.append(
-            "per run: load | miss % floor, loop | jitter p99 us floor, loop | rx->tx p99 us loop | lost % | bound %"
+            "per run: load | miss % floor, loop | jitter p99 us floor, loop | rx->tx p99 us loop | lost % | "
+            "stall miss bound % all gaps, hypervisor gaps"
         )
         for i, run_ in enumerate(r["runs"], 1):
             rf, rl, m = run_["floor"], run_["loop"], run_["machine"]
@@ -601,7 +671,8 @@ def format_text(r: dict[str, Any]) -> str:
                 f"  {i:>2}: {run_['loadavg_before'][0]:.2f} | {100 * rf['miss_fraction']:.2f}, "
                 f"{100 * rl['miss_fraction']:.2f} | {rf['jitter_p99_us']:.0f}, {rl['jitter_p99_us']:.0f} | "
                 f"{rl['rx_to_tx_p99_us']:.0f} | {_f(m and m['lost_fraction'], '.2f', 100)} | "
-                f"{_f(m and m['stall_miss_bound_min'], '.3f', 100)}"
+                f"{_f(m and m['stall_miss_bound_min'], '.3f', 100)}, "
+                f"{_f(m and m['hypervisor'] and m['hypervisor']['stall_miss_bound_min'], '.3f', 100)}"
             )
     if r.get("machine"):
         out += _machine_text(r["machine"], r)
