@@ -122,7 +122,7 @@ def test_target_status_says_not_reachable_when_the_machine_bound_exceeds_the_tar
     machine = {"stall_miss_bound_min": 0.008, "stall_miss_bound_mean": 0.0095, "hypervisor": hyp}
     miss = bl.target_status(floor, loop, ratio, machine)["quiet_miss_fraction"]
     assert miss["machine_stall_bound"] == 0.004 and miss["machine_stall_bound_all_gaps"] == 0.008
-    assert miss["machine_stall_bound_source"] == "hypervisor gaps" and "hypervisor gaps alone" in miss["verdict"]
+    assert miss["machine_stall_bound_source"] == "hypervisor gaps" and "hypervisor gaps alone cost" in miss["verdict"]
     rel = ts["jitter_p99_and_misses_within_x_floor"]
     assert rel["met"] is True and rel["value"]["miss_fraction"] == pytest.approx(1.2)
     assert ts["quiet_jitter_p99_us"]["met"] is False and ts["quiet_jitter_p99_us"]["floor_value"] == 1000.0

@@ -1,7 +1,8 @@
 """Loop benchmark: the real control loop against the SITL over loopback, beside this machine's floor.
 
 The floor is a bare fixed-rate loop with the same wait strategy (sleep to ``spin_margin`` before the
-deadline, then spin) that per tick only receives one UDP datagram and sends one (to an echo subprocess).
+deadline, then spin; the run config's ``loop.spin_margin_s`` and ``loop.timer_slack_ns``) that per tick only
+receives one UDP datagram and sends one (to an echo subprocess).
 It is measured in the same run, half before and half after the loop, so that the load of a shared machine
 affects both alike; every loop figure is reported with its ratio to the floor's.
 
@@ -271,8 +272,23 @@ def _machine_figures(parts: list[dict[str, Any]], period_ns: int) -> dict[str, A
     return fig
 
 
-def floor_loop(rate_hz: float, duration_s: float, spin_margin_ns: int, port: int) -> dict[str, Any]:
-    """The bare loop: wait (sleep + spin), read one datagram (non-blocking), send one."""
+def floor_loop(
+    rate_hz: float, duration_s: float, spin_margin_ns: int, port: int, timer_slack_ns: int = 0
+) -> dict[str, Any]:
+    """The bare loop: wait (sleep + spin), read one datagram (non-blocking), send one.
+
+    ``timer_slack_ns`` is applied to the thread while it runs, as the control loop does with its config's
+    ``loop.timer_slack_ns`` (0 leaves it alone): the same wait strategy needs the same sleep overshoot."""
+    from vtol_companion.runtime import realtime
+
+    sched = realtime.apply(timer_slack_ns, 0)
+    try:
+        return _floor_loop(rate_hz, duration_s, spin_margin_ns, port)
+    finally:
+        realtime.restore(sched)
+
+
+def _floor_loop(rate_hz: float, duration_s: float, spin_margin_ns: int, port: int) -> dict[str, Any]:
     period = round(1e9 / rate_hz)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
@@ -488,7 +504,8 @@ def target_status(
         verdict = "met"
     elif reachable is False:
         verdict = (
-            f"not met; not reachable on this machine ({source} alone force >= {100 * bound:.3f} % misses at this rate)"
+            f"not met; not reachable on this machine (in the spins, {source} alone cost any loop at this rate"
+            f" >= {100 * bound:.3f} % misses)"
         )
     else:
         verdict = "not met"
@@ -531,7 +548,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise ConfigError(f"--loop-stall-duration: must be in [0, 600] s, got {args.loop_stall_duration!r}")
     if not 1 <= repeat <= 100:
         raise ConfigError(f"--loop-repeat: must be in [1, 100], got {args.loop_repeat!r}")
-    spin_margin_ns = 300_000
+    from vtol_companion.runtime.config import load_config
+
+    # the floor waits as the loop does: the same spin margin and timer slack as the run config's loop
+    loop_cfg = load_config().loop
+    spin_margin_ns = round(loop_cfg.spin_margin_s * 1e9)
+    slack_ns = loop_cfg.timer_slack_ns
     period_ns = round(1e9 / rate)
     load_before = os.getloadavg()
     runs: list[dict[str, Any]] = []
@@ -540,10 +562,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         for _ in range(repeat):
             run_load0 = os.getloadavg()
             machine_a = machine_stalls(stall / 2) if stall > 0 else None
-            floor_a = floor_loop(rate, dur / 2, spin_margin_ns, port)
+            floor_a = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns)
             with tempfile.TemporaryDirectory() as tmp:
                 loop = control_loop(rate, dur, args.loop_controller, Path(tmp))
-            floor_b = floor_loop(rate, dur / 2, spin_margin_ns, port)
+            floor_b = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns)
             machine_b = machine_stalls(stall / 2) if stall > 0 else None
             floor = _floor_figures([floor_a, floor_b])
             halves = [m for m in (machine_a, machine_b) if m is not None]
@@ -575,6 +597,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "loop": loop,
         "ratio_to_floor": ratio,
         "targets": dict(TARGETS),
+        "floor_spin_margin_us": spin_margin_ns / 1e3,
+        "floor_timer_slack_ns": slack_ns,
         "repeat": repeat,
         "stall_duration_s": stall,
         "stall_threshold_us": STALL_THRESHOLD_NS / 1e3,
@@ -627,7 +651,7 @@ def _machine_text(m: dict[str, Any], r: dict[str, Any]) -> list[str]:
         f"machine: pure spin on the monotonic clock, {r['stall_duration_s'] / 2:g} s before and after per run, "
         f"gaps > {r['stall_threshold_us']:.0f} us" + (f" (median of {r['repeat']} runs)" if r["repeat"] > 1 else "")
     )
-    return [head] + [f"  {name:<44} {val}" for name, val in rows]
+    return [head] + [f"  {name:<48} {val}" for name, val in rows]
 
 
 def format_text(r: dict[str, Any]) -> str:
