@@ -1,9 +1,10 @@
 """The struct fast paths of vtol_companion.mavlink_adapter against pymavlink's own decoding and packing.
 
-FrameDecoder decodes hot unsigned MAVLink 2 frames of UDP datagrams (ATTITUDE, LOCAL_POSITION_NED, HEARTBEAT)
-without pymavlink, and FrameEncoder packs the per-tick command frames with struct. Both must be
-indistinguishable from the pymavlink path (``fast_path=False``): the same DecodedFrame lists (field order and
-value types included) and counters for any datagram sequence, and byte-identical frames on one sequence counter.
+FrameDecoder decodes hot unsigned MAVLink 2 frames of UDP datagrams (ATTITUDE, ATTITUDE_QUATERNION,
+LOCAL_POSITION_NED, ACTUATOR_OUTPUT_STATUS, HEARTBEAT) without pymavlink, and FrameEncoder packs the per-tick
+command frames with struct. Both must be indistinguishable from the pymavlink path (``fast_path=False``): the
+same DecodedFrame lists (field order and value types included) and counters for any datagram sequence, and
+byte-identical frames on one sequence counter.
 """
 
 from __future__ import annotations
@@ -63,8 +64,8 @@ def frames(draw) -> bytes:
     sysid, compid, seq = draw(st.integers(1, 255)), draw(u8), draw(u8)
     kind = draw(
         st.sampled_from(
-            ["att", "att", "att", "lpos", "hb", "sys_status", "ack", "statustext", "quat", "v1_att", "signed_att",
-             "short_att", "long_att", "flags2_att", "unknown_id"]
+            ["att", "att", "att", "lpos", "hb", "sys_status", "ack", "statustext", "quat", "aos", "hil", "v1_att",
+             "signed_att", "short_att", "long_att", "flags2_att", "unknown_id"]
         )
     )  # fmt: skip
     mav = _sender(sysid, compid, seq, signed=kind == "signed_att")
@@ -82,7 +83,14 @@ def frames(draw) -> bytes:
     elif kind == "statustext":
         raw = bytes(mav.statustext_encode(draw(u8), draw(st.binary(max_size=50))).pack(mav))
     elif kind == "quat":
-        raw = bytes(mav.attitude_quaternion_encode(draw(u32), *[draw(small_f) for _ in range(7)]).pack(mav))
+        vals = [draw(f32) for _ in range(7)]
+        raw = bytes(mav.attitude_quaternion_encode(draw(u32), *vals, [draw(f32) for _ in range(4)]).pack(mav))
+    elif kind == "aos":
+        act = [draw(f32) for _ in range(32)]
+        raw = bytes(mav.actuator_output_status_encode(draw(st.integers(0, 2**64 - 1)), draw(u32), act).pack(mav))
+    elif kind == "hil":  # an array message that stays on pymavlink's path
+        ctl = [draw(small_f) for _ in range(16)]
+        raw = bytes(mav.hil_actuator_controls_encode(draw(st.integers(0, 2**64 - 1)), ctl, draw(u8), 0).pack(mav))
     elif kind in ("short_att", "long_att", "flags2_att"):
         full = mavlink2.MAVLink_attitude_message.unpacker.pack(draw(u32), *[draw(f32) for _ in range(6)])
         if kind == "short_att":  # a sender truncating further than the trailing zeros (or to nothing)
@@ -104,7 +112,7 @@ def _strict(frames_out: list[ma.DecodedFrame]) -> list:
     """Everything of the frames, with field order and value types (dict == ignores order, 1 == 1.0)."""
     return [
         (f.raw, type(f.raw), f.msg_name, f.msg_id, f.sysid, f.compid, f.seq, f.rejected, repr(f.telemetry),
-         [(k, type(v), v) for k, v in f.fields.items()])
+         [(k, type(v), v, [type(x) for x in v] if isinstance(v, list) else None) for k, v in f.fields.items()])
         for f in frames_out
     ]  # fmt: skip
 
@@ -152,16 +160,44 @@ def test_fast_decoder_equals_pymavlink_for_heartbeat(mav_type, autopilot, base_m
     _assert_same([bytes(mav.heartbeat_encode(mav_type, autopilot, base_mode, custom_mode, status, version).pack(mav))])
 
 
+@given(u32, st.lists(f32, min_size=11, max_size=11))
+@_SETTINGS
+def test_fast_decoder_equals_pymavlink_for_attitude_quaternion(t_ms, v):
+    mav = _sender(1, 1, 0)
+    _assert_same([bytes(mav.attitude_quaternion_encode(t_ms, *v[:7], v[7:]).pack(mav))])
+
+
+@given(st.integers(0, 2**64 - 1), st.one_of(st.integers(0, 40), u32), st.lists(f32, min_size=32, max_size=32))
+@_SETTINGS
+def test_fast_decoder_equals_pymavlink_for_actuator_output_status(time_usec, active, actuator):
+    mav = _sender(1, 1, 0)
+    _assert_same([bytes(mav.actuator_output_status_encode(time_usec, active, actuator).pack(mav))])
+
+
 def test_fast_path_really_skips_pymavlink_for_hot_frames(monkeypatch):
     mav = _sender(1, 1, 7)
     raw = bytes(mav.attitude_encode(10, 0.1, -0.2, 0.3, 0.0, 0.0, 0.0).pack(mav))  # trailing zeros truncated
     assert raw[1] < mavlink2.MAVLink_attitude_message.unpacker.size
+    others = [
+        mav.attitude_quaternion_encode(10, 1.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3),
+        mav.local_position_ned_encode(10, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0),
+        mav.actuator_output_status_encode(10_000, 4, [1500.0] * 4 + [0.0] * 28),
+        mav.heartbeat_encode(2, 12, 129, 0, 4),
+    ]
+    dgram = raw + b"".join(bytes(m.pack(mav)) for m in others)
     dec = ma.FrameDecoder(datagrams=True)
     monkeypatch.setattr(dec._mav, "parse_buffer", lambda _data: pytest.fail("pymavlink parser called"))
-    (frame,) = dec.feed(raw + raw)[:1]
+    frames_out = dec.feed(dgram)
+    frame = frames_out[0]
     assert frame.msg_name == "ATTITUDE" and frame.seq == 7 and frame.raw == raw
     assert frame.telemetry == ma.Attitude(10_000_000, *[float(np.float32(v)) for v in (0.1, -0.2, 0.3)], 0.0, 0.0, 0.0)
-    assert dec.counters["frames"] == 2
+    assert [f.msg_name for f in frames_out[1:]] == [
+        "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ACTUATOR_OUTPUT_STATUS", "HEARTBEAT"
+    ]  # fmt: skip
+    assert frames_out[3].telemetry == ma.ActuatorOutputStatus(10_000_000, 4, (1500.0,) * 4)
+    assert frames_out[4].telemetry.armed and dec.counters["frames"] == 5
+    monkeypatch.undo()
+    assert frames_out == ma.FrameDecoder(datagrams=True, fast_path=False).feed(dgram)
 
 
 def test_a_pymavlink_exception_mid_datagram_drops_it_whole_as_the_slow_path_does(monkeypatch):

@@ -238,6 +238,18 @@ def _local_position_telemetry(
     return LocalPosition(int(time_boot_ms) * 1_000_000, x, y, z, vx, vy, vz), ""
 
 
+def _actuator_output_status_telemetry(time_usec: int, active: int, actuator: Sequence[float]) -> tuple[Any, str]:
+    active = int(active)
+    vals = tuple(float(v) for v in actuator[: max(0, min(active, 32))])
+    if not _all_finite(vals):
+        return None, "nonfinite"
+    return ActuatorOutputStatus(int(time_usec) * 1000, active, vals), ""
+
+
+def _no_telemetry(*_fields: Any) -> tuple[Any, str]:
+    return None, ""
+
+
 def _heartbeat_telemetry(
     mav_type: int, autopilot: int, base_mode: int, custom_mode: int, system_status: int, mavlink_version: int = 0
 ) -> tuple[Any, str]:
@@ -254,11 +266,7 @@ def _to_telemetry(msg: Any) -> tuple[Any, str]:
     if name == "LOCAL_POSITION_NED":
         return _local_position_telemetry(msg.time_boot_ms, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
     if name == "ACTUATOR_OUTPUT_STATUS":
-        active = int(msg.active)
-        vals = tuple(float(v) for v in msg.actuator[: max(0, min(active, 32))])
-        if not _all_finite(vals):
-            return None, "nonfinite"
-        return ActuatorOutputStatus(int(msg.time_usec) * 1000, active, vals), ""
+        return _actuator_output_status_telemetry(msg.time_usec, msg.active, msg.actuator)
     if name == "HEARTBEAT":
         return _heartbeat_telemetry(msg.type, msg.autopilot, msg.base_mode, msg.custom_mode, msg.system_status)
     if name == "COMMAND_ACK":
@@ -344,9 +352,10 @@ class _HotRx:
     unpacker: struct.Struct  # wire order, full (untruncated) payload
     wire_len: int
     fieldnames: tuple[str, ...]  # to_dict() order
-    wire_index: tuple[int, ...] | None  # fieldnames[k] is unpacked[wire_index[k]]; None: the same order
-    float_fields: Any  # itemgetter of the float fields (values in fieldnames order), or None without any
-    float_names: tuple[str, ...]  # their names (NaN/inf -> None in ``fields``)
+    # per fieldnames entry (start, count) in the unpacked wire tuple, count > 1 an array (a list, as pymavlink
+    # gives it); None when the wire tuple already is the fieldnames order without arrays
+    layout: tuple[tuple[int, int], ...] | None
+    wire_floats: Any  # unpacked wire tuple -> tuple of its float elements; None without any
     telemetry: Any  # builder(*values in fieldnames order) -> (telemetry, rejected)
 
 
@@ -359,15 +368,13 @@ def _tuple_getter(indices: list[int]) -> Any:
 
 
 def _hot_rx(cls: Any, telemetry: Any) -> _HotRx:
-    # Only array-free messages: pymavlink regroups array elements into lists, which this path does not do.
-    if any(n != 1 for n in cls.lengths):
-        raise AssertionError(f"{cls.msgname}: fast path supports array-free messages only")
-    wire = list(cls.ordered_fieldnames)
-    index = tuple(wire.index(f) for f in cls.fieldnames)
-    # float32 only: "double" fields could overflow the finiteness sum
-    if "double" in cls.fieldtypes:
-        raise AssertionError(f"{cls.msgname}: fast path supports float32 fields only")
-    floats = [k for k, t in enumerate(cls.fieldtypes) if t == "float"]
+    zeros = cls.unpacker.unpack(bytes(cls.unpacker.size))
+    if any(not isinstance(v, int | float) for v in zeros):
+        raise AssertionError(f"{cls.msgname}: fast path supports numeric fields only (no char arrays)")
+    # pymavlink's MAVLink.decode regrouping: field i of fieldnames is wire field orders[i], whose elements
+    # start at the sum of the wire lengths before it; arrays of length 1 come out as a bare value there too.
+    layout = tuple((sum(cls.lengths[: cls.orders[i]]), cls.lengths[cls.orders[i]]) for i in range(len(cls.fieldnames)))
+    floats = [k for k, v in enumerate(zeros) if isinstance(v, float)]
     return _HotRx(
         msg_id=cls.id,
         msg_name=cls.msgname,
@@ -375,19 +382,21 @@ def _hot_rx(cls: Any, telemetry: Any) -> _HotRx:
         unpacker=cls.unpacker,
         wire_len=cls.unpacker.size,
         fieldnames=tuple(cls.fieldnames),
-        wire_index=None if index == tuple(range(len(index))) else index,
-        float_fields=_tuple_getter(floats) if floats else None,
-        float_names=tuple(cls.fieldnames[k] for k in floats),
+        layout=None if layout == tuple((k, 1) for k in range(len(zeros))) else layout,
+        wire_floats=_tuple_getter(floats) if floats else None,
         telemetry=telemetry,
     )
 
 
-# The frames that arrive every tick (ATTITUDE at the loop rate) or often; everything else takes pymavlink.
+# The frames that arrive every tick (ATTITUDE at the loop rate, ATTITUDE_QUATERNION at the SITL's and many
+# autopilots' default 250 Hz) or often; everything else takes pymavlink.
 _HOT_RX: dict[int, _HotRx] = {
     h.msg_id: h
     for h in (
         _hot_rx(mavlink2.MAVLink_attitude_message, _attitude_telemetry),
+        _hot_rx(mavlink2.MAVLink_attitude_quaternion_message, _no_telemetry),
         _hot_rx(mavlink2.MAVLink_local_position_ned_message, _local_position_telemetry),
+        _hot_rx(mavlink2.MAVLink_actuator_output_status_message, _actuator_output_status_telemetry),
         _hot_rx(mavlink2.MAVLink_heartbeat_message, _heartbeat_telemetry),
     )
 }
@@ -424,9 +433,10 @@ class FrameDecoder:
             "implausible": 0,
             "signature_rejected": 0,
         }
-        # Unsigned UDP links decode the hot frames (ATTITUDE, LOCAL_POSITION_NED, HEARTBEAT) with struct
-        # instead of pymavlink's per-frame Python parser: same DecodedFrames and counters, ~1/3 of the time
-        # (tests/test_adapter_fastpath.py compares the two). ``fast_path=False`` forces pymavlink throughout.
+        # Unsigned UDP links decode the hot frames (_HOT_RX: ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED,
+        # ACTUATOR_OUTPUT_STATUS, HEARTBEAT) with struct instead of pymavlink's per-frame Python parser: same
+        # DecodedFrames and counters (tests/test_adapter_fastpath.py compares the two), less than half the time
+        # hot (`vtol-companion bench --only codec`). ``fast_path=False`` forces pymavlink throughout.
         self.fast_path = fast_path and datagrams and self.verifier is None
 
     def signing_stats(self) -> dict[str, int]:
@@ -525,15 +535,15 @@ class FrameDecoder:
             payload += bytes(short)
         elif short < 0:  # longer than this dialect knows (newer extensions): pymavlink ignores the rest
             payload = payload[: spec.wire_len]
-        vals = spec.unpacker.unpack(payload)
-        if spec.wire_index is not None:
-            vals = tuple([vals[k] for k in spec.wire_index])
+        wire = spec.unpacker.unpack(payload)
+        vals: Any = wire
+        if spec.layout is not None:
+            vals = [wire[a] if k == 1 else list(wire[a : a + k]) for a, k in spec.layout]
         fields = dict(zip(spec.fieldnames, vals, strict=True))
-        if spec.float_fields and not math.isfinite(sum(spec.float_fields(vals))):  # float32s: no overflow
-            for name in spec.float_names:  # JSON-safe, as _fields: NaN/inf -> None (v - v is nan exactly then)
-                v = fields[name]
-                if v - v != 0.0:
-                    fields[name] = None
+        # One sum screens every float: finite means all are (then ``fields`` is already JSON-safe); NaN, inf or
+        # an overflowing sum of doubles take the exact per-value conversion _fields applies (NaN/inf -> None).
+        if spec.wire_floats is not None and not math.isfinite(sum(spec.wire_floats(wire))):
+            fields = {k: _finite_json(v) for k, v in fields.items()}
         telemetry, rejected = spec.telemetry(*vals)
         # positional: raw, msg_name, msg_id, sysid, compid, seq, fields, telemetry, rejected
         return DecodedFrame(
