@@ -258,27 +258,64 @@ def test_stale_telemetry_failsafe_and_resume(sitl_process, tmp_path):
     assert after and sum(st["valid"] for st in after) > 0.9 * len(after)  # control resumed on fresh telemetry
 
 
-def test_sigkill_leaves_a_log_readable_to_about_the_last_second(sitl_process, tmp_path):
+def _children(pid: int) -> list[int]:
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def _gone(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+
+
+@pytest.mark.parametrize("group", [False, True], ids=["controller", "process-group"])
+def test_sigkill_leaves_a_log_readable_to_about_the_last_second(sitl_process, tmp_path, group):
+    """SIGKILL of the controller alone: its recorder's writer process sees EOF, finishes and renames the log
+    (complete up to the controller's last ~20 ms batch). SIGKILL of the whole process group (controller and
+    writer process): the .part file is readable up to about one flush interval (1 s) before the kill."""
     from vtol_companion.recorder import open_log
 
     path = tmp_path / "killed.mcap"
+    writers: list[int] = []
     with sitl_process(initial="hover", altitude=10) as (port, _sitl):
         proc = companion(["run", "--connect", f"udpout:127.0.0.1:{port}", "--duration", "30", "--record", str(path)])
         try:
             wait_for_line(proc, "control started")
             time.sleep(2.5)
+            writers = _children(proc.pid)  # the recorder's writer process
+            assert len(writers) == 1, writers
             kill_unix = time.time_ns()
             proc.send_signal(signal.SIGKILL)
+            if group:  # as a SIGKILL to the process group would (this test's group is pytest's own)
+                os.kill(writers[0], signal.SIGKILL)
             proc.wait(timeout=10)
+            deadline = time.monotonic() + 60
+            while not all(_gone(w) for w in writers) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert all(_gone(w) for w in writers), "the orphaned writer process did not end"
         finally:
             reap(proc)
+            for w in writers:
+                if not _gone(w):
+                    os.kill(w, signal.SIGKILL)
     part = Path(str(path) + ".part")
-    assert part.exists() and not path.exists()
-    log = open_log(part)
-    assert log.truncated
+    if group:
+        assert part.exists() and not path.exists()
+        log = open_log(part)
+        assert log.truncated
+    else:
+        assert path.exists() and not part.exists()
+        read_log(path)  # finished and indexed
+        log = open_log(path)
+        assert not log.truncated
     times = [lt for _topic, lt, _pt, _p in log.messages(["/ctrl/loop"])]
     assert len(times) > 200
-    assert kill_unix - times[-1] < 1.6e9, f"last tick {(kill_unix - times[-1]) / 1e9:.2f} s before the kill"
+    slack_ns = 1.6e9 if group else 0.6e9
+    assert kill_unix - times[-1] < slack_ns, f"last tick {(kill_unix - times[-1]) / 1e9:.2f} s before the kill"
 
 
 def test_sigterm_finishes_an_indexed_log(sitl_process, tmp_path):

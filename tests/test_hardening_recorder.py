@@ -6,7 +6,9 @@
 - unwritable path at start: refused before arming with one clear line (bad input, exit 2).
 
 In the first two the loop must keep flying (every tick's command reaches the plant, no command timeout),
-the recorder must say so, stop cleanly and keep what it wrote (a readable, truncated ``.part``).
+the recorder must say so, stop cleanly and keep what it wrote (a readable, truncated ``.part``). Both run with
+each recorder writer (``[recorder] writer``): "process" (the default; the disk error happens in the writer
+process and must reach the loop through the parent's stats()) and "thread".
 Without permission to mount, the mount-based tests skip with the reason (the recorder's own tests cover a
 failing file object in-process).
 """
@@ -46,8 +48,9 @@ def tmpfs(path: Path, size: str):
     path.mkdir(parents=True, exist_ok=True)
     r = _run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)])
     if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or r.returncode}); see the recorder's own "
-                    "failing-file tests")
+        pytest.skip(
+            f"cannot mount a tmpfs here ({r.stderr.strip() or r.returncode}); see the recorder's own failing-file tests"
+        )
     try:
         yield path
     finally:
@@ -69,6 +72,7 @@ def loop_ext4(path: Path, size_mb: int = 16):
     if r.returncode != 0:
         image.unlink(missing_ok=True)
         pytest.skip(f"cannot loop-mount an ext4 image here ({r.stderr.strip() or r.returncode})")
+
     def remount() -> None:
         """After a shutdown the mounted file system refuses reads too: mount it afresh to read what survived."""
         _run(["umount", str(path)])
@@ -90,11 +94,14 @@ def _shutdown_fs(mount_point: Path) -> None:
         os.close(fd)
 
 
-def _fly(log: Path, during=None) -> dict:
+def _fly(log: Path, during=None, writer: str = "process") -> dict:
     timer = None
+    cfg = log.parent.parent / f"recorder-{writer}.toml"  # outside the (small, failing) log file system
+    cfg.write_text(f'[recorder]\nwriter = "{writer}"\n')
+    args = ["--duration", str(DURATION_S), "--rate", str(RATE_HZ), "--config", str(cfg)]
     with (
         sitl(initial="hover", altitude=20, command_timeout=0.5) as plant,
-        controller(f"udpout:127.0.0.1:{plant.port}", log, "--duration", str(DURATION_S), "--rate", str(RATE_HZ)) as ctl,
+        controller(f"udpout:127.0.0.1:{plant.port}", log, *args) as ctl,
     ):
         try:
             if during is not None:
@@ -109,8 +116,15 @@ def _fly(log: Path, during=None) -> dict:
                 timer.cancel()
                 timer.join()
     m = re.search(r"(\d+) ticks, (\d+) motor commands", ctl.stdout)
-    return {"rc": rc, "stdout": ctl.stdout, "stderr": ctl.stderr, "plant": plant.stats(), "wall_s": wall_s,
-            "ticks": int(m.group(1)) if m else 0, "commands": int(m.group(2)) if m else 0}
+    return {
+        "rc": rc,
+        "stdout": ctl.stdout,
+        "stderr": ctl.stderr,
+        "plant": plant.stats(),
+        "wall_s": wall_s,
+        "ticks": int(m.group(1)) if m else 0,
+        "commands": int(m.group(2)) if m else 0,
+    }
 
 
 def _kept(log: Path) -> tuple[Path, object]:
@@ -120,36 +134,53 @@ def _kept(log: Path) -> tuple[Path, object]:
     return kept, read_flight(kept)
 
 
-@pytest.fixture(scope="module")
-def disk_full_flight(tmp_path_factory):
-    base = tmp_path_factory.mktemp("diskfull")
+def disk_full_flight(base: Path, writer: str) -> dict:
     with tmpfs(base / "mnt", "256k") as mnt:
         log = mnt / "flight.mcap"
-        r = _fly(log)
+        r = _fly(log, writer=writer)
         kept, flight = _kept(log)
         r.update(kept=kept, flight=flight, size=kept.stat().st_size)
-    print(f"\ndisk full: {r['ticks']} ticks flown, log kept {r['size']} B with {len(flight.t_s)} ticks "
-          f"(t = {flight.t_s[0]:.2f}..{flight.t_s[-1]:.2f} s), truncated={flight.truncated}")
+    print(
+        f"\ndisk full ({writer} writer): {r['ticks']} ticks flown, log kept {r['size']} B with {len(flight.t_s)} "
+        f"ticks (t = {flight.t_s[0]:.2f}..{flight.t_s[-1]:.2f} s), truncated={flight.truncated}"
+    )
     return r
 
 
-@pytest.fixture(scope="module")
-def storage_failure_flight(tmp_path_factory):
-    base = tmp_path_factory.mktemp("eio")
+def storage_failure_flight(base: Path, writer: str) -> dict:
     with loop_ext4(base / "mnt") as (mnt, remount):
         log = mnt / "flight.mcap"
-        r = _fly(log, during=lambda: _shutdown_fs(mnt))
+        r = _fly(log, during=lambda: _shutdown_fs(mnt), writer=writer)
         remount()
         kept, flight = _kept(log)
         r.update(kept=kept, flight=flight, size=kept.stat().st_size)
-    print(f"\nstorage failure (EIO from ~{FAIL_AT_S} s): {r['ticks']} ticks flown, log kept {r['size']} B with "
-          f"{len(flight.t_s)} ticks (t up to {flight.t_s[-1]:.2f} s), truncated={flight.truncated}")
+    print(
+        f"\nstorage failure ({writer} writer, EIO from ~{FAIL_AT_S} s): {r['ticks']} ticks flown, log kept "
+        f"{r['size']} B with {len(flight.t_s)} ticks (t up to {flight.t_s[-1]:.2f} s), truncated={flight.truncated}"
+    )
     return r
 
 
-@pytest.fixture(params=["disk_full", "storage_failure"])
-def faulted(request):
-    return request.getfixturevalue(f"{request.param}_flight")
+@pytest.fixture(scope="module")
+def _flights():
+    return {}  # (fault, writer) -> result: each flight is flown once per module
+
+
+@pytest.fixture(
+    params=[
+        ("disk_full", "process"),
+        ("storage_failure", "process"),
+        ("disk_full", "thread"),
+        ("storage_failure", "thread"),
+    ],
+    ids=lambda p: f"{p[0]}-{p[1]}",
+)
+def faulted(request, _flights, tmp_path_factory):
+    key = request.param
+    if key not in _flights:
+        fly = disk_full_flight if key[0] == "disk_full" else storage_failure_flight
+        _flights[key] = fly(tmp_path_factory.mktemp(f"{key[0]}-{key[1]}"), key[1])
+    return _flights[key]
 
 
 def test_the_loop_keeps_flying(faulted):

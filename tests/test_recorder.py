@@ -1,4 +1,10 @@
-"""Flight recorder: round trips through real MCAP files, crash and shutdown behaviour, overflow, disk errors."""
+"""Flight recorder: round trips through real MCAP files, crash and shutdown behaviour, overflow, disk errors.
+
+Both writers are exercised: ``writer="process"`` (the default: a writer process fed over a pipe) and
+``writer="thread"`` (the engine it runs, in-process). Fault injection through an ``opener`` (an unpicklable
+test object) runs against the thread writer; the process writer meets real file systems (tmpfs) and a killed,
+stopped or vanished writer process.
+"""
 
 from __future__ import annotations
 
@@ -17,8 +23,11 @@ from mcap.reader import make_reader
 
 from vtol_companion.errors import ConfigError, LogError
 from vtol_companion.recorder import STATUS_TOPIC, FlightRecorder, open_log
+from vtol_companion.recorder.writer import ThreadFlightRecorder
+from vtol_companion.recorder.writer_process import ProcessFlightRecorder
 
 T0 = 1_700_000_000_000_000_000
+WRITERS = ["process", "thread"]
 
 
 def _fill(rec: FlightRecorder, n: int = 50) -> None:
@@ -26,18 +35,42 @@ def _fill(rec: FlightRecorder, n: int = 50) -> None:
         t = T0 + i * 4_000_000
         rec.raw("rx", bytes([0xFD, 9, 0, 0, i % 256, 1, 1, 30, 0, 0]), t)
         rec.raw("tx", bytearray([0xFD, 1, 2, 3]), t + 1000, publish_time_ns=t)
-        rec.decoded(1, 1, "ATTITUDE", {"mavpackettype": "ATTITUDE", "time_boot_ms": i, "roll": 0.01 * i,
-                                       "rollspeed": -0.5}, seq=i % 256, log_time_ns=t)
-        rec.record("/ctrl/state", {"p_radps": 0.1 * i, "rotor_omega_radps": np.full(4, 600.0), "tick": i,
-                                   "ok": True, "mode": "mpc", "nested": {"a": 1.5}}, t, publish_time_ns=t - 5)
-        rec.record("/ctrl/solve", {"cost": float("nan"), "iterations": np.int64(7), "solve_time_s": np.float32(1e-4)},
-                   t)
+        rec.decoded(
+            1,
+            1,
+            "ATTITUDE",
+            {"mavpackettype": "ATTITUDE", "time_boot_ms": i, "roll": 0.01 * i, "rollspeed": -0.5},
+            seq=i % 256,
+            log_time_ns=t,
+        )
+        rec.record(
+            "/ctrl/state",
+            {
+                "p_radps": 0.1 * i,
+                "rotor_omega_radps": np.full(4, 600.0),
+                "tick": i,
+                "ok": True,
+                "mode": "mpc",
+                "nested": {"a": 1.5},
+            },
+            t,
+            publish_time_ns=t - 5,
+        )
+        rec.record(
+            "/ctrl/solve", {"cost": float("nan"), "iterations": np.int64(7), "solve_time_s": np.float32(1e-4)}, t
+        )
 
 
-def test_round_trip_all_topic_kinds_metadata_and_attachments(tmp_path: Path) -> None:
+@pytest.mark.parametrize("writer", WRITERS)
+def test_round_trip_all_topic_kinds_metadata_and_attachments(tmp_path: Path, writer: str) -> None:
     path = tmp_path / "flight.mcap"
-    rec = FlightRecorder(path, metadata={"config": {"controller": "mpc", "rate_hz": "250"}, "run": {"seed": "7"}},
-                         attachments={"config.toml": b"[loop]\nrate_hz = 250\n", "airframe.toml": "mass_kg = 1.5"})
+    rec = FlightRecorder(
+        path,
+        metadata={"config": {"controller": "mpc", "rate_hz": "250"}, "run": {"seed": "7"}},
+        attachments={"config.toml": b"[loop]\nrate_hz = 250\n", "airframe.toml": "mass_kg = 1.5"},
+        writer=writer,
+    )
+    assert isinstance(rec, ProcessFlightRecorder if writer == "process" else ThreadFlightRecorder)
     rec.start()
     assert rec.part_path.exists() and rec.part_path.name == "flight.mcap.part"
     _fill(rec)
@@ -53,8 +86,14 @@ def test_round_trip_all_topic_kinds_metadata_and_attachments(tmp_path: Path) -> 
         summary = reader.get_summary()
         assert summary is not None and summary.statistics.message_count == 251  # + final /recorder/status
         topics = {c.topic: c for c in summary.channels.values()}
-        assert set(topics) == {"/mavlink/rx", "/mavlink/tx", "/mavlink/1/1/ATTITUDE", "/ctrl/state",
-                               "/ctrl/solve", STATUS_TOPIC}
+        assert set(topics) == {
+            "/mavlink/rx",
+            "/mavlink/tx",
+            "/mavlink/1/1/ATTITUDE",
+            "/ctrl/state",
+            "/ctrl/solve",
+            STATUS_TOPIC,
+        }
         assert topics["/mavlink/rx"].message_encoding == "x-mavlink2"
         assert topics["/ctrl/state"].message_encoding == "json"
         schema = json.loads(summary.schemas[topics["/ctrl/state"].schema_id].data)
@@ -83,8 +122,10 @@ def test_round_trip_all_topic_kinds_metadata_and_attachments(tmp_path: Path) -> 
     tx = list(log.messages(["/mavlink/tx"]))
     assert tx[0][1] == T0 + 1000 and tx[0][2] == T0 and tx[0][3] == bytes([0xFD, 1, 2, 3])
     att = list(log.messages("/mavlink/1/1/ATTITUDE"))
-    assert att[2][3] == {"header": {"system_id": 1, "component_id": 1, "sequence": 2},
-                         "message": {"type": "ATTITUDE", "time_boot_ms": 2, "roll": 0.02, "rollspeed": -0.5}}
+    assert att[2][3] == {
+        "header": {"system_id": 1, "component_id": 1, "sequence": 2},
+        "message": {"type": "ATTITUDE", "time_boot_ms": 2, "roll": 0.02, "rollspeed": -0.5},
+    }
     state = list(log.messages("/ctrl/state"))[10]
     assert state[2] == T0 + 10 * 4_000_000 - 5
     assert state[3]["rotor_omega_radps"] == [600.0] * 4 and state[3]["nested"] == {"a": 1.5}
@@ -97,11 +138,15 @@ def test_round_trip_all_topic_kinds_metadata_and_attachments(tmp_path: Path) -> 
     assert s["topics"]["/ctrl/state"]["rate_hz"] == pytest.approx(250.0)
 
 
-def test_periodic_flush_writes_status_and_closes_chunks(tmp_path: Path) -> None:
-    rec = FlightRecorder(tmp_path / "f.mcap", flush_interval_ns=20_000_000)
+@pytest.mark.parametrize("writer", WRITERS)
+def test_periodic_flush_writes_status_and_closes_chunks(tmp_path: Path, writer: str) -> None:
+    rec = FlightRecorder(tmp_path / "f.mcap", flush_interval_ns=20_000_000, writer=writer)
     rec.start()
     try:
         rec.record("/ctrl/loop", {"tick": 0}, T0)
+        # The process writer ships its local batch on a later call, after ~20 ms, at stats() (the loop calls it
+        # every second) or at close(): an idle producer's last item waits for one of those.
+        rec.stats()
         deadline = time.monotonic() + 10
         # Wait (bounded) for two flushes; each writes a /recorder/status and closes the chunk.
         while time.monotonic() < deadline:
@@ -141,7 +186,7 @@ def test_queue_overflow_counts_drops_and_never_blocks(tmp_path: Path) -> None:
         holder["f"] = _GatedFile(p)
         return holder["f"]
 
-    rec = FlightRecorder(tmp_path / "o.mcap", queue_size=100, chunk_size=1024, opener=opener)
+    rec = FlightRecorder(tmp_path / "o.mcap", queue_size=100, chunk_size=1024, opener=opener, writer="thread")
     rec.start()
     gated = holder["f"]
     gated.gate.clear()
@@ -176,8 +221,9 @@ def test_queue_overflow_counts_drops_and_never_blocks(tmp_path: Path) -> None:
 _CHILD = r"""
 import signal, sys, time
 from vtol_companion.recorder import FlightRecorder
-rec = FlightRecorder(sys.argv[1], metadata={"run": {"who": "child"}})
+rec = FlightRecorder(sys.argv[1], metadata={"run": {"who": "child"}}, writer=sys.argv[3])
 rec.start()
+print("writer_pid", getattr(getattr(rec, "_proc", None), "pid", 0), flush=True)
 if sys.argv[2] == "term":
     def on_term(*_):
         rec.close()
@@ -195,32 +241,103 @@ while True:
 """
 
 
-def _run_child(path: Path, mode: str, sig: int, run_s: float = 2.5) -> tuple[int, int]:
-    """Run the child recorder for run_s, send sig; return (last progress index, kill time ns)."""
-    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(path), mode], stdout=subprocess.PIPE, text=True)
+def _gone(pid: int) -> bool:
+    """True when pid no longer runs (exited, or a zombie waiting for its reaper)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return True
+    return state in ("Z", "X")
+
+
+def _wait_gone(pid: int, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if _gone(pid):
+            return True
+        time.sleep(0.02)
+    return _gone(pid)
+
+
+def _run_child(
+    path: Path, mode: str, sig: int, run_s: float = 2.5, writer: str = "process", group: bool = False
+) -> tuple[int, int, int]:
+    """Run the child recorder for run_s, send sig (to its whole process group when group); return (last
+    progress index, kill time ns, writer process pid or 0). The writer process, a grandchild, is waited for."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(path), mode, writer],
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=group,
+    )
+    writer_pid = 0
     try:
         last = -1
         start = time.monotonic()
         assert proc.stdout is not None
         for line in proc.stdout:
+            if line.startswith("writer_pid"):
+                writer_pid = int(line.split()[1])
+                continue
             last = int(line.split()[0])
             if time.monotonic() - start > run_s and last >= 200:
                 break
         kill_ns = time.time_ns()
-        proc.send_signal(sig)
+        if group:
+            os.killpg(proc.pid, sig)
+        else:
+            proc.send_signal(sig)
         proc.wait(timeout=30)
-        return last, kill_ns
+        # An orphaned writer process finishes the log by itself (EOF on its pipe): bounded wait, then make sure.
+        assert writer_pid == 0 or _wait_gone(writer_pid, 60), "the writer process did not end after its parent"
+        return last, kill_ns, writer_pid
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
+        if writer_pid and not _gone(writer_pid):
+            os.kill(writer_pid, signal.SIGKILL)
         if proc.stdout is not None:
             proc.stdout.close()
 
 
-def test_sigkill_leaves_a_part_file_readable_up_to_about_a_second_before(tmp_path: Path) -> None:
+def _assert_prefix_up_to(log, kill_ns: int, last: int, slack_ns: int) -> list[dict]:
+    loop = [p for *_x, p in log.messages("/ctrl/loop")]
+    assert [p["i"] for p in loop] == list(range(len(loop)))  # a prefix, nothing missing inside
+    assert len(loop) >= 1 and loop[-1]["i"] <= last + 50
+    assert loop[-1]["t"] >= kill_ns - slack_ns, f"last record {(kill_ns - loop[-1]['t']) / 1e9:.2f} s before kill"
+    assert sum(1 for _ in log.messages("/mavlink/rx")) >= len(loop) - 1
+    return loop
+
+
+def test_sigkill_of_the_controller_alone_the_writer_process_finishes_the_log(tmp_path: Path) -> None:
+    """With the process writer, a SIGKILLed controller no longer costs the log: the writer process sees EOF on
+    its pipe, writes what it received, finishes, fsyncs and renames. Lost: only the controller's last unshipped
+    batch (< 64 items, ~20 ms)."""
     path = tmp_path / "killed.mcap"
-    last, kill_ns = _run_child(path, "kill", signal.SIGKILL)
+    last, kill_ns, writer_pid = _run_child(path, "kill", signal.SIGKILL)
+    assert writer_pid > 0
+    assert path.exists() and not path.with_name("killed.mcap.part").exists()
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()  # finished and indexed
+        assert summary is not None and summary.chunk_indexes
+    log = open_log(path)
+    assert not log.truncated and log.metadata["run"] == {"who": "child"}
+    # Everything up to the last shipment (<= ~20 ms before the kill; 0.5 s of slack for a loaded machine).
+    _assert_prefix_up_to(log, kill_ns, last, 500_000_000)
+    final = [p for *_x, p in log.messages(STATUS_TOPIC)][-1]
+    assert final["final"] is True and final["written"] == final["enqueued"] and final["dropped"] == 0
+
+
+@pytest.mark.parametrize(("writer", "group"), [("thread", False), ("process", True)], ids=["thread", "process-group"])
+def test_sigkill_leaves_a_part_file_readable_up_to_about_a_second_before(
+    tmp_path: Path, writer: str, group: bool
+) -> None:
+    """The thread writer killed with its process, or the process writer killed together with its controller
+    (SIGKILL to the process group): the .part file is readable up to about one flush interval before."""
+    path = tmp_path / "killed.mcap"
+    last, kill_ns, writer_pid = _run_child(path, "kill", signal.SIGKILL, writer=writer, group=group)
+    assert (writer_pid > 0) == (writer == "process")
     part = path.with_name("killed.mcap.part")
     assert not path.exists() and part.exists()
     with open(part, "rb") as f, pytest.raises(Exception):  # noqa: B017 - the seeking reader cannot open it
@@ -228,18 +345,15 @@ def test_sigkill_leaves_a_part_file_readable_up_to_about_a_second_before(tmp_pat
     log = open_log(part)
     assert log.truncated
     assert log.metadata["run"] == {"who": "child"}
-    loop = [p for *_x, p in log.messages("/ctrl/loop")]
-    assert [p["i"] for p in loop] == list(range(len(loop)))  # a prefix, nothing missing inside
     # Flushes every 1 s: what was recorded more than ~1 s before the kill is on disk. 1 s of slack for a
-    # loaded 2-core machine (the writer thread may be scheduled late).
-    assert loop[-1]["t"] >= kill_ns - 2_000_000_000
-    assert len(loop) >= 1 and loop[-1]["i"] <= last + 50
-    assert sum(1 for _ in log.messages("/mavlink/rx")) >= len(loop) - 1
+    # loaded 2-core machine (the writer may be scheduled late).
+    _assert_prefix_up_to(log, kill_ns, last, 2_000_000_000)
 
 
-def test_sigterm_close_gives_a_finished_indexed_file(tmp_path: Path) -> None:
+@pytest.mark.parametrize("writer", WRITERS)
+def test_sigterm_close_gives_a_finished_indexed_file(tmp_path: Path, writer: str) -> None:
     path = tmp_path / "term.mcap"
-    last, _ = _run_child(path, "term", signal.SIGTERM, run_s=1.0)
+    last, _, _ = _run_child(path, "term", signal.SIGTERM, run_s=1.0, writer=writer)
     assert path.exists() and not path.with_name("term.mcap.part").exists()
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
@@ -250,6 +364,108 @@ def test_sigterm_close_gives_a_finished_indexed_file(tmp_path: Path) -> None:
     assert loop == list(range(len(loop))) and loop[-1] >= last
     final = [p for *_x, p in log.messages(STATUS_TOPIC)][-1]
     assert final["final"] is True and final["dropped"] == 0
+
+
+def test_process_writer_ignores_sigint_and_sigterm(tmp_path: Path) -> None:
+    """Ctrl-C and systemd's stop reach the whole process group; the parent decides when the log ends."""
+    rec = FlightRecorder(tmp_path / "s.mcap")
+    rec.start()
+    try:
+        pid = rec._proc.pid
+        rec.record("/ctrl/loop", {"i": 0}, T0)
+        os.kill(pid, signal.SIGINT)
+        os.kill(pid, signal.SIGTERM)
+        time.sleep(0.3)
+        rec.record("/ctrl/loop", {"i": 1}, T0 + 1)
+        s = rec.stats()
+        assert rec._proc.poll() is None and not s["failed"] and s["error"] is None
+    finally:
+        out = rec.close()
+    assert out == tmp_path / "s.mcap" and rec._proc.poll() == 0
+    assert [p["i"] for *_x, p in open_log(out).messages("/ctrl/loop")] == [0, 1]
+
+
+def test_process_writer_stalled_pipe_drops_and_counts_never_blocks(tmp_path: Path) -> None:
+    """A stopped writer process (SIGSTOP: a starved or hung writer): the pipe fills, the parent's pending buffer
+    fills to queue_size items, further batches are dropped and counted, no call blocks; after SIGCONT everything
+    accepted is written and the log's final status carries the parent's drop count."""
+    rec = FlightRecorder(tmp_path / "st.mcap", queue_size=2000)
+    rec.start()
+    pid = rec._proc.pid
+    os.kill(pid, signal.SIGSTOP)
+    n = 0
+    try:
+        t0 = time.monotonic()
+        worst_s = 0.0
+        while rec.stats()["dropped"] == 0 or n < 20_000:
+            t = time.perf_counter()
+            for _ in range(100):
+                rec.record("/ctrl/command", {"i": n, "pad": "x" * 200}, T0 + n)
+                n += 1
+            worst_s = max(worst_s, time.perf_counter() - t)
+            assert time.monotonic() - t0 < 60 and n < 2_000_000
+        s = rec.stats()
+        assert s["high_water"] == pytest.approx(2000, abs=64) and s["dropped"] > 0
+        assert s["enqueued"] + s["dropped"] == n and not s["failed"]
+        assert worst_s < 0.5  # 100 calls incl. shipments; a blocking write would hang here for good
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    out = rec.close()
+    s = rec.stats()
+    assert s["written"] == s["enqueued"] and not s["failed"]
+    log = open_log(out)
+    assert not log.truncated
+    assert sum(1 for _ in log.messages("/ctrl/command")) == s["enqueued"]
+    final = [p for *_x, p in log.messages(STATUS_TOPIC)][-1]
+    assert final["dropped"] == s["dropped"] > 0
+
+
+def test_process_writer_that_dies_is_reported_and_the_caller_flies_on(tmp_path: Path) -> None:
+    rec = FlightRecorder(tmp_path / "d.mcap", flush_interval_ns=10_000_000)
+    rec.start()
+    for i in range(100):
+        rec.record("/ctrl/loop", {"i": i}, T0 + i)
+    deadline = time.monotonic() + 30
+    while rec.stats()["written"] < 100:  # flushed to disk within 10 ms of being written
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    time.sleep(0.1)
+    os.kill(rec._proc.pid, signal.SIGKILL)
+    rec._proc.wait(10)
+    for i in range(100, 1000):  # every call returns; nothing raises
+        rec.record("/ctrl/loop", {"i": i}, T0 + i)
+    s = rec.stats()
+    assert s["failed"] and "writer process" in s["error"] and "SIGKILL" in s["error"]
+    assert s["dropped"] > 0 and s["enqueued"] + s["dropped"] == 1000
+    out = rec.close()
+    assert out == rec.part_path and out.exists()
+    log = open_log(out)
+    assert log.truncated
+    assert [p["i"] for *_x, p in log.messages("/ctrl/loop")] == list(range(100))
+
+
+def test_the_writer_process_imports_only_the_recorder() -> None:
+    """Its entry point must not pull in the control stack (sympy, OSQP, scipy, pymavlink, the runtime)."""
+    from vtol_companion.recorder import writer_process
+
+    code = (
+        "import sys; sys.path.insert(0, sys.argv[1]); import vtol_companion.recorder.writer_process; "
+        "print(' '.join(sorted(sys.modules)))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-I", "-c", code, writer_process._PACKAGE_ROOT],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout.split()
+    ours = {m for m in out if m.startswith("vtol_companion")}
+    assert ours <= {"vtol_companion", "vtol_companion.errors"} | {
+        m for m in ours if m.startswith("vtol_companion.recorder")
+    }, ours
+    assert "vtol_companion.recorder.payloads" not in ours  # imports control.types
+    for heavy in ("sympy", "osqp", "scipy", "pymavlink", "multiprocessing"):
+        assert heavy not in out, heavy
 
 
 class _FullDisk:
@@ -298,8 +514,13 @@ def _record_until_failed(rec: FlightRecorder, rng: np.random.Generator) -> None:
 
 
 def test_enospc_simulated_marks_failed_keeps_what_was_written(tmp_path: Path) -> None:
-    rec = FlightRecorder(tmp_path / "full.mcap", flush_interval_ns=10_000_000, chunk_size=4096,
-                         opener=lambda p: _FullDisk(p, 64 * 1024))
+    rec = FlightRecorder(
+        tmp_path / "full.mcap",
+        flush_interval_ns=10_000_000,
+        chunk_size=4096,
+        opener=lambda p: _FullDisk(p, 64 * 1024),
+        writer="thread",
+    )
     rec.start()
     _record_until_failed(rec, np.random.default_rng(1))
     _assert_failed_but_readable(rec)
@@ -311,8 +532,9 @@ def tiny_tmpfs(tmp_path: Path):
     mnt.mkdir()
     if os.geteuid() != 0:
         pytest.skip("mounting a tmpfs needs root")
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=128k", "tmpfs", str(mnt)], capture_output=True,
-                         timeout=30)
+    res = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=128k", "tmpfs", str(mnt)], capture_output=True, timeout=30
+    )
     if res.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {res.stderr.decode(errors='replace').strip()}")
     try:
@@ -321,27 +543,45 @@ def tiny_tmpfs(tmp_path: Path):
         subprocess.run(["umount", "-l", str(mnt)], capture_output=True, timeout=30)
 
 
-def test_enospc_on_a_real_full_filesystem(tiny_tmpfs: Path) -> None:
-    rec = FlightRecorder(tiny_tmpfs / "full.mcap", flush_interval_ns=10_000_000, chunk_size=4096)
+@pytest.mark.parametrize("writer", WRITERS)
+def test_enospc_on_a_real_full_filesystem(tiny_tmpfs: Path, writer: str) -> None:
+    """The process writer: the writer process hits ENOSPC, the parent's stats() says so, calls go on."""
+    rec = FlightRecorder(tiny_tmpfs / "full.mcap", flush_interval_ns=10_000_000, chunk_size=4096, writer=writer)
     rec.start()
     _record_until_failed(rec, np.random.default_rng(2))
     _assert_failed_but_readable(rec)
 
 
-def test_unwritable_path_raises_log_error_naming_it(tmp_path: Path) -> None:
+@pytest.mark.parametrize("writer", WRITERS)
+def test_unwritable_path_raises_log_error_naming_it(tmp_path: Path, writer: str) -> None:
     blocker = tmp_path / "not_a_dir"
     blocker.write_text("x")
-    rec = FlightRecorder(blocker / "flight.mcap")
-    with pytest.raises(LogError, match="not_a_dir"):
+    rec = FlightRecorder(blocker / "flight.mcap", writer=writer)
+    # The process writer: the writer process fails to open the file; the parent raises the same LogError.
+    with pytest.raises(LogError, match=r"cannot write flight log .*not_a_dir/flight\.mcap\.part: E[A-Z]+: "):
         rec.start()
+    assert rec.close() is None  # never started: nothing to close, no exception
+    if writer == "process":
+        assert rec._proc is None  # the writer process was reaped
 
     def denied(p: Path):
         raise PermissionError(13, "Permission denied", str(p))
 
     with pytest.raises(LogError, match=r"EACCES.*|denied") as info:
-        FlightRecorder(tmp_path / "ro.mcap", opener=denied).start()
+        FlightRecorder(tmp_path / "ro.mcap", opener=denied, writer="thread").start()
     assert "ro.mcap.part" in str(info.value)
-    assert rec.close() is None  # never started: nothing to close, no exception
+
+
+def test_process_writer_refuses_what_it_cannot_send_and_bad_writer_names(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"recorder opener=.*cannot be sent to the writer process.*writer='thread'"):
+        FlightRecorder(tmp_path / "x.mcap", opener=lambda p: open(p, "wb"))  # noqa: SIM115
+    with pytest.raises(ConfigError, match=r"recorder writer='fork': must be one of 'process', 'thread'"):
+        FlightRecorder(tmp_path / "x.mcap", writer="fork")
+    from vtol_companion.runtime.config import RunConfig
+
+    with pytest.raises(ConfigError, match=r"recorder\.writer: must be process or thread, got 'fork'"):
+        RunConfig.from_dict({"recorder": {"writer": "fork"}})
+    assert RunConfig().recorder.writer == "process"
 
 
 @pytest.mark.parametrize(
@@ -353,26 +593,33 @@ def test_unwritable_path_raises_log_error_naming_it(tmp_path: Path) -> None:
         ({"attachments": {"x.toml": 3}}, "x.toml"),
     ],
 )
-def test_bad_arguments_name_the_field(tmp_path: Path, kwargs: dict, match: str) -> None:
+@pytest.mark.parametrize("writer", WRITERS)
+def test_bad_arguments_name_the_field(tmp_path: Path, kwargs: dict, match: str, writer: str) -> None:
     with pytest.raises(ConfigError, match=match):
-        FlightRecorder(tmp_path / "x.mcap", **kwargs)
+        FlightRecorder(tmp_path / "x.mcap", writer=writer, **kwargs)
 
 
-def test_bad_direction_and_part_suffix(tmp_path: Path) -> None:
+@pytest.mark.parametrize("writer", WRITERS)
+def test_bad_direction_and_part_suffix(tmp_path: Path, writer: str) -> None:
     with pytest.raises(ConfigError, match=r"x\.mcap\.part"):
-        FlightRecorder(tmp_path / "x.mcap.part")
-    rec = FlightRecorder(tmp_path / "x.mcap")
+        FlightRecorder(tmp_path / "x.mcap.part", writer=writer)
+    rec = FlightRecorder(tmp_path / "x.mcap", writer=writer)
     with pytest.raises(ConfigError, match="'up'"):
         rec.raw("up", b"\x00", T0)
 
 
-def test_unserialisable_payload_is_counted_not_fatal(tmp_path: Path) -> None:
-    rec = FlightRecorder(tmp_path / "u.mcap")
+@pytest.mark.parametrize("writer", WRITERS)
+def test_unserialisable_payload_is_counted_not_fatal(tmp_path: Path, writer: str) -> None:
+    rec = FlightRecorder(tmp_path / "u.mcap", writer=writer)
     rec.start()
     rec.record("/ctrl/state", {"ok": 1}, T0)
     rec.record("/ctrl/state", {"bad": object()}, T0 + 1)
     rec.record("/ctrl/state", {"ok": 2}, T0 + 2)
+    if writer == "process":  # not even picklable: dropped in the parent, the rest of its batch goes on
+        rec.record("/ctrl/state", {"bad": lambda: 0}, T0 + 3)
+        rec.record("/ctrl/state", {"ok": 3}, T0 + 4)
     out = rec.close()
     s = rec.stats()
-    assert s["errors"] == 1 and not s["failed"] and "unserialisable" in s["error"]
-    assert [p for *_x, p in open_log(out).messages("/ctrl/state")] == [{"ok": 1}, {"ok": 2}]
+    assert s["errors"] == (1 if writer == "thread" else 2) and not s["failed"] and "unserialisable" in s["error"]
+    oks = [{"ok": 1}, {"ok": 2}] + ([{"ok": 3}] if writer == "process" else [])
+    assert [p for *_x, p in open_log(out).messages("/ctrl/state")] == oks

@@ -1,10 +1,18 @@
-"""MCAP flight recorder (writer thread fed by a bounded, non-blocking queue) and the matching reader.
+"""MCAP flight recorder (a writer process, or thread, fed without blocking the caller) and the matching reader.
 
 Layout of a log: DESIGN.md §5 and docs/logs.md.
 """
 
 from vtol_companion.recorder.reader import LogReader, TopicInfo, open_log
-from vtol_companion.recorder.writer import RAW_ENCODING, RAW_TOPICS, STATUS_TOPIC, FlightRecorder
+from vtol_companion.recorder.writer import (
+    RAW_ENCODING,
+    RAW_TOPICS,
+    STATUS_TOPIC,
+    WRITERS,
+    FlightRecorder,
+    ThreadFlightRecorder,
+)
+from vtol_companion.recorder.writer_process import ProcessFlightRecorder
 
 # Controller topics (DESIGN.md §5); the runtime writes them with FlightRecorder.record().
 TOPIC_STATE = "/ctrl/state"
@@ -24,8 +32,11 @@ __all__ = [
     "TOPIC_REFERENCE",
     "TOPIC_SOLVE",
     "TOPIC_STATE",
+    "WRITERS",
     "FlightRecorder",
     "LogReader",
+    "ProcessFlightRecorder",
+    "ThreadFlightRecorder",
     "TopicInfo",
     "open_log",
 ]

@@ -1,4 +1,15 @@
-"""MCAP flight recorder: the control loop enqueues, a writer thread serialises, compresses and writes.
+"""MCAP flight recorder: the control loop enqueues, a writer serialises, compresses and writes.
+
+Two writers share one public API (:class:`FlightRecorder`, ``writer=`` picks one):
+
+* ``"process"`` (default, :mod:`vtol_companion.recorder.writer_process`): the loop's calls append to a local
+  batch that is shipped (one pickle, one non-blocking pipe write) to a writer *process*, which runs the thread
+  engine below. The JSON encoding and MCAP work then never hold the control loop's GIL.
+* ``"thread"`` (:class:`ThreadFlightRecorder`): the engine itself, a writer thread in the caller's process.
+  Also what runs inside the writer process, and the only choice for objects that cannot be pickled (an
+  ``opener`` injected by a test).
+
+The thread engine:
 
 Design (DESIGN.md §5, notes/mcap.md):
 
@@ -78,8 +89,21 @@ def _describe(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
+WRITERS = ("process", "thread")
+
+
+def _check_writer(writer: object) -> str:
+    if writer not in WRITERS:
+        raise ConfigError(f"recorder writer={writer!r}: must be one of {', '.join(map(repr, WRITERS))}")
+    return str(writer)
+
+
 class FlightRecorder:
     """Record MAVLink frames, decoded messages and controller topics to one MCAP file.
+
+    ``FlightRecorder(...)`` returns a :class:`~vtol_companion.recorder.writer_process.ProcessFlightRecorder`
+    (``writer="process"``, the default) or a :class:`ThreadFlightRecorder` (``writer="thread"``); both take
+    the same arguments and have the same methods and :meth:`stats` keys.
 
     Parameters
     ----------
@@ -103,21 +127,31 @@ class FlightRecorder:
         advanced by the monotonic clock.
     opener
         Opens the ``.part`` file for binary writing (tests inject failing files); default ``open(p, "wb")``.
+    writer
+        ``"process"`` (default) or ``"thread"``; see the module docstring.
     """
 
-    def __init__(
+    def __new__(cls, *args: Any, writer: str = "process", **kwargs: Any) -> FlightRecorder:
+        if cls is FlightRecorder:
+            if _check_writer(writer) == "thread":
+                cls = ThreadFlightRecorder
+            else:
+                from vtol_companion.recorder.writer_process import ProcessFlightRecorder
+
+                cls = ProcessFlightRecorder
+        return super().__new__(cls)
+
+    def _init_common(
         self,
         path: str | os.PathLike,
-        *,
-        metadata: dict[str, dict[str, str]] | None = None,
-        attachments: dict[str, bytes] | None = None,
-        queue_size: int = 65536,
-        flush_interval_ns: int = 1_000_000_000,
-        chunk_size: int = 256 * 1024,
-        fsync_interval_ns: int = 5_000_000_000,
-        clock_ns: Callable[[], int] | None = None,
-        opener: Opener | None = None,
+        metadata: dict[str, dict[str, str]] | None,
+        attachments: dict[str, bytes] | None,
+        queue_size: int,
+        flush_interval_ns: int,
+        chunk_size: int,
+        fsync_interval_ns: int,
     ) -> None:
+        """Validate and keep the arguments both writers share (same ConfigError messages)."""
         self.path = Path(path)
         if self.path.name.endswith(".part"):
             raise ConfigError(f"recorder path {str(self.path)!r}: must not end in .part (added while writing)")
@@ -136,34 +170,6 @@ class FlightRecorder:
         self._flush_interval_ns = flush_interval_ns
         self._fsync_interval_ns = fsync_interval_ns
         self._chunk_size = chunk_size
-        self._clock = clock_ns or _default_clock()
-        self._opener: Opener = opener or (lambda p: open(p, "wb"))  # noqa: SIM115 - closed by the writer thread
-
-        self._queue: collections.deque = collections.deque()
-        self._enqueued = 0
-        self._dropped = 0
-        self._high_water = 0
-        # Written by the writer thread only.
-        self._written = 0
-        self._errors = 0
-        self._bytes = 0
-        self._good_offset = 0  # end of the last complete record known to be in the file (after a flush)
-        self._error: str | None = None
-        self._failed = False
-        self._flush_supported = hasattr(Writer, "flush")
-        self._finished_ok = False
-        self._last_log_time_ns: int | None = None
-
-        self._stream: IO[bytes] | None = None
-        self._writer: Writer | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        self._accepting = False
-        self._closed = False
-        self._result: Path | None = None
-        self._channels: dict[str, int] = {}
-        self._sequences: dict[int, int] = {}
-        self._raw_schema_id = 0
 
     # ------------------------------------------------------------------ validation
     @staticmethod
@@ -195,6 +201,58 @@ class FlightRecorder:
             out[name] = bytes(data)
         return out
 
+
+class ThreadFlightRecorder(FlightRecorder):
+    """The writer-thread engine (``writer="thread"``); arguments as :class:`FlightRecorder`."""
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        metadata: dict[str, dict[str, str]] | None = None,
+        attachments: dict[str, bytes] | None = None,
+        queue_size: int = 65536,
+        flush_interval_ns: int = 1_000_000_000,
+        chunk_size: int = 256 * 1024,
+        fsync_interval_ns: int = 5_000_000_000,
+        clock_ns: Callable[[], int] | None = None,
+        opener: Opener | None = None,
+        writer: str = "thread",
+    ) -> None:
+        if _check_writer(writer) != "thread":
+            raise ConfigError(f"recorder writer={writer!r}: ThreadFlightRecorder is the 'thread' writer")
+        self._init_common(path, metadata, attachments, queue_size, flush_interval_ns, chunk_size, fsync_interval_ns)
+        self._clock = clock_ns or _default_clock()
+        self._opener: Opener = opener or (lambda p: open(p, "wb"))  # noqa: SIM115 - closed by the writer thread
+
+        self._queue: collections.deque = collections.deque()
+        self._enqueued = 0
+        self._dropped = 0
+        self._dropped_upstream = 0  # inside the writer process: what the producer side dropped (its pipe)
+        self._high_water = 0
+        self._batch = _BATCH  # items per burst; the writer process raises it (no control loop shares its GIL)
+        # Written by the writer thread only.
+        self._written = 0
+        self._errors = 0
+        self._bytes = 0
+        self._good_offset = 0  # end of the last complete record known to be in the file (after a flush)
+        self._error: str | None = None
+        self._failed = False
+        self._flush_supported = hasattr(Writer, "flush")
+        self._finished_ok = False
+        self._last_log_time_ns: int | None = None
+
+        self._stream: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._accepting = False
+        self._closed = False
+        self._result: Path | None = None
+        self._channels: dict[str, int] = {}
+        self._sequences: dict[int, int] = {}
+        self._raw_schema_id = 0
+
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         """Open ``NAME.mcap.part``, write header, metadata and attachments, start the writer thread.
@@ -221,8 +279,9 @@ class FlightRecorder:
             for name, record in self._metadata.items():
                 self._writer.add_metadata(name, record)
             for name, data in self._attachments.items():
-                self._writer.add_attachment(create_time=now, log_time=now, name=name,
-                                            media_type=_media_type(name), data=data)
+                self._writer.add_attachment(
+                    create_time=now, log_time=now, name=name, media_type=_media_type(name), data=data
+                )
             self._stream.flush()
             self._bytes = self._good_offset = self._stream.tell()
         except OSError as exc:
@@ -265,7 +324,7 @@ class FlightRecorder:
             self._result = self.part_path if self.part_path.exists() else None
         return self._result
 
-    def __enter__(self) -> FlightRecorder:
+    def __enter__(self) -> ThreadFlightRecorder:
         self.start()
         return self
 
@@ -294,8 +353,16 @@ class FlightRecorder:
         # bytes() copies: pymavlink hands out bytearrays it may reuse.
         self._put((_KIND_RAW, topic, bytes(frame), log_time_ns, publish_time_ns))
 
-    def decoded(self, sysid: int, compid: int, msg_name: str, message: dict, seq: int,
-                log_time_ns: int, publish_time_ns: int | None = None) -> None:
+    def decoded(
+        self,
+        sysid: int,
+        compid: int,
+        msg_name: str,
+        message: dict,
+        seq: int,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
         """Record one decoded MAVLink message on ``/mavlink/<sys>/<comp>/<MSG>`` ({header, message})."""
         self._put((_KIND_DECODED, (sysid, compid, msg_name, seq), message, log_time_ns, publish_time_ns))
 
@@ -308,7 +375,7 @@ class FlightRecorder:
 
     def stats(self) -> dict[str, Any]:
         """Counters: enqueued, written, dropped, high_water, queue_depth, bytes, errors, failed, error."""
-        enqueued, dropped, high_water = self._enqueued, self._dropped, self._high_water
+        enqueued, dropped, high_water = self._enqueued, self._dropped + self._dropped_upstream, self._high_water
         return {
             "enqueued": enqueued,
             "written": self._written,
@@ -353,7 +420,7 @@ class FlightRecorder:
         """Write up to _BATCH queued items; return True when more are waiting."""
         q = self._queue
         # Small bursts normally; when a backlog builds up, catch up faster (dropping is worse than jitter).
-        batch = _BATCH if len(q) < _BACKLOG else _BATCH_BACKLOG
+        batch = self._batch if len(q) < _BACKLOG else max(self._batch, _BATCH_BACKLOG)
         for _ in range(batch):
             try:
                 item = q.popleft()
@@ -392,8 +459,9 @@ class FlightRecorder:
         self._sequences[channel_id] = (seq_no + 1) % _UINT32
         publish = log_time_ns if publish_time_ns is None else publish_time_ns
         try:
-            self._writer.add_message(channel_id=channel_id, log_time=int(log_time_ns), data=data,
-                                     publish_time=int(publish), sequence=seq_no)
+            self._writer.add_message(
+                channel_id=channel_id, log_time=int(log_time_ns), data=data, publish_time=int(publish), sequence=seq_no
+            )
         except OSError as exc:
             self._fail(exc)
             return
@@ -409,9 +477,11 @@ class FlightRecorder:
         if encoding == RAW_ENCODING:
             schema_id = 0  # opaque bytes: no schema (MCAP allows schema 0 for self-describing encodings)
         else:
-            schema_id = self._writer.register_schema(name=topic.strip("/").replace("/", ".") or "root",
-                                                     encoding="jsonschema",
-                                                     data=schema_bytes(first_payload, topic))
+            schema_id = self._writer.register_schema(
+                name=topic.strip("/").replace("/", ".") or "root",
+                encoding="jsonschema",
+                data=schema_bytes(first_payload, topic),
+            )
         channel_id = self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=schema_id)
         self._channels[topic] = channel_id
         self._sequences[channel_id] = 0

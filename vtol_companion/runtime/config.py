@@ -21,6 +21,7 @@ from vtol_companion.errors import ConfigError
 
 CONTROLLERS = ("mpc", "lqr")
 PROFILES = ("hil", "px4", "px4-legacy")
+RECORDER_WRITERS = ("process", "thread")  # vtol_companion.recorder.WRITERS (not imported: config stays light)
 
 
 def _coerce(table: str, key: str, value: Any, default: Any) -> Any:
@@ -174,8 +175,10 @@ class RecorderSection:
     keep: int = 20  # rotation: keep the newest N flight logs in directory (0 = keep all)
     queue_size: int = 65536  # recorder queue; overflow drops are counted in the log
     flush_interval_s: float = 1.0  # close the open chunk this often: a SIGKILL loses at most about this much
+    writer: str = "process"  # "process": JSON/MCAP work in a writer process (off the loop's GIL); "thread"
 
     def __post_init__(self) -> None:
+        _require(self.writer in RECORDER_WRITERS, "recorder", "writer", self.writer, "must be process or thread")
         _require(self.keep >= 0, "recorder", "keep", self.keep, "must be >= 0")
         _require(self.queue_size >= 64, "recorder", "queue_size", self.queue_size, "must be >= 64")
         _require(self.flush_interval_s > 0, "recorder", "flush_interval_s", self.flush_interval_s, "must be > 0")

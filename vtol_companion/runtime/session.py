@@ -196,6 +196,7 @@ def open_session(
                 queue_size=cfg.recorder.queue_size,
                 flush_interval_ns=round(cfg.recorder.flush_interval_s * 1e9),
                 chunk_size=RECORDER_CHUNK_SIZE,
+                writer=cfg.recorder.writer,
             )
             recorder.start()
     except BaseException:

@@ -1,0 +1,606 @@
+"""The flight recorder's writer process (``writer="process"``, the default).
+
+Why a process: the thread engine's JSON encoding and MCAP work run under the GIL, and the control loop thread
+waits for the GIL on its critical path (500 Hz live, recorder on vs off: deadline misses 10-12 % vs 6-9 %,
+rx->tx p99 0.9-1.2 ms vs 0.6-1.0 ms). In a separate process that work never competes for the loop's GIL.
+
+Parent (:class:`ProcessFlightRecorder`, same API as :class:`~vtol_companion.recorder.writer.FlightRecorder`):
+
+* ``raw``/``decoded``/``record`` append a tuple to a local list (no lock, no syscall). When the list holds
+  ``SHIP_ITEMS`` items, or ``SHIP_INTERVAL_NS`` have passed since the last shipment (checked on append), and at
+  :meth:`~ProcessFlightRecorder.stats` and :meth:`~ProcessFlightRecorder.close`, the list is shipped: one
+  ``pickle.dumps`` and one ``os.write`` on a NON-BLOCKING pipe. What the pipe does not take waits in a pending
+  buffer that is sent first next time; while that buffer holds ``queue_size`` items, new batches are dropped
+  and counted. The parent's drop count travels with every batch, so the child's ``/recorder/status`` has it.
+* The caller never blocks on the pipe (``close()`` waits, with its timeout).
+
+Child (:func:`child_main`): a fresh interpreter that imports only ``vtol_companion.recorder.*``, mcap and
+numpy (the schema code's dependency; one BLAS thread). It ignores SIGINT and SIGTERM (Ctrl-C and systemd's
+stop reach the whole process group; the parent decides when the log ends), runs the thread engine, feeds it
+every batch, and on the finish message or at EOF (the parent died, e.g. SIGKILL) drains, ``finish()``es,
+fsyncs and renames ``.part`` -> final. It reports the engine's stats over a second pipe about every 0.1 s
+(so at least every flush), at once when the engine fails, and at the end.
+
+Counters seen by the parent's :meth:`~ProcessFlightRecorder.stats`:
+
+* ``enqueued``: items shipped (written to the pipe or waiting in the pending buffer); ``written``, ``bytes``,
+  ``errors``: the writer process's last report; ``dropped``: parent drops (pending buffer full, writer
+  process gone) plus the writer process's own (its queue full);
+* ``high_water``: the fullest either buffer got, in items: the parent's pending buffer (items shipped but not
+  yet taken by the pipe) or the writer process's queue (items received, not yet written). Both are bounded
+  by ``queue_size``; ``high_water == queue_size`` means messages were dropped.
+* ``queue_depth``: items in the local list and the pending buffer plus the writer process's last reported
+  queue depth (items in the pipe itself are not counted).
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import fcntl
+import os
+import pickle
+import select
+import signal
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from vtol_companion.errors import ConfigError, LogError
+from vtol_companion.recorder.writer import (
+    _KIND_DECODED,
+    _KIND_JSON,
+    _KIND_RAW,
+    RAW_TOPICS,
+    FlightRecorder,
+    Opener,
+    ThreadFlightRecorder,
+    _check_writer,
+)
+
+SHIP_ITEMS = 64  # items per shipment: one pickle + one write amortised over ~6-8 ticks' records at 500 Hz
+SHIP_INTERVAL_NS = 20_000_000  # ... or this long after the previous shipment (bounds the child's lag)
+REPORT_INTERVAL_NS = 100_000_000  # child -> parent stats
+PIPE_SIZE = 1 << 20  # F_SETPIPE_SZ request (Linux; the default 64 KiB is ~80 ms of a 500 Hz flight)
+CHILD_BATCH = 256  # the engine's items per burst inside the writer process (no control loop shares its GIL)
+START_TIMEOUT_S = 60.0  # interpreter + mcap + numpy import on a loaded 2-core machine takes ~0.2-1 s
+
+_MSG_INIT = 0
+_MSG_BATCH = 1
+_MSG_FINISH = 2
+_HEADER = struct.Struct("<I")  # frame = little-endian u32 payload length + pickle
+_F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
+
+# The child's bootstrap. SIGINT/SIGTERM are ignored before anything is imported. -I (isolated): no cwd, no
+# PYTHONPATH or user site on sys.path; the package root is put there explicitly, so the child imports the
+# same vtol_companion as the parent and nothing else of the parent's (its __main__ is never re-run).
+_BOOT = (
+    "import signal, sys\n"
+    "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+    "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+    "sys.path.insert(0, sys.argv[1])\n"
+    "from vtol_companion.recorder.writer_process import child_main\n"
+    "sys.exit(child_main(int(sys.argv[2]), int(sys.argv[3])))\n"
+)
+_PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
+
+
+def _frame(obj: object) -> bytes:
+    payload = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    return _HEADER.pack(len(payload)) + payload
+
+
+class _FrameReader:
+    """Length-prefixed pickles from a pipe (either side); ``read()`` returns what arrived, [] if nothing."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.buf = bytearray()
+        self.eof = False
+
+    def read(self, timeout_s: float | None) -> list[Any]:
+        if self.eof:
+            return []
+        ready, _w, _x = select.select([self.fd], [], [], timeout_s)
+        if not ready:
+            return []
+        try:
+            data = os.read(self.fd, 1 << 20)
+        except BlockingIOError:
+            return []
+        if not data:
+            self.eof = True
+            return []
+        self.buf += data
+        out = []
+        buf = self.buf
+        pos = 0
+        while len(buf) - pos >= _HEADER.size:
+            (n,) = _HEADER.unpack_from(buf, pos)
+            end = pos + _HEADER.size + n
+            if len(buf) < end:
+                break
+            out.append(pickle.loads(memoryview(buf)[pos + _HEADER.size : end]))
+            pos = end
+        del buf[:pos]
+        return out
+
+
+def _write_all(fd: int, data: bytes, deadline: float) -> bool:
+    """Write everything to a (non-blocking) fd before the monotonic deadline; False on timeout."""
+    view = memoryview(data)
+    while view:
+        try:
+            k = os.write(fd, view)
+            view = view[k:]
+            continue
+        except BlockingIOError:
+            pass
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return False
+        select.select([], [fd], [], min(remaining, 0.1))
+    return True
+
+
+def _signal_text(returncode: int) -> str:
+    if returncode < 0:
+        try:
+            return f"killed by {signal.Signals(-returncode).name}"
+        except ValueError:
+            return f"killed by signal {-returncode}"
+    return f"exit code {returncode}"
+
+
+class ProcessFlightRecorder(FlightRecorder):
+    """The ``writer="process"`` recorder; arguments and methods as :class:`FlightRecorder`.
+
+    ``clock_ns`` and ``opener`` go to the writer process and must be picklable (module-level functions);
+    anything else is a :class:`ConfigError` that says to use ``writer="thread"``.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        metadata: dict[str, dict[str, str]] | None = None,
+        attachments: dict[str, bytes] | None = None,
+        queue_size: int = 65536,
+        flush_interval_ns: int = 1_000_000_000,
+        chunk_size: int = 256 * 1024,
+        fsync_interval_ns: int = 5_000_000_000,
+        clock_ns: Callable[[], int] | None = None,
+        opener: Opener | None = None,
+        writer: str = "process",
+    ) -> None:
+        if _check_writer(writer) != "process":
+            raise ConfigError(f"recorder writer={writer!r}: ProcessFlightRecorder is the 'process' writer")
+        self._init_common(path, metadata, attachments, queue_size, flush_interval_ns, chunk_size, fsync_interval_ns)
+        for name, value in (("clock_ns", clock_ns), ("opener", opener)):
+            if value is None:
+                continue
+            try:
+                pickle.dumps(value)
+            except Exception as exc:  # pickling raises many types (PicklingError, TypeError, ...)
+                raise ConfigError(
+                    f"recorder {name}={value!r}: cannot be sent to the writer process ({type(exc).__name__}); "
+                    "use writer='thread' for an unpicklable one"
+                ) from None
+        self._engine_args = {
+            "path": str(self.path),
+            "metadata": self._metadata,
+            "attachments": self._attachments,
+            "queue_size": queue_size,
+            "flush_interval_ns": flush_interval_ns,
+            "chunk_size": chunk_size,
+            "fsync_interval_ns": fsync_interval_ns,
+            "clock_ns": clock_ns,
+            "opener": opener,
+        }
+        # Producer side (the control loop's thread only).
+        self._batch: list[tuple] = []
+        self._ship_due_ns = 0
+        self._pending: collections.deque = collections.deque()  # [memoryview, items] not yet taken by the pipe
+        self._pending_items = 0
+        self._enqueued = 0
+        self._dropped = 0
+        self._high_water = 0
+        self._errors = 0  # parent-side: items that could not be pickled
+        self._error: str | None = None  # parent-side: writer process gone, unpicklable payload
+        self._failed = False
+        self._accepting = False
+        self._closed = False
+        self._result: Path | None = None
+        # Writer process.
+        self._proc: subprocess.Popen | None = None
+        self._data_fd = -1
+        self._reports: _FrameReader | None = None
+        self._report: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Start the writer process, which opens ``NAME.mcap.part`` and writes header, metadata, attachments.
+
+        Raises :class:`LogError` naming the path when it cannot be created or written (the writer process's
+        own error, same text as the thread writer's) or when the writer process cannot be started.
+        """
+        if self._proc is not None or self._closed:
+            raise LogError(f"recorder {self.path}: start() called twice")
+        r_data, w_data = os.pipe()
+        r_stat, w_stat = os.pipe()
+        try:
+            with contextlib.suppress(OSError):  # the default size works, with more partial writes under load
+                fcntl.fcntl(w_data, _F_SETPIPE_SZ, PIPE_SIZE)
+            env = dict(os.environ)
+            # numpy comes with the schema code; its BLAS pool is of no use to the writer.
+            env.update(OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+            # A fresh interpreter ("spawn"), not fork: the parent has numpy/OpenBLAS threads, the OSQP solver and
+            # the MAVLink socket; a forked child would inherit the socket, a copy of the whole address space and
+            # any lock another thread held at fork time. multiprocessing's spawn would re-run the parent's
+            # __main__ (the CLI, a bench script: the whole control stack) in the child; an explicit
+            # `python -I -c BOOT` imports only the recorder package.
+            self._proc = subprocess.Popen(
+                [sys.executable, "-I", "-c", _BOOT, _PACKAGE_ROOT, str(r_data), str(w_stat)],
+                pass_fds=(r_data, w_stat),
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                env=env,
+            )
+        except OSError as exc:
+            for fd in (r_data, w_data, r_stat, w_stat):
+                os.close(fd)
+            raise LogError(f"cannot start the flight recorder's writer process for {self.part_path}: {exc}") from exc
+        os.close(r_data)
+        os.close(w_stat)
+        os.set_blocking(w_data, False)
+        os.set_blocking(r_stat, False)
+        self._data_fd = w_data
+        self._reports = _FrameReader(r_stat)
+        deadline = time.monotonic() + START_TIMEOUT_S
+        first: dict[str, Any] | None = None
+        try:
+            if _write_all(w_data, _frame((_MSG_INIT, self._engine_args)), deadline):
+                while first is None and not self._reports.eof and time.monotonic() < deadline:
+                    got = self._reports.read(min(0.1, max(deadline - time.monotonic(), 0.0)))
+                    first = got[0] if got else None
+        except BrokenPipeError:
+            first = None
+        if first is None or "start_error" in first:
+            self._stop_child(kill=first is None)
+            code = self._proc.returncode
+            self._proc = None  # as the thread writer: a failed start() leaves nothing to close
+            if first is not None:
+                raise LogError(first["start_error"])
+            why = f"({_signal_text(code)})" if code is not None else f"(no answer within {START_TIMEOUT_S:.0f} s)"
+            raise LogError(f"cannot start the flight recorder's writer process for {self.part_path} {why}")
+        self._report = first
+        self._accepting = True
+        self._ship_due_ns = time.monotonic_ns() + SHIP_INTERVAL_NS
+
+    def close(self, timeout_s: float = 60.0) -> Path | None:
+        """Ship the rest, tell the writer process to finish, wait for it (``timeout_s``), reap it; idempotent.
+
+        Returns the finished file's path, the ``.part`` path when the recorder failed and could not finish
+        (the data written so far is kept), or ``None`` if it was never started.
+        """
+        if self._closed:
+            return self._result
+        self._closed = True
+        if self._proc is None:
+            return None
+        deadline = time.monotonic() + timeout_s
+        final: dict[str, Any] | None = None
+        try:
+            if self._accepting:
+                self._ship()
+            self._accepting = False
+            try:
+                sent = True
+                while sent and self._pending:
+                    view, n = self._pending.popleft()
+                    sent = _write_all(self._data_fd, view, deadline)
+                    self._pending_items -= n
+                sent = sent and _write_all(self._data_fd, _frame((_MSG_FINISH, self._dropped)), deadline)
+            except OSError:
+                sent = False  # the writer process is gone; what it wrote is on disk
+            os.close(self._data_fd)  # EOF: the child finishes even if the message did not get through
+            self._data_fd = -1
+            final = self._await_final(deadline)
+        finally:
+            killed = self._stop_child(kill=final is None, wait_s=max(deadline - time.monotonic(), 0.0))
+        if final is not None:
+            self._result = Path(final["result"]) if final.get("result") else None
+        else:
+            if killed:
+                self._note_error(f"writer process for {self.part_path} did not finish within {timeout_s} s (killed)")
+            elif not self._failed:
+                self._note_child_gone()
+            self._result = self.part_path if self.part_path.exists() else None
+        return self._result
+
+    def __enter__(self) -> ProcessFlightRecorder:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ producer side (non-blocking)
+    def _put(self, item: tuple) -> None:
+        if not self._accepting:
+            self._dropped += 1
+            return
+        batch = self._batch
+        batch.append(item)
+        if len(batch) >= SHIP_ITEMS or time.monotonic_ns() >= self._ship_due_ns:
+            self._ship()
+
+    def raw(self, direction: str, frame: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Record one MAVLink frame exactly as on the wire; ``direction`` is ``"rx"`` or ``"tx"``."""
+        topic = RAW_TOPICS.get(direction)
+        if topic is None:
+            raise ConfigError(f"recorder raw direction {direction!r}: expected 'rx' or 'tx'")
+        # bytes() copies: pymavlink hands out bytearrays it may reuse.
+        self._put((_KIND_RAW, topic, bytes(frame), log_time_ns, publish_time_ns))
+
+    def decoded(
+        self,
+        sysid: int,
+        compid: int,
+        msg_name: str,
+        message: dict,
+        seq: int,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Record one decoded MAVLink message on ``/mavlink/<sys>/<comp>/<MSG>`` ({header, message})."""
+        self._put((_KIND_DECODED, (sysid, compid, msg_name, seq), message, log_time_ns, publish_time_ns))
+
+    def record(self, topic: str, payload: dict, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Record a JSON payload on any topic (schema derived from the topic's first payload).
+
+        The payload is pickled at the next shipment (within ~20 ms): do not mutate it after the call.
+        """
+        self._put((_KIND_JSON, topic, payload, log_time_ns, publish_time_ns))
+
+    def _ship(self) -> None:
+        items = self._batch
+        self._batch = []
+        self._ship_due_ns = time.monotonic_ns() + SHIP_INTERVAL_NS
+        if not self._send_pending() or not items:
+            # The pipe is still full (or the writer process is gone): keep at most queue_size items waiting.
+            if items and (not self._accepting or self._pending_items + len(items) > self._queue_size):
+                self._dropped += len(items)
+                return
+            if not items:
+                return
+        try:
+            frame = _frame((_MSG_BATCH, self._dropped, items))
+        except Exception:  # an unpicklable payload is the caller's bug: keep the others
+            frame = self._frame_picklable(items)
+            if frame is None:
+                return
+        n = len(items)
+        self._enqueued += n
+        if not self._pending:
+            try:
+                k = os.write(self._data_fd, frame)
+            except BlockingIOError:
+                k = 0
+            except OSError:
+                self._note_child_gone()
+                return
+            if k == len(frame):
+                return
+            frame = memoryview(frame)[k:]
+        self._pending.append((memoryview(frame), n))
+        self._pending_items += n
+        if self._pending_items > self._high_water:
+            self._high_water = self._pending_items
+
+    def _frame_picklable(self, items: list[tuple]) -> bytes | None:
+        good = []
+        for item in items:
+            try:
+                pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+            except Exception as exc:
+                self._errors += 1
+                if self._error is None:
+                    self._error = f"unserialisable payload on {item[1]}: {type(exc).__name__}: {exc}"
+                continue
+            good.append(item)
+        if not good:
+            return None
+        items[:] = good
+        return _frame((_MSG_BATCH, self._dropped, good))
+
+    def _send_pending(self) -> bool:
+        """Write what the pipe takes of the pending buffer without blocking; True when it is empty."""
+        pending = self._pending
+        while pending:
+            view, n = pending[0]
+            try:
+                k = os.write(self._data_fd, view)
+            except BlockingIOError:
+                return False
+            except OSError:
+                self._note_child_gone()
+                return False
+            if k < len(view):
+                pending[0] = (view[k:], n)
+                return False
+            pending.popleft()
+            self._pending_items -= n
+        return True
+
+    # ------------------------------------------------------------------ writer process
+    def _read_reports(self, timeout_s: float | None = 0.0) -> None:
+        if self._reports is None:
+            return
+        try:
+            got = self._reports.read(timeout_s)
+        except OSError:
+            return
+        for report in got:
+            self._report = report
+
+    def _await_final(self, deadline: float) -> dict[str, Any] | None:
+        while True:
+            if self._report.get("final"):
+                return self._report
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or self._reports is None or self._reports.eof:
+                return None
+            self._read_reports(min(remaining, 0.5))
+
+    def _stop_child(self, kill: bool, wait_s: float = 5.0) -> bool:
+        """Reap the writer process, SIGKILLing it at once when ``kill`` or after ``wait_s``; True if killed."""
+        proc = self._proc
+        if self._data_fd >= 0:
+            os.close(self._data_fd)
+            self._data_fd = -1
+        killed = False
+        if proc is not None and proc.poll() is None:
+            if not kill:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(wait_s)
+            if proc.poll() is None:
+                killed = True
+                proc.kill()
+                # A process stuck in the kernel (a hung disk) dies when the call returns; the OS reaps it then.
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(10)
+        if self._reports is not None:
+            self._read_reports()
+            os.close(self._reports.fd)
+            self._reports = None
+        return killed
+
+    def _note_error(self, text: str) -> None:
+        self._failed = True
+        if self._error is None:
+            self._error = text
+
+    def _note_child_gone(self) -> None:
+        """The writer process died or closed its pipe: say so once, drop from here on, keep flying."""
+        self._accepting = False
+        if self._pending_items:
+            self._dropped += self._pending_items
+            self._enqueued -= self._pending_items
+            self._pending.clear()
+            self._pending_items = 0
+        self._dropped += len(self._batch)
+        self._batch = []
+        proc = self._proc
+        code = proc.poll() if proc is not None else None
+        how = _signal_text(code) if code is not None else "its pipe closed"
+        self._note_error(f"flight recorder writer process for {self.part_path} ended unexpectedly ({how})")
+
+    def stats(self) -> dict[str, Any]:
+        """Counters: enqueued, written, dropped, high_water, queue_depth, bytes, errors, failed, error.
+
+        Ships the local batch and reads the writer process's reports first (see the module docstring).
+        """
+        if self._accepting:
+            if self._batch:
+                self._ship()
+            elif self._pending:
+                self._send_pending()
+            self._read_reports()
+            if self._accepting and self._proc is not None and self._proc.poll() is not None:
+                self._read_reports()
+                if not self._report.get("final"):
+                    self._note_child_gone()
+        r = self._report
+        child_error = r.get("error")
+        return {
+            "enqueued": self._enqueued,
+            "written": r.get("written", 0),
+            "dropped": self._dropped + r.get("dropped_own", 0),
+            "high_water": max(self._high_water, r.get("high_water", 0)),
+            "queue_depth": len(self._batch) + self._pending_items + r.get("queue_depth", 0),
+            "queue_size": self._queue_size,
+            "bytes": r.get("bytes", 0),
+            "errors": self._errors + r.get("errors", 0),
+            "failed": self._failed or bool(r.get("failed", False)),
+            "error": child_error or self._error,
+            "flush_supported": r.get("flush_supported", True),
+        }
+
+
+# ---------------------------------------------------------------------- child side
+def _report(engine: ThreadFlightRecorder, **extra: Any) -> dict[str, Any]:
+    s = engine.stats()
+    s["dropped_own"] = engine._dropped  # the parent adds its own drops itself
+    s.update(extra)
+    return s
+
+
+def _send_report(fd: int, report: dict[str, Any], blocking: bool) -> None:
+    # Reports are < PIPE_BUF, so a non-blocking write is all or nothing: a parent that does not read (it calls
+    # stats() rarely) only makes the child skip reports, never stall.
+    try:
+        if blocking:
+            _write_all(fd, _frame(report), time.monotonic() + 30.0)
+        else:
+            os.write(fd, _frame(report))
+    except OSError:
+        pass  # the parent is gone or not reading; the log itself has /recorder/status
+
+
+def child_main(data_fd: int, status_fd: int) -> int:
+    """The writer process: run the thread engine on what arrives on ``data_fd``; report on ``status_fd``."""
+    os.set_blocking(status_fd, False)
+    reader = _FrameReader(data_fd)
+    init: list[Any] = []
+    while not init and not reader.eof:
+        init = reader.read(None)
+    if not init or init[0][0] != _MSG_INIT:
+        return 1
+    msgs = init[1:]
+    try:
+        engine = ThreadFlightRecorder(**init[0][1], writer="thread")
+        engine.start()
+    except (ConfigError, LogError) as exc:
+        _send_report(status_fd, {"start_error": str(exc)}, blocking=True)
+        return 2
+    engine._batch = CHILD_BATCH
+    _send_report(status_fd, _report(engine, started=True), blocking=True)
+    put = engine._put
+    queue = engine._queue
+    room = engine._queue_size
+    mono = time.monotonic_ns
+    next_report = mono() + REPORT_INTERVAL_NS
+    was_failed = False
+    finished = False
+    while not finished:
+        for msg in msgs:
+            kind = msg[0]
+            if kind == _MSG_BATCH:
+                engine._dropped_upstream = msg[1]
+                items = msg[2]
+                # Back-pressure instead of dropping here: no control loop waits on this process, and a full
+                # queue stops the reading, fills the pipe and makes the parent drop (counted, bounded there).
+                while len(queue) + len(items) > room and not engine._failed and engine._thread.is_alive():
+                    time.sleep(0.002)
+                for item in items:
+                    put(item)
+            elif kind == _MSG_FINISH:
+                engine._dropped_upstream = msg[1]
+                finished = True
+        if finished or reader.eof:
+            break
+        now = mono()
+        failed = engine.stats()["failed"]
+        if now >= next_report or failed != was_failed:
+            _send_report(status_fd, _report(engine), blocking=False)
+            next_report = now + REPORT_INTERVAL_NS
+            was_failed = failed
+        msgs = reader.read(REPORT_INTERVAL_NS / 1e9 / 2)
+    result = engine.close()
+    _send_report(status_fd, _report(engine, final=True, result=str(result) if result else None, eof=not finished), True)
+    return 0
