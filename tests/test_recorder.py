@@ -366,12 +366,17 @@ def test_sigterm_close_gives_a_finished_indexed_file(tmp_path: Path, writer: str
     assert final["final"] is True and final["dropped"] == 0
 
 
-def test_process_writer_ignores_sigint_and_sigterm(tmp_path: Path) -> None:
+def test_process_writer_ignores_sigint_and_sigterm_and_yields_the_cpu(tmp_path: Path) -> None:
     """Ctrl-C and systemd's stop reach the whole process group; the parent decides when the log ends."""
     rec = FlightRecorder(tmp_path / "s.mcap")
     rec.start()
     try:
         pid = rec._proc.pid
+        # And it yields the CPU to the control loop: SCHED_BATCH (never preempts on wake-up), nice 10.
+        assert os.sched_getscheduler(pid) == os.SCHED_BATCH
+        assert os.getpriority(os.PRIO_PROCESS, pid) == os.getpriority(os.PRIO_PROCESS, 0) + 10 or (
+            os.getpriority(os.PRIO_PROCESS, pid) == 19
+        )
         rec.record("/ctrl/loop", {"i": 0}, T0)
         os.kill(pid, signal.SIGINT)
         os.kill(pid, signal.SIGTERM)

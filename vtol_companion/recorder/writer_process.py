@@ -67,6 +67,7 @@ SHIP_INTERVAL_NS = 20_000_000  # ... or this long after the previous shipment (b
 REPORT_INTERVAL_NS = 100_000_000  # child -> parent stats
 PIPE_SIZE = 1 << 20  # F_SETPIPE_SZ request (Linux; the default 64 KiB is ~80 ms of a 500 Hz flight)
 CHILD_BATCH = 256  # the engine's items per burst inside the writer process (no control loop shares its GIL)
+WRITER_NICE = 10  # the writer process's nice increment (see _lower_priority)
 START_TIMEOUT_S = 60.0  # interpreter + mcap + numpy import on a loaded 2-core machine takes ~0.2-1 s
 
 _MSG_INIT = 0
@@ -552,9 +553,25 @@ def _send_report(fd: int, report: dict[str, Any], blocking: bool) -> None:
         pass  # the parent is gone or not reading; the log itself has /recorder/status
 
 
+def _lower_priority() -> None:
+    """Keep the writer process from taking the CPU from the control loop.
+
+    SCHED_BATCH: a waking batch task never preempts the running one. Without it, each shipment's pipe write
+    woke this process, which preempted the loop thread on its own CPU (measured: the loop's os.write p90
+    188 us, p99 368 us; with SCHED_BATCH 14 / 55 us; with nice 10 as well 12 / 38 us). nice 10: the loop
+    (and the plant in SITL) win when the CPUs are contended; the writer needs ~7 % of a core at 500 Hz and
+    its queue holds ``queue_size`` items (65536: ~12 s of a 500 Hz flight) before anything is dropped.
+    """
+    with contextlib.suppress(AttributeError, OSError):  # not Linux, or a sandbox that refuses
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    with contextlib.suppress(AttributeError, OSError):
+        os.nice(WRITER_NICE)
+
+
 def child_main(data_fd: int, status_fd: int) -> int:
     """The writer process: run the thread engine on what arrives on ``data_fd``; report on ``status_fd``."""
     os.set_blocking(status_fd, False)
+    _lower_priority()
     reader = _FrameReader(data_fd)
     init: list[Any] = []
     while not init and not reader.eof:
