@@ -9,7 +9,8 @@ Tick k is due at ``t_start + k * period`` on the monotonic clock, so timing erro
 3. sends exactly one motor command in the configured output profile,
 4. does the link housekeeping that is due (heartbeat, TIMESYNC, retries, rate re-requests),
 5. hands every rx/tx frame, decoded message, controller topic and its own timing to the recorder
-   (non-blocking; the recorder's writer thread does the disk work).
+   (non-blocking; the recorder's writer process -- or thread, ``[recorder] writer = "thread"`` -- does the
+   encoding and the disk work).
 
 Before control starts the same loop identifies the vehicle (HEARTBEAT from compid 1), requests the streams,
 waits for the first ATTITUDE and arms; after it, it disarms. ``stop()`` (wired to SIGINT/SIGTERM by the
@@ -237,8 +238,9 @@ class ControlLoop:
     def run(self) -> RunResult:
         ticks: list[TickOutput] = []
         stopped_by = "stop"
-        # The recorder's writer thread runs Python (JSON encoding) under the GIL; with CPython's default 5 ms
-        # switch interval a tick waking from its sleep can wait that long for the GIL. 0.2 ms bounds the wait.
+        # With writer = "thread" the recorder's thread runs Python (JSON encoding) under the GIL; with CPython's
+        # default 5 ms switch interval a tick waking from its sleep can wait that long for the GIL. 0.2 ms bounds
+        # the wait. (The default writer process holds no GIL here; the setting is then harmless.)
         switch_interval_s = sys.getswitchinterval()
         sys.setswitchinterval(min(switch_interval_s, GIL_SWITCH_INTERVAL_S))
         sched = realtime.apply(self.s.timer_slack_ns, self.s.realtime_priority)
