@@ -171,5 +171,22 @@ def test_bench_loop_short_repeated_run(capsys):
     assert r["loop"]["miss_fraction"] == pytest.approx(sum(per_run) / 2)  # the median of two
     assert 0 <= r["machine"]["lost_fraction"] < 1
     assert set(r["target_status"]) == set(bl.TARGETS)
+    # the floor + work baseline burns the loop's median compute per tick (so its rx->tx is at least that)
+    for run_ in r["runs"]:
+        fw = run_["floor_work"]
+        assert fw["work_us"] == pytest.approx(run_["loop"]["compute_p50_us"], abs=0.001)
+        assert fw["rx_to_tx_p50_us"] >= fw["work_us"] > 0
+    assert set(r["ratio_to_floor_work"]) == set(bl.RATIO_KEYS)
     text = bl.format_text(r)
     assert "per run:" in text and "machine: pure spin" in text and "targets (on the medians of 2 runs):" in text
+    assert "floor + work (the loop's median compute" in text
+
+
+def test_floor_work_lengthens_each_tick_by_the_work():
+    """The "floor + work" baseline: every tick's rx->tx includes the burnt CPU time (here 300 us)."""
+    echo, port = bl._echo_server()
+    try:
+        out = bl.floor_loop(500.0, 0.2, 300_000, port, work_ns=300_000)
+    finally:
+        bl._stop(echo, port)
+    assert out["ticks"] > 0 and min(out["rxtx"]) >= 300_000

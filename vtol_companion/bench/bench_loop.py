@@ -273,22 +273,25 @@ def _machine_figures(parts: list[dict[str, Any]], period_ns: int) -> dict[str, A
 
 
 def floor_loop(
-    rate_hz: float, duration_s: float, spin_margin_ns: int, port: int, timer_slack_ns: int = 0
+    rate_hz: float, duration_s: float, spin_margin_ns: int, port: int, timer_slack_ns: int = 0, work_ns: int = 0
 ) -> dict[str, Any]:
-    """The bare loop: wait (sleep + spin), read one datagram (non-blocking), send one.
+    """The bare loop: wait (sleep + spin), read one datagram (non-blocking), [work], send one.
 
     ``timer_slack_ns`` is applied to the thread while it runs, as the control loop does with its config's
-    ``loop.timer_slack_ns`` (0 leaves it alone): the same wait strategy needs the same sleep overshoot."""
+    ``loop.timer_slack_ns`` (0 leaves it alone): the same wait strategy needs the same sleep overshoot.
+    ``work_ns`` > 0 burns that much thread CPU time between the read and the send: the "floor + work" baseline,
+    a loop that does nothing but take as long per tick as the control loop's median compute. Thread CPU time,
+    not wall time, so a stall in the middle lengthens the tick exactly as it lengthens the real loop's."""
     from vtol_companion.runtime import realtime
 
     sched = realtime.apply(timer_slack_ns, 0)
     try:
-        return _floor_loop(rate_hz, duration_s, spin_margin_ns, port)
+        return _floor_loop(rate_hz, duration_s, spin_margin_ns, port, work_ns)
     finally:
         realtime.restore(sched)
 
 
-def _floor_loop(rate_hz: float, duration_s: float, spin_margin_ns: int, port: int) -> dict[str, Any]:
+def _floor_loop(rate_hz: float, duration_s: float, spin_margin_ns: int, port: int, work_ns: int = 0) -> dict[str, Any]:
     period = round(1e9 / rate_hz)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
@@ -323,6 +326,10 @@ def _floor_loop(rate_hz: float, duration_s: float, spin_margin_ns: int, port: in
                     got = True
                 except BlockingIOError:
                     break
+            if work_ns > 0:
+                work_end = time.thread_time_ns() + work_ns
+                while time.thread_time_ns() < work_end:
+                    pass
             sock.sendto(payload, dest)
             sent = time.monotonic_ns()
             if got:
@@ -566,8 +573,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             with tempfile.TemporaryDirectory() as tmp:
                 loop = control_loop(rate, dur, args.loop_controller, Path(tmp))
             floor_b = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns)
+            # the loop's own median compute as busy work: how much of the loop's excess over the bare floor is
+            # just the length of its tick on this machine (stalls catch a longer tick more often)
+            work_ns = round(loop["compute_p50_us"] * 1e3) if _is_number(loop["compute_p50_us"]) else 0
+            floor_w = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, work_ns=work_ns)
             machine_b = machine_stalls(stall / 2) if stall > 0 else None
             floor = _floor_figures([floor_a, floor_b])
+            floor_work = {**_floor_figures([floor_w]), "work_us": work_ns / 1e3}
             halves = [m for m in (machine_a, machine_b) if m is not None]
             runs.append(
                 {
@@ -579,6 +591,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     "floor": floor,
                     "loop": loop,
                     "ratio_to_floor": _ratios(floor, loop),
+                    "floor_work": floor_work,
+                    "ratio_to_floor_work": _ratios(floor_work, loop),
                 }
             )
     finally:
@@ -587,6 +601,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     loop = median_over_runs([r["loop"] for r in runs])
     ratio = median_over_runs([r["ratio_to_floor"] for r in runs])
     machine = median_over_runs([r["machine"] for r in runs]) if stall > 0 else None
+    floor_work = median_over_runs([r["floor_work"] for r in runs])
+    ratio_work = median_over_runs([r["ratio_to_floor_work"] for r in runs])
     return {
         "rate_hz": rate,
         "duration_s": dur,
@@ -596,6 +612,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "floor": floor,
         "loop": loop,
         "ratio_to_floor": ratio,
+        "floor_work": floor_work,
+        "ratio_to_floor_work": ratio_work,
         "targets": dict(TARGETS),
         "floor_spin_margin_us": spin_margin_ns / 1e3,
         "floor_timer_slack_ns": slack_ns,
@@ -698,6 +716,14 @@ def format_text(r: dict[str, Any]) -> str:
                 f"{_f(m and m['stall_miss_bound_min'], '.3f', 100)}, "
                 f"{_f(m and m['hypervisor'] and m['hypervisor']['stall_miss_bound_min'], '.3f', 100)}"
             )
+    fw, rw = r.get("floor_work"), r.get("ratio_to_floor_work")
+    if fw:
+        out.append(
+            f"floor + work (the loop's median compute, {fw['work_us']:.0f} us, burnt per tick): misses "
+            f"{100 * fw['miss_fraction']:.3f} %, jitter p99 {fw['jitter_p99_us']:.0f} us, rx->tx p99 "
+            f"{fw['rx_to_tx_p99_us']:.0f} us; loop / it: misses {rw['miss_fraction']:.2f} x, jitter p99 "
+            f"{rw['jitter_p99_us']:.2f} x"
+        )
     if r.get("machine"):
         out += _machine_text(r["machine"], r)
     ts = r.get("target_status")
