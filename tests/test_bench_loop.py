@@ -64,8 +64,17 @@ def test_proc_readers(tmp_path):
     stat.write_text("cpu  1 2 3 4 5 6 7 8 0 0\ncpu0 1 2 3 4 5 6 7 8 0 0\n")
     assert bl.read_steal_ns(str(stat)) == 8 * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
     assert bl.read_steal_ns(str(tmp_path / "missing")) is None
-    # the real files exist here (Linux) and parse
-    assert bl.read_schedstat() is not None and bl.read_steal_ns() is not None
+    # where the real files exist (Linux with schedstats) they parse
+    if any(os.path.exists(p) for p in bl._SCHEDSTAT_PATHS):
+        assert bl.read_schedstat() is not None
+    if os.path.exists("/proc/stat"):
+        assert bl.read_steal_ns() is not None
+
+
+def test_process_cpu_of_a_running_process():
+    assert bl.process_cpu_ns(None) is None
+    if os.path.exists(f"/proc/{os.getpid()}/stat"):
+        assert bl.process_cpu_ns(os.getpid()) > 0
 
 
 def test_machine_figures_merge_halves_and_visibility():
@@ -166,7 +175,8 @@ def test_bench_loop_short_repeated_run(capsys):
     for run_ in r["runs"]:
         assert run_["machine"]["wall_s"] == pytest.approx(0.2, abs=0.01)
         assert run_["machine_before"]["wall_s"] == pytest.approx(0.1, abs=0.01)
-        assert run_["machine"]["on_cpu_fraction"] is not None and run_["machine"]["hypervisor"] is not None
+        if os.path.exists("/proc/thread-self/schedstat"):
+            assert run_["machine"]["on_cpu_fraction"] is not None and run_["machine"]["hypervisor"] is not None
     per_run = [run_["loop"]["miss_fraction"] for run_ in r["runs"]]
     assert r["loop"]["miss_fraction"] == pytest.approx(sum(per_run) / 2)  # the median of two
     assert 0 <= r["machine"]["lost_fraction"] < 1

@@ -12,7 +12,7 @@ from vtol_companion.control.faults import FaultInjector
 from vtol_companion.control.lqr import LqrController
 from vtol_companion.control.mpc import FAULTS
 from vtol_companion.control.types import Reference, VehicleState
-from vtol_companion.errors import ConfigError
+from vtol_companion.errors import ConfigError, ControllerError
 
 RATE_HZ = 250.0
 
@@ -120,6 +120,22 @@ def test_an_lqr_exception_cannot_let_anything_out(airframe, model):
     sup.lqr.update = boom  # type: ignore[method-assign]
     cmd = sup.update(_hover_state(airframe), Reference())
     assert cmd.mode == "failsafe" and np.all(np.isfinite(cmd.u_radps2))
+
+
+@pytest.mark.parametrize("broken", ["raises", "nan"])
+def test_a_broken_lqr_fallback_is_refused_before_flight(airframe, model, broken):
+    """The LQR is not evaluated while the MPC flies, so the supervisor checks it once at hover when built."""
+    good = build_controllers(airframe, RATE_HZ, ControllerConfig(), primary="mpc", model=model)
+    lqr = good.lqr
+
+    def control(*_a, **_k):
+        if broken == "raises":
+            raise RuntimeError("bug")
+        return np.full(model.m, np.nan)
+
+    lqr.control = control  # type: ignore[method-assign]
+    with pytest.raises(ControllerError, match="LQR fallback self-test at hover"):
+        type(good)(good.mpc, lqr, good.config)
 
 
 def test_attitude_targets_become_clamped_rate_references(airframe, model):

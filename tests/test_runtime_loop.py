@@ -246,3 +246,25 @@ def test_a_raising_core_gets_the_hover_command_then_ends_the_run(f450, model):
     assert veh.motor_cmds[30][1] == pytest.approx([c_hover] * 4, abs=1e-6)  # never left uncommanded
     assert sum("control core raised ZeroDivisionError: boom" in e for e in events) == 1
     assert veh.commands[-1] == (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+
+
+def test_a_failing_send_still_records_the_frames_of_its_tick(f450, model):
+    """Recording waits until the command is out; when the send itself raises, the tick's rx frames must still
+    reach the log (they are the ones that explain the failure)."""
+    clock = FakeClock()
+    veh = FakeVehicle(clock)
+    rec = ListRecorder()
+    loop = make_loop(f450, model, clock, veh, duration_s=1.0, recorder=rec)
+
+    def boom(n):
+        if n == 20:
+            raise LinkError("fake: send failed")
+
+    veh.on_motor = boom
+    with pytest.raises(LinkError, match="send failed"):
+        loop.run()
+    assert len(rec.topic("/ctrl/loop")) == 19  # the 20th tick never finished...
+    last_loop = max(i for i, item in enumerate(rec.items) if item[0] == "record" and item[1] == "/ctrl/loop")
+    after = [item for item in rec.items[last_loop + 1 :] if item[0] in ("raw", "decoded")]
+    # ...but its ATTITUDE is in the log, before anything of the disarm that follows (its COMMAND_LONG tx)
+    assert after[0][:2] == ("raw", "rx") and after[1][:2] == ("decoded", "ATTITUDE")

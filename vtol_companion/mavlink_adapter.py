@@ -685,7 +685,7 @@ class FrameEncoder:
     def set_actuator_control_target(self, target: tuple[int, int], wrench_norm: np.ndarray, time_usec: int) -> bytes:
         controls = [0.0] * 8
         controls[:4] = [float(v) for v in wrench_norm]
-        if self.fast_path and len(controls) >= 8:
+        if self.fast_path:
             payload = _SET_ACTUATOR_CONTROL_TARGET.pack(time_usec, *controls[:8], 0, target[0], target[1])
             return self._pack_fast(mavlink2.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET, payload)
         return self._pack(self._mav.set_actuator_control_target_encode(time_usec, 0, target[0], target[1], controls))

@@ -9,8 +9,8 @@ affects both alike; every loop figure is reported with its ratio to the floor's.
 Definitions (the same for both): jitter = wake-up time minus deadline (p99 of its absolute value);
 deadline miss = the tick's datagram/command left after the next deadline, plus ticks skipped after a stall;
 rx->tx latency = from the start of the tick's non-blocking read (which got the newest datagram/ATTITUDE)
-to the send; CPU per tick = CPU time of the loop thread per tick (and of the whole process, recorder
-thread included, for the loop).
+to the send; CPU per tick = CPU time of the loop thread per tick (and, for the loop, of the whole controller
+process, and of the recorder's writer process, which the controller's own rusage does not include).
 
 The machine section (:func:`machine_stalls`, before the first floor half and after the second) shows this
 machine's own stall floor, below which no guest code can go: a pure spin loop on the monotonic clock (no
@@ -380,6 +380,19 @@ def _stop(proc: subprocess.Popen, port: int | None = None) -> None:
         proc.wait(timeout=5)
 
 
+def process_cpu_ns(pid: int | None) -> int | None:
+    """utime + stime of a running process from /proc/PID/stat (ns); None without a pid or /proc."""
+    if pid is None:
+        return None
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()  # after "pid (comm)": state is field 3 of stat(5)
+    except OSError:
+        return None
+    ticks = int(fields[11]) + int(fields[12])  # fields 14 (utime) and 15 (stime) of stat(5)
+    return ticks * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
+
+
 def control_loop(rate_hz: float, duration_s: float, controller: str, log_dir: Path) -> dict[str, Any]:
     from vtol_companion.runtime.config import load_config
     from vtol_companion.runtime.demo import sitl_argv, sitl_subprocess
@@ -395,17 +408,23 @@ def control_loop(rate_hz: float, duration_s: float, controller: str, log_dir: Pa
             recorder=replace(base.recorder, path=str(log_dir / "bench-loop.mcap")),
         )
         session = open_session(cfg)
+        recorder = session.recorder
+        writer_pid = getattr(recorder, "writer_pid", None)  # the writer process (None: thread writer)
         try:
             ru0 = resource.getrusage(resource.RUSAGE_SELF)
+            w0 = process_cpu_ns(writer_pid)
             result = session.run()
             ru1 = resource.getrusage(resource.RUSAGE_SELF)
-            rec_stats = session.recorder.stats() if session.recorder is not None else {}
+            w1 = process_cpu_ns(writer_pid)
         finally:
             session.close()
+        # after close: the final figures (a writer process reports its last counts when it finishes)
+        rec_stats = recorder.stats() if recorder is not None else {}
     st = result.stats
     s = st.summary()
     ticks = st.ticks + st.skipped_ticks
     proc_cpu_s = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)
+    writer_cpu_ns = (w1 - w0) if w0 is not None and w1 is not None else None
     return {
         "ticks": ticks,
         "motor_commands": st.motor_commands,
@@ -420,6 +439,9 @@ def control_loop(rate_hz: float, duration_s: float, controller: str, log_dir: Pa
         "compute_p99_us": s["compute_p99_us"],
         "cpu_per_tick_us": float(np.mean(st.cpu_ns)) / 1e3 if st.cpu_ns else float("nan"),
         "process_cpu_per_tick_us": proc_cpu_s * 1e6 / max(st.ticks, 1),
+        # the recorder's writer process, which RUSAGE_SELF does not see (None with writer = "thread": its thread
+        # is in process_cpu_per_tick_us)
+        "recorder_process_cpu_per_tick_us": None if writer_cpu_ns is None else writer_cpu_ns / 1e3 / max(st.ticks, 1),
         "recorder_queue_high_water": rec_stats.get("high_water", -1),
         "recorder_dropped": rec_stats.get("dropped", -1),
         "modes": s["modes"],
@@ -688,6 +710,7 @@ def format_text(r: dict[str, Any]) -> str:
             "cpu_per_tick_us",
         ),
         ("CPU per tick us (process)", "-", f"{lp['process_cpu_per_tick_us']:.1f}", ""),
+        ("CPU per tick us (writer process)", "-", _f(lp.get("recorder_process_cpu_per_tick_us"), ".1f"), ""),
         ("recorder queue high-water", "-", f"{lp['recorder_queue_high_water']}", ""),
         ("recorder drops", "-", f"{lp['recorder_dropped']}", ""),
         ("telemetry age p99 us", "-", f"{lp['telemetry_age_p99_us']:.1f}", ""),

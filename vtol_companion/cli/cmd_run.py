@@ -83,11 +83,13 @@ def run(args: argparse.Namespace) -> int:
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         old[sig] = signal.signal(sig, on_signal)
+    recorder = session.recorder
     try:
         result = session.run()
     finally:
-        rec_stats = session.recorder.stats() if session.recorder is not None else None
         final = session.close()
+        # after close: a writer process reports its final counts when it has finished the log
+        rec_stats = recorder.stats() if recorder is not None else None
         for sig, handler in old.items():
             signal.signal(sig, handler)
     print(format_summary(result, final))

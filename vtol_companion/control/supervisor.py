@@ -25,6 +25,7 @@ from vtol_companion.control.faults import FaultInjector
 from vtol_companion.control.lqr import LqrController
 from vtol_companion.control.mpc import MpcController
 from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState
+from vtol_companion.errors import ControllerError
 
 
 def _wrap_pi(a: float) -> float:
@@ -55,6 +56,19 @@ class Supervisor:
         self.counters: Counter[str] = Counter()
         self.last_exception: str = ""
         self.reset()
+        self._check_fallback()
+
+    def _check_fallback(self) -> None:
+        """Evaluate the LQR once at hover: while the MPC flies the LQR is not evaluated, so a broken fallback
+        must be found here, before flight, not at the MPC's first failure. (``control`` has no side effects.)"""
+        x0 = np.zeros(self.model.n)
+        r0 = self.model.reference_vector(0.0, 0.0, 0.0, 1.0)
+        try:
+            u_s = np.asarray(self.lqr.control(x0, r0), dtype=float)
+        except Exception as exc:
+            raise ControllerError(f"LQR fallback self-test at hover raised {type(exc).__name__}: {exc}") from exc
+        if u_s.shape != (self.model.m,) or not np.isfinite(u_s).all():
+            raise ControllerError(f"LQR fallback self-test at hover gave {u_s!r}, not {self.model.m} finite inputs")
 
     @property
     def primary(self) -> str:

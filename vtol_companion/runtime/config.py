@@ -116,8 +116,8 @@ class LoopSection:
     rate_hz: float = 250.0  # control rate; ATTITUDE is requested at this rate
     spin_margin_s: float = 0.0003  # sleep until this long before each deadline, then spin (sleep overshoot)
     max_late_ticks: int = 2  # when the loop falls this many periods behind, skip to the next deadline
-    timer_slack_ns: int = 1  # the loop thread's Linux timer slack while flying (default 50 us); 0: leave it
-    realtime_priority: int = 0  # SCHED_FIFO priority of the loop thread while flying (1-99); 0: normal
+    timer_slack_ns: int = 1  # the loop thread's Linux timer slack during run() (default 50 us); 0: leave it
+    realtime_priority: int = 0  # SCHED_FIFO priority of the loop thread during run() (1-99); 0: normal
 
     def __post_init__(self) -> None:
         _require(10.0 <= self.rate_hz <= 2000.0, "loop", "rate_hz", self.rate_hz, "must be in [10, 2000]")

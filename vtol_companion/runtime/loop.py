@@ -88,7 +88,7 @@ class LoopSettings:
     spin_margin_ns: int = 300_000
     max_late_ticks: int = 2
     timer_slack_ns: int = 0  # 0: leave the thread's timer slack alone (runtime/realtime.py)
-    realtime_priority: int = 0  # 0: normal scheduling; 1-99: SCHED_FIFO while controlling
+    realtime_priority: int = 0  # 0: normal scheduling; 1-99: SCHED_FIFO for the whole run()
     duration_ns: int = 0  # 0: until stop()
     arm: bool = True
     connect_timeout_ns: int = 10_000_000_000
@@ -243,10 +243,12 @@ class ControlLoop:
         # the wait. (The default writer process holds no GIL here; the setting is then harmless.)
         switch_interval_s = sys.getswitchinterval()
         sys.setswitchinterval(min(switch_interval_s, GIL_SWITCH_INTERVAL_S))
-        sched = realtime.apply(self.s.timer_slack_ns, self.s.realtime_priority)
-        for note in sched.notes:
-            self.on_event(note)
+        sched = realtime.NOTHING_APPLIED
         try:
+            # for the whole run (connect, arm, fly, disarm): the same thread timing in every phase
+            sched = realtime.apply(self.s.timer_slack_ns, self.s.realtime_priority)
+            for note in sched.notes:
+                self.on_event(note)
             if not self._prepare():
                 return RunResult(self.stats, self._stop_reason or "stop", self._outcomes, ticks)
             stopped_by = self._control(ticks)
@@ -436,38 +438,45 @@ class ControlLoop:
             self.rx_frames_total += len(batch)
             tick_log_ns = self.log_ns(deadline)
             try:
-                out = self.core.tick(tick_log_ns, [rx.frame for rx in batch])
-                self._core_error_since = None
-            except Exception as exc:  # a bug in the core must not leave the vehicle without commands
-                out = self.core.fault_tick(tick_log_ns, f"{type(exc).__name__}: {exc}")
-                st.core_errors += 1
-                if self._core_error_since is None:
-                    self._core_error_since = deadline
-                    self.on_event(f"error: control core raised {type(exc).__name__}: {exc}; level hover command")
-                elif deadline - self._core_error_since > self.s.core_error_hold_ns:
-                    self.stop("core_error")
-            armed = self.adapter.vehicle_heartbeat.armed if self.adapter.vehicle_heartbeat else True
-            self.adapter.send_motor_command(out.motor_cmd_norm, tick_log_ns, armed=armed or not self.s.arm)
-            sent = clock.monotonic_ns()
-            sent_unix = clock.unix_ns()
-            st.motor_commands += 1
-            # rx->tx: from the start of this tick's drain (which read the newest ATTITUDE) to the command leaving;
-            # telemetry age: from the kernel's receive stamp of that frame (UDP only) to the command leaving.
-            newest_att = None
-            for rx in reversed(frames):
-                if isinstance(rx.frame.telemetry, Attitude):
-                    newest_att = rx
-                    break
-            rx_to_tx = None
-            if newest_att is not None:
-                rx_to_tx = sent - wake
-                if newest_att.kernel_rx_unix_ns is not None:
-                    st.telemetry_age_ns.append(sent_unix - newest_att.kernel_rx_unix_ns)
-            if out.request_disarm:
-                self.on_event(f"failsafe: {out.reason}; requesting disarm")
-                self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, [0.0], self.log_ns(sent))
-            if out.mode_changed:
-                self.on_event(f"mode {out.mode}: {out.reason}")
+                try:
+                    out = self.core.tick(tick_log_ns, [rx.frame for rx in batch])
+                    self._core_error_since = None
+                except Exception as exc:  # a bug in the core must not leave the vehicle without commands
+                    out = self.core.fault_tick(tick_log_ns, f"{type(exc).__name__}: {exc}")
+                    st.core_errors += 1
+                    if self._core_error_since is None:
+                        self._core_error_since = deadline
+                        self.on_event(f"error: control core raised {type(exc).__name__}: {exc}; level hover command")
+                    elif deadline - self._core_error_since > self.s.core_error_hold_ns:
+                        self.stop("core_error")
+                armed = self.adapter.vehicle_heartbeat.armed if self.adapter.vehicle_heartbeat else True
+                self.adapter.send_motor_command(out.motor_cmd_norm, tick_log_ns, armed=armed or not self.s.arm)
+                sent = clock.monotonic_ns()
+                sent_unix = clock.unix_ns()
+                st.motor_commands += 1
+                # rx->tx: from the start of this tick's drain (which read the newest ATTITUDE) to the command leaving;
+                # telemetry age: from the kernel's receive stamp of that frame (UDP only) to the command leaving.
+                newest_att = None
+                for rx in reversed(frames):
+                    if isinstance(rx.frame.telemetry, Attitude):
+                        newest_att = rx
+                        break
+                rx_to_tx = None
+                if newest_att is not None:
+                    rx_to_tx = sent - wake
+                    if newest_att.kernel_rx_unix_ns is not None:
+                        st.telemetry_age_ns.append(sent_unix - newest_att.kernel_rx_unix_ns)
+                if out.request_disarm:
+                    self.on_event(f"failsafe: {out.reason}; requesting disarm")
+                    self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, [0.0], self.log_ns(sent))
+                if out.mode_changed:
+                    self.on_event(f"mode {out.mode}: {out.reason}")
+            except BaseException:
+                # The frames that led up to a failure (a send error, a raising callback) are the ones the log
+                # must keep: record them before the exception leaves the loop.
+                if rec is not None:
+                    self._record_rx(frames, drain_tx + self.adapter.take_tx(), wake_log_ns)
+                raise
             log_now = self.log_ns(sent)
             if rec is not None:
                 self._record_rx(frames, drain_tx, wake_log_ns)

@@ -60,6 +60,9 @@ class SchedulingState:
     notes: tuple[str, ...]
 
 
+NOTHING_APPLIED = SchedulingState(None, None, 0, ())
+
+
 def apply(timer_slack_ns: int, fifo_priority: int) -> SchedulingState:
     """Apply the loop's scheduling settings to the calling thread (0 leaves a setting alone)."""
     notes: list[str] = []
