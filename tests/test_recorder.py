@@ -628,3 +628,108 @@ def test_unserialisable_payload_is_counted_not_fatal(tmp_path: Path, writer: str
     assert s["errors"] == (1 if writer == "thread" else 2) and not s["failed"] and "unserialisable" in s["error"]
     oks = [{"ok": 1}, {"ok": 2}] + ([{"ok": 3}] if writer == "process" else [])
     assert [p for *_x, p in open_log(out).messages("/ctrl/state")] == oks
+
+
+class _OnlyInTheTests:
+    """A class the writer process cannot import: its module (this test file) is not on the child's -I path."""
+
+    def __init__(self, x: int) -> None:
+        self.x = x
+
+
+@pytest.mark.parametrize("where", ["test_module", "__main__"])
+def test_a_payload_the_writer_process_cannot_rebuild_costs_one_item_not_the_log(
+    tmp_path: Path, where: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A class from the caller's __main__ or from a module only on the caller's sys.path pickles in the
+    controller but cannot be unpickled in the writer process. It must cost that one item (one counted error, as
+    with the thread writer), not the writer process and with it the whole log."""
+    if where == "__main__":
+        cls = type("Foo", (), {"__module__": "__main__"})
+        monkeypatch.setattr(sys.modules["__main__"], "Foo", cls, raising=False)
+        bad = cls()
+    else:
+        bad = _OnlyInTheTests(1)
+    rec = FlightRecorder(tmp_path / "m.mcap")
+    rec.start()
+    rec.record("/x", {"i": 0}, T0)
+    rec.record("/x", {"i": 1, "foo": bad}, T0 + 1)
+    rec.record("/x", {"i": 2}, T0 + 2)
+    for i in range(3, 10):
+        rec.record("/x", {"i": i}, T0 + i)
+    out = rec.close(timeout_s=20)
+    s = rec.stats()
+    assert out == tmp_path / "m.mcap", s
+    assert s["errors"] == 1 and not s["failed"] and s["written"] == 9, s
+    assert "writer process" in s["error"] and ("Foo" in s["error"] or "_OnlyInTheTests" in s["error"])
+    assert [p["i"] for *_x, p in open_log(out).messages("/x")] == [0, 2, 3, 4, 5, 6, 7, 8, 9]
+
+
+def test_an_undecodable_frame_is_skipped_counted_and_the_framing_stays_in_sync(tmp_path: Path) -> None:
+    """Whatever makes one frame fail to unpickle in the writer process (here: garbage after a valid length
+    prefix), the writer process skips that frame, counts it, and goes on with the next ones."""
+    import struct
+
+    rec = FlightRecorder(tmp_path / "g.mcap")
+    rec.start()
+    rec.record("/x", {"i": 0}, T0)
+    rec.stats()  # ships: the pipe is empty of partial frames, so the raw frame below starts on a boundary
+    assert not rec._pending
+    garbage = b"\x80\x05not a pickle at all"
+    os.write(rec._data_fd, struct.pack("<I", len(garbage)) + garbage)
+    rec.record("/x", {"i": 1}, T0 + 1)
+    out = rec.close(timeout_s=20)
+    s = rec.stats()
+    assert out == tmp_path / "g.mcap", s
+    assert s["undecodable_batches"] == 1 and s["errors"] == 1 and not s["failed"] and s["written"] == 2, s
+    assert "undecodable" in s["error"]
+    log = open_log(out)
+    assert [p["i"] for *_x, p in log.messages("/x")] == [0, 1]
+    final = [p for *_x, p in log.messages(STATUS_TOPIC)][-1]
+    assert final["undecodable_batches"] == 1 and final["errors"] == 1
+
+
+def test_any_exception_in_the_writer_process_still_finishes_and_renames_the_log(tmp_path: Path) -> None:
+    """A well-formed frame the writer process does not expect (a bug on either side) raises in its main loop:
+    the log written so far is still finished, indexed and renamed, and the parent hears why."""
+    from vtol_companion.recorder.writer_process import _frame
+
+    rec = FlightRecorder(tmp_path / "e.mcap")
+    rec.start()
+    rec.record("/x", {"i": 0}, T0)
+    rec.stats()
+    assert not rec._pending
+    os.write(rec._data_fd, _frame(42))  # not a (kind, ...) tuple: TypeError in child_main
+    deadline = time.monotonic() + 20
+    while rec._proc.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    rec.record("/x", {"i": 1}, T0 + 1)  # the caller flies on
+    s = rec.stats()
+    assert s["failed"] and "TypeError" in s["error"], s
+    out = rec.close(timeout_s=20)
+    assert out == tmp_path / "e.mcap"
+    log = open_log(out)
+    assert not log.truncated
+    assert [p["i"] for *_x, p in log.messages("/x")] == [0]
+    final = [p for *_x, p in log.messages(STATUS_TOPIC)][-1]
+    assert final["final"] is True and "TypeError" in final["error"]
+
+
+def test_a_queue_smaller_than_one_shipment_still_writes_everything(tmp_path: Path) -> None:
+    """queue_size below SHIP_ITEMS (64): the writer process puts a batch's items as they fit instead of
+    waiting for room for the whole batch (which never comes)."""
+    rec = FlightRecorder(tmp_path / "q.mcap", queue_size=10)
+    rec.start()
+    for i in range(100):
+        rec.record("/x", {"i": i}, T0 + i)
+    t = time.monotonic()
+    out = rec.close(timeout_s=10)
+    took_s = time.monotonic() - t
+    s = rec.stats()
+    assert out == tmp_path / "q.mcap" and not s["failed"], s
+    assert took_s < 8, took_s
+    # 100 small items fit the pipe, so the parent drops nothing and the writer process, waiting for room item by
+    # item, drops nothing either.
+    assert s["enqueued"] == s["written"] == 100 and s["dropped"] == 0, s
+    assert [p["i"] for *_x, p in open_log(out).messages("/x")] == list(range(100))

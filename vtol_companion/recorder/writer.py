@@ -229,6 +229,10 @@ class ThreadFlightRecorder(FlightRecorder):
         self._enqueued = 0
         self._dropped = 0
         self._dropped_upstream = 0  # inside the writer process: what the producer side dropped (its pipe)
+        # Inside the writer process, set by its main thread: batches that did not unpickle (their items are
+        # lost; counted in errors too) and the text of the first such error or of a crash of that process.
+        self._undecodable_batches = 0
+        self._upstream_error: str | None = None
         self._high_water = 0
         self._batch = _BATCH  # items per burst; the writer process raises it (no control loop shares its GIL)
         # Written by the writer thread only.
@@ -374,7 +378,8 @@ class ThreadFlightRecorder(FlightRecorder):
         self._put((_KIND_JSON, topic, payload, log_time_ns, publish_time_ns))
 
     def stats(self) -> dict[str, Any]:
-        """Counters: enqueued, written, dropped, high_water, queue_depth, bytes, errors, failed, error."""
+        """Counters: enqueued, written, dropped, high_water, queue_depth, bytes, errors, undecodable_batches
+        (process writer only: shipments the writer process could not unpickle), failed, error."""
         enqueued, dropped, high_water = self._enqueued, self._dropped + self._dropped_upstream, self._high_water
         return {
             "enqueued": enqueued,
@@ -384,9 +389,10 @@ class ThreadFlightRecorder(FlightRecorder):
             "queue_depth": len(self._queue),
             "queue_size": self._queue_size,
             "bytes": self._bytes,
-            "errors": self._errors,
+            "errors": self._errors + self._undecodable_batches,
+            "undecodable_batches": self._undecodable_batches,
             "failed": self._failed,
-            "error": self._error,
+            "error": self._error or self._upstream_error,
             "flush_supported": self._flush_supported,
         }
 
@@ -497,6 +503,7 @@ class ThreadFlightRecorder(FlightRecorder):
             "queue_depth": s["queue_depth"],
             "bytes": s["bytes"],
             "errors": s["errors"],
+            "undecodable_batches": s["undecodable_batches"],
             "error": s["error"] or "",
             "final": final,
         }

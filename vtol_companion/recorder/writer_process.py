@@ -38,6 +38,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import fcntl
+import io
 import os
 import pickle
 import select
@@ -46,6 +47,7 @@ import struct
 import subprocess
 import sys
 import time
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -65,10 +67,13 @@ from vtol_companion.recorder.writer import (
 SHIP_ITEMS = 64  # items per shipment: one pickle + one write amortised over ~6-8 ticks' records at 500 Hz
 SHIP_INTERVAL_NS = 20_000_000  # ... or this long after the previous shipment (bounds the child's lag)
 REPORT_INTERVAL_NS = 100_000_000  # child -> parent stats
-PIPE_SIZE = 1 << 20  # F_SETPIPE_SZ request (Linux; the default 64 KiB is ~80 ms of a 500 Hz flight)
+PIPE_SIZE_BYTES = 1 << 20  # F_SETPIPE_SZ request (Linux; the default 64 KiB is ~80 ms of a 500 Hz flight)
 CHILD_BATCH = 256  # the engine's items per burst inside the writer process (no control loop shares its GIL)
+_FINAL_REPORT_TIMEOUT_NS = 30_000_000_000  # the child's blocking report writes (start, final)
 WRITER_NICE = 10  # the writer process's nice increment (see _lower_priority)
-START_TIMEOUT_S = 60.0  # interpreter + mcap + numpy import on a loaded 2-core machine takes ~0.2-1 s
+START_TIMEOUT_NS = 60_000_000_000  # interpreter + mcap + numpy import on a loaded 2-core machine: ~0.2-1 s
+_POLL_SLICE_NS = 100_000_000  # longest single wait in the parent's bounded waits (start, close)
+_KILL_WAIT_S = 10.0  # after SIGKILL: a process stuck in the kernel dies when its call returns
 
 _MSG_INIT = 0
 _MSG_BATCH = 1
@@ -76,13 +81,15 @@ _MSG_FINISH = 2
 _HEADER = struct.Struct("<I")  # frame = little-endian u32 payload length + pickle
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
 
-# The child's bootstrap. SIGINT/SIGTERM are ignored before anything is imported. -I (isolated): no cwd, no
-# PYTHONPATH or user site on sys.path; the package root is put there explicitly, so the child imports the
-# same vtol_companion as the parent and nothing else of the parent's (its __main__ is never re-run).
+# The child's bootstrap. SIGINT/SIGTERM/SIGHUP are ignored before anything is imported (SIGHUP: a dropped SSH
+# session hits the foreground process group; the writer process can still finish the log then). -I (isolated):
+# no cwd, no PYTHONPATH or user site on sys.path; the package root is put there explicitly, so the child imports
+# the same vtol_companion as the parent and nothing else of the parent's (its __main__ is never re-run).
 _BOOT = (
     "import signal, sys\n"
     "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
     "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+    "signal.signal(signal.SIGHUP, signal.SIG_IGN)\n"
     "sys.path.insert(0, sys.argv[1])\n"
     "from vtol_companion.recorder.writer_process import child_main\n"
     "sys.exit(child_main(int(sys.argv[2]), int(sys.argv[3])))\n"
@@ -95,19 +102,91 @@ def _frame(obj: object) -> bytes:
     return _HEADER.pack(len(payload)) + payload
 
 
+# Modules whose objects the writer process can rebuild without importing anything of the caller's (it imports
+# the recorder, mcap and numpy only, under -I).
+_SAFE_MODULES = frozenset({"builtins", "numpy", "collections", "copyreg", "_codecs"})
+_BUILTIN_BASES = (str, int, float, dict, list, tuple)
+_SAFE_TYPES: set[type] = set()  # types from _SAFE_MODULES seen so far (not builtins: their callables vary)
+
+
+class _ScreeningPickler(pickle.Pickler):
+    """Pickles a batch only if the writer process can unpickle it: builtins, numpy, collections.
+
+    Why: a class from the caller's ``__main__`` (a script, a bench) or from a module only on the caller's
+    ``sys.path`` pickles here and fails to unpickle in the writer process; a class from the control stack
+    would make the writer process import it (sympy, OSQP) mid-flight. Such a payload could not be JSON-encoded
+    either (the thread writer counts it as one error), except subclasses of str/int/float/dict/list/tuple
+    (a str Enum, a namedtuple), which JSON writes as their base type: they are sent as that base type. The
+    rest raises here, so :meth:`ProcessFlightRecorder._frame_picklable` drops that item alone and counts it.
+    ``reducer_override`` is not called for exact builtins (the bulk of a payload), so the cost is one Python
+    call per numpy array or scalar.
+    """
+
+    def reducer_override(self, obj: Any) -> Any:
+        cls = type(obj)
+        if cls in _SAFE_TYPES:  # numpy arrays and scalars, after the first: one set lookup
+            return NotImplemented
+        if cls.__module__ == "builtins":
+            if callable(obj):  # a class or function pickled by reference: its own module must be importable
+                module = getattr(obj, "__module__", None)
+                if module is not None and module.partition(".")[0] not in _SAFE_MODULES:
+                    raise pickle.PicklingError(
+                        f"{module}.{getattr(obj, '__qualname__', obj)!s} is not sent to the writer process "
+                        "(it imports only the recorder, numpy and mcap)"
+                    )
+            return NotImplemented
+        if cls.__module__.partition(".")[0] in _SAFE_MODULES:
+            _SAFE_TYPES.add(cls)
+            return NotImplemented
+        for base in _BUILTIN_BASES:
+            if isinstance(obj, base):
+                return base, (base(obj) if base in (dict, list, tuple) else _exact(base, obj),)
+        raise pickle.PicklingError(
+            f"{cls.__module__}.{cls.__qualname__} objects are not sent to the writer process "
+            "(it imports only the recorder, numpy and mcap; record plain values)"
+        )
+
+
+def _exact(base: type, obj: Any) -> Any:
+    # The base type's own conversion, not the subclass's __str__/__int__ (an Enum's str() is "Mode.X").
+    if base is str:
+        return str.__str__(obj)
+    if base is int:
+        return int.__index__(obj)
+    return float.__float__(obj)
+
+
+def _batch_frame(obj: object) -> bytes:
+    buf = io.BytesIO()
+    buf.write(b"\0\0\0\0")
+    _ScreeningPickler(buf, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
+    view = buf.getbuffer()
+    _HEADER.pack_into(view, 0, len(view) - _HEADER.size)
+    del view
+    return buf.getvalue()
+
+
 class _FrameReader:
-    """Length-prefixed pickles from a pipe (either side); ``read()`` returns what arrived, [] if nothing."""
+    """Length-prefixed pickles from a pipe (either side); ``read()`` returns what arrived, [] if nothing.
+
+    A frame that does not unpickle is skipped (the length prefix keeps the framing in sync) and counted in
+    ``undecodable``, with the first error's text in ``undecodable_error``.
+    """
 
     def __init__(self, fd: int) -> None:
         self.fd = fd
         self.buf = bytearray()
         self.eof = False
+        self.undecodable = 0
+        self.undecodable_error: str | None = None
+        self._poll = select.poll()  # poll, not select: no FD_SETSIZE (1024) limit on the fd number
+        self._poll.register(fd, select.POLLIN)
 
-    def read(self, timeout_s: float | None) -> list[Any]:
+    def read(self, timeout_ns: int | None) -> list[Any]:
+        """Frames that arrived within ``timeout_ns`` (None: wait for data or EOF)."""
         if self.eof:
             return []
-        ready, _w, _x = select.select([self.fd], [], [], timeout_s)
-        if not ready:
+        if not self._poll.poll(None if timeout_ns is None else timeout_ns / 1e6):
             return []
         try:
             data = os.read(self.fd, 1 << 20)
@@ -125,15 +204,21 @@ class _FrameReader:
             end = pos + _HEADER.size + n
             if len(buf) < end:
                 break
-            out.append(pickle.loads(memoryview(buf)[pos + _HEADER.size : end]))
+            try:
+                out.append(pickle.loads(memoryview(buf)[pos + _HEADER.size : end]))
+            except Exception as exc:  # unpickling can raise anything (AttributeError, ImportError, ...)
+                self.undecodable += 1
+                if self.undecodable_error is None:
+                    self.undecodable_error = f"{type(exc).__name__}: {exc}"
             pos = end
         del buf[:pos]
         return out
 
 
-def _write_all(fd: int, data: bytes, deadline: float) -> bool:
+def _write_all(fd: int, data: bytes | memoryview, deadline_ns: int) -> bool:
     """Write everything to a (non-blocking) fd before the monotonic deadline; False on timeout."""
     view = memoryview(data)
+    poller: select.poll | None = None
     while view:
         try:
             k = os.write(fd, view)
@@ -141,10 +226,13 @@ def _write_all(fd: int, data: bytes, deadline: float) -> bool:
             continue
         except BlockingIOError:
             pass
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
+        remaining_ns = deadline_ns - time.monotonic_ns()
+        if remaining_ns <= 0:
             return False
-        select.select([], [fd], [], min(remaining, 0.1))
+        if poller is None:
+            poller = select.poll()
+            poller.register(fd, select.POLLOUT)
+        poller.poll(min(remaining_ns, _POLL_SLICE_NS) / 1e6)
     return True
 
 
@@ -235,7 +323,7 @@ class ProcessFlightRecorder(FlightRecorder):
         r_stat, w_stat = os.pipe()
         try:
             with contextlib.suppress(OSError):  # the default size works, with more partial writes under load
-                fcntl.fcntl(w_data, _F_SETPIPE_SZ, PIPE_SIZE)
+                fcntl.fcntl(w_data, _F_SETPIPE_SZ, PIPE_SIZE_BYTES)
             env = dict(os.environ)
             # numpy comes with the schema code; its BLAS pool is of no use to the writer.
             env.update(OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -261,12 +349,12 @@ class ProcessFlightRecorder(FlightRecorder):
         os.set_blocking(r_stat, False)
         self._data_fd = w_data
         self._reports = _FrameReader(r_stat)
-        deadline = time.monotonic() + START_TIMEOUT_S
+        deadline_ns = time.monotonic_ns() + START_TIMEOUT_NS
         first: dict[str, Any] | None = None
         try:
-            if _write_all(w_data, _frame((_MSG_INIT, self._engine_args)), deadline):
-                while first is None and not self._reports.eof and time.monotonic() < deadline:
-                    got = self._reports.read(min(0.1, max(deadline - time.monotonic(), 0.0)))
+            if _write_all(w_data, _frame((_MSG_INIT, self._engine_args)), deadline_ns):
+                while first is None and not self._reports.eof and time.monotonic_ns() < deadline_ns:
+                    got = self._reports.read(min(_POLL_SLICE_NS, max(deadline_ns - time.monotonic_ns(), 0)))
                     first = got[0] if got else None
         except BrokenPipeError:
             first = None
@@ -276,7 +364,7 @@ class ProcessFlightRecorder(FlightRecorder):
             self._proc = None  # as the thread writer: a failed start() leaves nothing to close
             if first is not None:
                 raise LogError(first["start_error"])
-            why = f"({_signal_text(code)})" if code is not None else f"(no answer within {START_TIMEOUT_S:.0f} s)"
+            why = f"({_signal_text(code)})" if code is not None else f"(no answer within {START_TIMEOUT_NS // 10**9} s)"
             raise LogError(f"cannot start the flight recorder's writer process for {self.part_path} {why}")
         self._report = first
         self._accepting = True
@@ -293,7 +381,7 @@ class ProcessFlightRecorder(FlightRecorder):
         self._closed = True
         if self._proc is None:
             return None
-        deadline = time.monotonic() + timeout_s
+        deadline_ns = time.monotonic_ns() + round(timeout_s * 1e9)
         final: dict[str, Any] | None = None
         try:
             if self._accepting:
@@ -303,16 +391,16 @@ class ProcessFlightRecorder(FlightRecorder):
                 sent = True
                 while sent and self._pending:
                     view, n = self._pending.popleft()
-                    sent = _write_all(self._data_fd, view, deadline)
+                    sent = _write_all(self._data_fd, view, deadline_ns)
                     self._pending_items -= n
-                sent = sent and _write_all(self._data_fd, _frame((_MSG_FINISH, self._dropped)), deadline)
+                sent = sent and _write_all(self._data_fd, _frame((_MSG_FINISH, self._dropped)), deadline_ns)
             except OSError:
                 sent = False  # the writer process is gone; what it wrote is on disk
             os.close(self._data_fd)  # EOF: the child finishes even if the message did not get through
             self._data_fd = -1
-            final = self._await_final(deadline)
+            final = self._await_final(deadline_ns)
         finally:
-            killed = self._stop_child(kill=final is None, wait_s=max(deadline - time.monotonic(), 0.0))
+            killed = self._stop_child(kill=final is None, wait_ns=max(deadline_ns - time.monotonic_ns(), 0))
         if final is not None:
             self._result = Path(final["result"]) if final.get("result") else None
         else:
@@ -380,7 +468,7 @@ class ProcessFlightRecorder(FlightRecorder):
             if not items:
                 return
         try:
-            frame = _frame((_MSG_BATCH, self._dropped, items))
+            frame = _batch_frame((_MSG_BATCH, self._dropped, items))
         except Exception:  # an unpicklable payload is the caller's bug: keep the others
             frame = self._frame_picklable(items)
             if frame is None:
@@ -393,6 +481,9 @@ class ProcessFlightRecorder(FlightRecorder):
             except BlockingIOError:
                 k = 0
             except OSError:
+                # Lost with the writer process: dropped, not enqueued.
+                self._enqueued -= n
+                self._dropped += n
                 self._note_child_gone()
                 return
             if k == len(frame):
@@ -407,7 +498,7 @@ class ProcessFlightRecorder(FlightRecorder):
         good = []
         for item in items:
             try:
-                pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+                _ScreeningPickler(io.BytesIO(), protocol=pickle.HIGHEST_PROTOCOL).dump(item)
             except Exception as exc:
                 self._errors += 1
                 if self._error is None:
@@ -417,7 +508,7 @@ class ProcessFlightRecorder(FlightRecorder):
         if not good:
             return None
         items[:] = good
-        return _frame((_MSG_BATCH, self._dropped, good))
+        return _batch_frame((_MSG_BATCH, self._dropped, good))
 
     def _send_pending(self) -> bool:
         """Write what the pipe takes of the pending buffer without blocking; True when it is empty."""
@@ -439,27 +530,27 @@ class ProcessFlightRecorder(FlightRecorder):
         return True
 
     # ------------------------------------------------------------------ writer process
-    def _read_reports(self, timeout_s: float | None = 0.0) -> None:
+    def _read_reports(self, timeout_ns: int | None = 0) -> None:
         if self._reports is None:
             return
         try:
-            got = self._reports.read(timeout_s)
+            got = self._reports.read(timeout_ns)
         except OSError:
             return
         for report in got:
             self._report = report
 
-    def _await_final(self, deadline: float) -> dict[str, Any] | None:
+    def _await_final(self, deadline_ns: int) -> dict[str, Any] | None:
         while True:
             if self._report.get("final"):
                 return self._report
-            remaining = deadline - time.monotonic()
-            if remaining <= 0 or self._reports is None or self._reports.eof:
+            remaining_ns = deadline_ns - time.monotonic_ns()
+            if remaining_ns <= 0 or self._reports is None or self._reports.eof:
                 return None
-            self._read_reports(min(remaining, 0.5))
+            self._read_reports(min(remaining_ns, 5 * _POLL_SLICE_NS))
 
-    def _stop_child(self, kill: bool, wait_s: float = 5.0) -> bool:
-        """Reap the writer process, SIGKILLing it at once when ``kill`` or after ``wait_s``; True if killed."""
+    def _stop_child(self, kill: bool, wait_ns: int = 5_000_000_000) -> bool:
+        """Reap the writer process, SIGKILLing it at once when ``kill`` or after ``wait_ns``; True if killed."""
         proc = self._proc
         if self._data_fd >= 0:
             os.close(self._data_fd)
@@ -468,13 +559,13 @@ class ProcessFlightRecorder(FlightRecorder):
         if proc is not None and proc.poll() is None:
             if not kill:
                 with contextlib.suppress(subprocess.TimeoutExpired):
-                    proc.wait(wait_s)
+                    proc.wait(wait_ns / 1e9)
             if proc.poll() is None:
                 killed = True
                 proc.kill()
                 # A process stuck in the kernel (a hung disk) dies when the call returns; the OS reaps it then.
                 with contextlib.suppress(subprocess.TimeoutExpired):
-                    proc.wait(10)
+                    proc.wait(_KILL_WAIT_S)
         if self._reports is not None:
             self._read_reports()
             os.close(self._reports.fd)
@@ -511,11 +602,12 @@ class ProcessFlightRecorder(FlightRecorder):
                 self._ship()
             elif self._pending:
                 self._send_pending()
+        # Also after the writer process is gone (a shipment met EPIPE): its final report says why it ended.
+        self._read_reports()
+        if self._accepting and self._proc is not None and self._proc.poll() is not None:
             self._read_reports()
-            if self._accepting and self._proc is not None and self._proc.poll() is not None:
-                self._read_reports()
-                if not self._report.get("final"):
-                    self._note_child_gone()
+            # Gone while we still send: after a crash it finished the log (its final report says why).
+            self._note_child_gone()
         r = self._report
         child_error = r.get("error")
         return {
@@ -527,6 +619,7 @@ class ProcessFlightRecorder(FlightRecorder):
             "queue_size": self._queue_size,
             "bytes": r.get("bytes", 0),
             "errors": self._errors + r.get("errors", 0),
+            "undecodable_batches": r.get("undecodable_batches", 0),
             "failed": self._failed or bool(r.get("failed", False)),
             "error": child_error or self._error,
             "flush_supported": r.get("flush_supported", True),
@@ -546,7 +639,7 @@ def _send_report(fd: int, report: dict[str, Any], blocking: bool) -> None:
     # stats() rarely) only makes the child skip reports, never stall.
     try:
         if blocking:
-            _write_all(fd, _frame(report), time.monotonic() + 30.0)
+            _write_all(fd, _frame(report), time.monotonic_ns() + _FINAL_REPORT_TIMEOUT_NS)
         else:
             os.write(fd, _frame(report))
     except OSError:
@@ -569,14 +662,18 @@ def _lower_priority() -> None:
 
 
 def child_main(data_fd: int, status_fd: int) -> int:
-    """The writer process: run the thread engine on what arrives on ``data_fd``; report on ``status_fd``."""
+    """The writer process: run the thread engine on what arrives on ``data_fd``; report on ``status_fd``.
+
+    Whatever goes wrong after the engine started (a frame that does not unpickle is skipped and counted; any
+    other exception ends the loop), the ``finally`` finishes and renames the log and sends the final report.
+    """
     os.set_blocking(status_fd, False)
     _lower_priority()
     reader = _FrameReader(data_fd)
     init: list[Any] = []
     while not init and not reader.eof:
         init = reader.read(None)
-    if not init or init[0][0] != _MSG_INIT:
+    if not init or not isinstance(init[0], tuple) or init[0][0] != _MSG_INIT:
         return 1
     msgs = init[1:]
     try:
@@ -587,37 +684,67 @@ def child_main(data_fd: int, status_fd: int) -> int:
         return 2
     engine._batch = CHILD_BATCH
     _send_report(status_fd, _report(engine, started=True), blocking=True)
+    finished = False
+    crash: str | None = None
+    try:
+        finished = _child_loop(engine, reader, msgs, status_fd)
+    except BaseException as exc:  # anything, even a KeyboardInterrupt: finish the log first
+        crash = f"writer process error: {type(exc).__name__}: {exc}"
+        engine._upstream_error = engine._upstream_error or crash
+        traceback.print_exc()
+    finally:
+        result = engine.close()
+        report = _report(engine, final=True, result=str(result) if result else None, eof=not finished)
+        if crash is not None:
+            report["failed"] = True
+            report["error"] = report["error"] or crash
+        _send_report(status_fd, report, True)
+    return 0 if crash is None else 3
+
+
+def _child_loop(engine: ThreadFlightRecorder, reader: _FrameReader, msgs: list[Any], status_fd: int) -> bool:
+    """Feed the engine until the finish message (True) or EOF (False)."""
     put = engine._put
     queue = engine._queue
     room = engine._queue_size
     mono = time.monotonic_ns
-    next_report = mono() + REPORT_INTERVAL_NS
+    next_report_ns = mono() + REPORT_INTERVAL_NS
     was_failed = False
-    finished = False
-    while not finished:
+    seen_undecodable = 0
+    while True:
+        if reader.undecodable != seen_undecodable:  # before the messages: a finish message ends the loop
+            seen_undecodable = reader.undecodable
+            engine._undecodable_batches = seen_undecodable
+            if engine._upstream_error is None:
+                engine._upstream_error = (
+                    f"undecodable batch from the controller, its items lost ({reader.undecodable_error})"
+                )
         for msg in msgs:
             kind = msg[0]
             if kind == _MSG_BATCH:
                 engine._dropped_upstream = msg[1]
                 items = msg[2]
+                if len(queue) + len(items) <= room:
+                    for item in items:
+                        put(item)
+                    continue
                 # Back-pressure instead of dropping here: no control loop waits on this process, and a full
                 # queue stops the reading, fills the pipe and makes the parent drop (counted, bounded there).
-                while len(queue) + len(items) > room and not engine._failed and engine._thread.is_alive():
-                    time.sleep(0.002)
+                # Item by item, so that a queue smaller than one batch (queue_size < SHIP_ITEMS) still drains;
+                # once the engine failed or its thread ended, put() drops and counts.
                 for item in items:
+                    while len(queue) >= room and not engine._failed and engine._thread.is_alive():
+                        time.sleep(0.002)
                     put(item)
             elif kind == _MSG_FINISH:
                 engine._dropped_upstream = msg[1]
-                finished = True
-        if finished or reader.eof:
-            break
+                return True
+        if reader.eof:
+            return False
         now = mono()
         failed = engine.stats()["failed"]
-        if now >= next_report or failed != was_failed:
+        if now >= next_report_ns or failed != was_failed:
             _send_report(status_fd, _report(engine), blocking=False)
-            next_report = now + REPORT_INTERVAL_NS
+            next_report_ns = now + REPORT_INTERVAL_NS
             was_failed = failed
-        msgs = reader.read(REPORT_INTERVAL_NS / 1e9 / 2)
-    result = engine.close()
-    _send_report(status_fd, _report(engine, final=True, result=str(result) if result else None, eof=not finished), True)
-    return 0
+        msgs = reader.read(REPORT_INTERVAL_NS // 2)
