@@ -366,8 +366,9 @@ def test_sigterm_close_gives_a_finished_indexed_file(tmp_path: Path, writer: str
     assert final["final"] is True and final["dropped"] == 0
 
 
-def test_process_writer_ignores_sigint_and_sigterm_and_yields_the_cpu(tmp_path: Path) -> None:
-    """Ctrl-C and systemd's stop reach the whole process group; the parent decides when the log ends."""
+def test_process_writer_ignores_sigint_sigterm_sighup_and_yields_the_cpu(tmp_path: Path) -> None:
+    """Ctrl-C, systemd's stop and a dropped SSH session (SIGHUP) reach the whole process group; the parent
+    decides when the log ends (and if it dies, the writer process still finishes the log)."""
     rec = FlightRecorder(tmp_path / "s.mcap")
     rec.start()
     try:
@@ -380,6 +381,7 @@ def test_process_writer_ignores_sigint_and_sigterm_and_yields_the_cpu(tmp_path: 
         rec.record("/ctrl/loop", {"i": 0}, T0)
         os.kill(pid, signal.SIGINT)
         os.kill(pid, signal.SIGTERM)
+        os.kill(pid, signal.SIGHUP)
         time.sleep(0.3)
         rec.record("/ctrl/loop", {"i": 1}, T0 + 1)
         s = rec.stats()
@@ -441,7 +443,8 @@ def test_process_writer_that_dies_is_reported_and_the_caller_flies_on(tmp_path: 
         rec.record("/ctrl/loop", {"i": i}, T0 + i)
     s = rec.stats()
     assert s["failed"] and "writer process" in s["error"] and "SIGKILL" in s["error"]
-    assert s["dropped"] > 0 and s["enqueued"] + s["dropped"] == 1000
+    # Only the 100 shipped before the kill count as enqueued: the batch whose write met EPIPE is dropped.
+    assert s["enqueued"] == 100 and s["dropped"] == 900
     out = rec.close()
     assert out == rec.part_path and out.exists()
     log = open_log(out)
@@ -733,3 +736,41 @@ def test_a_queue_smaller_than_one_shipment_still_writes_everything(tmp_path: Pat
     # item, drops nothing either.
     assert s["enqueued"] == s["written"] == 100 and s["dropped"] == 0, s
     assert [p["i"] for *_x, p in open_log(out).messages("/x")] == list(range(100))
+
+
+def test_builtin_subclasses_reach_the_writer_process_as_their_base_type(tmp_path: Path) -> None:
+    """A str Enum or a namedtuple (JSON writes them as their base type) is sent as that base type, so the
+    writer process never imports the module that defines it; both writers write the same JSON."""
+    import collections
+    import enum
+
+    class Mode(enum.StrEnum):
+        MPC = "mpc"
+
+    class Level(enum.IntEnum):
+        HIGH = 3
+
+    Pair = collections.namedtuple("Pair", "a b")
+    payload = {"mode": Mode.MPC, "level": Level.HIGH, "pair": Pair(1, 2.5), "arr": np.arange(3)}
+    got = {}
+    for writer in WRITERS:
+        rec = FlightRecorder(tmp_path / f"{writer}.mcap", writer=writer)
+        rec.start()
+        rec.record("/x", payload, T0)
+        out = rec.close()
+        s = rec.stats()
+        assert s["errors"] == 0 and s["written"] == 1, s
+        got[writer] = [p for *_x, p in open_log(out).messages("/x")]
+    assert got["process"] == got["thread"] == [{"mode": "mpc", "level": 3, "pair": [1, 2.5], "arr": [0, 1, 2]}]
+
+
+def test_one_constructor_for_both_writers(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"writer='thread': ProcessFlightRecorder is the 'process' writer"):
+        ProcessFlightRecorder(tmp_path / "x.mcap", writer="thread")
+    with pytest.raises(ConfigError, match=r"writer='process': ThreadFlightRecorder is the 'thread' writer"):
+        ThreadFlightRecorder(tmp_path / "x.mcap", writer="process")
+    with pytest.raises(TypeError):
+        ThreadFlightRecorder(tmp_path / "x.mcap", queue=3)  # type: ignore[call-arg]
+    with pytest.raises(ConfigError, match="queue_size"):
+        ProcessFlightRecorder(tmp_path / "x.mcap", queue_size=0)
+    assert isinstance(ThreadFlightRecorder(tmp_path / "x.mcap"), ThreadFlightRecorder)

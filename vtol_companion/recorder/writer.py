@@ -37,7 +37,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Self
 
 from mcap.writer import CompressionType, Writer
 
@@ -141,17 +141,26 @@ class FlightRecorder:
                 cls = ProcessFlightRecorder
         return super().__new__(cls)
 
-    def _init_common(
+    WRITER = ""  # "thread" / "process": set by each subclass
+
+    def __init__(
         self,
         path: str | os.PathLike,
-        metadata: dict[str, dict[str, str]] | None,
-        attachments: dict[str, bytes] | None,
-        queue_size: int,
-        flush_interval_ns: int,
-        chunk_size: int,
-        fsync_interval_ns: int,
+        *,
+        metadata: dict[str, dict[str, str]] | None = None,
+        attachments: dict[str, bytes] | None = None,
+        queue_size: int = 65536,
+        flush_interval_ns: int = 1_000_000_000,
+        chunk_size: int = 256 * 1024,
+        fsync_interval_ns: int = 5_000_000_000,
+        clock_ns: Callable[[], int] | None = None,
+        opener: Opener | None = None,
+        writer: str | None = None,
     ) -> None:
-        """Validate and keep the arguments both writers share (same ConfigError messages)."""
+        # The one constructor of both writers: validate and keep the shared arguments (same ConfigError
+        # messages), then let the subclass set itself up.
+        if writer is not None and _check_writer(writer) != self.WRITER:
+            raise ConfigError(f"recorder writer={writer!r}: {type(self).__name__} is the {self.WRITER!r} writer")
         self.path = Path(path)
         if self.path.name.endswith(".part"):
             raise ConfigError(f"recorder path {str(self.path)!r}: must not end in .part (added while writing)")
@@ -170,6 +179,56 @@ class FlightRecorder:
         self._flush_interval_ns = flush_interval_ns
         self._fsync_interval_ns = fsync_interval_ns
         self._chunk_size = chunk_size
+        self._setup(clock_ns, opener)
+
+    def _setup(self, clock_ns: Callable[[], int] | None, opener: Opener | None) -> None:
+        raise NotImplementedError  # FlightRecorder(...) always builds a subclass (see __new__)
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def start(self) -> None:
+        raise NotImplementedError
+
+    def close(self, timeout_s: float = 60.0) -> Path | None:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ producer side (non-blocking)
+    def _put(self, item: tuple) -> None:
+        raise NotImplementedError
+
+    def raw(self, direction: str, frame: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Record one MAVLink frame exactly as on the wire; ``direction`` is ``"rx"`` or ``"tx"``."""
+        topic = RAW_TOPICS.get(direction)
+        if topic is None:
+            raise ConfigError(f"recorder raw direction {direction!r}: expected 'rx' or 'tx'")
+        # bytes() copies: pymavlink hands out bytearrays it may reuse.
+        self._put((_KIND_RAW, topic, bytes(frame), log_time_ns, publish_time_ns))
+
+    def decoded(
+        self,
+        sysid: int,
+        compid: int,
+        msg_name: str,
+        message: dict,
+        seq: int,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Record one decoded MAVLink message on ``/mavlink/<sys>/<comp>/<MSG>`` ({header, message})."""
+        self._put((_KIND_DECODED, (sysid, compid, msg_name, seq), message, log_time_ns, publish_time_ns))
+
+    def record(self, topic: str, payload: dict, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Record a JSON payload on any topic (schema derived from the topic's first payload).
+
+        The payload is serialised later (by the writer thread, or pickled at the process writer's next
+        shipment, within ~20 ms): do not mutate it after the call.
+        """
+        self._put((_KIND_JSON, topic, payload, log_time_ns, publish_time_ns))
 
     # ------------------------------------------------------------------ validation
     @staticmethod
@@ -205,23 +264,9 @@ class FlightRecorder:
 class ThreadFlightRecorder(FlightRecorder):
     """The writer-thread engine (``writer="thread"``); arguments as :class:`FlightRecorder`."""
 
-    def __init__(
-        self,
-        path: str | os.PathLike,
-        *,
-        metadata: dict[str, dict[str, str]] | None = None,
-        attachments: dict[str, bytes] | None = None,
-        queue_size: int = 65536,
-        flush_interval_ns: int = 1_000_000_000,
-        chunk_size: int = 256 * 1024,
-        fsync_interval_ns: int = 5_000_000_000,
-        clock_ns: Callable[[], int] | None = None,
-        opener: Opener | None = None,
-        writer: str = "thread",
-    ) -> None:
-        if _check_writer(writer) != "thread":
-            raise ConfigError(f"recorder writer={writer!r}: ThreadFlightRecorder is the 'thread' writer")
-        self._init_common(path, metadata, attachments, queue_size, flush_interval_ns, chunk_size, fsync_interval_ns)
+    WRITER = "thread"
+
+    def _setup(self, clock_ns: Callable[[], int] | None, opener: Opener | None) -> None:
         self._clock = clock_ns or _default_clock()
         self._opener: Opener = opener or (lambda p: open(p, "wb"))  # noqa: SIM115 - closed by the writer thread
 
@@ -299,7 +344,8 @@ class ThreadFlightRecorder(FlightRecorder):
         """Drain the queue, ``finish()``, fsync, rename ``.part`` to the final name; idempotent.
 
         Returns the finished file's path, the ``.part`` path when the recorder failed and could not finish
-        (the data written so far is kept), or ``None`` if it was never started.
+        (the data written so far is kept), or ``None`` if it was never started. Not from a signal handler:
+        call it from the thread that records (a handler sets a flag the loop checks).
         """
         if self._closed:
             return self._result
@@ -328,13 +374,6 @@ class ThreadFlightRecorder(FlightRecorder):
             self._result = self.part_path if self.part_path.exists() else None
         return self._result
 
-    def __enter__(self) -> ThreadFlightRecorder:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     # ------------------------------------------------------------------ producer side (non-blocking)
     def _put(self, item: tuple) -> None:
         # No lock: deque.append/len are atomic under the GIL and only producers write these counters (exact
@@ -348,34 +387,6 @@ class ThreadFlightRecorder(FlightRecorder):
         depth = len(q)
         if depth > self._high_water:
             self._high_water = depth
-
-    def raw(self, direction: str, frame: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        """Record one MAVLink frame exactly as on the wire; ``direction`` is ``"rx"`` or ``"tx"``."""
-        topic = RAW_TOPICS.get(direction)
-        if topic is None:
-            raise ConfigError(f"recorder raw direction {direction!r}: expected 'rx' or 'tx'")
-        # bytes() copies: pymavlink hands out bytearrays it may reuse.
-        self._put((_KIND_RAW, topic, bytes(frame), log_time_ns, publish_time_ns))
-
-    def decoded(
-        self,
-        sysid: int,
-        compid: int,
-        msg_name: str,
-        message: dict,
-        seq: int,
-        log_time_ns: int,
-        publish_time_ns: int | None = None,
-    ) -> None:
-        """Record one decoded MAVLink message on ``/mavlink/<sys>/<comp>/<MSG>`` ({header, message})."""
-        self._put((_KIND_DECODED, (sysid, compid, msg_name, seq), message, log_time_ns, publish_time_ns))
-
-    def record(self, topic: str, payload: dict, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        """Record a JSON payload on any topic (schema derived from the topic's first payload).
-
-        The payload is serialised later by the writer thread: do not mutate it after the call.
-        """
-        self._put((_KIND_JSON, topic, payload, log_time_ns, publish_time_ns))
 
     def stats(self) -> dict[str, Any]:
         """Counters: enqueued, written, dropped, high_water, queue_depth, bytes, errors, undecodable_batches

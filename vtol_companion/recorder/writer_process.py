@@ -54,14 +54,9 @@ from typing import Any
 
 from vtol_companion.errors import ConfigError, LogError
 from vtol_companion.recorder.writer import (
-    _KIND_DECODED,
-    _KIND_JSON,
-    _KIND_RAW,
-    RAW_TOPICS,
     FlightRecorder,
     Opener,
     ThreadFlightRecorder,
-    _check_writer,
 )
 
 SHIP_ITEMS = 64  # items per shipment: one pickle + one write amortised over ~6-8 ticks' records at 500 Hz
@@ -252,23 +247,9 @@ class ProcessFlightRecorder(FlightRecorder):
     anything else is a :class:`ConfigError` that says to use ``writer="thread"``.
     """
 
-    def __init__(
-        self,
-        path: str | os.PathLike,
-        *,
-        metadata: dict[str, dict[str, str]] | None = None,
-        attachments: dict[str, bytes] | None = None,
-        queue_size: int = 65536,
-        flush_interval_ns: int = 1_000_000_000,
-        chunk_size: int = 256 * 1024,
-        fsync_interval_ns: int = 5_000_000_000,
-        clock_ns: Callable[[], int] | None = None,
-        opener: Opener | None = None,
-        writer: str = "process",
-    ) -> None:
-        if _check_writer(writer) != "process":
-            raise ConfigError(f"recorder writer={writer!r}: ProcessFlightRecorder is the 'process' writer")
-        self._init_common(path, metadata, attachments, queue_size, flush_interval_ns, chunk_size, fsync_interval_ns)
+    WRITER = "process"
+
+    def _setup(self, clock_ns: Callable[[], int] | None, opener: Opener | None) -> None:
         for name, value in (("clock_ns", clock_ns), ("opener", opener)):
             if value is None:
                 continue
@@ -283,10 +264,10 @@ class ProcessFlightRecorder(FlightRecorder):
             "path": str(self.path),
             "metadata": self._metadata,
             "attachments": self._attachments,
-            "queue_size": queue_size,
-            "flush_interval_ns": flush_interval_ns,
-            "chunk_size": chunk_size,
-            "fsync_interval_ns": fsync_interval_ns,
+            "queue_size": self._queue_size,
+            "flush_interval_ns": self._flush_interval_ns,
+            "chunk_size": self._chunk_size,
+            "fsync_interval_ns": self._fsync_interval_ns,
             "clock_ns": clock_ns,
             "opener": opener,
         }
@@ -375,6 +356,10 @@ class ProcessFlightRecorder(FlightRecorder):
 
         Returns the finished file's path, the ``.part`` path when the recorder failed and could not finish
         (the data written so far is kept), or ``None`` if it was never started.
+
+        Not from a signal handler: a handler that interrupts a shipment between a partial pipe write and the
+        bookkeeping of its remainder would make close() send the finish message after half a frame. Set a
+        flag in the handler and close from the recording thread.
         """
         if self._closed:
             return self._result
@@ -411,13 +396,6 @@ class ProcessFlightRecorder(FlightRecorder):
             self._result = self.part_path if self.part_path.exists() else None
         return self._result
 
-    def __enter__(self) -> ProcessFlightRecorder:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     # ------------------------------------------------------------------ producer side (non-blocking)
     def _put(self, item: tuple) -> None:
         if not self._accepting:
@@ -427,34 +405,6 @@ class ProcessFlightRecorder(FlightRecorder):
         batch.append(item)
         if len(batch) >= SHIP_ITEMS or time.monotonic_ns() >= self._ship_due_ns:
             self._ship()
-
-    def raw(self, direction: str, frame: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        """Record one MAVLink frame exactly as on the wire; ``direction`` is ``"rx"`` or ``"tx"``."""
-        topic = RAW_TOPICS.get(direction)
-        if topic is None:
-            raise ConfigError(f"recorder raw direction {direction!r}: expected 'rx' or 'tx'")
-        # bytes() copies: pymavlink hands out bytearrays it may reuse.
-        self._put((_KIND_RAW, topic, bytes(frame), log_time_ns, publish_time_ns))
-
-    def decoded(
-        self,
-        sysid: int,
-        compid: int,
-        msg_name: str,
-        message: dict,
-        seq: int,
-        log_time_ns: int,
-        publish_time_ns: int | None = None,
-    ) -> None:
-        """Record one decoded MAVLink message on ``/mavlink/<sys>/<comp>/<MSG>`` ({header, message})."""
-        self._put((_KIND_DECODED, (sysid, compid, msg_name, seq), message, log_time_ns, publish_time_ns))
-
-    def record(self, topic: str, payload: dict, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        """Record a JSON payload on any topic (schema derived from the topic's first payload).
-
-        The payload is pickled at the next shipment (within ~20 ms): do not mutate it after the call.
-        """
-        self._put((_KIND_JSON, topic, payload, log_time_ns, publish_time_ns))
 
     def _ship(self) -> None:
         items = self._batch
