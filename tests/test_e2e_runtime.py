@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from proc_helpers import gone
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(120)]
 
@@ -265,13 +266,6 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _gone(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")
-    except (FileNotFoundError, ProcessLookupError):
-        return True
-
-
 @pytest.mark.parametrize("group", [False, True], ids=["controller", "process-group"])
 def test_sigkill_leaves_a_log_readable_to_about_the_last_second(sitl_process, tmp_path, group):
     """SIGKILL of the controller alone: its recorder's writer process sees EOF, finishes and renames the log
@@ -294,13 +288,13 @@ def test_sigkill_leaves_a_log_readable_to_about_the_last_second(sitl_process, tm
                 os.kill(writers[0], signal.SIGKILL)
             proc.wait(timeout=10)
             deadline = time.monotonic() + 60
-            while not all(_gone(w) for w in writers) and time.monotonic() < deadline:
+            while not all(gone(w) for w in writers) and time.monotonic() < deadline:
                 time.sleep(0.02)
-            assert all(_gone(w) for w in writers), "the orphaned writer process did not end"
+            assert all(gone(w) for w in writers), "the orphaned writer process did not end"
         finally:
             reap(proc)
             for w in writers:
-                if not _gone(w):
+                if not gone(w):
                     os.kill(w, signal.SIGKILL)
     part = Path(str(path) + ".part")
     if group:

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from proc_helpers import gone
 
 from vtol_companion.errors import ConfigError, LogError
 from vtol_companion.recorder import STATUS_TOPIC, FlightRecorder, open_log
@@ -224,13 +225,12 @@ from vtol_companion.recorder import FlightRecorder
 rec = FlightRecorder(sys.argv[1], metadata={"run": {"who": "child"}}, writer=sys.argv[3])
 rec.start()
 print("writer_pid", getattr(getattr(rec, "_proc", None), "pid", 0), flush=True)
+stop = []
 if sys.argv[2] == "term":
-    def on_term(*_):
-        rec.close()
-        sys.exit(0)
-    signal.signal(signal.SIGTERM, on_term)
+    # As the CLI does: the handler only sets a flag; close() runs in the recording thread (never in a handler).
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
 i = 0
-while True:
+while not stop:
     t = time.time_ns()
     rec.record("/ctrl/loop", {"i": i, "t": t}, t)
     rec.raw("rx", b"\xfd" + i.to_bytes(4, "little"), t)
@@ -238,25 +238,17 @@ while True:
         print(i, t, flush=True)
     i += 1
     time.sleep(0.002)
+rec.close()
 """
-
-
-def _gone(pid: int) -> bool:
-    """True when pid no longer runs (exited, or a zombie waiting for its reaper)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError, IndexError):
-        return True
-    return state in ("Z", "X")
 
 
 def _wait_gone(pid: int, timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if _gone(pid):
+        if gone(pid):
             return True
         time.sleep(0.02)
-    return _gone(pid)
+    return gone(pid)
 
 
 def _run_child(
@@ -295,7 +287,7 @@ def _run_child(
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
-        if writer_pid and not _gone(writer_pid):
+        if writer_pid and not gone(writer_pid):
             os.kill(writer_pid, signal.SIGKILL)
         if proc.stdout is not None:
             proc.stdout.close()
@@ -414,7 +406,9 @@ def test_process_writer_stalled_pipe_drops_and_counts_never_blocks(tmp_path: Pat
         s = rec.stats()
         assert s["high_water"] == pytest.approx(2000, abs=64) and s["dropped"] > 0
         assert s["enqueued"] + s["dropped"] == n and not s["failed"]
-        assert worst_s < 0.5  # 100 calls incl. shipments; a blocking write would hang here for good
+        # 100 calls incl. shipments; a blocking write would hang here for good. 2 s, not tighter: this VM's
+        # hypervisor stalls reach 40 ms, and a loaded CI runner more.
+        assert worst_s < 2.0
     finally:
         os.kill(pid, signal.SIGCONT)
     out = rec.close()
@@ -433,10 +427,12 @@ def test_process_writer_that_dies_is_reported_and_the_caller_flies_on(tmp_path: 
     for i in range(100):
         rec.record("/ctrl/loop", {"i": i}, T0 + i)
     deadline = time.monotonic() + 30
-    while rec.stats()["written"] < 100:  # flushed to disk within 10 ms of being written
-        assert time.monotonic() < deadline
+    # Wait (bounded) until all 100 are readable from the .part (written, then flushed within ~10 ms; the nice-10
+    # SCHED_BATCH writer may lag on a loaded machine), then kill.
+    while len(list(open_log(rec.part_path).messages("/ctrl/loop"))) < 100:
+        assert time.monotonic() < deadline, rec.stats()
+        rec.stats()
         time.sleep(0.01)
-    time.sleep(0.1)
     os.kill(rec._proc.pid, signal.SIGKILL)
     rec._proc.wait(10)
     for i in range(100, 1000):  # every call returns; nothing raises
