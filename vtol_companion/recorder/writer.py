@@ -4,7 +4,8 @@ Two writers share one public API (:class:`FlightRecorder`, ``writer=`` picks one
 
 * ``"process"`` (default, :mod:`vtol_companion.recorder.writer_process`): the loop's calls append to a local
   batch that is shipped (one pickle, one non-blocking pipe write) to a writer *process*, which runs the thread
-  engine below. The JSON encoding and MCAP work then never hold the control loop's GIL.
+  engine below. A crash of the controller alone still gives a finished log (the writer process finishes it
+  at EOF; why it is the default), and the JSON encoding and MCAP work never hold the control loop's GIL.
 * ``"thread"`` (:class:`ThreadFlightRecorder`): the engine itself, a writer thread in the caller's process.
   Also what runs inside the writer process, and the only choice for objects that cannot be pickled (an
   ``opener`` injected by a test).

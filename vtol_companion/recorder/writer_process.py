@@ -1,31 +1,48 @@
 """The flight recorder's writer process (``writer="process"``, the default).
 
-Why a process: the thread engine's JSON encoding and MCAP work run under the GIL, and the control loop thread
-waits for the GIL on its critical path (500 Hz live, recorder on vs off: deadline misses 10-12 % vs 6-9 %,
-rx->tx p99 0.9-1.2 ms vs 0.6-1.0 ms). In a separate process that work never competes for the loop's GIL.
+Why a process, as measured (2-core Firecracker VM, nested virtualisation; docs/runtime.md):
+
+* **A finished log when only the controller dies.** A SIGKILL or crash of the controller (or the OOM killer
+  picking it, the bigger process) gives the writer process EOF on its pipe: it writes what it received,
+  finishes, fsyncs and renames. With the thread writer the log stays ``.part`` up to the last flush (~1 s).
+  This is the reason it is the default.
+* **No recorder work under the control loop's GIL**, by construction (JSON encoding, MCAP, zstd).
+* **Timing: no measured gain on that VM.** Five interleaved 500 Hz MPC runs per variant against the SITL:
+  deadline misses 6.4 % (process) / 6.0 % (thread) / 5.6 % (no recorder), rx->tx p99 1.01 / 1.07 / 0.74 ms,
+  all inside the run-to-run spread; the hypervisor's stalls dominate there. A quieter machine may show a
+  difference; none is claimed here.
+* The cost: a second interpreter (recorder + mcap + numpy; RSS ~32-36 MiB, PSS ~22-26 MiB during a 5 s
+  500 Hz run), ~0.5 us per call amortised on the loop side (a shipment: one pickle + one pipe write, p50
+  ~13 us hot, ~43 us after sleeps, on that VM), and its own failure modes, handled here: a payload the child cannot
+  unpickle (screened in the parent, and skipped and counted in the child), a child that dies (reported,
+  the loop flies on), a stalled child (the parent drops and counts).
 
 Parent (:class:`ProcessFlightRecorder`, same API as :class:`~vtol_companion.recorder.writer.FlightRecorder`):
 
 * ``raw``/``decoded``/``record`` append a tuple to a local list (no lock, no syscall). When the list holds
   ``SHIP_ITEMS`` items, or ``SHIP_INTERVAL_NS`` have passed since the last shipment (checked on append), and at
   :meth:`~ProcessFlightRecorder.stats` and :meth:`~ProcessFlightRecorder.close`, the list is shipped: one
-  ``pickle.dumps`` and one ``os.write`` on a NON-BLOCKING pipe. What the pipe does not take waits in a pending
-  buffer that is sent first next time; while that buffer holds ``queue_size`` items, new batches are dropped
-  and counted. The parent's drop count travels with every batch, so the child's ``/recorder/status`` has it.
+  pickle (screened: only what the child can rebuild, see :class:`_ScreeningPickler`) and one ``os.write`` on
+  a NON-BLOCKING pipe. What the pipe does not take waits in a pending buffer that is sent first next time;
+  while that buffer holds ``queue_size`` items, new batches are dropped and counted. The parent's drop count
+  travels with every batch, so the child's ``/recorder/status`` has it.
 * The caller never blocks on the pipe (``close()`` waits, with its timeout).
 
 Child (:func:`child_main`): a fresh interpreter that imports only ``vtol_companion.recorder.*``, mcap and
-numpy (the schema code's dependency; one BLAS thread). It ignores SIGINT and SIGTERM (Ctrl-C and systemd's
-stop reach the whole process group; the parent decides when the log ends), runs the thread engine, feeds it
-every batch, and on the finish message or at EOF (the parent died, e.g. SIGKILL) drains, ``finish()``es,
-fsyncs and renames ``.part`` -> final. It reports the engine's stats over a second pipe about every 0.1 s
-(so at least every flush), at once when the engine fails, and at the end.
+numpy (the schema code's dependency; one BLAS thread). It ignores SIGINT, SIGTERM and SIGHUP (Ctrl-C,
+systemd's stop and a dropped SSH session reach the whole process group; the parent decides when the log
+ends), runs the thread engine, feeds it every batch, and on the finish message or at EOF (the parent died,
+e.g. SIGKILL) drains, ``finish()``es, fsyncs and renames ``.part`` -> final. It reports the engine's stats
+over a second pipe about every 0.1 s (so at least every flush), at once when the engine fails, and at the
+end. A frame it cannot unpickle is skipped and counted (``undecodable_batches``, also in ``errors``); any
+other exception ends its loop, and the log is still finished and renamed, with a final report that says why.
 
 Counters seen by the parent's :meth:`~ProcessFlightRecorder.stats`:
 
 * ``enqueued``: items shipped (written to the pipe or waiting in the pending buffer); ``written``, ``bytes``,
-  ``errors``: the writer process's last report; ``dropped``: parent drops (pending buffer full, writer
-  process gone) plus the writer process's own (its queue full);
+  ``errors``, ``undecodable_batches``: the writer process's last report (``errors`` adds the items refused
+  in the parent); ``dropped``: parent drops (pending buffer full, writer process gone) plus the writer
+  process's own (after its engine failed);
 * ``high_water``: the fullest either buffer got, in items: the parent's pending buffer (items shipped but not
   yet taken by the pipe) or the writer process's queue (items received, not yet written). Both are bounded
   by ``queue_size``; ``high_water == queue_size`` means messages were dropped.
