@@ -11,11 +11,12 @@ Why a process, as measured (2-core Firecracker VM, nested virtualisation; docs/r
   deadline misses 6.4 % (process) / 6.0 % (thread) / 5.6 % (no recorder), rx->tx p99 1.01 / 1.07 / 0.74 ms,
   all inside the run-to-run spread; the hypervisor's stalls dominate there. A quieter machine may show a
   difference; none is claimed here.
-* The cost: a second interpreter (recorder + mcap + numpy; RSS ~32-36 MiB, PSS ~22-26 MiB during a 5 s
-  500 Hz run), ~0.5 us per call amortised on the loop side (a shipment: one pickle + one pipe write, p50
-  ~13 us hot, ~43 us after sleeps, on that VM), and its own failure modes, handled here: a payload the child cannot
-  unpickle (screened in the parent, and skipped and counted in the child), a child that dies (reported,
-  the loop flies on), a stalled child (the parent drops and counts).
+* The cost: a second interpreter (recorder + mcap + numpy; 500 Hz runs: RSS 32 MiB at start, 36 MiB after
+  5 s, 37 MiB after 20 s and levelling off, PSS ~10 MiB less; the controller ~74 MiB), ~0.5 us per call
+  amortised on the loop side (a shipment: one pickle + one pipe write, p50 ~13 us hot, ~43 us after sleeps,
+  on that VM), and its own failure modes, handled here: a payload the child cannot unpickle (screened in the
+  parent, and skipped and counted in the child), a child that dies (reported, the loop flies on), a stalled
+  child (the parent drops and counts).
 
 Parent (:class:`ProcessFlightRecorder`, same API as :class:`~vtol_companion.recorder.writer.FlightRecorder`):
 
@@ -81,6 +82,7 @@ SHIP_INTERVAL_NS = 20_000_000  # ... or this long after the previous shipment (b
 REPORT_INTERVAL_NS = 100_000_000  # child -> parent stats
 PIPE_SIZE_BYTES = 1 << 20  # F_SETPIPE_SZ request (Linux; the default 64 KiB is ~80 ms of a 500 Hz flight)
 CHILD_BATCH = 256  # the engine's items per burst inside the writer process (no control loop shares its GIL)
+_BACKPRESSURE_POLL_NS = 2_000_000  # the child's wait for room in its engine's queue
 _FINAL_REPORT_TIMEOUT_NS = 30_000_000_000  # the child's blocking report writes (start, final)
 WRITER_NICE = 10  # the writer process's nice increment (see _lower_priority)
 START_TIMEOUT_NS = 60_000_000_000  # interpreter + mcap + numpy import on a loaded 2-core machine: ~0.2-1 s
@@ -701,7 +703,7 @@ def _child_loop(engine: ThreadFlightRecorder, reader: _FrameReader, msgs: list[A
                 # once the engine failed or its thread ended, put() drops and counts.
                 for item in items:
                     while len(queue) >= room and not engine._failed and engine._thread.is_alive():
-                        time.sleep(0.002)
+                        time.sleep(_BACKPRESSURE_POLL_NS / 1e9)
                     put(item)
             elif kind == _MSG_FINISH:
                 engine._dropped_upstream = msg[1]
