@@ -11,8 +11,8 @@ Why a process, as measured (2-core Firecracker VM, nested virtualisation; docs/r
   deadline misses 6.4 % (process) / 6.0 % (thread) / 5.6 % (no recorder), rx->tx p99 1.01 / 1.07 / 0.74 ms,
   all inside the run-to-run spread; the hypervisor's stalls dominate there. A quieter machine may show a
   difference; none is claimed here.
-* The cost: a second interpreter (recorder + mcap + numpy; 500 Hz runs: RSS 32 MiB at start, 36 MiB after
-  5 s, 37 MiB after 20 s and levelling off, PSS ~10 MiB less; the controller ~74 MiB), ~0.5 us per call
+* The cost: a second interpreter (recorder + mcap + numpy; 500 Hz runs: RSS 31-32 MiB at start, 34-35 MiB
+  after 5 s, 36.5 MiB after 20 s and levelling off, PSS ~10 MiB less; the controller ~74 MiB), ~0.5 us per call
   amortised on the loop side (a shipment: one pickle + one pipe write, p50 ~13 us hot, ~43 us after sleeps,
   on that VM), and its own failure modes, handled here: a payload the child cannot unpickle (screened in the
   parent, and skipped and counted in the child), a child that dies (reported, the loop flies on), a stalled
