@@ -770,3 +770,16 @@ def test_one_constructor_for_both_writers(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="queue_size"):
         ProcessFlightRecorder(tmp_path / "x.mcap", queue_size=0)
     assert isinstance(ThreadFlightRecorder(tmp_path / "x.mcap"), ThreadFlightRecorder)
+
+
+def test_process_writer_pid_is_there_while_it_runs(tmp_path):
+    """The loop bench reads the writer process's CPU through writer_pid (the controller's rusage misses it)."""
+    rec = FlightRecorder(tmp_path / "p.mcap", writer="process")
+    assert rec.writer_pid is None
+    rec.start()
+    try:
+        pid = rec.writer_pid
+        assert isinstance(pid, int) and os.path.exists(f"/proc/{pid}") == os.path.exists("/proc/self")
+    finally:
+        rec.close()
+    assert rec.writer_pid is None

@@ -561,6 +561,12 @@ class ProcessFlightRecorder(FlightRecorder):
         how = _signal_text(code) if code is not None else "its pipe closed"
         self._note_error(f"flight recorder writer process for {self.part_path} ended unexpectedly ({how})")
 
+    @property
+    def writer_pid(self) -> int | None:
+        """The writer process's pid while it runs (None before start and after close), e.g. to read its CPU."""
+        proc = self._proc
+        return proc.pid if proc is not None and proc.returncode is None else None
+
     def stats(self) -> dict[str, Any]:
         """Counters: enqueued, written, dropped, high_water, queue_depth, bytes, errors, failed, error.
 
