@@ -152,6 +152,7 @@ def test_target_status_says_not_reachable_when_the_machine_bound_exceeds_the_tar
         (["--loop-repeat", "0"], "--loop-repeat: must be in [1, 100]"),
         (["--loop-stall-duration", "-1"], "--loop-stall-duration: must be in [0, 600] s"),
         (["--loop-stall-duration", "nan"], "--loop-stall-duration"),
+        (["--loop-realtime-priority", "100"], "--loop-realtime-priority: must be in [0, 99]"),
     ],
 )
 def test_bad_new_options(capsys, argv, needle):

@@ -76,6 +76,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="repeat the whole floor/loop/floor run N times and report the medians (default 1)",
     )
+    p.add_argument(
+        "--loop-realtime-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="SCHED_FIFO priority 1-99 for the loop thread and the floor alike (default 0: normal; docs/deploy.md)",
+    )
 
 
 def _pct(xs: list[int] | np.ndarray, q: float) -> float:
@@ -273,7 +280,13 @@ def _machine_figures(parts: list[dict[str, Any]], period_ns: int) -> dict[str, A
 
 
 def floor_loop(
-    rate_hz: float, duration_s: float, spin_margin_ns: int, port: int, timer_slack_ns: int = 0, work_ns: int = 0
+    rate_hz: float,
+    duration_s: float,
+    spin_margin_ns: int,
+    port: int,
+    timer_slack_ns: int = 0,
+    work_ns: int = 0,
+    realtime_priority: int = 0,
 ) -> dict[str, Any]:
     """The bare loop: wait (sleep + spin), read one datagram (non-blocking), [work], send one.
 
@@ -284,11 +297,16 @@ def floor_loop(
     not wall time, so a stall in the middle lengthens the tick exactly as it lengthens the real loop's."""
     from vtol_companion.runtime import realtime
 
-    sched = realtime.apply(timer_slack_ns, 0)
+    sched = realtime.apply(timer_slack_ns, realtime_priority)
     try:
-        return _floor_loop(rate_hz, duration_s, spin_margin_ns, port, work_ns)
+        s0 = read_schedstat()
+        out = _floor_loop(rate_hz, duration_s, spin_margin_ns, port, work_ns)
+        s1 = read_schedstat()
     finally:
         realtime.restore(sched)
+    out["run_queue_wait_ns"] = (s1[1] - s0[1]) if s0 is not None and s1 is not None else None
+    out["wall_ns"] = round(duration_s * 1e9)
+    return out
 
 
 def _floor_loop(rate_hz: float, duration_s: float, spin_margin_ns: int, port: int, work_ns: int = 0) -> dict[str, Any]:
@@ -344,6 +362,13 @@ def _floor_loop(rate_hz: float, duration_s: float, spin_margin_ns: int, port: in
     return {"ticks": len(jitter), "misses": misses, "skipped": skipped, "jitter": jitter, "rxtx": rxtx, "cpu": cpu}
 
 
+def _wait_ms_per_s(parts: list[dict[str, Any]]) -> float | None:
+    waits = [p.get("run_queue_wait_ns") for p in parts]
+    if any(w is None for w in waits):
+        return None
+    return sum(waits) / 1e6 / (sum(p["wall_ns"] for p in parts) / 1e9)
+
+
 def _floor_figures(parts: list[dict[str, Any]]) -> dict[str, Any]:
     jitter = [abs(j) for p in parts for j in p["jitter"]]
     ticks = sum(p["ticks"] for p in parts) + sum(p["skipped"] for p in parts)
@@ -359,6 +384,8 @@ def _floor_figures(parts: list[dict[str, Any]]) -> dict[str, Any]:
         "rx_to_tx_p50_us": _pct(rxtx, 50) / 1e3,
         "rx_to_tx_p99_us": _pct(rxtx, 99) / 1e3,
         "cpu_per_tick_us": float(np.mean(cpu)) / 1e3 if cpu else float("nan"),
+        # time the thread was runnable but waited for a CPU (the guest scheduler's share of its lateness)
+        "run_queue_wait_ms_per_s": _wait_ms_per_s(parts),
     }
 
 
@@ -393,7 +420,9 @@ def process_cpu_ns(pid: int | None) -> int | None:
     return ticks * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
 
 
-def control_loop(rate_hz: float, duration_s: float, controller: str, log_dir: Path) -> dict[str, Any]:
+def control_loop(
+    rate_hz: float, duration_s: float, controller: str, log_dir: Path, realtime_priority: int = 0
+) -> dict[str, Any]:
     from vtol_companion.runtime.config import load_config
     from vtol_companion.runtime.demo import sitl_argv, sitl_subprocess
     from vtol_companion.runtime.session import open_session
@@ -403,7 +432,7 @@ def control_loop(rate_hz: float, duration_s: float, controller: str, log_dir: Pa
         cfg = replace(
             base,
             run=replace(base.run, controller=controller, duration_s=duration_s),
-            loop=replace(base.loop, rate_hz=rate_hz),
+            loop=replace(base.loop, rate_hz=rate_hz, realtime_priority=realtime_priority),
             link=replace(base.link, connect=f"udpout:127.0.0.1:{port}"),
             recorder=replace(base.recorder, path=str(log_dir / "bench-loop.mcap")),
         )
@@ -413,7 +442,9 @@ def control_loop(rate_hz: float, duration_s: float, controller: str, log_dir: Pa
         try:
             ru0 = resource.getrusage(resource.RUSAGE_SELF)
             w0 = process_cpu_ns(writer_pid)
+            s0, t0 = read_schedstat(), time.monotonic_ns()  # session.run() runs the loop in this thread
             result = session.run()
+            s1, t1 = read_schedstat(), time.monotonic_ns()
             ru1 = resource.getrusage(resource.RUSAGE_SELF)
             w1 = process_cpu_ns(writer_pid)
         finally:
@@ -425,6 +456,7 @@ def control_loop(rate_hz: float, duration_s: float, controller: str, log_dir: Pa
     ticks = st.ticks + st.skipped_ticks
     proc_cpu_s = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)
     writer_cpu_ns = (w1 - w0) if w0 is not None and w1 is not None else None
+    wait_ms_per_s = (s1[1] - s0[1]) / 1e6 / ((t1 - t0) / 1e9) if s0 is not None and s1 is not None else None
     return {
         "ticks": ticks,
         "motor_commands": st.motor_commands,
@@ -442,6 +474,8 @@ def control_loop(rate_hz: float, duration_s: float, controller: str, log_dir: Pa
         # the recorder's writer process, which RUSAGE_SELF does not see (None with writer = "thread": its thread
         # is in process_cpu_per_tick_us)
         "recorder_process_cpu_per_tick_us": None if writer_cpu_ns is None else writer_cpu_ns / 1e3 / max(st.ticks, 1),
+        "run_queue_wait_ms_per_s": wait_ms_per_s,
+        "realtime_priority": realtime_priority,
         "recorder_queue_high_water": rec_stats.get("high_water", -1),
         "recorder_dropped": rec_stats.get("dropped", -1),
         "modes": s["modes"],
@@ -577,6 +611,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise ConfigError(f"--loop-stall-duration: must be in [0, 600] s, got {args.loop_stall_duration!r}")
     if not 1 <= repeat <= 100:
         raise ConfigError(f"--loop-repeat: must be in [1, 100], got {args.loop_repeat!r}")
+    prio = args.loop_realtime_priority
+    if not 0 <= prio <= 99:
+        raise ConfigError(f"--loop-realtime-priority: must be in [0, 99], got {prio!r}")
     from vtol_companion.runtime.config import load_config
 
     # the floor waits as the loop does: the same spin margin and timer slack as the run config's loop
@@ -591,14 +628,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         for _ in range(repeat):
             run_load0 = os.getloadavg()
             machine_a = machine_stalls(stall / 2) if stall > 0 else None
-            floor_a = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns)
+            floor_a = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, realtime_priority=prio)
             with tempfile.TemporaryDirectory() as tmp:
-                loop = control_loop(rate, dur, args.loop_controller, Path(tmp))
-            floor_b = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns)
+                loop = control_loop(rate, dur, args.loop_controller, Path(tmp), realtime_priority=prio)
+            floor_b = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, realtime_priority=prio)
             # the loop's own median compute as busy work: how much of the loop's excess over the bare floor is
             # just the length of its tick on this machine (stalls catch a longer tick more often)
             work_ns = round(loop["compute_p50_us"] * 1e3) if _is_number(loop["compute_p50_us"]) else 0
-            floor_w = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, work_ns=work_ns)
+            floor_w = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, work_ns=work_ns, realtime_priority=prio)
             machine_b = machine_stalls(stall / 2) if stall > 0 else None
             floor = _floor_figures([floor_a, floor_b])
             floor_work = {**_floor_figures([floor_w]), "work_us": work_ns / 1e3}
@@ -639,6 +676,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "targets": dict(TARGETS),
         "floor_spin_margin_us": spin_margin_ns / 1e3,
         "floor_timer_slack_ns": slack_ns,
+        "realtime_priority": prio,
         "repeat": repeat,
         "stall_duration_s": stall,
         "stall_threshold_us": STALL_THRESHOLD_NS / 1e3,
@@ -714,10 +752,18 @@ def format_text(r: dict[str, Any]) -> str:
         ("recorder queue high-water", "-", f"{lp['recorder_queue_high_water']}", ""),
         ("recorder drops", "-", f"{lp['recorder_dropped']}", ""),
         ("telemetry age p99 us", "-", f"{lp['telemetry_age_p99_us']:.1f}", ""),
+        (
+            "run-queue wait ms per s",
+            _f(f.get("run_queue_wait_ms_per_s"), ".2f"),
+            _f(lp.get("run_queue_wait_ms_per_s"), ".2f"),
+            "",
+        ),
     ]
     n = r.get("repeat", 1)
     out = [
-        f"loop at {r['rate_hz']:.0f} Hz for {r['duration_s']:g} s ({r['controller']})"
+        f"loop at {r['rate_hz']:.0f} Hz for {r['duration_s']:g} s ({r['controller']}"
+        + (f", SCHED_FIFO {r['realtime_priority']} for loop and floor" if r.get("realtime_priority") else "")
+        + ")"
         + (f", {n} runs" if n > 1 else "")
         + f", load average {r['loadavg_before'][0]:.2f} -> {r['loadavg_after'][0]:.2f}",
         f"{'figure' + (f' (median of {n} runs)' if n > 1 else ''):<32} {'floor':>14} {'loop':>14} {'loop/floor':>11}",
