@@ -180,6 +180,20 @@ class _GatedFile:
         return getattr(self._f, name)
 
 
+def _close_and_check_drops_are_logged(rec) -> dict:
+    """Close; every enqueued /ctrl/command is in the finished log and its last /recorder/status counts the
+    drops. Returns that status payload."""
+    out = rec.close()
+    s = rec.stats()
+    assert s["written"] == s["enqueued"] and not s["failed"]
+    log = open_log(out)
+    assert not log.truncated
+    assert sum(1 for _ in log.messages("/ctrl/command")) == s["enqueued"]
+    final = [p for *_x, p in log.messages(STATUS_TOPIC)][-1]
+    assert final["dropped"] == s["dropped"] > 0
+    return final
+
+
 def test_queue_overflow_counts_drops_and_never_blocks(tmp_path: Path) -> None:
     holder: dict = {}
 
@@ -209,14 +223,8 @@ def test_queue_overflow_counts_drops_and_never_blocks(tmp_path: Path) -> None:
         assert s["enqueued"] + s["dropped"] == i + 1000
     finally:
         gated.gate.set()
-    out = rec.close()
-    s = rec.stats()
-    assert s["written"] == s["enqueued"] and not s["failed"]
-    log = open_log(out)
-    assert not log.truncated
-    assert sum(1 for _ in log.messages("/ctrl/command")) == s["enqueued"]
-    final = [p for *_x, p in log.messages(STATUS_TOPIC)][-1]
-    assert final["dropped"] == s["dropped"] > 0 and final["high_water"] == 100
+    final = _close_and_check_drops_are_logged(rec)
+    assert final["high_water"] == 100
 
 
 _CHILD = r"""
@@ -411,14 +419,7 @@ def test_process_writer_stalled_pipe_drops_and_counts_never_blocks(tmp_path: Pat
         assert worst_s < 2.0
     finally:
         os.kill(pid, signal.SIGCONT)
-    out = rec.close()
-    s = rec.stats()
-    assert s["written"] == s["enqueued"] and not s["failed"]
-    log = open_log(out)
-    assert not log.truncated
-    assert sum(1 for _ in log.messages("/ctrl/command")) == s["enqueued"]
-    final = [p for *_x, p in log.messages(STATUS_TOPIC)][-1]
-    assert final["dropped"] == s["dropped"] > 0
+    _close_and_check_drops_are_logged(rec)
 
 
 def test_process_writer_that_dies_is_reported_and_the_caller_flies_on(tmp_path: Path) -> None:
