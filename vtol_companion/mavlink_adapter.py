@@ -312,24 +312,27 @@ def _frame_from_msg(msg: Any) -> DecodedFrame:
     )
 
 
-def _frames_tile(data: bytes) -> bool:
-    """True when ``data`` is a sequence of complete MAVLink 1/2 frames by their length fields (CRC unchecked)."""
+def _frame_ends(data: bytes) -> list[int] | None:
+    """The end offsets of the frames when ``data`` is a sequence of complete MAVLink 1/2 frames by their length
+    fields (CRC unchecked), else None. The decoder's fast path walks these same frames."""
+    ends: list[int] = []
     i, n = 0, len(data)
     if n == 0:
-        return False
+        return None
     while i < n:
         magic = data[i]
         if magic == 0xFD:
             if n - i < 12:
-                return False
+                return None
             i += 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
         elif magic == 0xFE:
             if n - i < 8:
-                return False
+                return None
             i += 8 + data[i + 1]
         else:
-            return False
-    return i == n
+            return None
+        ends.append(i)
+    return ends if i == n else None
 
 
 def _crc16_mcrf4xx(data: bytes) -> int:
@@ -448,9 +451,12 @@ class FrameDecoder:
         return signing_stats(self._mav, self.verifier)
 
     def _reset(self) -> None:
-        mav = self._mav
-        if mav.buf_len() > 0:
+        if self._mav.buf_len() > 0:
             self.counters["bad_data"] += 1
+        self._clear_parser()
+
+    def _clear_parser(self) -> None:
+        mav = self._mav
         mav.buf = bytearray()
         mav.buf_index = 0
         mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
@@ -459,50 +465,48 @@ class FrameDecoder:
     def feed(self, data: bytes) -> list[DecodedFrame]:
         if self.datagrams:
             self._reset()
-            if not _frames_tile(data):
+            ends = _frame_ends(data)
+            if ends is None:
                 # An autopilot's datagram is whole frames back to back; anything else is dropped whole and
                 # counted once. (pymavlink walks garbage byte by byte in Python, ~1 ms per 1.5 kB: a forged-
                 # source flood of it starved the loop -- tests/test_fuzz_live.py with 100,000 datagrams.)
                 self.counters["bad_data"] += 1
                 return []
             if self.fast_path:
-                return self._feed_tiled_fast(data)
+                return self._feed_tiled_fast(data, ends)
         return self._feed_pymavlink(data)
 
-    def _feed_tiled_fast(self, data: bytes) -> list[DecodedFrame]:
+    def _feed_tiled_fast(self, data: bytes, ends: list[int]) -> list[DecodedFrame]:
         """A tiled datagram, frame by frame in order: hot unsigned MAVLink 2 frames by struct, the rest (runs of
         consecutive other frames) through pymavlink. Output and counters equal :meth:`_feed_pymavlink`'s."""
         items: list[Any] = []  # DecodedFrame, pymavlink message or _BAD_CRC, in datagram order
         mav = self._mav
         hot = _HOT_RX
-        i, n = 0, len(data)
+        i = 0
         slow_from = -1  # start of the current run of frames for pymavlink
         try:
-            while i < n:
-                if data[i] == 0xFD:
-                    flags = data[i + 2]
-                    end = i + 12 + data[i + 1] + (13 if flags & 0x01 else 0)
-                    spec = hot.get(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16) if flags == 0 else None
-                    if spec is not None:
-                        if slow_from >= 0:
-                            items.extend(mav.parse_buffer(data[slow_from:i]) or ())
-                            slow_from = -1
-                        items.append(self._decode_hot(data, i, end, spec))
-                        i = end
-                        continue
+            for end in ends:
+                # unsigned MAVLink 2 (incompat_flags 0) of a hot type: struct; anything else: pymavlink
+                spec = (
+                    hot.get(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16)
+                    if data[i] == 0xFD and data[i + 2] == 0
+                    else None
+                )
+                if spec is None:
+                    if slow_from < 0:
+                        slow_from = i
                 else:
-                    end = i + 8 + data[i + 1]
-                if slow_from < 0:
-                    slow_from = i
+                    if slow_from >= 0:
+                        items.extend(mav.parse_buffer(data[slow_from:i]) or ())
+                        slow_from = -1
+                    items.append(self._decode_hot(data, i, end, spec))
                 i = end
             if slow_from >= 0:
                 items.extend(mav.parse_buffer(data[slow_from:]) or ())
         except Exception:
-            # pymavlink raised on some frame: redo the whole datagram its way, so the outcome (everything of
-            # the datagram dropped, bad_data counted once) is exactly the slow path's.
-            mav.buf = bytearray()
-            mav.buf_index = 0
-            mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+            # pymavlink raised on some frame: redo the whole datagram its way from a fresh parser, so the
+            # outcome (everything of the datagram dropped, bad_data counted once) is exactly the slow path's.
+            self._clear_parser()
             return self._feed_pymavlink(data)
         out: list[DecodedFrame] = []
         counters = self.counters
