@@ -429,13 +429,13 @@ class ProcessFlightRecorder(FlightRecorder):
         items = self._batch
         self._batch = []
         self._ship_due_ns = time.monotonic_ns() + SHIP_INTERVAL_NS
-        if not self._send_pending() or not items:
-            # The pipe is still full (or the writer process is gone): keep at most queue_size items waiting.
-            if items and (not self._accepting or self._pending_items + len(items) > self._queue_size):
-                self._dropped += len(items)
-                return
-            if not items:
-                return
+        pipe_clear = self._send_pending()
+        if not items:
+            return
+        # The pipe is still full (or the writer process is gone): keep at most queue_size items waiting.
+        if not pipe_clear and (not self._accepting or self._pending_items + len(items) > self._queue_size):
+            self._dropped += len(items)
+            return
         try:
             frame = _batch_frame((_MSG_BATCH, self._dropped, items))
         except Exception:  # an unpicklable payload is the caller's bug: keep the others
