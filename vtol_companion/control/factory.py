@@ -46,10 +46,4 @@ def build_controllers(
 
 def build_rotor_estimator(airframe: Airframe, rate_hz: float) -> RotorEstimator:
     """Rotor-speed estimator for the loop, starting at hover speed."""
-    return RotorEstimator(
-        airframe.n_rotors,
-        airframe.rotor_time_constant_s,
-        1.0 / rate_hz,
-        airframe.omega_max_radps,
-        omega0_radps=airframe.hover_omega_radps,
-    )
+    return RotorEstimator.for_airframe(airframe, rate_hz)

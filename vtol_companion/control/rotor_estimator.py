@@ -10,6 +10,7 @@ discretisation the controllers' sampled model uses for its rotor states.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -29,6 +30,12 @@ class RotorEstimator:
         self.omega_max_radps = omega_max_radps
         self._omega = np.full(n_rotors, float(omega0_radps))
 
+    @classmethod
+    def for_airframe(cls, airframe: Any, rate_hz: float, omega0_radps: float | None = None) -> RotorEstimator:
+        """The estimator of ``airframe``'s rotors at ``rate_hz``, starting at ``omega0_radps`` (default hover)."""
+        omega0 = airframe.hover_omega_radps if omega0_radps is None else omega0_radps
+        return cls(airframe.n_rotors, airframe.rotor_time_constant_s, 1.0 / rate_hz, airframe.omega_max_radps, omega0)
+
     @property
     def omega_radps(self) -> np.ndarray:
         return self._omega.copy()
@@ -36,9 +43,11 @@ class RotorEstimator:
     def reset(self, omega_radps: float | np.ndarray) -> None:
         self._omega[:] = omega_radps
 
-    def update(self, u_radps2: np.ndarray) -> np.ndarray:
-        """Advance by one period with the rotor-speed-squared setpoints that were sent; returns the estimate."""
+    def update(self, u_radps2: np.ndarray) -> None:
+        """Advance by one period with the rotor-speed-squared setpoints that were sent (read ``omega_radps``).
+
+        Returns nothing: every caller reads the estimate separately, and a copy per call was wasted work (the
+        runtime's core calls it up to 1000 times in one tick when it catches up after a stall)."""
         u = np.minimum(np.maximum(np.asarray(u_radps2, float), 0.0), self.omega_max_radps**2)  # np.clip, cheaper
         u = np.where(np.isfinite(u), u, 0.0)  # a non-finite command never reaches a motor (guard); nor here
         self._omega = self.a * self._omega + (1.0 - self.a) * np.sqrt(u)
-        return self._omega.copy()

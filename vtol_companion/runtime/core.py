@@ -70,6 +70,12 @@ class TickOutput:
         return self.build_records()
 
 
+def _vehicle_state(att: Attitude, rotor_omega_radps: np.ndarray) -> VehicleState:
+    return VehicleState(
+        att.roll_rad, att.pitch_rad, att.yaw_rad, att.p_radps, att.q_radps, att.r_radps, rotor_omega_radps
+    )
+
+
 class ControlCore:
     def __init__(
         self,
@@ -94,10 +100,7 @@ class ControlCore:
         self.alt = altitude_hold or AltitudeHoldSection()
         self.vehicle_sysid = vehicle_sysid
         self.vehicle_compid = vehicle_compid
-        omega0 = airframe.hover_omega_radps if initial_rotor_omega_radps is None else initial_rotor_omega_radps
-        self.estimator = RotorEstimator(
-            airframe.n_rotors, airframe.rotor_time_constant_s, 1.0 / self.rate_hz, airframe.omega_max_radps, omega0
-        )
+        self.estimator = RotorEstimator.for_airframe(airframe, self.rate_hz, initial_rotor_omega_radps)
         self._timeout_ns = round(self.failsafe.telemetry_timeout_s * 1e9)
         self._hold_ns = round(self.failsafe.hold_s * 1e9)
         self._pos_timeout_ns = round(self.alt.position_timeout_s * 1e9)
@@ -195,15 +198,21 @@ class ControlCore:
         solve = SolveResult(u_radps2=u.copy(), ok=False, status="not_run")
         return Command(u_radps2=u.copy(), motor_cmd_norm=c, mode=mode, reason=reason, solve=solve)
 
+    def _commit(self, cmd: Command) -> tuple[str, bool]:
+        """The command is going out: advance the rotor estimate with it, keep it for catch-up after a stall,
+        take its mode. Returns (previous mode, whether it changed)."""
+        self.estimator.update(cmd.u_radps2)
+        self._last_u = np.asarray(cmd.u_radps2, dtype=float).copy()
+        previous = self.mode
+        self.mode = cmd.mode
+        return previous, cmd.mode != previous
+
     def fault_tick(self, tick_ns: int, error: str) -> TickOutput:
         """The output for a tick whose normal path raised (a bug, never expected): the level hover command
         of the failsafe, recorded with the error as the reason, so the vehicle is never left uncommanded."""
         cmd = self._fixed_command(self._u_hover, MODE_FAILSAFE, f"core_error: {error}"[:200])
-        self.estimator.update(cmd.u_radps2)
-        self._last_u = cmd.u_radps2.copy()
         self._last_tick_ns = tick_ns
-        previous, changed = self.mode, self.mode != MODE_FAILSAFE
-        self.mode = MODE_FAILSAFE
+        previous, changed = self._commit(cmd)
         k = self.tick_index
 
         def build_records() -> tuple[tuple[str, dict], ...]:
@@ -260,19 +269,12 @@ class ControlCore:
             resumed = self._failsafe_since_ns is not None
             self._failsafe_since_ns = None
             self._disarm_requested = False
-            att = self.attitude
-            assert att is not None
-            state = VehicleState(
-                att.roll_rad, att.pitch_rad, att.yaw_rad, att.p_radps, att.q_radps, att.r_radps, omega_est
-            )
+            assert self.attitude is not None
+            state = _vehicle_state(self.attitude, omega_est)
             cmd = self.controller.update(state, ref_ctrl)
             if resumed and cmd.reason == "ok":
                 cmd = replace(cmd, reason="telemetry_resumed")
-        self.estimator.update(cmd.u_radps2)
-        self._last_u = np.asarray(cmd.u_radps2, dtype=float).copy()
-        previous = self.mode
-        changed = cmd.mode != previous
-        self.mode = cmd.mode
+        previous, changed = self._commit(cmd)
 
         # the closure below must not read self: the next tick replaces self.attitude
         attitude = self.attitude
@@ -285,20 +287,9 @@ class ControlCore:
                 "attitude_age_ns": -1 if age_ns is None else int(age_ns),
                 "altitude_m": alt_info["altitude_m"],
             }
-            shown = state or VehicleState(
-                *(
-                    (0.0,) * 6
-                    if attitude is None
-                    else (
-                        attitude.roll_rad,
-                        attitude.pitch_rad,
-                        attitude.yaw_rad,
-                        attitude.p_radps,
-                        attitude.q_radps,
-                        attitude.r_radps,
-                    )
-                ),
-                omega_est,
+            # what the controller saw, or (stale) the last ATTITUDE it would have seen, or zeros before any
+            shown = state or (
+                _vehicle_state(attitude, omega_est) if attitude is not None else VehicleState(*(0.0,) * 6, omega_est)
             )
             records: list[tuple[str, dict]] = [
                 ("/ctrl/state", payloads.state_payload(k, shown, **extra_state)),
