@@ -21,6 +21,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -234,6 +235,85 @@ class _Client:
     last_sent_ns: dict[str, int] = field(default_factory=dict)
 
 
+class DatagramDecoder:
+    """Splits a datagram into MAVLink 1/2 frames and decodes them with ``mav`` (its signing included),
+    counting what is invalid in ``stats``. The plant's face and the ProbeClient each own one."""
+
+    def __init__(self, mav: Any, stats: FaceStats, verifier: SignatureVerifier | None = None) -> None:
+        self._mav = mav
+        self.stats = stats
+        self.verifier = verifier
+
+    def decode(self, data: bytes, only_ids: frozenset[int] | None = None) -> list:
+        """Split a datagram into MAVLink 1/2 frames and decode each; count and skip anything invalid.
+
+        ``only_ids``: decode only these message ids and skip the other frames unchecked (a client that
+        needs one message need not pay for decoding the rest).
+        """
+        out = []
+        i, n = 0, len(data)
+        while i < n:
+            magic = data[i]
+            if magic == 0xFD:
+                if n - i < 10:
+                    self.stats.bad_frames += 1
+                    break
+                length = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+                bad_flags = data[i + 2] & ~0x01
+            elif magic == 0xFE:
+                if n - i < 6:
+                    self.stats.bad_frames += 1
+                    break
+                length, bad_flags = 8 + data[i + 1], 0
+            else:
+                # resynchronise on the next start marker; the skipped bytes count as one bad frame
+                j = i + 1
+                while j < n and data[j] not in (0xFD, 0xFE):
+                    j += 1
+                self.stats.bad_frames += 1
+                i = j
+                continue
+            frame = data[i : i + length]
+            if len(frame) < length or bad_flags:
+                self.stats.bad_frames += 1
+                i += 1 if bad_flags else length
+                continue
+            if magic == 0xFD:
+                msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
+                # fast path only without signing: with a key, every frame must pass pymavlink's checks
+                if msg_id == _HIL_ID and not frame[2] & 0x01 and self._mav.signing.secret_key is None:
+                    fast = _FastHil.decode(frame)
+                    if fast is not None:
+                        i += length
+                        self.stats.frames += 1
+                        out.append(fast)
+                        continue
+            else:
+                msg_id = frame[5]
+            if only_ids is not None and msg_id not in only_ids:
+                i += length
+                continue
+            try:
+                msg = self._mav.decode(bytearray(frame))
+            except Exception as exc:
+                if self.verifier is not None and "signature" in str(exc):
+                    # the CRC was good (pymavlink checks it first), so the frame boundary is right: skip it whole
+                    self.stats.signature_rejected += 1
+                    i += length
+                    continue
+                # bad CRC or payload: skip one byte and look for the next frame start
+                self.stats.bad_frames += 1
+                i += 1
+                continue
+            i += length
+            self.stats.frames += 1
+            if isinstance(msg, mavlink.MAVLink_unknown):
+                self.stats.unknown_messages += 1
+                continue
+            out.append(msg)
+        return out
+
+
 class MavlinkFace:
     """Autopilot personality over UDP. Drive it with :meth:`poll`, :meth:`check_timeout`, :meth:`send_due`."""
 
@@ -282,6 +362,7 @@ class MavlinkFace:
             self.verifier = install_signing(
                 self._mav, signing_key, allowed_unsigned_msg_ids=PX4_UNSIGNED_ALLOWED_MSG_IDS
             )
+        self._decoder = DatagramDecoder(self._mav, self.stats, self.verifier)
         self.allow = allow  # None: every sender may command (the default, as an unsigned PX4 link)
         self._clients: dict[tuple[str, int], _Client] = {}
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -386,73 +467,7 @@ class MavlinkFace:
                     yield True
 
     def _decode_datagram(self, data: bytes, only_ids: frozenset[int] | None = None) -> list:
-        """Split a datagram into MAVLink 1/2 frames and decode each; count and skip anything invalid.
-
-        ``only_ids``: decode only these message ids and skip the other frames unchecked (a client that
-        needs one message need not pay for decoding the rest).
-        """
-        out = []
-        i, n = 0, len(data)
-        while i < n:
-            magic = data[i]
-            if magic == 0xFD:
-                if n - i < 10:
-                    self.stats.bad_frames += 1
-                    break
-                length = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
-                bad_flags = data[i + 2] & ~0x01
-            elif magic == 0xFE:
-                if n - i < 6:
-                    self.stats.bad_frames += 1
-                    break
-                length, bad_flags = 8 + data[i + 1], 0
-            else:
-                # resynchronise on the next start marker; the skipped bytes count as one bad frame
-                j = i + 1
-                while j < n and data[j] not in (0xFD, 0xFE):
-                    j += 1
-                self.stats.bad_frames += 1
-                i = j
-                continue
-            frame = data[i : i + length]
-            if len(frame) < length or bad_flags:
-                self.stats.bad_frames += 1
-                i += 1 if bad_flags else length
-                continue
-            if magic == 0xFD:
-                msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
-                # fast path only without signing: with a key, every frame must pass pymavlink's checks
-                if msg_id == _HIL_ID and not frame[2] & 0x01 and self._mav.signing.secret_key is None:
-                    fast = _FastHil.decode(frame)
-                    if fast is not None:
-                        i += length
-                        self.stats.frames += 1
-                        out.append(fast)
-                        continue
-            else:
-                msg_id = frame[5]
-            if only_ids is not None and msg_id not in only_ids:
-                i += length
-                continue
-            try:
-                msg = self._mav.decode(bytearray(frame))
-            except Exception as exc:
-                if self.verifier is not None and "signature" in str(exc):
-                    # the CRC was good (pymavlink checks it first), so the frame boundary is right: skip it whole
-                    self.stats.signature_rejected += 1
-                    i += length
-                    continue
-                # bad CRC or payload: skip one byte and look for the next frame start
-                self.stats.bad_frames += 1
-                i += 1
-                continue
-            i += length
-            self.stats.frames += 1
-            if isinstance(msg, mavlink.MAVLink_unknown):
-                self.stats.unknown_messages += 1
-                continue
-            out.append(msg)
-        return out
+        return self._decoder.decode(data, only_ids)
 
     def _handle(self, msg, client: _Client) -> bool:
         mtype = msg.get_type()
@@ -842,10 +857,9 @@ class ProbeClient:
         self._sock.bind(("127.0.0.1", 0))
         self._sock.settimeout(timeout_s)
         self._stats = FaceStats()
-        self._splitter = MavlinkFace.__new__(MavlinkFace)  # only the decoder state is used
-        self._splitter._mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-        self._splitter._mav.robust_parsing = True
-        self._splitter.stats = self._stats
+        rx_mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        rx_mav.robust_parsing = True
+        self._splitter = DatagramDecoder(rx_mav, self._stats)
 
     def close(self) -> None:
         self._sock.close()
@@ -884,7 +898,7 @@ class ProbeClient:
             data, _ = self._sock.recvfrom(65535)
         except TimeoutError:
             return []
-        return self._splitter._decode_datagram(data, only_ids)
+        return self._splitter.decode(data, only_ids)
 
     def wait_for(self, mtype: str, timeout_s: float | None = None):
         """Return the next message of type ``mtype`` (others are dropped undecoded); None on timeout."""

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from sitl_plant.dynamics import Plant
-from sitl_plant.mavlink_face import MavlinkFace, TorqueMixer, fast_pack, mavlink, parse_endpoint
+from sitl_plant.mavlink_face import MavlinkFace, ProbeClient, TorqueMixer, fast_pack, mavlink, parse_endpoint
 from vtol_companion.airframe import load_airframe
 from vtol_companion.errors import ConfigError, LinkError
 
@@ -115,6 +115,20 @@ def test_decoder_survives_hostile_datagrams_and_counts_them():
         assert [m.get_type() for m in face._decode_datagram(b"junk" + good)] == ["HEARTBEAT"]
     finally:
         face.close()
+
+
+def test_probe_client_counts_a_corrupt_frame_instead_of_raising():
+    """The probe (bench_sitl's client) decodes with its own DatagramDecoder; it once borrowed a half-built
+    MavlinkFace whose missing verifier turned a bad CRC into AttributeError."""
+    probe = ProbeClient("127.0.0.1", 9)
+    try:
+        good = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3).pack(mavlink.MAVLink(None, 1, 1))
+        corrupt = good[:-1] + bytes([good[-1] ^ 0xFF])
+        assert probe._splitter.decode(corrupt) == []
+        assert probe._stats.bad_frames >= 1
+        assert [m.get_type() for m in probe._splitter.decode(good)] == ["HEARTBEAT"]
+    finally:
+        probe.close()
 
 
 def test_nonfinite_and_disarmed_motor_commands_do_not_reach_the_motors():
