@@ -132,10 +132,6 @@ class LqrController:
     def reset(self) -> None:
         self._z[:] = 0.0
 
-    @property
-    def integrator(self) -> np.ndarray:
-        return self._z.copy()
-
     def control(self, x_s: np.ndarray, r_dev: np.ndarray) -> np.ndarray:
         """Scaled input deviation for a scaled state and an output reference deviation (no state change)."""
         # eq. 20's target on the rate states and the inputs, straight from its map (RateModel.target would

@@ -607,8 +607,6 @@ class MpcController:
         self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "warm_start", "solve", "info")) else None
         self._warm_xr: np.ndarray | None = None  # xr of the last shortcut tick (OSQP's iterate is stale after it)
         self._warm_zero = False  # set by reset(): start the next OSQP solve from hover
-        self.osqp_solves = 0
-        self.shortcut_solves = 0
 
     def set_time_limit(self, seconds: float | None) -> None:
         """Override the solver time limit (None: no limit, for bit-reproducible lockstep evaluation)."""
@@ -618,10 +616,6 @@ class MpcController:
     def reset(self) -> None:
         """Start the next OSQP solve from hover (e.g. after a long pause)."""
         self._warm_xr, self._warm_zero = None, True
-
-    def unconstrained(self, x_s: np.ndarray, r_dev: np.ndarray) -> np.ndarray:
-        """The QP's unconstrained minimiser z* (slacks zero) for this state and reference."""
-        return self.qp.z_x @ x_s + self.qp.z_r @ r_dev
 
     def solve(self, x_s: np.ndarray, r_dev: np.ndarray, fault: str | None = None) -> SolveResult:
         """One MPC evaluation for a scaled state and an output reference deviation.
@@ -639,7 +633,6 @@ class MpcController:
         iterations, run_time, cost = 0, 0.0, float("nan")
         if self.shortcut and not (self._sc_map @ xr < self._sc_bound).any():
             u_s, status, slack_max = self._sc_u_map @ xr, "solved", 0.0  # z*'s slacks are zero
-            self.shortcut_solves += 1
             self._warm_xr, self._warm_zero = xr, False
         else:
             part = self._osqp_map @ xr
@@ -670,7 +663,6 @@ class MpcController:
                     self._solver.warm_start(x=warm, y=self._y0)
                 res = self._solver.solve(raise_error=False)
                 info, z = res.info, res.x
-            self.osqp_solves += 1
             status = _STATUS.get(int(info.status_val), f"status_{int(info.status_val)}")
             iterations, run_time = int(info.iter), float(info.run_time)
             cost = float(info.obj_val) if math.isfinite(info.obj_val) else float("nan")

@@ -52,6 +52,11 @@ class Supervisor:
         self.model = lqr.model
         self.injector = injector
         self.u_max_radps2 = self.model.omega_max_radps**2
+        # the rotor-speed states of the model and which rotor each is, for the delay prediction (fixed per model)
+        self._rotor_states = list(self.model.rotor_idx)
+        self._rotor_of_state = [self.model._state_fields[i][1] for i in self._rotor_states]
+        self._rotor_trim = self.model.x_trim[self._rotor_states]
+        self._rotor_scale = self.model.x_scale[self._rotor_states]
         self.hover_u_radps2 = np.clip(self.model.u_trim, 0.0, self.u_max_radps2)
         self.counters: Counter[str] = Counter()
         self.last_exception: str = ""
@@ -121,12 +126,10 @@ class Supervisor:
         d = self.config.delay_ticks
         if d == 0 or len(self._u_hist) < d or len(self._rotor_hist) < d + 1:
             return x_s
-        rot = list(self.model.rotor_idx)
+        rot = self._rotor_states
         if rot:
             past = self._rotor_hist[0]
-            x_s[rot] = (past[[self.model._state_fields[i][1] for i in rot]] - self.model.x_trim[rot]) / (
-                self.model.x_scale[rot]
-            )
+            x_s[rot] = (past[self._rotor_of_state] - self._rotor_trim) / self._rotor_scale
         for u_s in self._u_hist:
             x_s = self.model.A @ x_s + self.model.B @ u_s
         return x_s
@@ -190,7 +193,8 @@ class Supervisor:
             if self._mode != "mpc":
                 chosen = lqr_res if lqr_res is not None else self._lqr(x_s, r_dev)
             extra["mpc"] = mpc_res
-        if not np.isfinite(chosen.u_radps2).all():
+        # The MPC flies only when ``good``, which already checked its command finite; the LQR's is checked here.
+        if self._mode != "mpc" and not np.isfinite(chosen.u_radps2).all():
             return self._failsafe(f"failsafe:{self._mode}_nonfinite", chosen)
         return self._guard(chosen, self._mode, reason, extra)
 
