@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 from conftest import start_sitl
 
+from vtol_companion.control.mpc import MpcController
 from vtol_companion.logtools.cli import main
 from vtol_companion.logtools.replay import RecordedOutcomes, replay_log
 from vtol_companion.recorder import open_log
@@ -105,6 +106,8 @@ class _FakeSolver:
 
 
 class _FakeMpc:
+    set_iteration_limit = MpcController.set_iteration_limit  # the real mapping onto the (fake) solver
+
     def __init__(self) -> None:
         self.resets = 0
         self._solver = _FakeSolver()

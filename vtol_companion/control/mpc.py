@@ -608,6 +608,12 @@ class MpcController:
         self._warm_xr: np.ndarray | None = None  # xr of the last shortcut tick (OSQP's iterate is stale after it)
         self._warm_zero = False  # set by reset(): start the next OSQP solve from hover
 
+    def set_iteration_limit(self, iterations: int | None) -> None:
+        """Override OSQP's iteration limit (None: back to ``config.osqp_max_iter``); replay uses it to rerun a
+        live solve that the clock ended after a known number of iterations."""
+        limit = self.config.osqp_max_iter if iterations is None else iterations
+        self._solver.update_settings(max_iter=int(limit))
+
     def set_time_limit(self, seconds: float | None) -> None:
         """Override the solver time limit (None: no limit, for bit-reproducible lockstep evaluation)."""
         self.time_limit_s = 1e10 if seconds is None else float(seconds)

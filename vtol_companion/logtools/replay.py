@@ -73,8 +73,8 @@ class RecordedOutcomes:
     def __init__(self, live: dict[int, LiveSolve], mpc: Any) -> None:
         self.live = live
         self.mpc = mpc
-        self.solver = getattr(mpc, "_solver", None)
-        self.max_iter = int(mpc.config.osqp_max_iter) if mpc is not None and hasattr(mpc, "config") else None
+        # an MPC controller (None for an LQR-only core, or a stand-in without an iteration limit in tests)
+        self.limits = mpc if hasattr(mpc, "set_iteration_limit") else None
         self.core_tick = -1
         self._restore_max_iter = False
         self._reset_due = False
@@ -82,8 +82,8 @@ class RecordedOutcomes:
         self.iteration_limited = 0
 
     def draw(self) -> str | None:
-        if self._restore_max_iter and self.solver is not None:
-            self.solver.update_settings(max_iter=self.max_iter)
+        if self._restore_max_iter and self.limits is not None:
+            self.limits.set_iteration_limit(None)
         self._restore_max_iter = False
         if self._reset_due and self.mpc is not None:
             self.mpc.reset()  # live, a failed solve leaves no warm start for the next tick
@@ -91,8 +91,8 @@ class RecordedOutcomes:
         solve = self.live.get(self.core_tick)
         if solve is None:
             return None
-        if solve.iterations is not None and self.solver is not None:
-            self.solver.update_settings(max_iter=int(solve.iterations) + 1)
+        if solve.iterations is not None and self.limits is not None:
+            self.limits.set_iteration_limit(int(solve.iterations) + 1)
             self._restore_max_iter = True
             self.iteration_limited += 1
         else:
