@@ -32,18 +32,15 @@ import numpy as np
 
 from vtol_companion.errors import ConfigError, LogError
 from vtol_companion.recorder import (
+    AIRFRAME_ATTACHMENT,
+    CONFIG_ATTACHMENT,
+    METADATA_NAME,
     STATUS_TOPIC,
     TOPIC_COMMAND,
     TOPIC_LOOP,
     FlightRecorder,
     LogReader,
 )
-
-# Written by vtol_companion.runtime.session (kept as literals so `--help` stays import-light).
-METADATA_NAME = "vtol_companion.run"
-CONFIG_ATTACHMENT = "config.toml"
-AIRFRAME_ATTACHMENT = "airframe.toml"
-
 
 # Statuses a live solve can only have got from the clock when no solve time is recorded (older logs).
 CLOCK_STATUSES = ("time_limit",)

@@ -22,7 +22,15 @@ TOPIC_SOLVE = "/ctrl/solve"
 TOPIC_MODE = "/ctrl/mode"
 TOPIC_LOOP = "/ctrl/loop"
 
+# What a run embeds in its log (vtol_companion.runtime.session writes them, log replay reads them).
+METADATA_NAME = "vtol_companion.run"  # MCAP metadata record: version, config (TOML), airframe, controller...
+CONFIG_ATTACHMENT = "config.toml"
+AIRFRAME_ATTACHMENT = "airframe.toml"
+
 __all__ = [
+    "AIRFRAME_ATTACHMENT",
+    "CONFIG_ATTACHMENT",
+    "METADATA_NAME",
     "RAW_ENCODING",
     "RAW_TOPICS",
     "STATUS_TOPIC",

@@ -17,14 +17,12 @@ from typing import Any
 from vtol_companion import __version__
 from vtol_companion.airframe import Airframe, load_airframe
 from vtol_companion.errors import ConfigError, LogError
+from vtol_companion.recorder import AIRFRAME_ATTACHMENT, CONFIG_ATTACHMENT, METADATA_NAME
 from vtol_companion.runtime.config import RunConfig
 from vtol_companion.runtime.core import ControlCore
 from vtol_companion.runtime.loop import ControlLoop, LoopSettings, RunResult
 from vtol_companion.runtime.reference import ReferenceSchedule
 
-METADATA_NAME = "vtol_companion.run"  # MCAP metadata record: version, config (TOML), airframe, controller...
-CONFIG_ATTACHMENT = "config.toml"
-AIRFRAME_ATTACHMENT = "airframe.toml"
 LOG_PREFIX = "flight-"
 # The flush interval (1 s) closes the flight recorder's chunks, not their size: at 500 Hz 256 KiB chunks
 # closed ~4 times a second, and the MCAP writer keeps one ~1.5 KB chunk index per chunk in memory until the
