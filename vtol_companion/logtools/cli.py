@@ -57,12 +57,10 @@ def cmd_metrics(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from vtol_companion.logtools.flight import load_flight
+    from vtol_companion.logtools.flight import beside_log, load_flight
     from vtol_companion.logtools.plot import plot_flight
 
-    src = Path(args.file)
-    out = Path(args.output) if args.output else src.with_name(src.name.removesuffix(".part").removesuffix(".mcap")
-                                                               + ".png")
+    out = Path(args.output) if args.output else beside_log(Path(args.file), ".png")
     path = plot_flight(load_flight(_open(args.file)), out)
     print(f"wrote {path}")
     return 0
@@ -70,10 +68,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     from vtol_companion.logtools.export import export_csv
+    from vtol_companion.logtools.flight import beside_log
 
-    src = Path(args.file)
-    out_dir = Path(args.output) if args.output else src.with_name(
-        src.name.removesuffix(".part").removesuffix(".mcap") + "_csv")
+    out_dir = Path(args.output) if args.output else beside_log(Path(args.file), "_csv")
     result = export_csv(_open(args.file), out_dir)
     for topic, info in result.items():
         print(f"{info['path']}  {info['rows']} rows x {info['columns']} columns  ({topic})")

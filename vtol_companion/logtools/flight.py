@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,11 @@ RATE_FIELDS = {"roll": "p_radps", "pitch": "q_radps", "yaw": "r_radps"}
 REF_FIELDS = {"roll": "roll_rate_radps", "pitch": "pitch_rate_radps", "yaw": "yaw_rate_radps"}
 
 
+
+def beside_log(log_path: Path, suffix: str) -> Path:
+    """The default output next to a log: ``flight.mcap`` (or ``flight.mcap.part``) -> ``flight<suffix>``."""
+    return log_path.with_name(log_path.name.removesuffix(".part").removesuffix(".mcap") + suffix)
+
 @dataclass
 class Table:
     """One topic as columns: times (ns) plus one list per field (values as recorded, None for null)."""
@@ -45,7 +51,7 @@ class Table:
         return len(self.rows)
 
     def has(self, name: str) -> bool:
-        return any(name in r for r in self.rows[:1]) or any(name in r for r in self.rows)
+        return any(name in r for r in self.rows)
 
     def number(self, name: str) -> np.ndarray:
         """A numeric column (NaN where missing or null)."""

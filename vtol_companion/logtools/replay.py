@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from vtol_companion.errors import ConfigError, LogError
+from vtol_companion.logtools.flight import beside_log
 from vtol_companion.recorder import (
     AIRFRAME_ATTACHMENT,
     CONFIG_ATTACHMENT,
@@ -267,8 +268,7 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
         "output": None,
     }
     if output is not None or not same_control:
-        out_path = output or log.path.with_name(log.path.name.removesuffix(".part").removesuffix(".mcap")
-                                                + f"-replay-{cfg.run.controller}.mcap")
+        out_path = output or beside_log(log.path, f"-replay-{cfg.run.controller}.mcap")
         result["output"] = str(_write_replay(log, out_path, cfg, replayed_rows, recorded, result))
     return result
 
