@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from vtol_companion.bench.measure import stats_us
+
 NAME = "codec"
 DESCRIPTION = "MAVLink decode of one telemetry datagram and encode of one motor command, fast path beside pymavlink"
 BLOCK = 500  # calls per variant before switching to the other in the hot runs
@@ -32,11 +34,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--codec-calls", type=int, default=10_000, metavar="N", help="calls per variant (10000)")
     p.add_argument("--codec-sleep-ms", type=float, default=1.5, metavar="MS", help="sleep before each cold call (1.5)")
     p.add_argument("--codec-profile", default="hil", help="output profile timed after sleeps (hil)")
-
-
-def _stats_us(samples_ns: list[int]) -> dict[str, float]:
-    a = np.asarray(samples_ns, dtype=float) / 1e3
-    return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)), "n": int(a.size)}
 
 
 # Vehicle telemetry as pymavlink packs it (sysid 1, compid 1, seq 0, 1, 2), as constants because only the adapter
@@ -141,12 +138,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     hot = {}
     for name, pair in variants.items():
         t = _hot(pair, args.codec_calls)
-        hot[name] = {label: _stats_us(v) for label, v in t.items()}
+        hot[name] = {label: stats_us(v) for label, v in t.items()}
     cold_names = ["decode attitude", cold_enc]
     calls = [(f"{name}|{label}", variants[name][label]) for name in cold_names for label in ("fast", "pymavlink")]
     t_cold = _after_sleep(calls, args.codec_calls, args.codec_sleep_ms / 1e3)
     cold = {
-        name: {label: _stats_us(t_cold[f"{name}|{label}"]) for label in ("fast", "pymavlink")} for name in cold_names
+        name: {label: stats_us(t_cold[f"{name}|{label}"]) for label in ("fast", "pymavlink")} for name in cold_names
     }
     for table in (hot, cold):
         for e in table.values():

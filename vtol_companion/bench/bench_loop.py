@@ -44,6 +44,8 @@ from typing import Any
 
 import numpy as np
 
+from vtol_companion.bench.measure import process_cpu_ns
+
 NAME = "loop"
 DESCRIPTION = "control loop at 500 Hz against the SITL over UDP loopback, beside a bare sleep/send/receive floor"
 
@@ -405,19 +407,6 @@ def _stop(proc: subprocess.Popen, port: int | None = None) -> None:
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait(timeout=5)
-
-
-def process_cpu_ns(pid: int | None) -> int | None:
-    """utime + stime of a running process from /proc/PID/stat (ns); None without a pid or /proc."""
-    if pid is None:
-        return None
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            fields = f.read().rsplit(b")", 1)[1].split()  # after "pid (comm)": state is field 3 of stat(5)
-    except OSError:
-        return None
-    ticks = int(fields[11]) + int(fields[12])  # fields 14 (utime) and 15 (stime) of stat(5)
-    return ticks * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
 
 
 def control_loop(

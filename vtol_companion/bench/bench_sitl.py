@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from vtol_companion.bench.measure import process_cpu_ns, stats_us
+
 NAME = "sitl"
 DESCRIPTION = "SITL lockstep over UDP at 1 kHz physics, client answering every ATTITUDE, beside in-process physics"
 TARGET_SPEED_X = 20.0
@@ -34,21 +36,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sitl-physics-rate", type=float, default=1000.0, metavar="HZ", help="physics rate (1000)")
     p.add_argument("--sitl-period", type=float, default=0.004, metavar="S", help="lockstep period (0.004)")
     p.add_argument("--sitl-airframe", default="f450", help="airframe (f450)")
-
-
-def _stats_us(samples_ns: list[int]) -> dict[str, float]:
-    a = np.asarray(samples_ns, dtype=float) / 1e3
-    return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)), "n": int(a.size)}
-
-
-def _proc_cpu_s(pid: int) -> float | None:
-    """utime + stime of a process (Linux /proc), None elsewhere."""
-    try:
-        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
-            fields = f.read().rpartition(")")[2].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
-        return None
 
 
 def _inprocess(airframe, physics_rate_hz: float, period_ns: int, ticks: int) -> tuple[list[int], float]:
@@ -100,18 +87,18 @@ def _lockstep_udp(args: argparse.Namespace, airframe, period_ns: int, ticks: int
             warm = 50
             for k in range(1, warm + 1):
                 round_trip(k)
-            cpu0, ccpu0 = _proc_cpu_s(proc.pid), time.process_time()
+            cpu0, ccpu0 = process_cpu_ns(proc.pid), time.process_time()
             t_start = time.perf_counter_ns()
             rtts = [round_trip(k) for k in range(warm + 1, warm + 1 + ticks)]
             wall_s = (time.perf_counter_ns() - t_start) / 1e9
-            cpu1, ccpu1 = _proc_cpu_s(proc.pid), time.process_time()
+            cpu1, ccpu1 = process_cpu_ns(proc.pid), time.process_time()
             sim_s = ticks * period_ns / 1e9
-            sitl_cpu = None if cpu0 is None or cpu1 is None else cpu1 - cpu0
+            sitl_cpu = None if cpu0 is None or cpu1 is None else (cpu1 - cpu0) / 1e9
             return {
                 "speed_x": sim_s / wall_s,
                 "speed_at_median_x": period_ns / float(np.median(rtts)),
                 "wall_s": wall_s,
-                "round_trip": _stats_us(rtts),
+                "round_trip": stats_us(rtts),
                 "sitl_cpu_s": sitl_cpu,
                 "sitl_cpu_speed_x": (sim_s / sitl_cpu) if sitl_cpu else None,
                 "client_cpu_s": ccpu1 - ccpu0,
@@ -138,7 +125,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     inproc = {
         "speed_x": base_sim_s / (wall_a + wall_b),
         "speed_at_median_x": period_ns / float(np.median(base)),
-        "tick": _stats_us(base),
+        "tick": stats_us(base),
     }
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {
