@@ -101,7 +101,6 @@ class _Scan:
     attachment_media_types: dict[str, str] = field(default_factory=dict)
     footer_reached: bool = False
     stop_error: str | None = None
-    stop_offset: int | None = None
 
 
 def _decode_payload(channel: Channel, data: bytes) -> dict | bytes:
@@ -199,7 +198,6 @@ class LogReader:
                         scan.footer_reached = True
             except _STREAM_ERRORS as exc:
                 scan.stop_error = self._stopped(exc, f.tell())
-                scan.stop_offset = f.tell()
         return scan
 
     # ----------------------------------------------------------------- messages
@@ -210,16 +208,15 @@ class LogReader:
         ``payload`` is a dict for JSON channels and the raw bytes otherwise (``/mavlink/rx|tx``). On a
         truncated file iteration stops at the cut; on a corrupt finished file it raises :class:`LogError`.
         """
-        wanted = {topics} if isinstance(topics, str) else (set(topics) if topics is not None else None)
-        for channel, message in self._iter_records(wanted):
+        for channel, message in self._iter_records(topics):
             yield (channel.topic, message.log_time, message.publish_time, _decode_payload(channel, message.data))
 
     def raw_messages(self, topics: Iterable[str] | str | None = None) -> Iterator[tuple[Channel, Message]]:
         """Yield the undecoded ``(Channel, Message)`` records in file order (for copying a log)."""
-        wanted = {topics} if isinstance(topics, str) else (set(topics) if topics is not None else None)
-        yield from self._iter_records(wanted)
+        yield from self._iter_records(topics)
 
-    def _iter_records(self, wanted: set[str] | None) -> Iterator[tuple[Channel, Message]]:
+    def _iter_records(self, topics: Iterable[str] | str | None) -> Iterator[tuple[Channel, Message]]:
+        wanted = {topics} if isinstance(topics, str) else (set(topics) if topics is not None else None)
         channels: dict[int, Channel] = {}
         with open(self.path, "rb") as f:
             records = self._stream(f, emit_chunks=False).records

@@ -302,15 +302,16 @@ class ControlLoop:
         self._flush_tx(log_now)
         outs = self.adapter.take_outcomes()
         for o in outs:
-            self._outcomes.append(o.describe())
-            self.on_event(o.describe())
+            text = o.describe()
+            self._outcomes.append(text)
+            self.on_event(text)
             if self.rec is not None:
                 self.rec.record(
                     "/link/command",
                     {
                         "command": o.command,
                         "result": -1 if o.result is None else o.result,
-                        "text": o.describe(),
+                        "text": text,
                         "attempts": o.attempts,
                         "elapsed_ns": o.elapsed_ns,
                     },
