@@ -33,6 +33,7 @@ class LqrDesign:
     R: np.ndarray  # input weight R + D^T W D
     K_d: np.ndarray  # discrete gain (m, n_r) (+ integral columns when enabled)
     P_d: np.ndarray  # discrete ARE solution without integral action (MPC terminal weight)
+    K_p: np.ndarray  # the discrete gain that goes with P_d (= K_d without integral action): the MPC's pre-stabiliser
     K_c: np.ndarray  # continuous gain of eq. 31 (reported)
     P_c: np.ndarray
     eig_d: np.ndarray  # closed-loop eigenvalues of the sampled loop
@@ -112,7 +113,9 @@ def design_lqr(model: RateModel, config: ControllerConfig) -> LqrDesign:
     if np.max(np.abs(eig_d)) >= 1.0:
         raise ControllerError(f"LQR closed loop is not stable: largest |eigenvalue| {np.max(np.abs(eig_d)):.6f}")
     eig_c = np.linalg.eigvals(Acr - Bcr @ K_c)
-    return LqrDesign(Q=Q, S=S, R=R, K_d=K_d, P_d=P_d, K_c=K_c, P_c=P_c, eig_d=eig_d, eig_c=eig_c, n_integral=n_int)
+    return LqrDesign(
+        Q=Q, S=S, R=R, K_d=K_d, P_d=P_d, K_p=K0, K_c=K_c, P_c=P_c, eig_d=eig_d, eig_c=eig_c, n_integral=n_int
+    )
 
 
 class LqrController:

@@ -395,10 +395,7 @@ def _prestabilised(
     Q, S, R, Pt = _weights(model, config, design)
     T_x, T_u = _targets(model)
     K = np.zeros((m, n))
-    Pr = design.P_d
-    Ar, Br = model.subsystem()[:2]
-    _, Sr_, Rr_ = stage_weights(model, config)
-    K[:, list(model.rate_idx)] = np.linalg.solve(Rr_ + Br.T @ Pr @ Br, Br.T @ Pr @ Ar + Sr_.T)
+    K[:, list(model.rate_idx)] = design.K_p  # the LQR's own gain: unconstrained, this QP's optimum is v = 0
     Acl = A - B @ K
     ff = T_u + K @ T_x  # u_k = ff r - K x_k + v_k
     powers = [np.eye(n)]
