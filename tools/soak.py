@@ -74,14 +74,14 @@ def reap(proc: subprocess.Popen | None, timeout_s: float = 30.0) -> None:
 
 
 def analyse_log(path: Path, rate_hz: float) -> dict:
-    from vtol_companion.recorder import open_log
+    from vtol_companion.recorder import TOPIC_LOOP, TOPIC_MODE, open_log
 
     log = open_log(path)
     per_min: dict[int, dict[str, int]] = {}
     t_first = None
     modes = []
-    for topic, _log_ns, pub_ns, payload in log.messages(topics=["/ctrl/loop", "/ctrl/mode"]):
-        if topic == "/ctrl/mode":
+    for topic, _log_ns, pub_ns, payload in log.messages(topics=[TOPIC_LOOP, TOPIC_MODE]):
+        if topic == TOPIC_MODE:
             modes.append({"t_s": payload.get("t_s"), "mode": payload.get("mode"), "reason": payload.get("reason")})
             continue
         if t_first is None:

@@ -36,6 +36,7 @@ from vtol_companion.recorder import (
     AIRFRAME_ATTACHMENT,
     CONFIG_ATTACHMENT,
     METADATA_NAME,
+    RAW_TOPICS,
     STATUS_TOPIC,
     TOPIC_COMMAND,
     TOPIC_LOOP,
@@ -152,8 +153,8 @@ def _read_inputs(log: LogReader) -> tuple[list[bytes], list[tuple[int, int, int]
     loop: list[tuple[int, int, int]] = []
     commands: dict[int, dict] = {}
     dropped = 0
-    for topic, _log_ns, pub_ns, payload in log.messages(("/mavlink/rx", TOPIC_LOOP, TOPIC_COMMAND, STATUS_TOPIC)):
-        if topic == "/mavlink/rx":
+    for topic, _log_ns, pub_ns, payload in log.messages((RAW_TOPICS["rx"], TOPIC_LOOP, TOPIC_COMMAND, STATUS_TOPIC)):
+        if topic == RAW_TOPICS["rx"]:
             rx.append(payload)
         elif topic == TOPIC_LOOP:
             if "rx_frames_total" not in payload or "tick" not in payload:

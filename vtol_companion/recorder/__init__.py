@@ -21,6 +21,9 @@ TOPIC_COMMAND = "/ctrl/command"
 TOPIC_SOLVE = "/ctrl/solve"
 TOPIC_MODE = "/ctrl/mode"
 TOPIC_LOOP = "/ctrl/loop"
+# Link topics; the runtime loop writes them.
+TOPIC_LINK_STATUS = "/link/status"
+TOPIC_LINK_COMMAND = "/link/command"
 
 # What a run embeds in its log (vtol_companion.runtime.session writes them, log replay reads them).
 METADATA_NAME = "vtol_companion.run"  # MCAP metadata record: version, config (TOML), airframe, controller...
@@ -35,6 +38,8 @@ __all__ = [
     "RAW_TOPICS",
     "STATUS_TOPIC",
     "TOPIC_COMMAND",
+    "TOPIC_LINK_COMMAND",
+    "TOPIC_LINK_STATUS",
     "TOPIC_LOOP",
     "TOPIC_MODE",
     "TOPIC_REFERENCE",

@@ -37,7 +37,7 @@ from vtol_companion.mavlink_adapter import (
     MavlinkAdapter,
     RxFrame,
 )
-from vtol_companion.recorder import payloads
+from vtol_companion.recorder import TOPIC_LINK_COMMAND, TOPIC_LINK_STATUS, TOPIC_LOOP, payloads
 from vtol_companion.runtime import realtime
 from vtol_companion.runtime.core import ControlCore, TickOutput
 
@@ -307,7 +307,7 @@ class ControlLoop:
             self.on_event(text)
             if self.rec is not None:
                 self.rec.record(
-                    "/link/command",
+                    TOPIC_LINK_COMMAND,
                     {
                         "command": o.command,
                         "result": -1 if o.result is None else o.result,
@@ -324,7 +324,7 @@ class ControlLoop:
             status = self.adapter.status(log_now)
             status.update({f"core_{k}": v for k, v in self.core.counters.items()})
             status["deadline_misses"] = self.stats.deadline_misses
-            self.rec.record("/link/status", status, log_now, log_now)
+            self.rec.record(TOPIC_LINK_STATUS, status, log_now, log_now)
         return outs
 
     def _check_recorder(self) -> None:
@@ -504,7 +504,7 @@ class ControlLoop:
             st.cpu_ns.append(cpu)
             if rec is not None:
                 rec.record(
-                    "/ctrl/loop",
+                    TOPIC_LOOP,
                     payloads.loop_payload(
                         out.tick,
                         period_ns=period_meas,
