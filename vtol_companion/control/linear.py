@@ -179,6 +179,13 @@ class RateModel:
         """Absolute rotor-speed-squared setpoints, (rad/s)^2, from a scaled input deviation."""
         return self.u_trim + u_s * self.u_scale
 
+    def angle_bounds_s(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per constrained angle (``constrained_idx``): (upper, lower) limits of its scaled *deviation* for
+        +-attitude_max_rad (the trim may be non-zero). The MPC's constraint and the time-optimal bound's."""
+        idx = list(self.constrained_idx)
+        trim, scale = self.x_trim[idx], self.x_scale[idx]
+        return (self.attitude_max_rad - trim) / scale, (-self.attitude_max_rad - trim) / scale
+
     def u_scaled(self, u_radps2: np.ndarray) -> np.ndarray:
         return (np.asarray(u_radps2, float) - self.u_trim) / self.u_scale
 

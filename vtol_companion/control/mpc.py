@@ -120,13 +120,6 @@ def _targets(model: RateModel) -> tuple[np.ndarray, np.ndarray]:
     return T_x, model.target_map[nr:]
 
 
-def _angle_bounds(model: RateModel) -> tuple[np.ndarray, np.ndarray]:
-    """Per constrained angle: (upper, lower) limits on the scaled *deviation* (the trim may be non-zero)."""
-    idx = list(model.constrained_idx)
-    trim, scale = model.x_trim[idx], model.x_scale[idx]
-    return (model.attitude_max_rad - trim) / scale, (-model.attitude_max_rad - trim) / scale
-
-
 def _slack_blocks(nc: int, config: ControllerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(E (nc, 2nc) so that row shift = E @ [s+; s-] = s+ - s-, P block, q block) for the 2nc slacks."""
     E = np.hstack([-np.eye(nc), np.eye(nc)])
@@ -192,7 +185,7 @@ def _box_angle_slack_rows(U_box, n_boxes: int, G_ang: np.ndarray, sel: list[int]
     nc = len(model.constrained_idx)
     nv = G_ang.shape[1]
     E, _, _ = _slack_blocks(nc, config)
-    hi, lo = _angle_bounds(model)
+    hi, lo = model.angle_bounds_s()
     Acon = sp.vstack(
         [
             sp.hstack([sp.csc_matrix(U_box), sp.csc_matrix((U_box.shape[0], 2 * nc))]),
@@ -292,7 +285,7 @@ def build_sparse(model: RateModel, config: ControllerConfig, design: LqrDesign) 
         Aeq[k * n : (k + 1) * n, iu(k)] = -B
         if k > 0:
             Aeq[k * n : (k + 1) * n, ix(k)] = -A
-    hi, lo = _angle_bounds(model)
+    hi, lo = model.angle_bounds_s()
     na = N * nc
     Aang = np.zeros((na, nz))
     row = 0

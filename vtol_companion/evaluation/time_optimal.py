@@ -50,11 +50,10 @@ class TimeOptimalBound:
         # Bounds: inputs in range, angles within the limit (physical = scaled * x_scale), the rest free.
         lo = np.full(self.nx + self.nu, -np.inf)
         hi = np.full(self.nx + self.nu, np.inf)
-        a = model.attitude_max_rad
-        for idx in model.constrained_idx:
-            s, trim = model.x_scale[idx], model.x_trim[idx]
-            lo[idx : self.nx : n] = (-a - trim) / s
-            hi[idx : self.nx : n] = (a - trim) / s
+        hi_a, lo_a = model.angle_bounds_s()
+        for j, idx in enumerate(model.constrained_idx):
+            lo[idx : self.nx : n] = lo_a[j]
+            hi[idx : self.nx : n] = hi_a[j]
         lo[self.nx :] = np.tile(model.u_lo_s, T)
         hi[self.nx :] = np.tile(model.u_hi_s, T)
         self.lo, self.hi = lo, hi
