@@ -184,19 +184,24 @@ def _number(origin: str, name: str, value: Any) -> float:
     return float(value)
 
 
-def _scalar(origin: str, data: dict[str, Any], key: str, sources: dict[str, str]) -> float:
+def _sourced_value(origin: str, data: dict[str, Any], key: str, unit: str, sources: dict[str, str]) -> Any:
+    """The ``value`` of a ``{value, unit, source}`` table after checking its keys, its unit and its source
+    (which is kept in ``sources``)."""
     table = data[key]
     if not isinstance(table, dict):
         raise _err(origin, key, f"must be a table {{value, unit, source}}, got {table!r}")
     _check_keys(origin, key, table, {"value", "unit", "source"}, {"value", "unit", "source"})
-    unit = table["unit"]
-    if unit != _SCALARS[key]:
-        raise _err(origin, f"{key}.unit", f"must be {_SCALARS[key]!r}, got {unit!r}")
+    if table["unit"] != unit:
+        raise _err(origin, f"{key}.unit", f"must be {unit!r}, got {table['unit']!r}")
     src = table["source"]
     if not isinstance(src, str) or not src.strip():
         raise _err(origin, f"{key}.source", f"must be a non-empty string, got {src!r}")
     sources[key] = src
-    return _number(origin, f"{key}.value", table["value"])
+    return table["value"]
+
+
+def _scalar(origin: str, data: dict[str, Any], key: str, sources: dict[str, str]) -> float:
+    return _number(origin, f"{key}.value", _sourced_value(origin, data, key, _SCALARS[key], sources))
 
 
 def _from_dict(data: dict[str, Any], origin: str) -> Airframe:
@@ -212,16 +217,7 @@ def _from_dict(data: dict[str, Any], origin: str) -> Airframe:
     sources: dict[str, str] = {}
     vals = {k: _scalar(origin, data, k, sources) for k in _SCALARS}
 
-    inertia_t = data["inertia"]
-    if not isinstance(inertia_t, dict):
-        raise _err(origin, "inertia", f"must be a table {{value, unit, source}}, got {inertia_t!r}")
-    _check_keys(origin, "inertia", inertia_t, {"value", "unit", "source"}, {"value", "unit", "source"})
-    if inertia_t["unit"] != "kg*m^2":
-        raise _err(origin, "inertia.unit", f"must be 'kg*m^2', got {inertia_t['unit']!r}")
-    if not isinstance(inertia_t["source"], str) or not inertia_t["source"].strip():
-        raise _err(origin, "inertia.source", f"must be a non-empty string, got {inertia_t['source']!r}")
-    sources["inertia"] = inertia_t["source"]
-    rows = inertia_t["value"]
+    rows = _sourced_value(origin, data, "inertia", "kg*m^2", sources)
     if not (isinstance(rows, list) and len(rows) == 3 and all(isinstance(r, list) and len(r) == 3 for r in rows)):
         raise _err(origin, "inertia.value", f"must be a 3x3 list of numbers, got {rows!r}")
     inertia = tuple(
