@@ -49,3 +49,38 @@ def start_sitl(ready_timeout_s: float = 20.0, **opts) -> AbstractContextManager[
 def sitl_process():
     """The :func:`start_sitl` context manager (each ``with`` block gets its own reaped subprocess)."""
     return start_sitl
+
+
+# ---- PX4 SITL (PX4's own firmware with its SIH simulator) -------------------------------------------------
+def _px4_build_or_skip():
+    import os
+
+    from vtol_companion.errors import ConfigError
+    from vtol_companion.px4_sitl import ENV_BUILD, find_build
+
+    path = os.environ.get(ENV_BUILD, "")
+    if not path:
+        pytest.skip(f"PX4 SITL: {ENV_BUILD} is not set (a PX4 build/px4_sitl_default folder; .ci/run sets it in CI)")
+    try:
+        return find_build(path)
+    except ConfigError as exc:
+        pytest.skip(f"PX4 SITL: {ENV_BUILD}={path!r} is not usable: {exc}")
+
+
+@pytest.fixture
+def px4_sitl(request, tmp_path):
+    """Start PX4 SITL: ``with px4_sitl() as px4: ...`` gives a running, ready
+    :class:`~vtol_companion.px4_sitl.Px4Sitl` on its own instance (fresh working folder under tmp_path, ports
+    from its instance number), stopped and reaped by pid when the block ends, also on failure. Skips the test,
+    saying why, when ``VTOL_PX4_SITL`` names no PX4 build. Tests using it carry ``@pytest.mark.px4_sitl``."""
+    from vtol_companion.px4_sitl import px4_sitl as start
+
+    if request.node.get_closest_marker("px4_sitl") is None:
+        raise pytest.UsageError(f"{request.node.nodeid} uses the px4_sitl fixture without @pytest.mark.px4_sitl")
+    build = _px4_build_or_skip()
+    count = iter(range(1000))
+
+    def factory(**kwargs):
+        return start(build, workdir=tmp_path / f"px4-{next(count)}", **kwargs)
+
+    return factory

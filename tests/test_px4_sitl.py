@@ -1,0 +1,66 @@
+"""The PX4 SITL launcher and fixture: a build folder is checked, an instance starts on its own ports, answers
+on its onboard link with its own system id, and is reaped by pid."""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+
+import pytest
+from proc_helpers import gone
+
+from vtol_companion.errors import ConfigError
+from vtol_companion.px4_sitl import find_build, onboard_port
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink.dialects.v20 import common as mavlink2
+
+
+def test_find_build_names_what_is_missing(tmp_path):
+    with pytest.raises(ConfigError, match="no build folder given"):
+        find_build("")
+    with pytest.raises(ConfigError, match="no bin/px4"):
+        find_build(tmp_path)
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "px4").write_text("")
+    with pytest.raises(ConfigError, match=r"etc/init\.d-posix"):
+        find_build(tmp_path)
+    (tmp_path / "etc" / "init.d-posix").mkdir(parents=True)
+    assert find_build(tmp_path) == tmp_path
+    outer = tmp_path / "extracted"  # the folder an archive was extracted into holds px4-sitl/
+    (outer / "px4-sitl").mkdir(parents=True)
+    (tmp_path / "bin").rename(outer / "px4-sitl" / "bin")
+    (tmp_path / "etc").rename(outer / "px4-sitl" / "etc")
+    assert find_build(outer) == outer / "px4-sitl"
+
+
+def _heartbeat_sysid(port: int, timeout_s: float) -> int | None:
+    """Send our HEARTBEAT to PX4's onboard port; the sysid of the first autopilot HEARTBEAT that comes back."""
+    mav = mavlink2.MAVLink(None, 250, 191)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(0.2)
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            hb = mav.heartbeat_encode(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 4)
+            s.sendto(hb.pack(mav), ("127.0.0.1", port))
+            try:
+                data = s.recv(65536)
+            except TimeoutError:
+                continue
+            for msg in mav.parse_buffer(data) or []:
+                if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                    return msg.get_srcSystem()
+    return None
+
+
+@pytest.mark.px4_sitl
+@pytest.mark.timeout(90)
+def test_px4_instance_answers_on_its_own_port_and_is_reaped(px4_sitl):
+    with px4_sitl() as px4:
+        pid = px4.pid
+        assert 10 <= px4.instance <= 99
+        assert px4.connect_url == f"udpout:127.0.0.1:{onboard_port(px4.instance)}"
+        assert _heartbeat_sysid(onboard_port(px4.instance), 10.0) == px4.instance + 1
+        assert "PWM_MAIN_FUNC1" in px4.command("param", "show", "PWM_MAIN_FUNC1")
+    assert gone(pid)

@@ -1,0 +1,198 @@
+"""Start PX4's own firmware (SITL with its built-in SIH simulator) from a build folder, and stop it.
+
+A build folder is PX4's ``build/px4_sitl_default`` (or an extracted copy of one): ``bin/px4`` is the daemon,
+``bin/px4-*`` its client commands, ``etc/`` the start-up scripts. Each :func:`start_px4_sitl` runs its own
+PX4 instance ``-i N`` in a fresh working directory (so it starts from default parameters), on ports derived
+from N, and :meth:`Px4Sitl.stop` ends it by its pid (SIGTERM, then SIGKILL).
+
+Instances 10-99 are used: below 10 PX4 is what users and ground stations run by hand, and from 10 on PX4
+sends its onboard link to one shared remote port, so the companion connects with ``udpout`` to the
+instance's own listening port (PX4 answers to the sender's address).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import random
+import signal
+import socket
+import subprocess
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from vtol_companion.errors import ConfigError, LinkError
+
+ENV_BUILD = "VTOL_PX4_SITL"  # a PX4 build folder (bin/px4 and etc/), e.g. build/px4_sitl_default
+READY_TEXT = "Ready for takeoff!"  # commander's line once the estimator has converged (arming allowed)
+ALREADY_RUNNING_TEXT = "PX4 server already running"
+INSTANCES = range(10, 100)
+# UDP ports PX4 binds for instance N (etc/init.d-posix/px4-rc.mavlink): GCS, onboard, payload, gimbal, SIH display
+_PORT_BASES = (18570, 14580, 14280, 13030, 19450)
+
+
+def onboard_port(instance: int) -> int:
+    """The port of PX4's onboard (offboard API) MAVLink link for instance N; it listens there."""
+    return 14580 + instance
+
+
+def find_build(path: str | os.PathLike | None) -> Path:
+    """The build folder at ``path`` after checking it holds ``bin/px4`` and ``etc/``; ConfigError otherwise."""
+    if not path:
+        raise ConfigError(f"PX4 SITL: no build folder given (set {ENV_BUILD} to a PX4 build/px4_sitl_default)")
+    p = Path(path)
+    if (p / "px4-sitl" / "bin" / "px4").is_file():  # the folder an archive was extracted into
+        p = p / "px4-sitl"
+    if not (p / "bin" / "px4").is_file():
+        raise ConfigError(f"PX4 SITL {str(path)!r}: no bin/px4 in it (expected a PX4 build/px4_sitl_default)")
+    if not (p / "etc" / "init.d-posix").is_dir():
+        raise ConfigError(f"PX4 SITL {str(path)!r}: no etc/init.d-posix start-up scripts in it")
+    return p
+
+
+def _ports_free(instance: int) -> bool:
+    for base in _PORT_BASES:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("0.0.0.0", base + instance))
+            except OSError:
+                return False
+    return True
+
+
+@dataclass
+class Px4Sitl:
+    """A running PX4 SITL instance."""
+
+    build: Path
+    instance: int
+    workdir: Path
+    proc: subprocess.Popen
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    @property
+    def sysid(self) -> int:
+        return self.instance + 1  # rcS: MAV_SYS_ID = instance + 1
+
+    @property
+    def connect_url(self) -> str:
+        """What a companion passes to ``--connect`` to reach this instance's onboard link."""
+        return f"udpout:127.0.0.1:{onboard_port(self.instance)}"
+
+    @property
+    def log_path(self) -> Path:
+        return self.workdir / "px4.log"
+
+    def log_text(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def command(self, name: str, *args: str, timeout_s: float = 10.0) -> str:
+        """Run a PX4 client command (``bin/px4-NAME --instance N ARGS``) against this instance; its output."""
+        argv = [str(self.build / "bin" / f"px4-{name}"), "--instance", str(self.instance), *args]
+        done = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s, cwd=self.workdir, check=False)
+        return done.stdout + done.stderr
+
+    def stream(self, msg_name: str, rate_hz: float) -> str:
+        """Make PX4 stream ``msg_name`` on the onboard link (e.g. HIL_STATE_QUATERNION, SIH's true state)."""
+        port = str(onboard_port(self.instance))
+        return self.command("mavlink", "stream", "-u", port, "-s", msg_name, "-r", f"{rate_hz:g}")
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 10.0) -> int | None:
+        """SIGTERM by pid, SIGKILL after ``timeout_s``; always waits for the process (no zombie). Exit code."""
+        if self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    self.proc.kill()
+                self.proc.wait(timeout_s)
+        return self.proc.returncode
+
+
+def _launch(build: Path, instance: int, workdir: Path, model: str) -> subprocess.Popen:
+    env = dict(os.environ, PX4_SIM_MODEL=model, PX4_SIMULATOR="sihsim")
+    argv = [str(build / "bin" / "px4"), "-d", "-i", str(instance), "-w", str(workdir), str(build / "etc")]
+    with open(workdir / "px4.log", "wb") as log:
+        return subprocess.Popen(
+            argv, cwd=workdir, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT
+        )
+
+
+def start_px4_sitl(
+    build: str | os.PathLike,
+    *,
+    workdir: str | os.PathLike | None = None,
+    instance: int | None = None,
+    model: str = "sihsim_quadx",
+    ready_timeout_s: float = 60.0,
+    rng: random.Random | None = None,
+) -> Px4Sitl:
+    """Start PX4 SITL and wait for commander's ``Ready for takeoff!``.
+
+    ``workdir``: where the instance's fresh working folder ``px4-iN`` (parameters, logs, dataman) is made;
+    a temporary folder when None.
+    ``instance``: N, or None for a free one in 10-99 (ports free and no PX4 already running as N).
+    Raises LinkError with the end of PX4's log when it exits or is not ready in time (and stops it).
+    """
+    root = find_build(build)
+    base = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="px4-sitl-"))
+    base.mkdir(parents=True, exist_ok=True)
+    rng = rng or random.Random()
+    candidates = [instance] if instance is not None else rng.sample(list(INSTANCES), len(INSTANCES))
+    for n in candidates:
+        if instance is None and not _ports_free(n):
+            continue
+        wd = base / f"px4-i{n}"
+        wd.mkdir(parents=True, exist_ok=True)
+        sitl = Px4Sitl(root, n, wd, _launch(root, n, wd, model))
+        try:
+            if _wait_ready(sitl, ready_timeout_s):
+                return sitl
+        except BaseException:
+            sitl.stop()
+            raise
+        sitl.stop()  # "already running" for this N: try the next one
+        if instance is not None:
+            break
+    raise LinkError(f"PX4 SITL: no free instance (tried {len(candidates)}) in {base}")
+
+
+def _wait_ready(sitl: Px4Sitl, timeout_s: float) -> bool:
+    """True once ready; False if another PX4 holds the instance; LinkError when PX4 fails or is too slow."""
+    t_end = time.monotonic() + timeout_s
+    while True:
+        text = sitl.log_text()
+        if READY_TEXT in text:
+            return True
+        if ALREADY_RUNNING_TEXT in text:
+            return False
+        if not sitl.alive() or time.monotonic() > t_end:
+            what = f"exited with code {sitl.proc.returncode}" if not sitl.alive() else f"not ready in {timeout_s:g} s"
+            tail = " | ".join(line.strip() for line in text.strip().splitlines()[-5:])
+            sitl.stop()
+            raise LinkError(f"PX4 SITL instance {sitl.instance} {what} (log {sitl.log_path}: {tail})")
+        time.sleep(0.1)
+
+
+@contextlib.contextmanager
+def px4_sitl(build: str | os.PathLike, **kwargs) -> Iterator[Px4Sitl]:
+    """:func:`start_px4_sitl` as a context manager that always stops and reaps the instance."""
+    sitl = start_px4_sitl(build, **kwargs)
+    try:
+        yield sitl
+    finally:
+        sitl.stop()
