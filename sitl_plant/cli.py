@@ -34,7 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--listen", default="udpin:127.0.0.1:14560", help="udpin:HOST:PORT (port 0: any) or udpout:HOST:PORT"
     )
-    p.add_argument("--airframe", default="f450", help="built-in airframe name (f450, f450-x) or a TOML file")
+    p.add_argument(
+        "--airframe", default="f450", help="built-in airframe name (f450, f450-x, px4-sih-quadx) or a TOML file"
+    )
     p.add_argument("--physics-rate", type=float, default=1000.0, metavar="HZ", help="RK4 rate (default 1000)")
     p.add_argument("--lockstep", action="store_true", help="advance simulated time per motor command received")
     p.add_argument("--lockstep-period", type=float, default=1 / 250, metavar="S", help="time per command (1/250)")

@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 
 from vtol_companion.errors import ConfigError
+from vtol_companion.motor_output import DEFAULT as DEFAULT_OUTPUT
+from vtol_companion.motor_output import OutputMapping, parse_output_table
 
 GRAVITY_MPS2 = 9.80665  # standard gravity; both the model and the plant use this value
 MIN_THRUST_TO_WEIGHT = 1.2
@@ -35,6 +37,7 @@ _SCALARS: dict[str, str] = {
     "linear_drag": "N/(m/s)",
 }
 _TOP_KEYS = {"airframe", "inertia", "rotor", *_SCALARS}
+_OPTIONAL_TOP_KEYS = {"output"}  # the command mapping (vtol_companion/motor_output.py); default when absent
 _AIRFRAME_KEYS = {"name", "description", "layout"}
 _ROTOR_KEYS = {"position", "unit", "spin", "source"}
 _SPINS = {"cw", "ccw"}
@@ -71,6 +74,7 @@ class Airframe:
     attitude_max_rad: float
     linear_drag_N_per_mps: float
     rotors: tuple[Rotor, ...]
+    output: OutputMapping = DEFAULT_OUTPUT  # how a command c becomes the value sent (px4 profile)
     sources: dict[str, str] = field(default_factory=dict, compare=False, hash=False)
     path: str = field(default="", compare=False)
 
@@ -121,6 +125,7 @@ class Airframe:
                 {"index": i + 1, "position_m_frd": list(r.position_m_frd), "spin": r.spin}
                 for i, r in enumerate(self.rotors)
             ],
+            "output": self.output.to_dict(),
         }
 
 
@@ -205,7 +210,7 @@ def _scalar(origin: str, data: dict[str, Any], key: str, sources: dict[str, str]
 
 
 def _from_dict(data: dict[str, Any], origin: str) -> Airframe:
-    _check_keys(origin, "", data, _TOP_KEYS, _TOP_KEYS)
+    _check_keys(origin, "", data, _TOP_KEYS | _OPTIONAL_TOP_KEYS, _TOP_KEYS)
     head = data["airframe"]
     if not isinstance(head, dict):
         raise _err(origin, "airframe", f"must be a table, got {head!r}")
@@ -275,6 +280,7 @@ def _from_dict(data: dict[str, Any], origin: str) -> Airframe:
         attitude_max_rad=math.radians(vals["attitude_max"]),
         linear_drag_N_per_mps=vals["linear_drag"],
         rotors=tuple(rotors),
+        output=parse_output_table(origin, data["output"]) if "output" in data else DEFAULT_OUTPUT,
         sources=sources,
         path=origin,
     )

@@ -12,7 +12,7 @@ HELP = "print the symbolic equations of motion and the linearised A, B, C, D at 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--airframe", default="f450", metavar="F",
-                        help="built-in airframe name (f450, f450-x) or path to an airframe TOML (default f450)")
+                        help="built-in airframe name (f450, f450-x, px4-sih-quadx) or an airframe TOML (default f450)")
     fmt = parser.add_mutually_exclusive_group()
     fmt.add_argument("--json", action="store_true", help="machine-readable hover linearisation (no equations)")
     fmt.add_argument("--latex", action="store_true", help="equations and matrices as LaTeX")
