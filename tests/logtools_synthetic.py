@@ -12,8 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+from vtol_companion import topics
 from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState
-from vtol_companion.recorder import FlightRecorder, payloads
+from vtol_companion.recorder import FlightRecorder
 
 RATE_HZ = 250
 TAU_S = 0.02
@@ -46,16 +47,16 @@ def write_synthetic_log(path: Path, *, close: bool = True) -> tuple[Path, Flight
         c = 0.5 + 0.1 * math.sin(2 * math.pi * t)
         cmd = Command(np.full(4, (c * 1100) ** 2), np.full(4, c), cmd_mode, reason, solve)
         rec.raw("rx", bytes([0xFD, 28, 0, 0, k % 256, 1, 1, 30, 0, 0]), tick_ns - 300_000)
-        rec.record("/ctrl/state", payloads.state_payload(k, state, t_s=t), tick_ns + 50_000, tick_ns)
-        rec.record("/ctrl/reference", payloads.reference_payload(k, Reference(roll_rate_radps=ref_p), t_s=t),
+        rec.record("/ctrl/state", topics.state_payload(k, state, t_s=t), tick_ns + 50_000, tick_ns)
+        rec.record("/ctrl/reference", topics.reference_payload(k, Reference(roll_rate_radps=ref_p), t_s=t),
                    tick_ns + 50_000, tick_ns)
-        rec.record("/ctrl/command", payloads.command_payload(k, cmd, t_s=t), tick_ns + 50_000, tick_ns)
-        rec.record("/ctrl/solve", payloads.solve_payload(k, solve, "mpc", t_s=t), tick_ns + 50_000, tick_ns)
+        rec.record("/ctrl/command", topics.command_payload(k, cmd, t_s=t), tick_ns + 50_000, tick_ns)
+        rec.record("/ctrl/solve", topics.solve_payload(k, solve, "mpc", t_s=t), tick_ns + 50_000, tick_ns)
         if cmd_mode != mode:
-            rec.record("/ctrl/mode", payloads.mode_payload(k, cmd_mode, mode, reason, t_s=t), tick_ns + 50_000,
+            rec.record("/ctrl/mode", topics.mode_payload(k, cmd_mode, mode, reason, t_s=t), tick_ns + 50_000,
                        tick_ns)
             mode = cmd_mode
-        rec.record("/ctrl/loop", payloads.loop_payload(k, period_ns=4_000_000, jitter_ns=(k % 5) * 10_000,
+        rec.record("/ctrl/loop", topics.loop_payload(k, period_ns=4_000_000, jitter_ns=(k % 5) * 10_000,
                                                        compute_ns=300_000, deadline_miss=k == 100,
                                                        deadline_misses_total=int(k >= 100), rx_to_tx_ns=400_000,
                                                        rx_frames_total=k + 1), tick_ns + 60_000, tick_ns)

@@ -15,9 +15,13 @@ import pytest
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2
 
-from vtol_companion import mavlink_adapter as ma
 from vtol_companion.airframe import load_airframe
 from vtol_companion.errors import LinkError
+from vtol_companion.mavlink.adapter import AdapterConfig, MavlinkAdapter
+from vtol_companion.mavlink.codec import FrameDecoder, decode_frame
+from vtol_companion.mavlink.links import open_link, parse_connection
+from vtol_companion.mavlink.profiles import legacy_mixer_matrix
+from vtol_companion.telemetry import Attitude
 
 
 def vehicle(sysid: int = 1, compid: int = 1):
@@ -55,7 +59,7 @@ class MemLink:
         pass
 
     def sent_msgs(self):
-        dec = ma.FrameDecoder()
+        dec = FrameDecoder()
         return [f for b in self.sent for f in dec.feed(b)]
 
 
@@ -75,7 +79,7 @@ class MemLink:
     ],
 )
 def test_connection_strings_parse(url, kind, host, port, device, baud):
-    spec = ma.parse_connection(url)
+    spec = parse_connection(url)
     assert (spec.kind, spec.host, spec.port, spec.device, spec.baud) == (kind, host, port, device, baud)
 
 
@@ -92,23 +96,23 @@ def test_connection_strings_parse(url, kind, host, port, device, baud):
 )
 def test_bad_connection_strings_name_the_problem(url, words):
     with pytest.raises(LinkError, match=words):
-        ma.parse_connection(url)
+        parse_connection(url)
 
 
 def test_missing_serial_device_is_a_link_error(tmp_path):
     with pytest.raises(LinkError, match="does not exist"):
-        ma.open_link(f"{tmp_path}/ttyNOPE,921600")
+        open_link(f"{tmp_path}/ttyNOPE,921600")
     plain = tmp_path / "not-a-tty"
     plain.write_bytes(b"")
     with pytest.raises(LinkError, match="not a serial device"):
-        ma.open_link(f"{plain},115200")
+        open_link(f"{plain},115200")
 
 
 def test_udp_links_talk_over_loopback_with_kernel_timestamps():
-    server = ma.open_link("udpin:127.0.0.1:0")
+    server = open_link("udpin:127.0.0.1:0")
     try:
         port = server.local_port
-        client = ma.open_link(f"udpout:127.0.0.1:{port}")
+        client = open_link(f"udpout:127.0.0.1:{port}")
         try:
             assert not server.write(b"nobody yet")  # udpin answers only a peer it has heard from
             assert client.write(b"hello")
@@ -134,20 +138,20 @@ def test_udp_links_talk_over_loopback_with_kernel_timestamps():
 def test_decoder_converts_attitude_and_keeps_the_exact_bytes():
     mav = vehicle()
     raw = pack(mav, mav.attitude_encode(1234, 0.1, -0.2, 0.3, 0.4, -0.5, 0.6))
-    (frame,) = ma.FrameDecoder().feed(raw)
+    (frame,) = FrameDecoder().feed(raw)
     assert frame.raw == raw
     assert (frame.msg_name, frame.sysid, frame.compid) == ("ATTITUDE", 1, 1)
     att = frame.telemetry
-    assert isinstance(att, ma.Attitude)
+    assert isinstance(att, Attitude)
     assert att.t_boot_ns == 1234 * 1_000_000
     assert att.p_radps == pytest.approx(0.4) and att.r_radps == pytest.approx(0.6)
-    assert ma.decode_frame(raw) == frame  # replay's standalone decode gives the same value
+    assert decode_frame(raw) == frame  # replay's standalone decode gives the same value
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_non_finite_attitude_never_becomes_telemetry(bad):
     mav = vehicle()
-    dec = ma.FrameDecoder()
+    dec = FrameDecoder()
     (frame,) = dec.feed(pack(mav, mav.attitude_encode(1, 0.0, bad, 0.0, 0.0, 0.0, 0.0)))
     assert frame.telemetry is None and frame.rejected == "nonfinite"
     assert frame.fields["pitch"] is None  # JSON-safe for the recorder
@@ -158,7 +162,7 @@ def test_garbage_between_frames_is_counted_not_raised():
     mav = vehicle()
     a = pack(mav, mav.attitude_encode(1, 0, 0, 0, 0, 0, 0))
     b = pack(mav, mav.local_position_ned_encode(2, 1.0, 2.0, -3.0, 0.1, 0.2, -0.3))
-    dec = ma.FrameDecoder()
+    dec = FrameDecoder()
     frames = dec.feed(a + b"\x00garbage\xff" + b)
     assert [f.msg_name for f in frames] == ["ATTITUDE", "LOCAL_POSITION_NED"]
     assert frames[1].telemetry.z_m == pytest.approx(-3.0)
@@ -175,7 +179,7 @@ def f450():
 
 def _adapter(f450, profile="hil", **kw):
     link = MemLink()
-    ad = ma.MavlinkAdapter(link, f450, ma.AdapterConfig(sysid=1, profile=profile, **kw))
+    ad = MavlinkAdapter(link, f450, AdapterConfig(sysid=1, profile=profile, **kw))
     mav = vehicle()
     link.inbox.append(pack(mav, mav.heartbeat_encode(2, 12, 0, 0, 3)))
     ad.drain(0)
@@ -225,7 +229,7 @@ def test_px4_legacy_profile_round_trips_through_the_plant_mixer(f450):
     (f,) = link.sent_msgs()
     assert f.msg_name == "SET_ACTUATOR_CONTROL_TARGET" and f.fields["group_mlx"] == 0
     w = np.array(f.fields["controls"][:4])
-    M = ma.legacy_mixer_matrix([r.position_m_frd for r in f450.rotors], [r.spin_sign_z_frd for r in f450.rotors])
+    M = legacy_mixer_matrix([r.position_m_frd for r in f450.rotors], [r.spin_sign_z_frd for r in f450.rotors])
     t = np.clip(np.linalg.pinv(M) @ w, 0, 1)
     assert np.sqrt(t) == pytest.approx(c, abs=1e-6)
     # roll right needs the left rotor (4) up: positive roll torque for W4 > W2 (eq. 13)
@@ -313,7 +317,7 @@ def test_timesync_measures_round_trip_and_answers_requests(f450):
 
 def test_vehicle_sysid_is_learned_from_the_autopilot_heartbeat(f450):
     link = MemLink()
-    ad = ma.MavlinkAdapter(link, f450, ma.AdapterConfig(sysid=0))
+    ad = MavlinkAdapter(link, f450, AdapterConfig(sysid=0))
     gcs = vehicle(255, 190)
     link.inbox.append(pack(gcs, gcs.heartbeat_encode(6, 8, 0, 0, 4)))  # a ground station: not the vehicle
     ad.drain(0)
@@ -328,13 +332,13 @@ def test_vehicle_sysid_is_learned_from_the_autopilot_heartbeat(f450):
 
 def test_unknown_profile_is_refused(f450):
     with pytest.raises(LinkError, match="profile 'pwm'"):
-        ma.MavlinkAdapter(MemLink(), f450, ma.AdapterConfig(sysid=1, profile="pwm"))
+        MavlinkAdapter(MemLink(), f450, AdapterConfig(sysid=1, profile="pwm"))
 
 
 def test_udpin_locks_onto_the_autopilot_and_ignores_other_senders(f450):
     """A stray or hostile sender can neither inject telemetry nor redirect the motor commands."""
-    link = ma.open_link("udpin:127.0.0.1:0")
-    ad = ma.MavlinkAdapter(link, f450, ma.AdapterConfig(sysid=0))
+    link = open_link("udpin:127.0.0.1:0")
+    ad = MavlinkAdapter(link, f450, AdapterConfig(sysid=0))
     vsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     hsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     vsock.bind(("127.0.0.1", 0))
@@ -356,7 +360,7 @@ def test_udpin_locks_onto_the_autopilot_and_ignores_other_senders(f450):
         assert ad.foreign_source_datagrams == 1
         ad.send_motor_command(np.full(4, 0.5), 3_000)
         vsock.settimeout(1.0)
-        assert ma.decode_frame(vsock.recv(2048)).msg_name == "HIL_ACTUATOR_CONTROLS"
+        assert decode_frame(vsock.recv(2048)).msg_name == "HIL_ACTUATOR_CONTROLS"
         hsock.setblocking(False)
         with pytest.raises(BlockingIOError):
             hsock.recv(2048)
@@ -373,7 +377,7 @@ def test_udpin_locks_onto_the_autopilot_and_ignores_other_senders(f450):
 
 def test_implausible_finite_telemetry_is_rejected():
     mav = vehicle()
-    dec = ma.FrameDecoder()
+    dec = FrameDecoder()
     bad = [
         mav.attitude_encode(1, 1e9, 0, 0, 0, 0, 0),
         mav.attitude_encode(1, 0, 1.7, 0, 0, 0, 0),
@@ -385,4 +389,4 @@ def test_implausible_finite_telemetry_is_rejected():
     assert [f.rejected for f in frames] == ["implausible"] * 5 and all(f.telemetry is None for f in frames)
     assert dec.counters["implausible"] == 5
     ok = dec.feed(pack(mav, mav.attitude_encode(1, 3.1, 1.5, 6.0, 30.0, -30.0, 0)))  # extreme but possible
-    assert isinstance(ok[0].telemetry, ma.Attitude)
+    assert isinstance(ok[0].telemetry, Attitude)

@@ -1,4 +1,4 @@
-"""The struct fast paths of vtol_companion.mavlink_adapter against pymavlink's own decoding and packing.
+"""The struct fast paths of vtol_companion.mavlink.codec against pymavlink's own decoding and packing.
 
 FrameDecoder decodes hot unsigned MAVLink 2 frames of UDP datagrams (ATTITUDE, ATTITUDE_QUATERNION,
 LOCAL_POSITION_NED, ACTUATOR_OUTPUT_STATUS, HEARTBEAT) without pymavlink, and FrameEncoder packs the per-tick
@@ -22,8 +22,9 @@ from hypothesis import strategies as st
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2
 
-from vtol_companion import mavlink_adapter as ma
+from vtol_companion.mavlink.codec import MAV_CMD_DO_SET_ACTUATOR, FrameDecoder, FrameEncoder
 from vtol_companion.security import SigningKey
+from vtol_companion.telemetry import ActuatorOutputStatus, Attitude, DecodedFrame
 
 _SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 KEY = bytes(range(1, 33))
@@ -108,7 +109,7 @@ def frames(draw) -> bytes:
     return raw
 
 
-def _strict(frames_out: list[ma.DecodedFrame]) -> list:
+def _strict(frames_out: list[DecodedFrame]) -> list:
     """Everything of the frames, with field order and value types (dict == ignores order, 1 == 1.0)."""
     return [
         (f.raw, type(f.raw), f.msg_name, f.msg_id, f.sysid, f.compid, f.seq, f.rejected, repr(f.telemetry),
@@ -117,8 +118,8 @@ def _strict(frames_out: list[ma.DecodedFrame]) -> list:
     ]  # fmt: skip
 
 
-def _both(datagrams: list[bytes]) -> tuple[ma.FrameDecoder, list, ma.FrameDecoder, list]:
-    fast, slow = ma.FrameDecoder(datagrams=True), ma.FrameDecoder(datagrams=True, fast_path=False)
+def _both(datagrams: list[bytes]) -> tuple[FrameDecoder, list, FrameDecoder, list]:
+    fast, slow = FrameDecoder(datagrams=True), FrameDecoder(datagrams=True, fast_path=False)
     assert fast.fast_path and not slow.fast_path
     out_f = [fast.feed(d) for d in datagrams]
     out_s = [slow.feed(d) for d in datagrams]
@@ -185,26 +186,26 @@ def test_fast_path_really_skips_pymavlink_for_hot_frames(monkeypatch):
         mav.heartbeat_encode(2, 12, 129, 0, 4),
     ]
     dgram = raw + b"".join(bytes(m.pack(mav)) for m in others)
-    dec = ma.FrameDecoder(datagrams=True)
+    dec = FrameDecoder(datagrams=True)
     monkeypatch.setattr(dec._mav, "parse_buffer", lambda _data: pytest.fail("pymavlink parser called"))
     frames_out = dec.feed(dgram)
     frame = frames_out[0]
     assert frame.msg_name == "ATTITUDE" and frame.seq == 7 and frame.raw == raw
-    assert frame.telemetry == ma.Attitude(10_000_000, *[float(np.float32(v)) for v in (0.1, -0.2, 0.3)], 0.0, 0.0, 0.0)
+    assert frame.telemetry == Attitude(10_000_000, *[float(np.float32(v)) for v in (0.1, -0.2, 0.3)], 0.0, 0.0, 0.0)
     assert [f.msg_name for f in frames_out[1:]] == [
         "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ACTUATOR_OUTPUT_STATUS", "HEARTBEAT"
     ]  # fmt: skip
-    assert frames_out[3].telemetry == ma.ActuatorOutputStatus(10_000_000, 4, (1500.0,) * 4)
+    assert frames_out[3].telemetry == ActuatorOutputStatus(10_000_000, 4, (1500.0,) * 4)
     assert frames_out[4].telemetry.armed and dec.counters["frames"] == 5
     monkeypatch.undo()
-    assert frames_out == ma.FrameDecoder(datagrams=True, fast_path=False).feed(dgram)
+    assert frames_out == FrameDecoder(datagrams=True, fast_path=False).feed(dgram)
 
 
 def test_a_pymavlink_exception_mid_datagram_drops_it_whole_as_the_slow_path_does(monkeypatch):
     mav = _sender(1, 1, 0)
     att = bytes(mav.attitude_encode(1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1).pack(mav))
     ack = bytes(mav.command_ack_encode(400, 0).pack(mav))
-    decoders = ma.FrameDecoder(datagrams=True), ma.FrameDecoder(datagrams=True, fast_path=False)
+    decoders = FrameDecoder(datagrams=True), FrameDecoder(datagrams=True, fast_path=False)
 
     def boom(_data):
         raise ValueError("pymavlink bug")
@@ -220,10 +221,10 @@ def test_a_pymavlink_exception_mid_datagram_drops_it_whole_as_the_slow_path_does
 
 
 def test_stream_mode_and_signed_links_keep_the_pymavlink_path():
-    assert not ma.FrameDecoder().fast_path  # serial / TCP, and decode_frame for log replay
-    assert not ma.FrameDecoder(datagrams=True, signing_key=SigningKey(KEY)).fast_path
-    assert not ma.FrameEncoder(1, signing_key=SigningKey(KEY)).fast_path
-    assert ma.FrameEncoder(1).fast_path
+    assert not FrameDecoder().fast_path  # serial / TCP, and decode_frame for log replay
+    assert not FrameDecoder(datagrams=True, signing_key=SigningKey(KEY)).fast_path
+    assert not FrameEncoder(1, signing_key=SigningKey(KEY)).fast_path
+    assert FrameEncoder(1).fast_path
 
 
 # ------------------------------------------------------------------------------------------------ encoder
@@ -237,7 +238,7 @@ cmd = st.one_of(st.floats(0.0, 1.0), st.sampled_from([0.0, 1.0, math.nan, 0.5]))
 )  # fmt: skip
 @_SETTINGS
 def test_fast_encoder_frames_are_byte_identical_to_pymavlink(sysid, seq0, c, time_usec, armed, tsys, tcomp, calls):
-    fast, slow = ma.FrameEncoder(sysid, fast_path=True), ma.FrameEncoder(sysid, fast_path=False)
+    fast, slow = FrameEncoder(sysid, fast_path=True), FrameEncoder(sysid, fast_path=False)
     fast._mav.seq = slow._mav.seq = seq0
     motor = np.asarray(c, dtype=float)
     target = (tsys, tcomp)
@@ -257,7 +258,7 @@ def test_fast_encoder_frames_are_byte_identical_to_pymavlink(sysid, seq0, c, tim
 @given(st.lists(f32, max_size=9), st.integers(0, 65535), u8, st.integers(1, 255), u8, u8)
 @_SETTINGS
 def test_fast_command_long_is_byte_identical_to_pymavlink(params, command, confirmation, sysid, tsys, tcomp):
-    fast, slow = ma.FrameEncoder(sysid, fast_path=True), ma.FrameEncoder(sysid, fast_path=False)
+    fast, slow = FrameEncoder(sysid, fast_path=True), FrameEncoder(sysid, fast_path=False)
     for seq in (0, 254, 255):
         fast._mav.seq = slow._mav.seq = seq
         assert fast.command_long((tsys, tcomp), command, params, confirmation) == slow.command_long(
@@ -267,7 +268,7 @@ def test_fast_command_long_is_byte_identical_to_pymavlink(params, command, confi
 
 
 def test_all_zero_payload_keeps_one_byte_as_pymavlink_does():
-    fast, slow = ma.FrameEncoder(1, fast_path=True), ma.FrameEncoder(1, fast_path=False)
+    fast, slow = FrameEncoder(1, fast_path=True), FrameEncoder(1, fast_path=False)
     zero = np.zeros(4)
     a, b = fast.set_actuator_control_target((0, 0), zero, 0), slow.set_actuator_control_target((0, 0), zero, 0)
     assert a == b and a[1] == 1
@@ -275,13 +276,13 @@ def test_all_zero_payload_keeps_one_byte_as_pymavlink_does():
 
 
 def test_fast_encoded_frames_decode_back():
-    enc = ma.FrameEncoder(3)
-    frames_out = ma.FrameDecoder().feed(
+    enc = FrameEncoder(3)
+    frames_out = FrameDecoder().feed(
         enc.hil_actuator_controls(np.array([0.25, 0.5]), 123, True) + enc.do_set_actuator((1, 1), np.array([0.5]))
     )
     assert [f.msg_name for f in frames_out] == ["HIL_ACTUATOR_CONTROLS", "COMMAND_LONG"]
     assert frames_out[0].fields["controls"][:3] == [0.25, 0.5, 0.0] and frames_out[0].sysid == 3
-    assert frames_out[1].fields["command"] == ma.MAV_CMD_DO_SET_ACTUATOR and frames_out[1].fields["param2"] is None
+    assert frames_out[1].fields["command"] == MAV_CMD_DO_SET_ACTUATOR and frames_out[1].fields["param2"] is None
     assert [f.seq for f in frames_out] == [0, 1]
 
 
@@ -313,3 +314,12 @@ def test_bench_codec_bad_options(capsys, argv, needle):
 
     assert main(["bench", "--only", "codec", *argv]) == 2
     assert needle in capsys.readouterr().err
+
+
+def test_the_pure_telemetry_constants_are_the_dialects() -> None:
+    """vtol_companion.telemetry spells out the few MAVLink ids the core needs (it must not import pymavlink)."""
+    from vtol_companion import telemetry
+
+    assert telemetry.COMPANION_COMPID == mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
+    assert telemetry.AUTOPILOT_COMPID == mavlink2.MAV_COMP_ID_AUTOPILOT1
+    assert telemetry.MAV_MODE_FLAG_SAFETY_ARMED == mavlink2.MAV_MODE_FLAG_SAFETY_ARMED

@@ -31,8 +31,8 @@ def _importers(package: str, prefix: str) -> list[str]:
     ]
 
 
-def test_only_the_adapter_imports_pymavlink_in_vtol_companion():
-    assert _importers("vtol_companion", "pymavlink") == ["vtol_companion/mavlink_adapter.py"]
+def test_only_the_mavlink_codec_imports_pymavlink_in_vtol_companion():
+    assert _importers("vtol_companion", "pymavlink") == ["vtol_companion/mavlink/codec.py"]
 
 
 def test_only_the_mavlink_face_imports_pymavlink_in_sitl_plant():
@@ -53,6 +53,8 @@ def test_plant_is_independent_of_the_controller_model():
 
 PURE_FILES = [  # docs/architecture.md: "pure computation has no clock, socket or logger", besides the packages
     "vtol_companion/metrics.py",
+    "vtol_companion/telemetry.py",
+    "vtol_companion/topics.py",
     "vtol_companion/runtime/core.py",
     "sitl_plant/dynamics.py",
     "sitl_plant/codegen.py",
@@ -83,4 +85,11 @@ def test_sympy_stays_out_of_the_control_loop():
                 continue  # builds the controllers at start-up: the one place the model (and sympy) is used
             if any(n.split(".")[0] == "sympy" for n in _imports(p)):
                 bad.append(str(p.relative_to(ROOT)))
+    assert bad == []
+
+
+def test_the_core_sees_neither_the_mavlink_package_nor_the_recorder():
+    names = _imports(ROOT / "vtol_companion/runtime/core.py")
+    io_layers = (["vtol_companion", "mavlink"], ["vtol_companion", "recorder"])
+    bad = sorted(n for n in names if n.split(".")[:2] in io_layers)
     assert bad == []

@@ -1,4 +1,4 @@
-"""Property-based and bulk fuzzing of the controller's pure frame decoder (vtol_companion.mavlink_adapter).
+"""Property-based and bulk fuzzing of the controller's pure frame decoder (vtol_companion.mavlink.codec).
 
 What must hold whatever arrives: the decoder never raises, never hands out telemetry with a non-finite
 field (a NaN attitude never reaches the controller), counts what it rejects, and a hostile datagram does
@@ -21,7 +21,10 @@ from test_fuzz_frames import CATEGORIES, hostile_frames
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2
 
-from vtol_companion import mavlink_adapter as ma
+from vtol_companion.mavlink.adapter import AdapterConfig, MavlinkAdapter
+from vtol_companion.mavlink.codec import FrameDecoder, decode_frame
+from vtol_companion.mavlink.links import open_link
+from vtol_companion.telemetry import ActuatorOutputStatus, Attitude, LocalPosition
 
 FUZZ_N = int(os.environ.get("VTOL_FUZZ_FRAMES", "5000"))  # 100000 for the full run (outside CI)
 _SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -38,15 +41,15 @@ def _attitude(mav, *vals) -> bytes:
 
 def _telemetry_is_finite(tel) -> bool:
     """Finite, and (for ATTITUDE) physically possible: what may reach the controller."""
-    if isinstance(tel, ma.Attitude):
+    if isinstance(tel, Attitude):
         vals = (tel.roll_rad, tel.pitch_rad, tel.yaw_rad, tel.p_radps, tel.q_radps, tel.r_radps)
-    elif isinstance(tel, ma.LocalPosition):
+    elif isinstance(tel, LocalPosition):
         vals = (tel.x_m, tel.y_m, tel.z_m, tel.vx_mps, tel.vy_mps, tel.vz_mps)
-    elif isinstance(tel, ma.ActuatorOutputStatus):
+    elif isinstance(tel, ActuatorOutputStatus):
         vals = tel.actuator
     else:
         return True
-    if isinstance(tel, ma.Attitude) and max(abs(v) for v in vals[3:]) > 35.0:
+    if isinstance(tel, Attitude) and max(abs(v) for v in vals[3:]) > 35.0:
         return False
     return all(math.isfinite(v) for v in vals)
 
@@ -61,7 +64,7 @@ def _check_frames(frames) -> None:
 @given(st.binary(max_size=600))
 @_SETTINGS
 def test_arbitrary_bytes_never_raise_nor_yield_nonfinite_telemetry(data):
-    dec = ma.FrameDecoder()
+    dec = FrameDecoder()
     _check_frames(dec.feed(data))
     assert sum(dec.counters.values()) >= 0
 
@@ -69,7 +72,7 @@ def test_arbitrary_bytes_never_raise_nor_yield_nonfinite_telemetry(data):
 @given(any_float, any_float, any_float, any_float, any_float, any_float)
 @_SETTINGS
 def test_attitude_is_passed_on_exactly_when_every_field_is_finite_and_possible(roll, pitch, yaw, p, q, r):
-    dec = ma.FrameDecoder()
+    dec = FrameDecoder()
     frames = dec.feed(_attitude(_vehicle(), roll, pitch, yaw, p, q, r))
     assert len(frames) == 1
     finite = all(math.isfinite(v) for v in (roll, pitch, yaw, p, q, r))
@@ -78,7 +81,7 @@ def test_attitude_is_passed_on_exactly_when_every_field_is_finite_and_possible(r
     possible = finite and (abs(rnd[0]) <= math.pi + 1e-3 and abs(rnd[1]) <= math.pi / 2 + 1e-3
                            and -math.pi - 1e-3 <= rnd[2] <= 2 * math.pi + 2e-3 and max(map(abs, rnd[3:])) <= 35.0)
     if possible:
-        assert isinstance(frames[0].telemetry, ma.Attitude)
+        assert isinstance(frames[0].telemetry, Attitude)
         assert frames[0].telemetry.roll_rad == pytest.approx(roll, rel=1e-6, abs=1e-30)
     else:
         assert frames[0].telemetry is None
@@ -92,7 +95,7 @@ def test_attitude_is_passed_on_exactly_when_every_field_is_finite_and_possible(r
 @_SETTINGS
 def test_position_and_actuator_status_reject_nonfinite(pos, outputs):
     mav = _vehicle()
-    dec = ma.FrameDecoder()
+    dec = FrameDecoder()
     f1 = dec.feed(bytes(mav.local_position_ned_encode(5, *pos).pack(mav)))
     padded = outputs + [0.0] * (32 - len(outputs))
     f2 = dec.feed(bytes(mav.actuator_output_status_encode(7, len(outputs), padded).pack(mav)))
@@ -112,7 +115,7 @@ def test_mutated_valid_frames_never_raise_nor_yield_nonfinite(data):
         i = data.draw(st.integers(0, len(frame) - 1))
         frame[i] = data.draw(st.integers(0, 255))
     cut = data.draw(st.integers(0, len(frame)))
-    _check_frames(ma.FrameDecoder().feed(bytes(frame[:cut])))
+    _check_frames(FrameDecoder().feed(bytes(frame[:cut])))
 
 
 @given(st.lists(st.integers(1, 80), min_size=1, max_size=20))
@@ -121,7 +124,7 @@ def test_stream_split_anywhere_reassembles_the_same_frames(cuts):
     """Serial/TCP deliver arbitrary chunks: the decoder must reassemble exactly the frames sent."""
     mav = _vehicle()
     stream = b"".join(_attitude(mav, 0.01 * k, 0, 0, 0, 0, 0) for k in range(10))
-    dec = ma.FrameDecoder()
+    dec = FrameDecoder()
     got, pos = [], 0
     for c in cuts:
         got += dec.feed(stream[pos : pos + c])
@@ -132,7 +135,7 @@ def test_stream_split_anywhere_reassembles_the_same_frames(cuts):
 
 def test_bulk_hostile_frames_never_raise_and_rejections_are_counted():
     """The hostile corpus (FUZZ_N datagrams; 100,000 for the full run) through one long-lived decoder."""
-    dec = ma.FrameDecoder(datagrams=True)  # as the adapter decodes UDP
+    dec = FrameDecoder(datagrams=True)  # as the adapter decodes UDP
     accepted = Counter()
     for _cat, data in hostile_frames(FUZZ_N, seed=11):
         frames = dec.feed(data)
@@ -149,7 +152,7 @@ def test_bulk_hostile_frames_never_raise_and_rejections_are_counted():
 def test_decode_frame_for_replay_handles_every_hostile_category():
     for cat in CATEGORIES:
         for _, data in hostile_frames(60, seed=12, categories=(cat,)):
-            f = ma.decode_frame(data)
+            f = decode_frame(data)
             if f is not None:
                 _check_frames([f])
 
@@ -164,7 +167,7 @@ def _leftover_attack_datagrams() -> list[bytes]:
 def test_one_hostile_datagram_does_not_swallow_the_next_genuine_datagrams(attack):
     """Regression (found by this fuzzing): a 1-byte datagram 0xFD used to swallow the next ~6 ATTITUDEs."""
     mav = _vehicle()
-    dec = ma.FrameDecoder(datagrams=True)
+    dec = FrameDecoder(datagrams=True)
     dec.feed(attack)
     got = []
     for k in range(5):
@@ -175,9 +178,9 @@ def test_one_hostile_datagram_does_not_swallow_the_next_genuine_datagrams(attack
 def test_the_adapter_decodes_udp_per_datagram():
     from vtol_companion.airframe import load_airframe
 
-    link = ma.open_link("udpin:127.0.0.1:0")
+    link = open_link("udpin:127.0.0.1:0")
     try:
-        adapter = ma.MavlinkAdapter(link, load_airframe("f450"), ma.AdapterConfig())
+        adapter = MavlinkAdapter(link, load_airframe("f450"), AdapterConfig())
         assert adapter.decoder.datagrams
     finally:
         link.close()

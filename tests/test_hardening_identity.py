@@ -12,8 +12,8 @@ import pytest
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2
 
-from vtol_companion import mavlink_adapter as ma
 from vtol_companion.airframe import load_airframe
+from vtol_companion.mavlink.codec import FrameDecoder
 from vtol_companion.runtime.core import ControlCore
 from vtol_companion.runtime.reference import ReferenceSchedule
 
@@ -65,7 +65,7 @@ def core_and_controller():
 )
 def test_attitude_from_anyone_but_the_vehicle_is_ignored_and_counted(core_and_controller, sysid, compid, who):
     core, ctl = core_and_controller
-    dec = ma.FrameDecoder(datagrams=True)
+    dec = FrameDecoder(datagrams=True)
     frames = dec.feed(_frame(1, 1, 0.1))
     core.tick(0, frames)
     assert ctl.states[-1].roll_rad == pytest.approx(0.1)
@@ -83,7 +83,7 @@ def test_attitude_from_anyone_but_the_vehicle_is_ignored_and_counted(core_and_co
 
 def test_only_foreign_telemetry_means_stale_and_failsafe(core_and_controller):
     core, _ = core_and_controller
-    dec = ma.FrameDecoder(datagrams=True)
+    dec = FrameDecoder(datagrams=True)
     core.tick(0, dec.feed(_frame(1, 1, 0.0)))
     out = None
     for k in range(1, 60):  # 236 ms of ATTITUDE from sysid 2 only
@@ -95,7 +95,7 @@ def test_with_a_configured_sysid_a_foreign_heartbeat_cannot_take_over():
     af = load_airframe("f450")
     ctl = Recording(af)
     core = ControlCore(af, RATE_HZ, ctl, ReferenceSchedule.from_spec(""), vehicle_sysid=1)
-    dec = ma.FrameDecoder(datagrams=True)
+    dec = FrameDecoder(datagrams=True)
     core.tick(0, dec.feed(_heartbeat(9, 1)) + dec.feed(_frame(9, 1, 1.0)) + dec.feed(_frame(1, 1, 0.1)))
     assert core.vehicle_sysid == 1
     assert ctl.states[-1].roll_rad == pytest.approx(0.1)
@@ -106,6 +106,6 @@ def test_learning_the_sysid_takes_the_first_autopilot_heartbeat_so_configure_it_
     decides. A spoofer that speaks first wins identity -- set --sysid (and signing) on a shared link."""
     af = load_airframe("f450")
     core = ControlCore(af, RATE_HZ, Recording(af), ReferenceSchedule.from_spec(""), vehicle_sysid=0)
-    dec = ma.FrameDecoder(datagrams=True)
+    dec = FrameDecoder(datagrams=True)
     core.tick(0, dec.feed(_heartbeat(9, 1)) + dec.feed(_heartbeat(1, 1)))
     assert core.vehicle_sysid == 9

@@ -212,10 +212,11 @@ def test_metrics_rejects_a_bad_min_step(flight_log: Path, capsys) -> None:
 def test_metrics_of_a_logged_evaluation_run_agree_with_the_evaluation(tmp_path: Path, axis: str, capsys) -> None:
     """Run one evaluation run (paper Table 1 scenario, noise 0.2), record every tick the supervisor saw and
     decided to MCAP through the recorder, then `vtol-log metrics` must report the evaluation's numbers."""
+    from vtol_companion import topics
     from vtol_companion.control.types import Command
     from vtol_companion.evaluation import runner
     from vtol_companion.evaluation.scenarios import CampaignSettings, RunSpec, run_seed
-    from vtol_companion.recorder import FlightRecorder, payloads
+    from vtol_companion.recorder import FlightRecorder
 
     settings = CampaignSettings()
     spec = RunSpec(controller="mpc", axis=axis, scenario="table1", run_index=0,
@@ -241,9 +242,9 @@ def test_metrics_of_a_logged_evaluation_run_agree_with_the_evaluation(tmp_path: 
     t0 = 1_700_000_000_000_000_000
     for k, (state, ref, cmd) in enumerate(seen):
         t = t0 + k * dt_ns
-        rec.record("/ctrl/state", payloads.state_payload(k, state), t, t)
-        rec.record("/ctrl/reference", payloads.reference_payload(k, ref), t, t)
-        rec.record("/ctrl/command", payloads.command_payload(k, cmd), t, t)
+        rec.record("/ctrl/state", topics.state_payload(k, state), t, t)
+        rec.record("/ctrl/reference", topics.reference_payload(k, ref), t, t)
+        rec.record("/ctrl/command", topics.command_payload(k, cmd), t, t)
     path = rec.close()
 
     code, out, _ = run(["metrics", str(path), "--json"], capsys)

@@ -468,7 +468,7 @@ def test_the_writer_process_imports_only_the_recorder() -> None:
     assert ours <= {"vtol_companion", "vtol_companion.errors"} | {
         m for m in ours if m.startswith("vtol_companion.recorder")
     }, ours
-    assert "vtol_companion.recorder.payloads" not in ours  # imports control.types
+    assert "vtol_companion.topics" not in ours  # imports control.types
     for heavy in ("sympy", "osqp", "scipy", "pymavlink", "multiprocessing"):
         assert heavy not in out, heavy
 

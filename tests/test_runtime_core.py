@@ -13,10 +13,11 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from vtol_companion.airframe import load_airframe
 from vtol_companion.control.factory import build_controllers
-from vtol_companion.mavlink_adapter import Attitude, FrameDecoder, LocalPosition
+from vtol_companion.mavlink.codec import FrameDecoder
 from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
 from vtol_companion.runtime.core import MODE_FAILSAFE, MODE_IDLE, ControlCore
 from vtol_companion.runtime.reference import ReferenceSchedule
+from vtol_companion.telemetry import Attitude, LocalPosition
 
 RATE = 250.0
 DT_NS = 4_000_000

@@ -15,7 +15,8 @@ from vtol_companion.airframe import load_airframe
 from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.factory import build_controllers, build_rate_model
 from vtol_companion.errors import LinkError
-from vtol_companion.mavlink_adapter import AdapterConfig, FrameDecoder, MavlinkAdapter
+from vtol_companion.mavlink.adapter import AdapterConfig, MavlinkAdapter
+from vtol_companion.mavlink.codec import FrameDecoder
 from vtol_companion.runtime.core import ControlCore
 from vtol_companion.runtime.loop import ControlLoop, LoopSettings
 from vtol_companion.runtime.reference import ReferenceSchedule

@@ -74,7 +74,8 @@ def reap(proc: subprocess.Popen | None, timeout_s: float = 30.0) -> None:
 
 
 def analyse_log(path: Path, rate_hz: float) -> dict:
-    from vtol_companion.recorder import TOPIC_LOOP, TOPIC_MODE, open_log
+    from vtol_companion.recorder import open_log
+    from vtol_companion.topics import TOPIC_LOOP, TOPIC_MODE
 
     log = open_log(path)
     per_min: dict[int, dict[str, int]] = {}

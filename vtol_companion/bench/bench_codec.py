@@ -51,7 +51,7 @@ DATAGRAMS = {
 
 
 def _encoders(fast: bool) -> dict[str, Callable[[int], bytes]]:
-    from vtol_companion.mavlink_adapter import FrameEncoder
+    from vtol_companion.mavlink.codec import FrameEncoder
 
     enc = FrameEncoder(1, fast_path=fast)
     c = np.array([0.551, 0.549, 0.552, 0.548])
@@ -66,7 +66,7 @@ def _encoders(fast: bool) -> dict[str, Callable[[int], bytes]]:
 
 def _variants() -> dict[str, dict[str, Callable[[int], Any]]]:
     """name -> {"fast": call, "pymavlink": call}; each call takes a counter k."""
-    from vtol_companion.mavlink_adapter import FrameDecoder
+    from vtol_companion.mavlink.codec import FrameDecoder
 
     out: dict[str, dict[str, Callable[[int], Any]]] = {}
     for name, (dgram, _) in DATAGRAMS.items():

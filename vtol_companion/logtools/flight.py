@@ -2,7 +2,7 @@
 
 The time axis is each record's ``publish_time`` (the tick instant) in seconds after the first tick, so the
 state, reference, command and solve of one tick line up exactly. Field names are those of
-:mod:`vtol_companion.recorder.payloads`.
+:mod:`vtol_companion.topics`.
 """
 
 from __future__ import annotations
@@ -16,16 +16,8 @@ import numpy as np
 
 from vtol_companion.airframe import Airframe, load_airframe, parse_airframe
 from vtol_companion.errors import ConfigError, LogError
-from vtol_companion.recorder import (
-    STATUS_TOPIC,
-    TOPIC_COMMAND,
-    TOPIC_LOOP,
-    TOPIC_MODE,
-    TOPIC_REFERENCE,
-    TOPIC_SOLVE,
-    TOPIC_STATE,
-    LogReader,
-)
+from vtol_companion.recorder import STATUS_TOPIC, LogReader
+from vtol_companion.topics import TOPIC_COMMAND, TOPIC_LOOP, TOPIC_MODE, TOPIC_REFERENCE, TOPIC_SOLVE, TOPIC_STATE
 
 CTRL_TOPICS = (TOPIC_STATE, TOPIC_REFERENCE, TOPIC_COMMAND, TOPIC_SOLVE, TOPIC_MODE, TOPIC_LOOP, STATUS_TOPIC)
 AXES = ("roll", "pitch", "yaw")

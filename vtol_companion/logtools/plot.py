@@ -16,7 +16,7 @@ from vtol_companion.logtools.flight import (
     Flight,
     require_controller_topics,
 )
-from vtol_companion.recorder import TOPIC_COMMAND, TOPIC_MODE, TOPIC_REFERENCE, TOPIC_SOLVE, TOPIC_STATE
+from vtol_companion.topics import TOPIC_COMMAND, TOPIC_MODE, TOPIC_REFERENCE, TOPIC_SOLVE, TOPIC_STATE
 
 _AXIS_COLOURS = {"roll": "tab:blue", "pitch": "tab:orange", "yaw": "tab:green"}
 _MODE_COLOURS = {"mpc": "tab:blue", "lqr": "tab:orange", "failsafe": "tab:red"}

@@ -38,11 +38,10 @@ from vtol_companion.recorder import (
     METADATA_NAME,
     RAW_TOPICS,
     STATUS_TOPIC,
-    TOPIC_COMMAND,
-    TOPIC_LOOP,
     FlightRecorder,
     LogReader,
 )
+from vtol_companion.topics import TOPIC_COMMAND, TOPIC_LOOP
 
 # Statuses a live solve can only have got from the clock when no solve time is recorded (older logs).
 CLOCK_STATUSES = ("time_limit",)
@@ -182,7 +181,7 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
                output: Path | None = None) -> dict[str, Any]:
     """Replay a log; returns the comparison (and writes ``output`` when given or when counterfactual)."""
     from vtol_companion.control.factory import build_controllers
-    from vtol_companion.mavlink_adapter import decode_frame
+    from vtol_companion.mavlink.codec import decode_frame
     from vtol_companion.runtime.config import load_config, with_overrides
     from vtol_companion.runtime.session import build_core
 

@@ -18,7 +18,7 @@ import numpy as np
 from vtol_companion.errors import LogError
 from vtol_companion.logtools.flight import AXES, RATE_FIELDS, REF_FIELDS, Flight, percentiles, require_controller_topics
 from vtol_companion.metrics import step_metrics
-from vtol_companion.recorder import TOPIC_COMMAND, TOPIC_REFERENCE, TOPIC_SOLVE, TOPIC_STATE
+from vtol_companion.topics import TOPIC_COMMAND, TOPIC_REFERENCE, TOPIC_SOLVE, TOPIC_STATE
 
 _ANGLE_FIELDS = {"roll": "roll_rad", "pitch": "pitch_rad", "yaw": "yaw_rad"}
 

@@ -9,7 +9,8 @@ from typing import Any
 import numpy as np
 
 from vtol_companion.logtools.flight import Flight, load_flight, percentiles
-from vtol_companion.recorder import STATUS_TOPIC, TOPIC_COMMAND, TOPIC_LOOP, TOPIC_MODE, TOPIC_SOLVE, LogReader
+from vtol_companion.recorder import STATUS_TOPIC, LogReader
+from vtol_companion.topics import TOPIC_COMMAND, TOPIC_LOOP, TOPIC_MODE, TOPIC_SOLVE
 
 
 def _tick_period_s(flight: Flight) -> float | None:

@@ -27,20 +27,14 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from vtol_companion import topics
 from vtol_companion.airframe import GRAVITY_MPS2, Airframe
 from vtol_companion.control.rotor_estimator import RotorEstimator
 from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState
-from vtol_companion.mavlink_adapter import AUTOPILOT_COMPID, Attitude, DecodedFrame, Heartbeat, LocalPosition
-from vtol_companion.recorder import (
-    TOPIC_COMMAND,
-    TOPIC_MODE,
-    TOPIC_REFERENCE,
-    TOPIC_SOLVE,
-    TOPIC_STATE,
-    payloads,
-)
 from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
 from vtol_companion.runtime.reference import ReferenceSchedule
+from vtol_companion.telemetry import AUTOPILOT_COMPID, Attitude, DecodedFrame, Heartbeat, LocalPosition
+from vtol_companion.topics import TOPIC_COMMAND, TOPIC_MODE, TOPIC_REFERENCE, TOPIC_SOLVE, TOPIC_STATE
 
 MODE_FAILSAFE = "failsafe"  # stale telemetry: level hover command
 MODE_IDLE = "idle"  # stale for longer than hold_s: idle command, disarm requested
@@ -223,9 +217,9 @@ class ControlCore:
         k = self.tick_index
 
         def build_records() -> tuple[tuple[str, dict], ...]:
-            records: list[tuple[str, dict]] = [(TOPIC_COMMAND, payloads.command_payload(k, cmd))]
+            records: list[tuple[str, dict]] = [(TOPIC_COMMAND, topics.command_payload(k, cmd))]
             if changed:
-                records.append((TOPIC_MODE, payloads.mode_payload(k, cmd.mode, previous, cmd.reason)))
+                records.append((TOPIC_MODE, topics.mode_payload(k, cmd.mode, previous, cmd.reason)))
             return tuple(records)
 
         return TickOutput(
@@ -299,10 +293,10 @@ class ControlCore:
                 _vehicle_state(attitude, omega_est) if attitude is not None else VehicleState(*(0.0,) * 6, omega_est)
             )
             records: list[tuple[str, dict]] = [
-                (TOPIC_STATE, payloads.state_payload(k, shown, **extra_state)),
+                (TOPIC_STATE, topics.state_payload(k, shown, **extra_state)),
                 (
                     TOPIC_REFERENCE,
-                    payloads.reference_payload(
+                    topics.reference_payload(
                         k,
                         ref_ctrl,
                         t_s=t_s,
@@ -311,11 +305,11 @@ class ControlCore:
                         altitude_setpoint_m=alt_info["altitude_setpoint_m"],
                     ),
                 ),
-                (TOPIC_COMMAND, payloads.command_payload(k, cmd, t_s=t_s)),
-                (TOPIC_SOLVE, payloads.solve_payload(k, cmd.solve, controller_name, t_s=t_s)),
+                (TOPIC_COMMAND, topics.command_payload(k, cmd, t_s=t_s)),
+                (TOPIC_SOLVE, topics.solve_payload(k, cmd.solve, controller_name, t_s=t_s)),
             ]
             if changed:
-                records.append((TOPIC_MODE, payloads.mode_payload(k, cmd.mode, previous, cmd.reason, t_s=t_s)))
+                records.append((TOPIC_MODE, topics.mode_payload(k, cmd.mode, previous, cmd.reason, t_s=t_s)))
             return tuple(records)
 
         return TickOutput(

@@ -28,18 +28,14 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from vtol_companion import topics
 from vtol_companion.errors import LinkError
-from vtol_companion.mavlink_adapter import (
-    MAV_CMD_COMPONENT_ARM_DISARM,
-    MAV_CMD_SET_MESSAGE_INTERVAL,
-    Attitude,
-    CommandOutcome,
-    MavlinkAdapter,
-    RxFrame,
-)
-from vtol_companion.recorder import TOPIC_LINK_COMMAND, TOPIC_LINK_STATUS, TOPIC_LOOP, payloads
+from vtol_companion.mavlink.adapter import CommandOutcome, MavlinkAdapter, RxFrame
+from vtol_companion.mavlink.codec import MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_SET_MESSAGE_INTERVAL
 from vtol_companion.runtime import realtime
 from vtol_companion.runtime.core import ControlCore, TickOutput
+from vtol_companion.telemetry import Attitude
+from vtol_companion.topics import TOPIC_LINK_COMMAND, TOPIC_LINK_STATUS, TOPIC_LOOP
 
 GIL_SWITCH_INTERVAL_S = 0.0002  # see ControlLoop.run
 
@@ -505,7 +501,7 @@ class ControlLoop:
             if rec is not None:
                 rec.record(
                     TOPIC_LOOP,
-                    payloads.loop_payload(
+                    topics.loop_payload(
                         out.tick,
                         period_ns=period_meas,
                         jitter_ns=jitter,

@@ -95,7 +95,7 @@ def _airframe_bytes(airframe: Airframe) -> bytes:
 
 
 def _extra_streams(cfg: RunConfig) -> dict[str, float]:
-    from vtol_companion.mavlink_adapter import message_id
+    from vtol_companion.mavlink.codec import message_id
 
     streams: dict[str, float] = {}
     if cfg.link.local_position_rate_hz > 0:
@@ -146,7 +146,8 @@ def open_session(
     controller: Any = None,
 ) -> Session:
     """Build everything for one run; raises ConfigError/LinkError/LogError with one clear line."""
-    from vtol_companion.mavlink_adapter import AdapterConfig, MavlinkAdapter, open_link, parse_connection
+    from vtol_companion.mavlink.adapter import AdapterConfig, MavlinkAdapter
+    from vtol_companion.mavlink.links import open_link, parse_connection
 
     if not cfg.link.connect:
         raise ConfigError("link.connect: no connection given (use --connect URL)")

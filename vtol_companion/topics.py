@@ -1,10 +1,10 @@
-"""Builders for the controller topics, so the runtime, the tests and the log tools agree on field names.
+"""The controller's log topics: their names and the builders of their payloads (pure: no mcap, no I/O).
 
-Each builder returns a plain dict ready for :meth:`FlightRecorder.record`. Field names carry units
-(docs/conventions.md). ``tick`` is the loop tick index; the tick instant itself is the message's
-``publish_time`` (integer ns), and ``log_time`` is when the loop produced the record.
-
-The log tools (``vtol-log``) read exactly these names; extra fields are allowed and ignored by the tools.
+The control core, the loop, log replay, the tests and the log tools all use these, so they agree on topic
+and field names. Each builder returns a plain dict ready for the recorder's ``record()``. Field names carry
+units (docs/conventions.md). ``tick`` is the loop tick index; the tick instant itself is the message's
+``publish_time`` (integer ns), and ``log_time`` is when the loop produced the record. The log tools
+(``vtol-log``) read exactly these names; extra fields are allowed and ignored by the tools.
 """
 
 from __future__ import annotations
@@ -14,6 +14,17 @@ from typing import Any
 import numpy as np
 
 from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState
+
+# Controller topics; the runtime writes them with the recorder's record().
+TOPIC_STATE = "/ctrl/state"
+TOPIC_REFERENCE = "/ctrl/reference"
+TOPIC_COMMAND = "/ctrl/command"
+TOPIC_SOLVE = "/ctrl/solve"
+TOPIC_MODE = "/ctrl/mode"
+TOPIC_LOOP = "/ctrl/loop"
+# Link topics; the runtime loop writes them.
+TOPIC_LINK_STATUS = "/link/status"
+TOPIC_LINK_COMMAND = "/link/command"
 
 
 def _floats(values: Any) -> list[float]:

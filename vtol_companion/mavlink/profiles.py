@@ -1,0 +1,114 @@
+"""The three output profiles (how a normalised motor command c in [0, 1] leaves the companion) and the
+output-follow check of the ``px4`` profile.
+
+* ``hil``: HIL_ACTUATOR_CONTROLS with the motor commands (the bundled SITL, PX4 HIL).
+* ``px4``: MAV_CMD_DO_SET_ACTUATOR (COMMAND_LONG) with actuator values 2c - 1; PX4 ACKs it, but the ACKs
+  are not tracked per tick: :class:`OutputFollowCheck` compares ACTUATOR_OUTPUT_STATUS with recent commands.
+* ``px4-legacy``: SET_ACTUATOR_CONTROL_TARGET with the normalised wrench M_n (c * c) of
+  :func:`legacy_mixer_matrix`, for firmware that mixes itself.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from vtol_companion.errors import LinkError
+from vtol_companion.telemetry import ActuatorOutputStatus
+
+PROFILES = ("hil", "px4", "px4-legacy")
+PX4_MAX_ACTUATORS = 6  # DO_SET_ACTUATOR carries six actuator values
+
+
+def legacy_mixer_matrix(rotor_positions_m_frd: Sequence[Sequence[float]], spin_signs: Sequence[int]) -> np.ndarray:
+    """The px4-legacy normalised wrench matrix M_n (4 x N), applied to c * c (thrust is proportional to c^2).
+
+    Rows: roll -y_i / s_y, pitch x_i / s_x, yaw -spin_i / (N / 2), thrust 1 / N, with s_x and s_y half the sums
+    of |x_i| and |y_i| (FRD rotor positions). On a symmetric frame, full thrust on one side of an axis only
+    gives +-1 on that axis, and every rotor at full gives thrust 1.
+    """
+    pos = np.asarray(rotor_positions_m_frd, dtype=float)
+    s = np.asarray(spin_signs, dtype=float)
+    n = len(s)
+    sx = float(np.sum(np.abs(pos[:, 0]))) / 2.0
+    sy = float(np.sum(np.abs(pos[:, 1]))) / 2.0
+    if sx <= 0 or sy <= 0:
+        raise LinkError("px4-legacy profile needs rotors off both body axes (roll and pitch arms)")
+    return np.vstack([-pos[:, 1] / sy, pos[:, 0] / sx, -s / (n / 2.0), np.full(n, 1.0 / n)])
+
+
+class MotorOutput:
+    """One output profile for one airframe: a clipped motor command -> (message name, one frame)."""
+
+    def __init__(self, profile: str, airframe: Any) -> None:
+        if profile not in PROFILES:
+            raise LinkError(f"output profile {profile!r} unknown (use one of {', '.join(PROFILES)})")
+        if profile == "px4" and airframe.n_rotors > PX4_MAX_ACTUATORS:
+            raise LinkError(
+                f"px4 profile drives at most {PX4_MAX_ACTUATORS} actuators, the airframe has {airframe.n_rotors}"
+            )
+        self.profile = profile
+        self._legacy_m = (
+            legacy_mixer_matrix(
+                [r.position_m_frd for r in airframe.rotors], [r.spin_sign_z_frd for r in airframe.rotors]
+            )
+            if profile == "px4-legacy"
+            else None
+        )
+
+    def encode(
+        self, encoder: Any, target: tuple[int, int], c: np.ndarray, now_ns: int, armed: bool
+    ) -> tuple[str, bytes]:
+        """``encoder``: a :class:`vtol_companion.mavlink.codec.FrameEncoder` with the companion's identity."""
+        if self.profile == "hil":
+            return "HIL_ACTUATOR_CONTROLS", encoder.hil_actuator_controls(c, now_ns // 1000, armed)
+        if self.profile == "px4":
+            return "COMMAND_LONG", encoder.do_set_actuator(target, c)
+        assert self._legacy_m is not None
+        wrench = self._legacy_m @ (c * c)
+        return "SET_ACTUATOR_CONTROL_TARGET", encoder.set_actuator_control_target(target, wrench, now_ns // 1000)
+
+
+class OutputFollowCheck:
+    """px4 profile: do the vehicle's outputs (ACTUATOR_OUTPUT_STATUS) show one of the recent commands?"""
+
+    def __init__(self, n_rotors: int, tolerance: float, timeout_ns: int) -> None:
+        self.n_rotors = n_rotors
+        self.tolerance = tolerance
+        self.timeout_ns = timeout_ns
+        self._recent_cmds: deque[tuple[int, np.ndarray]] = deque(maxlen=200)
+        self.outputs_following: bool | None = None
+        self._first_motor_cmd_ns: int | None = None
+        self._last_follow_ns: int | None = None
+
+    def commanded(self, c: np.ndarray, now_ns: int) -> None:
+        self._recent_cmds.append((now_ns, c))
+        if self._first_motor_cmd_ns is None:
+            self._first_motor_cmd_ns = now_ns
+
+    def observe(self, aos: ActuatorOutputStatus, now_ns: int) -> None:
+        n = self.n_rotors
+        if aos.active < n or not self._recent_cmds:
+            return
+        vals = np.asarray(aos.actuator[:n])
+        tol = self.tolerance
+        # Outputs may be reported normalised (0..1), as actuator values (-1..1) or as PWM (1000..2000 us).
+        for _, c in reversed(self._recent_cmds):
+            for cand, scale in ((c, 1.0), (2 * c - 1, 2.0), (1000 + 1000 * c, 1000.0)):
+                if np.max(np.abs(vals - cand)) <= tol * scale:
+                    self.outputs_following = True
+                    self._last_follow_ns = now_ns
+                    return
+
+    def status(self, now_ns: int) -> bool | None:
+        """True when ACTUATOR_OUTPUT_STATUS showed a recent command, False when it has not for ``timeout_ns``
+        while commands were streaming, None when undecided."""
+        if self._first_motor_cmd_ns is None:
+            return None
+        ref = self._last_follow_ns if self._last_follow_ns is not None else self._first_motor_cmd_ns
+        if now_ns - ref > self.timeout_ns:
+            self.outputs_following = False
+        return self.outputs_following
