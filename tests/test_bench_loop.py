@@ -6,9 +6,11 @@ from __future__ import annotations
 import json
 import os
 
+import numpy as np
 import pytest
 
 from vtol_companion.bench import bench_loop as bl
+from vtol_companion.bench import machine as mach
 from vtol_companion.cli import main
 
 P_NS = 2_000_000  # 500 Hz
@@ -16,7 +18,7 @@ GAPS_NS = [30_000, 50_000, 1_000_000, 2_500_000, 4_000_000, 9_000_000]
 
 
 def test_gap_statistics_exact():
-    s = bl.gap_statistics(GAPS_NS, wall_ns=1_000_000_000, period_ns=P_NS)  # 1 s = 500 slots
+    s = mach.gap_statistics(GAPS_NS, wall_ns=1_000_000_000, period_ns=P_NS)  # 1 s = 500 slots
     assert s["wall_s"] == 1.0
     assert s["gaps"] == 6 and s["gaps_per_s"] == 6.0
     assert s["lost_ns"] == 16_580_000 and s["lost_fraction"] == pytest.approx(0.01658)
@@ -35,7 +37,7 @@ def test_gap_statistics_exact():
 
 
 def test_gap_statistics_no_gaps():
-    s = bl.gap_statistics([], wall_ns=500_000_000, period_ns=P_NS)
+    s = mach.gap_statistics([], wall_ns=500_000_000, period_ns=P_NS)
     assert s["gaps"] == 0 and s["gaps_per_s"] == 0.0 and s["lost_fraction"] == 0.0
     assert s["gap_p50_us"] is None and s["gap_max_us"] is None
     assert s["gaps_over_period"] == 0 and s["stall_miss_bound_min"] == 0.0 and s["stall_miss_bound_mean"] == 0.0
@@ -43,7 +45,7 @@ def test_gap_statistics_no_gaps():
 
 def test_spin_gaps_on_a_scripted_clock():
     reads = iter([0, 10_000, 20_000, 100_000, 110_000, 250_000])
-    gaps, wall, waits = bl.spin_gaps(200_000, threshold_ns=20_000, clock=lambda: next(reads))
+    gaps, wall, waits = mach.spin_gaps(200_000, threshold_ns=20_000, clock=lambda: next(reads))
     assert gaps == [80_000, 140_000] and wall == 250_000 and waits is None
 
 
@@ -51,24 +53,24 @@ def test_spin_gaps_attributes_run_queue_wait_to_each_gap():
     # after each gap the probe is read and the clock read again, so the probe's time is not a gap
     reads = iter([0, 10_000, 100_000, 101_000, 110_000, 250_000, 251_000])
     waits_cum = iter([5_000, 5_000, 135_000])
-    gaps, wall, waits = bl.spin_gaps(200_000, 20_000, clock=lambda: next(reads), wait_probe=lambda: next(waits_cum))
+    gaps, wall, waits = mach.spin_gaps(200_000, 20_000, clock=lambda: next(reads), wait_probe=lambda: next(waits_cum))
     assert gaps == [90_000, 140_000] and waits == [0, 130_000] and wall == 251_000
 
 
 def test_proc_readers(tmp_path):
     sched = tmp_path / "schedstat"
     sched.write_text("123456 789 10\n")
-    assert bl.read_schedstat([str(tmp_path / "missing"), str(sched)]) == (123456, 789)
-    assert bl.read_schedstat([str(tmp_path / "missing")]) is None
+    assert mach.read_schedstat([str(tmp_path / "missing"), str(sched)]) == (123456, 789)
+    assert mach.read_schedstat([str(tmp_path / "missing")]) is None
     stat = tmp_path / "stat"
     stat.write_text("cpu  1 2 3 4 5 6 7 8 0 0\ncpu0 1 2 3 4 5 6 7 8 0 0\n")
-    assert bl.read_steal_ns(str(stat)) == 8 * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
-    assert bl.read_steal_ns(str(tmp_path / "missing")) is None
+    assert mach.read_steal_ns(str(stat)) == 8 * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
+    assert mach.read_steal_ns(str(tmp_path / "missing")) is None
     # where the real files exist (Linux with schedstats) they parse
-    if any(os.path.exists(p) for p in bl._SCHEDSTAT_PATHS):
-        assert bl.read_schedstat() is not None
+    if any(os.path.exists(p) for p in mach._SCHEDSTAT_PATHS):
+        assert mach.read_schedstat() is not None
     if os.path.exists("/proc/stat"):
-        assert bl.read_steal_ns() is not None
+        assert mach.read_steal_ns() is not None
 
 
 def test_process_cpu_of_a_running_process():
@@ -81,7 +83,7 @@ def test_machine_figures_merge_halves_and_visibility():
     a = {"gaps_ns": [4_000_000], "wall_ns": 1_000_000_000, "on_cpu_ns": 990_000_000, "run_queue_wait_ns": 1_000_000}
     b = {"gaps_ns": [9_000_000, 30_000], "wall_ns": 1_000_000_000, "on_cpu_ns": 980_000_000, "run_queue_wait_ns": 0}
     a["steal_ns"], b["steal_ns"] = 0, 1_000_000
-    m = bl._machine_figures([a, b], P_NS)
+    m = mach.machine_figures([a, b], P_NS)
     assert m["gaps"] == 3 and m["lost_ns"] == 13_030_000 and m["wall_s"] == 2.0
     assert m["stall_miss_bound_min"] == pytest.approx((1 + 3) / 1000)
     assert m["on_cpu_fraction"] == pytest.approx(0.985)
@@ -90,10 +92,10 @@ def test_machine_figures_merge_halves_and_visibility():
     assert m["hypervisor"] is None  # no per-gap waits
     # per-gap waits: the 9 ms gap was run-queue wait (the guest's own scheduler), the others were not
     a["gap_waits_ns"], b["gap_waits_ns"] = [1_000_000], [8_000_000, 0]
-    h = bl._machine_figures([a, b], P_NS)["hypervisor"]
+    h = mach.machine_figures([a, b], P_NS)["hypervisor"]
     assert h["gaps"] == 2 and h["lost_ns"] == 4_030_000 and h["stall_miss_bound_min"] == pytest.approx(1 / 1000)
     b["run_queue_wait_ns"] = b["on_cpu_ns"] = b["gap_waits_ns"] = None  # no schedstat (not Linux): None
-    m = bl._machine_figures([a, b], P_NS)
+    m = mach.machine_figures([a, b], P_NS)
     assert m["on_cpu_fraction"] is None and m["run_queue_wait_ms"] is None and m["guest_visible_fraction"] is None
     assert m["hypervisor"] is None
 
@@ -114,8 +116,34 @@ def test_median_over_runs():
     assert bl.median_over_runs(runs[:1]) == runs[0]
 
 
-def _fig(miss: float, jitter: float, rxtx: float) -> dict:
-    return {"miss_fraction": miss, "jitter_p99_us": jitter, "rx_to_tx_p99_us": rxtx, "cpu_per_tick_us": 100.0}
+def _fig(miss: float, jitter: float, rxtx: float, late: float = 0.01, cpu: float = 100.0) -> dict:
+    return {
+        "miss_fraction": miss,
+        "jitter_p99_us": jitter,
+        "late_wake_fraction": late,
+        "rx_to_tx_p50_us": rxtx / 2,
+        "rx_to_tx_p99_us": rxtx,
+        "cpu_per_tick_us": cpu,
+        "core_fraction": cpu * 500 / 1e6,
+    }
+
+
+def test_late_wake_fraction_counts_late_and_skipped_ticks():
+    jitter = [0, 100, 49_000, 50_000, 50_001, 1_500_000]  # two later than 50 us
+    assert bl.late_wake_fraction(jitter, 0) == pytest.approx(2 / 6)
+    assert bl.late_wake_fraction(jitter, 2) == pytest.approx(4 / 8)  # a skipped tick started late too
+    assert np.isnan(bl.late_wake_fraction([], 0))
+
+
+def test_budget_from_cpu_per_tick():
+    b = bl.budget(250.0, 500.0)  # 250 us per tick at 500 Hz: 12.5 % of a core; 50 % holds up to 2 kHz
+    assert b["core_fraction"] == pytest.approx(0.125) and b["max_rate_hz"] == pytest.approx(2000.0)
+    assert bl.budget(None, 500.0)["max_rate_hz"] is None and bl.budget(float("nan"), 500.0)["core_fraction"] is None
+    loop = {"cpu_per_tick_us": 100.0, "process_cpu_per_tick_us": 150.0, "recorder_process_cpu_per_tick_us": 50.0}
+    bs = bl.budgets(loop, 1000.0)
+    assert bs["companion"]["cpu_per_tick_us"] == 200.0 and bs["companion"]["core_fraction"] == pytest.approx(0.2)
+    assert bs["loop_thread"]["max_rate_hz"] == pytest.approx(5000.0)
+    assert bl.budgets({**loop, "recorder_process_cpu_per_tick_us": None}, 1000.0)["companion"]["cpu_per_tick_us"] == 150
 
 
 def test_target_status_says_not_reachable_when_the_machine_bound_exceeds_the_target():
@@ -132,8 +160,19 @@ def test_target_status_says_not_reachable_when_the_machine_bound_exceeds_the_tar
     miss = bl.target_status(floor, loop, ratio, machine)["quiet_miss_fraction"]
     assert miss["machine_stall_bound"] == 0.004 and miss["machine_stall_bound_all_gaps"] == 0.008
     assert miss["machine_stall_bound_source"] == "hypervisor gaps" and "hypervisor gaps alone cost" in miss["verdict"]
-    rel = ts["jitter_p99_and_misses_within_x_floor"]
+    rel = ts["late_wakes_and_misses_within_x_floor"]
     assert rel["met"] is True and rel["value"]["miss_fraction"] == pytest.approx(1.2)
+    assert ts["cpu_per_tick_within_x_floor"]["met"] is True and ts["core_fraction_max"]["met"] is True
+    # a loop that starts late twice as often as the floor, or costs 4x its CPU, or half a core
+    ts = bl.target_status(floor, _fig(0.06, 1200.0, 1500.0, late=0.02, cpu=400.0), bl._ratios(floor, loop), None)
+    assert ts["late_wakes_and_misses_within_x_floor"]["met"] is True  # the ratio given: the loop's of 0.01
+    ratio = bl._ratios(floor, _fig(0.06, 1200.0, 1500.0, late=0.02, cpu=400.0))
+    assert ratio["late_wake_fraction"] == pytest.approx(2.0) and ratio["cpu_per_tick_us"] == pytest.approx(4.0)
+    slow = _fig(0.06, 1200.0, 1500.0, late=0.02, cpu=1000.0)
+    ts = bl.target_status(floor, slow, bl._ratios(floor, slow), None)
+    assert not ts["late_wakes_and_misses_within_x_floor"]["met"] and not ts["cpu_per_tick_within_x_floor"]["met"]
+    assert ts["core_fraction_max"]["value"] == pytest.approx(0.5) and not ts["core_fraction_max"]["met"]
+    ratio = bl._ratios(floor, loop)
     assert ts["quiet_jitter_p99_us"]["met"] is False and ts["quiet_jitter_p99_us"]["floor_value"] == 1000.0
     assert ts["rx_to_tx_p99_us"]["met"] is False
     # a quiet machine whose stalls stay below the target: not met, but not excluded either
@@ -141,7 +180,7 @@ def test_target_status_says_not_reachable_when_the_machine_bound_exceeds_the_tar
     assert ts["quiet_miss_fraction"]["reachable_on_this_machine"] is True
     assert ts["quiet_miss_fraction"]["verdict"] == "not met"
     # no machine section (--loop-stall-duration 0)
-    ts = bl.target_status(floor, _fig(0.0005, 200.0, 500.0), ratio, None)
+    ts = bl.target_status(floor, _fig(0.0005, 200.0, 250.0), ratio, None)
     assert ts["quiet_miss_fraction"]["reachable_on_this_machine"] is None
     assert all(ts[k]["met"] for k in ("quiet_miss_fraction", "quiet_jitter_p99_us", "rx_to_tx_p99_us"))
 
@@ -191,6 +230,9 @@ def test_bench_loop_short_repeated_run(capsys):
     text = bl.format_text(r)
     assert "per run:" in text and "machine: pure spin" in text and "targets (on the medians of 2 runs):" in text
     assert "floor + work (the loop's median compute" in text
+    assert "late wake-ups" in text and "budget:" in text and "this machine holds up to" in text
+    b = r["budget"]["companion"]
+    assert b["cpu_per_tick_us"] >= r["loop"]["cpu_per_tick_us"] > 0 and b["max_rate_hz"] > 0
 
 
 def test_floor_work_lengthens_each_tick_by_the_work():

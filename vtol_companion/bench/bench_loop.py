@@ -12,14 +12,8 @@ rx->tx latency = from the start of the tick's non-blocking read (which got the n
 to the send; CPU per tick = CPU time of the loop thread per tick (and, for the loop, of the whole controller
 process, and of the recorder's writer process, which the controller's own rusage does not include).
 
-The machine section (:func:`machine_stalls`, before the first floor half and after the second) shows this
-machine's own stall floor, below which no guest code can go: a pure spin loop on the monotonic clock (no
-syscalls besides the clock, garbage collector off) records every gap between consecutive clock reads longer
-than ``STALL_THRESHOLD_NS``. Such a gap is time the thread did not run. Beside it the thread's on-CPU and
-run-queue-wait time (``/proc/thread-self/schedstat``) and the machine's steal time (``/proc/stat``) are read
-before and after: a gap that the guest scheduler caused shows up as run-queue wait (or steal, if the hypervisor
-reports it); a gap that shows up in neither is the hypervisor descheduling the vCPU unseen. See
-:func:`gap_statistics` for the figures and the miss bound they imply.
+The machine section (:mod:`vtol_companion.bench.machine`, before the first floor half and after the second)
+shows this machine's own stall floor, below which no guest code can go.
 
 ``--loop-repeat N`` repeats the whole machine/floor/loop/floor/machine sandwich N times; every figure and every
 ratio is reported per run and as the median over the runs (the top-level ``floor``, ``loop``, ``machine`` and
@@ -29,7 +23,6 @@ ratio is reported per run and as the median over the runs (the top-level ``floor
 from __future__ import annotations
 
 import argparse
-import gc
 import os
 import resource
 import socket
@@ -37,13 +30,21 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from vtol_companion.bench.machine import (
+    STALL_THRESHOLD_NS,
+    _f,
+    machine_figures,
+    machine_stalls,
+    machine_text,
+    read_schedstat,
+)
 from vtol_companion.bench.measure import process_cpu_ns
 
 NAME = "loop"
@@ -90,195 +91,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _pct(xs: list[int] | np.ndarray, q: float) -> float:
     a = np.asarray(xs, dtype=float)
     return float(np.percentile(a, q)) if a.size else float("nan")
-
-
-# A gap between two clock reads of the spin loop longer than this is time the thread did not run: one
-# iteration of the loop takes ~0.1-0.3 us, so 20 us is far above its own cost and far below a loop period.
-STALL_THRESHOLD_NS = 20_000
-_SCHEDSTAT_PATHS = ("/proc/thread-self/schedstat", "/proc/self/schedstat")
-
-
-def spin_gaps(
-    duration_ns: int,
-    threshold_ns: int = STALL_THRESHOLD_NS,
-    clock: Callable[[], int] = time.monotonic_ns,
-    wait_probe: Callable[[], int] | None = None,
-) -> tuple[list[int], int, list[int] | None]:
-    """Spin on ``clock`` for ``duration_ns``; return (every gap > ``threshold_ns`` between reads, wall ns spun,
-    the run-queue wait each gap added or None).
-
-    ``wait_probe`` returns the thread's cumulative run-queue wait (ns). It is read after each gap, so the
-    increase since the last read is the wait of this gap (and of the sub-threshold ones since): the thread
-    can only wait in the run queue while it is not running, i.e. inside a gap. The probe's own time (~1 us)
-    is not counted as a gap. The collector is off during the spin so its pauses are not counted either."""
-    gaps: list[int] = []
-    waits: list[int] | None = None if wait_probe is None else []
-    gc_was_enabled = gc.isenabled()
-    gc.disable()
-    try:
-        last_wait = wait_probe() if wait_probe is not None else 0
-        t0 = prev = clock()
-        end = t0 + duration_ns
-        while prev < end:
-            now = clock()
-            if now - prev > threshold_ns:
-                gaps.append(now - prev)
-                if wait_probe is not None and waits is not None:
-                    w = wait_probe()
-                    waits.append(w - last_wait)
-                    last_wait = w
-                    now = clock()
-            prev = now
-    finally:
-        if gc_was_enabled:
-            gc.enable()
-    return gaps, prev - t0, waits
-
-
-def read_schedstat(paths: Sequence[str] = _SCHEDSTAT_PATHS) -> tuple[int, int] | None:
-    """(on-CPU ns, run-queue wait ns) of the calling thread from the first readable schedstat file, else None."""
-    for path in paths:
-        try:
-            fields = Path(path).read_text().split()
-            return int(fields[0]), int(fields[1])
-        except (OSError, ValueError, IndexError):
-            continue
-    return None
-
-
-def read_steal_ns(path: str = "/proc/stat") -> int | None:
-    """Steal time of all CPUs together in ns (the ``cpu`` line's 8th value, in clock ticks), else None."""
-    try:
-        for line in Path(path).read_text().splitlines():
-            fields = line.split()
-            if fields and fields[0] == "cpu":
-                return int(fields[8]) * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError, AttributeError):
-        pass
-    return None
-
-
-def _open_wait_probe(path: str = "/proc/thread-self/schedstat") -> tuple[int, Callable[[], int]] | None:
-    """(fd, probe) reading the calling thread's run-queue wait ns with one pread, or None if unavailable."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return None
-
-    def probe() -> int:
-        return int(os.pread(fd, 128, 0).split()[1])
-
-    try:
-        probe()
-    except (OSError, ValueError, IndexError):
-        os.close(fd)
-        return None
-    return fd, probe
-
-
-def machine_stalls(duration_s: float, threshold_ns: int = STALL_THRESHOLD_NS) -> dict[str, Any]:
-    """One spin of ``duration_s`` with the scheduler counters read around it (raw part; see _machine_figures)."""
-    opened = _open_wait_probe()
-    sched0, steal0 = read_schedstat(), read_steal_ns()
-    try:
-        gaps, wall_ns, waits = spin_gaps(round(duration_s * 1e9), threshold_ns, wait_probe=opened and opened[1])
-    finally:
-        if opened is not None:
-            os.close(opened[0])
-    sched1, steal1 = read_schedstat(), read_steal_ns()
-    both = sched0 is not None and sched1 is not None
-    return {
-        "gaps_ns": gaps,
-        "gap_waits_ns": waits,
-        "wall_ns": wall_ns,
-        "on_cpu_ns": sched1[0] - sched0[0] if both else None,
-        "run_queue_wait_ns": sched1[1] - sched0[1] if both else None,
-        "steal_ns": steal1 - steal0 if steal0 is not None and steal1 is not None else None,
-    }
-
-
-def gap_statistics(gaps_ns: Sequence[int], wall_ns: int, period_ns: int) -> dict[str, Any]:
-    """Figures of the spin's gaps and the deadline misses they force on a loop of period P = ``period_ns``.
-
-    A tick k of a fixed-rate loop has the slot [d_k, d_k + P): it must wake after its deadline d_k and send
-    before the next one, else it is a deadline miss (a tick woken one or more periods late is counted as a
-    miss or as skipped-and-missed ticks by the loop and the floor alike). A slot that lies wholly inside a gap
-    is therefore a miss of *any* loop at that rate, whatever it does per tick. An interval of length g holds
-    at least floor(g/P) - 1 whole slots whatever its phase against the deadlines, and on average over a
-    uniform phase max(0, g/P - 1). With W = ``wall_ns`` (W/P slots):
-
-        stall_miss_bound_min  = sum_g max(0, floor(g/P) - 1) / (W/P)   (phase-independent: guaranteed)
-        stall_miss_bound_mean = sum_g max(0, g/P - 1)        / (W/P)   (expected at a random phase)
-
-    These are lower bounds for a loop that meets the same stalls: gaps shorter than a slot, or ones that hit a
-    tick's work rather than its wait, add misses on top. They hold for the window the spin measured; stalls
-    come in bursts, and a spinning vCPU may be descheduled differently from one that halts in a sleep, hence
-    the spin before and after the floor/loop sandwich and the medians over repeated runs.
-
-    ``gaps_over_period`` counts gaps g > P (one forces a miss when it starts late enough in a slot; from
-    g >= 2P on, always); ``gaps_over_2_periods`` those g > 2P.
-    """
-    g = np.asarray(gaps_ns, dtype=np.int64)
-    slots = wall_ns / period_ns if wall_ns > 0 else float("nan")
-    lost_ns = int(g.sum())
-
-    def pct_us(q: float) -> float | None:
-        return float(np.percentile(g, q)) / 1e3 if g.size else None
-
-    return {
-        "wall_s": wall_ns / 1e9,
-        "gaps": int(g.size),
-        "gaps_per_s": g.size / (wall_ns / 1e9) if wall_ns > 0 else float("nan"),
-        "lost_ns": lost_ns,
-        "lost_fraction": lost_ns / wall_ns if wall_ns > 0 else float("nan"),
-        "gap_p50_us": pct_us(50),
-        "gap_p90_us": pct_us(90),
-        "gap_p99_us": pct_us(99),
-        "gap_p99_9_us": pct_us(99.9),
-        "gap_max_us": int(g.max()) / 1e3 if g.size else None,
-        "gaps_over_period": int(np.count_nonzero(g > period_ns)),
-        "gaps_over_2_periods": int(np.count_nonzero(g > 2 * period_ns)),
-        "stall_miss_bound_min": int(np.maximum(g // period_ns - 1, 0).sum()) / slots,
-        "stall_miss_bound_mean": float(np.maximum(g / period_ns - 1.0, 0.0).sum()) / slots,
-    }
-
-
-def _sum_or_none(xs: Sequence[int | None]) -> int | None:
-    return None if any(x is None for x in xs) else sum(x for x in xs if x is not None)
-
-
-def _machine_figures(parts: list[dict[str, Any]], period_ns: int) -> dict[str, Any]:
-    """The spins' gap figures over all parts together, and whether the guest scheduler saw the lost time.
-
-    ``guest_visible_fraction`` = (run-queue wait + steal) / lost time (capped at 1; None if a counter is
-    missing). Steal is the machine's (all vCPUs), so this rather overstates what the guest saw. Near 0 means
-    the thread was "on CPU" to the guest all along: the hypervisor took the vCPU unseen.
-
-    ``hypervisor`` = the :func:`gap_statistics` of the gaps of which less than half was run-queue wait (the
-    wait read after each gap): time taken from the vCPU outside the guest. No guest-side change (priority,
-    pinning, a quieter guest) removes these, so its ``stall_miss_bound_min`` is the floor for this machine.
-    None without the per-gap wait (no schedstat)."""
-    gaps = [x for p in parts for x in p["gaps_ns"]]
-    wall_ns = sum(p["wall_ns"] for p in parts)
-    fig = gap_statistics(gaps, wall_ns, period_ns)
-    on_cpu = _sum_or_none([p["on_cpu_ns"] for p in parts])
-    wait = _sum_or_none([p["run_queue_wait_ns"] for p in parts])
-    steal = _sum_or_none([p["steal_ns"] for p in parts])
-    fig["on_cpu_fraction"] = on_cpu / wall_ns if on_cpu is not None and wall_ns > 0 else None
-    fig["run_queue_wait_ms"] = wait / 1e6 if wait is not None else None
-    fig["steal_ms"] = steal / 1e6 if steal is not None else None
-    if wait is None or steal is None or fig["lost_ns"] == 0:
-        fig["guest_visible_fraction"] = None
-    else:
-        fig["guest_visible_fraction"] = min(1.0, (wait + steal) / fig["lost_ns"])
-    if all(p.get("gap_waits_ns") is not None for p in parts):
-        pairs = [gw for p in parts for gw in zip(p["gaps_ns"], p["gap_waits_ns"], strict=True)]
-        hyp = gap_statistics([g for g, w in pairs if 2 * w < g], wall_ns, period_ns)
-        del hyp["wall_s"]
-        fig["hypervisor"] = hyp
-    else:
-        fig["hypervisor"] = None
-    return fig
 
 
 def floor_loop(
@@ -371,9 +183,22 @@ def _wait_ms_per_s(parts: list[dict[str, Any]]) -> float | None:
     return sum(waits) / 1e6 / (sum(p["wall_ns"] for p in parts) / 1e9)
 
 
+def late_wake_fraction(jitter_ns: Sequence[int] | np.ndarray, skipped: int) -> float:
+    """Fraction of ticks that started late: woken more than :data:`LATE_WAKE_NS` after the deadline, or skipped.
+
+    Floor and loop both spin the last ``spin_margin`` up to the deadline, so nearly all their wake-ups land within
+    a clock read of it and a jitter *percentile* is ~0 for the bare floor (a ratio to it means nothing). How
+    *often* a tick starts late is what differs: the machine's stalls make the floor late now and then; a loop
+    whose tick overruns its period, or which holds the CPU when it should sleep, is late more often."""
+    j = np.asarray(jitter_ns, dtype=np.int64)
+    ticks = int(j.size) + int(skipped)
+    return (int(np.count_nonzero(j > LATE_WAKE_NS)) + int(skipped)) / ticks if ticks else float("nan")
+
+
 def _floor_figures(parts: list[dict[str, Any]]) -> dict[str, Any]:
     jitter = [abs(j) for p in parts for j in p["jitter"]]
-    ticks = sum(p["ticks"] for p in parts) + sum(p["skipped"] for p in parts)
+    skipped = sum(p["skipped"] for p in parts)
+    ticks = sum(p["ticks"] for p in parts) + skipped
     misses = sum(p["misses"] for p in parts)
     rxtx = [x for p in parts for x in p["rxtx"]]
     cpu = [x for p in parts for x in p["cpu"]]
@@ -383,6 +208,7 @@ def _floor_figures(parts: list[dict[str, Any]]) -> dict[str, Any]:
         "miss_fraction": misses / ticks if ticks else float("nan"),
         "jitter_p50_us": _pct(jitter, 50) / 1e3,
         "jitter_p99_us": _pct(jitter, 99) / 1e3,
+        "late_wake_fraction": late_wake_fraction(jitter, skipped),
         "rx_to_tx_p50_us": _pct(rxtx, 50) / 1e3,
         "rx_to_tx_p99_us": _pct(rxtx, 99) / 1e3,
         "cpu_per_tick_us": float(np.mean(cpu)) / 1e3 if cpu else float("nan"),
@@ -425,19 +251,27 @@ def control_loop(
             link=replace(base.link, connect=f"udpout:127.0.0.1:{port}"),
             recorder=replace(base.recorder, path=str(log_dir / "bench-loop.mcap")),
         )
-        session = open_session(cfg)
+        # CPU is counted from the start of control (not connect and arm) to the end of the run (a disarm's few
+        # ticks): per tick, the controller process (every thread) and the recorder's writer process
+        marks: dict[str, Any] = {}
+
+        def on_event(msg: str) -> None:
+            if msg == "control started":
+                marks["ru0"] = resource.getrusage(resource.RUSAGE_SELF)
+                marks["w0"] = process_cpu_ns(writer_pid)
+                marks["s0"], marks["t0"] = read_schedstat(), time.monotonic_ns()
+
+        session = open_session(cfg, on_event=on_event)
         recorder = session.recorder
         writer_pid = getattr(recorder, "writer_pid", None)  # the writer process (None: thread writer)
         try:
-            ru0 = resource.getrusage(resource.RUSAGE_SELF)
-            w0 = process_cpu_ns(writer_pid)
-            s0, t0 = read_schedstat(), time.monotonic_ns()  # session.run() runs the loop in this thread
-            result = session.run()
+            result = session.run()  # runs the loop in this thread
             s1, t1 = read_schedstat(), time.monotonic_ns()
             ru1 = resource.getrusage(resource.RUSAGE_SELF)
             w1 = process_cpu_ns(writer_pid)
         finally:
             session.close()
+        ru0, w0, s0, t0 = marks["ru0"], marks["w0"], marks["s0"], marks["t0"]
         # after close: the final figures (a writer process reports its last counts when it finishes)
         rec_stats = recorder.stats() if recorder is not None else {}
     st = result.stats
@@ -446,6 +280,7 @@ def control_loop(
     proc_cpu_s = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)
     writer_cpu_ns = (w1 - w0) if w0 is not None and w1 is not None else None
     wait_ms_per_s = (s1[1] - s0[1]) / 1e6 / ((t1 - t0) / 1e9) if s0 is not None and s1 is not None else None
+    companion_us = (proc_cpu_s * 1e9 + (writer_cpu_ns or 0)) / 1e3 / max(st.ticks, 1)
     return {
         "ticks": ticks,
         "motor_commands": st.motor_commands,
@@ -453,6 +288,7 @@ def control_loop(
         "miss_fraction": st.deadline_misses / ticks if ticks else float("nan"),
         "jitter_p50_us": s["jitter_abs_p50_us"],
         "jitter_p99_us": s["jitter_abs_p99_us"],
+        "late_wake_fraction": late_wake_fraction(st.jitter_ns.values(), st.skipped_ticks),
         "rx_to_tx_p50_us": s["rx_to_tx_p50_us"],
         "rx_to_tx_p99_us": s["rx_to_tx_p99_us"],
         "telemetry_age_p99_us": s["telemetry_age_p99_us"],
@@ -460,6 +296,9 @@ def control_loop(
         "compute_p99_us": s["compute_p99_us"],
         "cpu_per_tick_us": float(np.mean(st.cpu_ns)) / 1e3 if st.cpu_ns else float("nan"),
         "process_cpu_per_tick_us": proc_cpu_s * 1e6 / max(st.ticks, 1),
+        # everything the companion spends per tick (controller process + writer process), and its share of a core
+        "companion_cpu_per_tick_us": companion_us,
+        "core_fraction": companion_us * 1e-6 * rate_hz,
         # the recorder's writer process, which RUSAGE_SELF does not see (None with writer = "thread": its thread
         # is in process_cpu_per_tick_us)
         "recorder_process_cpu_per_tick_us": None if writer_cpu_ns is None else writer_cpu_ns / 1e3 / max(st.ticks, 1),
@@ -471,15 +310,48 @@ def control_loop(
     }
 
 
-RATIO_KEYS = ("miss_fraction", "jitter_p99_us", "rx_to_tx_p99_us", "cpu_per_tick_us")
+# A wake-up later than this after its deadline is a late start (the spin itself ends within ~1 us of it).
+LATE_WAKE_NS = 50_000
+RATIO_KEYS = ("miss_fraction", "late_wake_fraction", "rx_to_tx_p50_us", "rx_to_tx_p99_us", "cpu_per_tick_us")
+BUDGET_CORE_FRACTION = 0.5  # the budget line: the highest rate at which the companion takes at most this of a core
 
-# DESIGN.md's loop targets; the values of this block are reported unchanged under "targets".
+# The loop's targets; the values of this block are reported unchanged under "targets". The relative ones are
+# judged against the bare floor of the same run: misses and late wake-ups within 1.5 x, loop-thread CPU per tick
+# within 3 x; the absolute ones on the loop's own figures (CPU: controller and writer processes together).
 TARGETS: dict[str, float] = {
-    "jitter_p99_and_misses_within_x_floor": 1.5,
+    "late_wakes_and_misses_within_x_floor": 1.5,
+    "cpu_per_tick_within_x_floor": 3.0,
     "quiet_miss_fraction": 0.001,
     "quiet_jitter_p99_us": 300.0,
-    "rx_to_tx_p99_us": 1000.0,
+    "rx_to_tx_p99_us": 300.0,
+    "core_fraction_max": 0.4,
 }
+
+
+def budget(cpu_per_tick_us: float | None, rate_hz: float, core_fraction: float = BUDGET_CORE_FRACTION) -> dict:
+    """What a CPU cost per tick means on this machine: the share of one core it takes at ``rate_hz`` and the
+    highest rate at which it stays within ``core_fraction`` of one core (the per-tick cost is taken as
+    independent of the rate, which is conservative: a faster loop finds its caches warmer)."""
+    if cpu_per_tick_us is None or not np.isfinite(cpu_per_tick_us) or cpu_per_tick_us <= 0:
+        return {"cpu_per_tick_us": cpu_per_tick_us, "core_fraction": None, "max_rate_hz": None}
+    return {
+        "cpu_per_tick_us": cpu_per_tick_us,
+        "core_fraction": cpu_per_tick_us * 1e-6 * rate_hz,
+        "max_rate_hz": core_fraction / (cpu_per_tick_us * 1e-6),
+    }
+
+
+def budgets(loop: dict[str, Any], rate_hz: float) -> dict[str, dict]:
+    """:func:`budget` of the loop thread alone, the controller process, and both processes (controller + writer)."""
+    proc = loop.get("process_cpu_per_tick_us")
+    writer = loop.get("recorder_process_cpu_per_tick_us")
+    both = None if proc is None else proc + (writer or 0.0)
+    return {
+        "companion": budget(both, rate_hz),
+        "controller_process": budget(proc, rate_hz),
+        "loop_thread": budget(loop.get("cpu_per_tick_us"), rate_hz),
+        "core_fraction_limit": BUDGET_CORE_FRACTION,
+    }
 
 
 def _ratios(floor: dict[str, Any], loop: dict[str, Any]) -> dict[str, float]:
@@ -533,15 +405,31 @@ def target_status(
     The absolute miss target is also set against the machine's own stall bound (``stall_miss_bound_min`` of
     :func:`gap_statistics`), of the hypervisor's gaps where they are known (``machine["hypervisor"]``), else
     of all gaps: if the bound reaches the target, no loop at this rate can meet it here."""
-    x = targets["jitter_p99_and_misses_within_x_floor"]
-    rel_met = bool(ratio["jitter_p99_us"] <= x and ratio["miss_fraction"] <= x)
+    x = targets["late_wakes_and_misses_within_x_floor"]
+    rel_met = bool(ratio["late_wake_fraction"] <= x and ratio["miss_fraction"] <= x)
+    cx = targets["cpu_per_tick_within_x_floor"]
+    cpu_met = bool(ratio["cpu_per_tick_us"] <= cx)
     out: dict[str, dict[str, Any]] = {
-        "jitter_p99_and_misses_within_x_floor": {
+        "late_wakes_and_misses_within_x_floor": {
             "target": x,
-            "value": {"jitter_p99_us": ratio["jitter_p99_us"], "miss_fraction": ratio["miss_fraction"]},
+            "value": {"late_wake_fraction": ratio["late_wake_fraction"], "miss_fraction": ratio["miss_fraction"]},
             "met": rel_met,
             "verdict": "met" if rel_met else "not met",
-        }
+        },
+        "cpu_per_tick_within_x_floor": {
+            "target": cx,
+            "value": ratio["cpu_per_tick_us"],
+            "met": cpu_met,
+            "verdict": "met" if cpu_met else "not met",
+        },
+    }
+    core = loop.get("core_fraction")
+    core_met = core is not None and bool(core <= targets["core_fraction_max"])
+    out["core_fraction_max"] = {
+        "target": targets["core_fraction_max"],
+        "value": core,
+        "met": core_met,
+        "verdict": "met" if core_met else "not met",
     }
     miss_t = targets["quiet_miss_fraction"]
     # The bound from the gaps outside the guest where they are known (no guest-side change removes those),
@@ -633,9 +521,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 {
                     "loadavg_before": list(run_load0),
                     "loadavg_after": list(os.getloadavg()),
-                    "machine": _machine_figures(halves, period_ns) if halves else None,
-                    "machine_before": _machine_figures([machine_a], period_ns) if machine_a else None,
-                    "machine_after": _machine_figures([machine_b], period_ns) if machine_b else None,
+                    "machine": machine_figures(halves, period_ns) if halves else None,
+                    "machine_before": machine_figures([machine_a], period_ns) if machine_a else None,
+                    "machine_after": machine_figures([machine_b], period_ns) if machine_b else None,
                     "floor": floor,
                     "loop": loop,
                     "ratio_to_floor": _ratios(floor, loop),
@@ -671,54 +559,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "stall_threshold_us": STALL_THRESHOLD_NS / 1e3,
         "machine": machine,
         "target_status": target_status(floor, loop, ratio, machine),
+        "budget": budgets(loop, rate),
         "runs": runs,
     }
-
-
-def _f(x: Any, fmt: str, scale: float = 1.0) -> str:
-    return "-" if x is None else format(x * scale, fmt)
-
-
-def _machine_text(m: dict[str, Any], r: dict[str, Any]) -> list[str]:
-    period_ms = 1e3 / r["rate_hz"]
-    vis = m["guest_visible_fraction"]
-    if vis is None:
-        seen = "unknown (no /proc schedstat or stat)"
-    elif vis < 0.5:
-        seen = "mostly not: the hypervisor descheduled the vCPU"
-    else:
-        seen = "mostly yes: run-queue wait or steal"
-    pcts = " / ".join(_f(m[k], ".0f") for k in ("gap_p50_us", "gap_p90_us", "gap_p99_us", "gap_p99_9_us", "gap_max_us"))
-    rows = [
-        ("gaps per s", f"{m['gaps_per_s']:.0f}"),
-        ("lost wall time %", f"{100 * m['lost_fraction']:.2f}"),
-        ("gap p50 / p90 / p99 / p99.9 / max us", pcts),
-        (f"gaps > 1 / > 2 periods ({period_ms:.1f} ms)", f"{m['gaps_over_period']} / {m['gaps_over_2_periods']}"),
-        (
-            f"stall miss bound at {r['rate_hz']:.0f} Hz % (min / mean)",
-            f"{100 * m['stall_miss_bound_min']:.3f} / {100 * m['stall_miss_bound_mean']:.3f}",
-        ),
-        ("on-CPU % of spin time (guest view)", _f(m["on_cpu_fraction"], ".1f", 100)),
-        ("run-queue wait / steal ms", f"{_f(m['run_queue_wait_ms'], '.1f')} / {_f(m['steal_ms'], '.0f')}"),
-        ("lost time seen by the guest %", f"{_f(vis, '.1f', 100)} ({seen})"),
-    ]
-    h = m.get("hypervisor")
-    if h:
-        hp = " / ".join(_f(h[k], ".0f") for k in ("gap_p50_us", "gap_p99_us", "gap_p99_9_us", "gap_max_us"))
-        rows += [
-            ("hypervisor gaps (< half run-queue wait): per s", f"{h['gaps_per_s']:.0f}"),
-            ("  lost wall time %", f"{100 * h['lost_fraction']:.2f}"),
-            ("  gap p50 / p99 / p99.9 / max us", hp),
-            (
-                "  stall miss bound % (min / mean)",
-                f"{100 * h['stall_miss_bound_min']:.3f} / {100 * h['stall_miss_bound_mean']:.3f}",
-            ),
-        ]
-    head = (
-        f"machine: pure spin on the monotonic clock, {r['stall_duration_s'] / 2:g} s before and after per run, "
-        f"gaps > {r['stall_threshold_us']:.0f} us" + (f" (median of {r['repeat']} runs)" if r["repeat"] > 1 else "")
-    )
-    return [head] + [f"  {name:<48} {val}" for name, val in rows]
 
 
 def format_text(r: dict[str, Any]) -> str:
@@ -727,8 +570,14 @@ def format_text(r: dict[str, Any]) -> str:
         ("deadline misses", f"{f['deadline_misses']} / {f['ticks']}", f"{lp['deadline_misses']} / {lp['ticks']}", ""),
         ("miss fraction %", f"{100 * f['miss_fraction']:.3f}", f"{100 * lp['miss_fraction']:.3f}", "miss_fraction"),
         ("jitter p50 us", f"{f['jitter_p50_us']:.1f}", f"{lp['jitter_p50_us']:.1f}", ""),
-        ("jitter p99 us", f"{f['jitter_p99_us']:.1f}", f"{lp['jitter_p99_us']:.1f}", "jitter_p99_us"),
-        ("rx->tx p50 us", f"{f['rx_to_tx_p50_us']:.1f}", f"{lp['rx_to_tx_p50_us']:.1f}", ""),
+        ("jitter p99 us", f"{f['jitter_p99_us']:.1f}", f"{lp['jitter_p99_us']:.1f}", ""),
+        (
+            f"late wake-ups % (> {LATE_WAKE_NS // 1000} us)",
+            f"{100 * f['late_wake_fraction']:.2f}",
+            f"{100 * lp['late_wake_fraction']:.2f}",
+            "late_wake_fraction",
+        ),
+        ("rx->tx p50 us", f"{f['rx_to_tx_p50_us']:.1f}", f"{lp['rx_to_tx_p50_us']:.1f}", "rx_to_tx_p50_us"),
         ("rx->tx p99 us", f"{f['rx_to_tx_p99_us']:.1f}", f"{lp['rx_to_tx_p99_us']:.1f}", "rx_to_tx_p99_us"),
         (
             "CPU per tick us (loop thread)",
@@ -738,6 +587,7 @@ def format_text(r: dict[str, Any]) -> str:
         ),
         ("CPU per tick us (process)", "-", f"{lp['process_cpu_per_tick_us']:.1f}", ""),
         ("CPU per tick us (writer process)", "-", _f(lp.get("recorder_process_cpu_per_tick_us"), ".1f"), ""),
+        ("compute p50 / p99 us", "-", f"{lp['compute_p50_us']:.0f} / {lp['compute_p99_us']:.0f}", ""),
         ("recorder queue high-water", "-", f"{lp['recorder_queue_high_water']}", ""),
         ("recorder drops", "-", f"{lp['recorder_dropped']}", ""),
         ("telemetry age p99 us", "-", f"{lp['telemetry_age_p99_us']:.1f}", ""),
@@ -779,19 +629,36 @@ def format_text(r: dict[str, Any]) -> str:
         out.append(
             f"floor + work (the loop's median compute, {fw['work_us']:.0f} us, burnt per tick): misses "
             f"{100 * fw['miss_fraction']:.3f} %, jitter p99 {fw['jitter_p99_us']:.0f} us, rx->tx p99 "
-            f"{fw['rx_to_tx_p99_us']:.0f} us; loop / it: misses {rw['miss_fraction']:.2f} x, jitter p99 "
-            f"{rw['jitter_p99_us']:.2f} x"
+            f"{fw['rx_to_tx_p99_us']:.0f} us; loop / it: misses {rw['miss_fraction']:.2f} x, late wake-ups "
+            f"{rw['late_wake_fraction']:.2f} x"
+        )
+    b = r.get("budget")
+    if b and b["companion"]["max_rate_hz"]:
+        c, t = b["companion"], b["loop_thread"]
+        out.append(
+            f"budget: {c['cpu_per_tick_us']:.0f} us CPU per tick (controller + writer processes) = "
+            f"{100 * c['core_fraction']:.1f} % of one core at {r['rate_hz']:.0f} Hz; at <= "
+            f"{100 * b['core_fraction_limit']:.0f} % of one core this machine holds up to {c['max_rate_hz']:.0f} Hz"
+            + (
+                f" (the loop thread alone, {t['cpu_per_tick_us']:.0f} us: {t['max_rate_hz']:.0f} Hz)"
+                if t["max_rate_hz"]
+                else ""
+            )
         )
     if r.get("machine"):
-        out += _machine_text(r["machine"], r)
+        out += machine_text(r["machine"], r)
     ts = r.get("target_status")
     if ts:
-        rel, miss = ts["jitter_p99_and_misses_within_x_floor"], ts["quiet_miss_fraction"]
+        rel, miss = ts["late_wakes_and_misses_within_x_floor"], ts["quiet_miss_fraction"]
         jit, rxtx = ts["quiet_jitter_p99_us"], ts["rx_to_tx_p99_us"]
+        cpu, core = ts["cpu_per_tick_within_x_floor"], ts["core_fraction_max"]
         out += [
             "targets" + (f" (on the medians of {n} runs)" if n > 1 else "") + ":",
-            f"  jitter p99 and misses <= {rel['target']:g} x floor: {rel['value']['jitter_p99_us']:.2f} x, "
+            f"  late wake-ups and misses <= {rel['target']:g} x floor: {rel['value']['late_wake_fraction']:.2f} x, "
             f"{rel['value']['miss_fraction']:.2f} x -> {rel['verdict']}",
+            f"  loop-thread CPU per tick <= {cpu['target']:g} x floor: {cpu['value']:.2f} x -> {cpu['verdict']}",
+            f"  CPU (controller + writer) <= {100 * core['target']:g} % of one core: "
+            f"{_f(core['value'], '.1f', 100)} % -> {core['verdict']}",
             f"  miss fraction < {100 * miss['target']:g} % (quiet): loop {100 * miss['value']:.3f} %, floor "
             f"{100 * miss['floor_value']:.3f} % -> {miss['verdict']}",
             f"  jitter p99 < {jit['target']:g} us (quiet): loop {jit['value']:.0f}, floor {jit['floor_value']:.0f}"
