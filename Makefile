@@ -3,6 +3,11 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# The solver baselines (TinyMPC, DAQP) live in their own venv: tinympc pins scipy<1.12 (numpy 1.26), which must
+# never reach .venv. `make bench` builds it (tinympc compiles from source, ~2 min); `make test` never needs it.
+BENCH_VENV := .venv-bench
+BENCH_STAMP := $(BENCH_VENV)/.installed
+BENCH_PACKAGES := tinympc==0.0.8 daqp==0.11.0
 
 .PHONY: demo test lint bench clean
 
@@ -24,8 +29,14 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-bench: $(STAMP)
-	$(BIN)/vtol-companion bench
+$(BENCH_STAMP): Makefile
+	test -x $(BENCH_VENV)/bin/python || $(PYTHON) -m venv $(BENCH_VENV)
+	$(BENCH_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(BENCH_VENV)/bin/python -m pip install --quiet $(BENCH_PACKAGES)
+	touch $(BENCH_STAMP)
+
+bench: $(STAMP) $(BENCH_STAMP)
+	$(BIN)/vtol-companion bench --solver-baselines $(BENCH_VENV)/bin/python
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) $(BENCH_VENV) build *.egg-info

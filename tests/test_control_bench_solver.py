@@ -10,7 +10,7 @@ from vtol_companion.errors import ConfigError
 
 
 def _args(**kw):
-    base = dict(solver_horizons="5", solver_rate=250.0, solver_repeat=1, solver_tinympc="off")
+    base = dict(solver_horizons="5", solver_rate=250.0, solver_repeat=1, solver_baselines="off")
     base.update(kw)
     return argparse.Namespace(**base)
 
@@ -25,6 +25,9 @@ def test_bench_reports_mpc_naive_and_formulations():
     assert 0 < h["mpc"]["osqp_fraction"] < 1  # the sequence has constrained and unconstrained ticks
     assert h["mpc_no_shortcut"]["osqp_fraction"] == 1.0
     assert h["tinympc"]["status"] == "unavailable" and "disabled" in h["tinympc"]["reason"]
+    assert h["qp_solvers"]["daqp"]["status"] == "unavailable"
+    o = h["qp_solvers"]["osqp"]
+    assert o["qp_ticks"] > 0 and o["not_solved"] == 0 and o["tick"]["n"] == o["qp_ticks"]
     assert set(res["formulations_at_H20"]) == set(FORMULATIONS)
     text = bench_solver.format_text(res)
     assert "naive_rebuild" in text and "tinympc" in text

@@ -30,8 +30,9 @@ import numpy as np
 
 NAME = "solver"
 DESCRIPTION = "MPC tick (QP vectors + OSQP solve + extract) at H_N = 10/20/40 beside a naive rebuild and TinyMPC"
-TINYMPC_PYTHON = Path(".venv-bench/bin/python")
+BASELINES_PYTHON = Path(".venv-bench/bin/python")  # `make bench` creates it (TinyMPC and DAQP; never in .venv)
 TINYMPC_SCRIPT = Path(__file__).resolve().parents[2] / "tools" / "bench_tinympc.py"
+DAQP_SCRIPT = Path(__file__).resolve().parents[2] / "tools" / "bench_daqp.py"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -39,10 +40,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver-rate", type=float, default=250.0, metavar="HZ", help="loop rate (default 250)")
     p.add_argument("--solver-repeat", type=int, default=3, metavar="N", help="replays of the sequence (default 3)")
     p.add_argument(
-        "--solver-tinympc",
-        default=str(TINYMPC_PYTHON),
+        "--solver-baselines",
+        default=str(BASELINES_PYTHON),
         metavar="PYTHON",
-        help="interpreter with tinympc installed (default .venv-bench/bin/python; 'off' to skip)",
+        help="interpreter with tinympc and daqp (default .venv-bench/bin/python, made by `make bench`; 'off' skips)",
     )
 
 
@@ -173,19 +174,129 @@ def time_naive(model, config, seq, every: int = 1) -> dict[str, Any]:
     return {"tick": _pcts(ns), "sampled_every": every}
 
 
-def time_tinympc(python: str, model, config, seq, horizon: int) -> dict[str, Any]:
-    """TinyMPC on the same model, weights, input box and attitude box, via a subprocess in its own venv.
-
-    TinyMPC is kept out of .venv on purpose (it pins scipy<1.12); ``tools/bench_tinympc.py`` runs there.
-    """
+def _baseline_python(python: str) -> dict[str, Any] | None:
+    """None if ``python`` can run a baseline, else the "unavailable" result saying why."""
     if python == "off":
-        return {"status": "unavailable", "reason": "disabled with --solver-tinympc off"}
+        return {"status": "unavailable", "reason": "disabled with --solver-baselines off"}
     if not Path(python).exists():
         return {
             "status": "unavailable",
-            "reason": f"{python} not found: create it with `python3 -m venv .venv-bench && "
-            ".venv-bench/bin/pip install tinympc numpy` (kept out of .venv: tinympc pins scipy<1.12)",
+            "reason": f"{python} not found: `make bench` creates .venv-bench with tinympc and daqp (kept out of "
+            ".venv: tinympc pins scipy<1.12)",
         }
+    return None
+
+
+def _run_baseline(python: str, script: Path, npz: Path, name: str) -> dict[str, Any]:
+    """Run one baseline script on an exported problem; its result is the JSON of its last stdout line."""
+    try:
+        proc = subprocess.run([python, str(script), str(npz)], capture_output=True, text=True, timeout=300, check=False)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return {"status": "unavailable", "reason": f"{name} subprocess failed: {exc}"}
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+        return {"status": "unavailable", "reason": f"{name} run failed: {tail[0]}"}
+    try:  # an extension may print its own banner on stdout; the result is the last line
+        out = json.loads(proc.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        return {"status": "unavailable", "reason": f"{name} run printed no result: {proc.stdout[-200:]!r}"}
+    return {"status": "ok", **out}
+
+
+def qp_ticks(model, config, seq) -> dict[str, Any]:
+    """The QPs the MPC actually hands OSQP over ``seq``: (q, l, u) of every tick whose unconstrained shortcut
+    failed (the other ticks are solved exactly without a solver, by any solver choice alike)."""
+    from vtol_companion.control.mpc import MpcController
+
+    mpc = MpcController(model, config)
+    mpc.set_time_limit(None)
+    qp = mpc.qp
+    qs, ls, us = [], [], []
+    for x, r in seq:
+        if mpc.solve(x, r).iterations == 0:
+            continue
+        lo, hi = qp.l0.copy(), qp.u0.copy()
+        b = qp.lu_x @ x + qp.lu_r @ r
+        lo[qp.x_rows] += b
+        hi[qp.x_rows] += b
+        qs.append(qp.q_x @ x + qp.q_r @ r + qp.q_const)
+        ls.append(lo)
+        us.append(hi)
+    return {"qp": qp, "q": np.array(qs), "l": np.array(ls), "u": np.array(us)}
+
+
+def time_osqp_qp(config, ticks: dict[str, Any], repeat: int) -> dict[str, Any]:
+    """OSQP alone on :func:`qp_ticks`' QPs, in order, as the controller calls it (its extension object directly:
+    ``update_data_vec``, ``solve``, the solution), warm-started from the previous tick; ``repeat`` replays, each
+    from a zero warm start. Returns the timing, the iterations and the last replay's solutions (for DAQP)."""
+    import osqp
+
+    from vtol_companion.control.mpc import osqp_settings
+
+    qp, qs, ls, us = ticks["qp"], ticks["q"], ticks["l"], ticks["u"]
+    s = osqp.OSQP()
+    s.setup(qp.P, qp.q_const.copy(), qp.A, qp.l0.copy(), qp.u0.copy(), **osqp_settings(config), warm_starting=True)
+    ext = s._solver
+    ns, iters, bad = [], [], 0
+    zs = np.zeros((len(qs), qp.n_vars))
+    zero_x, zero_y = np.zeros(qp.n_vars), np.zeros(qp.n_cons)
+    for _ in range(repeat):
+        ext.warm_start(zero_x, zero_y)
+        for k, (q, lo, hi) in enumerate(zip(qs, ls, us, strict=True)):
+            t0 = time.perf_counter_ns()
+            ext.update_data_vec(q=q, l=lo, u=hi)
+            ext.solve()
+            z = ext.solution.x
+            _ = z[qp.u_first]
+            ns.append(time.perf_counter_ns() - t0)
+            zs[k] = z
+            iters.append(int(ext.info.iter))
+            bad += int(ext.info.status_val) != 1
+    return {
+        "tick": _pcts(ns),
+        "qp_ticks": len(qs),
+        "not_solved": bad,
+        "iterations_p50": float(np.median(iters)) if iters else 0.0,
+        "iterations_p99": float(np.percentile(iters, 99)) if iters else 0.0,
+        "z": zs,
+    }
+
+
+def time_daqp(python: str, ticks: dict[str, Any], z_osqp: np.ndarray, repeat: int = 1) -> dict[str, Any]:
+    """DAQP (``tools/bench_daqp.py`` in the baseline venv) on exactly the QPs OSQP solved in :func:`time_osqp_qp`."""
+    unavailable = _baseline_python(python)
+    if unavailable is not None:
+        return unavailable
+    if len(ticks["q"]) == 0:
+        return {"status": "unavailable", "reason": "no tick needed a QP solve"}
+    qp = ticks["qp"]
+    P = qp.P.toarray()
+    H = P + P.T - np.diag(np.diag(P))  # OSQP keeps the upper triangle
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = Path(tmp) / "qp.npz"
+        np.savez(
+            npz,
+            H=H,
+            A=qp.A.toarray(),
+            q=ticks["q"],
+            l=ticks["l"],
+            u=ticks["u"],
+            z_osqp=z_osqp,
+            u_first=np.array([qp.u_first.start, qp.u_first.stop]),
+            repeat=repeat,
+        )
+        return _run_baseline(python, DAQP_SCRIPT, npz, "DAQP")
+
+
+def time_tinympc(python: str, model, config, seq, horizon: int) -> dict[str, Any]:
+    """TinyMPC on the same model, weights, input box and attitude box, via a subprocess in its own venv.
+
+    TinyMPC is kept out of .venv on purpose (it pins scipy<1.12); ``tools/bench_tinympc.py`` runs there and
+    tunes its step size rho for this problem (the sweep is reported).
+    """
+    unavailable = _baseline_python(python)
+    if unavailable is not None:
+        return unavailable
     from vtol_companion.control.lqr import stage_weights
 
     Qr, _, R = stage_weights(model, config)
@@ -221,20 +332,19 @@ def time_tinympc(python: str, model, config, seq, horizon: int) -> dict[str, Any
             u_ref=np.array([t[1] for t in targets]),
             mpc_u0=mpc_u0,
         )
-        try:
-            proc = subprocess.run(
-                [python, str(TINYMPC_SCRIPT), str(npz)], capture_output=True, text=True, timeout=300, check=False
-            )
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            return {"status": "unavailable", "reason": f"TinyMPC subprocess failed: {exc}"}
-    if proc.returncode != 0:
-        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
-        return {"status": "unavailable", "reason": f"TinyMPC run failed: {tail[0]}"}
-    try:  # TinyMPC's extension prints its own banner on stdout; the result is the last line
-        out = json.loads(proc.stdout.strip().splitlines()[-1])
-    except (IndexError, json.JSONDecodeError):
-        return {"status": "unavailable", "reason": f"TinyMPC run printed no result: {proc.stdout[-200:]!r}"}
-    return {"status": "ok", **out}
+        return _run_baseline(python, TINYMPC_SCRIPT, npz, "TinyMPC")
+
+
+def qp_solvers(python: str, model, config, seq, repeat: int) -> dict[str, Any]:
+    """OSQP and DAQP on the same QPs (the MPC's own layout, the ticks it solved), and which is faster at p99."""
+    ticks = qp_ticks(model, config, seq)
+    osqp_side = time_osqp_qp(config, ticks, repeat)
+    z = osqp_side.pop("z")
+    daqp_side = time_daqp(python, ticks, z, repeat)
+    out: dict[str, Any] = {"osqp": osqp_side, "daqp": daqp_side}
+    if daqp_side.get("status") == "ok" and osqp_side["tick"]["p99_us"]:
+        out["osqp_p99_over_daqp_p99"] = osqp_side["tick"]["p99_us"] / daqp_side["tick"]["p99_us"]
+    return out
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -275,7 +385,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 model, dataclasses.replace(cfg, unconstrained_shortcut=False), seq, 1, deadline
             ),
             "naive_rebuild": time_naive(model, cfg, seq, every=1 if h <= 20 else 3),
-            "tinympc": time_tinympc(args.solver_tinympc, model, cfg, seq, h),
+            "tinympc": time_tinympc(args.solver_baselines, model, cfg, seq, h),
+            "qp_solvers": qp_solvers(args.solver_baselines, model, cfg, seq, args.solver_repeat),
         }
         result["horizons"][str(h)] = entry
     for form in FORMULATIONS:
@@ -324,11 +435,36 @@ def format_text(result: dict[str, Any]) -> str:
             t = tm["tick"]
             unsolved = f"not converged in {tm['not_solved']}/{t['n']} ticks; " if "not_solved" in tm else ""
             lines.append(
-                f"{h:>3} {'tinympc':16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {unsolved}"
+                f"{h:>3} {'tinympc (tuned)':16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {unsolved}"
                 f"{tm.get('note', '')}"
             )
+            if tm.get("sweep"):
+                sw = ", ".join(
+                    f"{x['rho']:g}/{x['tol']:g}: {100 * x['converged_fraction']:.0f} % / {x['p99_us']:.0f} us"
+                    for x in tm["sweep"]
+                )
+                lines.append(f"{'':>3} {'':16} rho/tol sweep (converged / p99): {sw}")
         else:
             lines.append(f"{h:>3} {'tinympc':16} unavailable: {tm.get('reason')}")
+        qs = e.get("qp_solvers")
+        if qs:
+            o = qs["osqp"]
+            lines.append(
+                f"{h:>3} {'QP only: osqp':16} {f(o['tick']['p50_us'])} {f(o['tick']['p99_us'])} "
+                f"{f(o['tick']['max_us'])}   the MPC's own QP on its {o['qp_ticks']} QP ticks x {result['replays']}, "
+                f"iters p50 {o['iterations_p50']:.0f} p99 {o['iterations_p99']:.0f}, not solved {o['not_solved']}"
+            )
+            dq = qs["daqp"]
+            if dq.get("status") == "ok":
+                t = dq["tick"]
+                lines.append(
+                    f"{h:>3} {'QP only: daqp':16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   same QPs; "
+                    f"solved {100 * dq['solved_fraction']:.1f} %, iters p50 {dq['iterations_p50']:.0f} max "
+                    f"{dq['iterations_max']}, cost - OSQP's min {dq['cost_minus_osqp_min']:.1e}, u0 vs OSQP max "
+                    f"{dq['u0_vs_osqp_max_abs_scaled']:.1e}; OSQP p99 / DAQP p99 = {qs['osqp_p99_over_daqp_p99']:.2f}"
+                )
+            else:
+                lines.append(f"{h:>3} {'QP only: daqp':16} unavailable: {dq.get('reason')}")
     lines.append(f"formulations at H_N = 20 ({result['replays']} replays each):")
     for form, r in result["formulations_at_H20"].items():
         t, o, b = r["tick"], r["osqp_ticks"], r["tick_best_of_replays"]
@@ -341,5 +477,5 @@ def format_text(result: dict[str, Any]) -> str:
 
 
 if __name__ == "__main__":  # pragma: no cover - convenience
-    ns = argparse.Namespace(solver_horizons="10,20,40", solver_rate=250.0, solver_repeat=3, solver_tinympc="off")
+    ns = argparse.Namespace(solver_horizons="10,20,40", solver_rate=250.0, solver_repeat=3, solver_baselines="off")
     print(format_text(run(ns)), file=sys.stdout)
