@@ -11,6 +11,7 @@ import argparse
 import math
 import signal
 import sys
+from collections.abc import Callable
 
 from vtol_companion.errors import VtolError
 
@@ -102,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from sitl_plant.dynamics import PlantConfig
-    from sitl_plant.mavlink_face import debug_log, parse_endpoint
+    from sitl_plant.endpoint import parse_endpoint
     from sitl_plant.server import ServerConfig, SitlServer
     from vtol_companion.airframe import load_airframe
 
@@ -169,3 +170,14 @@ def _run(args: argparse.Namespace) -> int:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
+
+
+def debug_log(quiet: bool) -> Callable[[str], None]:
+    """A logger writing ``vtol-sitl: ...`` lines to stderr (silent when quiet)."""
+    if quiet:
+        return lambda _msg: None
+
+    def log(msg: str) -> None:
+        print(f"vtol-sitl: {msg}", file=sys.stderr, flush=True)
+
+    return log

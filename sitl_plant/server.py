@@ -22,7 +22,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from sitl_plant.dynamics import Plant, PlantConfig
-from sitl_plant.mavlink_face import Endpoint, MavlinkFace
+from sitl_plant.endpoint import Endpoint
+from sitl_plant.mavlink_face import MavlinkFace
 from vtol_companion.airframe import Airframe
 from vtol_companion.errors import ConfigError
 from vtol_companion.security import AllowList, SigningKey

@@ -35,8 +35,8 @@ def test_only_the_mavlink_codec_imports_pymavlink_in_vtol_companion():
     assert _importers("vtol_companion", "pymavlink") == ["vtol_companion/mavlink/codec.py"]
 
 
-def test_only_the_mavlink_face_imports_pymavlink_in_sitl_plant():
-    assert _importers("sitl_plant", "pymavlink") == ["sitl_plant/mavlink_face.py"]
+def test_only_the_wire_module_imports_pymavlink_in_sitl_plant():
+    assert _importers("sitl_plant", "pymavlink") == ["sitl_plant/wire.py"]
 
 
 def test_plant_is_independent_of_the_controller_model():

@@ -10,7 +10,10 @@ import numpy as np
 import pytest
 
 from sitl_plant.dynamics import Plant
-from sitl_plant.mavlink_face import MavlinkFace, ProbeClient, TorqueMixer, fast_pack, mavlink, parse_endpoint
+from sitl_plant.endpoint import parse_endpoint
+from sitl_plant.mavlink_face import MavlinkFace, TorqueMixer
+from sitl_plant.probe import ProbeClient
+from sitl_plant.wire import fast_pack, mavlink
 from vtol_companion.airframe import load_airframe
 from vtol_companion.errors import ConfigError, LinkError
 
@@ -185,7 +188,7 @@ def test_nonfinite_and_disarmed_motor_commands_do_not_reach_the_motors():
 
 
 def test_fast_hil_decoder_matches_pymavlink_and_rejects_bad_crc():
-    from sitl_plant.mavlink_face import _FastHil
+    from sitl_plant.wire import _FastHil
 
     tx = mavlink.MAVLink(None, 42, 191)
     for controls in ([0.0] * 16, [0.1, 0.2, 0.3, 0.4] + [0.0] * 12, [float(i) / 16 for i in range(16)]):
@@ -201,7 +204,7 @@ def test_fast_hil_decoder_matches_pymavlink_and_rejects_bad_crc():
 
 def test_every_stream_frames_identically_on_the_fast_and_the_pymavlink_path_and_signs_when_asked():
     from sitl_plant.dynamics import PlantConfig
-    from sitl_plant.mavlink_face import STREAMS
+    from sitl_plant.face_telemetry import STREAMS
 
     plant = Plant(load_airframe("f450"), PlantConfig(gyro_noise_std_radps=0.1, attitude_noise_std_rad=0.01))
     plant.reset_hover()

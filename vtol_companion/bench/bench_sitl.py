@@ -54,7 +54,7 @@ def _inprocess(airframe, physics_rate_hz: float, period_ns: int, ticks: int) -> 
 
 
 def _lockstep_udp(args: argparse.Namespace, airframe, period_ns: int, ticks: int) -> dict[str, Any]:
-    from sitl_plant.mavlink_face import ProbeClient
+    from sitl_plant.probe import ProbeClient
     from vtol_companion.errors import VtolError
     from vtol_companion.runtime.demo import sitl_subprocess
 

@@ -1,0 +1,197 @@
+"""The telemetry side of the SITL face: the streams, their schedules per client, and their frames.
+
+:class:`TelemetryStreams` is the part of :class:`~sitl_plant.mavlink_face.MavlinkFace` that sends: every
+stream that is due for a client (sim-clock streams by plant time, wall-clock ones by wall time), one
+datagram per client per call, the loop-rate messages through the struct fast path.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable
+from typing import Any
+
+from sitl_plant.dynamics import Measurement, Plant
+from sitl_plant.wire import FaceStats, fast_pack, mavlink
+
+PX4_MAIN_MODE_OFFBOARD = 6  # PX4 custom_mode bits 16-23
+CLIENT_EXPIRY_NS = 30_000_000_000  # forget a learned client silent this long (wall clock)
+PWM_DISARMED_US = 900.0  # ACTUATOR_OUTPUT_STATUS while disarmed (PX4's PWM_MAIN_DISx default)
+PWM_MIN_US = 1000.0  # c = 0 while armed (idle)
+PWM_MAX_US = 2000.0  # c = 1
+
+# Telemetry streams: name -> (message id, default interval in us or -1 = off, clock).
+STREAMS: dict[str, tuple[int, int, str]] = {
+    "HEARTBEAT": (mavlink.MAVLINK_MSG_ID_HEARTBEAT, 1_000_000, "wall"),
+    "SYS_STATUS": (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1_000_000, "wall"),
+    "ATTITUDE": (mavlink.MAVLINK_MSG_ID_ATTITUDE, 4_000, "sim"),
+    "ATTITUDE_QUATERNION": (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 4_000, "sim"),
+    "LOCAL_POSITION_NED": (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20_000, "sim"),
+    "ACTUATOR_OUTPUT_STATUS": (mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, 20_000, "sim"),
+    "HIGHRES_IMU": (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, -1, "sim"),
+}
+STREAM_BY_ID = {v[0]: k for k, v in STREAMS.items()}
+
+
+class TelemetryStreams:
+    """Stream scheduling and telemetry frames; the face provides the state below."""
+
+    plant: Plant
+    n: int
+    armed: bool
+    motor_cmd: list[float]
+    stats: FaceStats
+    wall_clock_ns: Callable[[], int]
+    log: Callable[[str], None]
+    _clients: dict[tuple[str, int], Any]
+    _mav: Any
+    _sock: Any
+    _pack: Callable[[Any], bytes]
+
+    def next_due_ns(self) -> int | None:
+        """Earliest simulated time at which a sim-clock stream is due for some client (None: nothing on)."""
+        best = None
+        for c in self._clients.values():
+            for name, (_, _, clock) in STREAMS.items():
+                if clock == "sim" and c.interval_ns[name] is not None:
+                    t = c.next_due_ns[name]
+                    if best is None or t < best:
+                        best = t
+        return best
+
+    def send_due(self) -> None:
+        """Send every stream that is due (sim-clock streams by plant time, wall-clock ones by wall time)."""
+        if not self._clients:
+            return
+        now_sim, now_wall = self.plant.t_ns, self.wall_clock_ns()
+        due: dict[str, list[tuple[str, int]]] = {}
+        expired = []
+        for addr, c in self._clients.items():
+            if not c.permanent and now_wall - c.last_heard_wall_ns > CLIENT_EXPIRY_NS:
+                expired.append(addr)
+                continue
+            for name, iv in c.interval_ns.items():
+                if iv is None:
+                    continue
+                now = now_sim if STREAMS[name][2] == "sim" else now_wall
+                t = c.next_due_ns[name]
+                if now >= t and c.last_sent_ns.get(name) != now:  # never twice with one timestamp
+                    c.last_sent_ns[name] = now
+                    due.setdefault(name, []).append(addr)
+                    # Keep the schedule's grid through small delays (a late wake-up on a busy machine must
+                    # not cost a message: the next one follows one physics step later); after a real
+                    # stall, or when the lockstep period exceeds the interval, resynchronise instead.
+                    t += iv
+                    c.next_due_ns[name] = t if t > now - 2 * iv else now + iv
+        for addr in expired:
+            self.log(f"client {addr[0]}:{addr[1]} silent for {CLIENT_EXPIRY_NS // 1_000_000_000} s: forgotten")
+            del self._clients[addr]
+        if not due:
+            return
+        # one sensor sample per instant: ATTITUDE and ATTITUDE_QUATERNION carry the same noisy reading
+        meas = self.plant.measure() if any(STREAMS[name][2] == "sim" for name in due) else None
+        # One datagram per client with all its due frames (as PX4 does): one sendto and one wake-up of
+        # the client per tick instead of one per message, which is most of the cost on loopback.
+        per_client: dict[tuple[str, int], list[bytes]] = {}
+        for name, addrs in due.items():
+            buf = self._frame(name, meas)
+            for a in addrs:
+                per_client.setdefault(a, []).append(buf)
+        for a, bufs in per_client.items():
+            with contextlib.suppress(OSError):
+                self._sock.sendto(b"".join(bufs), a)
+
+    def _frame(self, name: str, meas: Measurement | None) -> bytes:
+        """The wire bytes of one telemetry message (the loop-rate ones through :func:`fast_pack`)."""
+        R, mav = mavlink, self._mav
+        if mav.signing.sign_outgoing:  # fast_pack writes unsigned frames only
+            return self._pack(self._build(name, meas))
+        t_ns = self.plant.t_ns
+        t_ms = (t_ns // 1_000_000) & 0xFFFFFFFF
+        m = meas
+        if name == "ATTITUDE":
+            buf = fast_pack(
+                mav,
+                R.MAVLink_attitude_message,
+                t_ms,
+                m.roll_rad,
+                m.pitch_rad,
+                m.yaw_rad,
+                m.p_radps,
+                m.q_radps,
+                m.r_radps,
+            )
+        elif name == "ATTITUDE_QUATERNION":
+            w, x, y, z = m.quat_wxyz
+            cls = R.MAVLink_attitude_quaternion_message
+            buf = fast_pack(mav, cls, t_ms, w, x, y, z, m.p_radps, m.q_radps, m.r_radps, 0.0, 0.0, 0.0, 0.0)
+        elif name == "LOCAL_POSITION_NED":
+            buf = fast_pack(mav, R.MAVLink_local_position_ned_message, t_ms, *m.position_ned_m, *m.velocity_ned_mps)
+        elif name == "ACTUATOR_OUTPUT_STATUS":
+            cls = R.MAVLink_actuator_output_status_message
+            buf = fast_pack(mav, cls, t_ns // 1000, self.n, *self.actuator_outputs_us())
+        else:
+            return self._pack(self._build(name, meas))
+        mav.seq = (mav.seq + 1) % 256
+        return buf
+
+    def _build(self, name: str, meas: Measurement | None):
+        R = mavlink
+        t_ns = self.plant.t_ns
+        t_ms = (t_ns // 1_000_000) & 0xFFFFFFFF
+        if name == "ATTITUDE":
+            m = meas
+            return R.MAVLink_attitude_message(t_ms, m.roll_rad, m.pitch_rad, m.yaw_rad, m.p_radps, m.q_radps, m.r_radps)
+        if name == "ATTITUDE_QUATERNION":
+            m = meas
+            w, x, y, z = m.quat_wxyz
+            return R.MAVLink_attitude_quaternion_message(
+                t_ms, w, x, y, z, m.p_radps, m.q_radps, m.r_radps, [0.0, 0.0, 0.0, 0.0]
+            )
+        if name == "LOCAL_POSITION_NED":
+            (x, y, z), (vx, vy, vz) = meas.position_ned_m, meas.velocity_ned_mps
+            return R.MAVLink_local_position_ned_message(t_ms, x, y, z, vx, vy, vz)
+        if name == "ACTUATOR_OUTPUT_STATUS":
+            return R.MAVLink_actuator_output_status_message(t_ns // 1000, self.n, self.actuator_outputs_us())
+        if name == "HIGHRES_IMU":
+            ax, ay, az = self.plant.specific_force_body_mps2()
+            p, q, r, alt = meas.p_radps, meas.q_radps, meas.r_radps, -meas.position_ned_m[2]
+            # fields_updated: acc (0-2), gyro (3-5), pressure_alt (11)
+            return R.MAVLink_highres_imu_message(
+                t_ns // 1000, ax, ay, az, p, q, r, 0.0, 0.0, 0.0, 0.0, 0.0, alt, 25.0, 0b1000_0011_1111, 0
+            )
+        if name == "HEARTBEAT":
+            base = R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (R.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+            status = R.MAV_STATE_ACTIVE if self.armed else R.MAV_STATE_STANDBY
+            return R.MAVLink_heartbeat_message(
+                R.MAV_TYPE_QUADROTOR, R.MAV_AUTOPILOT_PX4, base, PX4_MAIN_MODE_OFFBOARD << 16, status, 3
+            )
+        if name == "SYS_STATUS":
+            sensors = R.MAV_SYS_STATUS_SENSOR_3D_GYRO | R.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            sensors |= R.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            st = self.stats
+
+            def u16(v: int) -> int:
+                return min(int(v), 65535)
+
+            drop = u16(10000 * st.bad_frames / max(1, st.frames + st.bad_frames))
+            return R.MAVLink_sys_status_message(
+                sensors, sensors, sensors, 0, 12600, -1, -1, drop,
+                u16(st.bad_frames), u16(st.ignored_disarmed), u16(st.command_timeouts), u16(st.bad_motor_commands),
+                u16(st.signature_rejected + st.not_allowed),
+            )  # fmt: skip
+        raise KeyError(name)  # pragma: no cover - STREAMS and _build list the same names
+
+    def actuator_outputs_us(self) -> list[float]:
+        """PX4-style PWM: 900 us disarmed, 1000 + 1000 c armed (c = 0 is idle); 32 entries."""
+        if self.armed:
+            vals = [PWM_MIN_US + (PWM_MAX_US - PWM_MIN_US) * c for c in self.motor_cmd]
+        else:
+            vals = [PWM_DISARMED_US] * self.n
+        return vals + [0.0] * (32 - self.n)
+
+    def _autopilot_version(self):
+        R = mavlink
+        caps = R.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        zero8 = [0] * 8
+        return R.MAVLink_autopilot_version_message(caps, 0x01000000, 0, 0, 0, zero8, zero8, zero8, 0, 0, 1)

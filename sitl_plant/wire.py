@@ -1,0 +1,185 @@
+"""The SITL's MAVLink framing: the dialect, the datagram decoder and the struct fast path of the loop-rate frames.
+
+The only module of ``sitl_plant`` that imports pymavlink; the face and the probe client use what it exports.
+It is the autopilot's side of the link (it packs telemetry and parses commands the controller's codec never
+handles), and it is written independently of ``vtol_companion.mavlink.codec`` on purpose, like the plant's
+dynamics and the controller's model: the SITL tests then check the codec's framing against another
+implementation, and both take their layouts, CRC-extra bytes and CRC from pymavlink.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from dataclasses import dataclass
+from typing import Any
+
+from vtol_companion.security import SignatureVerifier
+
+os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 framing
+from pymavlink.dialects.v20 import common as mavlink
+
+SYSID = 1
+COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
+
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+
+
+def fast_pack(mav, msg_cls, *wire_values) -> bytes:
+    """Frame one unsigned MAVLink 2 message from its payload values in wire order (arrays flattened).
+
+    Byte-identical to ``msg_cls(...).pack(mav)`` (a test checks it) for the fixed-layout messages sent at
+    the loop rate, at a fraction of the cost: pymavlink builds a message object, a header object and
+    three buffers per frame. Uses pymavlink's own layout (``unpacker``, ``crc_extra``, ``id``) and CRC.
+    Does not advance ``mav.seq``.
+    """
+    payload = msg_cls.unpacker.pack(*wire_values).rstrip(b"\0") or b"\0"  # MAVLink 2 zero truncation
+    mid = msg_cls.id
+    header = _HEADER_V2.pack(
+        0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
+    )
+    crc = mavlink.x25crc(header[1:] + payload + bytes((msg_cls.crc_extra,))).crc
+    return header + payload + _CRC.pack(crc)
+
+
+_HIL_ID = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+_HIL_CLS = mavlink.MAVLink_hil_actuator_controls_message
+
+
+class _FastHil:
+    """HIL_ACTUATOR_CONTROLS decoded without pymavlink's generic decoder (the lockstep hot path).
+
+    Checks the CRC (with the message's CRC extra) and unpacks the zero-truncated payload with pymavlink's
+    own layout; offers the attributes and accessors the face uses. A test checks it against pymavlink.
+    """
+
+    __slots__ = ("controls", "flags", "mode", "src_component", "src_system", "time_usec")
+
+    @staticmethod
+    def get_type() -> str:
+        return "HIL_ACTUATOR_CONTROLS"
+
+    def get_srcSystem(self) -> int:
+        return self.src_system
+
+    def get_srcComponent(self) -> int:
+        return self.src_component
+
+    @classmethod
+    def decode(cls, frame: bytes) -> _FastHil | None:
+        """None if the CRC is wrong (the caller then lets pymavlink reject it and count it)."""
+        plen = frame[1]
+        end = 10 + plen
+        (crc,) = _CRC.unpack_from(frame, end)
+        if mavlink.x25crc(frame[1:end] + bytes((_HIL_CLS.crc_extra,))).crc != crc:
+            return None
+        size = _HIL_CLS.unpacker.size
+        payload = frame[10:end]
+        payload = payload + bytes(size - plen) if plen < size else payload[:size]
+        vals = _HIL_CLS.unpacker.unpack(payload)  # wire order: time_usec, flags, controls[16], mode
+        m = cls()
+        m.time_usec, m.flags, m.controls, m.mode = vals[0], vals[1], vals[2:18], vals[18]
+        m.src_system, m.src_component = frame[5], frame[6]
+        return m
+
+
+@dataclass
+class FaceStats:
+    """Counters (also reported in SYS_STATUS and on exit)."""
+
+    datagrams: int = 0
+    frames: int = 0
+    bad_frames: int = 0  # not MAVLink, bad CRC, truncated, bad flags
+    unknown_messages: int = 0  # valid frame of a message id this dialect does not know
+    handler_errors: int = 0  # a valid message whose fields made a handler fail (dropped)
+    motor_commands: int = 0
+    ignored_disarmed: int = 0
+    bad_motor_commands: int = 0  # non-finite values, wrong group
+    command_timeouts: int = 0
+    commands_long: int = 0
+    clients_learned: int = 0
+    not_allowed: int = 0  # a command from a sender outside --allow (ignored, not answered)
+    signature_rejected: int = 0  # --signing-key: unsigned (and not exempt), wrongly signed or replayed frames
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+class DatagramDecoder:
+    """Splits a datagram into MAVLink 1/2 frames and decodes them with ``mav`` (its signing included),
+    counting what is invalid in ``stats``. The plant's face and the ProbeClient each own one."""
+
+    def __init__(self, mav: Any, stats: FaceStats, verifier: SignatureVerifier | None = None) -> None:
+        self._mav = mav
+        self.stats = stats
+        self.verifier = verifier
+
+    def decode(self, data: bytes, only_ids: frozenset[int] | None = None) -> list:
+        """Split a datagram into MAVLink 1/2 frames and decode each; count and skip anything invalid.
+
+        ``only_ids``: decode only these message ids and skip the other frames unchecked (a client that
+        needs one message need not pay for decoding the rest).
+        """
+        out = []
+        i, n = 0, len(data)
+        while i < n:
+            magic = data[i]
+            if magic == 0xFD:
+                if n - i < 10:
+                    self.stats.bad_frames += 1
+                    break
+                length = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+                bad_flags = data[i + 2] & ~0x01
+            elif magic == 0xFE:
+                if n - i < 6:
+                    self.stats.bad_frames += 1
+                    break
+                length, bad_flags = 8 + data[i + 1], 0
+            else:
+                # resynchronise on the next start marker; the skipped bytes count as one bad frame
+                j = i + 1
+                while j < n and data[j] not in (0xFD, 0xFE):
+                    j += 1
+                self.stats.bad_frames += 1
+                i = j
+                continue
+            frame = data[i : i + length]
+            if len(frame) < length or bad_flags:
+                self.stats.bad_frames += 1
+                i += 1 if bad_flags else length
+                continue
+            if magic == 0xFD:
+                msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
+                # fast path only without signing: with a key, every frame must pass pymavlink's checks
+                if msg_id == _HIL_ID and not frame[2] & 0x01 and self._mav.signing.secret_key is None:
+                    fast = _FastHil.decode(frame)
+                    if fast is not None:
+                        i += length
+                        self.stats.frames += 1
+                        out.append(fast)
+                        continue
+            else:
+                msg_id = frame[5]
+            if only_ids is not None and msg_id not in only_ids:
+                i += length
+                continue
+            try:
+                msg = self._mav.decode(bytearray(frame))
+            except Exception as exc:
+                if self.verifier is not None and "signature" in str(exc):
+                    # the CRC was good (pymavlink checks it first), so the frame boundary is right: skip it whole
+                    self.stats.signature_rejected += 1
+                    i += length
+                    continue
+                # bad CRC or payload: skip one byte and look for the next frame start
+                self.stats.bad_frames += 1
+                i += 1
+                continue
+            i += length
+            self.stats.frames += 1
+            if isinstance(msg, mavlink.MAVLink_unknown):
+                self.stats.unknown_messages += 1
+                continue
+            out.append(msg)
+        return out
