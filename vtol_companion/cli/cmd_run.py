@@ -22,6 +22,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-record", action="store_true", help="do not record")
     p.add_argument("--airframe", metavar="F", help="airframe name or TOML file")
     p.add_argument("--sysid", type=int, metavar="N", help="vehicle system id (default: learn from HEARTBEAT)")
+    p.add_argument(
+        "--takeoff-altitude", type=float, metavar="M", help="take off from the ground and climb to M metres first"
+    )
+    p.add_argument("--land", action="store_true", help="end by descending to the ground and disarming there")
     p.add_argument("--no-arm", action="store_true", help="do not arm/disarm (someone else arms the vehicle)")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (docs/signing.md)")
     p.add_argument(
@@ -49,6 +53,8 @@ def config_from_args(args: argparse.Namespace):
         link__arm=False if args.no_arm else None,
         link__signing_key=args.signing_key,
         loop__realtime_priority=args.realtime_priority,
+        takeoff__altitude_m=args.takeoff_altitude,
+        takeoff__land=True if args.land else None,
     )
 
 

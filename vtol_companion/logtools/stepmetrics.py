@@ -4,8 +4,8 @@ constraint violations and solve-time statistics.
 
 A *step* is a change of a rate reference (``/ctrl/reference`` ``roll|pitch|yaw_rate_radps``) or of an
 attitude target (``roll|pitch|yaw_rad``, when set) by at least ``min_step``; it is held until the next
-change of that reference or the end of the log. The response is the matching ``/ctrl/state`` field on the
-same ticks (joined on the tick instant).
+change of that reference or the end of the reference phase (a landing is not part of the last hold). The
+response is the matching ``/ctrl/state`` field on the same ticks (joined on the tick instant).
 """
 
 from __future__ import annotations
@@ -29,6 +29,9 @@ def _joined(flight: Flight, state_field: str, ref_field: str) -> tuple[np.ndarra
     if not len(st) or not len(rf):
         return np.zeros(0), np.zeros(0), np.zeros(0)
     ref_at = dict(zip(rf.publish_time_ns.tolist(), rf.number(ref_field).tolist(), strict=True))
+    if rf.has("phase"):  # only the reference phase (not a take-off's climb or the landing: runtime/phases.py)
+        phases = rf.text("phase")
+        ref_at = {pt: v for (pt, v), ph in zip(ref_at.items(), phases, strict=True) if ph in ("fly", "")}
     valid = st.number("valid") if st.has("valid") else np.ones(len(st))
     y = st.number(state_field)
     t, yy, rr = [], [], []

@@ -1,7 +1,7 @@
 """The run configuration: one TOML file (``vtol_companion/configs/default.toml`` documents every field).
 
 Tables: ``[run]`` (airframe, controller, reference, duration), ``[link]``, ``[loop]``, ``[failsafe]``,
-``[altitude_hold]``, ``[recorder]`` and ``[controller]`` (handed to
+``[altitude_hold]``, ``[takeoff]``, ``[recorder]`` and ``[controller]`` (handed to
 :meth:`vtol_companion.control.config.ControllerConfig.from_dict`). Each table is a frozen dataclass checked
 once here; a missing field takes its default, an unknown or ill-typed field is a :class:`ConfigError` that
 names ``table.field`` and the value. CLI options override single fields through :func:`with_overrides`.
@@ -168,6 +168,35 @@ class AltitudeHoldSection:
 
 
 @dataclass(frozen=True)
+class TakeoffSection:
+    """Take-off from the ground and landing under the companion's control (runtime/phases.py)."""
+
+    altitude_m: float = 0.0  # climb to this height above the start before the reference; 0 = no take-off
+    land: bool = False  # end the run by descending to the ground and disarming there
+    spool_up_s: float = 1.0  # on the ground: collective ramp from 0 to spool_thrust
+    spool_thrust: float = 0.9  # fraction of hover thrust at the end of the spool-up
+    climb_rate_mps: float = 1.0  # altitude setpoint ramp up
+    settle_s: float = 1.0  # hold at the take-off altitude this long before the reference starts
+    descent_rate_mps: float = 0.5  # altitude setpoint ramp down
+    touchdown_speed_mps: float = 0.15  # touchdown: slower than this...
+    touchdown_lag_m: float = 0.5  # ...while this far above the descending setpoint (the ground holds it up)
+    touchdown_height_m: float = 0.15  # ...or this close to the take-off ground
+    touchdown_s: float = 0.5  # ...for this long
+    landing_timeout_s: float = 60.0  # a descent that has not touched down after this ends the run
+
+    def __post_init__(self) -> None:
+        t = "takeoff"
+        _require(0 <= self.altitude_m <= 100, t, "altitude_m", self.altitude_m, "must be in [0, 100]")
+        _require(self.spool_up_s >= 0, t, "spool_up_s", self.spool_up_s, "must be >= 0")
+        _require(0 <= self.spool_thrust <= 1, t, "spool_thrust", self.spool_thrust, "must be in [0, 1]")
+        for name in ("climb_rate_mps", "descent_rate_mps", "touchdown_speed_mps", "touchdown_s"):
+            _require(getattr(self, name) > 0, t, name, getattr(self, name), "must be > 0")
+        for name in ("settle_s", "touchdown_lag_m", "touchdown_height_m"):
+            _require(getattr(self, name) >= 0, t, name, getattr(self, name), "must be >= 0")
+        _require(self.landing_timeout_s > 0, t, "landing_timeout_s", self.landing_timeout_s, "must be > 0")
+
+
+@dataclass(frozen=True)
 class RecorderSection:
     enabled: bool = True
     path: str = ""  # explicit file (FILE.mcap); empty = DIRECTORY/flight-YYYYmmdd-HHMMSS.mcap
@@ -190,6 +219,7 @@ _SECTIONS = {
     "loop": LoopSection,
     "failsafe": FailsafeSection,
     "altitude_hold": AltitudeHoldSection,
+    "takeoff": TakeoffSection,
     "recorder": RecorderSection,
 }
 
@@ -201,6 +231,7 @@ class RunConfig:
     loop: LoopSection = field(default_factory=LoopSection)
     failsafe: FailsafeSection = field(default_factory=FailsafeSection)
     altitude_hold: AltitudeHoldSection = field(default_factory=AltitudeHoldSection)
+    takeoff: TakeoffSection = field(default_factory=TakeoffSection)
     recorder: RecorderSection = field(default_factory=RecorderSection)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
 

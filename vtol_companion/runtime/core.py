@@ -32,12 +32,14 @@ from vtol_companion.airframe import GRAVITY_MPS2, Airframe
 from vtol_companion.control.rotor_estimator import RotorEstimator
 from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState
 from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
+from vtol_companion.runtime.phases import FlightPhases, PhaseOutput
 from vtol_companion.runtime.reference import ReferenceSchedule
 from vtol_companion.telemetry import AUTOPILOT_COMPID, Attitude, DecodedFrame, Heartbeat, LocalPosition
 from vtol_companion.topics import TOPIC_COMMAND, TOPIC_MODE, TOPIC_REFERENCE, TOPIC_SOLVE, TOPIC_STATE
 
 MODE_FAILSAFE = "failsafe"  # stale telemetry: level hover command
 MODE_IDLE = "idle"  # stale for longer than hold_s: idle command, disarm requested
+MODE_LANDED = "landed"  # touched down (runtime/phases.py): idle command, disarm requested
 MAX_CATCH_UP_TICKS = 1000  # beyond a few tau (0.1 s) more steps change nothing; bound the work after a stall
 
 
@@ -60,6 +62,7 @@ class TickOutput:
     mode_changed: bool
     request_disarm: bool
     attitude_fresh: bool  # a new ATTITUDE arrived with this tick's frames
+    phase: str  # flight phase (runtime/phases.py): spool_up, climb, fly, descend, landed
     # Builds the controller-topic payloads. Deferred because the loop sends the motor command first and only
     # then records: building the five dicts costs ~20-40 us of a 500 Hz tick's rx->tx path. Everything the
     # builder reads is immutable or was made fresh for this tick, so building later gives the same payloads.
@@ -91,12 +94,14 @@ class ControlCore:
         vehicle_compid: int = AUTOPILOT_COMPID,
         initial_rotor_omega_radps: float | None = None,
         controller_name: str = "mpc",
+        phases: FlightPhases | None = None,
     ) -> None:
         self.airframe = airframe
         self.rate_hz = float(rate_hz)
         self.controller = controller
         self.controller_name = controller_name
         self.schedule = schedule
+        self.phases = phases or FlightPhases()  # take-off / landing around the schedule
         self.failsafe = failsafe or FailsafeSection()
         self.alt = altitude_hold or AltitudeHoldSection()
         self.vehicle_sysid = vehicle_sysid
@@ -156,7 +161,7 @@ class ControlCore:
         return fresh
 
     # ---- thrust ---------------------------------------------------------------------------------
-    def _thrust(self, tick_ns: int, ref: Reference) -> tuple[float, dict]:
+    def _thrust(self, tick_ns: int, ref: Reference, ph: PhaseOutput) -> tuple[float, dict]:
         thrust = ref.thrust_frac
         info: dict[str, Any] = {"altitude_hold": False, "altitude_m": None, "altitude_setpoint_m": None}
         pos_ok = self.position is not None and tick_ns - (self.position_tick_ns or 0) <= self._pos_timeout_ns
@@ -166,10 +171,13 @@ class ControlCore:
         if self.alt.enabled and pos_ok and ref.thrust_frac == 1.0:
             assert self.position is not None
             alt_m, climb_mps = -self.position.z_m, -self.position.vz_mps
+            if ph.altitude_setpoint_m is not None:  # take-off / landing ramps
+                self.altitude_setpoint_m = ph.altitude_setpoint_m
             if self.altitude_setpoint_m is None:
                 self.altitude_setpoint_m = alt_m
             wn, zeta = self.alt.natural_frequency_radps, self.alt.damping
-            accel = wn * wn * (self.altitude_setpoint_m - alt_m) - 2.0 * zeta * wn * climb_mps
+            climb_error = climb_mps - ph.climb_setpoint_mps
+            accel = wn * wn * (self.altitude_setpoint_m - alt_m) - 2.0 * zeta * wn * climb_error
             corr = max(-self.alt.max_correction, min(self.alt.max_correction, accel / GRAVITY_MPS2))
             thrust = 1.0 + corr
             info.update(altitude_hold=True, altitude_setpoint_m=self.altitude_setpoint_m)
@@ -180,6 +188,13 @@ class ControlCore:
             thrust /= max(tilt, self._cos_tilt_min)
         thrust = max(0.0, min(thrust, self.airframe.thrust_to_weight))
         return thrust, info
+
+    def _phase(self, tick_ns: int) -> PhaseOutput:
+        pos_ok = self.position is not None and tick_ns - (self.position_tick_ns or 0) <= self._pos_timeout_ns
+        if not pos_ok:
+            return self.phases.step(tick_ns, None, None)
+        assert self.position is not None
+        return self.phases.step(tick_ns, -self.position.z_m, -self.position.vz_mps)
 
     # ---- the tick -------------------------------------------------------------------------------
     def _catch_up(self, tick_ns: int) -> None:
@@ -234,6 +249,7 @@ class ControlCore:
             mode_changed=changed,
             request_disarm=False,
             attitude_fresh=False,
+            phase=self.phases.phase,
             build_records=build_records,
         )
 
@@ -247,15 +263,21 @@ class ControlCore:
         t_s = (tick_ns - self.t0_ns) / 1e9
         fresh = self._ingest(tick_ns, telemetry)
         self._catch_up(tick_ns)
-        ref = self.schedule.at(t_s)
-        thrust, alt_info = self._thrust(tick_ns, ref)
+        ph = self._phase(tick_ns)
+        ref = Reference(thrust_frac=ph.thrust_frac if ph.thrust_frac is not None else 1.0, roll_rad=0.0, pitch_rad=0.0)
+        if not ph.level:
+            ref = self.schedule.at(ph.reference_time_s if ph.reference_time_s is not None else t_s)
+        thrust, alt_info = self._thrust(tick_ns, ref, ph)
         ref_ctrl = replace(ref, thrust_frac=thrust)
         age_ns = None if self.attitude_tick_ns is None else tick_ns - self.attitude_tick_ns
         stale = age_ns is None or age_ns > self._timeout_ns
         request_disarm = False
         state: VehicleState | None = None
         omega_est = self.estimator.omega_radps
-        if stale:
+        if ph.idle:  # on the ground after a landing: idle whatever the telemetry (never a hover command)
+            cmd = self._fixed_command(self._u_idle, MODE_LANDED, "landed: idle on the ground")
+            request_disarm = ph.request_disarm
+        elif stale:
             if self._failsafe_since_ns is None:
                 self._failsafe_since_ns = tick_ns
                 self.counters["failsafe_entries"] += 1
@@ -303,6 +325,8 @@ class ControlCore:
                         thrust_ref_frac=float(ref.thrust_frac),
                         altitude_hold=alt_info["altitude_hold"],
                         altitude_setpoint_m=alt_info["altitude_setpoint_m"],
+                        phase=ph.phase,
+                        reference_t_s=ph.reference_time_s,
                     ),
                 ),
                 (TOPIC_COMMAND, topics.command_payload(k, cmd, t_s=t_s)),
@@ -324,5 +348,6 @@ class ControlCore:
             mode_changed=changed,
             request_disarm=request_disarm,
             attitude_fresh=fresh,
+            phase=ph.phase,
             build_records=build_records,
         )

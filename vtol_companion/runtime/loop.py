@@ -34,6 +34,8 @@ from vtol_companion.mavlink.adapter import CommandOutcome, MavlinkAdapter, RxFra
 from vtol_companion.mavlink.codec import MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_SET_MESSAGE_INTERVAL
 from vtol_companion.runtime import realtime
 from vtol_companion.runtime.core import ControlCore, TickOutput
+from vtol_companion.runtime.landing import LandingExit
+from vtol_companion.runtime.phases import PHASE_FLY
 from vtol_companion.telemetry import Attitude
 from vtol_companion.topics import TOPIC_LINK_COMMAND, TOPIC_LINK_STATUS, TOPIC_LOOP
 
@@ -186,7 +188,7 @@ class LoopStats:
 @dataclass
 class RunResult:
     stats: LoopStats
-    stopped_by: str  # "duration", "stop", "link"
+    stopped_by: str  # "duration", "stop", "link", "landed", "landing_timeout", ...
     outcomes: list[str]
     ticks: list[TickOutput] = field(default_factory=list)  # only when keep_ticks=True
 
@@ -406,16 +408,22 @@ class ControlLoop:
         t_start = clock.monotonic_ns() + period
         k = 0
         prev_wake: int | None = None
-        end_ns = t_start + self.s.duration_ns if self.s.duration_ns else None
+        end_ns: int | None = None  # set at the first tick of the 'fly' phase (after a take-off's climb)
+        landing = LandingExit(self.core.phases)
         st = self.stats
         rec = self.rec
         self.on_event("control started")
         while True:
-            if self._stop:
-                return self._stop_reason or "stop"
             deadline = t_start + k * period
-            if end_ns is not None and deadline >= end_ns:
+            if self._stop:
+                if not landing.instead_of(self._stop_reason, deadline, self.on_event):
+                    return self._stop_reason or "stop"
+                self._stop = False
+            ending = end_ns is not None and deadline >= end_ns and not landing.active
+            if ending and not landing.instead_of("duration", deadline, self.on_event):
                 return "duration"
+            if landing.timed_out(deadline):
+                return "landing_timeout"
             wake = self._wait_until(deadline)
             cpu0 = time.thread_time_ns()
             late = (wake - deadline) // period
@@ -463,8 +471,10 @@ class ControlLoop:
                     rx_to_tx = sent - wake
                     if newest_att.kernel_rx_unix_ns is not None:
                         st.telemetry_age_ns.append(sent_unix - newest_att.kernel_rx_unix_ns)
-                if out.request_disarm:
-                    self.on_event(f"failsafe: {out.reason}; requesting disarm")
+                if end_ns is None and self.s.duration_ns and out.phase == PHASE_FLY:
+                    end_ns = deadline + self.s.duration_ns
+                if out.request_disarm or landing.retry_disarm_due(deadline):
+                    self.on_event(f"{out.mode}: {out.reason}; requesting disarm")
                     self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, [0.0], self.log_ns(sent))
                 if out.mode_changed:
                     self.on_event(f"mode {out.mode}: {out.reason}")
@@ -481,7 +491,8 @@ class ControlLoop:
             if rec is not None:
                 for topic, payload in out.records:
                     rec.record(topic, payload, log_now, tick_log_ns)
-            self._service(sent)
+            if landing.disarmed(self._service(sent), deadline, self.on_event):
+                return "landed"
             done = clock.monotonic_ns()
             jitter = wake - deadline
             period_meas = 0 if prev_wake is None else wake - prev_wake

@@ -21,6 +21,7 @@ from vtol_companion.recorder import AIRFRAME_ATTACHMENT, CONFIG_ATTACHMENT, META
 from vtol_companion.runtime.config import RunConfig
 from vtol_companion.runtime.core import ControlCore
 from vtol_companion.runtime.loop import ControlLoop, LoopSettings, RunResult
+from vtol_companion.runtime.phases import FlightPhases
 from vtol_companion.runtime.reference import ReferenceSchedule
 
 LOG_PREFIX = "flight-"
@@ -47,6 +48,7 @@ def build_core(cfg: RunConfig, airframe: Airframe | None = None, controller: Any
         altitude_hold=cfg.altitude_hold,
         vehicle_sysid=cfg.link.sysid,
         controller_name=cfg.run.controller,
+        phases=FlightPhases(cfg.takeoff),
     )
 
 

@@ -1,0 +1,71 @@
+"""Take-off from the ground and landing under the companion's control, end to end over UDP against the bundled
+SITL (real time): spool-up, climb to the take-off altitude, the reference with its times from the end of the
+climb, descent, touchdown, idle, disarm on the ground; the log records every phase."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import start_sitl
+
+from vtol_companion.recorder import TOPIC_COMMAND, TOPIC_LINK_COMMAND, TOPIC_REFERENCE, TOPIC_STATE
+from vtol_companion.recorder.reader import LogReader
+from vtol_companion.runtime.config import loads_config, with_overrides
+from vtol_companion.runtime.session import open_session
+
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(120)]
+
+CONFIG = """
+[run]
+airframe = "px4-sih-quadx"
+reference = "roll_rate=0.5@0.3,roll_rate=0@0.8"
+duration_s = 1.2
+[takeoff]
+altitude_m = 1.5
+land = true
+spool_up_s = 0.5
+climb_rate_mps = 1.5
+settle_s = 0.5
+descent_rate_mps = 1.0
+"""
+
+
+def test_takeoff_reference_landing_and_disarm_on_the_ground(tmp_path):
+    log = tmp_path / "tl.mcap"
+    events: list[str] = []
+    with start_sitl(airframe="px4-sih-quadx", initial="ground") as (port, _proc):
+        cfg = with_overrides(
+            loads_config(CONFIG), link__connect=f"udpout:127.0.0.1:{port}", recorder__path=str(log)
+        )
+        session = open_session(cfg, on_event=events.append)
+        try:
+            result = session.run()
+        finally:
+            session.close()
+    assert result.stopped_by == "landed", events
+    assert "landed and disarmed" in events
+
+    rows = {TOPIC_REFERENCE: [], TOPIC_STATE: [], TOPIC_COMMAND: []}
+    disarms, t_landed = [], None
+    for topic, log_ns, _pt, payload in LogReader(log).messages([*rows, TOPIC_LINK_COMMAND]):
+        if topic == TOPIC_LINK_COMMAND:
+            if payload["command"] == 400:  # MAV_CMD_COMPONENT_ARM_DISARM
+                disarms.append((log_ns, payload["result"]))
+            continue
+        rows[topic].append(payload)
+        if topic == TOPIC_REFERENCE and payload["phase"] == "landed" and t_landed is None:
+            t_landed = log_ns
+    phases = [r["phase"] for r in rows[TOPIC_REFERENCE]]
+    order = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
+    assert order == ["spool_up", "climb", "fly", "descend", "landed"]
+    alt = np.array([np.nan if s["altitude_m"] is None else s["altitude_m"] for s in rows[TOPIC_STATE]])
+    fly = np.array([p == "fly" for p in phases])
+    assert abs(np.nanmedian(alt[fly]) - 1.5) < 0.3  # held at the take-off altitude during the reference
+    assert np.nanmax(alt) < 2.2 and alt[-1] < 0.2  # no overshoot to speak of; on the ground at the end
+    # the reference's times count from the end of the climb: the roll-rate step comes 0.3 s into 'fly'
+    t_fly = next(r["t_s"] for r in rows[TOPIC_REFERENCE] if r["phase"] == "fly")
+    t_step = next(r["t_s"] for r in rows[TOPIC_REFERENCE] if r["roll_rate_radps"] == 0.5)
+    assert t_step - t_fly == pytest.approx(0.3, abs=0.005)
+    landed = [c for c, r in zip(rows[TOPIC_COMMAND], rows[TOPIC_REFERENCE], strict=True) if r["phase"] == "landed"]
+    assert landed and all(max(c["motor_cmd_norm"]) == 0.0 for c in landed)  # idle on the ground
+    assert t_landed is not None and [r for t, r in disarms if t >= t_landed][:1] == [0]  # disarm ACCEPTED

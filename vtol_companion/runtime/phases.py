@@ -1,0 +1,165 @@
+"""Take-off and landing under the companion's own control: the flight phases around the reference schedule.
+
+Pure (no clock, no I/O): :meth:`FlightPhases.step` is called by the control core once per tick with the tick
+instant and the latest altitude, and says what the tick flies:
+
+* ``spool_up`` (take-off only): on the ground, level attitude targets, the collective ramps from 0 to
+  ``spool_thrust`` of hover over ``spool_up_s``. A vehicle that sinks meanwhile (it was not on the ground)
+  goes straight to the climb, i.e. to altitude hold.
+* ``climb``: the altitude setpoint ramps from the ground to ``altitude_m`` above it at ``climb_rate_mps``
+  (with that rate as feed-forward), then holds there for ``settle_s``.
+* ``fly``: the reference schedule, with its times counted from the end of the climb (from the first tick
+  without take-off).
+* ``descend`` (landing, after :meth:`begin_landing`): level attitude targets, the setpoint ramps down at
+  ``descent_rate_mps`` until touchdown: the altitude stays more than ``touchdown_lag_m`` above the descending
+  setpoint while the vehicle moves slower than ``touchdown_speed_mps`` for ``touchdown_s`` (the ground holds it
+  up), or it is within ``touchdown_height_m`` of the take-off ground, slowly, for as long.
+* ``landed``: idle command and one disarm request.
+
+The settings are the run config's ``[takeoff]`` table. Without take-off and landing the phase is ``fly``
+throughout and the reference runs from the first tick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from vtol_companion.runtime.config import TakeoffSection
+
+PHASE_SPOOL_UP = "spool_up"
+PHASE_CLIMB = "climb"
+PHASE_FLY = "fly"
+PHASE_DESCEND = "descend"
+PHASE_LANDED = "landed"
+SINK_ABORT_M = 0.3  # spool-up: the vehicle sank this much below where it started -> it is flying, hold altitude
+
+
+@dataclass(frozen=True)
+class PhaseOutput:
+    phase: str
+    reference_time_s: float | None  # time for the reference schedule (fly only)
+    altitude_setpoint_m: float | None  # altitude hold setpoint to use (None: the core's own)
+    climb_setpoint_mps: float  # feed-forward climb rate of the altitude loop
+    thrust_frac: float | None  # open-loop collective (spool-up) instead of altitude hold
+    level: bool  # fly level attitude targets instead of the schedule
+    idle: bool  # command idle (landed)
+    request_disarm: bool  # this tick asks for the disarm (once)
+
+
+class FlightPhases:
+    def __init__(self, settings: TakeoffSection | None = None) -> None:
+        self.s = settings or TakeoffSection()
+        self.takeoff = self.s.altitude_m > 0
+        self.phase = PHASE_SPOOL_UP if self.takeoff else PHASE_FLY
+        self._phase_start_ns: int | None = None
+        self.fly_start_ns: int | None = None  # when the reference schedule's time 0 is
+        self.ground_altitude_m: float | None = None
+        self._start_altitude_m: float | None = None
+        self._ramp_from_m = 0.0
+        self._touch_since_ns: int | None = None
+        self._disarm_requested = False
+
+    @property
+    def landing(self) -> bool:
+        return self.phase in (PHASE_DESCEND, PHASE_LANDED)
+
+    @property
+    def landed(self) -> bool:
+        return self.phase == PHASE_LANDED
+
+    def begin_landing(self) -> None:
+        """Start the descent at the next tick (idempotent; only with ``land``)."""
+        if self.s.land and not self.landing:
+            self._enter(PHASE_DESCEND, None)
+
+    def _enter(self, phase: str, tick_ns: int | None) -> None:
+        self.phase = phase
+        self._phase_start_ns = tick_ns
+        self._touch_since_ns = None
+        if phase == PHASE_FLY:
+            self.fly_start_ns = tick_ns
+
+    def step(self, tick_ns: int, altitude_m: float | None, climb_mps: float | None) -> PhaseOutput:
+        if self._phase_start_ns is None:
+            self._phase_start_ns = tick_ns
+            if self.phase == PHASE_FLY:
+                self.fly_start_ns = tick_ns
+            if self.phase == PHASE_DESCEND and altitude_m is not None:
+                self._ramp_from_m = altitude_m
+        elapsed_s = (tick_ns - self._phase_start_ns) / 1e9
+        handler = {
+            PHASE_SPOOL_UP: self._spool_up,
+            PHASE_CLIMB: self._climb,
+            PHASE_FLY: self._fly,
+            PHASE_DESCEND: self._descend,
+            PHASE_LANDED: self._landed,
+        }[self.phase]
+        return handler(tick_ns, elapsed_s, altitude_m, climb_mps)
+
+    def _out(self, **kw) -> PhaseOutput:
+        base = dict(
+            phase=self.phase,
+            reference_time_s=None,
+            altitude_setpoint_m=None,
+            climb_setpoint_mps=0.0,
+            thrust_frac=None,
+            level=True,
+            idle=False,
+            request_disarm=False,
+        )
+        base.update(kw)
+        return PhaseOutput(**base)
+
+    def _spool_up(self, tick_ns, elapsed_s, alt, _climb) -> PhaseOutput:
+        if alt is not None and self._start_altitude_m is None:
+            self._start_altitude_m = alt
+            self.ground_altitude_m = alt
+        sank = alt is not None and self._start_altitude_m is not None and alt < self._start_altitude_m - SINK_ABORT_M
+        if elapsed_s >= self.s.spool_up_s or sank:
+            if self.ground_altitude_m is None:
+                self.ground_altitude_m = alt if alt is not None else 0.0
+            self._ramp_from_m = alt if (sank and alt is not None) else self.ground_altitude_m
+            self._enter(PHASE_CLIMB, tick_ns)
+            return self._climb(tick_ns, 0.0, alt, _climb)
+        frac = self.s.spool_thrust * min(1.0, elapsed_s / self.s.spool_up_s) if self.s.spool_up_s > 0 else 0.0
+        return self._out(thrust_frac=frac)
+
+    def _climb(self, tick_ns, elapsed_s, _alt, _climb) -> PhaseOutput:
+        assert self.ground_altitude_m is not None
+        target = self.ground_altitude_m + self.s.altitude_m
+        ramp_s = max(0.0, (target - self._ramp_from_m) / self.s.climb_rate_mps)
+        if elapsed_s < ramp_s:
+            sp = self._ramp_from_m + self.s.climb_rate_mps * elapsed_s
+            return self._out(altitude_setpoint_m=sp, climb_setpoint_mps=self.s.climb_rate_mps)
+        if elapsed_s >= ramp_s + self.s.settle_s:
+            self._enter(PHASE_FLY, tick_ns)
+            return self._fly(tick_ns, 0.0, _alt, _climb, setpoint=target)
+        return self._out(altitude_setpoint_m=target)
+
+    def _fly(self, tick_ns, _elapsed_s, _alt, _climb, setpoint: float | None = None) -> PhaseOutput:
+        assert self.fly_start_ns is not None
+        return self._out(
+            reference_time_s=(tick_ns - self.fly_start_ns) / 1e9, altitude_setpoint_m=setpoint, level=False
+        )
+
+    def _descend(self, tick_ns, elapsed_s, alt, climb) -> PhaseOutput:
+        sp = self._ramp_from_m - self.s.descent_rate_mps * elapsed_s
+        touching = False
+        if alt is not None and climb is not None and abs(climb) < self.s.touchdown_speed_mps:
+            ground = self.ground_altitude_m
+            near_ground = ground is not None and alt < ground + self.s.touchdown_height_m
+            touching = near_ground or alt > sp + self.s.touchdown_lag_m
+        if touching:
+            if self._touch_since_ns is None:
+                self._touch_since_ns = tick_ns
+            if (tick_ns - self._touch_since_ns) / 1e9 >= self.s.touchdown_s:
+                self._enter(PHASE_LANDED, tick_ns)
+                return self._landed(tick_ns, 0.0, alt, climb)
+        else:
+            self._touch_since_ns = None
+        return self._out(altitude_setpoint_m=sp, climb_setpoint_mps=-self.s.descent_rate_mps)
+
+    def _landed(self, _tick_ns, _elapsed_s, _alt, _climb) -> PhaseOutput:
+        first = not self._disarm_requested
+        self._disarm_requested = True
+        return self._out(idle=True, request_disarm=first)
