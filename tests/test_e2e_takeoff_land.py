@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from conftest import start_sitl
 
-from vtol_companion.recorder import TOPIC_COMMAND, TOPIC_LINK_COMMAND, TOPIC_REFERENCE, TOPIC_STATE
 from vtol_companion.recorder.reader import LogReader
 from vtol_companion.runtime.config import loads_config, with_overrides
 from vtol_companion.runtime.session import open_session
+from vtol_companion.topics import TOPIC_COMMAND, TOPIC_LINK_COMMAND, TOPIC_REFERENCE, TOPIC_STATE
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(120)]
 
