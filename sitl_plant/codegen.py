@@ -33,8 +33,18 @@ def _lin(terms: list[tuple[float, str]], const: str | None = None) -> str:
     return " + ".join(parts) if parts else "0.0"
 
 
-def _derivative_lines(af: Airframe, linear_drag: float, s: str, k: str) -> list[str]:
-    """Lines computing k{i} (i = 0..n_state-1) from state variables s{i}, setpoints ws{j}, ext e{j}."""
+def _derivative_lines(af: Airframe, linear_drag: float, s: str, k: str, with_ext: bool = True) -> list[str]:
+    """Lines computing k{i} (i = 0..n_state-1) from state variables s{i}, setpoints ws{j}, ext e{j}.
+
+    ``with_ext=False``: the same lines with every ext term left out (all ext zero: no disturbance, no process
+    noise). Adding or subtracting 0.0 changes no float (but the sign of a zero), so both agree bit for bit."""
+
+    def e(j: int) -> str | None:
+        return f"e{j}" if with_ext else None
+
+    def plus(expr: str, j: int) -> str:
+        return f"{expr} + e{j}" if with_ext else expr
+
     n = af.n_rotors
     kT = af.k_thrust_N_per_radps2
     kQ = af.k_torque_Nm_per_radps2
@@ -58,9 +68,9 @@ def _derivative_lines(af: Airframe, linear_drag: float, s: str, k: str) -> list[
         f"r20 = 2.0*({qx}*{qz} - {qw}*{qy})",
         f"r21 = 2.0*({qy}*{qz} + {qw}*{qx})",
         f"r22 = 1.0 - 2.0*({qx}*{qx} + {qy}*{qy})",
-        f"an = {s}3 - e6",
-        f"ae = {s}4 - e7",
-        f"ad = {s}5 - e8",
+        f"an = {s}3 - e6" if with_ext else f"an = {s}3",
+        f"ae = {s}4 - e7" if with_ext else f"ae = {s}4",
+        f"ad = {s}5 - e8" if with_ext else f"ad = {s}5",
     ]
     for i in range(n):
         L.append(f"w2_{i} = {W[i]}*{W[i]}")
@@ -94,9 +104,9 @@ def _derivative_lines(af: Airframe, linear_drag: float, s: str, k: str) -> list[
     L.append(f"Fx = {_lin([(1.0, t) for t in fx_terms])}")
     L.append(f"Fy = {_lin([(1.0, t) for t in fy_terms])}")
     L.append(f"Fz = {-kT!r}*({' + '.join(f'w2_{i}' for i in range(n))})")
-    L.append(f"Mx = {_lin(mx, 'e0')}")
-    L.append(f"My = {_lin(my, 'e1')}")
-    L.append(f"Mz = {_lin(mz, 'e2')}")
+    L.append(f"Mx = {_lin(mx, e(0))}")
+    L.append(f"My = {_lin(my, e(1))}")
+    L.append(f"Mz = {_lin(mz, e(2))}")
     L.append(f"hz = {_lin([(Ir * sg, W[i]) for i, sg in enumerate(spins)])}")
     L.append(f"sdw = {_lin([(Ir * sg, f'dw_{i}') for i, sg in enumerate(spins)])}")
     # L_total = I omega + h_r z_b; I omega_dot = M - omega x L_total - sdw z_b
@@ -106,17 +116,18 @@ def _derivative_lines(af: Airframe, linear_drag: float, s: str, k: str) -> list[
     L.append(f"bx = Mx - ({q}*L2 - {r}*L1)")
     L.append(f"by = My - ({r}*L0 - {p}*L2)")
     L.append(f"bz = Mz - ({p}*L1 - {q}*L0) - sdw")
-    for a, e in enumerate(("e9", "e10", "e11")):
-        L.append(f"{k}{10 + a} = {_lin([(float(J[a, 0]), 'bx'), (float(J[a, 1]), 'by'), (float(J[a, 2]), 'bz')], e)}")
+    for a in range(3):
+        jrow = [(float(J[a, 0]), "bx"), (float(J[a, 1]), "by"), (float(J[a, 2]), "bz")]
+        L.append(f"{k}{10 + a} = {_lin(jrow, e(9 + a))}")
     L.append(f"{k}0 = {s}3")
     L.append(f"{k}1 = {s}4")
     L.append(f"{k}2 = {s}5")
-    for a, (ext_f, rel, noise) in enumerate((("e3", "an", "e12"), ("e4", "ae", "e13"), ("e5", "ad", "e14"))):
-        force = f"r{a}0*Fx + r{a}1*Fy + r{a}2*Fz + {ext_f}"
+    for a, rel in enumerate(("an", "ae", "ad")):
+        force = plus(f"r{a}0*Fx + r{a}1*Fy + r{a}2*Fz", 3 + a)
         if cd != 0.0:
             force += f" - {cd!r}*{rel}"  # linear drag on the air-relative velocity
         grav = f" + {GRAVITY_MPS2!r}" if a == 2 else ""
-        L.append(f"{k}{3 + a} = ({force})*{m_inv!r}{grav} + {noise}")
+        L.append(plus(f"{k}{3 + a} = ({force})*{m_inv!r}{grav}", 12 + a))
     L.append(f"{k}6 = 0.5*(-{qx}*{p} - {qy}*{q} - {qz}*{r})")
     L.append(f"{k}7 = 0.5*({qw}*{p} + {qy}*{r} - {qz}*{q})")
     L.append(f"{k}8 = 0.5*({qw}*{q} - {qx}*{r} + {qz}*{p})")
@@ -126,11 +137,13 @@ def _derivative_lines(af: Airframe, linear_drag: float, s: str, k: str) -> list[
     return L
 
 
-def generate_rk4_source(af: Airframe, linear_drag: float) -> str:
+def generate_rk4_source(af: Airframe, linear_drag: float, with_ext: bool = True) -> str:
     """Python source of ``rk4_step(x, w_sp, ext, h) -> x_next`` for this airframe.
 
     One classical RK4 step of the plant's derivative, then the quaternion renormalised and the rotor
     speeds clamped to [0, omega_max] (what ``dynamics.reference_rk4_step`` + ``dynamics.project`` do).
+    ``with_ext=False``: the step for ext = 0 (the common case: no disturbance, no process noise), ~15 % fewer
+    operations; ``ext`` is then not read.
     """
     n_state = 13 + af.n_rotors
     xs = [f"x{i}" for i in range(n_state)]
@@ -139,14 +152,14 @@ def generate_rk4_source(af: Airframe, linear_drag: float) -> str:
     body = [
         f"{', '.join(xs)}, = x",
         f"{', '.join(ws)}, = w_sp",
-        f"{', '.join(es)}, = ext",
+        *([f"{', '.join(es)}, = ext"] if with_ext else []),
         "h2 = 0.5*h",
     ]
     for stage in range(1, 5):
         if stage > 1:
             step = "h" if stage == 4 else "h2"
             body += [f"s{i} = x{i} + {step}*k{stage - 1}_{i}" for i in range(n_state)]
-        body += _derivative_lines(af, linear_drag, "x" if stage == 1 else "s", f"k{stage}_")
+        body += _derivative_lines(af, linear_drag, "x" if stage == 1 else "s", f"k{stage}_", with_ext)
     body.append("h6 = h/6.0")
     body += [f"y{i} = x{i} + h6*(k1_{i} + 2.0*(k2_{i} + k3_{i}) + k4_{i})" for i in range(n_state)]
     # back onto the unit quaternion sphere (RK4 drifts off it slowly); rotor speeds within [0, omega_max]
@@ -159,9 +172,9 @@ def generate_rk4_source(af: Airframe, linear_drag: float) -> str:
     return "def rk4_step(x, w_sp, ext, h):\n" + "\n".join("    " + line for line in body) + "\n"
 
 
-def make_rk4_step(af: Airframe, linear_drag: float) -> RK4Step:
-    """Compile the generated RK4 step (done once per Plant)."""
-    src = generate_rk4_source(af, linear_drag)
+def make_rk4_step(af: Airframe, linear_drag: float, with_ext: bool = True) -> RK4Step:
+    """Compile the generated RK4 step (done once per Plant); ``with_ext``: see :func:`generate_rk4_source`."""
+    src = generate_rk4_source(af, linear_drag, with_ext)
     namespace: dict[str, object] = {}
     exec(compile(src, f"<sitl_plant rk4 {af.name}>", "exec"), namespace)  # generated from numbers only
     return namespace["rk4_step"]  # type: ignore[return-value]

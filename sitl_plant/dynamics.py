@@ -257,6 +257,7 @@ class Plant:
         self._sensor_index = 0
         self._f = _make_derivative(airframe, self.linear_drag_N_per_mps)  # readable reference
         self._rk4 = make_rk4_step(airframe, self.linear_drag_N_per_mps)  # the same equations, generated
+        self._rk4_no_ext = make_rk4_step(airframe, self.linear_drag_N_per_mps, with_ext=False)  # for ext = 0
         self._omega_max = airframe.omega_max_radps
         self._kT = airframe.k_thrust_N_per_radps2
         self._sigma = float(self.config.process_noise_std)
@@ -460,7 +461,8 @@ class Plant:
     def _physics_step(self, w_sp: list[float], dt_ns: int) -> None:
         ext = self._external(self._t_ns)
         # the generated step also renormalises the quaternion and clamps the rotor speeds (see project())
-        xn = self._rk4(self._x, w_sp, ext, dt_ns * 1e-9)
+        rk4 = self._rk4_no_ext if ext is self._zero_ext else self._rk4  # the same floats, fewer operations
+        xn = rk4(self._x, w_sp, ext, dt_ns * 1e-9)
         self._x = xn
         self._t_ns += dt_ns
         if self._sensor_on:

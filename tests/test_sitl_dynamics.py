@@ -286,6 +286,7 @@ def test_generated_rk4_step_equals_the_reference_derivative_under_rk4(airframe_n
     af = load_airframe(airframe_name)
     f = _make_derivative(af, drag)
     step = make_rk4_step(af, drag)
+    step_no_ext = make_rk4_step(af, drag, with_ext=False)
     rng = np.random.default_rng(5)
     for _ in range(20):
         q = rng.normal(size=4)
@@ -296,3 +297,6 @@ def test_generated_rk4_step_equals_the_reference_derivative_under_rk4(airframe_n
         got = step(x, w_sp, ext, 1e-3)
         want = project(reference_rk4_step(f, x, w_sp, ext, 1e-3), af.omega_max_radps)
         assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
+        # the ext-free step (the plant's common case) is the full step with ext = 0, bit for bit
+        zero = (0.0,) * 15
+        assert step_no_ext(x, w_sp, None, 1e-3) == step(x, w_sp, zero, 1e-3)
