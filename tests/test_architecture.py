@@ -60,6 +60,7 @@ PURE_FILES = [  # docs/architecture.md: "pure computation has no clock, socket o
     "vtol_companion/telemetry.py",
     "vtol_companion/topics.py",
     "vtol_companion/runtime/core.py",
+    "vtol_companion/runtime/phases.py",
     "sitl_plant/dynamics.py",
     "sitl_plant/codegen.py",
     "sitl_plant/rotation.py",
@@ -164,7 +165,7 @@ def test_every_pure_module_named_in_the_architecture_doc_is_checked():
     doc = (ROOT / "docs/architecture.md").read_text(encoding="utf-8")
     rule = doc[doc.index("- **Pure computation") :]
     rule = rule[: rule.index("\n- **", 1)]
-    named = re.findall(r"`([\w/.]+)`", rule)
+    named = [n for n in re.findall(r"`([\w/.]+)`", rule) if not n.startswith("tests/")]
     checked = set(_pure_modules())
     missing = []
     for name in named:
