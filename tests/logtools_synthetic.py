@@ -14,7 +14,7 @@ import numpy as np
 
 from vtol_companion import topics
 from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState
-from vtol_companion.recorder import FlightRecorder
+from vtol_companion.recorder import FlightRecorder, open_recorder
 
 RATE_HZ = 250
 TAU_S = 0.02
@@ -25,7 +25,7 @@ T0_NS = 1_700_000_000_000_000_000
 
 
 def write_synthetic_log(path: Path, *, close: bool = True) -> tuple[Path, FlightRecorder]:
-    rec = FlightRecorder(path, metadata={"run": {"controller": "mpc", "rate_hz": str(RATE_HZ)},
+    rec = open_recorder(path, metadata={"run": {"controller": "mpc", "rate_hz": str(RATE_HZ)},
                                          "airframe": {"name": "f450"}},
                          attachments={"config.toml": b"[loop]\nrate_hz = 250\n"})
     rec.start()

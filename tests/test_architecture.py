@@ -200,3 +200,45 @@ def test_pure_modules_are_pure_transitively():
             hits = {i for i in _imports(path) if i.split(".")[0] in forbidden_std}
             bad += [f"{m} loads {n}, which imports {sorted(hits)}"] if hits else []
     assert sorted(set(bad)) == []
+
+
+def _project_graph() -> dict[str, set[str]]:
+    """module -> the project modules it imports (anywhere in its body, function-level imports included)."""
+    paths = {_dotted(p): p for pkg in ("vtol_companion", "sitl_plant") for p in _modules(pkg)}
+    graph: dict[str, set[str]] = {}
+    for mod, path in paths.items():
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        deps: set[str] = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                deps.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                deps.add(node.module)
+                deps.update(f"{node.module}.{a.name}" for a in node.names)  # from pkg import submodule
+        graph[mod] = {d for d in deps if d in paths and d != mod}
+    return graph
+
+
+def test_no_import_cycles():
+    # A package's __init__ re-exporting its modules is not a cycle of design: only module -> module edges count.
+    graph = {
+        m: {d for d in deps if not (m.startswith(d + ".") or d.startswith(m + "."))}
+        for m, deps in _project_graph().items()
+    }
+    cycles, stack, state = [], [], {}
+
+    def visit(m: str) -> None:
+        state[m] = 1
+        stack.append(m)
+        for d in sorted(graph[m]):
+            if state.get(d) == 1:
+                cycles.append(" -> ".join([*stack[stack.index(d) :], d]))
+            elif d not in state:
+                visit(d)
+        stack.pop()
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m)
+    assert cycles == []

@@ -161,9 +161,9 @@ def test_console_script_entry_point(flight_log: Path) -> None:
 
 @pytest.mark.parametrize("command", ["plot", "metrics", "replay"])
 def test_commands_that_need_controller_topics_say_so(tmp_path: Path, command: str, capsys) -> None:
-    from vtol_companion.recorder import FlightRecorder
+    from vtol_companion.recorder import open_recorder
 
-    rec = FlightRecorder(tmp_path / "raw_only.mcap")
+    rec = open_recorder(tmp_path / "raw_only.mcap")
     rec.start()
     rec.raw("rx", b"\xfd\x00", 1_000)
     rec.record("/other/topic", {"x": 1}, 2_000)
@@ -216,7 +216,7 @@ def test_metrics_of_a_logged_evaluation_run_agree_with_the_evaluation(tmp_path: 
     from vtol_companion.control.types import Command
     from vtol_companion.evaluation import runner
     from vtol_companion.evaluation.scenarios import CampaignSettings, RunSpec, run_seed
-    from vtol_companion.recorder import FlightRecorder
+    from vtol_companion.recorder import open_recorder
 
     settings = CampaignSettings()
     spec = RunSpec(controller="mpc", axis=axis, scenario="table1", run_index=0,
@@ -237,7 +237,7 @@ def test_metrics_of_a_logged_evaluation_run_agree_with_the_evaluation(tmp_path: 
     finally:
         del sup.update  # back to the class method (the supervisor is cached for other tests)
     dt_ns = round(1e9 / settings.rate_hz)
-    rec = FlightRecorder(tmp_path / "eval.mcap", metadata={"airframe": {"name": settings.airframe}})
+    rec = open_recorder(tmp_path / "eval.mcap", metadata={"airframe": {"name": settings.airframe}})
     rec.start()
     t0 = 1_700_000_000_000_000_000
     for k, (state, ref, cmd) in enumerate(seen):

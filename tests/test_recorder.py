@@ -23,9 +23,14 @@ from mcap.reader import make_reader
 from proc_helpers import gone
 
 from vtol_companion.errors import ConfigError, LogError
-from vtol_companion.recorder import STATUS_TOPIC, FlightRecorder, open_log
-from vtol_companion.recorder.writer import ThreadFlightRecorder
-from vtol_companion.recorder.writer_process import ProcessFlightRecorder
+from vtol_companion.recorder import (
+    STATUS_TOPIC,
+    FlightRecorder,
+    ProcessFlightRecorder,
+    ThreadFlightRecorder,
+    open_log,
+    open_recorder,
+)
 
 T0 = 1_700_000_000_000_000_000
 WRITERS = ["process", "thread"]
@@ -65,7 +70,7 @@ def _fill(rec: FlightRecorder, n: int = 50) -> None:
 @pytest.mark.parametrize("writer", WRITERS)
 def test_round_trip_all_topic_kinds_metadata_and_attachments(tmp_path: Path, writer: str) -> None:
     path = tmp_path / "flight.mcap"
-    rec = FlightRecorder(
+    rec = open_recorder(
         path,
         metadata={"config": {"controller": "mpc", "rate_hz": "250"}, "run": {"seed": "7"}},
         attachments={"config.toml": b"[loop]\nrate_hz = 250\n", "airframe.toml": "mass_kg = 1.5"},
@@ -141,7 +146,7 @@ def test_round_trip_all_topic_kinds_metadata_and_attachments(tmp_path: Path, wri
 
 @pytest.mark.parametrize("writer", WRITERS)
 def test_periodic_flush_writes_status_and_closes_chunks(tmp_path: Path, writer: str) -> None:
-    rec = FlightRecorder(tmp_path / "f.mcap", flush_interval_ns=20_000_000, writer=writer)
+    rec = open_recorder(tmp_path / "f.mcap", flush_interval_ns=20_000_000, writer=writer)
     rec.start()
     try:
         rec.record("/ctrl/loop", {"tick": 0}, T0)
@@ -201,7 +206,7 @@ def test_queue_overflow_counts_drops_and_never_blocks(tmp_path: Path) -> None:
         holder["f"] = _GatedFile(p)
         return holder["f"]
 
-    rec = FlightRecorder(tmp_path / "o.mcap", queue_size=100, chunk_size=1024, opener=opener, writer="thread")
+    rec = open_recorder(tmp_path / "o.mcap", queue_size=100, chunk_size=1024, opener=opener, writer="thread")
     rec.start()
     gated = holder["f"]
     gated.gate.clear()
@@ -229,8 +234,8 @@ def test_queue_overflow_counts_drops_and_never_blocks(tmp_path: Path) -> None:
 
 _CHILD = r"""
 import signal, sys, time
-from vtol_companion.recorder import FlightRecorder
-rec = FlightRecorder(sys.argv[1], metadata={"run": {"who": "child"}}, writer=sys.argv[3])
+from vtol_companion.recorder import open_recorder
+rec = open_recorder(sys.argv[1], metadata={"run": {"who": "child"}}, writer=sys.argv[3])
 rec.start()
 print("writer_pid", getattr(getattr(rec, "_proc", None), "pid", 0), flush=True)
 stop = []
@@ -369,7 +374,7 @@ def test_sigterm_close_gives_a_finished_indexed_file(tmp_path: Path, writer: str
 def test_process_writer_ignores_sigint_sigterm_sighup_and_yields_the_cpu(tmp_path: Path) -> None:
     """Ctrl-C, systemd's stop and a dropped SSH session (SIGHUP) reach the whole process group; the parent
     decides when the log ends (and if it dies, the writer process still finishes the log)."""
-    rec = FlightRecorder(tmp_path / "s.mcap")
+    rec = open_recorder(tmp_path / "s.mcap")
     rec.start()
     try:
         pid = rec._proc.pid
@@ -396,7 +401,7 @@ def test_process_writer_stalled_pipe_drops_and_counts_never_blocks(tmp_path: Pat
     """A stopped writer process (SIGSTOP: a starved or hung writer): the pipe fills, the parent's pending buffer
     fills to queue_size items, further batches are dropped and counted, no call blocks; after SIGCONT everything
     accepted is written and the log's final status carries the parent's drop count."""
-    rec = FlightRecorder(tmp_path / "st.mcap", queue_size=2000)
+    rec = open_recorder(tmp_path / "st.mcap", queue_size=2000)
     rec.start()
     pid = rec._proc.pid
     os.kill(pid, signal.SIGSTOP)
@@ -423,7 +428,7 @@ def test_process_writer_stalled_pipe_drops_and_counts_never_blocks(tmp_path: Pat
 
 
 def test_process_writer_that_dies_is_reported_and_the_caller_flies_on(tmp_path: Path) -> None:
-    rec = FlightRecorder(tmp_path / "d.mcap", flush_interval_ns=10_000_000)
+    rec = open_recorder(tmp_path / "d.mcap", flush_interval_ns=10_000_000)
     rec.start()
     for i in range(100):
         rec.record("/ctrl/loop", {"i": i}, T0 + i)
@@ -454,7 +459,7 @@ def test_the_writer_process_imports_only_the_recorder() -> None:
     from vtol_companion.recorder import writer_process
 
     code = (
-        "import sys; sys.path.insert(0, sys.argv[1]); import vtol_companion.recorder.writer_process; "
+        "import sys; sys.path.insert(0, sys.argv[1]); import vtol_companion.recorder.writer_child; "
         "print(' '.join(sorted(sys.modules)))"
     )
     out = subprocess.run(
@@ -519,7 +524,7 @@ def _record_until_failed(rec: FlightRecorder, rng: np.random.Generator) -> None:
 
 
 def test_enospc_simulated_marks_failed_keeps_what_was_written(tmp_path: Path) -> None:
-    rec = FlightRecorder(
+    rec = open_recorder(
         tmp_path / "full.mcap",
         flush_interval_ns=10_000_000,
         chunk_size=4096,
@@ -551,7 +556,7 @@ def tiny_tmpfs(tmp_path: Path):
 @pytest.mark.parametrize("writer", WRITERS)
 def test_enospc_on_a_real_full_filesystem(tiny_tmpfs: Path, writer: str) -> None:
     """The process writer: the writer process hits ENOSPC, the parent's stats() says so, calls go on."""
-    rec = FlightRecorder(tiny_tmpfs / "full.mcap", flush_interval_ns=10_000_000, chunk_size=4096, writer=writer)
+    rec = open_recorder(tiny_tmpfs / "full.mcap", flush_interval_ns=10_000_000, chunk_size=4096, writer=writer)
     rec.start()
     _record_until_failed(rec, np.random.default_rng(2))
     _assert_failed_but_readable(rec)
@@ -561,7 +566,7 @@ def test_enospc_on_a_real_full_filesystem(tiny_tmpfs: Path, writer: str) -> None
 def test_unwritable_path_raises_log_error_naming_it(tmp_path: Path, writer: str) -> None:
     blocker = tmp_path / "not_a_dir"
     blocker.write_text("x")
-    rec = FlightRecorder(blocker / "flight.mcap", writer=writer)
+    rec = open_recorder(blocker / "flight.mcap", writer=writer)
     # The process writer: the writer process fails to open the file; the parent raises the same LogError.
     with pytest.raises(LogError, match=r"cannot write flight log .*not_a_dir/flight\.mcap\.part: E[A-Z]+: "):
         rec.start()
@@ -573,15 +578,15 @@ def test_unwritable_path_raises_log_error_naming_it(tmp_path: Path, writer: str)
         raise PermissionError(13, "Permission denied", str(p))
 
     with pytest.raises(LogError, match=r"EACCES.*|denied") as info:
-        FlightRecorder(tmp_path / "ro.mcap", opener=denied, writer="thread").start()
+        open_recorder(tmp_path / "ro.mcap", opener=denied, writer="thread").start()
     assert "ro.mcap.part" in str(info.value)
 
 
 def test_process_writer_refuses_what_it_cannot_send_and_bad_writer_names(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"recorder opener=.*cannot be sent to the writer process.*writer='thread'"):
-        FlightRecorder(tmp_path / "x.mcap", opener=lambda p: open(p, "wb"))  # noqa: SIM115
+        open_recorder(tmp_path / "x.mcap", opener=lambda p: open(p, "wb"))  # noqa: SIM115
     with pytest.raises(ConfigError, match=r"recorder writer='fork': must be one of 'process', 'thread'"):
-        FlightRecorder(tmp_path / "x.mcap", writer="fork")
+        open_recorder(tmp_path / "x.mcap", writer="fork")
     from vtol_companion.runtime.config import RunConfig
 
     with pytest.raises(ConfigError, match=r"recorder\.writer: must be process or thread, got 'fork'"):
@@ -601,21 +606,21 @@ def test_process_writer_refuses_what_it_cannot_send_and_bad_writer_names(tmp_pat
 @pytest.mark.parametrize("writer", WRITERS)
 def test_bad_arguments_name_the_field(tmp_path: Path, kwargs: dict, match: str, writer: str) -> None:
     with pytest.raises(ConfigError, match=match):
-        FlightRecorder(tmp_path / "x.mcap", writer=writer, **kwargs)
+        open_recorder(tmp_path / "x.mcap", writer=writer, **kwargs)
 
 
 @pytest.mark.parametrize("writer", WRITERS)
 def test_bad_direction_and_part_suffix(tmp_path: Path, writer: str) -> None:
     with pytest.raises(ConfigError, match=r"x\.mcap\.part"):
-        FlightRecorder(tmp_path / "x.mcap.part", writer=writer)
-    rec = FlightRecorder(tmp_path / "x.mcap", writer=writer)
+        open_recorder(tmp_path / "x.mcap.part", writer=writer)
+    rec = open_recorder(tmp_path / "x.mcap", writer=writer)
     with pytest.raises(ConfigError, match="'up'"):
         rec.raw("up", b"\x00", T0)
 
 
 @pytest.mark.parametrize("writer", WRITERS)
 def test_unserialisable_payload_is_counted_not_fatal(tmp_path: Path, writer: str) -> None:
-    rec = FlightRecorder(tmp_path / "u.mcap", writer=writer)
+    rec = open_recorder(tmp_path / "u.mcap", writer=writer)
     rec.start()
     rec.record("/ctrl/state", {"ok": 1}, T0)
     rec.record("/ctrl/state", {"bad": object()}, T0 + 1)
@@ -650,7 +655,7 @@ def test_a_payload_the_writer_process_cannot_rebuild_costs_one_item_not_the_log(
         bad = cls()
     else:
         bad = _OnlyInTheTests(1)
-    rec = FlightRecorder(tmp_path / "m.mcap")
+    rec = open_recorder(tmp_path / "m.mcap")
     rec.start()
     rec.record("/x", {"i": 0}, T0)
     rec.record("/x", {"i": 1, "foo": bad}, T0 + 1)
@@ -670,7 +675,7 @@ def test_an_undecodable_frame_is_skipped_counted_and_the_framing_stays_in_sync(t
     prefix), the writer process skips that frame, counts it, and goes on with the next ones."""
     import struct
 
-    rec = FlightRecorder(tmp_path / "g.mcap")
+    rec = open_recorder(tmp_path / "g.mcap")
     rec.start()
     rec.record("/x", {"i": 0}, T0)
     rec.stats()  # ships: the pipe is empty of partial frames, so the raw frame below starts on a boundary
@@ -692,14 +697,14 @@ def test_an_undecodable_frame_is_skipped_counted_and_the_framing_stays_in_sync(t
 def test_any_exception_in_the_writer_process_still_finishes_and_renames_the_log(tmp_path: Path) -> None:
     """A well-formed frame the writer process does not expect (a bug on either side) raises in its main loop:
     the log written so far is still finished, indexed and renamed, and the parent hears why."""
-    from vtol_companion.recorder.writer_process import _frame
+    from vtol_companion.recorder.pipe import pack_frame
 
-    rec = FlightRecorder(tmp_path / "e.mcap")
+    rec = open_recorder(tmp_path / "e.mcap")
     rec.start()
     rec.record("/x", {"i": 0}, T0)
     rec.stats()
     assert not rec._pending
-    os.write(rec._data_fd, _frame(42))  # not a (kind, ...) tuple: TypeError in child_main
+    os.write(rec._data_fd, pack_frame(42))  # not a (kind, ...) tuple: TypeError in child_main
     deadline = time.monotonic() + 20
     while rec._proc.poll() is None:
         assert time.monotonic() < deadline
@@ -719,7 +724,7 @@ def test_any_exception_in_the_writer_process_still_finishes_and_renames_the_log(
 def test_a_queue_smaller_than_one_shipment_still_writes_everything(tmp_path: Path) -> None:
     """queue_size below SHIP_ITEMS (64): the writer process puts a batch's items as they fit instead of
     waiting for room for the whole batch (which never comes)."""
-    rec = FlightRecorder(tmp_path / "q.mcap", queue_size=10)
+    rec = open_recorder(tmp_path / "q.mcap", queue_size=10)
     rec.start()
     for i in range(100):
         rec.record("/x", {"i": i}, T0 + i)
@@ -751,7 +756,7 @@ def test_builtin_subclasses_reach_the_writer_process_as_their_base_type(tmp_path
     payload = {"mode": Mode.MPC, "level": Level.HIGH, "pair": Pair(1, 2.5), "arr": np.arange(3)}
     got = {}
     for writer in WRITERS:
-        rec = FlightRecorder(tmp_path / f"{writer}.mcap", writer=writer)
+        rec = open_recorder(tmp_path / f"{writer}.mcap", writer=writer)
         rec.start()
         rec.record("/x", payload, T0)
         out = rec.close()
@@ -761,11 +766,12 @@ def test_builtin_subclasses_reach_the_writer_process_as_their_base_type(tmp_path
     assert got["process"] == got["thread"] == [{"mode": "mpc", "level": 3, "pair": [1, 2.5], "arr": [0, 1, 2]}]
 
 
-def test_one_constructor_for_both_writers(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match=r"writer='thread': ProcessFlightRecorder is the 'process' writer"):
-        ProcessFlightRecorder(tmp_path / "x.mcap", writer="thread")
-    with pytest.raises(ConfigError, match=r"writer='process': ThreadFlightRecorder is the 'thread' writer"):
-        ThreadFlightRecorder(tmp_path / "x.mcap", writer="process")
+def test_one_factory_and_one_constructor_for_both_writers(tmp_path: Path) -> None:
+    assert type(open_recorder(tmp_path / "x.mcap")) is ProcessFlightRecorder
+    assert type(open_recorder(tmp_path / "x.mcap", writer="thread")) is ThreadFlightRecorder
+    for cls in (ProcessFlightRecorder, ThreadFlightRecorder):  # the writer is the factory's choice, not theirs
+        with pytest.raises(TypeError):
+            cls(tmp_path / "x.mcap", writer=cls.WRITER)  # type: ignore[call-arg]
     with pytest.raises(TypeError):
         ThreadFlightRecorder(tmp_path / "x.mcap", queue=3)  # type: ignore[call-arg]
     with pytest.raises(ConfigError, match="queue_size"):
@@ -775,7 +781,7 @@ def test_one_constructor_for_both_writers(tmp_path: Path) -> None:
 
 def test_process_writer_pid_is_there_while_it_runs(tmp_path):
     """The loop bench reads the writer process's CPU through writer_pid (the controller's rusage misses it)."""
-    rec = FlightRecorder(tmp_path / "p.mcap", writer="process")
+    rec = open_recorder(tmp_path / "p.mcap", writer="process")
     assert rec.writer_pid is None
     rec.start()
     try:

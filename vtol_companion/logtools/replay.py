@@ -38,8 +38,8 @@ from vtol_companion.recorder import (
     METADATA_NAME,
     RAW_TOPICS,
     STATUS_TOPIC,
-    FlightRecorder,
     LogReader,
+    open_recorder,
 )
 from vtol_companion.topics import TOPIC_COMMAND, TOPIC_LOOP
 
@@ -286,7 +286,7 @@ def _write_replay(log: LogReader, path: Path, cfg, rows, recorded: dict[int, dic
     }
     if METADATA_NAME in log.metadata:
         meta[METADATA_NAME] = dict(log.metadata[METADATA_NAME])
-    rec = FlightRecorder(path, metadata=meta, attachments=dict(log.attachments))
+    rec = open_recorder(path, metadata=meta, attachments=dict(log.attachments))
     rec.start()
     try:
         for tick, tick_ns, out in rows:

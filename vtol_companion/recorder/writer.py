@@ -1,32 +1,12 @@
-"""MCAP flight recorder: the control loop enqueues, a writer serialises, compresses and writes.
+"""The writer-thread engine of the flight recorder (``writer="thread"``; also what the writer process runs).
 
-Two writers share one public API (:class:`FlightRecorder`, ``writer=`` picks one):
-
-* ``"process"`` (default, :mod:`vtol_companion.recorder.writer_process`): the loop's calls append to a local
-  batch that is shipped (one pickle, one non-blocking pipe write) to a writer *process*, which runs the thread
-  engine below. A crash of the controller alone still gives a finished log (the writer process finishes it
-  at EOF; why it is the default), and the JSON encoding and MCAP work never hold the control loop's GIL.
-* ``"thread"`` (:class:`ThreadFlightRecorder`): the engine itself, a writer thread in the caller's process.
-  Also what runs inside the writer process, and the only choice for objects that cannot be pickled (an
-  ``opener`` injected by a test).
-
-The thread engine:
-
-Design (DESIGN.md §5, notes/mcap.md):
-
-* Every public call made from the loop (:meth:`FlightRecorder.raw`, :meth:`~FlightRecorder.decoded`,
-  :meth:`~FlightRecorder.record`) only appends a tuple to a bounded deque: no lock, no wait, ~0.3-1 us.
-  When the deque is full the message is dropped and counted.
-* The writer thread pops in small batches (so it does not hold the GIL for long stretches while the loop
-  wants to run), does ``json.dumps`` and ``Writer.add_message``, closes the open chunk with
-  ``Writer.flush()`` about every ``flush_interval_ns`` (a SIGKILL loses at most ~1 s) and fsyncs every
-  ``fsync_interval_ns``. zstd compression releases the GIL.
-* The file is written as ``NAME.mcap.part`` and renamed to ``NAME.mcap`` after ``finish()``, so a file
-  without ``.part`` is always finished and indexed.
-* A disk error (ENOSPC, EIO, ...) never reaches the loop: the recorder marks itself failed, keeps the
-  error text in :meth:`stats`, stops writing, tries to finish what it has and the caller keeps flying.
-* ``/recorder/status`` (enqueued, written, dropped, high-water mark, bytes, error) is written every flush and
-  at close, so the log itself says how many messages it lacks.
+The loop's calls append to a deque (no lock, no wait). A writer thread pops in small batches (so it never
+holds the GIL for long while the loop wants to run), JSON-encodes and adds each message, closes the open
+chunk about every ``flush_interval_ns`` (a SIGKILL loses at most that much) and fsyncs every
+``fsync_interval_ns``. The file is written as ``NAME.mcap.part`` and renamed after ``finish()``, so a file
+without ``.part`` is always finished and indexed. A disk error never reaches the loop: the recorder marks
+itself failed, keeps the error text in :meth:`~ThreadFlightRecorder.stats`, cuts the file back to its last
+complete record and the caller keeps flying. ``/recorder/status`` is written every flush and at close.
 """
 
 from __future__ import annotations
@@ -38,23 +18,17 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any, Self
+from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
 from vtol_companion import __version__
-from vtol_companion.errors import ConfigError, LogError
+from vtol_companion.errors import LogError
+from vtol_companion.recorder.base import KIND_JSON, KIND_RAW, RAW_ENCODING, STATUS_TOPIC, FlightRecorder, Opener
 from vtol_companion.recorder.schema import encode_json, schema_bytes
 
-RAW_TOPICS = {"rx": "/mavlink/rx", "tx": "/mavlink/tx"}
-RAW_ENCODING = "x-mavlink2"
-STATUS_TOPIC = "/recorder/status"
 PROFILE = ""  # no well-known MCAP profile fits MAVLink + JSON; Foxglove reads json channels without one
 LIBRARY = f"vtol-companion/{__version__}"
-
-_KIND_RAW = 0
-_KIND_JSON = 1
-_KIND_DECODED = 2
 
 _BATCH = 16  # items per GIL-holding burst of the writer thread (~0.1-0.2 ms: bounds how long the loop can
 # wait for the GIL after waking; ~50k items/s throughput, 10x a 500 Hz loop's load)
@@ -62,8 +36,6 @@ _BACKLOG = 4096  # queue depth above which the writer works in larger bursts
 _BATCH_BACKLOG = 256
 _POLL_S = 0.005  # writer wake-up period when idle
 _UINT32 = 1 << 32
-
-Opener = Callable[[Path], IO[bytes]]
 
 
 def _media_type(name: str) -> str:
@@ -90,180 +62,8 @@ def _describe(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-WRITERS = ("process", "thread")
-
-
-def _check_writer(writer: object) -> str:
-    if writer not in WRITERS:
-        raise ConfigError(f"recorder writer={writer!r}: must be one of {', '.join(map(repr, WRITERS))}")
-    return str(writer)
-
-
-class FlightRecorder:
-    """Record MAVLink frames, decoded messages and controller topics to one MCAP file.
-
-    ``FlightRecorder(...)`` returns a :class:`~vtol_companion.recorder.writer_process.ProcessFlightRecorder`
-    (``writer="process"``, the default) or a :class:`ThreadFlightRecorder` (``writer="thread"``); both take
-    the same arguments and have the same methods and :meth:`stats` keys.
-
-    Parameters
-    ----------
-    path
-        Final file name (``flight.mcap``); data goes to ``flight.mcap.part`` until :meth:`close`.
-    metadata
-        ``{name: {key: value}}`` string maps written as MCAP metadata records at :meth:`start`
-        (run config, airframe, software version, seed, ...).
-    attachments
-        ``{file_name: bytes}`` written as MCAP attachments at :meth:`start` (e.g. ``config.toml``).
-    queue_size
-        Bound of the in-memory queue; messages arriving while it is full are dropped and counted.
-    flush_interval_ns
-        How often the open chunk is closed and written (bounds the loss on SIGKILL) and the status written.
-    chunk_size
-        Uncompressed chunk size at which a chunk is closed even between flushes.
-    fsync_interval_ns
-        How often the file is fsynced (bounds the loss on power failure).
-    clock_ns
-        Clock for the recorder's own records (status, metadata time); default: Unix epoch anchored once and
-        advanced by the monotonic clock.
-    opener
-        Opens the ``.part`` file for binary writing (tests inject failing files); default ``open(p, "wb")``.
-    writer
-        ``"process"`` (default) or ``"thread"``; see the module docstring.
-    """
-
-    def __new__(cls, *args: Any, writer: str = "process", **kwargs: Any) -> FlightRecorder:
-        if cls is FlightRecorder:
-            if _check_writer(writer) == "thread":
-                cls = ThreadFlightRecorder
-            else:
-                from vtol_companion.recorder.writer_process import ProcessFlightRecorder
-
-                cls = ProcessFlightRecorder
-        return super().__new__(cls)
-
-    WRITER = ""  # "thread" / "process": set by each subclass
-
-    def __init__(
-        self,
-        path: str | os.PathLike,
-        *,
-        metadata: dict[str, dict[str, str]] | None = None,
-        attachments: dict[str, bytes] | None = None,
-        queue_size: int = 65536,
-        flush_interval_ns: int = 1_000_000_000,
-        chunk_size: int = 256 * 1024,
-        fsync_interval_ns: int = 5_000_000_000,
-        clock_ns: Callable[[], int] | None = None,
-        opener: Opener | None = None,
-        writer: str | None = None,
-    ) -> None:
-        # The one constructor of both writers: validate and keep the shared arguments (same ConfigError
-        # messages), then let the subclass set itself up.
-        if writer is not None and _check_writer(writer) != self.WRITER:
-            raise ConfigError(f"recorder writer={writer!r}: {type(self).__name__} is the {self.WRITER!r} writer")
-        self.path = Path(path)
-        if self.path.name.endswith(".part"):
-            raise ConfigError(f"recorder path {str(self.path)!r}: must not end in .part (added while writing)")
-        self.part_path = self.path.with_name(self.path.name + ".part")
-        for name, value, low in (
-            ("queue_size", queue_size, 1),
-            ("flush_interval_ns", flush_interval_ns, 1_000_000),
-            ("chunk_size", chunk_size, 1024),
-            ("fsync_interval_ns", fsync_interval_ns, 1_000_000),
-        ):
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"recorder {name}={value!r}: must be an integer >= {low}")
-        self._metadata = self._check_metadata(metadata or {})
-        self._attachments = self._check_attachments(attachments or {})
-        self._queue_size = queue_size
-        self._flush_interval_ns = flush_interval_ns
-        self._fsync_interval_ns = fsync_interval_ns
-        self._chunk_size = chunk_size
-        self._setup(clock_ns, opener)
-
-    def _setup(self, clock_ns: Callable[[], int] | None, opener: Opener | None) -> None:
-        raise NotImplementedError  # FlightRecorder(...) always builds a subclass (see __new__)
-
-    def __enter__(self) -> Self:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def start(self) -> None:
-        raise NotImplementedError
-
-    def close(self, timeout_s: float = 60.0) -> Path | None:
-        raise NotImplementedError
-
-    # ------------------------------------------------------------------ producer side (non-blocking)
-    def _put(self, item: tuple) -> None:
-        raise NotImplementedError
-
-    def raw(self, direction: str, frame: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        """Record one MAVLink frame exactly as on the wire; ``direction`` is ``"rx"`` or ``"tx"``."""
-        topic = RAW_TOPICS.get(direction)
-        if topic is None:
-            raise ConfigError(f"recorder raw direction {direction!r}: expected 'rx' or 'tx'")
-        # bytes() copies: pymavlink hands out bytearrays it may reuse.
-        self._put((_KIND_RAW, topic, bytes(frame), log_time_ns, publish_time_ns))
-
-    def decoded(
-        self,
-        sysid: int,
-        compid: int,
-        msg_name: str,
-        message: dict,
-        seq: int,
-        log_time_ns: int,
-        publish_time_ns: int | None = None,
-    ) -> None:
-        """Record one decoded MAVLink message on ``/mavlink/<sys>/<comp>/<MSG>`` ({header, message})."""
-        self._put((_KIND_DECODED, (sysid, compid, msg_name, seq), message, log_time_ns, publish_time_ns))
-
-    def record(self, topic: str, payload: dict, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        """Record a JSON payload on any topic (schema derived from the topic's first payload).
-
-        The payload is serialised later (by the writer thread, or pickled at the process writer's next
-        shipment, within ~20 ms): do not mutate it after the call.
-        """
-        self._put((_KIND_JSON, topic, payload, log_time_ns, publish_time_ns))
-
-    # ------------------------------------------------------------------ validation
-    @staticmethod
-    def _check_metadata(metadata: dict) -> dict[str, dict[str, str]]:
-        if not isinstance(metadata, dict):
-            raise ConfigError(f"recorder metadata: expected a dict of dicts, got {type(metadata).__name__}")
-        out: dict[str, dict[str, str]] = {}
-        for name, record in metadata.items():
-            if not isinstance(name, str) or not isinstance(record, dict):
-                raise ConfigError(f"recorder metadata {name!r}: expected {{str: {{str: str}}}}")
-            for key, value in record.items():
-                if not isinstance(key, str) or not isinstance(value, str):
-                    raise ConfigError(f"recorder metadata {name}.{key}={value!r}: keys and values must be strings")
-            out[name] = dict(record)
-        return out
-
-    @staticmethod
-    def _check_attachments(attachments: dict) -> dict[str, bytes]:
-        if not isinstance(attachments, dict):
-            raise ConfigError(f"recorder attachments: expected a dict, got {type(attachments).__name__}")
-        out: dict[str, bytes] = {}
-        for name, data in attachments.items():
-            if not isinstance(name, str) or not name:
-                raise ConfigError(f"recorder attachment name {name!r}: must be a non-empty string")
-            if isinstance(data, str):
-                data = data.encode("utf-8")
-            if not isinstance(data, bytes | bytearray):
-                raise ConfigError(f"recorder attachment {name!r}: expected bytes, got {type(data).__name__}")
-            out[name] = bytes(data)
-        return out
-
-
 class ThreadFlightRecorder(FlightRecorder):
-    """The writer-thread engine (``writer="thread"``); arguments as :class:`FlightRecorder`."""
+    """The writer-thread engine; arguments as :class:`~vtol_companion.recorder.base.FlightRecorder`."""
 
     WRITER = "thread"
 
@@ -452,10 +252,10 @@ class ThreadFlightRecorder(FlightRecorder):
     def _write_item(self, item: tuple, count: bool = True) -> None:
         kind, key, payload, log_time_ns, publish_time_ns = item
         try:
-            if kind == _KIND_RAW:
+            if kind == KIND_RAW:
                 channel_id = self._channel(key, RAW_ENCODING, None)
                 data = payload
-            elif kind == _KIND_JSON:
+            elif kind == KIND_JSON:
                 channel_id = self._channel(key, "json", payload)
                 data = encode_json(payload)
             else:
@@ -525,7 +325,7 @@ class ThreadFlightRecorder(FlightRecorder):
         # (whatever epoch the caller uses); before any message, the recorder's own clock.
         now = self._last_log_time_ns if self._last_log_time_ns is not None else self._clock()
         # Status is written directly (not queued) so it is present even when the queue is full.
-        self._write_item((_KIND_JSON, STATUS_TOPIC, self._status_payload(final), now, now), count=False)
+        self._write_item((KIND_JSON, STATUS_TOPIC, self._status_payload(final), now, now), count=False)
 
     def _flush(self) -> None:
         try:

@@ -178,7 +178,7 @@ def open_session(
         recorder = None
         log_path = None
         if cfg.recorder.enabled:
-            from vtol_companion.recorder import FlightRecorder
+            from vtol_companion.recorder import open_recorder
 
             log_path = log_path_for(cfg)
             try:
@@ -190,7 +190,7 @@ def open_session(
             metadata = run_metadata(cfg, airframe)
             if signing_key is not None:  # the fingerprint only: the key never goes into a log
                 metadata[METADATA_NAME]["signing_key_fingerprint_sha256"] = signing_key.fingerprint
-            recorder = FlightRecorder(
+            recorder = open_recorder(
                 log_path,
                 metadata=metadata,
                 attachments={CONFIG_ATTACHMENT: cfg.to_toml().encode(), AIRFRAME_ATTACHMENT: _airframe_bytes(airframe)},
