@@ -11,7 +11,7 @@ import pytest
 from proc_helpers import gone
 
 from vtol_companion.errors import ConfigError
-from vtol_companion.px4_sitl import find_build, onboard_port
+from vtol_companion.px4_sitl import find_build
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2
@@ -36,14 +36,13 @@ def test_find_build_names_what_is_missing(tmp_path):
 
 
 def _heartbeat_sysid(port: int, timeout_s: float) -> int | None:
-    """Send our HEARTBEAT to PX4's onboard port; the sysid of the first autopilot HEARTBEAT that comes back."""
+    """Listen where PX4's onboard link sends; the sysid of the first autopilot HEARTBEAT that arrives."""
     mav = mavlink2.MAVLink(None, 250, 191)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", port))
         s.settimeout(0.2)
         t_end = time.monotonic() + timeout_s
         while time.monotonic() < t_end:
-            hb = mav.heartbeat_encode(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 4)
-            s.sendto(hb.pack(mav), ("127.0.0.1", port))
             try:
                 data = s.recv(65536)
             except TimeoutError:
@@ -60,7 +59,7 @@ def test_px4_instance_answers_on_its_own_port_and_is_reaped(px4_sitl):
     with px4_sitl() as px4:
         pid = px4.pid
         assert 10 <= px4.instance <= 99
-        assert px4.connect_url == f"udpout:127.0.0.1:{onboard_port(px4.instance)}"
-        assert _heartbeat_sysid(onboard_port(px4.instance), 10.0) == px4.instance + 1
+        assert px4.connect_url == f"udpin:127.0.0.1:{px4.companion_port}"
+        assert _heartbeat_sysid(px4.companion_port, 10.0) == px4.instance + 1
         assert "PWM_MAIN_FUNC1" in px4.command("param", "show", "PWM_MAIN_FUNC1")
     assert gone(pid)

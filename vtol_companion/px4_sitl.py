@@ -5,9 +5,11 @@ A build folder is PX4's ``build/px4_sitl_default`` (or an extracted copy of one)
 PX4 instance ``-i N`` in a fresh working directory (so it starts from default parameters), on ports derived
 from N, and :meth:`Px4Sitl.stop` ends it by its pid (SIGTERM, then SIGKILL).
 
-Instances 10-99 are used: below 10 PX4 is what users and ground stations run by hand, and from 10 on PX4
-sends its onboard link to one shared remote port, so the companion connects with ``udpout`` to the
-instance's own listening port (PX4 answers to the sender's address).
+Instances 10-99 are used (below 10 is what users run by hand). PX4's onboard link sends to a fixed remote
+port (14540 + N, one shared 14549 from N = 10) and keeps the first partner that writes to it for good, so a
+second client from another port would hear nothing; each instance here therefore gets a free port of its own
+as the onboard link's remote (a copy of PX4's ``px4-rc.mavlink`` found first on PATH sets it), and every
+companion, ``px4-setup`` and ``run`` alike, listens there: ``udpin:127.0.0.1:PORT``.
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ class Px4Sitl:
     instance: int
     workdir: Path
     proc: subprocess.Popen
+    companion_port: int  # where the instance's onboard link sends (the companion listens here)
 
     @property
     def pid(self) -> int:
@@ -83,7 +86,7 @@ class Px4Sitl:
     @property
     def connect_url(self) -> str:
         """What a companion passes to ``--connect`` to reach this instance's onboard link."""
-        return f"udpout:127.0.0.1:{onboard_port(self.instance)}"
+        return f"udpin:127.0.0.1:{self.companion_port}"
 
     @property
     def log_path(self) -> Path:
@@ -123,8 +126,29 @@ class Px4Sitl:
         return self.proc.returncode
 
 
-def _launch(build: Path, instance: int, workdir: Path, model: str) -> subprocess.Popen:
-    env = dict(os.environ, PX4_SIM_MODEL=model, PX4_SIMULATOR="sihsim")
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _mavlink_rc(build: Path, folder: Path, companion_port: int) -> None:
+    """``folder/px4-rc.mavlink``: PX4's own, with the onboard link's remote port set to ``companion_port``."""
+    text = (build / "etc" / "init.d-posix" / "px4-rc.mavlink").read_text()
+    lines = text.splitlines()
+    first = next((i for i, line in enumerate(lines) if line.lstrip().startswith("mavlink start")), None)
+    if first is None or "udp_offboard_port_remote" not in text:
+        raise ConfigError(f"PX4 SITL {build}: px4-rc.mavlink has no onboard link to redirect (no offboard port)")
+    lines.insert(first, f"udp_offboard_port_remote={companion_port}  # vtol_companion.px4_sitl: the companion's port")
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "px4-rc.mavlink").write_text("\n".join(lines) + "\n")
+
+
+def _launch(build: Path, instance: int, workdir: Path, model: str, companion_port: int) -> subprocess.Popen:
+    rc = workdir / "rc"
+    _mavlink_rc(build, rc, companion_port)
+    # rcS appends etc/init.d-posix to PATH, so this folder's px4-rc.mavlink is found first
+    env = dict(os.environ, PX4_SIM_MODEL=model, PX4_SIMULATOR="sihsim", PATH=f"{rc}:{os.environ.get('PATH', '')}")
     argv = [str(build / "bin" / "px4"), "-d", "-i", str(instance), "-w", str(workdir), str(build / "etc")]
     with open(workdir / "px4.log", "wb") as log:
         return subprocess.Popen(
@@ -158,7 +182,8 @@ def start_px4_sitl(
             continue
         wd = base / f"px4-i{n}"
         wd.mkdir(parents=True, exist_ok=True)
-        sitl = Px4Sitl(root, n, wd, _launch(root, n, wd, model))
+        port = _free_udp_port()
+        sitl = Px4Sitl(root, n, wd, _launch(root, n, wd, model, port), port)
         try:
             if _wait_ready(sitl, ready_timeout_s):
                 return sitl

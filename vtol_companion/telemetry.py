@@ -92,7 +92,21 @@ class MessageInterval:
     interval_us: int
 
 
-Telemetry = Attitude | LocalPosition | ActuatorOutputStatus | Heartbeat | CommandAck | Timesync | StatusText
+@dataclass(frozen=True)
+class ParamValue:
+    """PARAM_VALUE: one parameter as the vehicle reports it. ``value`` is an int for the integer types (decoded
+    from the bytes of the float field, as PX4 sends them) and a float for REAL32."""
+
+    name: str
+    value: int | float
+    param_type: int  # MAV_PARAM_TYPE_*
+    index: int
+    count: int
+
+
+Telemetry = (
+    Attitude | LocalPosition | ActuatorOutputStatus | Heartbeat | CommandAck | Timesync | StatusText | ParamValue
+)
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ from vtol_companion.mavlink.codec import (
     message_id,
 )
 from vtol_companion.mavlink.links import Link, UdpLink
+from vtol_companion.mavlink.params import ParamOutcome, ParamProtocol, get_param, set_param
 from vtol_companion.mavlink.profiles import MotorOutput, OutputFollowCheck
 from vtol_companion.telemetry import (
     AUTOPILOT_COMPID,
@@ -33,6 +34,7 @@ from vtol_companion.telemetry import (
     CommandAck,
     DecodedFrame,
     Heartbeat,
+    ParamValue,
     StatusText,
     Timesync,
 )
@@ -92,6 +94,8 @@ class AdapterConfig:
     peer_relock_ns: int = 3_000_000_000  # udpin: a peer silent this long may be replaced (vehicle restart)
     signing_key: Any = None  # vtol_companion.security.SigningKey: sign everything, accept only signed frames
     follow_timeout_ns: int = 1_000_000_000
+    param_timeout_ns: int = 500_000_000  # PARAM_VALUE wait per attempt (read or set)
+    param_retries: int = 5  # attempts per parameter operation
 
 
 class MavlinkAdapter:
@@ -136,6 +140,7 @@ class MavlinkAdapter:
         self._rate_window_count = 0
         self.attitude_rate_hz: float | None = None
         self.rate_rerequests = 0
+        self.params = ParamProtocol(config.param_timeout_ns, config.param_retries)
         # px4: recent commands vs ACTUATOR_OUTPUT_STATUS
         self.follow = (
             OutputFollowCheck(airframe.n_rotors, config.follow_tolerance, config.follow_timeout_ns)
@@ -249,6 +254,8 @@ class MavlinkAdapter:
                 self._timesync_sent.remove(tel.ts1)
         elif isinstance(tel, StatusText):
             self.status_texts.append(tel)
+        elif isinstance(tel, ParamValue):
+            self.params.observe(tel, now_ns)
         elif isinstance(tel, ActuatorOutputStatus) and self.follow is not None:
             self.follow.observe(tel, now_ns)
 
@@ -280,6 +287,38 @@ class MavlinkAdapter:
         assert self.encoder is not None, "send_command before the vehicle was identified"
         self.pending[command] = PendingCommand(command, tuple(float(p) for p in params), now_ns, now_ns)
         self._send_raw("COMMAND_LONG", self.encoder.command_long(self.target, command, params))
+
+    # ---- parameters (mavlink/params.py) ----------------------------------------------------------
+    def _send_param(self, name: str, value: float | None, param_type: int) -> None:
+        assert self.encoder is not None, "parameter access before the vehicle was identified"
+        if value is None:
+            self._send_raw("PARAM_REQUEST_READ", self.encoder.param_request_read(self.target, name))
+        else:
+            self._send_raw("PARAM_SET", self.encoder.param_set(self.target, name, value, param_type))
+
+    def request_param(self, name: str, now_ns: int) -> None:
+        """Non-blocking PARAM_REQUEST_READ; the answer arrives in ``take_param_outcomes`` and ``params.values``."""
+        self.params.start(name, None, 0, now_ns)
+        self._send_param(name, None, 0)
+
+    def send_param_set(self, name: str, value: float, param_type: int, now_ns: int) -> None:
+        """Non-blocking PARAM_SET (byte-encoded for integer types), verified by its PARAM_VALUE echo and
+        retried (``param_retries``); the outcome arrives in ``take_param_outcomes``."""
+        assert self.encoder is not None, "parameter access before the vehicle was identified"
+        buf = self.encoder.param_set(self.target, name, value, param_type)  # LinkError before any state change
+        self.params.start(name, float(value), param_type, now_ns)
+        self._send_raw("PARAM_SET", buf)
+
+    def take_param_outcomes(self) -> list[ParamOutcome]:
+        return self.params.take_outcomes()
+
+    def get_param(self, name: str, **kwargs: Any) -> ParamValue:
+        """Blocking read for set-up tools (never inside the control loop): see mavlink/params.py."""
+        return get_param(self, name, **kwargs)
+
+    def set_param(self, name: str, value: float, param_type: int | str, **kwargs: Any) -> ParamOutcome:
+        """Blocking verified set for set-up tools (never inside the control loop): see mavlink/params.py."""
+        return set_param(self, name, value, param_type, **kwargs)
 
     def take_outcomes(self) -> list[CommandOutcome]:
         out = list(self.outcomes)
@@ -332,6 +371,7 @@ class MavlinkAdapter:
             pend.attempts += 1
             pend.last_sent_ns = now_ns
             self._send_raw("COMMAND_LONG", self.encoder.command_long(self.target, cmd, pend.params, pend.attempts - 1))
+        self.params.service(now_ns, lambda p: self._send_param(p.name, p.value, p.param_type))
         self._check_rate(now_ns)
 
     def _check_rate(self, now_ns: int) -> None:
@@ -386,6 +426,7 @@ class MavlinkAdapter:
             "tx_bytes": self.tx_bytes,
             "tx_failed": self.tx_failed,
             "pending_commands": [mav_cmd_name(c) for c in self.pending],
+            "pending_params": sorted(self.params.pending),
         }
 
     def close(self) -> None:

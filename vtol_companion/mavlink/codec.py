@@ -31,6 +31,7 @@ from vtol_companion.telemetry import (
     CommandAck,
     DecodedFrame,
     MessageInterval,
+    ParamValue,
     StatusText,
     Timesync,
     actuator_output_status_telemetry,
@@ -54,6 +55,58 @@ MAV_CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
 MAV_CMD_DO_SET_ACTUATOR = mavlink2.MAV_CMD_DO_SET_ACTUATOR
 MAV_RESULT_ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 MAV_RESULT_IN_PROGRESS = mavlink2.MAV_RESULT_IN_PROGRESS
+
+# Parameter types (MAV_PARAM_TYPE_*) by name, and how each one's value sits in PARAM_SET/PARAM_VALUE's float
+# field: REAL32 as the float, every integer type as its own bytes (byte-wise encoding, what PX4 and
+# QGroundControl do; a float conversion of 301 would be read back as 1134985216).
+PARAM_TYPES = {
+    "UINT8": mavlink2.MAV_PARAM_TYPE_UINT8,
+    "INT8": mavlink2.MAV_PARAM_TYPE_INT8,
+    "UINT16": mavlink2.MAV_PARAM_TYPE_UINT16,
+    "INT16": mavlink2.MAV_PARAM_TYPE_INT16,
+    "UINT32": mavlink2.MAV_PARAM_TYPE_UINT32,
+    "INT32": mavlink2.MAV_PARAM_TYPE_INT32,
+    "REAL32": mavlink2.MAV_PARAM_TYPE_REAL32,
+}
+PARAM_TYPE_NAMES = {v: k for k, v in PARAM_TYPES.items()}
+_PARAM_INT_FORMATS = {
+    mavlink2.MAV_PARAM_TYPE_UINT8: ("<B3x", 0, 0xFF),
+    mavlink2.MAV_PARAM_TYPE_INT8: ("<b3x", -0x80, 0x7F),
+    mavlink2.MAV_PARAM_TYPE_UINT16: ("<H2x", 0, 0xFFFF),
+    mavlink2.MAV_PARAM_TYPE_INT16: ("<h2x", -0x8000, 0x7FFF),
+    mavlink2.MAV_PARAM_TYPE_UINT32: ("<I", 0, 0xFFFFFFFF),
+    mavlink2.MAV_PARAM_TYPE_INT32: ("<i", -0x80000000, 0x7FFFFFFF),
+}
+
+
+def param_value_bytes(value: float, param_type: int) -> bytes:
+    """The 4 bytes of the float field that carry ``value`` of ``param_type``; LinkError when it does not fit."""
+    if param_type == mavlink2.MAV_PARAM_TYPE_REAL32:
+        if not math.isfinite(value):
+            raise LinkError(f"parameter value {value!r}: must be finite")
+        return struct.pack("<f", float(value))
+    if param_type not in _PARAM_INT_FORMATS:
+        raise LinkError(f"parameter type {param_type}: not supported (use {', '.join(PARAM_TYPES)})")
+    fmt, lo, hi = _PARAM_INT_FORMATS[param_type]
+    if isinstance(value, float) and not value.is_integer():
+        raise LinkError(f"parameter value {value!r}: {PARAM_TYPE_NAMES[param_type]} needs an integer")
+    iv = int(value)
+    if not lo <= iv <= hi:
+        raise LinkError(f"parameter value {iv}: out of range for {PARAM_TYPE_NAMES[param_type]} ({lo}..{hi})")
+    return struct.pack(fmt, iv)
+
+
+def param_value_from_bytes(raw4: bytes, param_type: int) -> int | float:
+    """The value a PARAM_VALUE's float field carries (its 4 bytes, little-endian), per ``param_type``."""
+    raw4 = raw4[:4].ljust(4, b"\x00")
+    if param_type in _PARAM_INT_FORMATS:
+        return struct.unpack(_PARAM_INT_FORMATS[param_type][0], raw4)[0]
+    return struct.unpack("<f", raw4)[0]
+
+
+def _param_name(raw: Any) -> str:
+    text = raw if isinstance(raw, str) else bytes(raw).decode("ascii", "replace")
+    return text.split("\x00", 1)[0]
 
 
 def message_id(name: str) -> int:
@@ -107,6 +160,12 @@ def _to_telemetry(msg: Any) -> tuple[Any, str]:
         return StatusText(int(msg.severity), text.rstrip("\x00")), ""
     if name == "MESSAGE_INTERVAL":
         return MessageInterval(int(msg.message_id), int(msg.interval_us)), ""
+    if name == "PARAM_VALUE":
+        buf = bytes(msg.get_msgbuf())  # the value's own bytes: MAVLink 2 payload from byte 10, trailing zeros cut
+        raw4 = buf[10 : 10 + min(4, buf[1])] if buf[:1] == b"\xfd" else buf[6:10]
+        value = param_value_from_bytes(raw4, int(msg.param_type))
+        param = ParamValue(_param_name(msg.param_id), value, int(msg.param_type), msg.param_index, msg.param_count)
+        return param, ""
     return None, ""
 
 
@@ -421,6 +480,15 @@ _U16 = struct.Struct("<H")
 _COMMAND_LONG = mavlink2.MAVLink_command_long_message.unpacker  # param1..7, command, target sys/comp, confirmation
 _HIL_ACTUATOR_CONTROLS = mavlink2.MAVLink_hil_actuator_controls_message.unpacker  # time_usec, flags, controls, mode
 _SET_ACTUATOR_CONTROL_TARGET = mavlink2.MAVLink_set_actuator_control_target_message.unpacker  # t, controls, grp, tgt
+_PARAM_SET_TAIL = struct.Struct("<BB16sB")  # PARAM_SET after its 4-byte value: target sys/comp, param_id, type
+PARAM_ID_LEN = 16
+
+
+def _param_id(name: str) -> bytes:
+    raw = name.encode("ascii")
+    if not raw or len(raw) > PARAM_ID_LEN:
+        raise LinkError(f"parameter name {name!r}: must be 1-{PARAM_ID_LEN} ASCII characters")
+    return raw
 
 
 class FrameEncoder:
@@ -451,6 +519,7 @@ class FrameEncoder:
                 mavlink2.MAVLink_hil_actuator_controls_message,
                 mavlink2.MAVLink_command_long_message,
                 mavlink2.MAVLink_set_actuator_control_target_message,
+                mavlink2.MAVLink_param_set_message,
             )
         }
 
@@ -487,6 +556,22 @@ class FrameEncoder:
 
     def timesync(self, tc1: int, ts1: int) -> bytes:
         return self._pack(self._mav.timesync_encode(tc1, ts1))
+
+    def param_request_read(self, target: tuple[int, int], name: str) -> bytes:
+        return self._pack(self._mav.param_request_read_encode(target[0], target[1], _param_id(name), -1))
+
+    def param_set(self, target: tuple[int, int], name: str, value: float, param_type: int) -> bytes:
+        """PARAM_SET with the value byte-encoded for its type (:func:`param_value_bytes`)."""
+        raw4 = param_value_bytes(value, param_type)
+        if self.fast_path:  # the payload's bytes exactly, the value field included
+            payload = _PARAM_SET_TAIL.pack(target[0], target[1], _param_id(name), param_type)
+            return self._pack_fast(mavlink2.MAVLINK_MSG_ID_PARAM_SET, raw4 + payload)
+        # pymavlink packs the field from a Python float: exact for every value but the integer patterns that
+        # are signalling NaNs as floats (which a float conversion quiets); those cannot go over this path.
+        as_float = struct.unpack("<f", raw4)[0]
+        if struct.pack("<f", as_float) != raw4:
+            raise LinkError(f"parameter {name} = {value!r}: not exactly representable on a signed link")
+        return self._pack(self._mav.param_set_encode(target[0], target[1], _param_id(name), as_float, param_type))
 
     def hil_actuator_controls(self, motor_cmd_norm: np.ndarray, time_usec: int, armed: bool) -> bytes:
         controls = [0.0] * 16
