@@ -1,0 +1,141 @@
+"""What identification reads from a flight log: commands per tick, rate and attitude samples, vertical motion.
+
+* **commands**: ``/ctrl/command`` ``motor_cmd_norm`` (c in [0, 1], rotor-speed set point over omega_max) at
+  the tick instant (``publish_time``), held until the next tick (what the vehicle was told);
+* **rates and attitude**: the vehicle's decoded ``ATTITUDE`` frames, each at the instant the loop drained it
+  (``log_time``: the controller's own view of the vehicle, so the delay identified is the one it lives
+  with). Frames drained together are spread back by their ``time_boot_ms`` differences, newest at the drain;
+* **vertical motion**: ``LOCAL_POSITION_NED`` ``vz`` (and ``z``) the same way.
+
+Only the span in which the controller flew (modes ``mpc``/``lqr``) is used. Times are seconds from the first
+controlled tick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vtol_companion.airframe import Airframe
+from vtol_companion.errors import LogError
+from vtol_companion.recorder import METADATA_NAME, TOPIC_COMMAND, LogReader
+
+FLYING_MODES = ("mpc", "lqr")
+
+
+@dataclass(frozen=True)
+class FlightData:
+    """Arrays for identification. ``cmd_*`` on the tick grid, ``att_*`` per ATTITUDE, ``pos_*`` per position."""
+
+    source: str
+    airframe: Airframe  # the starting file (what the flight used, unless given otherwise)
+    rate_hz: float
+    cmd_t_s: np.ndarray  # (K,)
+    cmd_norm: np.ndarray  # (K, N)
+    att_t_s: np.ndarray  # (J,)
+    rates_radps: np.ndarray  # (J, 3) p, q, r body FRD
+    angles_rad: np.ndarray  # (J, 3) roll, pitch, yaw
+    pos_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (M,)
+    vz_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (M,) NED, down positive
+
+    @property
+    def duration_s(self) -> float:
+        if self.att_t_s.size < 2:
+            return 0.0
+        return float(self.att_t_s[-1] - self.att_t_s[0])
+
+
+def _spread_drains(drain_ns: np.ndarray, boot_ms: np.ndarray) -> np.ndarray:
+    """Sample instants: the newest frame of a drain at the drain, older ones earlier by their boot-time gap."""
+    t = drain_ns.astype(np.float64)
+    out = t.copy()
+    i = 0
+    n = len(t)
+    while i < n:
+        j = i
+        while j + 1 < n and drain_ns[j + 1] == drain_ns[i]:
+            j += 1
+        if j > i:
+            newest = boot_ms[j]
+            out[i:j + 1] = t[i:j + 1] - (newest - boot_ms[i:j + 1]) * 1e6
+        i = j + 1
+    return out
+
+
+def _vehicle_topic(log: LogReader, msg: str) -> str | None:
+    """The ``/mavlink/<sys>/1/<msg>`` topic with the most messages (the autopilot's stream)."""
+    topics = {name: info["count"] for name, info in log.summary()["topics"].items()
+              if name.startswith("/mavlink/") and name.endswith(f"/1/{msg}")}
+    return max(topics, key=topics.get) if topics else None
+
+
+def _messages(log: LogReader, topic: str, fields: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    times, rows = [], []
+    for _, log_ns, _, payload in log.messages(topic):
+        msg = payload.get("message", payload) if isinstance(payload, dict) else None
+        if not isinstance(msg, dict):
+            continue
+        vals = [msg.get(f) for f in fields]
+        if all(isinstance(v, int | float) and not isinstance(v, bool) for v in vals):
+            times.append(log_ns)
+            rows.append(vals)
+    return np.asarray(times, dtype=np.int64), np.asarray(rows, dtype=float).reshape(-1, len(fields))
+
+
+def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> FlightData:
+    """Extract :class:`FlightData` from a log; LogError when the log lacks what identification needs."""
+    from vtol_companion.logtools.flight import airframe_from_log
+
+    if airframe is None:
+        airframe, note = airframe_from_log(log)
+        if airframe is None:
+            raise LogError(f"{log.path}: {note}; give the starting airframe with --airframe")
+    meta = log.metadata.get(METADATA_NAME, {})
+    cmd_ns, cmds, modes = [], [], []
+    for _, _, pub_ns, payload in log.messages(TOPIC_COMMAND):
+        c = payload.get("motor_cmd_norm") if isinstance(payload, dict) else None
+        if isinstance(c, list) and len(c) == airframe.n_rotors and all(isinstance(x, int | float) for x in c):
+            cmd_ns.append(pub_ns)
+            cmds.append(c)
+            modes.append(payload.get("mode", ""))
+    if not cmd_ns:
+        raise LogError(f"{log.path}: no {TOPIC_COMMAND} messages with {airframe.n_rotors} motor commands; "
+                       "identification needs a log recorded by vtol-companion run")
+    cmd_ns_a = np.asarray(cmd_ns, dtype=np.int64)
+    flying = np.isin(np.asarray(modes), FLYING_MODES)
+    if not flying.any():
+        raise LogError(f"{log.path}: the controller never flew (no {'/'.join(FLYING_MODES)} ticks)")
+    t0_ns = int(cmd_ns_a[flying][0])
+    t1_ns = int(cmd_ns_a[flying][-1])
+    rate_hz = float(meta.get("rate_hz") or 0.0)
+    if not rate_hz > 0:
+        rate_hz = 1e9 / float(np.median(np.diff(cmd_ns_a))) if len(cmd_ns_a) > 1 else 250.0
+
+    att_topic = _vehicle_topic(log, "ATTITUDE")
+    if att_topic is None:
+        raise LogError(f"{log.path}: no ATTITUDE frames from the autopilot in the log")
+    fields = ("time_boot_ms", "rollspeed", "pitchspeed", "yawspeed", "roll", "pitch", "yaw")
+    att_ns, att = _messages(log, att_topic, fields)
+    att_t = _spread_drains(att_ns, att[:, 0])
+    keep = (att_t >= t0_ns) & (att_t <= t1_ns)
+    pos_topic = _vehicle_topic(log, "LOCAL_POSITION_NED")
+    pos_t = np.zeros(0)
+    vz = np.zeros(0)
+    if pos_topic is not None:
+        pos_ns, pos = _messages(log, pos_topic, ("time_boot_ms", "vz"))
+        pt = _spread_drains(pos_ns, pos[:, 0])
+        pk = (pt >= t0_ns) & (pt <= t1_ns)
+        pos_t, vz = (pt[pk] - t0_ns) / 1e9, pos[pk, 1]
+    return FlightData(
+        source=str(log.path),
+        airframe=airframe,
+        rate_hz=rate_hz,
+        cmd_t_s=(cmd_ns_a - t0_ns) / 1e9,
+        cmd_norm=np.asarray(cmds, dtype=float),
+        att_t_s=(att_t[keep] - t0_ns) / 1e9,
+        rates_radps=att[keep][:, 1:4],
+        angles_rad=att[keep][:, 4:7],
+        pos_t_s=pos_t,
+        vz_mps=vz,
+    )
