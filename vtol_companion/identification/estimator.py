@@ -181,7 +181,7 @@ class _Problem:
                     best = (g, float(tau), float(d))
         _, tau, d = best
         for _ in range(2):  # alternate: tau at this delay, then the delay at this tau
-            res = minimize_scalar(lambda lt: self.criterion(math.exp(lt), d),
+            res = minimize_scalar(lambda lt, d=d: self.criterion(math.exp(lt), d),
                                   bounds=(math.log(tau) - 0.3, math.log(tau) + 0.3), method="bounded",
                                   options={"xatol": 1e-4})
             tau = math.exp(float(res.x))

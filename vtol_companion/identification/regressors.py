@@ -156,7 +156,7 @@ def vertical_design(sig: dict[str, np.ndarray], grid_t: np.ndarray, data: Flight
         z = np.zeros(0)
         return z, z, z, z, z
     cc = np.interp(grid_t, data.att_t_s, np.cos(data.angles_rad[:, 0]) * np.cos(data.angles_rad[:, 1]))
-    k = int(round(delay_s / FINE_STEP_S))
+    k = round(delay_s / FINE_STEP_S)
     f = sig["F"]
     fd = np.concatenate([np.full(max(k, 0), f[0]), f[: len(f) - max(k, 0)]]) if k >= 0 else \
         np.concatenate([f[-k:], np.full(-k, f[-1])])
