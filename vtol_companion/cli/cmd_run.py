@@ -18,6 +18,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--output", choices=("hil", "px4", "px4-legacy"), help="motor-command profile")
     p.add_argument("--reference", metavar="SPEC", help='e.g. "roll_rate=0.5@1.0,roll_rate=0@1.5"')
     p.add_argument("--duration", type=float, metavar="S", help="seconds of control (0: until a signal)")
+    p.add_argument("--excite", nargs="?", const="all", metavar="AXES",
+                   help="identification flight: multisine rate excitation on AXES (default all; e.g. roll,pitch) "
+                   "designed from the airframe file, level attitude and altitude held (then: vtol-log identify)")
+    p.add_argument("--excite-seed", type=int, metavar="N", help="seed of the excitation's phases (default 0)")
     p.add_argument("--record", metavar="FILE.mcap", help="log file (default: recorder.directory/flight-*.mcap)")
     p.add_argument("--no-record", action="store_true", help="do not record")
     p.add_argument("--airframe", metavar="F", help="airframe name or TOML file")
@@ -46,6 +50,8 @@ def config_from_args(args: argparse.Namespace):
         link__output=args.output,
         run__reference=args.reference,
         run__duration_s=args.duration,
+        run__excite=args.excite,
+        run__excite_seed=args.excite_seed,
         recorder__path=args.record,
         recorder__enabled=False if args.no_record else None,
         run__airframe=args.airframe,

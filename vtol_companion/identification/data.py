@@ -13,13 +13,15 @@ controlled tick.
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from vtol_companion.airframe import Airframe
 from vtol_companion.errors import LogError
-from vtol_companion.recorder import METADATA_NAME, TOPIC_COMMAND, LogReader
+from vtol_companion.recorder import AIRFRAME_ATTACHMENT, METADATA_NAME, TOPIC_COMMAND, LogReader
 
 FLYING_MODES = ("mpc", "lqr")
 
@@ -38,6 +40,7 @@ class FlightData:
     angles_rad: np.ndarray  # (J, 3) roll, pitch, yaw
     pos_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (M,)
     vz_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (M,) NED, down positive
+    airframe_toml: str = ""  # the starting file's text, when known (the writer copies its sources)
 
     @property
     def duration_s(self) -> float:
@@ -83,10 +86,29 @@ def _messages(log: LogReader, topic: str, fields: tuple[str, ...]) -> tuple[np.n
     return np.asarray(times, dtype=np.int64), np.asarray(rows, dtype=float).reshape(-1, len(fields))
 
 
+def _airframe_text(log: LogReader, airframe: Airframe | None) -> str:
+    """The TOML text of the starting file: the given file's, else the log's attachment (if it is TOML)."""
+    if airframe is not None:
+        try:
+            return Path(airframe.path).read_text(encoding="utf-8") if airframe.path else ""
+        except OSError:
+            return ""
+    data = log.attachments.get(AIRFRAME_ATTACHMENT, b"")
+    try:
+        text = data.decode("utf-8")
+        tomllib.loads(text)
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return ""
+    return text
+
+
 def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> FlightData:
-    """Extract :class:`FlightData` from a log; LogError when the log lacks what identification needs."""
+    """Extract :class:`FlightData` from a log; LogError when the log lacks what identification needs.
+
+    ``airframe``: the starting file; default the one the flight used (the log's attachment)."""
     from vtol_companion.logtools.flight import airframe_from_log
 
+    text = _airframe_text(log, airframe)
     if airframe is None:
         airframe, note = airframe_from_log(log)
         if airframe is None:
@@ -138,4 +160,5 @@ def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> Flight
         angles_rad=att[keep][:, 4:7],
         pos_t_s=pos_t,
         vz_mps=vz,
+        airframe_toml=text,
     )

@@ -1,4 +1,4 @@
-"""`vtol-log`: summary, metrics, plot, replay and export of vtol-companion MCAP flight logs.
+"""`vtol-log`: summary, metrics, plot, replay, export and identify of vtol-companion MCAP flight logs.
 
 Every command reads finished and truncated logs alike (truncated ones by streaming, and says so on stderr);
 a corrupt or non-MCAP file gives one line ``vtol-log CMD: error: ...`` and exit code 2.
@@ -89,6 +89,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_identify(args: argparse.Namespace) -> int:
+    from vtol_companion.identification.report import format_report, run_identify
+    from vtol_companion.logtools.flight import beside_log
+
+    out = None if args.no_write else Path(args.out) if args.out else beside_log(Path(args.file), "-identified.toml")
+    result, start, written = run_identify(_open(args.file), airframe=args.airframe, out=out, window_s=args.window)
+    if args.json:
+        _print_json(result.to_dict() | {"written": str(written) if written else None})
+    else:
+        print(format_report(result, start, written))
+    return 0
+
+
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argparse.Namespace], int]]]:
     parser = argparse.ArgumentParser(prog=PROG, description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
@@ -122,8 +135,18 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpars
     p.add_argument("--format", choices=("csv",), default="csv", help="output format (csv)")
     p.add_argument("-o", "--output", metavar="DIR", help="output directory (default: <log>_csv next to the log)")
 
+    p = sub.add_parser("identify", help="identify the airframe (inertia, thrust and torque scales, rotor lag, "
+                       "loop delay) from an excitation flight and write it as an airframe file")
+    p.add_argument("file")
+    p.add_argument("--out", metavar="AIRFRAME.toml", help="identified airframe file (default: <log>-identified.toml)")
+    p.add_argument("--no-write", action="store_true", help="report only, write no file")
+    p.add_argument("--airframe", metavar="F", help="starting airframe (default: the one the flight used)")
+    p.add_argument("--window", type=float, default=0.02, metavar="S",
+                   help="telemetry window of the windowed equations (default 0.02 s)")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+
     table = {"summary": cmd_summary, "metrics": cmd_metrics, "plot": cmd_plot, "replay": cmd_replay,
-             "export": cmd_export}
+             "export": cmd_export, "identify": cmd_identify}
     return parser, table
 
 

@@ -70,9 +70,16 @@ class RunSection:
     controller: str = "mpc"  # "mpc" (with LQR fallback) or "lqr" (LQR only)
     reference: str = ""  # reference spec, DESIGN.md §3 (empty: hover)
     duration_s: float = 0.0  # seconds of control; 0 = until SIGINT/SIGTERM
+    excite: str = ""  # identification excitation instead of the reference: "all" or axes "roll,pitch,yaw"
+    excite_seed: int = 0  # seed of the excitation's phases
 
     def __post_init__(self) -> None:
         _require(self.controller in CONTROLLERS, "run", "controller", self.controller, "must be mpc or lqr")
+        axes = [a.strip() for a in self.excite.split(",") if a.strip()]
+        _require(all(a in ("all", "roll", "pitch", "yaw") for a in axes), "run", "excite", self.excite,
+                 "must be 'all' or a comma-separated subset of roll, pitch, yaw")
+        _require(not (axes and self.reference.strip()), "run", "excite", self.excite,
+                 "and run.reference exclude each other (the excitation is the reference)")
         _require(self.duration_s >= 0, "run", "duration_s", self.duration_s, "must be >= 0")
         _require(bool(self.airframe), "run", "airframe", self.airframe, "must not be empty")
 

@@ -43,13 +43,24 @@ def build_core(cfg: RunConfig, airframe: Airframe | None = None, controller: Any
         airframe,
         rate_hz,
         controller,
-        ReferenceSchedule.from_spec(cfg.run.reference),
+        _schedule(cfg, airframe),
         failsafe=cfg.failsafe,
         altitude_hold=cfg.altitude_hold,
         vehicle_sysid=cfg.link.sysid,
         controller_name=cfg.run.controller,
         phases=FlightPhases(cfg.takeoff),
     )
+
+
+def _schedule(cfg: RunConfig, airframe: Airframe) -> Any:
+    """The reference of a run: the spec, or the identification excitation designed from the airframe file."""
+    if not cfg.run.excite:
+        return ReferenceSchedule.from_spec(cfg.run.reference)
+    from vtol_companion.identification.excitation import ExcitationSchedule, design_excitation, parse_axes
+
+    design = design_excitation(airframe, cfg.loop.rate_hz, parse_axes(cfg.run.excite),
+                               duration_s=cfg.run.duration_s, seed=cfg.run.excite_seed)
+    return ExcitationSchedule(design)
 
 
 def log_path_for(cfg: RunConfig, now_s: float | None = None) -> Path:
