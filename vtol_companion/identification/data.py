@@ -1,11 +1,13 @@
 """What identification reads from a flight log: commands per tick, rate and attitude samples, vertical motion.
 
 * **commands**: ``/ctrl/command`` ``motor_cmd_norm`` (c in [0, 1], rotor-speed set point over omega_max) at
-  the tick instant (``publish_time``), held until the next tick (what the vehicle was told);
-* **rates and attitude**: the vehicle's decoded ``ATTITUDE`` frames, each at the instant the loop drained it
-  (``log_time``: the controller's own view of the vehicle, so the delay identified is the one it lives
-  with). Frames drained together are spread back by their ``time_boot_ms`` differences, newest at the drain;
-* **vertical motion**: ``LOCAL_POSITION_NED`` ``vz`` (and ``z``) the same way.
+  the instant the command left (its ``log_time``), held until the next one (what the vehicle was told); also
+  at the tick's deadline (``publish_time``), which is the time base of a vehicle in lockstep with the
+  commands (a lockstep simulator advances one period per command, whenever it comes);
+* **rates and attitude**: the vehicle's decoded ``ATTITUDE`` frames at their vehicle instant
+  (``time_boot_ms``) put on the host clock by :func:`vehicle_clock_offset`. The loop drains frames only at
+  its ticks, so the drain instant (``log_time``) would add up to a tick of jitter;
+* **vertical motion**: ``LOCAL_POSITION_NED`` ``vz`` on the same clock.
 
 Only the span in which the controller flew (modes ``mpc``/``lqr``) is used. Times are seconds from the first
 controlled tick.
@@ -41,6 +43,8 @@ class FlightData:
     pos_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (M,)
     vz_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (M,) NED, down positive
     airframe_toml: str = ""  # the starting file's text, when known (the writer copies its sources)
+    telemetry_age_s: float = 0.0  # mean age of an ATTITUDE sample when the loop drained it (beyond the fastest)
+    cmd_tick_t_s: np.ndarray | None = None  # (K,) the ticks' deadlines (a lockstep vehicle's time base)
 
     @property
     def duration_s(self) -> float:
@@ -49,21 +53,28 @@ class FlightData:
         return float(self.att_t_s[-1] - self.att_t_s[0])
 
 
-def _spread_drains(drain_ns: np.ndarray, boot_ms: np.ndarray) -> np.ndarray:
-    """Sample instants: the newest frame of a drain at the drain, older ones earlier by their boot-time gap."""
-    t = drain_ns.astype(np.float64)
-    out = t.copy()
-    i = 0
-    n = len(t)
-    while i < n:
-        j = i
-        while j + 1 < n and drain_ns[j + 1] == drain_ns[i]:
-            j += 1
-        if j > i:
-            newest = boot_ms[j]
-            out[i:j + 1] = t[i:j + 1] - (newest - boot_ms[i:j + 1]) * 1e6
-        i = j + 1
-    return out
+def vehicle_clock_offset(drain_ns: np.ndarray, boot_ms: np.ndarray, block_s: float = 1.0,
+                         quantile: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """(host time of each sample's vehicle instant, sample usable): ``boot + offset(boot)``.
+
+    The offset is, per block, a low quantile of ``drain - boot`` (the least-delayed samples: the smallest
+    telemetry transport delay), interpolated between blocks, so a clock that drifts or steps (a simulator
+    catching up after a stall) stays aligned. A sample drained more than a millisecond *before* that line, or
+    more than ``3 * block spread`` after it, was timed by a clock in the middle of a step: it is not used."""
+    boot_ns = boot_ms.astype(np.float64) * 1e6
+    lag = drain_ns.astype(np.float64) - boot_ns
+    block = np.floor((boot_ns - boot_ns[0]) / (block_s * 1e9)).astype(int)
+    centres, lows, spreads = [], [], []
+    for b in np.unique(block):
+        sel = lag[block == b]
+        centres.append(float(np.median(boot_ns[block == b])))
+        lows.append(float(np.percentile(sel, quantile)))
+        spreads.append(float(np.percentile(sel, 90) - np.percentile(sel, quantile)))
+    offset = np.interp(boot_ns, np.asarray(centres), np.asarray(lows))
+    extra = lag - offset
+    limit = 3.0 * max(float(np.median(spreads)), 1e6) + 2e6
+    ok = (extra >= -1e6) & (extra <= limit)
+    return boot_ns + offset, ok
 
 
 def _vehicle_topic(log: LogReader, msg: str) -> str | None:
@@ -114,11 +125,12 @@ def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> Flight
         if airframe is None:
             raise LogError(f"{log.path}: {note}; give the starting airframe with --airframe")
     meta = log.metadata.get(METADATA_NAME, {})
-    cmd_ns, cmds, modes = [], [], []
-    for _, _, pub_ns, payload in log.messages(TOPIC_COMMAND):
+    cmd_ns, tick_ns, cmds, modes = [], [], [], []
+    for _, sent_ns, pub_ns, payload in log.messages(TOPIC_COMMAND):
         c = payload.get("motor_cmd_norm") if isinstance(payload, dict) else None
         if isinstance(c, list) and len(c) == airframe.n_rotors and all(isinstance(x, int | float) for x in c):
-            cmd_ns.append(pub_ns)
+            cmd_ns.append(sent_ns)
+            tick_ns.append(pub_ns)
             cmds.append(c)
             modes.append(payload.get("mode", ""))
     if not cmd_ns:
@@ -139,21 +151,30 @@ def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> Flight
         raise LogError(f"{log.path}: no ATTITUDE frames from the autopilot in the log")
     fields = ("time_boot_ms", "rollspeed", "pitchspeed", "yawspeed", "roll", "pitch", "yaw")
     att_ns, att = _messages(log, att_topic, fields)
-    att_t = _spread_drains(att_ns, att[:, 0])
-    keep = (att_t >= t0_ns) & (att_t <= t1_ns)
+    if att_ns.size < 2:
+        raise LogError(f"{log.path}: {att_ns.size} ATTITUDE frames from the autopilot in the log")
+    order = np.argsort(att[:, 0], kind="stable")  # vehicle-time order (a drain can hold two)
+    att_ns, att = att_ns[order], att[order]
+    att_t, timed = vehicle_clock_offset(att_ns, att[:, 0])
+    keep = (att_t >= t0_ns) & (att_t <= t1_ns) & timed
+    age_s = float(np.mean(att_ns[keep] - att_t[keep])) / 1e9 if keep.any() else 0.0
     pos_topic = _vehicle_topic(log, "LOCAL_POSITION_NED")
     pos_t = np.zeros(0)
     vz = np.zeros(0)
     if pos_topic is not None:
         pos_ns, pos = _messages(log, pos_topic, ("time_boot_ms", "vz"))
-        pt = _spread_drains(pos_ns, pos[:, 0])
-        pk = (pt >= t0_ns) & (pt <= t1_ns)
-        pos_t, vz = (pt[pk] - t0_ns) / 1e9, pos[pk, 1]
+        if pos_ns.size:
+            pt = np.interp(pos[:, 0] * 1e6, att[:, 0] * 1e6, att_t)  # the ATTITUDE stream's clock offset
+            o = np.argsort(pt, kind="stable")
+            pt, pos = pt[o], pos[o]
+            pk = (pt >= t0_ns) & (pt <= t1_ns)
+            pos_t, vz = (pt[pk] - t0_ns) / 1e9, pos[pk, 1]
     return FlightData(
         source=str(log.path),
         airframe=airframe,
         rate_hz=rate_hz,
         cmd_t_s=(cmd_ns_a - t0_ns) / 1e9,
+        cmd_tick_t_s=(np.asarray(tick_ns, dtype=np.int64) - t0_ns) / 1e9,
         cmd_norm=np.asarray(cmds, dtype=float),
         att_t_s=(att_t[keep] - t0_ns) / 1e9,
         rates_radps=att[keep][:, 1:4],
@@ -161,4 +182,5 @@ def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> Flight
         pos_t_s=pos_t,
         vz_mps=vz,
         airframe_toml=text,
+        telemetry_age_s=age_s,
     )

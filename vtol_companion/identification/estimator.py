@@ -19,7 +19,7 @@ Pure numpy/scipy; no clock, no files.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import least_squares, minimize_scalar
@@ -290,10 +290,28 @@ def _robust_cov(phys: _Physical, theta: np.ndarray, jac: np.ndarray) -> np.ndarr
     return bread @ meat @ bread
 
 
+def _time_base(data: FlightData, window_s: float, delay_max_s: float) -> tuple[FlightData, str]:
+    """The command time base that explains the rates better: the send instants (a vehicle on its own clock)
+    or the tick deadlines (a simulator in lockstep with the commands). Compared at the starting file's tau
+    over the delay grid; the two are the same data when the loop kept its deadlines."""
+    if data.cmd_tick_t_s is None or np.allclose(data.cmd_tick_t_s, data.cmd_t_s, rtol=0, atol=1e-4):
+        return data, "send instants"
+    tau = data.airframe.rotor_time_constant_s
+    best = []
+    for cand in (data, replace(data, cmd_t_s=data.cmd_tick_t_s)):
+        prob = _Problem(cand, window_s, delay_max_s)
+        ds = np.arange(prob.delay_min_s, prob.delay_max_s + 1e-12, 1e-3)
+        best.append(min(prob.criterion(tau, float(d)) for d in ds))
+    if best[1] < best[0]:
+        return replace(data, cmd_t_s=data.cmd_tick_t_s), "tick deadlines (a vehicle in lockstep with the commands)"
+    return data, "send instants"
+
+
 def identify(data: FlightData, *, window_s: float = 0.02, delay_max_s: float = 0.05) -> IdentificationResult:
     """Identify the airframe of ``data`` (raises :class:`IdentificationError` when it cannot)."""
     check_excitation(data)
     af = data.airframe
+    data, base = _time_base(data, window_s, delay_max_s)
     prob = _Problem(data, window_s, delay_max_s)
     tau, d, d_sigma = prob.search()
     start, stds = _linear_start(prob, tau, d)
@@ -307,7 +325,9 @@ def identify(data: FlightData, *, window_s: float = 0.02, delay_max_s: float = 0
     sol = least_squares(phys.residuals, theta0, method="trf", x_scale="jac", max_nfev=200)
     theta = sol.x
     cov = _robust_cov(phys, theta, sol.jac)
-    return _result(data, prob, phys, theta, cov, d, d_sigma)
+    result = _result(data, prob, phys, theta, cov, d, d_sigma)
+    result.notes.insert(0, f"commands timed at their {base}")
+    return result
 
 
 def _result(data: FlightData, prob: _Problem, phys: _Physical, theta: np.ndarray, cov: np.ndarray,

@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
+from scipy.signal import lfilter, lfilter_zi
 
 from vtol_companion.identification.data import FlightData
 
@@ -92,7 +92,9 @@ class CommandSignals:
         t0 = min(float(data.cmd_t_s[0]), t_start_s)
         t1 = float(max(data.att_t_s[-1], data.pos_t_s[-1] if data.pos_t_s.size else -np.inf))
         self.t = t0 + FINE_STEP_S * np.arange(int(np.ceil((t1 - t0) / FINE_STEP_S)) + 2)
-        idx = np.clip(np.searchsorted(data.cmd_t_s, self.t, side="right") - 1, 0, len(data.cmd_t_s) - 1)
+        # a grid point at a command's instant (to rounding) already holds that command
+        idx = np.searchsorted(data.cmd_t_s, self.t + 1e-9, side="right") - 1
+        idx = np.clip(idx, 0, len(data.cmd_t_s) - 1)
         self.c = np.clip(data.cmd_norm[idx], 0.0, 1.0)
         self._cache: dict[float, dict[str, np.ndarray]] = {}
 
@@ -103,9 +105,12 @@ class CommandSignals:
         if hit is not None:
             return hit
         a = np.exp(-FINE_STEP_S / tau_s)
+        # exact ZOH: w[n] = a w[n-1] + (1 - a) c[n-1] (the command held over the step before n), from rest at c[0]
+        b_, a_ = [0.0, 1.0 - a], [1.0, -a]
+        zi = lfilter_zi(b_, a_)
         w = np.empty_like(self.c)
         for i in range(self.c.shape[1]):
-            w[:, i], _ = lfilter([1.0 - a], [1.0, -a], self.c[:, i], zi=[a * self.c[0, i]])
+            w[:, i], _ = lfilter(b_, a_, self.c[:, i], zi=zi * self.c[0, i])
         f = w * w
         out = {
             "L": _cumtrapz(self.t, f @ (-self.y)),
