@@ -23,7 +23,8 @@ import numpy as np
 
 from vtol_companion.airframe import Airframe
 from vtol_companion.errors import LogError
-from vtol_companion.recorder import AIRFRAME_ATTACHMENT, METADATA_NAME, TOPIC_COMMAND, LogReader
+from vtol_companion.recorder import AIRFRAME_ATTACHMENT, METADATA_NAME, LogReader
+from vtol_companion.topics import TOPIC_COMMAND
 
 FLYING_MODES = ("mpc", "lqr")
 

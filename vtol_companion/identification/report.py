@@ -8,7 +8,7 @@ from pathlib import Path
 from vtol_companion.airframe import Airframe, load_airframe
 from vtol_companion.identification.data import load_flight_data
 from vtol_companion.identification.estimator import IdentificationResult, identify
-from vtol_companion.identification.writer import identified_airframe_toml
+from vtol_companion.identification.writer import hub_damping, identified_airframe_toml
 
 
 def _T(a: Airframe) -> float:
@@ -33,10 +33,9 @@ _ROWS = (
     ("k_torque_over_k_thrust", "k_Q / k_T", lambda a: a.k_torque_Nm_per_radps2 / a.k_thrust_N_per_radps2),
     ("rotor_time_constant", "rotor time constant tau", lambda a: a.rotor_time_constant_s),
     ("rotor_inertia", "rotor inertia I_r", lambda a: a.rotor_inertia_kgm2),
-    ("damping_roll", "angular damping roll", lambda a: 0.0),
-    ("damping_pitch", "angular damping pitch", lambda a: 0.0),
-    ("damping_yaw", "angular damping yaw", lambda a: a.k_hub_N_per_radps_mps * a.hover_omega_radps
-     * sum(r.position_m_frd[0] ** 2 + r.position_m_frd[1] ** 2 for r in a.rotors)),
+    ("damping_roll", "angular damping roll", lambda a: hub_damping(a)[0]),
+    ("damping_pitch", "angular damping pitch", lambda a: hub_damping(a)[1]),
+    ("damping_yaw", "angular damping yaw", lambda a: hub_damping(a)[2]),
     ("linear_drag", "linear drag (vertical)", lambda a: a.linear_drag_N_per_mps),
     ("torque_offset_roll", "torque offset roll", lambda a: 0.0),
     ("torque_offset_pitch", "torque offset pitch", lambda a: 0.0),
@@ -57,8 +56,8 @@ def format_report(result: IdentificationResult, start: Airframe, out: Path | Non
                  f"{'':8s} {'':12s}  ms -> [controller] delay_ticks = {result.delay_ticks}")
     lines.append("fit residuals (windows of telemetry): " + "; ".join(
         f"{f.equation} rms {f.rms:.3g} {f.unit}, VAF {f.vaf_percent:.2f} % ({f.windows})" for f in result.fits))
-    lines.append("the yaw damping's start-file value is what its hub force k_hub gives at hover; the airframe "
-                 "format has no field for angular damping or torque offsets")
+    lines.append("the angular damping's start-file value is what its hub force (k_hub) gives at hover; the "
+                 "airframe format has no field for more damping or for torque offsets")
     lines.extend(result.notes)
     if out is not None:
         lines.append(f"wrote {out}")

@@ -23,8 +23,8 @@ def simulate_excitation(truth: Airframe, nominal: Airframe, *, duration_s: float
     """Fly ``nominal``'s controller on the ``truth`` plant with the excitation; the data identification reads."""
     from sitl_plant.dynamics import Plant, PlantConfig
     from vtol_companion.control.factory import build_controllers
-    from vtol_companion.mavlink_adapter import Attitude, LocalPosition
     from vtol_companion.runtime.core import ControlCore
+    from vtol_companion.telemetry import Attitude, LocalPosition
 
     if schedule is None:
         schedule = ExcitationSchedule(design_excitation(nominal, rate_hz, axes, duration_s=duration_s, seed=seed))

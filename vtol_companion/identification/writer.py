@@ -53,6 +53,18 @@ def _s(v: str) -> str:
     return json.dumps(v, ensure_ascii=False)  # a TOML basic string
 
 
+def _toml_scalar(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return _s(v)
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_scalar(x) for x in v) + "]"
+    raise IdentificationError(f"cannot copy {v!r} from the starting file's [output] table")
+
+
 def _render(d: dict[str, Any], header: list[str]) -> str:
     lines = [f"# {h}" if h else "#" for h in header]
     a = d["airframe"]
@@ -64,11 +76,25 @@ def _render(d: dict[str, Any], header: list[str]) -> str:
         vtext = "[" + ", ".join("[" + ", ".join(repr(float(x)) for x in row) + "]" for row in value) + "]" \
             if k == "inertia" else repr(float(value))
         lines += [f"[{k}]", f"value = {vtext}", f"unit = {_s(t['unit'])}", f"source = {_s(t['source'])}", ""]
+    if "output" in d:  # the command mapping, copied as it stands
+        lines.append("[output]")
+        for k, v in d["output"].items():
+            lines.append(f"{k} = {_toml_scalar(v)}")
+        lines.append("")
     for r in d["rotor"]:
         pos = ", ".join(repr(float(x)) for x in r["position"])
         lines += ["[[rotor]]", f"position = [{pos}]", f"unit = {_s(r['unit'])}", f"spin = {_s(r['spin'])}",
                   f"source = {_s(r['source'])}", ""]
     return "\n".join(lines)
+
+
+def hub_damping(af: Airframe) -> tuple[float, float, float]:
+    """The angular damping (N*m/(rad/s)) the hub-force model of ``af`` gives at hover, per axis."""
+    w = af.k_hub_N_per_radps_mps * af.hover_omega_radps
+    x2 = sum(r.position_m_frd[0] ** 2 for r in af.rotors)
+    y2 = sum(r.position_m_frd[1] ** 2 for r in af.rotors)
+    z2 = sum(r.position_m_frd[2] ** 2 for r in af.rotors)
+    return w * z2, w * z2, w * (x2 + y2)
 
 
 def identified_airframe_toml(result: IdentificationResult, start: Airframe, start_text: str = "",
@@ -83,8 +109,8 @@ def identified_airframe_toml(result: IdentificationResult, start: Airframe, star
         inertia[i][i] = qi.value
     d["inertia"]["value"] = inertia
     d["inertia"]["source"] = (
-        f"diagonal identified from {log_name} (±{ident[0].sigma:.3g}, ±{ident[1].sigma:.3g}, "
-        f"±{ident[2].sigma:.3g} kg*m^2; {', '.join(f'{100 * x.rel_sigma:.2f} %' for x in ident)})"
+        f"identified from {log_name} (±{ident[0].sigma:.3g}, ±{ident[1].sigma:.3g}, "
+        f"±{ident[2].sigma:.3g} kg*m^2; {', '.join(f'{100 * x.rel_sigma:.2f} %' for x in ident)}): the diagonal"
         + ("" if all(x.identified for x in ident) else
            "; I_zz weakly determined by this flight (its ratio to k_torque is not), held near the starting file's")
         + "; products of inertia copied from the starting file")
@@ -107,11 +133,13 @@ def identified_airframe_toml(result: IdentificationResult, start: Airframe, star
         f"Loop round-trip delay: {1e3 * result.delay_s:.2f} ms (±{1e3 * result.delay_sigma_s:.2f}) -> run config "
         f"[controller] delay_ticks = {result.delay_ticks} (not an airframe field).",
     ]
-    for axis in ("roll", "pitch", "yaw"):
+    text = _render(d, header) + "\n"
+    hub = hub_damping(parse_airframe(text, origin="identified"))
+    for axis, d_hub in zip(("roll", "pitch", "yaw"), hub, strict=True):
         qd = q[f"damping_{axis}"]
         if qd.identified:
-            header.append(f"Linear angular damping {axis}: {qd.value:.4g} ± {qd.sigma:.2g} N*m/(rad/s) "
-                          "(no airframe field; the plant and the model have none of their own)")
+            header.append(f"Linear angular damping {axis}: {qd.value:.4g} ± {qd.sigma:.2g} N*m/(rad/s) in all, of "
+                          f"which the file's hub force (k_hub) gives {d_hub:.3g} at hover; the rest has no field")
     text = _render(d, header) + "\n"
     try:
         af = parse_airframe(text, origin=f"identified from {log_name}")
