@@ -132,6 +132,31 @@ def test_udp_links_talk_over_loopback_with_kernel_timestamps():
         server.close()
 
 
+@pytest.mark.parametrize(
+    ("sent", "first_read"),
+    [
+        ([b"a", b"b", b"c"], 3),  # FIONREAD after each says another is queued: all in one read
+        ([b"", b"", b"x"], 3),  # after an empty datagram recvmsg itself looks again
+        ([b"a", b"", b"b"], 1),  # FIONREAD cannot tell a queued empty datagram from none: the next read has it
+    ],
+)
+def test_udp_read_available_gets_every_datagram_without_a_failing_recv(sent, first_read):
+    server = open_link("udpin:127.0.0.1:0")
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for d in sent:
+            tx.sendto(d, ("127.0.0.1", server.local_port))
+        assert select.select([server.fileno()], [], [], 2.0)[0]
+        time.sleep(0.05)  # loopback delivers at once; this only guards against a slow machine
+        got = [g[0] for g in server.read_available()]
+        assert len(got) == first_read
+        got += [g[0] for g in server.read_available()]
+        assert got == sent and server.read_available() == []
+    finally:
+        tx.close()
+        server.close()
+
+
 # ---- decoder ------------------------------------------------------------------------------------
 
 

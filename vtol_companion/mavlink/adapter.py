@@ -392,12 +392,14 @@ class MavlinkAdapter:
     def send_motor_command(self, motor_cmd_norm: np.ndarray, now_ns: int, armed: bool = True) -> bytes:
         """Exactly one frame per call, in the configured output profile."""
         assert self.encoder is not None, "motor command before the vehicle was identified"
-        c = np.clip(np.asarray(motor_cmd_norm, dtype=float), 0.0, 1.0)
+        # clipped to [0, 1] as Python floats (NaN stays NaN, as np.clip leaves it): np.clip on a 4-vector costs
+        # ~2 us per tick, this ~0.3 us, and the encoders pack floats anyway
+        c = [0.0 if v < 0.0 else 1.0 if v > 1.0 else v for v in np.asarray(motor_cmd_norm, dtype=float).tolist()]
         name, buf = self.output.encode(self.encoder, self.target, c, now_ns, armed)
         if self.follow is not None:
             # DO_SET_ACTUATOR is ACKed; those ACKs are not tracked per tick (250-500 Hz): the output-follow
             # check on ACTUATOR_OUTPUT_STATUS is what tells whether the outputs move.
-            self.follow.commanded(c, now_ns)
+            self.follow.commanded(np.array(c), now_ns)
         return self._send_raw(name, buf)
 
     def follow_status(self, now_ns: int) -> bool | None:

@@ -292,6 +292,34 @@ _HOT_RX: dict[int, _HotRx] = {
     )
 }
 _BAD_CRC = object()  # marker in the fast path's per-datagram output list
+_new = object.__new__
+_set_dict = object.__setattr__
+
+
+def _decoded_frame(
+    raw: bytes, msg_name: str, msg_id: int, sysid: int, compid: int, seq: int, fields: dict, telemetry: Any,
+    rejected: str,
+) -> DecodedFrame:  # fmt: skip
+    """A DecodedFrame built without the frozen dataclass's ``__init__`` (nine ``object.__setattr__`` calls,
+    ~1.4 us of a ~9 us hot decode): the same instance dict in one assignment. The fast path decodes every
+    frame of every tick; tests/test_adapter_fastpath.py compares its frames with pymavlink's for equality."""
+    frame = _new(DecodedFrame)
+    _set_dict(
+        frame,
+        "__dict__",
+        {
+            "raw": raw,
+            "msg_name": msg_name,
+            "msg_id": msg_id,
+            "sysid": sysid,
+            "compid": compid,
+            "seq": seq,
+            "fields": fields,
+            "telemetry": telemetry,
+            "rejected": rejected,
+        },
+    )
+    return frame
 
 
 class FrameDecoder:
@@ -353,6 +381,21 @@ class FrameDecoder:
     def feed(self, data: bytes) -> list[DecodedFrame]:
         if self.datagrams:
             self._reset()
+            n = len(data)
+            # The common datagram: one unsigned MAVLink 2 frame of a hot type, whole (a PX4 sends one frame per
+            # datagram; the SITL bundles a tick's frames). The same as the tiled walk below, minus the walk.
+            if self.fast_path and n >= 12 and data[0] == 0xFD and data[2] == 0 and n == 12 + data[1]:
+                spec = _HOT_RX.get(data[7] | data[8] << 8 | data[9] << 16)
+                if spec is not None:
+                    item = self._decode_hot(data, 0, n, spec)
+                    counters = self.counters
+                    if item is _BAD_CRC:
+                        counters["bad_data"] += 1
+                        return []
+                    counters["frames"] += 1
+                    if item.rejected:
+                        counters[item.rejected] += 1
+                    return [item]
             ends = _frame_ends(data)
             if ends is None:
                 # An autopilot's datagram is whole frames back to back; anything else is dropped whole and
@@ -421,13 +464,11 @@ class FrameDecoder:
         if _crc16(data[i + 1 : end - 2] + spec.crc_extra) != data[end - 2] | data[end - 1] << 8:
             mav.total_receive_errors += 1
             return _BAD_CRC
-        payload = data[i + 10 : end - 2]
-        short = spec.wire_len - len(payload)
-        if short > 0:  # MAVLink 2 drops trailing zero bytes of the payload: put them back
-            payload += bytes(short)
-        elif short < 0:  # longer than this dialect knows (newer extensions): pymavlink ignores the rest
-            payload = payload[: spec.wire_len]
-        wire = spec.unpacker.unpack(payload)
+        short = spec.wire_len - (end - 12 - i)
+        if short <= 0:  # whole (or longer than this dialect knows: newer extensions, which pymavlink ignores)
+            wire = spec.unpacker.unpack_from(data, i + 10)
+        else:  # MAVLink 2 drops trailing zero bytes of the payload: put them back
+            wire = spec.unpacker.unpack(data[i + 10 : end - 2] + bytes(short))
         vals: Any = wire
         if spec.layout is not None:
             vals = [wire[a] if k == 1 else list(wire[a : a + k]) for a, k in spec.layout]
@@ -437,11 +478,10 @@ class FrameDecoder:
         if spec.wire_floats is not None and not math.isfinite(sum(spec.wire_floats(wire))):
             fields = {k: _finite_json(v) for k, v in fields.items()}
         telemetry, rejected = spec.telemetry(*vals)
-        # positional: raw, msg_name, msg_id, sysid, compid, seq, fields, telemetry, rejected
-        return DecodedFrame(
-            bytes(data[i:end]), spec.msg_name, spec.msg_id, data[i + 5], data[i + 6], data[i + 4], fields, telemetry,
-            rejected,
-        )  # fmt: skip
+        raw = data if i == 0 and end == len(data) and type(data) is bytes else bytes(data[i:end])
+        return _decoded_frame(
+            raw, spec.msg_name, spec.msg_id, data[i + 5], data[i + 6], data[i + 4], fields, telemetry, rejected
+        )
 
     def _feed_pymavlink(self, data: bytes) -> list[DecodedFrame]:
         out: list[DecodedFrame] = []
@@ -573,7 +613,7 @@ class FrameEncoder:
             raise LinkError(f"parameter {name} = {value!r}: not exactly representable on a signed link")
         return self._pack(self._mav.param_set_encode(target[0], target[1], _param_id(name), as_float, param_type))
 
-    def hil_actuator_controls(self, motor_cmd_norm: np.ndarray, time_usec: int, armed: bool) -> bytes:
+    def hil_actuator_controls(self, motor_cmd_norm: Sequence[float], time_usec: int, armed: bool) -> bytes:
         controls = [0.0] * 16
         controls[: len(motor_cmd_norm)] = [float(v) for v in motor_cmd_norm]
         mode = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0

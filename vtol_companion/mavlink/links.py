@@ -8,6 +8,7 @@ receive timestamps. No MAVLink here: the links carry bytes, ``vtol_companion.mav
 from __future__ import annotations
 
 import errno
+import fcntl
 import os
 import re
 import socket
@@ -102,6 +103,7 @@ def parse_connection(url: str) -> ConnectionSpec:
 
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux value; not exported by Python's socket
 _TIMESPEC = struct.Struct("@qq")
+_FIONREAD = termios.FIONREAD  # UDP (Linux): the size of the next pending datagram, 0 when there is none
 
 
 class UdpLink:
@@ -113,6 +115,7 @@ class UdpLink:
         self.listen = spec.kind == "udpin"
         self.peer: tuple[str, int] | None = None
         self.dropped_no_peer = 0
+        self._pending = bytearray(4)  # FIONREAD's int, written in place (no allocation per tick)
         try:
             infos = socket.getaddrinfo(spec.host, spec.port, type=socket.SOCK_DGRAM)
         except socket.gaierror as exc:
@@ -148,10 +151,18 @@ class UdpLink:
         self.peer = (addr[0], addr[1])
 
     def read_available(self) -> list[tuple[bytes, int | None, Any]]:
+        """Every pending datagram: (bytes, kernel receive stamp in Unix ns or None, source address).
+
+        One ``recvmsg`` per datagram and no final failing one: after each datagram ``FIONREAD`` (one ioctl,
+        ~2 us) says whether another is queued, where a last ``recvmsg`` would raise BlockingIOError (~5 us: the
+        syscall plus the exception), every tick. FIONREAD reports 0 for a queued *empty* datagram too, so after
+        an empty one the loop asks ``recvmsg`` itself: empty datagrams cannot hide the ones behind them."""
         out: list[tuple[bytes, int | None, Any]] = []
+        sock = self.sock
+        pending = self._pending
         while True:
             try:
-                data, anc, _flags, addr = self.sock.recvmsg(65535, 64)
+                data, anc, _flags, addr = sock.recvmsg(65535, 64)
             except (BlockingIOError, InterruptedError):
                 return out
             except ConnectionRefusedError:  # ICMP port unreachable from an earlier send: nobody listens yet
@@ -162,6 +173,13 @@ class UdpLink:
                     sec, nsec = _TIMESPEC.unpack_from(cdata)
                     stamp = sec * 1_000_000_000 + nsec
             out.append((data, stamp, addr[:2]))
+            if data:
+                try:
+                    fcntl.ioctl(sock, _FIONREAD, pending)
+                except OSError:
+                    continue  # no FIONREAD here: recvmsg until it would block
+                if not pending[0] and not pending[1] and not pending[2] and not pending[3]:
+                    return out
 
     def write(self, data: bytes) -> bool:
         if self.peer is None:

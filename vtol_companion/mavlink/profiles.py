@@ -60,14 +60,16 @@ class MotorOutput:
         )
 
     def encode(
-        self, encoder: Any, target: tuple[int, int], c: np.ndarray, now_ns: int, armed: bool
+        self, encoder: Any, target: tuple[int, int], c: Sequence[float], now_ns: int, armed: bool
     ) -> tuple[str, bytes]:
-        """``encoder``: a :class:`vtol_companion.mavlink.codec.FrameEncoder` with the companion's identity."""
+        """``encoder``: a :class:`vtol_companion.mavlink.codec.FrameEncoder` with the companion's identity;
+        ``c``: the clipped command, one float per rotor (a list or an array)."""
         if self.profile == "hil":
             return "HIL_ACTUATOR_CONTROLS", encoder.hil_actuator_controls(c, now_ns // 1000, armed)
         if self.profile == "px4":
             return "COMMAND_LONG", encoder.do_set_actuator(target, c)
         assert self._legacy_m is not None
+        c = np.asarray(c, dtype=float)
         wrench = self._legacy_m @ (c * c)
         return "SET_ACTUATOR_CONTROL_TARGET", encoder.set_actuator_control_target(target, wrench, now_ns // 1000)
 
