@@ -48,9 +48,10 @@ def _states(airframe, n, seed=0):
 
 
 def test_every_injected_fault_falls_back_to_the_lqr_in_the_same_tick(airframe, model):
-    """Faults on every other tick, all four kinds: each faulty tick's command is exactly the LQR's."""
+    """Faults on every other tick, all four kinds: each faulty tick's command is exactly the LQR's (on the raw
+    state: the estimator off, so the shadow LQR sees what the supervisor's controllers see)."""
     schedule = {k: FAULTS[(k // 2) % len(FAULTS)] for k in range(0, 80, 2)}
-    cfg = dataclasses.replace(ControllerConfig(), recovery_solves=1)
+    cfg = dataclasses.replace(ControllerConfig(), recovery_solves=1, estimator=False, delay_ticks=0)
     sup = build_controllers(airframe, RATE_HZ, cfg, injector=FaultInjector(seed=1, schedule=schedule), model=model)
     shadow = LqrController(model, cfg)  # an independent LQR fed the same inputs
     ref = Reference(roll_rate_radps=0.02)
@@ -168,7 +169,7 @@ def test_nonfinite_attitude_target_gives_the_failsafe(airframe, model, field, ba
     assert cmd.mode == "failsafe" and cmd.reason == "failsafe:nonfinite_reference"
 
 
-def _delayed_loop(delay_ticks: int, d_meas: int = 2, d_cmd: int = 1, ticks: int = 400) -> np.ndarray:
+def _delayed_loop(delay_ticks, d_meas: int = 2, d_cmd: int = 1, ticks: int = 400, estimator: bool = False):
     """Plant + supervisor with measurements d_meas ticks old and commands applied d_cmd ticks late."""
     from collections import deque
 
@@ -176,7 +177,7 @@ def _delayed_loop(delay_ticks: int, d_meas: int = 2, d_cmd: int = 1, ticks: int 
     from vtol_companion.control.factory import build_rotor_estimator
 
     af = load_airframe("f450")
-    sup = build_controllers(af, RATE_HZ, ControllerConfig(delay_ticks=delay_ticks))
+    sup = build_controllers(af, RATE_HZ, ControllerConfig(delay_ticks=delay_ticks, estimator=estimator))
     est = build_rotor_estimator(af, RATE_HZ)
     plant = Plant(af, PlantConfig(seed=1))
     plant.reset_hover(50.0)
@@ -196,6 +197,7 @@ def _delayed_loop(delay_ticks: int, d_meas: int = 2, d_cmd: int = 1, ticks: int 
 
 
 def test_delay_prediction_removes_the_oscillation_of_a_three_tick_round_trip():
+    """The open-loop predictor (estimator off, a fixed ``delay_ticks``)."""
     tail = slice(300, None)
     without = _delayed_loop(delay_ticks=0)
     with_pred = _delayed_loop(delay_ticks=3)

@@ -127,7 +127,7 @@ def test_full_cut_fails_safe_within_the_timeout_and_control_resumes(flights):
     assert all(m in ("mpc", "lqr") for m, sel in zip(lossy.tick_modes, tail, strict=True) if sel)
 
 
-def _delayed_loop(primary: str, d_meas: int, d_cmd: int, ticks: int = 500, delay_ticks: int = 0) -> np.ndarray:
+def _delayed_loop(primary: str, d_meas: int, d_cmd: int, ticks: int = 500, delay_ticks: int | None = None):
     """In-process closed loop (no machine noise): measurements d_meas ticks old, commands d_cmd ticks late.
     Returns the body rates (p, q, r) per tick; the roll-rate step excites yaw through the rotor speeds."""
     from collections import deque
@@ -139,7 +139,8 @@ def _delayed_loop(primary: str, d_meas: int, d_cmd: int, ticks: int = 500, delay
     from vtol_companion.control.types import Reference, VehicleState
 
     af = load_airframe("f450")
-    sup = build_controllers(af, RATE_HZ, ControllerConfig(delay_ticks=delay_ticks), primary=primary)
+    cfg = ControllerConfig() if delay_ticks is None else ControllerConfig(delay_ticks=delay_ticks, estimator=False)
+    sup = build_controllers(af, RATE_HZ, cfg, primary=primary)
     est = build_rotor_estimator(af, RATE_HZ)
     plant = Plant(af, PlantConfig(seed=1))
     plant.reset_hover(altitude_m=50.0)
@@ -164,11 +165,13 @@ def test_rate_loop_tolerates_two_ticks_of_round_trip_delay():
     assert np.max(np.abs(w)) < 1.5 * STEP
 
 
-@pytest.mark.xfail(strict=True, reason="without delay compensation (delay_ticks = 0, the default) 12 ms of round-"
-                   "trip delay (a 5 ms link each way at 250 Hz) leaves a sustained oscillation; see the next test")
 def test_rate_loop_tolerates_the_round_trip_delay_of_a_5ms_link():
+    """With the defaults (``delay_ticks = "auto"``: the round trip identified from the response, no timing from
+    the link in this loop) 12 ms of round trip no longer leaves the sustained oscillation it did without."""
     w = _delayed_loop("mpc", 2, 1)  # 12 ms round trip
     assert np.sqrt(np.mean(w[400:] ** 2)) < 0.02, np.sqrt(np.mean(w[400:] ** 2))
+    uncompensated = _delayed_loop("mpc", 2, 1, delay_ticks=0)  # raw rates, no prediction: the problem is real
+    assert np.sqrt(np.mean(uncompensated[400:] ** 2)) > 0.05
 
 
 @pytest.mark.parametrize("primary", ["mpc", "lqr"])

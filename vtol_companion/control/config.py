@@ -62,7 +62,18 @@ class ControllerConfig:
     unconstrained_shortcut: bool = True  # skip OSQP when the QP's unconstrained minimiser is feasible (exact)
     # --- supervisor ---
     recovery_solves: int = 10  # consecutive good MPC solves needed to leave the LQR fallback
-    delay_ticks: int = 0  # round-trip delay (telemetry age + command latency) in ticks, predicted out
+    # round-trip delay (telemetry age + command latency) in control periods, predicted out: "auto" measures and
+    # identifies it online (control/delay.py); a number (fractions allowed) fixes it
+    delay_ticks: str | float = "auto"
+    delay_max_ticks: int = 12  # largest round trip "auto" considers (48 ms at 250 Hz)
+    delay_smoothing_s: float = 0.5  # averaging time of the measured age and of the identification scores
+    # --- state estimator (control/estimator.py): Kalman filter with an input-disturbance state ---
+    estimator: bool = True  # false: raw measured rates and the open-loop rotor estimate (no disturbance, no filter)
+    gyro_noise_std_radps: float = 0.07  # measured-rate noise (PX4 SITL's ATTITUDE in hover: 0.05-0.1 rad/s)
+    attitude_noise_std_rad: float = 0.005  # measured roll/pitch noise
+    accel_process_std_radps2: float = 3.0  # unmodelled angular acceleration (model error, gusts), per axis
+    rotor_process_std: float = 0.002  # unmodelled rotor-speed change per period, fraction of omega_max
+    disturbance_process_std_radps2: float = 0.2  # random walk of the disturbance estimate per period
     # --- outer attitude loop (only when a Reference carries roll/pitch/yaw targets) ---
     attitude_kp_per_s: float = 4.0  # roll/pitch angle error (rad) -> rate reference (rad/s)
     yaw_kp_per_s: float = 2.0  # yaw angle error -> yaw-rate reference
@@ -113,6 +124,12 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"controller.{key}: must be a number, got {value!r}")
         return float(value)
+    if key == "delay_ticks":
+        if value == "auto":
+            return value
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f'controller.{key}: must be "auto" or a number of control periods, got {value!r}')
+        return float(value)
     if isinstance(default, str):
         if not isinstance(value, str):
             raise ConfigError(f"controller.{key}: must be a string, got {value!r}")
@@ -155,8 +172,19 @@ def _validate(c: ControllerConfig) -> None:
         raise bad("time_limit_fraction", "must be in (0, 1]")
     if not isinstance(c.osqp_max_iter, int) or isinstance(c.osqp_max_iter, bool) or c.osqp_max_iter < 1:
         raise bad("osqp_max_iter", "must be a positive integer")
-    if not isinstance(c.delay_ticks, int) or isinstance(c.delay_ticks, bool) or not 0 <= c.delay_ticks <= 50:
-        raise bad("delay_ticks", "must be an integer in [0, 50]")
+    dmax = c.delay_max_ticks
+    if not isinstance(dmax, int) or isinstance(dmax, bool) or not 1 <= dmax <= 50:
+        raise bad("delay_max_ticks", "must be an integer in [1, 50]")
+    if c.delay_ticks != "auto" and (
+        isinstance(c.delay_ticks, bool)
+        or not isinstance(c.delay_ticks, int | float)
+        or not 0 <= c.delay_ticks <= c.delay_max_ticks
+    ):
+        raise bad("delay_ticks", f'must be "auto" or a number in [0, delay_max_ticks = {c.delay_max_ticks}]')
+    for name in ("delay_smoothing_s", "gyro_noise_std_radps", "attitude_noise_std_rad", "accel_process_std_radps2",
+                 "rotor_process_std", "disturbance_process_std_radps2"):
+        if getattr(c, name) <= 0:
+            raise bad(name, "must be positive")
     if not isinstance(c.recovery_solves, int) or isinstance(c.recovery_solves, bool) or c.recovery_solves < 1:
         raise bad("recovery_solves", "must be a positive integer")
     if (
@@ -170,6 +198,7 @@ def _validate(c: ControllerConfig) -> None:
             raise bad(name, "must be positive")
     if not 0 < c.osqp_alpha < 2:
         raise bad("osqp_alpha", "must be in (0, 2)")
-    for name in ("integral_action", "rotor_lag", "osqp_polish", "osqp_adaptive_rho", "unconstrained_shortcut"):
+    for name in ("integral_action", "rotor_lag", "osqp_polish", "osqp_adaptive_rho", "unconstrained_shortcut",
+                 "estimator"):
         if not isinstance(getattr(c, name), bool):
             raise bad(name, "must be true or false")

@@ -33,7 +33,7 @@ dynamics as equality rows); ``docs/control.md`` records the measurements that ch
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import osqp
@@ -88,6 +88,8 @@ class QpData:
     slack: slice  # where the slacks sit in z
     z_x: np.ndarray  # unconstrained minimiser z* = z_x @ x0 + z_r @ r (slacks 0)
     z_r: np.ndarray
+    # the rotor-box rows, per boxed step one row per rotor (an input offset shifts them)
+    box_rows: slice = field(default_factory=lambda: slice(0, 0))
 
     @property
     def n_vars(self) -> int:
@@ -239,6 +241,7 @@ def build_condensed(model: RateModel, config: ControllerConfig, design: LqrDesig
         slice(nu, nz),
         z_x=z_x,
         z_r=z_r,
+        box_rows=slice(0, nu),
     )
 
 
@@ -326,6 +329,7 @@ def build_sparse(model: RateModel, config: ControllerConfig, design: LqrDesign) 
         slice(nv, nz),
         z_x=z_x,
         z_r=z_r,
+        box_rows=slice(nx, nx + nu),
     )
 
 
@@ -453,6 +457,7 @@ def _prestabilised(
         u0_r=ff,
         z_x=z_x,
         z_r=z_r,
+        box_rows=slice(0, len(u_rows)),
     )
 
 
@@ -597,6 +602,7 @@ class MpcController:
         self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "warm_start", "solve", "info")) else None
         self._warm_xr: np.ndarray | None = None  # xr of the last shortcut tick (OSQP's iterate is stale after it)
         self._warm_zero = False  # set by reset(): start the next OSQP solve from hover
+        self._box_shifted = False  # the persistent bounds of the box rows carry an input offset
 
     def set_iteration_limit(self, iterations: int | None) -> None:
         """Override OSQP's iteration limit (None: back to ``config.osqp_max_iter``); replay uses it to rerun a
@@ -613,12 +619,26 @@ class MpcController:
         """Start the next OSQP solve from hover (e.g. after a long pause)."""
         self._warm_xr, self._warm_zero = None, True
 
-    def solve(self, x_s: np.ndarray, r_dev: np.ndarray, fault: str | None = None) -> SolveResult:
+    def solve(
+        self, x_s: np.ndarray, r_dev: np.ndarray, fault: str | None = None, input_offset_s: np.ndarray | None = None
+    ) -> SolveResult:
         """One MPC evaluation for a scaled state and an output reference deviation.
 
         ``fault`` (from a FaultInjector) makes this solve fail in a chosen way: ``exception`` raises
         :class:`InjectedFaultError` from inside the solve path; the others corrupt the outcome as OSQP would.
+        ``input_offset_s`` (scaled, per rotor) is an estimated input disturbance ``o``: the plant is driven by
+        ``v = u + o``, so the QP plans the nominal ``v`` with the rotor box shifted by ``o`` and returns
+        ``u = v - o`` (offset-free MPC; ``None`` or zeros: the nominal problem).
         """
+        if input_offset_s is not None and input_offset_s.any():
+            return self._solve_offset(x_s, r_dev, fault, input_offset_s)
+        return self._solve(x_s, r_dev, fault, None)
+
+    def _solve_offset(self, x_s, r_dev, fault, offset) -> SolveResult:
+        res = self._solve(x_s, r_dev, fault, offset)
+        return replace(res, u_radps2=res.u_radps2 - offset * self.model.u_scale)
+
+    def _solve(self, x_s, r_dev, fault, offset) -> SolveResult:
         xr = np.concatenate((x_s, r_dev))
         ss = float(xr @ xr)  # one dot product instead of an isfinite scan: a NaN or inf makes it non-finite
         if not math.isfinite(ss) and not np.isfinite(xr).all():  # (finite but huge: decided exactly)
@@ -627,7 +647,18 @@ class MpcController:
         if fault == "exception":
             raise InjectedFaultError("injected fault: exception in the MPC solve path")
         iterations, run_time, cost = 0, 0.0, float("nan")
-        if self.shortcut and not (self._sc_map @ xr < self._sc_bound).any():
+        box_shift = None
+        if offset is not None:
+            box_shift = np.tile(offset, (qp.box_rows.stop - qp.box_rows.start) // self.model.m)
+        if offset is None:
+            feasible = not (self._sc_map @ xr < self._sc_bound).any()
+        else:
+            margin = self._sc_map @ xr
+            nc = qp.n_cons
+            margin[qp.box_rows] -= box_shift
+            margin[nc + qp.box_rows.start : nc + qp.box_rows.stop] += box_shift
+            feasible = not (margin < self._sc_bound).any()
+        if self.shortcut and feasible:
             u_s, status, slack_max = self._sc_u_map @ xr, "solved", 0.0  # z*'s slacks are zero
             self._warm_xr, self._warm_zero = xr, False
         else:
@@ -636,6 +667,15 @@ class MpcController:
             lo, hi = self._l, self._u
             np.add(self._x_lo, bx, out=lo[self._xs])
             np.add(self._x_hi, bx, out=hi[self._xs])
+            if box_shift is not None or self._box_shifted:
+                b = qp.box_rows
+                if b.start >= self._xs.start and b.stop <= self._xs.stop:  # just rebuilt from the x_rows' bounds
+                    base_lo, base_hi = lo[b], hi[b]
+                else:
+                    base_lo, base_hi = qp.l0[b], qp.u0[b]
+                shift = box_shift if box_shift is not None else 0.0
+                lo[b], hi[b] = base_lo + shift, base_hi + shift
+                self._box_shifted = box_shift is not None
             if ss > self._clip_free_ss or not math.isfinite(ss):  # OSQP's infinity, as its wrapper clips
                 np.clip(lo, -INF, INF, out=lo)
                 np.clip(hi, -INF, INF, out=hi)

@@ -21,6 +21,8 @@ from collections import Counter, deque
 import numpy as np
 
 from vtol_companion.control.config import ControllerConfig
+from vtol_companion.control.delay import DelayEstimator
+from vtol_companion.control.estimator import EstimatorModel, RateEstimator
 from vtol_companion.control.faults import FaultInjector
 from vtol_companion.control.lqr import LqrController
 from vtol_companion.control.mpc import MpcController
@@ -58,6 +60,16 @@ class Supervisor:
         self._rotor_trim = self.model.x_trim[self._rotor_states]
         self._rotor_scale = self.model.x_scale[self._rotor_states]
         self.hover_u_radps2 = np.clip(self.model.u_trim, 0.0, self.u_max_radps2)
+        self._omega_trim = np.sqrt(self.hover_u_radps2)
+        # the Kalman filter with the input disturbance and the online delay estimate (control/estimator.py, delay.py)
+        self.estimator: RateEstimator | None = None
+        self.delay: DelayEstimator | None = None
+        if config.estimator:
+            em = EstimatorModel(self.model, config)
+            self.estimator = RateEstimator(em, config.delay_max_ticks)
+            if config.delay_ticks == "auto":
+                self.delay = DelayEstimator(em, config.delay_max_ticks, config.delay_smoothing_s)
+        self.delay_ticks = 0.0 if config.delay_ticks == "auto" else float(config.delay_ticks)  # in use this tick
         self.counters: Counter[str] = Counter()
         self.last_exception: str = ""
         self.reset()
@@ -90,7 +102,12 @@ class Supervisor:
         """
         self._mode = self.primary
         self._good_streak = 0
-        d = self.config.delay_ticks
+        if self.estimator is not None:
+            self.estimator.reset()
+        if self.delay is not None:
+            self.delay.reset()
+        d = 0 if self.config.delay_ticks == "auto" else round(self.config.delay_ticks)
+        self._fixed_delay = d
         self._u_hist: deque[np.ndarray] = deque(maxlen=d)  # scaled commands sent, oldest first
         self._rotor_hist: deque[np.ndarray] = deque(maxlen=d + 1)  # rotor estimates seen, oldest first
         self.lqr.reset()
@@ -123,7 +140,7 @@ class Supervisor:
         sent since (exact ZOH, the same model the controllers use). Without enough history: no prediction.
         """
         x_s = self.model.state_vector(state)
-        d = self.config.delay_ticks
+        d = self._fixed_delay
         if d == 0 or len(self._u_hist) < d or len(self._rotor_hist) < d + 1:
             return x_s
         rot = self._rotor_states
@@ -137,14 +154,70 @@ class Supervisor:
     def update(self, state: VehicleState, ref: Reference) -> Command:
         self.counters["ticks"] += 1
         cmd = self._update(state, ref)
-        if self.config.delay_ticks:
+        if self.estimator is not None:
+            self.estimator.record(self._effective_input_s(cmd.u_radps2))
+        elif self._fixed_delay:
             self._u_hist.append(self.model.u_scaled(cmd.u_radps2))
         return cmd
+
+    def _effective_input_s(self, u_radps2: np.ndarray) -> np.ndarray:
+        """The scaled linear-model input whose rotor setpoint equals the real one, ``sqrt(u)``.
+
+        The model's rotor lag is driven by ``u = Omega_sp^2`` linearised at hover,
+        ``Omega_sp ~ Omega_0 + (u - u_0) / (2 Omega_0)``, which is far off for a saturated command (u = 0 gives
+        Omega_0 / 2, not 0). The lag itself is linear in the speeds, so feeding the filter the input that gives
+        the true setpoint keeps its rotor states exact (as the open-loop rotor estimator's are); measured, the
+        linearised input made the filter's rotor speeds wrong through every saturated step (20 % overshoot)."""
+        w0 = self._omega_trim
+        w_sp = np.sqrt(np.minimum(np.maximum(u_radps2, 0.0), self.u_max_radps2))
+        return (2.0 * w0 * (w_sp - w0)) / self.model.u_scale
+
+    def _estimate(self, state: VehicleState) -> tuple[np.ndarray, np.ndarray]:
+        """(scaled state at the instant this tick's command acts, scaled input offset M d) from the filter."""
+        est = self.estimator
+        assert est is not None
+        y = est.em.measurement(state)
+        dt = self.model.dt_s
+        if self.delay is not None:
+            age = None if state.age_s is None else state.age_s / dt
+            prior = None if state.command_latency_s is None else state.command_latency_s / dt
+            self.delay_ticks = self.delay.update(y, est.history, age, prior, state.fresh)
+        est.update(y, self.delay_ticks, state.fresh)
+        return est.for_controller(est.predict(self.delay_ticks))
+
+    def estimate_snapshot(self) -> tuple | None:
+        """A cheap copy of what the estimator believes now (None without it); :meth:`estimate_record` turns it
+        into the log's fields later (off the rx->tx path)."""
+        est = self.estimator
+        if est is None:
+            return None
+        d = self.delay
+        age, lat = (-1.0, -1.0) if d is None else (d.age_ticks, d.latency_ticks)
+        return (self.delay_ticks, age, lat, est.z.copy())
+
+    def estimate_record(self, snapshot: tuple | None = None) -> dict:
+        """The estimator's fields for ``/ctrl/state``: the round trip in use (periods and seconds), its measured
+        and identified parts (-1: not estimated), filtered rates, rotor speeds, the disturbance. Empty without it."""
+        snap = snapshot if snapshot is not None else self.estimate_snapshot()
+        if snap is None:
+            return {}
+        delay, age, lat, z = snap
+        m, n = self.model, self.model.n
+        x = m.x_trim + z[:n] * m.x_scale
+        return {
+            "delay_ticks": float(delay),
+            "delay_s": float(delay * m.dt_s),
+            "telemetry_age_ticks": float(age),
+            "command_latency_ticks": float(lat),
+            "rates_est_radps": [float(x[m.state_names.index(s)]) for s in ("phi_dot", "theta_dot", "psi_dot")],
+            "rotor_omega_est_radps": [float(x[i]) for i in m.rotor_idx],
+            "disturbance_radps2": [float(v) for v in z[n:]],
+        }
 
     def _update(self, state: VehicleState, ref: Reference) -> Command:
         if not state.is_finite():
             return self._failsafe("failsafe:nonfinite_state")
-        if self.config.delay_ticks:
+        if self._fixed_delay and self.estimator is None:
             self._rotor_hist.append(np.array(state.rotor_omega_radps, dtype=float))
         targets = (ref.roll_rad, ref.pitch_rad, ref.yaw_rad)
         if not all(v is None or math.isfinite(v) for v in targets):
@@ -152,12 +225,16 @@ class Supervisor:
         p, q, r = self.rate_references(state, ref)
         if not all(math.isfinite(v) for v in (p, q, r, ref.thrust_frac)):
             return self._failsafe("failsafe:nonfinite_reference")
-        x_s = self.predict(state)
+        offset = None
+        if self.estimator is not None:
+            x_s, offset = self._estimate(state)
+        else:
+            x_s = self.predict(state)
         r_dev = self.model.reference_vector(p, q, r, ref.thrust_frac)
         # An LQR with integral action is evaluated every tick (its integrator must stay current); a plain one is
         # stateless, so it is evaluated only in the ticks it flies -- still in the same tick as the MPC's
         # failure. (That saves ~25 us of a 500 Hz tick's rx->tx path while the MPC flies.)
-        lqr_res = self._lqr(x_s, r_dev) if self.lqr.design.n_integral or self.mpc is None else None
+        lqr_res = self._lqr(x_s, r_dev, offset) if self.lqr.design.n_integral or self.mpc is None else None
 
         extra: dict = {}
         if self.mpc is None:
@@ -166,7 +243,7 @@ class Supervisor:
         else:
             fault = self.injector.draw() if self.injector is not None else None
             try:
-                mpc_res = self.mpc.solve(x_s, r_dev, fault=fault)
+                mpc_res = self.mpc.solve(x_s, r_dev, fault=fault, input_offset_s=offset)
             except Exception as exc:  # anything at all: fall back in this tick
                 self.last_exception = f"mpc: {exc!r}"
                 mpc_res = SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="exception")
@@ -191,7 +268,7 @@ class Supervisor:
                 reason = f"mpc:{mpc_res.status}" if not good else f"recovering:{self._good_streak}"
             chosen = mpc_res
             if self._mode != "mpc":
-                chosen = lqr_res if lqr_res is not None else self._lqr(x_s, r_dev)
+                chosen = lqr_res if lqr_res is not None else self._lqr(x_s, r_dev, offset)
             extra["mpc"] = mpc_res
         # The MPC flies only when ``good``, which already checked its command finite; the LQR's is checked here.
         if self._mode != "mpc" and not np.isfinite(chosen.u_radps2).all():
@@ -200,9 +277,12 @@ class Supervisor:
 
     # --- helpers ---
 
-    def _lqr(self, x_s: np.ndarray, r_dev: np.ndarray) -> SolveResult:
+    def _lqr(self, x_s: np.ndarray, r_dev: np.ndarray, offset: np.ndarray | None = None) -> SolveResult:
         try:
-            return self.lqr.update(x_s, r_dev)
+            res = self.lqr.update(x_s, r_dev)
+            if offset is None:
+                return res
+            return SolveResult(u_radps2=res.u_radps2 - offset * self.model.u_scale, ok=res.ok, status=res.status)
         except Exception as exc:  # a bug in the fallback must still not let anything bad out
             self.last_exception = f"lqr: {exc!r}"
             return SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="exception")

@@ -22,6 +22,10 @@ class VehicleState:
     q_radps: float
     r_radps: float
     rotor_omega_radps: np.ndarray  # estimated from the commands through the lag model (N,)
+    # what the link knows about timing (None: unknown; the delay estimator then identifies all of it)
+    age_s: float | None = None  # age of this attitude sample at the tick (vehicle time through TIMESYNC)
+    command_latency_s: float | None = None  # expected send-to-actuation time of a command (e.g. TIMESYNC RTT / 2)
+    fresh: bool = True  # a new sample this tick (False: the previous one again, e.g. a datagram was lost)
 
     def is_finite(self) -> bool:
         scalars = (self.roll_rad, self.pitch_rad, self.yaw_rad, self.p_radps, self.q_radps, self.r_radps)

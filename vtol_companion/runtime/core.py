@@ -74,9 +74,10 @@ class TickOutput:
         return self.build_records()
 
 
-def _vehicle_state(att: Attitude, rotor_omega_radps: np.ndarray) -> VehicleState:
+def _vehicle_state(att: Attitude, rotor_omega_radps: np.ndarray, fresh: bool = True) -> VehicleState:
     return VehicleState(
-        att.roll_rad, att.pitch_rad, att.yaw_rad, att.p_radps, att.q_radps, att.r_radps, rotor_omega_radps
+        att.roll_rad, att.pitch_rad, att.yaw_rad, att.p_radps, att.q_radps, att.r_radps, rotor_omega_radps,
+        fresh=fresh,
     )
 
 
@@ -293,7 +294,7 @@ class ControlCore:
             self._failsafe_since_ns = None
             self._disarm_requested = False
             assert self.attitude is not None
-            state = _vehicle_state(self.attitude, omega_est)
+            state = _vehicle_state(self.attitude, omega_est, fresh)  # not fresh: the estimator only predicts
             cmd = self.controller.update(state, ref_ctrl)
             if resumed and cmd.reason == "ok":
                 cmd = replace(cmd, reason="telemetry_resumed")
@@ -301,6 +302,8 @@ class ControlCore:
 
         # the closure below must not read self: the next tick replaces self.attitude
         attitude = self.attitude
+        snapshot_fn = getattr(self.controller, "estimate_snapshot", None)
+        est_snapshot = snapshot_fn() if snapshot_fn is not None else None
         controller_name = self.controller_name if state else "none"
 
         def build_records() -> tuple[tuple[str, dict], ...]:
@@ -310,6 +313,8 @@ class ControlCore:
                 "attitude_age_ns": -1 if age_ns is None else int(age_ns),
                 "altitude_m": alt_info["altitude_m"],
             }
+            if est_snapshot is not None:
+                extra_state.update(self.controller.estimate_record(est_snapshot))  # type: ignore[attr-defined]
             # what the controller saw, or (stale) the last ATTITUDE it would have seen, or zeros before any
             shown = state or (
                 _vehicle_state(attitude, omega_est) if attitude is not None else VehicleState(*(0.0,) * 6, omega_est)

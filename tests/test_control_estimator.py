@@ -1,0 +1,111 @@
+"""The Kalman filter with the input disturbance, and the online delay estimate, against the nonlinear SITL plant
+in process (real plant, real controllers; no mocks)."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import pytest
+
+from sitl_plant.disturbance import Disturbance
+from sitl_plant.dynamics import Plant, PlantConfig
+from vtol_companion.airframe import load_airframe
+from vtol_companion.control.config import ControllerConfig
+from vtol_companion.control.factory import build_controllers, build_rotor_estimator
+from vtol_companion.control.types import Reference, VehicleState
+
+pytestmark = pytest.mark.timeout(120)
+
+RATE_HZ = 250.0
+PERIOD_NS = 4_000_000
+GYRO_STD = 0.05
+TORQUE_NM = (0.02, -0.015, 0.01)
+
+
+def _fly(primary="mpc", ticks=500, delays=lambda k: (0, 0), disturbances=(), gyro=0.0, attitude=0.0,
+         ref=lambda k: Reference(), cfg=None, seed=3):
+    """Closed loop: measurements d_meas ticks old, commands d_cmd ticks late (``delays(k)``). Returns a dict of
+    per-tick arrays: true rates, true rotor speeds, the estimator's view and the delay in use."""
+    af = load_airframe("f450")
+    sup = build_controllers(af, RATE_HZ, cfg or ControllerConfig(), primary=primary)
+    rot = build_rotor_estimator(af, RATE_HZ)
+    plant = Plant(af, PlantConfig(seed=seed, gyro_noise_std_radps=gyro, attitude_noise_std_rad=attitude,
+                                  disturbances=tuple(disturbances)))
+    plant.reset_hover(50.0)
+    meas, cmds = deque(maxlen=20), deque(maxlen=20)
+    out = {k: [] for k in ("rates", "rotors", "est", "delay", "dist", "true_delay")}
+    for k in range(ticks):
+        d_meas, d_cmd = delays(k)
+        meas.append(plant.measure())
+        s = plant.state  # the truth at the newest sample's instant (the filter's instant when d_meas = 0)
+        m = meas[-1 - d_meas] if len(meas) > d_meas else meas[0]
+        state = VehicleState(m.roll_rad, m.pitch_rad, m.yaw_rad, m.p_radps, m.q_radps, m.r_radps, rot.omega_radps)
+        cmd = sup.update(state, ref(k))
+        rot.update(cmd.u_radps2)
+        cmds.append(cmd.motor_cmd_norm)
+        plant.step(cmds[-1 - d_cmd] if len(cmds) > d_cmd else plant.hover_command(), PERIOD_NS)
+        rec = sup.estimate_record()
+        out["rates"].append(s.omega_body_radps)
+        out["rotors"].append(s.rotor_omega_radps)
+        out["est"].append(rec)
+        out["delay"].append(sup.delay_ticks)
+        out["true_delay"].append(d_meas + d_cmd)
+    return {k: (np.array(v) if k != "est" else v) for k, v in out.items()}, sup, af
+
+
+def test_estimator_converges_on_the_nonlinear_plant():
+    """Rates within the noise, rotor speeds within 2 %, the torque disturbance within 10 % after 0.5 s."""
+    af = load_airframe("f450")
+    dist = [Disturbance(f"torque_{ax}", v, 0) for ax, v in zip(("roll", "pitch", "yaw"), TORQUE_NM, strict=True)]
+    res, _, _ = _fly(ticks=250, disturbances=dist, gyro=GYRO_STD, attitude=0.002)
+    est = res["est"]
+    after = range(125, 250)  # 0.5 s on
+    true_rates = np.array([res["rates"][k] for k in after])
+    est_rates = np.array([est[k]["rates_est_radps"] for k in after])
+    rate_err = np.sqrt(np.mean((est_rates - true_rates) ** 2, axis=0))
+    assert (rate_err < GYRO_STD).all(), rate_err  # filtered: below the measurement's own noise
+    rot_true = np.array([res["rotors"][k] for k in after])
+    rot_est = np.array([est[k]["rotor_omega_est_radps"] for k in after])
+    assert np.max(np.abs(rot_est - rot_true) / rot_true) < 0.02
+    expected = np.array(TORQUE_NM) / np.diag(af.inertia)  # the angular acceleration the torque causes
+    d = np.mean([est[k]["disturbance_radps2"] for k in after], axis=0)  # (its noise averaged over 0.5 s)
+    np.testing.assert_allclose(d, expected, rtol=0.10)
+
+
+@pytest.mark.parametrize("primary", ["mpc", "lqr"])
+def test_offset_free_tracking_under_a_constant_torque(primary):
+    """A constant torque offset and a 0.5 rad/s roll-rate step: steady-state error within 1 % of the step (the
+    estimator off, the same loop keeps an offset: the test can fail)."""
+    dist = [Disturbance(f"torque_{ax}", v, 0) for ax, v in zip(("roll", "pitch", "yaw"), TORQUE_NM, strict=True)]
+
+    def ref(k):
+        return Reference(roll_rate_radps=0.5 if k >= 100 else 0.0)
+
+    res, _, _ = _fly(primary, ticks=300, disturbances=dist, ref=ref)
+    tail = res["rates"][250:]
+    err = np.abs(np.mean(tail, axis=0) - np.array([0.5, 0.0, 0.0]))
+    assert (err < 0.005).all(), err
+    raw, _, _ = _fly(primary, ticks=300, disturbances=dist, ref=ref,
+                     cfg=ControllerConfig(estimator=False, delay_ticks=0))
+    raw_err = np.abs(np.mean(raw["rates"][250:], axis=0) - np.array([0.5, 0.0, 0.0]))
+    assert raw_err.max() > 0.005, raw_err  # without it the offset is real
+
+
+def test_delay_estimate_follows_a_scripted_delay_sequence():
+    """Round trip 1 -> 3 -> 5 -> 2 ticks (measurement and command parts changing) under a rate-step sequence
+    and gyro noise; no timing from the link, so the whole round trip is identified from the response. Within
+    one tick of the truth 1 s after each change."""
+    schedule = [(0, (0, 1)), (500, (2, 1)), (1000, (3, 2)), (1500, (1, 1))]
+
+    def delays(k):
+        return [d for start, d in schedule if k >= start][-1]
+
+    def ref(k):
+        phase = (k // 60) % 4
+        return Reference(roll_rate_radps=(0.3, 0.0, -0.3, 0.0)[phase], pitch_rate_radps=(0.0, 0.2, 0.0, -0.2)[phase])
+
+    res, _, _ = _fly(ticks=2000, delays=delays, ref=ref, gyro=0.02)
+    for start, (dm, dc) in schedule:
+        window = res["delay"][start + 250 : start + 500]  # from 1 s after the change to the next one
+        assert np.all(np.abs(window - (dm + dc)) <= 1.0), (start, dm + dc, window.min(), window.max())

@@ -1,0 +1,125 @@
+"""Online round-trip delay estimate: the measured telemetry age plus a command-to-actuation latency identified
+from the vehicle's response to the commands sent. Pure numpy per tick.
+
+The round trip ``D`` (control periods) that the estimator's prediction needs is the age of the measurement
+when the tick uses it plus the time from sending a command to the motors acting on it. The first part is
+measured per sample when the link gives it (ATTITUDE ``time_boot_ms`` mapped to the companion clock through
+TIMESYNC: ``VehicleState.age_s``), smoothed over ``delay_smoothing_s``. The second cannot be measured from
+the companion (no one-way clock), so it is identified: a bank of Kalman filters, one per candidate latency
+of 0, 1, ..., ``delay_max_ticks`` periods beyond the measured age, all with the same gain and the commands
+actually sent, each scores its normalised innovation energy (exponentially weighted over
+``delay_smoothing_s``). The filter whose delay is right predicts the measurements best. The chosen candidate
+changes only when another one's score is ``DELAY_HYSTERESIS`` lower (in hover with nothing but noise the
+scores are nearly equal, and the estimate stays where it is), and a parabola through the chosen score and its
+neighbours gives the fraction of a period. ``VehicleState.command_latency_s`` (e.g. half the TIMESYNC round
+trip) is where the latency starts before the response says otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from vtol_companion.control.estimator import EstimatorModel
+
+SLEW_PERIODS_PER_S = 10.0  # the round trip in use moves towards the estimate at most this fast (no jumps mid-step)
+DELAY_HYSTERESIS = 0.10  # another candidate must explain the response this much better (score ratio) to win
+WARMUP_TICKS = 25  # scores are not compared before this many fresh samples
+
+
+class DelayEstimator:
+    """``update(y_s, history, age_ticks, prior_ticks, fresh) -> round trip (periods)``; see the module doc."""
+
+    def __init__(self, em: EstimatorModel, max_delay_ticks: int, smoothing_s: float):
+        self.em = em
+        self.k = int(max_delay_ticks) + 1
+        self.lam = math.exp(-em.model.dt_s / smoothing_s)
+        self._slew = SLEW_PERIODS_PER_S * em.model.dt_s
+        self._W = np.linalg.cholesky(em.S_inv)  # innovation whitening: |e W|^2 = e' S^-1 e
+        self.reset()
+
+    def reset(self) -> None:
+        self.Z = np.zeros((self.k, self.em.nz))
+        self.score = np.ones(self.k)
+        self.choice: int | None = None
+        self.fraction = 0.0
+        self.in_use: float | None = None  # the round trip last returned
+        self.age_ticks = 0.0
+        self._age_seen = False
+        self.fresh_samples = 0
+
+    @property
+    def latency_ticks(self) -> float:
+        return float(self.choice or 0) + self.fraction
+
+    @property
+    def estimate_ticks(self) -> float:
+        """The current estimate (measured age + identified latency)."""
+        return self.age_ticks + self.latency_ticks
+
+    def _step_in_use(self) -> float:
+        """The round trip in use: the estimate, approached at a bounded rate (``SLEW_PERIODS_PER_S``)."""
+        target = self.estimate_ticks
+        if self.in_use is None:
+            self.in_use = target
+        else:
+            self.in_use += min(max(target - self.in_use, -self._slew), self._slew)
+        return self.in_use
+
+    def update(
+        self,
+        y_s: np.ndarray,
+        history: np.ndarray,
+        age_ticks: float | None,
+        prior_ticks: float | None,
+        fresh: bool = True,
+    ) -> float:
+        """One tick; returns the round trip in periods. ``history`` row j-1 is the scaled command sent j ticks
+        ago (the main filter's), ``age_ticks`` the measured age of this sample (None: not measured, 0 used)."""
+        em = self.em
+        if age_ticks is not None and fresh and math.isfinite(age_ticks):
+            a = min(max(age_ticks, 0.0), float(self.k - 1))
+            self.age_ticks = a if not self._age_seen else self.lam * self.age_ticks + (1.0 - self.lam) * a
+            self._age_seen = True
+        if self.choice is None:
+            prior = 0.0 if prior_ticks is None or not math.isfinite(prior_ticks) else max(prior_ticks, 0.0)
+            self.choice = min(int(prior), self.k - 1)
+            self.fraction = min(prior - self.choice, 0.999) if self.choice < self.k - 1 else 0.0
+        if self.fresh_samples == 0:
+            if fresh:
+                self.Z[:] = 0.0
+                self.Z[:, em._meas_idx] = y_s
+                self.fresh_samples = 1
+            return self._step_in_use()
+        whole, j = em.quantise(self.age_ticks)
+        Bo, Bn = em.split(j)
+        rows = np.minimum(np.arange(self.k) + whole, history.shape[0] - 2)
+        Z = self.Z @ em.Phi.T + history[rows + 1] @ Bo.T + history[rows] @ Bn.T
+        if fresh:
+            E = y_s - Z @ em.C.T  # (k, p) innovations
+            Z = Z + E @ em.L.T
+            e = E @ self._W
+            self.score = self.lam * self.score + (1.0 - self.lam) * np.einsum("ij,ij->i", e, e)
+            self.fresh_samples += 1
+            if self.fresh_samples > WARMUP_TICKS:
+                self._decide()
+        self.Z = Z
+        return self._step_in_use()
+
+    def _decide(self) -> None:
+        s = self.score
+        best = int(np.argmin(s))
+        c = self.choice if self.choice is not None else best
+        if best != c and s[best] < (1.0 - DELAY_HYSTERESIS) * s[c]:
+            c = best
+        self.choice = c
+        if 0 < c < self.k - 1:
+            lo, mid, hi = s[c - 1], s[c], s[c + 1]
+            curv = lo - 2.0 * mid + hi
+            delta = 0.5 * (lo - hi) / curv if curv > 0 else 0.0
+            self.fraction = min(max(delta, -0.5), 0.5)
+        else:
+            self.fraction = 0.0
+        if c + self.fraction < 0:
+            self.fraction = 0.0

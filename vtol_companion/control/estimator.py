@@ -1,0 +1,238 @@
+"""State estimator: a Kalman filter on the controllers' own rate model, with an input-disturbance state and
+the round-trip delay in it. Pure numpy per tick (the matrices are built once, at start-up).
+
+Model (scaled units of :class:`~vtol_companion.control.linear.RateModel`, the same symbolic hover
+linearisation the LQR and the MPC use), augmented with a constant disturbance ``d``::
+
+    x' = A_c x + B_c u + E d,   d' = 0 (+ a random walk),   y = [phi, theta, p, q, r] + noise
+
+``d`` is three angular accelerations on the rate states (rad/s^2: a torque offset over the inertia, or
+whatever makes the plant differ from the model in steady state). The collective (thrust) direction is not in
+``d``: neither the rates nor the angles observe it, so it could not be estimated from ATTITUDE; altitude hold
+closes that loop. The controllers compensate it as an *input* disturbance (the disturbance-model approach of
+offset-free MPC): ``M`` is the smallest input pattern (scaled rotor units) whose steady-state angular
+acceleration is ``d``, the optimal effective input ``v = u + M d`` is the nominal problem's, and ``u = v - M d``
+goes out. In steady state that is exact (offset-free); the disturbance enters the filter on the rates
+directly rather than through the rotor lag because the yaw channel's steady-state gain is small (the rotor
+reaction and drag torques nearly cancel), and an input disturbance there was measured to trade off against
+the rotor-differential state (the yaw estimate converged to the wrong sign).
+
+Delay: the filter's state is the vehicle's state at the instant the newest measurement was sampled. With a
+round trip of ``D = n + f`` control periods (telemetry age plus command-to-actuation latency), the input acting
+over one period of that timeline is the command sent ``n + 2`` ticks ago for the first ``f`` of it and the one
+sent ``n + 1`` ticks ago for the rest (the exact ZOH split, so a fractional period is modelled, not rounded);
+:meth:`RateEstimator.predict` then advances the estimate by ``D`` periods with the commands in flight, to the
+instant the next command acts. Fractions are quantised to 1/``FRACTION_STEPS`` of a period and every
+(whole, fraction) pair's matrices cached on first use.
+
+Gain: the steady-state Kalman gain of the augmented model (discrete ARE), from the noise covariances in
+``[controller]`` (``gyro_noise_std_radps``, ``attitude_noise_std_rad``, ``accel_process_std_radps2``,
+``rotor_process_std``, ``disturbance_process_std_radps2``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sla
+
+from vtol_companion.control.config import ControllerConfig
+from vtol_companion.control.linear import RateModel
+from vtol_companion.control.types import VehicleState
+from vtol_companion.errors import ControllerError
+
+FRACTION_STEPS = 16  # a delay is resolved to 1/16 of a control period (0.25 ms at 250 Hz)
+RATE_STATES = ("phi_dot", "theta_dot", "psi_dot")  # roll, pitch, yaw rate states, in that order
+MEASURED_ANGLES = ("phi", "theta")
+
+
+def _zoh(Ac: np.ndarray, Bc: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """(exp(Ac t), int_0^t exp(Ac s) ds Bc): the exact ZOH over ``t`` seconds."""
+    n, m = Bc.shape
+    big = np.zeros((n + m, n + m))
+    big[:n, :n], big[:n, n:] = Ac * t, Bc * t
+    E = sla.expm(big)
+    return E[:n, :n], E[:n, n:]
+
+
+class EstimatorModel:
+    """The augmented model's matrices (``nz = n + 3`` states: the rate model's and ``d``), built once."""
+
+    def __init__(self, model: RateModel, config: ControllerConfig):
+        self.model = model
+        n, m, dt = model.n, model.m, model.dt_s
+        names = model.state_names
+        self.n, self.m, self.nz = n, m, n + 3
+        try:
+            self.rate_idx = [names.index(s) for s in RATE_STATES]
+            self.angle_idx = [names.index(s) for s in MEASURED_ANGLES]
+        except ValueError as exc:
+            raise ControllerError(f"estimator: the rate model lacks a measured state ({exc})") from exc
+        # Steady-state angular acceleration per scaled input offset (through the rotor lag when it is modelled).
+        Ac, Bc = model.Ac, model.Bc
+        rot = list(model.rotor_idx)
+        if rot:
+            G = Ac[np.ix_(self.rate_idx, rot)] @ np.linalg.solve(-Ac[np.ix_(rot, rot)], Bc[rot, :])
+        else:
+            G = Bc[self.rate_idx, :]
+        self.G_acc = G  # (3, m): rad/s^2 per scaled input
+        self.M = np.linalg.pinv(G)  # (m, 3): the smallest input offset producing each unit acceleration
+        # The controllers see d as the input offset M d, which in their model drives the rotor states through the
+        # lag; the filter's rotor states are driven by u alone. So the state handed to them has the rotor
+        # states shifted by M d's steady-state share (T d): then the torque they predict is the filter's, at
+        # once, and the two models agree in steady state (without it a steady rate offset was measured).
+        self.T = np.zeros((n, 3))
+        if rot:
+            self.T[rot] = np.linalg.solve(-Ac[np.ix_(rot, rot)], Bc[rot, :]) @ self.M
+        Az = np.zeros((self.nz, self.nz))
+        Az[:n, :n] = Ac
+        Az[self.rate_idx, n + np.arange(3)] = 1.0  # d is an angular acceleration on each rate
+        Bz = np.zeros((self.nz, m))
+        Bz[:n] = Bc
+        self.Az, self.Bz = Az, Bz
+        self.Phi, self.Gam = _zoh(Az, Bz, dt)
+        # measurement rows: phi, theta (scaled angles), then p, q, r
+        meas = [*self.angle_idx, *self.rate_idx]
+        self.C = np.zeros((len(meas), self.nz))
+        self.C[np.arange(len(meas)), meas] = 1.0
+        self.y_trim = model.x_trim[meas]
+        self.y_scale = model.x_scale[meas]
+        self._meas_idx = meas
+        # noise covariances (scaled units)
+        q = np.zeros(self.nz)
+        q[self.rate_idx] = (config.accel_process_std_radps2 * dt) ** 2
+        q[self.angle_idx] = (config.accel_process_std_radps2 * dt * dt / 2.0 / dt) ** 2  # angles are scaled by dt
+        q[rot] = config.rotor_process_std**2
+        q[n:] = (config.disturbance_process_std_radps2) ** 2
+        self.Qn = np.diag(q)
+        r = np.empty(len(meas))
+        r[: len(self.angle_idx)] = (config.attitude_noise_std_rad / dt) ** 2
+        r[len(self.angle_idx) :] = config.gyro_noise_std_radps**2
+        self.Rn = np.diag(r)
+        self.L, self.S_inv, self.P_prior = self._kalman(self.Rn)
+        self.eig_error = np.linalg.eigvals((np.eye(self.nz) - self.L @ self.C) @ self.Phi)
+        if np.max(np.abs(self.eig_error)) >= 1.0:
+            raise ControllerError("estimator: the Kalman filter's error dynamics are not stable")
+        self._split: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._part: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._pred: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def _kalman(self, Rn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(steady-state gain L, inverse innovation covariance, a-priori covariance) for noise ``Qn``, ``Rn``."""
+        try:
+            P = sla.solve_discrete_are(self.Phi.T, self.C.T, self.Qn, Rn)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            raise ControllerError(f"estimator: the Kalman filter's Riccati equation has no solution: {exc}") from exc
+        S = self.C @ P @ self.C.T + Rn
+        return P @ self.C.T @ np.linalg.inv(S), np.linalg.inv(S), P
+
+    def quantise(self, delay_ticks: float) -> tuple[int, int]:
+        """(whole periods, sixteenths) of a delay in periods."""
+        q = round(max(delay_ticks, 0.0) * FRACTION_STEPS)
+        return q // FRACTION_STEPS, q % FRACTION_STEPS
+
+    def part(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """ZOH over j/16 of a period."""
+        if j not in self._part:
+            self._part[j] = _zoh(self.Az, self.Bz, self.model.dt_s * j / FRACTION_STEPS)
+        return self._part[j]
+
+    def split(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """(B_old, B_new) of one period whose first j/16 is driven by the older command."""
+        if j not in self._split:
+            _, Gf = self.part(j)
+            Pr, Gr = self.part(FRACTION_STEPS - j)
+            self._split[j] = (Pr @ Gf, Gr)
+        return self._split[j]
+
+    def prediction(self, whole: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """(F, G) with z(now + delay) = F z + G @ [u sent 1, 2, ..., whole + 1 ticks ago] (stacked)."""
+        key = (whole, j)
+        if key not in self._pred:
+            m = self.m
+            Bo, Bn = self.split(j)
+            F = np.eye(self.nz)
+            G = np.zeros((self.nz, (whole + 1) * m))
+            for i in range(whole):  # step i uses the commands sent whole+1-i (first j/16) and whole-i ticks ago
+                F, G = self.Phi @ F, self.Phi @ G
+                a, b = whole + 1 - i, whole - i
+                G[:, (a - 1) * m : a * m] += Bo
+                G[:, (b - 1) * m : b * m] += Bn
+            Pf, Gf = self.part(j)  # the last fraction: the command sent one tick ago acts
+            F, G = Pf @ F, Pf @ G
+            G[:, 0:m] += Gf
+            self._pred[key] = (F, G)
+        return self._pred[key]
+
+    def measurement(self, state: VehicleState) -> np.ndarray:
+        raw = np.array([state.roll_rad, state.pitch_rad, state.p_radps, state.q_radps, state.r_radps])
+        return (raw - self.y_trim) / self.y_scale
+
+
+class RateEstimator:
+    """One Kalman filter on the delayed timeline. ``update`` once per tick, ``predict`` for the controller,
+    ``record`` with the scaled command that went out."""
+
+    def __init__(self, em: EstimatorModel, max_delay_ticks: int):
+        self.em = em
+        self.max_delay_ticks = int(max_delay_ticks)
+        self._hist = np.zeros((self.max_delay_ticks + 3, em.m))  # row j-1: scaled command sent j ticks ago
+        self.z = np.zeros(em.nz)
+        self.innovation = np.zeros(em.C.shape[0])
+        self.started = False
+
+    def reset(self) -> None:
+        self._hist[:] = 0.0
+        self.z[:] = 0.0
+        self.innovation[:] = 0.0
+        self.started = False
+
+    @property
+    def history(self) -> np.ndarray:
+        return self._hist
+
+    def record(self, u_s: np.ndarray) -> None:
+        """The scaled command that was sent this tick (the trim input is 0)."""
+        self._hist[1:] = self._hist[:-1]
+        self._hist[0] = u_s
+
+    def update(self, y_s: np.ndarray, delay_ticks: float, fresh: bool = True) -> None:
+        """Advance the filter one period on the timeline ``delay_ticks`` behind now; correct with ``y_s``
+        (scaled measurement) if it is a new sample. The first call initialises from the measurement."""
+        em = self.em
+        if not self.started:
+            self.z[:] = 0.0
+            self.z[em._meas_idx] = y_s
+            self.started = True
+            return
+        whole, j = em.quantise(min(delay_ticks, self.max_delay_ticks))
+        Bo, Bn = em.split(j)
+        z = em.Phi @ self.z + Bo @ self._hist[whole + 1] + Bn @ self._hist[whole]
+        if fresh:
+            self.innovation = y_s - em.C @ z
+            z = z + em.L @ self.innovation
+        self.z = z
+
+    def predict(self, delay_ticks: float) -> np.ndarray:
+        """Augmented state ``delay_ticks`` after the estimate's instant, with the commands in flight."""
+        whole, j = self.em.quantise(min(delay_ticks, self.max_delay_ticks))
+        if whole == 0 and j == 0:
+            return self.z.copy()
+        F, G = self.em.prediction(whole, j)
+        return F @ self.z + G @ self._hist[: whole + 1].reshape(-1)
+
+    def rotor_omega_radps(self) -> np.ndarray:
+        """Estimated rotor speeds, rad/s."""
+        m = self.em.model
+        rot = list(m.rotor_idx)
+        return m.x_trim[rot] + self.z[rot] * m.x_scale[rot]
+
+    @property
+    def disturbance_radps2(self) -> np.ndarray:
+        """Estimated angular-acceleration offsets (roll, pitch, yaw), rad/s^2."""
+        return self.z[self.em.n :].copy()
+
+    def for_controller(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(scaled state, scaled input offset ``M d``) of an augmented state, in the controllers' model."""
+        em = self.em
+        d = z[em.n :]
+        return z[: em.n] + em.T @ d, em.M @ d
