@@ -61,6 +61,7 @@ PURE_FILES = [  # docs/architecture.md: "pure computation has no clock, socket o
     "vtol_companion/topics.py",
     "vtol_companion/runtime/core.py",
     "vtol_companion/runtime/phases.py",
+    "vtol_companion/runtime/vehicle_clock.py",
     "sitl_plant/dynamics.py",
     "sitl_plant/codegen.py",
     "sitl_plant/rotation.py",

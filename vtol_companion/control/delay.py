@@ -42,8 +42,9 @@ class DelayEstimator:
     def reset(self) -> None:
         self.Z = np.zeros((self.k, self.em.nz))
         self.score = np.ones(self.k)
-        self.choice: int | None = None
-        self.fraction = 0.0
+        self.prior = 0.0  # the latency expected from the link (TIMESYNC), periods
+        self.bias = 0.0  # what the response says the latency is beyond the prior, periods
+        self.latency: float | None = None  # the command latency estimate, periods
         self.in_use: float | None = None  # the round trip last returned
         self.age_ticks = 0.0
         self._age_seen = False
@@ -51,7 +52,7 @@ class DelayEstimator:
 
     @property
     def latency_ticks(self) -> float:
-        return float(self.choice or 0) + self.fraction
+        return 0.0 if self.latency is None else self.latency
 
     @property
     def estimate_ticks(self) -> float:
@@ -61,7 +62,7 @@ class DelayEstimator:
     def _step_in_use(self) -> float:
         """The round trip in use: the estimate, approached at a bounded rate (``SLEW_PERIODS_PER_S``)."""
         target = self.estimate_ticks
-        if self.in_use is None:
+        if self.in_use is None or self.fresh_samples <= WARMUP_TICKS:  # start-up: no flight to disturb yet
             self.in_use = target
         else:
             self.in_use += min(max(target - self.in_use, -self._slew), self._slew)
@@ -82,10 +83,10 @@ class DelayEstimator:
             a = min(max(age_ticks, 0.0), float(self.k - 1))
             self.age_ticks = a if not self._age_seen else self.lam * self.age_ticks + (1.0 - self.lam) * a
             self._age_seen = True
-        if self.choice is None:
-            prior = 0.0 if prior_ticks is None or not math.isfinite(prior_ticks) else max(prior_ticks, 0.0)
-            self.choice = min(int(prior), self.k - 1)
-            self.fraction = min(prior - self.choice, 0.999) if self.choice < self.k - 1 else 0.0
+        if prior_ticks is not None and math.isfinite(prior_ticks):
+            self.prior = min(max(prior_ticks, 0.0), float(self.k - 1))
+        if self.latency is None:
+            self.latency = self.prior
         if self.fresh_samples == 0:
             if fresh:
                 self.Z[:] = 0.0
@@ -108,18 +109,20 @@ class DelayEstimator:
         return self._step_in_use()
 
     def _decide(self) -> None:
+        """The latency: the link's prior plus the bias learnt from the response (0 until it says anything),
+        unless another candidate explains the response clearly (``DELAY_HYSTERESIS``) better; then the bias
+        is re-learnt, so a later change of the prior (the link's delay moved) carries the estimate along."""
         s = self.score
         best = int(np.argmin(s))
-        c = self.choice if self.choice is not None else best
-        if best != c and s[best] < (1.0 - DELAY_HYSTERESIS) * s[c]:
-            c = best
-        self.choice = c
-        if 0 < c < self.k - 1:
-            lo, mid, hi = s[c - 1], s[c], s[c + 1]
+        default = min(max(self.prior + self.bias, 0.0), float(self.k - 1))
+        near = min(round(default), self.k - 1)
+        if best == near or s[best] >= (1.0 - DELAY_HYSTERESIS) * s[near]:
+            self.latency = default
+            return
+        frac = 0.0
+        if 0 < best < self.k - 1:
+            lo, mid, hi = s[best - 1], s[best], s[best + 1]
             curv = lo - 2.0 * mid + hi
-            delta = 0.5 * (lo - hi) / curv if curv > 0 else 0.0
-            self.fraction = min(max(delta, -0.5), 0.5)
-        else:
-            self.fraction = 0.0
-        if c + self.fraction < 0:
-            self.fraction = 0.0
+            frac = min(max(0.5 * (lo - hi) / curv, -0.5), 0.5) if curv > 0 else 0.0
+        self.latency = max(best + frac, 0.0)
+        self.bias = self.latency - self.prior

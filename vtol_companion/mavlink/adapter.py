@@ -83,7 +83,7 @@ class AdapterConfig:
     profile: str = "hil"
     rate_hz: float = 250.0
     heartbeat_period_ns: int = 1_000_000_000
-    timesync_period_ns: int = 1_000_000_000
+    timesync_period_ns: int = 200_000_000  # 5 Hz: the controller's round-trip estimate follows a change in ~1 s
     command_timeout_ns: int = 500_000_000
     command_retries: int = 3
     rate_check_window_ns: int = 2_000_000_000

@@ -34,7 +34,8 @@ from vtol_companion.control.types import Command, Reference, SolveResult, Vehicl
 from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
 from vtol_companion.runtime.phases import FlightPhases, PhaseOutput
 from vtol_companion.runtime.reference import ReferenceSchedule
-from vtol_companion.telemetry import AUTOPILOT_COMPID, Attitude, DecodedFrame, Heartbeat, LocalPosition
+from vtol_companion.runtime.vehicle_clock import VehicleClock
+from vtol_companion.telemetry import AUTOPILOT_COMPID, Attitude, DecodedFrame, Heartbeat, LocalPosition, Timesync
 from vtol_companion.topics import TOPIC_COMMAND, TOPIC_MODE, TOPIC_REFERENCE, TOPIC_SOLVE, TOPIC_STATE
 
 MODE_FAILSAFE = "failsafe"  # stale telemetry: level hover command
@@ -74,10 +75,16 @@ class TickOutput:
         return self.build_records()
 
 
-def _vehicle_state(att: Attitude, rotor_omega_radps: np.ndarray, fresh: bool = True) -> VehicleState:
+def _vehicle_state(
+    att: Attitude,
+    rotor_omega_radps: np.ndarray,
+    fresh: bool = True,
+    age_s: float | None = None,
+    command_latency_s: float | None = None,
+) -> VehicleState:
     return VehicleState(
         att.roll_rad, att.pitch_rad, att.yaw_rad, att.p_radps, att.q_radps, att.r_radps, rotor_omega_radps,
-        fresh=fresh,
+        age_s=age_s, command_latency_s=command_latency_s, fresh=fresh,
     )
 
 
@@ -126,6 +133,7 @@ class ControlCore:
         self._failsafe_since_ns: int | None = None
         self._disarm_requested = False
         self._period_ns = 1e9 / self.rate_hz
+        self.vehicle_clock = VehicleClock()  # TIMESYNC: each ATTITUDE's age at the tick
         self._last_tick_ns: int | None = None
         self._last_u: np.ndarray | None = None
         self.counters: dict[str, int] = {
@@ -156,7 +164,13 @@ class ControlCore:
                     continue
                 tel = item.telemetry
             if isinstance(tel, Attitude):
-                self.attitude, self.attitude_tick_ns, fresh = tel, tick_ns, True
+                prev = self.attitude
+                # newest sample wins (a jittery link reorders); a much older stamp is a vehicle that rebooted
+                if prev is None or tel.t_boot_ns >= prev.t_boot_ns or prev.t_boot_ns - tel.t_boot_ns > 1_000_000_000:
+                    self.attitude, self.attitude_tick_ns, fresh = tel, tick_ns, True
+            elif isinstance(tel, Timesync) and tel.tc1 != 0:
+                # our request answered; it arrived since the last drain, on average half a period ago
+                self.vehicle_clock.observe(tel.tc1, tel.ts1, tick_ns - round(self._period_ns / 2))
             elif isinstance(tel, LocalPosition):
                 self.position, self.position_tick_ns = tel, tick_ns
         return fresh
@@ -223,6 +237,24 @@ class ControlCore:
         previous = self.mode
         self.mode = cmd.mode
         return previous, cmd.mode != previous
+
+    def link_timing(self) -> dict[str, float]:
+        """The round trip as measured and estimated, for ``/link/status`` (-1: not known yet)."""
+        clk = self.vehicle_clock
+        out = {
+            "timesync_rtt_ns": float(clk.rtt_ns) if clk.rtt_ns is not None else -1.0,
+            "vehicle_clock_offset_ns": float(clk.offset_ns) if clk.offset_ns is not None else -1.0,
+        }
+        snap_fn = getattr(self.controller, "estimate_snapshot", None)
+        snap = snap_fn() if snap_fn is not None else None
+        if snap is not None:
+            period_s = 1.0 / self.rate_hz
+            out.update(
+                delay_estimate_s=float(snap[0]) * period_s,
+                telemetry_age_s=float(snap[1]) * period_s if snap[1] >= 0 else -1.0,
+                command_latency_s=float(snap[2]) * period_s if snap[2] >= 0 else -1.0,
+            )
+        return out
 
     def fault_tick(self, tick_ns: int, error: str) -> TickOutput:
         """The output for a tick whose normal path raised (a bug, never expected): the level hover command
@@ -294,7 +326,15 @@ class ControlCore:
             self._failsafe_since_ns = None
             self._disarm_requested = False
             assert self.attitude is not None
-            state = _vehicle_state(self.attitude, omega_est, fresh)  # not fresh: the estimator only predicts
+            sample_age_ns = self.vehicle_clock.age_ns(self.attitude.t_boot_ns, tick_ns)
+            rtt_ns = self.vehicle_clock.rtt_ns
+            state = _vehicle_state(  # not fresh: the estimator only predicts
+                self.attitude,
+                omega_est,
+                fresh,
+                age_s=None if sample_age_ns is None else max(sample_age_ns, 0) / 1e9,
+                command_latency_s=None if rtt_ns is None else rtt_ns / 2e9,
+            )
             cmd = self.controller.update(state, ref_ctrl)
             if resumed and cmd.reason == "ok":
                 cmd = replace(cmd, reason="telemetry_resumed")

@@ -321,6 +321,7 @@ class ControlLoop:
             self._check_recorder()
             status = self.adapter.status(log_now)
             status.update({f"core_{k}": v for k, v in self.core.counters.items()})
+            status.update(self.core.link_timing())  # the round trip: TIMESYNC, the estimator's delay
             status["deadline_misses"] = self.stats.deadline_misses
             self.rec.record(TOPIC_LINK_STATUS, status, log_now, log_now)
         return outs
