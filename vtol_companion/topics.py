@@ -28,7 +28,7 @@ TOPIC_LINK_COMMAND = "/link/command"
 
 
 def _floats(values: Any) -> list[float]:
-    return [float(v) for v in np.asarray(values, dtype=float).ravel()]
+    return np.asarray(values, dtype=float).ravel().tolist()  # Python floats, ~4x cheaper than float() per value
 
 
 def _opt(value: float | None) -> float | None:

@@ -20,7 +20,7 @@ import scipy.linalg as sla
 
 from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.linear import RateModel
-from vtol_companion.control.types import SolveResult
+from vtol_companion.control.types import SolveResult, all_finite
 from vtol_companion.errors import ControllerError
 
 
@@ -155,5 +155,5 @@ class LqrController:
                 y = self.model.C @ x_s + self.model.D @ u_s
                 self._z += self.model.dt_s * (y[: self.design.n_integral] - r_dev[: self.design.n_integral])
         u = self.model.u_physical(u_s)
-        finite = bool(np.isfinite(u).all())
+        finite = all_finite(u)
         return SolveResult(u_radps2=u, ok=finite, status="solved" if finite else "nonfinite")

@@ -43,7 +43,7 @@ import scipy.sparse as sp
 from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.linear import RateModel
 from vtol_companion.control.lqr import LqrDesign, design_lqr, stage_weights
-from vtol_companion.control.types import SolveResult
+from vtol_companion.control.types import SolveResult, all_finite
 from vtol_companion.errors import ControllerError
 
 _STATUS = {
@@ -712,7 +712,7 @@ class MpcController:
         elif fault == "nonfinite":
             u_s, slack_max = np.full(self.model.m, np.nan), float("nan")
         u = self.model.u_physical(u_s)
-        finite = bool(np.isfinite(u).all())
+        finite = all_finite(u)
         if status == "solved" and not finite:
             status = "nonfinite"
         return SolveResult(

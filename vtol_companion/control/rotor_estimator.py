@@ -28,6 +28,7 @@ class RotorEstimator:
             raise ConfigError(f"rotor estimator: n_rotors must be at least 1, got {n_rotors!r}")
         self.a = math.exp(-dt_s / tau_s)
         self.omega_max_radps = omega_max_radps
+        self._u_max = omega_max_radps**2
         self._omega = np.full(n_rotors, float(omega0_radps))
 
     @classmethod
@@ -48,6 +49,13 @@ class RotorEstimator:
 
         Returns nothing: every caller reads the estimate separately, and a copy per call was wasted work (the
         runtime's core calls it up to 1000 times in one tick when it catches up after a stall)."""
-        u = np.minimum(np.maximum(np.asarray(u_radps2, float), 0.0), self.omega_max_radps**2)  # np.clip, cheaper
-        u = np.where(np.isfinite(u), u, 0.0)  # a non-finite command never reaches a motor (guard); nor here
-        self._omega = self.a * self._omega + (1.0 - self.a) * np.sqrt(u)
+        # On Python floats: for a handful of rotors the seven numpy calls this was (clip, isfinite, where, sqrt,
+        # three products/sums) cost ~3.5 us per tick, the same arithmetic element by element ~1 us.
+        a, b, hi = self.a, 1.0 - self.a, self._u_max
+        self._omega = np.array(
+            [
+                # clamped to [0, omega_max^2]; NaN -> 0 (a non-finite command never reaches a motor, nor here)
+                a * w + b * math.sqrt(v if 0.0 < v <= hi else hi if v > hi else 0.0)
+                for w, v in zip(self._omega.tolist(), np.asarray(u_radps2, float).tolist(), strict=True)
+            ]
+        )

@@ -26,7 +26,7 @@ from vtol_companion.control.estimator import EstimatorModel, RateEstimator
 from vtol_companion.control.faults import FaultInjector
 from vtol_companion.control.lqr import LqrController
 from vtol_companion.control.mpc import MpcController
-from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState
+from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState, all_finite
 from vtol_companion.errors import ControllerError
 
 
@@ -247,7 +247,7 @@ class Supervisor:
             except Exception as exc:  # anything at all: fall back in this tick
                 self.last_exception = f"mpc: {exc!r}"
                 mpc_res = SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="exception")
-            good = mpc_res.ok and bool(np.isfinite(mpc_res.u_radps2).all())
+            good = mpc_res.ok and all_finite(mpc_res.u_radps2)
             if fault is not None:
                 extra["fault"] = fault
             if good:
@@ -271,7 +271,7 @@ class Supervisor:
                 chosen = lqr_res if lqr_res is not None else self._lqr(x_s, r_dev, offset)
             extra["mpc"] = mpc_res
         # The MPC flies only when ``good``, which already checked its command finite; the LQR's is checked here.
-        if self._mode != "mpc" and not np.isfinite(chosen.u_radps2).all():
+        if self._mode != "mpc" and not all_finite(chosen.u_radps2):
             return self._failsafe(f"failsafe:{self._mode}_nonfinite", chosen)
         return self._guard(chosen, self._mode, reason, extra)
 
@@ -296,7 +296,7 @@ class Supervisor:
         u = np.asarray(res.u_radps2, float)
         # (np.clip's Python-level wrapper costs ~5 us on a 4-vector; maximum/minimum give the same values)
         u_c = np.minimum(np.maximum(u, 0.0), self.u_max_radps2)
-        clamped = bool((u_c != u).any())
+        clamped = bool(np.logical_or.reduce(u_c != u))  # ndarray.any()'s Python wrapper costs ~0.5 us more
         if clamped:
             self.counters["clamped"] += 1
         self.counters[f"mode:{mode}"] += 1
