@@ -400,6 +400,41 @@ def test_udpin_locks_onto_the_autopilot_and_ignores_other_senders(f450):
         link.close()
 
 
+def test_udpout_accepts_only_the_vehicle_it_sends_to_and_counts_spoofed_datagrams(f450):
+    """The README's udpout link against a spoofer on the same host: ATTITUDE frames with the vehicle's ids
+    and a fake 2 rad/s roll rate, sent to the controller's own port, must never reach the controller."""
+    vsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    spoofer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vsock.bind(("127.0.0.1", 0))
+    spoofer.bind(("0.0.0.0", 0))
+    link = open_link(f"udpout:127.0.0.1:{vsock.getsockname()[1]}")
+    try:
+        ad = MavlinkAdapter(link, f450, AdapterConfig(sysid=0))
+        # bound to the interface that reaches the vehicle (loopback here), not to every interface
+        assert link.sock.getsockname()[0] == "127.0.0.1"
+        ad.service(0)  # the companion's HEARTBEAT tells the vehicle where it is
+        vsock.settimeout(2.0)
+        _, companion = vsock.recvfrom(2048)
+        v, fake = vehicle(1, 1), vehicle(1, 1)  # the spoofer claims the vehicle's identity
+        vsock.sendto(pack(v, v.heartbeat_encode(2, 12, 0, 0, 4)), companion)
+        for k in range(20):
+            spoofer.sendto(pack(fake, fake.attitude_encode(k, 0, 0, 0, 2.0, 0, 0)), companion)
+        vsock.sendto(pack(v, v.attitude_encode(30, 0.1, 0, 0, 0.05, 0, 0)), companion)
+        frames, deadline = [], time.monotonic() + 2.0
+        while time.monotonic() < deadline and not any(isinstance(f.frame.telemetry, Attitude) for f in frames):
+            select.select([link.fileno()], [], [], 0.1)
+            frames += ad.drain(1_000)
+        time.sleep(0.05)  # every spoofed datagram was sent before the vehicle's last one: all have arrived
+        frames += ad.drain(2_000)
+        rates = [f.frame.telemetry.p_radps for f in frames if isinstance(f.frame.telemetry, Attitude)]
+        assert ad.identified and rates == [pytest.approx(0.05)]
+        assert link.foreign_dropped == 20 and ad.status(2_000)["rx_foreign_source"] == 20
+    finally:
+        link.close()
+        vsock.close()
+        spoofer.close()
+
+
 def test_implausible_finite_telemetry_is_rejected():
     mav = vehicle()
     dec = FrameDecoder()

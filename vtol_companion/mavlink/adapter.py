@@ -422,7 +422,8 @@ class MavlinkAdapter:
             "rx_bad_data": self.decoder.counters["bad_data"],
             "rx_nonfinite": self.decoder.counters["nonfinite"],
             "rx_implausible": self.decoder.counters["implausible"],
-            "rx_foreign_source": self.foreign_source_datagrams,
+            # udpin: dropped here once locked; udpout: dropped by the link (not from the address it sends to)
+            "rx_foreign_source": self.foreign_source_datagrams + getattr(self.link, "foreign_dropped", 0),
             "rx_signature_rejected": self.decoder.counters["signature_rejected"],
             **{f"signing_{k}": v for k, v in self.decoder.signing_stats().items()},
             "tx_bytes": self.tx_bytes,

@@ -106,9 +106,27 @@ _TIMESPEC = struct.Struct("@qq")
 _FIONREAD = termios.FIONREAD  # UDP (Linux): the size of the next pending datagram, 0 when there is none
 
 
+def _local_address_towards(family: int, addr: Any) -> Any:
+    """The local address (port 0) the kernel's routing picks for datagrams to ``addr``; connecting a UDP
+    socket sends nothing, it only selects the route and the source address."""
+    probe = socket.socket(family, socket.SOCK_DGRAM)
+    try:
+        probe.connect(addr)
+        name = probe.getsockname()
+    finally:
+        probe.close()
+    return (name[0], 0, *name[2:])
+
+
 class UdpLink:
-    """UDP socket. udpout sends to a fixed peer; udpin listens and sends to the peer the adapter locked onto
-    (:meth:`set_peer`: the source of the autopilot's HEARTBEAT), never to whoever sent the last datagram."""
+    """UDP socket. udpin listens and sends to the peer the adapter locked onto (:meth:`set_peer`: the source
+    of the autopilot's HEARTBEAT), never to whoever sent the last datagram.
+
+    udpout sends to a fixed peer and accepts datagrams from that address only: it binds to the local address
+    of the interface that routes to the peer (not 0.0.0.0, which anyone on any network of the host can
+    reach) and drops and counts (``foreign_dropped``) a datagram from any other source, so a sender that
+    knows the port can still not inject telemetry.
+    """
 
     def __init__(self, spec: ConnectionSpec, url: str) -> None:
         self.url = url
@@ -116,6 +134,7 @@ class UdpLink:
         self.peer: tuple[str, int] | None = None
         self.dropped_no_peer = 0
         self._pending = bytearray(4)  # FIONREAD's int, written in place (no allocation per tick)
+        self.foreign_dropped = 0
         try:
             infos = socket.getaddrinfo(spec.host, spec.port, type=socket.SOCK_DGRAM)
         except socket.gaierror as exc:
@@ -135,6 +154,7 @@ class UdpLink:
                 self.sock.bind(addr)
             else:
                 self.peer = addr[:2]
+                self.sock.bind(_local_address_towards(family, addr))
             self.sock.setblocking(False)
         except OSError as exc:
             self.sock.close()
@@ -166,6 +186,9 @@ class UdpLink:
             except (BlockingIOError, InterruptedError):
                 return out
             except ConnectionRefusedError:  # ICMP port unreachable from an earlier send: nobody listens yet
+                continue
+            if not self.listen and addr[:2] != self.peer:
+                self.foreign_dropped += 1
                 continue
             stamp = None
             for level, typ, cdata in anc:
