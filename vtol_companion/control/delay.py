@@ -42,6 +42,7 @@ class DelayEstimator:
     def reset(self) -> None:
         self.Z = np.zeros((self.k, self.em.nz))
         self.score = np.ones(self.k)
+        self._rows: dict[tuple[int, int], np.ndarray] = {}
         self.prior = 0.0  # the latency expected from the link (TIMESYNC), periods
         self.bias = 0.0  # what the response says the latency is beyond the prior, periods
         self.latency: float | None = None  # the command latency estimate, periods
@@ -95,7 +96,10 @@ class DelayEstimator:
             return self._step_in_use()
         whole, j = em.quantise(self.age_ticks)
         Bo, Bn = em.split(j)
-        rows = np.minimum(np.arange(self.k) + whole, history.shape[0] - 2)
+        rows = self._rows.get((whole, history.shape[0]))
+        if rows is None:  # the candidates' command rows for this whole delay (built once per value: ~3 us)
+            rows = np.minimum(np.arange(self.k) + whole, history.shape[0] - 2)
+            self._rows[(whole, history.shape[0])] = rows
         Z = self.Z @ em.Phi.T + history[rows + 1] @ Bo.T + history[rows] @ Bn.T
         if fresh:
             E = y_s - Z @ em.C.T  # (k, p) innovations

@@ -33,7 +33,7 @@ dynamics as equality rows); ``docs/control.md`` records the measurements that ch
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 import osqp
@@ -43,7 +43,7 @@ import scipy.sparse as sp
 from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.linear import RateModel
 from vtol_companion.control.lqr import LqrDesign, design_lqr, stage_weights
-from vtol_companion.control.types import SolveResult, all_finite
+from vtol_companion.control.types import SolveResult, all_finite, replaced
 from vtol_companion.errors import ControllerError
 
 _STATUS = {
@@ -603,6 +603,7 @@ class MpcController:
         self._warm_xr: np.ndarray | None = None  # xr of the last shortcut tick (OSQP's iterate is stale after it)
         self._warm_zero = False  # set by reset(): start the next OSQP solve from hover
         self._box_shifted = False  # the persistent bounds of the box rows carry an input offset
+        self._box_shift = np.zeros(qp.box_rows.stop - qp.box_rows.start)
 
     def set_iteration_limit(self, iterations: int | None) -> None:
         """Override OSQP's iteration limit (None: back to ``config.osqp_max_iter``); replay uses it to rerun a
@@ -636,7 +637,7 @@ class MpcController:
 
     def _solve_offset(self, x_s, r_dev, fault, offset) -> SolveResult:
         res = self._solve(x_s, r_dev, fault, offset)
-        return replace(res, u_radps2=res.u_radps2 - offset * self.model.u_scale)
+        return replaced(res, u_radps2=res.u_radps2 - offset * self.model.u_scale)
 
     def _solve(self, x_s, r_dev, fault, offset) -> SolveResult:
         xr = np.concatenate((x_s, r_dev))
@@ -649,7 +650,8 @@ class MpcController:
         iterations, run_time, cost = 0, 0.0, float("nan")
         box_shift = None
         if offset is not None:
-            box_shift = np.tile(offset, (qp.box_rows.stop - qp.box_rows.start) // self.model.m)
+            box_shift = self._box_shift  # np.tile(offset, blocks) into a preallocated buffer (np.tile: ~6 us)
+            box_shift.reshape(-1, self.model.m)[:] = offset
         if offset is None:
             feasible = not (self._sc_map @ xr < self._sc_bound).any()
         else:

@@ -5,10 +5,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 REFERENCE_NAMES = ("roll_rate", "pitch_rate", "yaw_rate", "thrust", "roll", "pitch", "yaw")
+
+
+def replaced(value: Any, **changes: Any) -> Any:
+    """``dataclasses.replace`` for the frozen value types of a tick (no ``__post_init__``, no slots, no
+    init=False fields: all of this module's): the same new instance, built by copying the instance dict in one
+    step instead of re-running the generated ``__init__`` (~0.6 us instead of ~4 us, twice per tick)."""
+    new = object.__new__(type(value))
+    object.__setattr__(new, "__dict__", {**value.__dict__, **changes})
+    return new
 
 
 def all_finite(values: np.ndarray) -> bool:

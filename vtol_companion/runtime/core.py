@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any, Protocol
 
@@ -30,7 +30,7 @@ import numpy as np
 from vtol_companion import topics
 from vtol_companion.airframe import GRAVITY_MPS2, Airframe
 from vtol_companion.control.rotor_estimator import RotorEstimator
-from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState
+from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState, replaced
 from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
 from vtol_companion.runtime.phases import FlightPhases, PhaseOutput
 from vtol_companion.runtime.reference import ReferenceSchedule
@@ -301,7 +301,7 @@ class ControlCore:
         if not ph.level:
             ref = self.schedule.at(ph.reference_time_s if ph.reference_time_s is not None else t_s)
         thrust, alt_info = self._thrust(tick_ns, ref, ph)
-        ref_ctrl = replace(ref, thrust_frac=thrust)
+        ref_ctrl = replaced(ref, thrust_frac=thrust)
         age_ns = None if self.attitude_tick_ns is None else tick_ns - self.attitude_tick_ns
         stale = age_ns is None or age_ns > self._timeout_ns
         request_disarm = False
@@ -337,7 +337,7 @@ class ControlCore:
             )
             cmd = self.controller.update(state, ref_ctrl)
             if resumed and cmd.reason == "ok":
-                cmd = replace(cmd, reason="telemetry_resumed")
+                cmd = replaced(cmd, reason="telemetry_resumed")
         previous, changed = self._commit(cmd)
 
         # the closure below must not read self: the next tick replaces self.attitude
