@@ -11,6 +11,8 @@ import contextlib
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from sitl_plant.dynamics import Measurement, Plant
 from sitl_plant.wire import FaceStats, fast_pack, mavlink
 
@@ -183,9 +185,13 @@ class TelemetryStreams:
         raise KeyError(name)  # pragma: no cover - STREAMS and _build list the same names
 
     def actuator_outputs_us(self) -> list[float]:
-        """PX4-style PWM: 900 us disarmed, 1000 + 1000 c armed (c = 0 is idle); 32 entries."""
+        """PX4-style PWM: 900 us disarmed; armed, the PWM PX4 makes of the actuator value v that the airframe's
+        command mapping gives for the rotor command c, 1500 + 500 v (so 1000 + 1000 c on a linear -1..1 map);
+        32 entries."""
         if self.armed:
-            vals = [PWM_MIN_US + (PWM_MAX_US - PWM_MIN_US) * c for c in self.motor_cmd]
+            mapping = self.plant.airframe.output
+            mid, half = (PWM_MIN_US + PWM_MAX_US) / 2.0, (PWM_MAX_US - PWM_MIN_US) / 2.0
+            vals = [mid + half * float(v) for v in mapping.values(np.asarray(self.motor_cmd, dtype=float))]
         else:
             vals = [PWM_DISARMED_US] * self.n
         return vals + [0.0] * (32 - self.n)

@@ -353,7 +353,8 @@ class MavlinkFace(TelemetryStreams):
         return False
 
     def _set_actuator_values(self, p: list[float]) -> tuple[int, list[float] | None]:
-        """DO_SET_ACTUATOR: param1..6 = 2c - 1 for actuators 6k+1..6k+6 (param7 = k); NaN = unchanged."""
+        """DO_SET_ACTUATOR: param1..6 are the values of actuators 6k+1..6k+6 (param7 = k), NaN = unchanged; a
+        value becomes the rotor command through the airframe's command mapping (its ``[output]`` table)."""
         k = p[6]
         if not math.isfinite(k) or k < 0 or k != int(k):
             return mavlink.MAV_RESULT_DENIED, None
@@ -366,7 +367,7 @@ class MavlinkFace(TelemetryStreams):
             if not -1.0 - RANGE_TOL <= v <= 1.0 + RANGE_TOL:  # the range of DO_SET_ACTUATOR (inf included)
                 return mavlink.MAV_RESULT_DENIED, None
             if j < self.n:
-                values[j] = (v + 1.0) / 2.0
+                values[j] = self.plant.airframe.output.command(v)
         return mavlink.MAV_RESULT_ACCEPTED, values
 
     def _arm_disarm(self, p1: float, p2: float) -> int:

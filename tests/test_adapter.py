@@ -21,6 +21,7 @@ from vtol_companion.mavlink.adapter import AdapterConfig, MavlinkAdapter
 from vtol_companion.mavlink.codec import FrameDecoder, decode_frame
 from vtol_companion.mavlink.links import open_link, parse_connection
 from vtol_companion.mavlink.profiles import legacy_mixer_matrix
+from vtol_companion.motor_output import px4_pwm_us
 from vtol_companion.telemetry import Attitude
 
 
@@ -236,14 +237,22 @@ def test_hil_profile_sends_normalised_commands(f450):
     assert f.fields["mode"] & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 
 
-def test_px4_profile_sends_do_set_actuator_2c_minus_1(f450):
+def test_px4_profile_sends_do_set_actuator_through_the_command_mapping(f450):
     ad, link, _ = _adapter(f450, "px4")
-    ad.send_motor_command(np.array([0.0, 0.25, 0.5, 1.0]), 0)
+    c = np.array([0.0, 0.25, 0.5, 1.0])
+    ad.send_motor_command(c, 0)
     (f,) = link.sent_msgs()
     assert f.msg_name == "COMMAND_LONG" and f.fields["command"] == mavlink2.MAV_CMD_DO_SET_ACTUATOR
-    assert [f.fields[f"param{i}"] for i in range(1, 5)] == pytest.approx([-1.0, -0.5, 0.0, 1.0])
+    # the default mapping (real ESCs): -1..1 on the thrust curve f = 0.65, so thrust c^2 at every command
+    x = (np.array([f.fields[f"param{i}"] for i in range(1, 5)]) + 1.0) / 2.0
+    assert 0.35 * x + 0.65 * x * x == pytest.approx(c * c, abs=1e-6)
     assert f.fields["param5"] is None and f.fields["param6"] is None  # NaN: leave outputs 5-6 alone
     assert f.fields["param7"] == 0.0
+    # the PX4 SITL preset of px4-sih-quadx: value = c^2 (SIH's thrust is linear in the value)
+    ad, link, _ = _adapter(load_airframe("px4-sih-quadx"), "px4")
+    ad.send_motor_command(c, 0)
+    (f,) = link.sent_msgs()
+    assert [f.fields[f"param{i}"] for i in range(1, 5)] == pytest.approx(c * c)
 
 
 def test_px4_legacy_profile_round_trips_through_the_plant_mixer(f450):
@@ -270,10 +279,16 @@ def test_px4_output_follow_check(f450):
     link.inbox.append(pack(mav, mav.actuator_output_status_encode(1000, 4, [900.0] * 4 + [0.0] * 28)))
     ad.drain(10_000_000)
     assert ad.follow_status(1_500_000_000) is False
+    pwm = float(px4_pwm_us(f450.output.values(c))[0])  # the mapping's value for c, as PX4 reports it in PWM
+    assert pwm == pytest.approx(1406.9, abs=0.1)
     link.inbox.append(pack(mav, mav.actuator_output_status_encode(2000, 4, [1500.0] * 4 + [0.0] * 28)))
     ad.send_motor_command(c, 1_500_000_000)
     ad.drain(1_510_000_000)
-    assert ad.follow_status(1_520_000_000) is True
+    assert ad.follow_status(2_600_000_000) is False  # 1500 us is 2c - 1 = 0, not this mapping's value
+    link.inbox.append(pack(mav, mav.actuator_output_status_encode(3000, 4, [pwm] * 4 + [0.0] * 28)))
+    ad.send_motor_command(c, 2_600_000_000)
+    ad.drain(2_610_000_000)
+    assert ad.follow_status(2_620_000_000) is True
 
 
 # ---- commands, ACKs, rates, TIMESYNC -----------------------------------------------------------------

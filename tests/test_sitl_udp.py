@@ -10,11 +10,15 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
+
+from vtol_companion.airframe import load_airframe
+from vtol_companion.motor_output import px4_pwm_us
 
 pytestmark = pytest.mark.e2e
 
@@ -119,6 +123,11 @@ def test_every_command_long_is_acknowledged(sitl_process):
         assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 
 
+def _pwm_us(c: float) -> float:
+    """What PX4 would report for rotor command c on the default airframe: the PWM of its mapped value."""
+    return float(px4_pwm_us(load_airframe("f450").output.values(np.array([c])))[0])
+
+
 def test_arming_shows_in_the_heartbeat_and_motors_follow_commands(sitl_process):
     with sitl_process(initial="hover") as (port, _):
         conn = _connect(port)
@@ -130,9 +139,10 @@ def test_arming_shows_in_the_heartbeat_and_motors_follow_commands(sitl_process):
         for _ in range(20):
             conn.mav.hil_actuator_controls_send(0, [0.6, 0.6, 0.6, 0.6] + [0.0] * 12, 0, 0)
             time.sleep(0.01)
-        aos = _wait(conn, "ACTUATOR_OUTPUT_STATUS", cond=lambda m: abs(m.actuator[0] - 1600) < 1e-3)
+        want = _pwm_us(0.6)
+        aos = _wait(conn, "ACTUATOR_OUTPUT_STATUS", cond=lambda m: abs(m.actuator[0] - want) < 1e-2)
         assert aos.active == 4
-        assert aos.actuator[:4] == pytest.approx([1600.0] * 4)
+        assert aos.actuator[:4] == pytest.approx([want] * 4, abs=1e-2)
         # disarming in the air is refused unless forced (as PX4 does)
         assert _command(conn, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == mav.MAV_RESULT_DENIED
         assert _command(conn, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196).result == mav.MAV_RESULT_ACCEPTED
@@ -181,11 +191,12 @@ def test_px4_and_px4_legacy_profiles_drive_the_motors(sitl_process):
         ack = _command(conn, mav.MAV_CMD_DO_SET_ACTUATOR, 0.0, 0.5, -0.5, 1.0, float("nan"), float("nan"), 0)
         assert ack.result == mav.MAV_RESULT_ACCEPTED
         aos = _wait(conn, "ACTUATOR_OUTPUT_STATUS", cond=lambda m: m.actuator[1] != m.actuator[0])
-        assert aos.actuator[:4] == pytest.approx([1500.0, 1750.0, 1250.0, 2000.0])  # c = (v + 1) / 2
+        assert aos.actuator[:4] == pytest.approx([1500.0, 1750.0, 1250.0, 2000.0])  # PX4: 1500 + 500 v
         # group 0: normalised [roll, pitch, yaw, thrust]; pure thrust t -> every rotor c = sqrt(t)
         conn.mav.set_actuator_control_target_send(0, 0, 1, 1, [0.0, 0.0, 0.0, 0.49] + [0.0] * 4)
-        aos = _wait(conn, "ACTUATOR_OUTPUT_STATUS", cond=lambda m: abs(m.actuator[0] - 1700) < 1e-2)
-        assert aos.actuator[:4] == pytest.approx([1700.0] * 4, abs=1e-2)
+        want = _pwm_us(0.7)
+        aos = _wait(conn, "ACTUATOR_OUTPUT_STATUS", cond=lambda m: abs(m.actuator[0] - want) < 1e-2)
+        assert aos.actuator[:4] == pytest.approx([want] * 4, abs=1e-2)
 
 
 def test_every_client_gets_telemetry_and_timesync_is_answered(sitl_process):

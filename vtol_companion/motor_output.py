@@ -80,6 +80,13 @@ class OutputMapping:
         """The values to send (DO_SET_ACTUATOR's -1..1 scale) for normalised commands c."""
         return self.range_lo + (self.range_hi - self.range_lo) * self.signal(motor_cmd_norm)
 
+    def command(self, value: float) -> float:
+        """The inverse of :meth:`values` for one value: the normalised command c (in [0, 1]) a rotor with this
+        mapping runs at when it receives ``value`` (what a simulated vehicle does with a received value)."""
+        x = min(max((float(value) - self.range_lo) / (self.range_hi - self.range_lo), 0.0), 1.0)
+        f = self.factor
+        return math.sqrt((1.0 - f) * x + f * x * x)
+
     def describe(self) -> str:
         curve = f"thr_mdl_fac {self.thr_mdl_fac:g}" if self.curve == "thr_mdl_fac" else self.curve
         return f"range [{self.range_lo:g}, {self.range_hi:g}], curve {curve}"

@@ -143,7 +143,7 @@ class MavlinkAdapter:
         self.params = ParamProtocol(config.param_timeout_ns, config.param_retries)
         # px4: recent commands vs ACTUATOR_OUTPUT_STATUS
         self.follow = (
-            OutputFollowCheck(airframe.n_rotors, config.follow_tolerance, config.follow_timeout_ns)
+            OutputFollowCheck(airframe.n_rotors, config.follow_tolerance, config.follow_timeout_ns, airframe.output)
             if config.profile == "px4"
             else None
         )

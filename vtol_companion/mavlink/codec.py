@@ -622,9 +622,10 @@ class FrameEncoder:
             return self._pack_fast(mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, payload)
         return self._pack(self._mav.hil_actuator_controls_encode(time_usec, controls, mode, 0))
 
-    def do_set_actuator(self, target: tuple[int, int], motor_cmd_norm: np.ndarray) -> bytes:
-        # PX4 maps actuator values -1..1 linearly onto the output range; NaN leaves an output untouched.
-        vals = [2.0 * float(c) - 1.0 for c in motor_cmd_norm] + [math.nan] * (6 - len(motor_cmd_norm))
+    def do_set_actuator(self, target: tuple[int, int], values: np.ndarray) -> bytes:
+        """DO_SET_ACTUATOR with the actuator values (PX4's -1..1, from the command mapping); NaN leaves an
+        output untouched."""
+        vals = [float(v) for v in values] + [math.nan] * (6 - len(values))
         return self.command_long(target, MAV_CMD_DO_SET_ACTUATOR, [*vals[:6], 0.0])
 
     def set_actuator_control_target(self, target: tuple[int, int], wrench_norm: np.ndarray, time_usec: int) -> bytes:

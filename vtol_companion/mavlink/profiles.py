@@ -2,8 +2,9 @@
 output-follow check of the ``px4`` profile.
 
 * ``hil``: HIL_ACTUATOR_CONTROLS with the motor commands (the bundled SITL, PX4 HIL).
-* ``px4``: MAV_CMD_DO_SET_ACTUATOR (COMMAND_LONG) with actuator values 2c - 1; PX4 ACKs it, but the ACKs
-  are not tracked per tick: :class:`OutputFollowCheck` compares ACTUATOR_OUTPUT_STATUS with recent commands.
+* ``px4``: MAV_CMD_DO_SET_ACTUATOR (COMMAND_LONG) with the actuator values of the airframe's command mapping
+  (vtol_companion/motor_output.py: value range and motor curve); PX4 ACKs it, but the ACKs are not tracked per
+  tick: :class:`OutputFollowCheck` compares ACTUATOR_OUTPUT_STATUS with the values of recent commands.
 * ``px4-legacy``: SET_ACTUATOR_CONTROL_TARGET with the normalised wrench M_n (c * c) of
   :func:`legacy_mixer_matrix`, for firmware that mixes itself.
 """
@@ -17,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from vtol_companion.errors import LinkError
+from vtol_companion.motor_output import DEFAULT, OutputMapping, px4_pwm_us
 from vtol_companion.telemetry import ActuatorOutputStatus
 
 PROFILES = ("hil", "px4", "px4-legacy")
@@ -51,6 +53,7 @@ class MotorOutput:
                 f"px4 profile drives at most {PX4_MAX_ACTUATORS} actuators, the airframe has {airframe.n_rotors}"
             )
         self.profile = profile
+        self.mapping = airframe.output  # the px4 profile's command -> value mapping
         self._legacy_m = (
             legacy_mixer_matrix(
                 [r.position_m_frd for r in airframe.rotors], [r.spin_sign_z_frd for r in airframe.rotors]
@@ -67,7 +70,7 @@ class MotorOutput:
         if self.profile == "hil":
             return "HIL_ACTUATOR_CONTROLS", encoder.hil_actuator_controls(c, now_ns // 1000, armed)
         if self.profile == "px4":
-            return "COMMAND_LONG", encoder.do_set_actuator(target, c)
+            return "COMMAND_LONG", encoder.do_set_actuator(target, self.mapping.values(c))
         assert self._legacy_m is not None
         c = np.asarray(c, dtype=float)
         wrench = self._legacy_m @ (c * c)
@@ -77,8 +80,9 @@ class MotorOutput:
 class OutputFollowCheck:
     """px4 profile: do the vehicle's outputs (ACTUATOR_OUTPUT_STATUS) show one of the recent commands?"""
 
-    def __init__(self, n_rotors: int, tolerance: float, timeout_ns: int) -> None:
+    def __init__(self, n_rotors: int, tolerance: float, timeout_ns: int, mapping: OutputMapping = DEFAULT) -> None:
         self.n_rotors = n_rotors
+        self.mapping = mapping
         self.tolerance = tolerance
         self.timeout_ns = timeout_ns
         self._recent_cmds: deque[tuple[int, np.ndarray]] = deque(maxlen=200)
@@ -87,7 +91,7 @@ class OutputFollowCheck:
         self._last_follow_ns: int | None = None
 
     def commanded(self, c: np.ndarray, now_ns: int) -> None:
-        self._recent_cmds.append((now_ns, c))
+        self._recent_cmds.append((now_ns, self.mapping.values(c)))  # the values sent
         if self._first_motor_cmd_ns is None:
             self._first_motor_cmd_ns = now_ns
 
@@ -97,9 +101,9 @@ class OutputFollowCheck:
             return
         vals = np.asarray(aos.actuator[:n])
         tol = self.tolerance
-        # Outputs may be reported normalised (0..1), as actuator values (-1..1) or as PWM (1000..2000 us).
-        for _, c in reversed(self._recent_cmds):
-            for cand, scale in ((c, 1.0), (2 * c - 1, 2.0), (1000 + 1000 * c, 1000.0)):
+        # Outputs are reported as the values sent (-1..1) or as the PWM PX4 makes of them (1000..2000 us).
+        for _, v in reversed(self._recent_cmds):
+            for cand, scale in ((v, 2.0), (px4_pwm_us(v), 1000.0)):
                 if np.max(np.abs(vals - cand)) <= tol * scale:
                     self.outputs_following = True
                     self._last_follow_ns = now_ns
