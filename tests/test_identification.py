@@ -79,8 +79,10 @@ def test_excitation_design_stays_within_the_limits(nominal):
 
 
 def test_noise_free_flight_gives_the_truth_exactly(truth, nominal):
+    """Without noise even the split of yaw's ratios (I_zz, k_Q, I_r) comes out of the gyroscopic couplings,
+    with nothing trusted from the starting file."""
     data = simulate_excitation(truth, nominal, duration_s=16.0, delay_ticks=1, seed=5)
-    res = identify(data)
+    res = identify(data, trust="none")
     for name, value in truth_values(truth).items():
         assert res.quantities[name].value == pytest.approx(value, rel=0.01), name
         assert res.quantities[name].identified, name

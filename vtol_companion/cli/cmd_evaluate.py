@@ -21,6 +21,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenarios", default="table1,constraint", help="comma-separated subset of table1,constraint")
     p.add_argument("--seed", type=int, default=0, help="base seed; every run's plant seed derives from it")
     p.add_argument("--airframe", default="f450", help="built-in airframe name or TOML path (default f450)")
+    p.add_argument("--plant-airframe", default="", metavar="F",
+                   help="the vehicle the plant flies when it differs from --airframe (the controller's file), e.g. "
+                   "a test truth against a nominal or identified file")
     p.add_argument("--config", default=None, help="run-config TOML whose [controller] table is used")
     p.add_argument("--rate", type=float, default=250.0, help="control loop rate in Hz (default 250)")
     p.add_argument("--physics-rate", type=float, default=1000.0, help="plant physics rate in Hz (default 1000)")
@@ -74,8 +77,11 @@ def run(args: argparse.Namespace) -> int:
     from vtol_companion.evaluation.scenarios import CampaignSettings
 
     load_airframe(args.airframe)  # a bad airframe fails here with one clear line
+    if args.plant_airframe:
+        load_airframe(args.plant_airframe)
     settings = CampaignSettings(
         airframe=args.airframe,
+        plant_airframe=args.plant_airframe,
         rate_hz=args.rate,
         physics_rate_hz=args.physics_rate,
         noise=args.noise,
@@ -117,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
                 "controllers": list(campaign.controllers),
                 "scenarios": list(campaign.scenarios),
                 "airframe": settings.airframe,
+                "plant_airframe": settings.plant_airframe or settings.airframe,
                 "rate_hz": settings.rate_hz,
                 "physics_rate_hz": settings.physics_rate_hz,
                 "noise": settings.noise,

@@ -62,6 +62,13 @@ def _controllers(airframe_name: str, rate_hz: float, config_json: str, controlle
     return airframe, sup
 
 
+@lru_cache(maxsize=8)
+def _plant_airframe(name: str):
+    from vtol_companion.airframe import load_airframe
+
+    return load_airframe(name)
+
+
 def run_one(spec: RunSpec) -> RunResult:
     from sitl_plant.dynamics import Plant, PlantConfig
     from vtol_companion.control.factory import build_rotor_estimator
@@ -73,7 +80,8 @@ def run_one(spec: RunSpec) -> RunResult:
     )
     sup.reset(clear_counters=True)
     est = build_rotor_estimator(airframe, st.rate_hz)
-    plant = Plant(airframe, PlantConfig(physics_rate_hz=st.physics_rate_hz, process_noise_std=st.noise, seed=spec.seed))
+    truth = _plant_airframe(st.plant_airframe) if st.plant_airframe else airframe
+    plant = Plant(truth, PlantConfig(physics_rate_hz=st.physics_rate_hz, process_noise_std=st.noise, seed=spec.seed))
     plant.reset_hover(HOVER_ALTITUDE_M)
     dt_ns = round(1e9 / st.rate_hz)
     dt_s = dt_ns * 1e-9

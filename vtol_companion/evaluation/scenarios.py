@@ -29,6 +29,7 @@ class CampaignSettings:
     """Everything shared by the runs of one campaign (picklable, sent to workers)."""
 
     airframe: str = "f450"
+    plant_airframe: str = ""  # the vehicle flown, when it is not the controller's file (e.g. an identified one)
     rate_hz: float = 250.0
     physics_rate_hz: float = 1000.0
     noise: float = 0.2

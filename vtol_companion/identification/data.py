@@ -55,26 +55,29 @@ class FlightData:
 
 
 def vehicle_clock_offset(drain_ns: np.ndarray, boot_ms: np.ndarray, block_s: float = 1.0,
-                         quantile: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
-    """(host time of each sample's vehicle instant, sample usable): ``boot + offset(boot)``.
+                         quantile: float = 2.0, step_ns: float = 2e6) -> tuple[np.ndarray, np.ndarray]:
+    """(host time of each sample's vehicle instant, sample usable): ``boot + offset``.
 
-    The offset is, per block, a low quantile of ``drain - boot`` (the least-delayed samples: the smallest
-    telemetry transport delay), interpolated between blocks, so a clock that drifts or steps (a simulator
-    catching up after a stall) stays aligned. A sample drained more than a millisecond *before* that line, or
-    more than ``3 * block spread`` after it, was timed by a clock in the middle of a step: it is not used."""
+    ``drain - boot`` is the vehicle-to-host offset plus each sample's transport delay and its wait for the
+    loop's next drain (0 to one tick, bimodal when the vehicle's telemetry is phase-locked to the loop). The
+    offset is constant between clock steps (a simulator re-synchronising after a stall moves it): the flight
+    is cut into segments where the per-second median of ``drain - boot`` jumps by more than ``step_ns``, and
+    each segment's offset is a low quantile of it, the fastest samples' floor. A constant offset keeps the
+    samples' spacing exact whatever their individual waits; the floor makes the identified delay the pure
+    round trip (the wait is reported apart). A sample below its segment's floor by more than 1 ms was timed
+    across a step: it is not used."""
     boot_ns = boot_ms.astype(np.float64) * 1e6
     lag = drain_ns.astype(np.float64) - boot_ns
     block = np.floor((boot_ns - boot_ns[0]) / (block_s * 1e9)).astype(int)
-    centres, lows, spreads = [], [], []
-    for b in np.unique(block):
-        sel = lag[block == b]
-        centres.append(float(np.median(boot_ns[block == b])))
-        lows.append(float(np.percentile(sel, quantile)))
-        spreads.append(float(np.percentile(sel, 90) - np.percentile(sel, quantile)))
-    offset = np.interp(boot_ns, np.asarray(centres), np.asarray(lows))
-    extra = lag - offset
-    limit = 3.0 * max(float(np.median(spreads)), 1e6) + 2e6
-    ok = (extra >= -1e6) & (extra <= limit)
+    blocks = np.unique(block)
+    med = np.array([np.median(lag[block == b]) for b in blocks])
+    seg_of_block = np.concatenate([[0], np.cumsum(np.abs(np.diff(med)) > step_ns)])
+    seg = seg_of_block[np.searchsorted(blocks, block)]
+    offset = np.empty_like(lag)
+    for k in np.unique(seg):
+        sel = seg == k
+        offset[sel] = np.percentile(lag[sel], quantile)
+    ok = lag - offset >= -1e6
     return boot_ns + offset, ok
 
 

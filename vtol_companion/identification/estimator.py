@@ -40,8 +40,13 @@ MIN_DURATION_S = 8.0
 MIN_SAMPLES = 800
 MIN_POSITION_SAMPLES = 100
 MIN_RATE_STD_RADPS = {"roll": 0.05, "pitch": 0.05, "yaw": 0.03}  # below: that axis was never excited
+TRIM_SIGMAS = 4.0
+TRIM_NEIGHBOURS = 2
+MAX_TRIM_FRACTION = 0.3
 MAX_REL_SIGMA = 0.10  # a value known better than this counts as identified
 PRIOR_LOG_SIGMA = 1.0
+TRUSTED_LOG_SIGMA = 0.02  # a value the user vouches for (--trust): 2 %
+TRUST = ("auto", "rotor-inertia", "torque-ratio", "none")
 TAU_BOUNDS_S = (0.005, 0.5)
 AXES = ("roll", "pitch", "yaw")
 LOG_PARAMS = ("T", "I_xx", "I_yy", "I_zz", "Q", "I_r", "tau")
@@ -169,10 +174,30 @@ class _Problem:
             total += len(y) * math.log(max(sse, 1e-300))
         return total
 
-    def search(self) -> tuple[float, float, float]:
+    def trim(self, tau: float, d: float) -> int:
+        """Drop the windows where any axis misfits by more than ``TRIM_SIGMAS`` robust sigmas, and their
+        neighbours: a vehicle (or simulator) that stalled applied the commands of those instants late or not
+        at all, which no parameter explains and which would bias all of them. Returns how many were dropped."""
+        bad = np.zeros(self.win.n, dtype=bool)
+        for i, X in enumerate(self.designs(tau, d)):
+            y = self.win.d_rates[:, i]
+            coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+            r = y - X @ coef
+            scale = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+            bad |= np.abs(r) > TRIM_SIGMAS * max(scale, 1e-12)
+        bad = np.convolve(bad.astype(int), np.ones(2 * TRIM_NEIGHBOURS + 1, dtype=int), mode="same") > 0
+        if bad.mean() > MAX_TRIM_FRACTION:
+            return 0  # misfit everywhere: a model problem, not a few bad instants; keep everything
+        keep = ~bad
+        w = self.win
+        self.win = Windows(a=w.a[keep], b=w.b[keep], t_a=w.t_a[keep], t_b=w.t_b[keep], d_rates=w.d_rates[keep],
+                           i_rates=w.i_rates[keep], i_cross=w.i_cross[keep], block=w.block[keep])
+        return int(bad.sum())
+
+    def search(self, taus: np.ndarray | None = None, ds: np.ndarray | None = None) -> tuple[float, float, float]:
         """(tau, delay, sigma of the delay) minimising the criterion."""
-        taus = np.geomspace(0.01, 0.4, 24)
-        ds = np.arange(self.delay_min_s, self.delay_max_s + 1e-12, 1e-3)
+        taus = np.geomspace(0.01, 0.4, 24) if taus is None else taus
+        ds = np.arange(self.delay_min_s, self.delay_max_s + 1e-12, 1e-3) if ds is None else ds
         best = (math.inf, 0.0, 0.0)
         for tau in taus:
             for d in ds:
@@ -209,11 +234,14 @@ class _Problem:
 class _Physical:
     """Residuals of all four equations in the physical parameters (stage 2)."""
 
-    def __init__(self, prob: _Problem, d: float, weights: np.ndarray, prior: np.ndarray) -> None:
+    def __init__(self, prob: _Problem, d: float, weights: np.ndarray, prior: np.ndarray,
+                 prior_sigma: np.ndarray, ratio_prior: tuple[float, float] | None) -> None:
         self.p = prob
         self.d = d
         self.w = weights  # 1 / residual std of roll, pitch, yaw, vertical
         self.prior = prior  # log-param prior centres
+        self.prior_sigma = prior_sigma
+        self.ratio_prior = ratio_prior  # (centre, sigma) of log(Q / T) when the torque ratio is trusted
         self.n_log = len(LOG_PARAMS)
 
     def unpack(self, theta: np.ndarray) -> dict[str, float]:
@@ -237,7 +265,11 @@ class _Physical:
         dvz, dt, xf, ivz, t_a = vertical_design(p.sig.lagged(v["tau"]), p.sig.t, p.data, p.m_pos, self.d)
         pred_v = GRAVITY_MPS2 * dt - v["T"] / p.mass * xf - v["c_d"] / p.mass * ivz
         res.append(dvz - pred_v)
-        prior = (theta[: self.n_log] - self.prior) / PRIOR_LOG_SIGMA
+        prior = (theta[: self.n_log] - self.prior) / self.prior_sigma
+        if self.ratio_prior is not None:
+            i_q, i_t = LOG_PARAMS.index("Q"), LOG_PARAMS.index("T")
+            centre, sigma = self.ratio_prior
+            prior = np.append(prior, (theta[i_q] - theta[i_t] - centre) / sigma)
         pos_block = np.floor(t_a - float(p.data.att_t_s[0])).astype(int)  # the same ~1 s blocks
         blocks = np.concatenate([p.win.block, p.win.block, p.win.block, pos_block])
         return res, prior, blocks
@@ -307,31 +339,68 @@ def _time_base(data: FlightData, window_s: float, delay_max_s: float) -> tuple[F
     return data, "send instants"
 
 
-def identify(data: FlightData, *, window_s: float = 0.02, delay_max_s: float = 0.05) -> IdentificationResult:
-    """Identify the airframe of ``data`` (raises :class:`IdentificationError` when it cannot)."""
+def _yaw_split(prob: _Problem, tau: float, d: float, trust: str) -> str:
+    """Which known quantity splits yaw's two ratios (Q/I_zz, I_r/I_zz) into I_zz, k_Q, I_r (see TRUST)."""
+    if trust != "auto":
+        return trust
+    if prob.data.airframe.rotor_inertia_kgm2 <= 0:
+        return "none"
+    X = prob.designs(tau, d)[2]
+    y = prob.win.d_rates[:, 2]
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    s2 = float(np.sum((y - X @ coef) ** 2)) / max(len(y) - X.shape[1], 1)
+    sigma = math.sqrt(s2 * float(np.linalg.pinv(X.T @ X)[1, 1]))
+    # the rotor-reaction term (h') is in the data: the file's rotor inertia sets the scale of I_zz
+    return "rotor-inertia" if abs(coef[1]) > 10 * sigma else "none"
+
+
+def identify(data: FlightData, *, window_s: float = 0.02, delay_max_s: float = 0.05,
+             trust: str = "auto") -> IdentificationResult:
+    """Identify the airframe of ``data`` (raises :class:`IdentificationError` when it cannot).
+
+    ``trust`` (one of ``TRUST``) names the starting file's value that splits the yaw ratios: its rotor
+    inertia (a bench measurement: propeller and bell), its torque ratio k_Q/k_T (a thrust stand), nothing
+    (the split then rests on the weak gyroscopic couplings, or stays at the file's), or ``auto``: the rotor
+    inertia when the file has one and the flight shows its reaction torque, else nothing."""
+    if trust not in TRUST:
+        raise IdentificationError(f"trust {trust!r}: must be one of {', '.join(TRUST)}")
     check_excitation(data)
     af = data.airframe
     data, base = _time_base(data, window_s, delay_max_s)
     prob = _Problem(data, window_s, delay_max_s)
     tau, d, d_sigma = prob.search()
+    n_windows = prob.win.n
+    dropped = prob.trim(tau, d)
+    if dropped:  # again on the clean windows, near the first answer
+        taus = np.geomspace(tau / 1.5, tau * 1.5, 9)
+        ds = np.arange(max(prob.delay_min_s, d - 0.004), min(prob.delay_max_s, d + 0.004) + 1e-12, 1e-3)
+        tau, d, d_sigma = prob.search(taus, ds)
     start, stds = _linear_start(prob, tau, d)
     om2 = af.omega_max_radps**2
     i0 = af.inertia
     prior = np.log([af.k_thrust_N_per_radps2 * om2, i0[0, 0], i0[1, 1], i0[2, 2],
                     max(af.k_torque_Nm_per_radps2, 1e-12) * om2, max(af.rotor_inertia_kgm2, I_R_FLOOR),
                     af.rotor_time_constant_s])
-    phys = _Physical(prob, d, 1.0 / stds, prior)
+    split = _yaw_split(prob, tau, d, trust)
+    prior_sigma = np.full(len(LOG_PARAMS), PRIOR_LOG_SIGMA)
+    ratio_prior = None
+    if split == "rotor-inertia":
+        prior_sigma[LOG_PARAMS.index("I_r")] = TRUSTED_LOG_SIGMA
+    elif split == "torque-ratio":
+        ratio_prior = (math.log(max(af.k_torque_Nm_per_radps2, 1e-12) / af.k_thrust_N_per_radps2), TRUSTED_LOG_SIGMA)
+    phys = _Physical(prob, d, 1.0 / stds, prior, prior_sigma, ratio_prior)
     theta0 = np.array([math.log(max(start[k], 1e-12)) for k in LOG_PARAMS] + [start[k] for k in LIN_PARAMS])
     sol = least_squares(phys.residuals, theta0, method="trf", x_scale="jac", max_nfev=200)
     theta = sol.x
     cov = _robust_cov(phys, theta, sol.jac)
-    result = _result(data, prob, phys, theta, cov, d, d_sigma)
-    result.notes.insert(0, f"commands timed at their {base}")
+    result = _result(data, prob, phys, theta, cov, d, d_sigma, split)
+    result.notes.insert(0, f"commands timed at their {base}; {dropped} of {n_windows} telemetry windows dropped "
+                           f"as outliers (more than {TRIM_SIGMAS:g} robust sigmas, with their neighbours)")
     return result
 
 
 def _result(data: FlightData, prob: _Problem, phys: _Physical, theta: np.ndarray, cov: np.ndarray,
-            d: float, d_sigma: float) -> IdentificationResult:
+            d: float, d_sigma: float, split: str) -> IdentificationResult:
     af = data.airframe
     v = phys.unpack(theta)
     n_log = len(LOG_PARAMS)
@@ -395,9 +464,14 @@ def _result(data: FlightData, prob: _Problem, phys: _Physical, theta: np.ndarray
         vaf = 100.0 * (1.0 - float(np.var(r)) / var_y) if var_y > 0 else 0.0
         fits.append(Fit(eq, float(np.sqrt(np.mean(r * r))), unit, vaf, int(r.size)))
     notes = []
+    trusted = {"rotor-inertia": "rotor_inertia", "torque-ratio": "k_torque_over_k_thrust"}.get(split)
+    if trusted:
+        q[trusted] = replace(q[trusted], identified=False, note=f"trusted from the starting file ({split})")
+        notes.append(f"yaw gives I_zz/k_Q and I_r/I_zz; the starting file's {split.replace('-', ' ')} splits them "
+                     "(trusted, --trust)")
     if not q["I_zz"].identified:
         notes.append("I_zz is not separated from k_Q by this flight (only their ratio I_zz/k_Q is): the split "
-                     "stays near the starting file's")
+                     "stays near the starting file's (a trusted rotor inertia or torque ratio would split it: --trust)")
     del n_log
     return IdentificationResult(source=data.source, quantities=q, fits=fits, delay_s=d, delay_sigma_s=d_sigma,
                                 rate_hz=data.rate_hz, duration_s=data.duration_s, notes=notes)

@@ -64,13 +64,13 @@ def format_report(result: IdentificationResult, start: Airframe, out: Path | Non
     return "\n".join(lines)
 
 
-def run_identify(log, *, airframe: str | None, out: Path | None, window_s: float) -> tuple[IdentificationResult,
-                                                                                            Airframe, Path | None]:
+def run_identify(log, *, airframe: str | None, out: Path | None, window_s: float,
+                 trust: str = "auto") -> tuple[IdentificationResult, Airframe, Path | None]:
     """Identify the log's airframe and write the file (``out`` None: do not write)."""
     t0 = time.perf_counter()
     start = load_airframe(airframe) if airframe else None
     data = load_flight_data(log, start)
-    result = identify(data, window_s=window_s)
+    result = identify(data, window_s=window_s, trust=trust)
     text, _ = identified_airframe_toml(result, data.airframe, data.airframe_toml, Path(str(log.path)).name)
     result.elapsed_s = time.perf_counter() - t0
     if out is not None:

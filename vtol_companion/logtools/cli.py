@@ -94,7 +94,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from vtol_companion.logtools.flight import beside_log
 
     out = None if args.no_write else Path(args.out) if args.out else beside_log(Path(args.file), "-identified.toml")
-    result, start, written = run_identify(_open(args.file), airframe=args.airframe, out=out, window_s=args.window)
+    result, start, written = run_identify(_open(args.file), airframe=args.airframe, out=out, window_s=args.window,
+                                          trust=args.trust)
     if args.json:
         _print_json(result.to_dict() | {"written": str(written) if written else None})
     else:
@@ -141,6 +142,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpars
     p.add_argument("--out", metavar="AIRFRAME.toml", help="identified airframe file (default: <log>-identified.toml)")
     p.add_argument("--no-write", action="store_true", help="report only, write no file")
     p.add_argument("--airframe", metavar="F", help="starting airframe (default: the one the flight used)")
+    p.add_argument("--trust", choices=("auto", "rotor-inertia", "torque-ratio", "none"), default="auto",
+                   help="the starting file's value that splits yaw's ratios into I_zz and k_torque (default auto: "
+                   "its rotor inertia when the flight shows the rotors' reaction torque)")
     p.add_argument("--window", type=float, default=0.02, metavar="S",
                    help="telemetry window of the windowed equations (default 0.02 s)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
