@@ -18,7 +18,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--step", type=float, default=0.5, help="rate step in rad/s (default 0.5)")
     p.add_argument("--axes", default="roll,pitch,yaw", help="comma-separated subset of roll,pitch,yaw")
     p.add_argument("--controllers", default="mpc,lqr", help="comma-separated subset of mpc,lqr")
-    p.add_argument("--scenarios", default="table1,constraint", help="comma-separated subset of table1,constraint")
+    p.add_argument(
+        "--scenarios",
+        default="table1,constraint",
+        help="comma-separated subset of table1,constraint,delay,noise,mismatch (the last three: the real loop)",
+    )
     p.add_argument("--seed", type=int, default=0, help="base seed; every run's plant seed derives from it")
     p.add_argument("--airframe", default="f450", help="built-in airframe name or TOML path (default f450)")
     p.add_argument("--plant-airframe", default="", metavar="F",

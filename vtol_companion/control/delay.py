@@ -48,7 +48,7 @@ class DelayEstimator:
         self.latency: float | None = None  # the command latency estimate, periods
         self.in_use: float | None = None  # the round trip last returned
         self.age_ticks = 0.0
-        self._age_seen = False
+        self._ages = 0
         self.fresh_samples = 0
 
     @property
@@ -82,8 +82,9 @@ class DelayEstimator:
         em = self.em
         if age_ticks is not None and fresh and math.isfinite(age_ticks):
             a = min(max(age_ticks, 0.0), float(self.k - 1))
-            self.age_ticks = a if not self._age_seen else self.lam * self.age_ticks + (1.0 - self.lam) * a
-            self._age_seen = True
+            self._ages += 1
+            w = max(1.0 / self._ages, 1.0 - self.lam)  # a running mean until the window is full, then EWMA
+            self.age_ticks += w * (a - self.age_ticks)
         if prior_ticks is not None and math.isfinite(prior_ticks):
             self.prior = min(max(prior_ticks, 0.0), float(self.k - 1))
         if self.latency is None:

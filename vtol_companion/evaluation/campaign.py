@@ -20,10 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from vtol_companion.errors import ConfigError
+from vtol_companion.evaluation.realloop import CELLS
 from vtol_companion.evaluation.runner import RunResult, run_batch
 from vtol_companion.evaluation.scenarios import (
     AXES,
     CONTROLLERS,
+    DEFAULT_SCENARIOS,
     PAPER_TABLE1_S,
     SCENARIOS,
     STEP_TIME_S,
@@ -40,7 +42,7 @@ class Campaign:
     runs: int = 100
     axes: tuple[str, ...] = AXES
     controllers: tuple[str, ...] = CONTROLLERS
-    scenarios: tuple[str, ...] = tuple(SCENARIOS)
+    scenarios: tuple[str, ...] = DEFAULT_SCENARIOS
     seed: int = 0
     settings: CampaignSettings = field(default_factory=CampaignSettings)
 
@@ -72,11 +74,13 @@ class Campaign:
     def specs(self) -> list[RunSpec]:
         out = []
         for scenario in self.scenarios:
-            for axis in self.axes:
-                for i in range(self.runs):
-                    seed = run_seed(self.seed, scenario, axis, i)
-                    for controller in self.controllers:
-                        out.append(RunSpec(controller, axis, scenario, i, seed, self.settings))
+            cells = [c.name for c in CELLS[scenario]] if scenario in CELLS else [""]
+            for ci, cell in enumerate(cells):
+                for axis in self.axes:
+                    for i in range(self.runs):
+                        seed = run_seed(self.seed, scenario, axis, i, ci)
+                        for controller in self.controllers:
+                            out.append(RunSpec(controller, axis, scenario, i, seed, self.settings, cell=cell))
         return out
 
 
@@ -174,14 +178,14 @@ def _stats(values: Iterable[float | None]) -> tuple[float | None, float | None, 
 
 def aggregate(results: Sequence[RunResult], campaign: Campaign, bounds: dict[str, float]) -> dict:
     """The ``--json`` document (exactly the issue's keys) and the richer summary for summary.json."""
-    groups: dict[tuple[str, str, str], list[RunResult]] = {}
+    groups: dict[tuple[str, str, str, str], list[RunResult]] = {}
     for r in results:
-        groups.setdefault((r.spec.controller, r.spec.axis, r.spec.scenario), []).append(r)
+        groups.setdefault((r.spec.controller, r.spec.axis, r.spec.scenario, r.spec.cell), []).append(r)
     doc_results, detail = [], []
-    for scenario in campaign.scenarios:
+    for scenario, cell in _scenario_cells(campaign.scenarios):
         for axis in campaign.axes:
             for controller in campaign.controllers:
-                rs = groups.get((controller, axis, scenario), [])
+                rs = groups.get((controller, axis, scenario, cell), [])
                 m2, s2, n2 = _stats(r.metrics["settling_time_s"] for r in rs)
                 m5, s5, _ = _stats(r.metrics["settling_time_5pct_s"] for r in rs)
                 ov, _, _ = _stats(r.metrics["overshoot"] for r in rs)
@@ -195,6 +199,8 @@ def aggregate(results: Sequence[RunResult], campaign: Campaign, bounds: dict[str
                     "violations": sum(1 for r in rs if r.violation),
                     "fallbacks": sum(r.fallbacks for r in rs),
                 }
+                if cell:
+                    entry.update(_realloop_fields(cell, rs))
                 doc_results.append(entry)
                 rise, _, _ = _stats(r.metrics["rise_time_s"] for r in rs)
                 sse, _, _ = _stats(abs(r.metrics["steady_state_error"]) for r in rs)
@@ -224,6 +230,34 @@ def aggregate(results: Sequence[RunResult], campaign: Campaign, bounds: dict[str
     return {"doc": doc, "detail": detail}
 
 
+def _scenario_cells(scenarios: Iterable[str]) -> list[tuple[str, str]]:
+    """(scenario, cell) pairs in table order ("" for the cell-less table1 and constraint)."""
+    return [(sc, cell) for sc in scenarios for cell in ([c.name for c in CELLS[sc]] if sc in CELLS else [""])]
+
+
+def _finite(values: Iterable[float]) -> list[float]:
+    return [float(v) for v in values if v is not None and math.isfinite(v)]
+
+
+def _realloop_fields(cell: str, rs: Sequence[RunResult]) -> dict:
+    """The real-loop scenarios' additions to a result entry: the cell, the per-run delay estimate and the
+    rotor-limit and hover-noise figures."""
+    est = [None if not math.isfinite(r.delay_estimate_s) else r.delay_estimate_s for r in rs]
+    lim, hstd = _finite(r.limit_fraction for r in rs), _finite(r.hover_cmd_std for r in rs)
+    hlim = _finite(r.hover_limit_fraction for r in rs)
+    finite_est = [v for v in est if v is not None]
+    return {
+        "cell": cell,
+        "round_trip_s": rs[0].round_trip_s if rs else None,
+        "delay_estimate_s": {"mean": float(np.mean(finite_est)) if finite_est else None, "runs": est},
+        "rotor_limit_fraction": {"mean": float(np.mean(lim)) if lim else None, "max": max(lim, default=None)},
+        "hover_cmd_std": {"mean": float(np.mean(hstd)) if hstd else None},
+        "hover_limit_fraction": {"mean": float(np.mean(hlim)) if hlim else None},
+        "abs_steady_state_error": {"mean": float(np.mean([abs(r.metrics["steady_state_error"]) for r in rs]))
+                                   if rs else None},
+    }
+
+
 def format_table(summary: dict, campaign: Campaign, elapsed_s: float) -> str:
     st = campaign.settings
     lines = [
@@ -237,6 +271,9 @@ def format_table(summary: dict, campaign: Campaign, elapsed_s: float) -> str:
 
     bounds = summary["doc"]["time_optimal_s"]
     for scenario in campaign.scenarios:
+        if scenario in CELLS:
+            lines.extend(_realloop_table(summary, scenario))
+            continue
         hold = SCENARIOS[scenario]
         lines.append("")
         lines.append(f"scenario {scenario} (step held {hold} s)")
@@ -266,6 +303,35 @@ def format_table(summary: dict, campaign: Campaign, elapsed_s: float) -> str:
         "paper = Table 1; bound = time-optimal settling on the linear model; ratio = mean / bound."
     )
     return "\n".join(lines)
+
+
+def _realloop_table(summary: dict, scenario: str) -> list[str]:
+    def f(v, fmt="{:.3f}"):
+        return "-" if v is None else fmt.format(v)
+
+    lines = ["", f"scenario {scenario} (step held {SCENARIOS[scenario]} s; evaluation/realloop.py)"]
+    lines.append(
+        f"{'ctrl':4} {'axis':5} {'cell':12} {'t_set 2%':>13} {'5% mean':>8} {'overshoot':>9} {'|sse|':>6} "
+        f"{'lim %':>5} {'hov std':>7} {'hov lim':>7} {'rt ms':>5} {'est ms':>6} {'viol':>4} {'max ang':>7}"
+    )
+    for d in summary["detail"]:
+        if d["scenario"] != scenario:
+            continue
+        unsettled = d["runs"] - d["settled_runs"]
+        mean_txt = f(d["settling_time_s"]["mean"]) + (f" ({unsettled} uns.)" if unsettled else "")
+        est = d["delay_estimate_s"]["mean"]
+        rt = d["round_trip_s"]
+        lim = d["rotor_limit_fraction"]["mean"]
+        t5, ov = f(d["settling_time_5pct_s"]["mean"]), f(d["overshoot"]["mean"], "{:.1%}")
+        sse, hstd = f(d["abs_steady_state_error"]["mean"], "{:.4f}"), f(d["hover_cmd_std"]["mean"])
+        hlim = f(d["hover_limit_fraction"]["mean"], "{:.1%}")
+        lim_txt = f(None if lim is None else 100 * lim, "{:.1f}")
+        rt_txt, est_txt = f(None if rt is None else rt * 1e3, "{:.1f}"), f(None if est is None else est * 1e3, "{:.2f}")
+        lines.append(
+            f"{d['controller']:4} {d['axis']:5} {d['cell']:12} {mean_txt:>13} {t5:>8} {ov:>9} {sse:>6} {lim_txt:>5} "
+            f"{hstd:>7} {hlim:>7} {rt_txt:>5} {est_txt:>6} {d['violations']:>4} {f(d['max_angle_deg'], '{:.1f}'):>7}"
+        )
+    return lines
 
 
 # --- files ---------------------------------------------------------------------------------------------------

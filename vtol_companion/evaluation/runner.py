@@ -4,6 +4,7 @@ per tick). Workers call :func:`run_batch`; controllers are built once per proces
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -41,6 +42,12 @@ class RunResult:
     rate: np.ndarray  # stepped-axis body rate per tick
     roll_rad: np.ndarray
     pitch_rad: np.ndarray
+    # the real-loop scenarios (evaluation/realloop.py); nan where not measured
+    delay_estimate_s: float = math.nan  # the controller's round-trip estimate, median over the hold
+    round_trip_s: float = math.nan  # the link's configured mean round trip
+    limit_fraction: float = math.nan  # ticks of the hold with a rotor command at 0 or 1
+    hover_cmd_std: float = math.nan  # motor-command std (fraction of the range) in the hover before the step
+    hover_limit_fraction: float = math.nan
 
     @property
     def violation(self) -> bool:
@@ -48,7 +55,7 @@ class RunResult:
 
 
 @lru_cache(maxsize=8)
-def _controllers(airframe_name: str, rate_hz: float, config_json: str, controller: str, time_limit: bool):
+def controllers_for(airframe_name: str, rate_hz: float, config_json: str, controller: str, time_limit: bool):
     from vtol_companion.airframe import load_airframe
     from vtol_companion.control.config import ControllerConfig
     from vtol_companion.control.factory import build_controllers, build_rate_model
@@ -70,12 +77,16 @@ def _plant_airframe(name: str):
 
 
 def run_one(spec: RunSpec) -> RunResult:
+    if spec.cell:
+        from vtol_companion.evaluation.realloop_runner import run_realloop
+
+        return run_realloop(spec)
     from sitl_plant.dynamics import Plant, PlantConfig
     from vtol_companion.control.factory import build_rotor_estimator
     from vtol_companion.control.types import Reference, VehicleState
 
     st: CampaignSettings = spec.settings
-    airframe, sup = _controllers(
+    airframe, sup = controllers_for(
         st.airframe, st.rate_hz, json.dumps(st.controller_config, sort_keys=True), spec.controller, st.solver_time_limit
     )
     sup.reset(clear_counters=True)

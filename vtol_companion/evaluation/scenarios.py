@@ -11,7 +11,10 @@ CONTROLLERS = ("mpc", "lqr")
 STEP_TIME_S = 0.1  # the paper's step instant
 # name -> how long the step is held (s). table1: the paper's Table 1 / Figure 4 step; constraint: held long
 # enough that a 0.5 rad/s roll or pitch rate would pass the 35 deg limit (0.5 rad/s x 2 s = 57 deg).
-SCENARIOS = {"table1": 0.5, "constraint": 2.0}
+# delay / noise / mismatch: the real loop (evaluation/realloop.py: a delayed jittery link, PX4-like sensor noise,
+# a plant that is not the model), each with its cells, the table1 step.
+SCENARIOS = {"table1": 0.5, "constraint": 2.0, "delay": 0.5, "noise": 0.5, "mismatch": 0.5}
+DEFAULT_SCENARIOS = ("table1", "constraint")  # what `evaluate` runs unless --scenarios names others
 PAPER_TABLE1_S = {
     "lqr": {"roll": 0.10, "pitch": 0.22, "yaw": 0.11},
     "mpc": {"roll": 0.09, "pitch": 0.20, "yaw": 0.05},
@@ -46,14 +49,15 @@ class RunSpec:
     run_index: int
     seed: int
     settings: CampaignSettings
+    cell: str = ""  # the condition within a real-loop scenario (evaluation/realloop.py), "" for table1/constraint
 
     @property
     def hold_s(self) -> float:
         return SCENARIOS[self.scenario]
 
 
-def run_seed(base_seed: int, scenario: str, axis: str, run_index: int) -> int:
+def run_seed(base_seed: int, scenario: str, axis: str, run_index: int, cell_index: int = 0) -> int:
     """Plant seed of a run. The MPC and the LQR get the same seed: they see the same noise sequence."""
     s = list(SCENARIOS).index(scenario)
     a = AXES.index(axis)
-    return base_seed * 1_000_003 + (s * len(AXES) + a) * 100_000 + run_index
+    return base_seed * 1_000_003 + (s * len(AXES) + a) * 100_000 + cell_index * 10_000 + run_index
