@@ -1,0 +1,59 @@
+"""The real-loop evaluation scenarios in process: reproducible by seed, the link simulation delays what it
+says, the JSON carries the cells and the per-run delay estimate."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from vtol_companion.evaluation.campaign import Campaign, aggregate, execute
+from vtol_companion.evaluation.realloop import CELLS, Cell, SimLink
+from vtol_companion.evaluation.runner import run_one
+from vtol_companion.evaluation.scenarios import CampaignSettings, RunSpec
+
+pytestmark = pytest.mark.timeout(180)
+
+
+def test_realloop_runs_are_reproducible_by_seed():
+    spec = RunSpec("mpc", "roll", "delay", 0, 77, CampaignSettings(), cell="lossy")
+    a, b = run_one(spec), run_one(spec)
+    assert a.metrics == b.metrics and a.delay_estimate_s == b.delay_estimate_s
+    np.testing.assert_array_equal(a.rate, b.rate)
+    other = run_one(RunSpec("mpc", "roll", "delay", 0, 78, CampaignSettings(), cell="lossy"))
+    assert not np.array_equal(a.rate, other.rate)  # the seed drives the link's draws and the plant's noise
+
+
+def test_sim_link_delays_samples_and_commands_by_the_cell():
+    link = SimLink(Cell("x", one_way_s=3e-3), np.random.default_rng(0), np.zeros(4))
+    link.sample(0, "s0")
+    assert not link.receive(2_000_000) and link.newest is None
+    assert link.receive(3_000_000) and link.newest == "s0"
+    link.send(0, np.ones(4))
+    assert np.all(link.command_at(2_999_999) == 0.0) and np.all(link.command_at(3_000_000) == 1.0)
+    assert link.clock.rtt_ns is None  # one TIMESYNC exchange so far: not yet reported
+
+
+@pytest.mark.parametrize("cell", ["rt0ms", "rt8ms"])
+def test_delay_estimate_is_within_one_tick_of_the_round_trip(cell):
+    """The estimate (TIMESYNC age + identified latency) against the cell's configured round trip; at 0 ms the
+    sample phase of the simulated link adds up to one period of age, which the estimate also sees."""
+    res = run_one(RunSpec("mpc", "roll", "delay", 0, 5, CampaignSettings(), cell=cell))
+    rt = next(c for c in CELLS["delay"] if c.name == cell).round_trip_s
+    assert abs(res.delay_estimate_s - rt) <= 4e-3, (res.delay_estimate_s, rt)
+    assert res.metrics["settling_time_5pct_s"] is not None
+
+
+def test_campaign_json_adds_cells_and_delay_estimates():
+    camp = Campaign(runs=2, axes=("roll",), controllers=("mpc",), scenarios=("table1", "delay"))
+    results = execute(camp.specs(), workers=1, progress=False)
+    doc = aggregate(results, camp, {"roll": 0.044})["doc"]
+    table1 = [r for r in doc["results"] if r["scenario"] == "table1"]
+    delay = [r for r in doc["results"] if r["scenario"] == "delay"]
+    assert len(table1) == 1 and "cell" not in table1[0]  # today's entries keep exactly their keys
+    assert [r["cell"] for r in delay] == [c.name for c in CELLS["delay"]]
+    for r in delay:
+        assert len(r["delay_estimate_s"]["runs"]) == 2
+        assert r["round_trip_s"] is not None and r["rotor_limit_fraction"]["mean"] is not None
+    json.dumps(doc, allow_nan=False)
