@@ -16,7 +16,7 @@ from vtol_companion.evaluation.realloop import (
     plant_airframe,
     rotor_limit_fraction,
 )
-from vtol_companion.evaluation.runner import HOVER_ALTITUDE_M, RunResult, controllers_for
+from vtol_companion.evaluation.results import HOVER_ALTITUDE_M, RunResult, controllers_for
 from vtol_companion.evaluation.scenarios import (
     ANGLE_MARGIN_RAD,
     AXES,
