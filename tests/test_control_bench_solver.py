@@ -19,7 +19,7 @@ def _args(**kw):
 def test_bench_reports_mpc_naive_and_formulations():
     res = bench_solver.run(_args())
     h = res["horizons"]["5"]
-    for side in ("mpc", "mpc_no_shortcut", "naive_rebuild"):
+    for side in ("mpc", "mpc_no_shortcut", "naive_rebuild", "supervisor"):
         assert h[side]["tick"]["n"] > 0 and h[side]["tick"]["p99_us"] >= h[side]["tick"]["p50_us"] > 0
     assert h["mpc"]["not_solved"] == 0
     assert 0 < h["mpc"]["osqp_fraction"] < 1  # the sequence has constrained and unconstrained ticks

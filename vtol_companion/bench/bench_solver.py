@@ -149,6 +149,60 @@ def time_mpc(model, config, seq, repeat: int, deadline_s: float, baseline: bool 
     return out
 
 
+def _vehicle_states(model, seq) -> list:
+    """The recorded sequence's scaled states as the VehicleStates the runtime hands the supervisor (physical
+    angles, rates and rotor speeds; the age of each sample unknown, as on a link without TIMESYNC)."""
+    from vtol_companion.control.types import VehicleState
+
+    out = []
+    for x, _ in seq:
+        phys = model.x_trim + x * model.x_scale
+        by = {name: phys[i] for i, (name, _k) in enumerate(model._state_fields) if name != "rotor"}
+        rot = np.array([phys[i] for i, (name, _k) in enumerate(model._state_fields) if name == "rotor"])
+        vals = [float(by.get(n, 0.0)) for n in ("roll_rad", "pitch_rad", "yaw_rad", "p_radps", "q_radps", "r_radps")]
+        out.append(VehicleState(*vals, rot))
+    return out
+
+
+def time_supervisor(airframe, rate_hz: float, config, seq, repeat: int, deadline_s: float) -> dict[str, Any]:
+    """What the loop runs per tick: the supervisor with the MPC, the LQR fallback, the state estimator and the
+    delay estimation (``config.estimator``, ``delay_ticks``: the defaults), over the recorded sequence's states
+    and rate references (:data:`SCHEDULE`); a fresh supervisor per replay (the estimator carries state)."""
+    from vtol_companion.control.factory import build_controllers
+    from vtol_companion.control.types import Reference
+
+    refs = []
+    ref = SCHEDULE[0][1:]
+    for k in range(len(seq)):
+        ref = next((s_[1:] for s_ in SCHEDULE if s_[0] == k), ref)
+        refs.append(Reference(*ref))
+    states = None
+    ns, modes = [], {}
+    for _ in range(repeat):
+        sup = build_controllers(airframe, rate_hz, config)
+        if sup.mpc is not None:
+            sup.mpc.set_time_limit(None)
+        if states is None:
+            states = _vehicle_states(sup.model, seq)
+        for st_, r in zip(states, refs, strict=True):
+            t0 = time.perf_counter_ns()
+            cmd = sup.update(st_, r)
+            ns.append(time.perf_counter_ns() - t0)
+            modes[cmd.mode] = modes.get(cmd.mode, 0) + 1
+    a = np.asarray(ns)
+    return {
+        "tick": _pcts(ns),
+        # the replays are the same computation (a fresh supervisor each): the per-tick minimum removes most
+        # of what the machine adds, as for the MPC alone
+        "tick_best_of_replays": _pcts(a.reshape(repeat, -1).min(axis=0)),
+        "estimator": bool(config.estimator),
+        "delay_ticks": str(config.delay_ticks),
+        "modes": modes,
+        "over_time_limit": int((a > deadline_s * 1e9).sum()),
+        "over_250us": int((a > 250e3).sum()),
+    }
+
+
 def time_naive(model, config, seq, every: int = 1) -> dict[str, Any]:
     """Per tick: a new OSQP instance set up (and so factorised) from the QP data, cold solve, extract."""
     import osqp
@@ -362,7 +416,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.solver_repeat < 1:
         raise ConfigError(f"--solver-repeat: must be at least 1, got {args.solver_repeat!r}")
     base = ControllerConfig()
-    model = build_rate_model(load_airframe("f450"), args.solver_rate, base)
+    airframe = load_airframe("f450")
+    model = build_rate_model(airframe, args.solver_rate, base)
     seq = record_sequence(model, base)
     deadline = base.time_limit_fraction / args.solver_rate
     result: dict[str, Any] = {
@@ -373,7 +428,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "deployed_time_limit_us": deadline * 1e6,
         "cpu_count": os.cpu_count(),
         "load_avg_1min": os.getloadavg()[0],
-        "target_p99_us_at_H20": 250.0,
+        "target_p99_us_at_H20": 250.0,  # the MPC tick, and the supervisor's (MPC + estimator)
         "horizons": {},
         "formulations_at_H20": {},
     }
@@ -381,6 +436,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         cfg = dataclasses.replace(base, horizon=h)
         entry = {
             "mpc": time_mpc(model, cfg, seq, args.solver_repeat, deadline, baseline=True),
+            "supervisor": time_supervisor(airframe, args.solver_rate, cfg, seq, args.solver_repeat, deadline),
             "mpc_no_shortcut": time_mpc(
                 model, dataclasses.replace(cfg, unconstrained_shortcut=False), seq, 1, deadline
             ),
@@ -423,6 +479,15 @@ def format_text(result: dict[str, Any]) -> str:
             lines.append(
                 f"{h:>3} {name:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {f(b.get('p50_us')):>19} "
                 f"{f(b.get('p99_us'))}   {f(o.get('p50_us')):>13} {f(o.get('p99_us'))}  {note}"
+            )
+        sv = e.get("supervisor")
+        if sv:
+            t = sv["tick"]
+            lines.append(
+                f"{h:>3} {'MPC + estimator':16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   "
+                f"{f(sv['tick_best_of_replays']['p50_us']):>19} {f(sv['tick_best_of_replays']['p99_us'])}   "
+                f"the supervisor's update (MPC, LQR fallback, estimator {'on' if sv['estimator'] else 'off'}, delay "
+                f"{sv['delay_ticks']}), modes {sv['modes']}, > 250 us {sv['over_250us']}"
             )
         if "fixed_workload" in e["mpc"]:
             w = e["mpc"]["fixed_workload"]
