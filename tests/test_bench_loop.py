@@ -144,6 +144,10 @@ def test_budget_from_cpu_per_tick():
     assert bs["companion"]["cpu_per_tick_us"] == 200.0 and bs["companion"]["core_fraction"] == pytest.approx(0.2)
     assert bs["loop_thread"]["max_rate_hz"] == pytest.approx(5000.0)
     assert bl.budgets({**loop, "recorder_process_cpu_per_tick_us": None}, 1000.0)["companion"]["cpu_per_tick_us"] == 150
+    assert bs["companion_work"]["cpu_per_tick_us"] is None  # no wait figure: no work-only budget
+    bs = bl.budgets({**loop, "wait_cpu_per_tick_us": 80.0}, 1000.0)  # 200 us of which 80 us the wait's spin
+    assert bs["companion_work"]["cpu_per_tick_us"] == pytest.approx(120.0)
+    assert bs["companion_work"]["max_rate_hz"] == pytest.approx(0.5 / 120e-6)
 
 
 def test_target_status_says_not_reachable_when_the_machine_bound_exceeds_the_target():
@@ -233,6 +237,8 @@ def test_bench_loop_short_repeated_run(capsys):
     assert "late wake-ups" in text and "budget:" in text and "this machine holds up to" in text
     b = r["budget"]["companion"]
     assert b["cpu_per_tick_us"] >= r["loop"]["cpu_per_tick_us"] > 0 and b["max_rate_hz"] > 0
+    work = r["budget"]["companion_work"]["cpu_per_tick_us"]
+    assert r["loop"]["wait_cpu_per_tick_us"] >= 0 and work <= b["cpu_per_tick_us"]
 
 
 def test_floor_work_lengthens_each_tick_by_the_work():

@@ -260,12 +260,14 @@ def control_loop(
                 marks["ru0"] = resource.getrusage(resource.RUSAGE_SELF)
                 marks["w0"] = process_cpu_ns(writer_pid)
                 marks["s0"], marks["t0"] = read_schedstat(), time.monotonic_ns()
+                marks["thread0"] = time.thread_time_ns()  # the loop thread (on_event runs on it)
 
         session = open_session(cfg, on_event=on_event)
         recorder = session.recorder
         writer_pid = getattr(recorder, "writer_pid", None)  # the writer process (None: thread writer)
         try:
             result = session.run()  # runs the loop in this thread
+            thread1 = time.thread_time_ns()
             s1, t1 = read_schedstat(), time.monotonic_ns()
             ru1 = resource.getrusage(resource.RUSAGE_SELF)
             w1 = process_cpu_ns(writer_pid)
@@ -281,6 +283,10 @@ def control_loop(
     writer_cpu_ns = (w1 - w0) if w0 is not None and w1 is not None else None
     wait_ms_per_s = (s1[1] - s0[1]) / 1e6 / ((t1 - t0) / 1e9) if s0 is not None and s1 is not None else None
     companion_us = (proc_cpu_s * 1e9 + (writer_cpu_ns or 0)) / 1e3 / max(st.ticks, 1)
+    # The loop thread's CPU outside its ticks: the wait, mostly the spin of its last spin_margin before each
+    # deadline (a fixed cost per tick, whatever the tick does; the floor spins the same way).
+    tick_cpu_ns = float(np.sum(st.cpu_ns.values())) * st.ticks / max(len(st.cpu_ns), 1)
+    wait_us = max(0.0, (thread1 - marks["thread0"]) - tick_cpu_ns) / 1e3 / max(st.ticks, 1)
     return {
         "ticks": ticks,
         "motor_commands": st.motor_commands,
@@ -299,6 +305,7 @@ def control_loop(
         # everything the companion spends per tick (controller process + writer process), and its share of a core
         "companion_cpu_per_tick_us": companion_us,
         "core_fraction": companion_us * 1e-6 * rate_hz,
+        "wait_cpu_per_tick_us": wait_us,
         # the recorder's writer process, which RUSAGE_SELF does not see (None with writer = "thread": its thread
         # is in process_cpu_per_tick_us)
         "recorder_process_cpu_per_tick_us": None if writer_cpu_ns is None else writer_cpu_ns / 1e3 / max(st.ticks, 1),
@@ -342,14 +349,20 @@ def budget(cpu_per_tick_us: float | None, rate_hz: float, core_fraction: float =
 
 
 def budgets(loop: dict[str, Any], rate_hz: float) -> dict[str, dict]:
-    """:func:`budget` of the loop thread alone, the controller process, and both processes (controller + writer)."""
+    """:func:`budget` of: both processes (controller + writer, everything: ``companion``), the same without the
+    loop thread's wait (``companion_work``: what the ticks cost; the wait's spin is a fixed cost per tick set
+    by ``loop.spin_margin_s``), the controller process, and the loop thread's ticks alone."""
     proc = loop.get("process_cpu_per_tick_us")
     writer = loop.get("recorder_process_cpu_per_tick_us")
     both = None if proc is None else proc + (writer or 0.0)
+    wait = loop.get("wait_cpu_per_tick_us")
+    work = None if both is None or wait is None else max(both - wait, 0.0)
     return {
         "companion": budget(both, rate_hz),
+        "companion_work": budget(work, rate_hz),
         "controller_process": budget(proc, rate_hz),
         "loop_thread": budget(loop.get("cpu_per_tick_us"), rate_hz),
+        "wait_cpu_per_tick_us": wait,
         "core_fraction_limit": BUDGET_CORE_FRACTION,
     }
 
@@ -634,17 +647,19 @@ def format_text(r: dict[str, Any]) -> str:
         )
     b = r.get("budget")
     if b and b["companion"]["max_rate_hz"]:
-        c, t = b["companion"], b["loop_thread"]
+        c, w, t = b["companion"], b.get("companion_work") or {}, b["loop_thread"]
         out.append(
             f"budget: {c['cpu_per_tick_us']:.0f} us CPU per tick (controller + writer processes) = "
             f"{100 * c['core_fraction']:.1f} % of one core at {r['rate_hz']:.0f} Hz; at <= "
             f"{100 * b['core_fraction_limit']:.0f} % of one core this machine holds up to {c['max_rate_hz']:.0f} Hz"
-            + (
-                f" (the loop thread alone, {t['cpu_per_tick_us']:.0f} us: {t['max_rate_hz']:.0f} Hz)"
-                if t["max_rate_hz"]
-                else ""
-            )
         )
+        if w.get("max_rate_hz"):
+            out.append(
+                f"  of it the wait's spin {b['wait_cpu_per_tick_us']:.0f} us per tick (loop.spin_margin_s); the ticks"
+                f" alone {w['cpu_per_tick_us']:.0f} us: up to {w['max_rate_hz']:.0f} Hz at <= "
+                f"{100 * b['core_fraction_limit']:.0f} % (the loop thread's ticks alone, {t['cpu_per_tick_us']:.0f} us:"
+                f" {t['max_rate_hz']:.0f} Hz)"
+            )
     if r.get("machine"):
         out += machine_text(r["machine"], r)
     ts = r.get("target_status")
