@@ -12,3 +12,14 @@ def gone(pid: int) -> bool:
     except (FileNotFoundError, ProcessLookupError, IndexError):
         return True
     return state in ("Z", "X")
+
+
+def run_exit_code_for(log_path: Path) -> int:
+    """The exit code `vtol-companion run` must have given for the flight in this log, when the run ended by
+    its duration or a signal: 6 (failsafe) if the log shows the failsafe flying (on a loaded machine a stall
+    longer than the telemetry timeout can do that on a clean link), else 0."""
+    from vtol_companion.recorder import open_log
+    from vtol_companion.runtime.outcome import EXIT_FAILSAFE, EXIT_OK
+
+    modes = {p["mode"] for *_t, p in open_log(log_path).messages(["/ctrl/mode"])}
+    return EXIT_FAILSAFE if modes & {"failsafe", "idle"} else EXIT_OK

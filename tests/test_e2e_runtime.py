@@ -20,7 +20,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-from proc_helpers import gone
+from proc_helpers import gone, run_exit_code_for
+
+from vtol_companion.runtime.outcome import EXIT_FAILSAFE
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(120)]
 
@@ -116,8 +118,12 @@ def fly_step(sitl_process, tmp_path: Path, lockstep: bool) -> tuple[dict, list[d
             rc, out, err = finish(proc)
         finally:
             reap(proc)
-    assert rc == 0, err[-3000:]
+    assert rc == run_exit_code_for(path), err[-3000:]
     assert "stopped by duration" in out
+    # start-up says what it waits for; then one status line a second
+    assert "waiting for a HEARTBEAT from an autopilot" in err and "waiting for ATTITUDE from sysid 1" in err, err
+    status = [line for line in err.splitlines() if line.startswith("vtol-companion run: mode ")]
+    assert status and " | ATTITUDE " in status[-1] and " | outputs following " in status[-1], err
     log = read_log(path)
     return log, payloads(log, "/ctrl/loop")
 
@@ -187,7 +193,7 @@ def test_px4_output_profiles_fly_the_sitl(sitl_process, tmp_path, profile, msg_i
             rc, _out, err = finish(proc)
         finally:
             reap(proc)
-    assert rc == 0, err[-3000:]
+    assert rc == run_exit_code_for(path), err[-3000:]
     log = read_log(path)
     loops = payloads(log, "/ctrl/loop")
     motor = [d for _, _, d in log["/mavlink/tx"] if msgid(d) == msg_id]
@@ -232,7 +238,8 @@ def test_stale_telemetry_failsafe_and_resume(sitl_process, tmp_path):
             rc, _out, err = finish(proc)
         finally:
             reap(proc)
-    assert rc == 0, err[-3000:]
+    assert rc == EXIT_FAILSAFE, err[-3000:]  # the failsafe flew: the run says so in its exit code
+    assert f"exit {EXIT_FAILSAFE}: the failsafe" in err
     log = read_log(path)
     modes = [(pt, m) for (_lt, pt, _d), m in zip(log["/ctrl/mode"], payloads(log, "/ctrl/mode"), strict=True)]
     fs = [(pt, m) for pt, m in modes if m["mode"] == "failsafe" and pt >= stop_unix]
@@ -323,7 +330,7 @@ def test_sigterm_finishes_an_indexed_log(sitl_process, tmp_path):
             rc, out, err = finish(proc, timeout_s=30)
         finally:
             reap(proc)
-    assert rc == 0, err[-3000:]
+    assert rc == run_exit_code_for(path), err[-3000:]
     assert "stopped by signal SIGTERM" in out
     assert path.exists() and not Path(str(path) + ".part").exists()
     log = read_log(path)  # asserts the summary (index) is there

@@ -15,6 +15,7 @@ import time
 import numpy as np
 import pytest
 from conftest import start_sitl
+from proc_helpers import run_exit_code_for
 from test_hardening_harness import controller, lossy_proxy, read_flight, wait_for_line
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
@@ -54,7 +55,7 @@ def _fly(tmp_path, name: str, proxy_args: tuple[str, ...], cut: bool):
             proxy.send_signal(signal.SIGUSR1)
             restore_unix_ns = time.time_ns()
         rc = ctl.wait(timeout_s=90)
-        assert rc == 0, ctl.stderr[-3000:]
+        assert rc == run_exit_code_for(log), ctl.stderr[-3000:]
     return read_flight(log), cut_unix_ns, restore_unix_ns
 
 

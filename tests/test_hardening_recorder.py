@@ -30,6 +30,8 @@ import numpy as np
 import pytest
 from test_hardening_harness import controller, read_flight, sitl, wait_for_line
 
+from vtol_companion.runtime.outcome import EXIT_FAILSAFE, EXIT_RECORDER_FAILED
+
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 DURATION_S = 5.0
@@ -185,7 +187,9 @@ def faulted(request, _flights, tmp_path_factory):
 
 def test_the_loop_keeps_flying(faulted):
     r = faulted
-    assert r["rc"] == 0, r["stderr"][-3000:]
+    # flew to the end; the exit code tells the loss (or the failsafe, which ranks first, if a stall caused one)
+    failsafe = "vtol-companion run: mode failsafe" in r["stderr"] or "vtol-companion run: mode idle" in r["stderr"]
+    assert r["rc"] == (EXIT_FAILSAFE if failsafe else EXIT_RECORDER_FAILED), r["stderr"][-3000:]
     expected = DURATION_S * RATE_HZ
     assert r["ticks"] > 0.8 * expected, r["stdout"]  # (a loaded 2-core machine skips some ticks; counted)
     assert r["commands"] == r["ticks"]

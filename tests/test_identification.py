@@ -153,7 +153,9 @@ def test_lockstep_sitl_excitation_flight_identified_by_vtol_log(sitl_process, tm
             [sys.executable, "-c", ENTRY, "run", "--connect", f"udpout:127.0.0.1:{port}", "--excite",
              "--duration", "14", "--record", str(log), "--config", str(cfg), "--quiet"],
             capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    from proc_helpers import run_exit_code_for
+
+    assert proc.returncode == run_exit_code_for(log), proc.stderr[-3000:]
     out = tmp_path / "identified.toml"
     ident = subprocess.run([sys.executable, "-c", LOG_ENTRY, "identify", str(log), "--out", str(out)],
                            capture_output=True, text=True, timeout=120)

@@ -224,6 +224,7 @@ def _short_timeouts(tmp_path) -> str:
 
 
 def test_signed_controller_flies_a_signed_plant_and_never_logs_the_key(tmp_path, key_file):
+    from proc_helpers import run_exit_code_for
     from test_hardening_harness import controller, read_flight
 
     from vtol_companion.recorder import open_log
@@ -233,7 +234,7 @@ def test_signed_controller_flies_a_signed_plant_and_never_logs_the_key(tmp_path,
         f"udpout:127.0.0.1:{plant.port}", log, "--signing-key", str(key_file), "--duration", "2"
     ) as ctl:
         rc = ctl.wait(timeout_s=90)
-    assert rc == 0, ctl.stderr[-2000:]
+    assert rc == run_exit_code_for(log), ctl.stderr[-2000:]
     flight = read_flight(log)
     assert len(flight.t_s) > 200 and "mpc" in flight.tick_modes
     status = flight.link_status[-1]

@@ -35,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--realtime-priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 of the loop thread (0: normal)"
     )
-    p.add_argument("--quiet", action="store_true", help="print only the final summary")
+    p.add_argument("--quiet", action="store_true", help="print only the final summary (no start-up or status lines)")
 
 
 def config_from_args(args: argparse.Namespace):
@@ -78,7 +78,22 @@ def format_summary(result, log_path) -> str:
     return "\n".join(lines)
 
 
+def format_status(status: dict) -> str:
+    """The once-a-second line: mode, ATTITUDE rate, deadline misses, delay estimate, outputs following."""
+    hz = status.get("attitude_rate_hz", -1.0)
+    delay = status.get("delay_estimate_s")
+    return (
+        f"mode {status.get('mode') or '-'} | ATTITUDE {f'{hz:.0f} Hz' if hz >= 0 else '-'} | "
+        f"misses {status.get('deadline_misses', 0)} | "
+        f"delay {f'{1e3 * delay:.1f} ms' if delay is not None and delay >= 0 else '-'} | "
+        f"outputs following {status.get('outputs_following', 'unknown')}"
+    )
+
+
 def run(args: argparse.Namespace) -> int:
+    from vtol_companion.errors import LinkError
+    from vtol_companion.runtime import outcome
+    from vtol_companion.runtime.loop import RunResult
     from vtol_companion.runtime.session import open_session
 
     cfg = config_from_args(args)
@@ -87,7 +102,10 @@ def run(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(f"vtol-companion run: {msg}", file=sys.stderr, flush=True)
 
-    session = open_session(cfg, on_event=event)
+    def status(st: dict) -> None:
+        event(format_status(st))
+
+    session = open_session(cfg, on_event=event, on_status=None if args.quiet else status)
     old = {}
 
     def on_signal(signum, _frame) -> None:
@@ -96,8 +114,15 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         old[sig] = signal.signal(sig, on_signal)
     recorder = session.recorder
+    link_error = None
     try:
-        result = session.run()
+        try:
+            result = session.run()
+        except LinkError as exc:
+            if session.loop.stats.ticks == 0:
+                raise  # before control (no vehicle, arming refused): exit 2 with the error line
+            link_error = exc
+            result = RunResult(session.loop.stats, "link", [])
     finally:
         final = session.close()
         # after close: a writer process reports its final counts when it has finished the log
@@ -110,4 +135,9 @@ def run(args: argparse.Namespace) -> int:
         if rec_stats.get("error"):
             line += f", FAILED: {rec_stats['error']}"
         print(line)
-    return 0
+    code = outcome.exit_code(result.stopped_by, result.stats.modes, link_error is not None, rec_stats)
+    if link_error is not None:
+        print(f"vtol-companion run: error: {link_error}", file=sys.stderr)
+    if code:
+        print(f"vtol-companion run: exit {code}: {outcome.describe(code)}", file=sys.stderr)
+    return code

@@ -204,6 +204,7 @@ class ControlLoop:
         clock: Clock | None = None,
         keep_ticks: bool = False,
         on_event: Callable[[str], None] | None = None,
+        on_status: Callable[[dict], None] | None = None,
     ) -> None:
         self.core = core
         self.adapter = adapter
@@ -214,6 +215,8 @@ class ControlLoop:
         self._epoch_ns = self.clock.unix_ns() - self.clock.monotonic_ns()
         self.keep_ticks = keep_ticks
         self.on_event = on_event or (lambda _msg: None)
+        self.on_status = on_status  # called with the /link/status payload, once a second
+        self._controlling = False  # status lines only once control runs (start-up says what it waits for)
         self.stats = LoopStats()
         self._stop = False
         self._stop_reason = ""
@@ -316,14 +319,18 @@ class ControlLoop:
                     log_now,
                     log_now,
                 )
-        if self.rec is not None and log_now >= self._next_status_ns:
+        if (self.rec is not None or self.on_status is not None) and log_now >= self._next_status_ns:
             self._next_status_ns = log_now + 1_000_000_000
             self._check_recorder()
             status = self.adapter.status(log_now)
             status.update({f"core_{k}": v for k, v in self.core.counters.items()})
             status.update(self.core.link_timing())  # the round trip: TIMESYNC, the estimator's delay
             status["deadline_misses"] = self.stats.deadline_misses
-            self.rec.record(TOPIC_LINK_STATUS, status, log_now, log_now)
+            status["mode"] = self.core.mode
+            if self.rec is not None:
+                self.rec.record(TOPIC_LINK_STATUS, status, log_now, log_now)
+            if self.on_status is not None and self._controlling:
+                self.on_status(status)
         return outs
 
     def _check_recorder(self) -> None:
@@ -344,6 +351,10 @@ class ControlLoop:
         arm_sent = False
         attitude_request_done = False
         att_senders: set[int] = set()  # sysids that sent ATTITUDE as the autopilot, before or after identification
+        self.on_event(
+            f"waiting for a HEARTBEAT from an autopilot (compid {self.adapter.config.target_compid}) on "
+            f"{self.adapter.link.url}"
+        )
         while not self._stop:
             deadline += period
             now = self._wait_until(deadline)
@@ -363,6 +374,7 @@ class ControlLoop:
                 if self.adapter.identified:
                     self.on_event(f"vehicle sysid {self.adapter.vehicle_sysid} found")
                     self.adapter.request_streams(self.log_ns(now))
+                    self.on_event(f"waiting for ATTITUDE from sysid {self.adapter.vehicle_sysid}")
                     phase, t_phase = "streams", now
                 elif waited > self.s.connect_timeout_ns:
                     raise LinkError(
@@ -388,6 +400,7 @@ class ControlLoop:
                 if not self.s.arm:
                     return True
                 if not arm_sent:
+                    self.on_event("ATTITUDE flowing; arming (waiting for the COMMAND_ACK)")
                     self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, [1.0], self.log_ns(now))
                     self._flush_tx(self.log_ns(now))
                     arm_sent = True
@@ -414,6 +427,7 @@ class ControlLoop:
         st = self.stats
         rec = self.rec
         self.on_event("control started")
+        self._controlling = True
         while True:
             deadline = t_start + k * period
             if self._stop:

@@ -155,6 +155,7 @@ def open_session(
     cfg: RunConfig,
     *,
     on_event: Callable[[str], None] | None = None,
+    on_status: Callable[[dict], None] | None = None,
     keep_ticks: bool = False,
     controller: Any = None,
 ) -> Session:
@@ -225,5 +226,7 @@ def open_session(
         connect_timeout_ns=round(cfg.link.connect_timeout_s * 1e9),
         core_error_hold_ns=round(cfg.failsafe.hold_s * 1e9),
     )
-    loop = ControlLoop(core, adapter, settings, recorder=recorder, keep_ticks=keep_ticks, on_event=on_event)
+    loop = ControlLoop(
+        core, adapter, settings, recorder=recorder, keep_ticks=keep_ticks, on_event=on_event, on_status=on_status
+    )
     return Session(cfg, airframe, core, adapter, loop, recorder, log_path)

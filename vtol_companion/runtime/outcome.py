@@ -1,0 +1,49 @@
+"""How a run of ``vtol-companion run`` ended, as an exit code a supervisor (systemd, CI, a script) can act on.
+
+The first row of :data:`EXIT_CODES` that applies is the exit code; docs/runtime.md has the same table.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from vtol_companion.runtime.core import MODE_FAILSAFE, MODE_IDLE
+
+EXIT_OK = 0
+EXIT_ERROR = 2  # one line on stderr: bad input, or no vehicle / arming refused before control (VtolError)
+EXIT_CORE_ERROR = 3
+EXIT_LINK_LOST = 4
+EXIT_LANDING_TIMEOUT = 5
+EXIT_FAILSAFE = 6
+EXIT_RECORDER_FAILED = 7
+
+EXIT_CODES: tuple[tuple[int, str], ...] = (
+    (EXIT_CORE_ERROR, "the control core kept raising and the run was ended (stopped by core_error)"),
+    (EXIT_LINK_LOST, "the link failed during control (a send or receive error, the TCP peer closed)"),
+    (EXIT_LANDING_TIMEOUT, "the landing did not end in a disarm in time"),
+    (EXIT_FAILSAFE, "the failsafe (level hover, then idle) flew: stale telemetry, or a core error that recovered"),
+    (EXIT_RECORDER_FAILED, "the flight recorder failed (disk full, I/O error, writer process gone)"),
+    (EXIT_OK, "the run ended as asked: duration, SIGINT/SIGTERM, or landed"),
+)
+
+
+def exit_code(
+    stopped_by: str, modes: Mapping[str, int], link_lost: bool, recorder_stats: Mapping[str, Any] | None
+) -> int:
+    """The exit code of a run that reached control (errors before it exit with :data:`EXIT_ERROR`)."""
+    if stopped_by == "core_error":
+        return EXIT_CORE_ERROR
+    if link_lost:
+        return EXIT_LINK_LOST
+    if stopped_by == "landing_timeout":
+        return EXIT_LANDING_TIMEOUT
+    if modes.get(MODE_FAILSAFE, 0) or modes.get(MODE_IDLE, 0):
+        return EXIT_FAILSAFE
+    if recorder_stats is not None and (recorder_stats.get("failed") or recorder_stats.get("error")):
+        return EXIT_RECORDER_FAILED
+    return EXIT_OK
+
+
+def describe(code: int) -> str:
+    return next((text for c, text in EXIT_CODES if c == code), f"exit code {code}")
