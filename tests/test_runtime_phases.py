@@ -55,11 +55,11 @@ def test_a_vehicle_that_sinks_during_spool_up_goes_to_altitude_hold_at_once():
 
 
 def test_landing_descends_until_the_ground_holds_the_vehicle_then_idles_and_asks_one_disarm():
-    s = TakeoffSection(land=True, descent_rate_mps=1.0, touchdown_s=0.5, touchdown_lag_m=0.5)
+    s = TakeoffSection(land=True, descent_rate_mps=1.0, touchdown_s=0.5, touchdown_lag_m=0.3)
     ph = FlightPhases(s)
     ph.step(0, 3.0, 0.0)
     ph.begin_landing()
-    ground = 1.0  # unknown to the phases (no take-off): found by the vehicle stopping above the setpoint
+    ground = 0.05  # no take-off in this run: the local frame's origin is the ground
 
     def alt(t):
         return max(ground, 3.0 - (t - 4) / 1000.0)
@@ -67,27 +67,36 @@ def test_landing_descends_until_the_ground_holds_the_vehicle_then_idles_and_asks
     def climb(t):
         return 0.0 if alt(t) <= ground else -1.0
 
-    out = _run(ph, 4, 6000, alt, climb)
+    out = _run(ph, 4, 5000, alt, climb)
     phases = [o.phase for _, o in out]
     first_landed = phases.index("landed")
     t_landed = out[first_landed][0]
-    # on the ground at 2.0 s; touchdown once 0.5 m above the setpoint (2.5 s) and for 0.5 s more
-    assert 2900 <= t_landed <= 3100
+    # on the ground at 2.95 s; held up 0.3 m above the setpoint from 3.25 s, and 0.5 s more
+    assert 3700 <= t_landed <= 3800
     assert all(p == "descend" for p in phases[:first_landed])
     assert out[10][1].climb_setpoint_mps == -1.0 and out[10][1].level
     landed = [o for _, o in out[first_landed:]]
     assert all(o.idle for o in landed) and sum(o.request_disarm for o in landed) == 1
 
 
+def test_a_vehicle_that_stalls_in_the_air_is_never_taken_for_landed():
+    ph = FlightPhases(TakeoffSection(land=True, descent_rate_mps=1.0))
+    ph.step(0, 3.0, 0.0)
+    ph.begin_landing()
+    # it stops at 1.6 m (a controller that cannot follow the setpoint), far above a descending setpoint
+    out = _run(ph, 4, 10_000, lambda t: max(1.6, 3.0 - t / 1000.0), lambda _t: 0.0)
+    assert all(o.phase == "descend" and not o.idle for _, o in out)
+
+
 def test_landing_after_a_takeoff_touches_down_near_the_takeoff_ground():
-    s = TakeoffSection(altitude_m=1.0, land=True, spool_up_s=0.0, settle_s=0.0, touchdown_lag_m=100.0)
+    s = TakeoffSection(altitude_m=1.0, land=True, spool_up_s=0.0, settle_s=0.0)
     ph = FlightPhases(s)
-    ph.step(0, 0.02, 0.0)
-    _run(ph, 4, 1500, lambda t: min(1.0, t / 1000.0))
+    ph.step(0, 5.02, 0.0)  # the take-off ground: 5 m in the local frame
+    _run(ph, 4, 1500, lambda t: 5.0 + min(1.0, t / 1000.0))
     assert ph.phase == "fly"
     ph.begin_landing()
-    out = _run(ph, 1500, 4500, lambda t: max(0.05, 1.0 - (t - 1500) / 2000.0), lambda _t: -0.1)
-    assert out[-1][1].phase == "landed"  # within touchdown_height_m of the take-off ground, moving slowly
+    out = _run(ph, 1500, 5500, lambda t: max(5.05, 6.0 - (t - 1500) / 2000.0), lambda _t: 0.0)
+    assert out[-1][1].phase == "landed" and ph.ground_altitude_m == pytest.approx(5.02)
 
 
 def test_takeoff_settings_are_validated():

@@ -185,10 +185,10 @@ class TakeoffSection:
     climb_rate_mps: float = 1.0  # altitude setpoint ramp up
     settle_s: float = 1.0  # hold at the take-off altitude this long before the reference starts
     descent_rate_mps: float = 0.5  # altitude setpoint ramp down
-    touchdown_speed_mps: float = 0.15  # touchdown: slower than this...
-    touchdown_lag_m: float = 0.5  # ...while this far above the descending setpoint (the ground holds it up)
-    touchdown_height_m: float = 0.15  # ...or this close to the take-off ground
-    touchdown_s: float = 0.5  # ...for this long
+    touchdown_speed_mps: float = 0.15  # touchdown: slower than this,
+    touchdown_lag_m: float = 0.3  # this far above the descending setpoint (the ground holds it up),
+    touchdown_height_m: float = 0.3  # this close to the ground (the take-off's, else the local origin's)
+    touchdown_s: float = 0.5  # for this long
     landing_timeout_s: float = 60.0  # a descent that has not touched down after this ends the run
 
     def __post_init__(self) -> None:

@@ -11,9 +11,10 @@ instant and the latest altitude, and says what the tick flies:
 * ``fly``: the reference schedule, with its times counted from the end of the climb (from the first tick
   without take-off).
 * ``descend`` (landing, after :meth:`begin_landing`): level attitude targets, the setpoint ramps down at
-  ``descent_rate_mps`` until touchdown: the altitude stays more than ``touchdown_lag_m`` above the descending
-  setpoint while the vehicle moves slower than ``touchdown_speed_mps`` for ``touchdown_s`` (the ground holds it
-  up), or it is within ``touchdown_height_m`` of the take-off ground, slowly, for as long.
+  ``descent_rate_mps`` until touchdown: for ``touchdown_s`` the vehicle is within ``touchdown_height_m`` of the
+  ground (the take-off's, else the local frame's origin), slower than ``touchdown_speed_mps``, and held more
+  than ``touchdown_lag_m`` above the descending setpoint. All three: a vehicle that merely stalls in the air
+  (e.g. a controller that cannot follow the setpoint) is never taken for landed.
 * ``landed``: idle command and one disarm request.
 
 The settings are the run config's ``[takeoff]`` table. Without take-off and landing the phase is ``fly``
@@ -144,11 +145,16 @@ class FlightPhases:
 
     def _descend(self, tick_ns, elapsed_s, alt, climb) -> PhaseOutput:
         sp = self._ramp_from_m - self.s.descent_rate_mps * elapsed_s
-        touching = False
-        if alt is not None and climb is not None and abs(climb) < self.s.touchdown_speed_mps:
-            ground = self.ground_altitude_m
-            near_ground = ground is not None and alt < ground + self.s.touchdown_height_m
-            touching = near_ground or alt > sp + self.s.touchdown_lag_m
+        # without a take-off in this run the local frame's origin is the ground (PX4: where its estimator
+        # started, the bundled SITL: the ground plane)
+        ground = self.ground_altitude_m if self.ground_altitude_m is not None else 0.0
+        touching = (
+            alt is not None
+            and climb is not None
+            and abs(climb) < self.s.touchdown_speed_mps  # not moving...
+            and alt < ground + self.s.touchdown_height_m  # ...at the ground...
+            and alt > sp + self.s.touchdown_lag_m  # ...although the setpoint has gone on down: held up
+        )
         if touching:
             if self._touch_since_ns is None:
                 self._touch_since_ns = tick_ns
