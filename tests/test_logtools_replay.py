@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 from conftest import start_sitl
+from proc_helpers import run_exit_code_for
 
 from vtol_companion.control.mpc import MpcController
 from vtol_companion.logtools.cli import main
@@ -34,8 +35,8 @@ def sitl_flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
              "--record", str(path), "--quiet"],
             capture_output=True, text=True, timeout=90,
         )
-    assert res.returncode == 0, res.stderr[-2000:]
     assert path.exists()
+    assert res.returncode == run_exit_code_for(path), res.stderr[-2000:]
     return path
 
 
@@ -46,6 +47,35 @@ def test_replay_with_the_recorded_controller_and_config_is_identical(sitl_flight
     assert r["ticks_compared"] == r["ticks_replayed"]
     assert r["max_abs_diff"] == 0.0 and r["ticks_differing"] == 0 and r["mode_mismatches"] == 0
     assert r["identical"] is True and r["output"] is None
+
+
+def test_replay_cli_exits_0_when_identical_and_1_when_a_same_config_replay_differs(
+    sitl_flight: Path, tmp_path: Path, capsys
+) -> None:
+    """vtol-log replay gates CI: the real flight replays identically (exit 0); the same flight with one
+    recorded motor command altered (a copy of every record, metadata and attachment) does not (exit 1)."""
+    from vtol_companion.recorder import open_recorder
+
+    assert main(["replay", str(sitl_flight)]) == 0
+    assert "IDENTICAL" in capsys.readouterr().out
+    log = open_log(sitl_flight)
+    tampered = tmp_path / "tampered.mcap"
+    rec = open_recorder(tampered, metadata=dict(log.metadata), attachments=dict(log.attachments), writer="thread")
+    rec.start()
+    altered = 0
+    for topic, log_ns, pub_ns, payload in log.messages():
+        if isinstance(payload, bytes):
+            rec.raw("rx" if topic == "/mavlink/rx" else "tx", payload, log_ns, pub_ns)
+            continue
+        if topic == "/ctrl/command" and not altered and payload["tick"] >= 200:
+            payload = dict(payload, motor_cmd_norm=[c + 0.01 for c in payload["motor_cmd_norm"]])
+            altered = 1
+        rec.record(topic, payload, log_ns, pub_ns)
+    rec.close()
+    assert altered and rec.stats()["dropped"] == 0
+    assert main(["replay", str(tampered)]) == 1
+    out = capsys.readouterr().out
+    assert "NOT identical" in out and "1/" in out
 
 
 def test_replay_cli_counterfactual_lqr_writes_a_new_mcap(sitl_flight: Path, tmp_path: Path, capsys) -> None:
@@ -219,7 +249,7 @@ def test_replay_is_identical_through_many_live_solver_time_outs(tmp_path: Path) 
              "--duration", "1.8", "--record", str(path), "--quiet"],
             capture_output=True, text=True, timeout=90,
         )
-    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.returncode == run_exit_code_for(path), res.stderr[-2000:]
     r = replay_log(open_log(path))
     assert r["live_clock_dependent_outcomes"] >= 5, r  # the machinery was exercised
     assert r["reproduced_by_iteration_count"] == r["live_clock_dependent_outcomes"]

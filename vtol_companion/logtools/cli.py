@@ -86,7 +86,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         _print_json(result)
     else:
         print(format_replay(result))
-    return 0
+    # A replay with the recorded control config must reproduce the commands: anything else fails (CI gate).
+    return 1 if result["same_control"] and not result["identical"] else 0
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
