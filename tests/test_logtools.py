@@ -214,14 +214,14 @@ def test_metrics_of_a_logged_evaluation_run_agree_with_the_evaluation(tmp_path: 
     decided to MCAP through the recorder, then `vtol-log metrics` must report the evaluation's numbers."""
     from vtol_companion import topics
     from vtol_companion.control.types import Command
-    from vtol_companion.evaluation import runner
+    from vtol_companion.evaluation import results, runner
     from vtol_companion.evaluation.scenarios import CampaignSettings, RunSpec, run_seed
     from vtol_companion.recorder import open_recorder
 
     settings = CampaignSettings()
     spec = RunSpec(controller="mpc", axis=axis, scenario="table1", run_index=0,
                    seed=run_seed(7, "table1", axis, 0), settings=settings)
-    _airframe, sup = runner._controllers(settings.airframe, settings.rate_hz, json.dumps(settings.controller_config,
+    _airframe, sup = results.controllers_for(settings.airframe, settings.rate_hz, json.dumps(settings.controller_config,
                                          sort_keys=True), spec.controller, settings.solver_time_limit)
     seen: list[tuple] = []
     original = sup.update
