@@ -3,6 +3,7 @@ bound is a real lower bound; the campaign's JSON has exactly the issue's shape; 
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -137,3 +138,14 @@ def test_run_campaign_reports_the_bound_first():
     camp = Campaign(runs=1, axes=("yaw",), controllers=("lqr",), scenarios=("table1",))
     _, summary, _ = run_campaign(camp, workers=1, progress=False, on_bounds=seen.update)
     assert seen["yaw"] == summary["doc"]["time_optimal_s"]["yaw"]
+
+
+def test_cli_names_only_the_files_it_wrote(capsys, tmp_path):
+    """A table1-only campaign writes no constraint figure, and says so by not naming one."""
+    args = ["--runs", "1", "--axes", "yaw", "--controllers", "lqr", "--scenarios", "table1", "--workers", "1",
+            "--no-progress", "--out", str(tmp_path)]  # fmt: skip
+    assert main(["evaluate", *args]) == 0
+    wrote = [line for line in capsys.readouterr().err.splitlines() if line.startswith("wrote ")]
+    named = [p.strip() for p in wrote[0].removeprefix("wrote ").split(",")]
+    assert sorted(Path(p).name for p in named) == ["figure4.png", "runs.csv", "summary.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["figure4.png", "runs.csv", "summary.json"]

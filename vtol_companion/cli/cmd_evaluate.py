@@ -115,8 +115,10 @@ def run(args: argparse.Namespace) -> int:
         scheduler=args.scheduler,
         progress=not args.no_progress,
     )
+    written: list[Path] = []
     if out is not None:
         write_csv(out / "runs.csv", results)
+        written.append(out / "runs.csv")
         full = {
             **summary["doc"],
             "detail": summary["detail"],
@@ -138,11 +140,12 @@ def run(args: argparse.Namespace) -> int:
             "elapsed_s": elapsed,
         }
         (out / "summary.json").write_text(json.dumps(full, indent=2), encoding="utf-8")
-        write_figures(out, results, campaign)
+        written.append(out / "summary.json")
+        written += write_figures(out, results, campaign)  # only the figures its scenarios have
     if args.json:
         print(json.dumps(summary["doc"], indent=2))
     else:
         print(format_table(summary, campaign, elapsed))
-        if out is not None:
-            print(f"wrote {out}/runs.csv, summary.json, figure4.png, constraint.png", file=sys.stderr)
+        if written:
+            print(f"wrote {', '.join(str(p) for p in written)}", file=sys.stderr)
     return 0
