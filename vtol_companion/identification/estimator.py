@@ -41,11 +41,11 @@ MIN_SAMPLES = 800
 MIN_POSITION_SAMPLES = 100
 MIN_RATE_STD_RADPS = {"roll": 0.05, "pitch": 0.05, "yaw": 0.03}  # below: that axis was never excited
 TRIM_SIGMAS = 4.0
-TRIM_NEIGHBOURS = 2
+TRIM_NEIGHBOURS = 1
 MAX_TRIM_FRACTION = 0.3
 MAX_REL_SIGMA = 0.10  # a value known better than this counts as identified
 PRIOR_LOG_SIGMA = 1.0
-TRUSTED_LOG_SIGMA = 0.02  # a value the user vouches for (--trust): 2 %
+TRUSTED_LOG_SIGMA = 0.005  # a value the user vouches for (--trust): 0.5 %
 TRUST = ("auto", "rotor-inertia", "torque-ratio", "none")
 TAU_BOUNDS_S = (0.005, 0.5)
 AXES = ("roll", "pitch", "yaw")
@@ -151,13 +151,13 @@ class _Problem:
         fs = (data.att_t_s.size - 1) / max(data.duration_s, 1e-9)
         self.m = max(1, round(window_s * fs))
         self.win: Windows = make_windows(data.att_t_s, data.rates_radps, self.m)
-        if self.win.n < 50:
-            raise IdentificationError(f"too little data: only {self.win.n} usable telemetry windows (gaps?)")
+        if self.win.n < 50 * self.m:
+            raise IdentificationError(f"too little data: only {self.win.n // self.m} usable telemetry windows (gaps?)")
         self.delay_min_s = -2.0 / data.rate_hz
         self.delay_max_s = delay_max_s
         self.sig = CommandSignals(data, float(data.att_t_s[0]) - delay_max_s - 0.01)
         fs_pos = (data.pos_t_s.size - 1) / max(float(data.pos_t_s[-1] - data.pos_t_s[0]), 1e-9)
-        self.m_pos = max(1, round(0.04 * fs_pos))
+        self.m_pos = max(1, round(0.2 * fs_pos))
         self.omega_max = af.omega_max_radps
         self.mass = af.mass_kg
 
@@ -175,29 +175,31 @@ class _Problem:
         return total
 
     def trim(self, tau: float, d: float) -> int:
-        """Drop the windows where any axis misfits by more than ``TRIM_SIGMAS`` robust sigmas, and their
-        neighbours: a vehicle (or simulator) that stalled applied the commands of those instants late or not
-        at all, which no parameter explains and which would bias all of them. Returns how many were dropped."""
-        bad = np.zeros(self.win.n, dtype=bool)
+        """Drop the windows whose residual RMS in any axis lies more than ``TRIM_SIGMAS`` robust sigmas above
+        the windows' median, and their neighbours: a vehicle (or a simulator) that stalled applied the
+        commands of those instants late or not at all, which no parameter explains and which would bias all
+        of them. Returns how many windows were dropped."""
+        g = self.win.group
+        counts = np.bincount(g)
+        bad_g = np.zeros(len(counts), dtype=bool)
         for i, X in enumerate(self.designs(tau, d)):
             y = self.win.d_rates[:, i]
             coef, *_ = np.linalg.lstsq(X, y, rcond=None)
-            r = y - X @ coef
-            scale = 1.4826 * float(np.median(np.abs(r - np.median(r))))
-            bad |= np.abs(r) > TRIM_SIGMAS * max(scale, 1e-12)
-        bad = np.convolve(bad.astype(int), np.ones(2 * TRIM_NEIGHBOURS + 1, dtype=int), mode="same") > 0
-        if bad.mean() > MAX_TRIM_FRACTION:
+            rms = np.sqrt(np.bincount(g, weights=(y - X @ coef) ** 2) / counts)
+            med = float(np.median(rms))
+            scale = 1.4826 * float(np.median(np.abs(rms - med)))
+            bad_g |= rms > med + TRIM_SIGMAS * max(scale, 1e-12)
+        # with its neighbours: the stall's effect lingers in the rotor lag
+        bad_g = np.convolve(bad_g.astype(int), np.ones(2 * TRIM_NEIGHBOURS + 1, dtype=int), mode="same") > 0
+        if bad_g.mean() > MAX_TRIM_FRACTION:
             return 0  # misfit everywhere: a model problem, not a few bad instants; keep everything
-        keep = ~bad
-        w = self.win
-        self.win = Windows(a=w.a[keep], b=w.b[keep], t_a=w.t_a[keep], t_b=w.t_b[keep], d_rates=w.d_rates[keep],
-                           i_rates=w.i_rates[keep], i_cross=w.i_cross[keep], block=w.block[keep])
-        return int(bad.sum())
+        self.win = self.win.subset(~bad_g[g])
+        return int(bad_g.sum())
 
     def search(self, taus: np.ndarray | None = None, ds: np.ndarray | None = None) -> tuple[float, float, float]:
         """(tau, delay, sigma of the delay) minimising the criterion."""
-        taus = np.geomspace(0.01, 0.4, 24) if taus is None else taus
-        ds = np.arange(self.delay_min_s, self.delay_max_s + 1e-12, 1e-3) if ds is None else ds
+        taus = np.geomspace(0.01, 0.4, 12) if taus is None else taus
+        ds = np.arange(self.delay_min_s, self.delay_max_s + 1e-12, 2e-3) if ds is None else ds
         best = (math.inf, 0.0, 0.0)
         for tau in taus:
             for d in ds:
@@ -215,7 +217,7 @@ class _Problem:
 
     def _refine_delay(self, tau: float, d0: float) -> tuple[float, float]:
         step = FINE_STEP_S
-        ds = d0 + step * np.arange(-6, 7)
+        ds = d0 + step * np.arange(-5, 6)
         ds = ds[(ds >= self.delay_min_s - 1e-12) & (ds <= self.delay_max_s + 1e-12)]
         g = np.array([self.criterion(tau, float(d)) for d in ds])
         i = int(np.argmin(g))
@@ -332,7 +334,7 @@ def _time_base(data: FlightData, window_s: float, delay_max_s: float) -> tuple[F
     best = []
     for cand in (data, replace(data, cmd_t_s=data.cmd_tick_t_s)):
         prob = _Problem(cand, window_s, delay_max_s)
-        ds = np.arange(prob.delay_min_s, prob.delay_max_s + 1e-12, 1e-3)
+        ds = np.arange(prob.delay_min_s, prob.delay_max_s + 1e-12, 2e-3)
         best.append(min(prob.criterion(tau, float(d)) for d in ds))
     if best[1] < best[0]:
         return replace(data, cmd_t_s=data.cmd_tick_t_s), "tick deadlines (a vehicle in lockstep with the commands)"
@@ -354,7 +356,7 @@ def _yaw_split(prob: _Problem, tau: float, d: float, trust: str) -> str:
     return "rotor-inertia" if abs(coef[1]) > 10 * sigma else "none"
 
 
-def identify(data: FlightData, *, window_s: float = 0.02, delay_max_s: float = 0.05,
+def identify(data: FlightData, *, window_s: float = 0.1, delay_max_s: float = 0.05,
              trust: str = "auto") -> IdentificationResult:
     """Identify the airframe of ``data`` (raises :class:`IdentificationError` when it cannot).
 
@@ -369,11 +371,11 @@ def identify(data: FlightData, *, window_s: float = 0.02, delay_max_s: float = 0
     data, base = _time_base(data, window_s, delay_max_s)
     prob = _Problem(data, window_s, delay_max_s)
     tau, d, d_sigma = prob.search()
-    n_windows = prob.win.n
+    n_windows = int(prob.win.group.max()) + 1
     dropped = prob.trim(tau, d)
     if dropped:  # again on the clean windows, near the first answer
-        taus = np.geomspace(tau / 1.5, tau * 1.5, 9)
-        ds = np.arange(max(prob.delay_min_s, d - 0.004), min(prob.delay_max_s, d + 0.004) + 1e-12, 1e-3)
+        taus = np.geomspace(tau / 1.3, tau * 1.3, 5)
+        ds = np.arange(max(prob.delay_min_s, d - 0.003), min(prob.delay_max_s, d + 0.003) + 1e-12, 1e-3)
         tau, d, d_sigma = prob.search(taus, ds)
     start, stds = _linear_start(prob, tau, d)
     om2 = af.omega_max_radps**2

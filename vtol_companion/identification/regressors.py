@@ -34,18 +34,41 @@ def _cumtrapz(t: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
+def _cumleft(t: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Left Riemann cumulative integral: the value at sample j uses samples before j only (so a measured
+    signal's noise at j never enters a regressor of row j)."""
+    out = np.zeros_like(y, dtype=float)
+    out[1:] = np.cumsum(y[:-1] * np.diff(t))
+    return out
+
+
+def demean(group: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``v`` minus its mean over each group (rows of one window): a free intercept per window."""
+    counts = np.bincount(group)
+    if v.ndim == 1:
+        return v - (np.bincount(group, weights=v) / counts)[group]
+    return np.column_stack([demean(group, v[:, k]) for k in range(v.shape[1])])
+
+
 @dataclass(frozen=True)
 class Windows:
-    """Telemetry windows [a, b] (indices into the samples) and the measured-signal integrals over them."""
+    """Rows (window start a, sample b) of windows of telemetry samples, with the measured-signal integrals.
+
+    Every sample b of a window is a row: its change from the window's first sample a is the integral of the
+    right-hand side from t_a to t_b. Each window has a free intercept (rows demeaned per window), which takes
+    the noise of the first sample, so a measurement's noise enters only its own row; the measured-signal
+    integrals are left Riemann sums for the same reason. Hence the fit is consistent in closed loop with
+    sensor noise, where the controller's commands react to that noise."""
 
     a: np.ndarray
     b: np.ndarray
     t_a: np.ndarray
     t_b: np.ndarray
-    d_rates: np.ndarray  # (W, 3) rate change over the window
-    i_rates: np.ndarray  # (W, 3) integral of p, q, r
-    i_cross: np.ndarray  # (W, 3) integral of q r, r p, p q
-    block: np.ndarray  # (W,) index of the ~1 s block (for the robust covariance)
+    group: np.ndarray  # (R,) window index of the row
+    d_rates: np.ndarray  # (R, 3) rate change from the window start, demeaned per window
+    i_rates: np.ndarray  # (R, 3) integral of p, q, r, demeaned
+    i_cross: np.ndarray  # (R, 3) integral of q r, r p, p q, demeaned
+    block: np.ndarray  # (R,) index of the ~1 s block of the window's start (robust covariance)
 
     @property
     def n(self) -> int:
@@ -53,7 +76,14 @@ class Windows:
 
     @property
     def dt(self) -> np.ndarray:
-        return self.t_b - self.t_a
+        return demean(self.group, self.t_b - self.t_a)
+
+    def subset(self, keep: np.ndarray) -> Windows:
+        """The rows ``keep`` (whole windows), groups renumbered."""
+        _, group = np.unique(self.group[keep], return_inverse=True)
+        return Windows(a=self.a[keep], b=self.b[keep], t_a=self.t_a[keep], t_b=self.t_b[keep], group=group,
+                       d_rates=self.d_rates[keep], i_rates=self.i_rates[keep], i_cross=self.i_cross[keep],
+                       block=self.block[keep])
 
 
 def make_windows(t: np.ndarray, rates: np.ndarray, m: int, block_s: float = 1.0) -> Windows:
@@ -63,22 +93,27 @@ def make_windows(t: np.ndarray, rates: np.ndarray, m: int, block_s: float = 1.0)
     good = (dt > 0) & (dt <= 3.0 * med)
     # a window [a, a + m] is usable when all its m intervals are
     ok_run = np.convolve(good.astype(int), np.ones(m, dtype=int), mode="valid") == m
-    a_list = []
+    starts = []
     a = 0
     while a + m < len(t):
         if ok_run[a]:
-            a_list.append(a)
+            starts.append(a)
             a += m
         else:
             a += 1
-    a_idx = np.asarray(a_list, dtype=int)
-    b_idx = a_idx + m
+    a_idx = np.repeat(np.asarray(starts, dtype=int), m)
+    b_idx = a_idx + np.tile(np.arange(1, m + 1), len(starts))
+    group = np.repeat(np.arange(len(starts)), m)
     p, q, r = rates[:, 0], rates[:, 1], rates[:, 2]
-    cum = [_cumtrapz(t, v) for v in (p, q, r, q * r, r * p, p * q)]
+    cum = [_cumleft(t, v) for v in (p, q, r, q * r, r * p, p * q)]
     ints = np.stack([c[b_idx] - c[a_idx] for c in cum], axis=1) if a_idx.size else np.zeros((0, 6))
     t_a, t_b = t[a_idx], t[b_idx]
-    return Windows(a=a_idx, b=b_idx, t_a=t_a, t_b=t_b, d_rates=rates[b_idx] - rates[a_idx],
-                   i_rates=ints[:, :3], i_cross=ints[:, 3:], block=np.floor((t_a - t[0]) / block_s).astype(int))
+    if not a_idx.size:
+        z = np.zeros((0, 3))
+        return Windows(a_idx, b_idx, t_a, t_b, group, z, z, z, group)
+    return Windows(a=a_idx, b=b_idx, t_a=t_a, t_b=t_b, group=group,
+                   d_rates=demean(group, rates[b_idx] - rates[a_idx]), i_rates=demean(group, ints[:, :3]),
+                   i_cross=demean(group, ints[:, 3:]), block=np.floor((t_a - t[0]) / block_s).astype(int))
 
 
 class CommandSignals:
@@ -132,16 +167,16 @@ def rate_design(sig: dict[str, np.ndarray], grid_t: np.ndarray, win: Windows, at
         return np.interp(t - delay_s, grid_t, cum)
 
     h_s = np.interp(att_t - delay_s, grid_t, sig["h"])  # h at the samples, delayed
-    qh = _cumtrapz(att_t, rates[:, 1] * h_s)
-    ph = _cumtrapz(att_t, rates[:, 0] * h_s)
-    a, b = win.a, win.b
+    qh = _cumleft(att_t, rates[:, 1] * h_s)
+    ph = _cumleft(att_t, rates[:, 0] * h_s)
+    a, b, g = win.a, win.b, win.group
     dt = win.dt
-    xl = at(sig["L"], win.t_b) - at(sig["L"], win.t_a)
-    xm = at(sig["M"], win.t_b) - at(sig["M"], win.t_a)
-    xn = at(sig["N"], win.t_b) - at(sig["N"], win.t_a)
-    dh = h_s[b] - h_s[a]
-    roll = np.column_stack([xl, win.i_cross[:, 0], qh[b] - qh[a], win.i_rates[:, 0], dt])
-    pitch = np.column_stack([xm, win.i_cross[:, 1], ph[b] - ph[a], win.i_rates[:, 1], dt])
+    xl = demean(g, at(sig["L"], win.t_b) - at(sig["L"], win.t_a))
+    xm = demean(g, at(sig["M"], win.t_b) - at(sig["M"], win.t_a))
+    xn = demean(g, at(sig["N"], win.t_b) - at(sig["N"], win.t_a))
+    dh = demean(g, h_s[b] - h_s[a])
+    roll = np.column_stack([xl, win.i_cross[:, 0], demean(g, qh[b] - qh[a]), win.i_rates[:, 0], dt])
+    pitch = np.column_stack([xm, win.i_cross[:, 1], demean(g, ph[b] - ph[a]), win.i_rates[:, 1], dt])
     yaw = np.column_stack([xn, dh, win.i_cross[:, 2], win.i_rates[:, 2], dt])
     return [roll, pitch, yaw]
 
@@ -167,5 +202,5 @@ def vertical_design(sig: dict[str, np.ndarray], grid_t: np.ndarray, data: Flight
         np.concatenate([f[-k:], np.full(-k, f[-1])])
     cum = _cumtrapz(grid_t, cc * fd)
     win = make_windows(t, np.column_stack([data.vz_mps, data.vz_mps, data.vz_mps]), m)
-    xf = np.interp(win.t_b, grid_t, cum) - np.interp(win.t_a, grid_t, cum)
+    xf = demean(win.group, np.interp(win.t_b, grid_t, cum) - np.interp(win.t_a, grid_t, cum))
     return win.d_rates[:, 0], win.dt, xf, win.i_rates[:, 0], win.t_a

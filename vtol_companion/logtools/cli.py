@@ -146,8 +146,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpars
     p.add_argument("--trust", choices=("auto", "rotor-inertia", "torque-ratio", "none"), default="auto",
                    help="the starting file's value that splits yaw's ratios into I_zz and k_torque (default auto: "
                    "its rotor inertia when the flight shows the rotors' reaction torque)")
-    p.add_argument("--window", type=float, default=0.02, metavar="S",
-                   help="telemetry window of the windowed equations (default 0.02 s)")
+    p.add_argument("--window", type=float, default=0.1, metavar="S",
+                   help="telemetry window of the windowed equations (default 0.1 s)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
 
     table = {"summary": cmd_summary, "metrics": cmd_metrics, "plot": cmd_plot, "replay": cmd_replay,
