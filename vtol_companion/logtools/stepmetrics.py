@@ -165,10 +165,14 @@ def flight_metrics(flight: Flight, min_step: float = 0.05) -> dict[str, Any]:
     require_controller_topics(flight, "metrics")
     if not math.isfinite(min_step) or min_step <= 0:
         raise LogError(f"--min-step {min_step}: must be a positive number")
+    from vtol_companion.logtools.truth import hover_figures, truth_step_results
+
     return {
         "file": str(flight.log.path),
         "truncated": flight.log.truncated,
         "steps": step_results(flight, min_step),
+        "true_rate_steps": truth_step_results(flight, min_step),  # None: no ground truth in the log
+        "hover": hover_figures(flight),
         "constraints": constraint_section(flight),
         "solve": solve_stats(flight),
         "mpc": mpc_stats(flight),
@@ -181,20 +185,37 @@ def _f(v: Any, scale: float = 1.0, digits: int = 3) -> str:
     return f"{v * scale:.{digits}f}"
 
 
+def _step_lines(steps: list[dict[str, Any]]) -> list[str]:
+    lines = [f"  {'t [s]':>7} {'axis':<6} {'kind':<8} {'from':>6} {'to':>6} {'hold':>6} {'ts2% [s]':>9} "
+             f"{'ts5% [s]':>9} {'rise [s]':>9} {'overshoot':>9} {'ss err':>9}"]
+    for s in steps:
+        lines.append(f"  {s['t_step_s']:7.3f} {s['axis']:<6} {s['kind']:<8} {s['from']:6.2f} {s['to']:6.2f} "
+                     f"{s['hold_s']:6.2f} {_f(s.get('settling_time_s')):>9} "
+                     f"{_f(s.get('settling_time_5pct_s')):>9} {_f(s.get('rise_time_s')):>9} "
+                     f"{_f(s.get('overshoot'), 100, 1) + ' %':>9} {_f(s.get('steady_state_error'), 1, 4):>9}")
+    return lines
+
+
 def format_metrics(r: dict[str, Any]) -> str:
     lines = [f"{r['file']}" + ("  (TRUNCATED: metrics up to the cut)" if r["truncated"] else "")]
     if r["steps"]:
-        lines.append(f"  {'t [s]':>7} {'axis':<6} {'kind':<8} {'from':>6} {'to':>6} {'hold':>6} {'ts2% [s]':>9} "
-                     f"{'ts5% [s]':>9} {'rise [s]':>9} {'overshoot':>9} {'ss err':>9}")
-        for s in r["steps"]:
-            lines.append(f"  {s['t_step_s']:7.3f} {s['axis']:<6} {s['kind']:<8} {s['from']:6.2f} {s['to']:6.2f} "
-                         f"{s['hold_s']:6.2f} {_f(s.get('settling_time_s')):>9} "
-                         f"{_f(s.get('settling_time_5pct_s')):>9} {_f(s.get('rise_time_s')):>9} "
-                         f"{_f(s.get('overshoot'), 100, 1) + ' %':>9} {_f(s.get('steady_state_error'), 1, 4):>9}")
+        lines += _step_lines(r["steps"])
         lines.append("  (settling: 2 % / 5 % band of the step, '-' = not settled within the hold; overshoot in % of"
                      " the step; ss err: mean error over the last 20 % of the hold, signed)")
     else:
         lines.append("  no reference steps in the log")
+    if r.get("true_rate_steps"):
+        lines.append("")
+        lines.append("on the TRUE body rates (HIL_STATE_QUATERNION, the simulator's ground truth):")
+        lines += _step_lines(r["true_rate_steps"])
+    h = r.get("hover") or {}
+    if h.get("hover_ticks"):
+        std = h.get("hover_true_rate_std_radps")
+        line = (f"hover ({h['hover_ticks']} ticks): rotor at a limit in {_f(h.get('hover_at_limit_fraction'), 100, 1)}"
+                f" %, motor command std {_f(h.get('hover_cmd_std'))}")
+        if std:
+            line += f", true rate std roll/pitch/yaw {std['roll']:.3f}/{std['pitch']:.3f}/{std['yaw']:.3f} rad/s"
+        lines.append(line)
     c = r["constraints"]
     lines.append("")
     lines.append(f"constraints (|roll|, |pitch| <= {c['attitude_max_deg']:.0f} deg; {c['airframe_source']}):")

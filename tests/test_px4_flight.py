@@ -1,0 +1,98 @@
+"""The companion flies PX4's own firmware (SITL with SIH) through the px4 profile: px4-setup, take-off from the
+ground, the three Table-1 rate steps, landing and disarm on the ground; the log says the outputs followed,
+ATTITUDE came at the requested rate, and every exchange is in the MCAP."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vtol_companion.cli import main
+from vtol_companion.mavlink.codec import decode_frame
+from vtol_companion.recorder import LogReader
+from vtol_companion.runtime.config import loads_config, with_overrides
+from vtol_companion.runtime.demo import DEMO_REFERENCE
+from vtol_companion.runtime.session import open_session
+from vtol_companion.topics import TOPIC_COMMAND, TOPIC_LINK_STATUS, TOPIC_REFERENCE, TOPIC_STATE
+
+pytestmark = [pytest.mark.px4_sitl, pytest.mark.timeout(150)]
+
+RATE_HZ = 250.0  # SIH's loop rate: PX4 updates the attitude at 250 Hz (a 200 Hz request aliases to ~125 Hz)
+# PX4 SITL delivers 190-234 Hz of the 250 asked, depending on the machine's load (the 85 % figure is measured
+# by tools/px4_compare.py with the load beside it); what a test can hold without flaking is that the request
+# took effect: PX4's default on this link is about 100 Hz.
+ATTITUDE_MIN_FRACTION = 0.6
+CONFIG = f"""
+[run]
+airframe = "px4-sih-quadx"
+reference = "{DEMO_REFERENCE}"
+duration_s = 6.5
+[link]
+output = "px4"
+[loop]
+rate_hz = {RATE_HZ}
+[takeoff]
+altitude_m = 1.5
+land = true
+"""
+
+
+def test_px4_takeoff_table1_steps_landing_and_disarm(px4_sitl, tmp_path):
+    log = tmp_path / "px4.mcap"
+    events: list[str] = []
+    with px4_sitl() as px4:
+        setup = ["px4-setup", "--connect", px4.connect_url, "--sitl", "--no-rc", "--airframe", "px4-sih-quadx"]
+        assert main([*setup, "--apply", "--record", str(tmp_path / "setup.toml")]) == 0
+        px4.stream("HIL_STATE_QUATERNION", RATE_HZ)  # SIH's true state, for the log (docs/deploy.md)
+        cfg = with_overrides(loads_config(CONFIG), link__connect=px4.connect_url, recorder__path=str(log))
+        session = open_session(cfg, on_event=events.append)
+        try:
+            result = session.run()
+        finally:
+            session.close()
+        px4_log = px4.log_text()
+    failsafe = [line for line in px4_log.splitlines() if "failsafe" in line.lower() or "failure" in line.lower()]
+    assert not failsafe, failsafe  # e.g. PX4's failure detector (tilt beyond FD_FAIL_R/P) disarming in flight
+    assert result.stopped_by == "landed", events[-10:]
+    assert "landed and disarmed" in events and "Disarmed by external command" in px4_log
+
+    topics = [TOPIC_REFERENCE, TOPIC_STATE, TOPIC_COMMAND, TOPIC_LINK_STATUS, "/mavlink/rx", "/mavlink/tx"]
+    rows: dict[str, list] = {t: [] for t in topics}
+    decoded_rx = 0
+    reader = LogReader(log)
+    for topic, log_ns, _pub, payload in reader.messages():
+        if topic in rows:
+            rows[topic].append((log_ns, payload))
+        elif topic.startswith("/mavlink/") and isinstance(payload, dict):
+            decoded_rx += 1
+    phases = [p["phase"] for _t, p in rows[TOPIC_REFERENCE]]
+    order = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
+    assert order == ["spool_up", "climb", "fly", "descend", "landed"]
+    fly_t = [t for (t, p) in rows[TOPIC_REFERENCE] if p["phase"] == "fly"]
+    t_fly0, t_fly1 = fly_t[0], fly_t[-1]
+    alt = np.array([np.nan if s["altitude_m"] is None else s["altitude_m"] for _t, s in rows[TOPIC_STATE]])
+    climbed = np.array([p in ("climb", "fly") for p in phases])
+    ground = alt[np.isfinite(alt)][0]  # PX4's estimated altitude on the ground (its baro drifts a few dm)
+    assert np.nanmax(alt[climbed]) - ground > 1.2 and alt[-1] - ground < 0.3  # took off ~1.5 m; ended down
+
+    # the log says the outputs followed the commands (ACTUATOR_OUTPUT_STATUS against the mapped values)
+    status_fly = [s for t, s in rows[TOPIC_LINK_STATUS] if t_fly0 <= t <= t_fly1]
+    assert status_fly and all(s["outputs_following"] == "yes" for s in status_fly)
+
+    # every exchange is in the MCAP: each frame raw, each received one decoded too, one DO_SET_ACTUATOR a tick
+    rx = [decode_frame(bytes(b)) for _t, b in rows["/mavlink/rx"]]
+    tx = [decode_frame(bytes(b)) for _t, b in rows["/mavlink/tx"]]
+    assert all(f is not None for f in rx + tx) and decoded_rx == len(rx)
+    do_set = [f for f in tx if f.msg_name == "COMMAND_LONG" and f.fields["command"] == 187]
+    assert len(do_set) == len(rows[TOPIC_COMMAND])
+    sent_cmds = {f.fields["command"] for f in tx if f.msg_name == "COMMAND_LONG"}
+    assert {400, 511, 187} <= sent_cmds  # arm/disarm, stream requests, actuators
+    assert any(f.msg_name == "COMMAND_ACK" and f.fields["command"] == 400 for f in rx)
+
+    # ATTITUDE at the requested rate (see ATTITUDE_MIN_FRACTION) while flying
+    rx_times = [t for t, _b in rows["/mavlink/rx"]]
+    att = [t for t, f in zip(rx_times, rx, strict=True) if f.msg_name == "ATTITUDE" and t_fly0 <= t <= t_fly1]
+    rate = (len(att) - 1) / ((att[-1] - att[0]) / 1e9)
+    assert rate >= ATTITUDE_MIN_FRACTION * RATE_HZ, f"ATTITUDE at {rate:.0f} Hz of {RATE_HZ:g}"
+    # the simulator's truth was recorded beside it
+    assert any(f.msg_name == "HIL_STATE_QUATERNION" for f in rx)
