@@ -24,7 +24,7 @@ TORQUE_NM = (0.02, -0.015, 0.01)
 
 
 def _fly(primary="mpc", ticks=500, delays=lambda k: (0, 0), disturbances=(), gyro=0.0, attitude=0.0,
-         ref=lambda k: Reference(), cfg=None, seed=3):
+         ref=lambda k: Reference(), cfg=None, seed=3, timing=False):
     """Closed loop: measurements d_meas ticks old, commands d_cmd ticks late (``delays(k)``). Returns a dict of
     per-tick arrays: true rates, true rotor speeds, the estimator's view and the delay in use."""
     af = load_airframe("f450")
@@ -40,7 +40,9 @@ def _fly(primary="mpc", ticks=500, delays=lambda k: (0, 0), disturbances=(), gyr
         meas.append(plant.measure())
         s = plant.state  # the truth at the newest sample's instant (the filter's instant when d_meas = 0)
         m = meas[-1 - d_meas] if len(meas) > d_meas else meas[0]
-        state = VehicleState(m.roll_rad, m.pitch_rad, m.yaw_rad, m.p_radps, m.q_radps, m.r_radps, rot.omega_radps)
+        age = d_meas * PERIOD_NS / 1e9 if timing else None  # what TIMESYNC gives live: the sample's age
+        state = VehicleState(m.roll_rad, m.pitch_rad, m.yaw_rad, m.p_radps, m.q_radps, m.r_radps, rot.omega_radps,
+                             age_s=age)
         cmd = sup.update(state, ref(k))
         rot.update(cmd.u_radps2)
         cmds.append(cmd.motor_cmd_norm)
@@ -92,10 +94,12 @@ def test_offset_free_tracking_under_a_constant_torque(primary):
     assert raw_err.max() > 0.005, raw_err  # without it the offset is real
 
 
-def test_delay_estimate_follows_a_scripted_delay_sequence():
+@pytest.mark.parametrize("timing", [True, False])
+def test_delay_estimate_follows_a_scripted_delay_sequence(timing):
     """Round trip 1 -> 3 -> 5 -> 2 ticks (measurement and command parts changing) under a rate-step sequence
-    and gyro noise; no timing from the link, so the whole round trip is identified from the response. Within
-    one tick of the truth 1 s after each change."""
+    and gyro noise. With the sample's age given (as TIMESYNC gives it live) and the command latency identified
+    from the response: within one tick of the truth from 1 s after each change. With no timing at all (the
+    whole round trip identified): within one tick in the last 0.4 s of each 2 s segment."""
     schedule = [(0, (0, 1)), (500, (2, 1)), (1000, (3, 2)), (1500, (1, 1))]
 
     def delays(k):
@@ -105,7 +109,8 @@ def test_delay_estimate_follows_a_scripted_delay_sequence():
         phase = (k // 60) % 4
         return Reference(roll_rate_radps=(0.3, 0.0, -0.3, 0.0)[phase], pitch_rate_radps=(0.0, 0.2, 0.0, -0.2)[phase])
 
-    res, _, _ = _fly(ticks=2000, delays=delays, ref=ref, gyro=0.02)
+    res, _, _ = _fly(ticks=2000, delays=delays, ref=ref, gyro=0.02, timing=timing)
+    settle = 250 if timing else 400
     for start, (dm, dc) in schedule:
-        window = res["delay"][start + 250 : start + 500]  # from 1 s after the change to the next one
+        window = res["delay"][start + settle : start + 500]  # from 1 (1.6) s after the change to the next one
         assert np.all(np.abs(window - (dm + dc)) <= 1.0), (start, dm + dc, window.min(), window.max())

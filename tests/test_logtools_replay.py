@@ -177,9 +177,9 @@ def test_clock_ended_solves_are_found_by_solve_time_and_rerun_to_the_same_iterat
 
 def test_replay_with_another_config_file_reports_the_difference(sitl_flight: Path, tmp_path: Path, capsys) -> None:
     text = open_log(sitl_flight).metadata["vtol_companion.run"]["config_toml"]
-    assert "r_input = 1.0" in text
+    assert "r_input = 2.0" in text
     cfg = tmp_path / "heavier_r.toml"
-    cfg.write_text(text.replace("r_input = 1.0", "r_input = 10.0"))
+    cfg.write_text(text.replace("r_input = 2.0", "r_input = 10.0"))
     code = main(["replay", str(sitl_flight), "--config", str(cfg)])
     out = capsys.readouterr().out
     assert code == 0

@@ -20,6 +20,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="use the paper's simplified eq. 15 (with Omega^2) instead of the full model")
     parser.add_argument("--no-lag", action="store_true",
                         help="no rotor-lag states: rotor speed = setpoint (eq. 14 dropped)")
+    parser.add_argument("--loop", action="store_true",
+                        help="instead: the linear closed loop of the configured controller (LQR = unconstrained MPC, "
+                             "Kalman filter, delay prediction): delay margin and noise-to-command gain")
+    parser.add_argument("--rate", type=float, default=250.0, help="--loop: control rate in Hz (default 250)")
+    parser.add_argument("--config", default=None, metavar="RUN.toml",
+                        help="--loop: run config whose [controller] is used")
+    parser.add_argument("--round-trip-ms", type=float, action="append", default=None, metavar="MS",
+                        help="--loop: round trip the estimator assumes (repeatable; default 0, 4, 8 and 12 ms)")
+
+
+def _loop(args: argparse.Namespace) -> int:
+    from vtol_companion.airframe import load_airframe
+    from vtol_companion.cli.cmd_evaluate import _controller_table
+    from vtol_companion.control.analysis import analyse_loop
+    from vtol_companion.control.config import ControllerConfig
+    from vtol_companion.control.estimator import EstimatorModel
+    from vtol_companion.control.factory import build_rate_model
+    from vtol_companion.control.lqr import design_lqr
+    from vtol_companion.evaluation.realloop import PX4_GYRO_STD_RADPS
+
+    af = load_airframe(args.airframe)
+    cfg = ControllerConfig.from_dict(_controller_table(args.config) or None)
+    model = build_rate_model(af, args.rate, cfg)
+    em, design = EstimatorModel(model, cfg), design_lqr(model, cfg)
+    docs = []
+    for ms in args.round_trip_ms or [0.0, 4.0, 8.0, 12.0]:
+        a = analyse_loop(em, design, ms * 1e-3 * args.rate)
+        docs.append(a)
+        if not args.json:
+            print(f"{af.name} at {args.rate:g} Hz: " + a.describe(cfg.gyro_noise_std_radps)
+                  + f" ({a.noise_gain * PX4_GYRO_STD_RADPS:.3f} at PX4 SITL's {PX4_GYRO_STD_RADPS:g} rad/s)")
+    if args.json:
+        print(json.dumps([{**a.__dict__, "gyro_noise_std_radps": cfg.gyro_noise_std_radps} for a in docs], indent=2))
+    return 0
 
 
 def _matrix_text(M, rows, cols) -> str:
@@ -37,6 +71,8 @@ def _matrix_latex(M) -> str:
 
 
 def run(args: argparse.Namespace) -> int:  # `| head` (a broken pipe) is handled by cli.dispatch
+    if args.loop:
+        return _loop(args)
     from vtol_companion.airframe import load_airframe
     from vtol_companion.model import build_model
 

@@ -35,7 +35,7 @@ class ControllerConfig:
     q_thrust: float = 100.0  # weight on (thrust fraction - reference)^2
     q_rotor: float = 0.0  # weight on each scaled rotor-speed deviation from its target (damps the response)
     q_accel: float = 0.01  # weight on the angular accelerations (rad/s^2)^-2 the state implies (damping)
-    r_input: float = 1.0  # weight on each scaled input deviation (u - u_ss) / omega_max^2
+    r_input: float = 2.0  # weight on each scaled input deviation (u - u_ss) / omega_max^2 (docs/control.md: why 2)
     # --- LQR ---
     integral_action: bool = False  # LQR only: integrate the rate errors (removes model-mismatch offsets)
     q_integral: float = 1.0  # weight on the integrated rate errors, (rad)^-2
@@ -69,11 +69,15 @@ class ControllerConfig:
     delay_smoothing_s: float = 0.5  # averaging time of the measured age and of the identification scores
     # --- state estimator (control/estimator.py): Kalman filter with an input-disturbance state ---
     estimator: bool = True  # false: raw measured rates and the open-loop rotor estimate (no disturbance, no filter)
-    gyro_noise_std_radps: float = 0.07  # measured-rate noise (PX4 SITL's ATTITUDE in hover: 0.05-0.1 rad/s)
+    gyro_noise_std_radps: float = 0.1  # measured-rate noise (PX4 SITL's ATTITUDE in hover: 0.05-0.1 rad/s)
     attitude_noise_std_rad: float = 0.005  # measured roll/pitch noise
-    accel_process_std_radps2: float = 3.0  # unmodelled angular acceleration (model error, gusts), per axis
+    accel_process_std_radps2: float = 0.5  # unmodelled angular acceleration (model error, gusts), per axis
     rotor_process_std: float = 0.002  # unmodelled rotor-speed change per period, fraction of omega_max
     disturbance_process_std_radps2: float = 0.2  # random walk of the disturbance estimate per period
+    # when the innovations stop fitting the model the filter blends to the gain of this unmodelled angular
+    # acceleration (control/estimator.py); accel_process_std_radps2 turns the adaptation off
+    adaptive_accel_std_radps2: float = 120.0
+    adaptive_rotor_scale: float = 1.0  # likewise for the rotor-speed process noise (a rotor lag that is not the file's)
     # --- outer attitude loop (only when a Reference carries roll/pitch/yaw targets) ---
     attitude_kp_per_s: float = 4.0  # roll/pitch angle error (rad) -> rate reference (rad/s)
     yaw_kp_per_s: float = 2.0  # yaw angle error -> yaw-rate reference
@@ -182,7 +186,8 @@ def _validate(c: ControllerConfig) -> None:
     ):
         raise bad("delay_ticks", f'must be "auto" or a number in [0, delay_max_ticks = {c.delay_max_ticks}]')
     for name in ("delay_smoothing_s", "gyro_noise_std_radps", "attitude_noise_std_rad", "accel_process_std_radps2",
-                 "rotor_process_std", "disturbance_process_std_radps2"):
+                 "rotor_process_std", "disturbance_process_std_radps2", "adaptive_accel_std_radps2",
+                 "adaptive_rotor_scale"):
         if getattr(c, name) <= 0:
             raise bad(name, "must be positive")
     if not isinstance(c.recovery_solves, int) or isinstance(c.recovery_solves, bool) or c.recovery_solves < 1:

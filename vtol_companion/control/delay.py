@@ -4,7 +4,7 @@ from the vehicle's response to the commands sent. Pure numpy per tick.
 The round trip ``D`` (control periods) that the estimator's prediction needs is the age of the measurement
 when the tick uses it plus the time from sending a command to the motors acting on it. The first part is
 measured per sample when the link gives it (ATTITUDE ``time_boot_ms`` mapped to the companion clock through
-TIMESYNC: ``VehicleState.age_s``), smoothed over ``delay_smoothing_s``. The second cannot be measured from
+TIMESYNC: ``VehicleState.age_s``), smoothed over ``AGE_SMOOTHING_S``. The second cannot be measured from
 the companion (no one-way clock), so it is identified: a bank of Kalman filters, one per candidate latency
 of 0, 1, ..., ``delay_max_ticks`` periods beyond the measured age, all with the same gain and the commands
 actually sent, each scores its normalised innovation energy (exponentially weighted over
@@ -23,6 +23,7 @@ import numpy as np
 
 from vtol_companion.control.estimator import EstimatorModel
 
+AGE_SMOOTHING_S = 0.1  # averaging time of the measured telemetry age (jitter out, a delay change followed fast)
 SLEW_PERIODS_PER_S = 10.0  # the round trip in use moves towards the estimate at most this fast (no jumps mid-step)
 DELAY_HYSTERESIS = 0.10  # another candidate must explain the response this much better (score ratio) to win
 WARMUP_TICKS = 25  # scores are not compared before this many fresh samples
@@ -35,6 +36,7 @@ class DelayEstimator:
         self.em = em
         self.k = int(max_delay_ticks) + 1
         self.lam = math.exp(-em.model.dt_s / smoothing_s)
+        self.age_lam = math.exp(-em.model.dt_s / AGE_SMOOTHING_S)
         self._slew = SLEW_PERIODS_PER_S * em.model.dt_s
         self._W = np.linalg.cholesky(em.S_inv)  # innovation whitening: |e W|^2 = e' S^-1 e
         self.reset()
@@ -83,7 +85,7 @@ class DelayEstimator:
         if age_ticks is not None and fresh and math.isfinite(age_ticks):
             a = min(max(age_ticks, 0.0), float(self.k - 1))
             self._ages += 1
-            w = max(1.0 / self._ages, 1.0 - self.lam)  # a running mean until the window is full, then EWMA
+            w = max(1.0 / self._ages, 1.0 - self.age_lam)  # a running mean until the window is full, then EWMA
             self.age_ticks += w * (a - self.age_ticks)
         if prior_ticks is not None and math.isfinite(prior_ticks):
             self.prior = min(max(prior_ticks, 0.0), float(self.k - 1))

@@ -40,6 +40,10 @@ from vtol_companion.control.linear import RateModel
 from vtol_companion.control.types import VehicleState
 from vtol_companion.errors import ControllerError
 
+ADAPT_WINDOW_S = 0.02  # averaging time of the innovation energy that moves the filter to its fast gain
+ADAPT_BASELINE_S = 1.0  # averaging time of the energy's baseline (the noise the filter actually sees)
+ADAPT_START, ADAPT_SPAN = 2.5, 5.0  # fast gain from 2.5x the baseline energy, fully at 7.5x
+ADAPT_FLOOR = 1e-3  # baseline floor (normalised energy per measurement): a noise-free simulation is not 0
 FRACTION_STEPS = 16  # a delay is resolved to 1/16 of a control period (0.25 ms at 250 Hz)
 RATE_STATES = ("phi_dot", "theta_dot", "psi_dot")  # roll, pitch, yaw rate states, in that order
 MEASURED_ANGLES = ("phi", "theta")
@@ -109,6 +113,17 @@ class EstimatorModel:
         r[len(self.angle_idx) :] = config.gyro_noise_std_radps**2
         self.Rn = np.diag(r)
         self.L, self.S_inv, self.P_prior = self._kalman(self.Rn)
+        # The fast gain: the rate model trusted as if its unmodelled acceleration were ``adaptive_accel_std_radps2``
+        # and the rotor lag ``adaptive_rotor_scale`` times less (see update).
+        Qn_slow = self.Qn
+        self.Qn = Qn_slow.copy()
+        self.Qn[self.rate_idx, self.rate_idx] = (config.adaptive_accel_std_radps2 * dt) ** 2
+        self.Qn[rot, rot] *= config.adaptive_rotor_scale**2
+        self.L_fast, _, _ = self._kalman(self.Rn)
+        self.Qn = Qn_slow
+        self.adapt_lam = np.exp(-dt / ADAPT_WINDOW_S)
+        self.base_lam = np.exp(-dt / ADAPT_BASELINE_S)
+        self.p = len(meas)
         self.eig_error = np.linalg.eigvals((np.eye(self.nz) - self.L @ self.C) @ self.Phi)
         if np.max(np.abs(self.eig_error)) >= 1.0:
             raise ControllerError("estimator: the Kalman filter's error dynamics are not stable")
@@ -179,12 +194,19 @@ class RateEstimator:
         self.z = np.zeros(em.nz)
         self.innovation = np.zeros(em.C.shape[0])
         self.started = False
+        self.energy = float(em.p)  # short EWMA of the normalised innovation energy
+        self.baseline = float(em.p)  # its long EWMA: what the noise alone gives
+        self._samples = 0
+        self.fast = 0.0  # blend of the fast gain in use, 0..1
 
     def reset(self) -> None:
         self._hist[:] = 0.0
         self.z[:] = 0.0
         self.innovation[:] = 0.0
         self.started = False
+        self.energy = self.baseline = float(self.em.p)
+        self._samples = 0
+        self.fast = 0.0
 
     @property
     def history(self) -> np.ndarray:
@@ -208,8 +230,23 @@ class RateEstimator:
         Bo, Bn = em.split(j)
         z = em.Phi @ self.z + Bo @ self._hist[whole + 1] + Bn @ self._hist[whole]
         if fresh:
-            self.innovation = y_s - em.C @ z
-            z = z + em.L @ self.innovation
+            e = y_s - em.C @ z
+            self.innovation = e
+            # Innovation-adaptive gain: while the innovations look like the noise the filter has been seeing
+            # (their short average near its long one) the slow gain filters it; when they stop fitting (a plant
+            # that is not the model, in a transient) the filter blends to the fast gain and follows the measured
+            # rates instead of its model. Relative to the observed baseline, not to the configured noise: a
+            # quieter sensor than configured would otherwise hide every model error below the threshold.
+            energy = float(e @ em.S_inv @ e)
+            self._samples += 1
+            w_short = max(1.0 / self._samples, 1.0 - em.adapt_lam)  # running means until the windows fill
+            w_base = max(1.0 / self._samples, 1.0 - em.base_lam)
+            self.energy += w_short * (energy - self.energy)
+            self.baseline += w_base * (energy - self.baseline)
+            ratio = self.energy / max(self.baseline, ADAPT_FLOOR * em.p)
+            self.fast = min(max((ratio - ADAPT_START) / ADAPT_SPAN, 0.0), 1.0)
+            gain = em.L if self.fast == 0.0 else (1.0 - self.fast) * em.L + self.fast * em.L_fast
+            z = z + gain @ e
         self.z = z
 
     def predict(self, delay_ticks: float) -> np.ndarray:
