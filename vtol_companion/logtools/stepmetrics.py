@@ -165,14 +165,10 @@ def flight_metrics(flight: Flight, min_step: float = 0.05) -> dict[str, Any]:
     require_controller_topics(flight, "metrics")
     if not math.isfinite(min_step) or min_step <= 0:
         raise LogError(f"--min-step {min_step}: must be a positive number")
-    from vtol_companion.logtools.truth import hover_figures, truth_step_results
-
     return {
         "file": str(flight.log.path),
         "truncated": flight.log.truncated,
         "steps": step_results(flight, min_step),
-        "true_rate_steps": truth_step_results(flight, min_step),  # None: no ground truth in the log
-        "hover": hover_figures(flight),
         "constraints": constraint_section(flight),
         "solve": solve_stats(flight),
         "mpc": mpc_stats(flight),
