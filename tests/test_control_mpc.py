@@ -8,8 +8,9 @@ import pytest
 from vtol_companion.airframe import load_airframe
 from vtol_companion.control.config import FORMULATIONS, ControllerConfig
 from vtol_companion.control.factory import build_rate_model
+from vtol_companion.control.faults import FaultInjector, FaultyMpc, InjectedFaultError
 from vtol_companion.control.lqr import LqrController
-from vtol_companion.control.mpc import InjectedFaultError, MpcController
+from vtol_companion.control.mpc import MpcController
 from vtol_companion.evaluation.scenarios import COMMAND_MARGIN_FRAC
 
 RATE_HZ = 250.0
@@ -95,15 +96,43 @@ def test_attitude_limit_and_rotor_range_hold_on_the_linear_model(model, formulat
     assert us.min() >= -tol and us.max() <= model.u_scale + tol
 
 
+def test_blocked_with_every_step_free_is_the_sparse_oracle_when_constraints_are_active(model):
+    """The default layout with a free input and every constraint at every step is the same QP as the direct
+    transcription (states as variables), so both give the same first input, also at the attitude limit and
+    the rotor box. (This is what the removed "prestabilised" layout was: its three tests run here.)"""
+    N = ControllerConfig().horizon
+    full = dict(EXACT, time_limit_fraction=1.0)
+    blocked = MpcController(model, dataclasses.replace(ControllerConfig(), input_blocks=N, angle_constraint_steps=N,
+                                                       **full))  # fmt: skip
+    sparse = MpcController(model, dataclasses.replace(ControllerConfig(), formulation="sparse", **full))
+    for mpc in (blocked, sparse):
+        mpc._solver.update_settings(time_limit=10.0)
+    phi = model.state_names.index("phi")
+    active = 0
+    for roll_deg, p_ref in ((0.0, 0.01), (30.0, 0.5), (34.5, 1.0), (-34.0, -1.0)):
+        x = np.zeros(model.n)
+        x[phi] = np.radians(roll_deg) / model.x_scale[phi]
+        r = model.reference_vector(p_ref, 0.0, 0.0, 1.0)
+        a, b = blocked.solve(x, r), sparse.solve(x, r)
+        assert a.status == b.status == "solved"
+        np.testing.assert_allclose(a.u_radps2, b.u_radps2, rtol=1e-5, atol=1e-5 * model.u_scale)
+        active += a.slack_max > 0 or bool(np.any(a.u_radps2 <= 1e-3 * model.u_scale))
+        active += bool(np.any(a.u_radps2 >= (1 - 1e-3) * model.u_scale))
+    assert active  # some constraint was active: the comparison is not the unconstrained (LQR) one
+
+
 def test_faults_corrupt_the_result_without_raising(model):
-    mpc = MpcController(model, ControllerConfig())
+    """Fault injection wraps the controller (FaultyMpc); the controller itself has no fault path."""
+    schedule = {0: "time_limit", 1: "infeasible", 2: "nonfinite", 3: "exception"}
+    mpc = FaultyMpc(MpcController(model, ControllerConfig()), FaultInjector(schedule=schedule))
     x, r = np.zeros(model.n), model.reference_vector(0.1, 0, 0, 1.0)
     for fault, status in (("time_limit", "time_limit"), ("infeasible", "infeasible"), ("nonfinite", "nonfinite")):
-        res = mpc.solve(x, r, fault=fault)
-        assert not res.ok and res.status == status
+        res = mpc.solve(x, r)
+        assert not res.ok and res.status == status and mpc.last_fault == fault
+    assert np.isnan(res.u_radps2).all()
     with pytest.raises(InjectedFaultError):
-        mpc.solve(x, r, fault="exception")
-    assert mpc.solve(x, r).ok  # and it recovers at once
+        mpc.solve(x, r)
+    assert mpc.solve(x, r).ok and mpc.last_fault is None  # and it recovers at once
 
 
 def test_nonfinite_input_is_a_status_not_an_exception(model):

@@ -10,7 +10,8 @@ from vtol_companion.airframe import load_airframe
 from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.factory import build_rate_model
 from vtol_companion.control.lqr import LqrController
-from vtol_companion.control.mpc import MpcController, block_starts, constraint_steps
+from vtol_companion.control.mpc import MpcController
+from vtol_companion.control.qp import block_starts, constraint_steps
 from vtol_companion.errors import ConfigError
 
 RATE_HZ = 250.0
@@ -177,7 +178,7 @@ def test_solves_cut_by_max_iter_are_deterministic_and_so_is_what_follows(model):
         (dict(input_blocks=0), "controller.input_blocks"),
         (dict(input_blocks=True), "controller.input_blocks"),
         (dict(angle_constraint_steps=401), "controller.angle_constraint_steps"),
-        (dict(formulation="condensed", input_blocks=3), "controller.input_blocks"),
+        (dict(formulation="sparse", input_blocks=3), "controller.input_blocks"),
         (dict(formulation="sparse", angle_constraint_steps=8), "controller.angle_constraint_steps"),
     ],
 )

@@ -8,9 +8,8 @@ import pytest
 from vtol_companion.airframe import load_airframe
 from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.factory import build_controllers, build_rate_model
-from vtol_companion.control.faults import FaultInjector
+from vtol_companion.control.faults import FAULTS, FaultInjector
 from vtol_companion.control.lqr import LqrController
-from vtol_companion.control.mpc import FAULTS
 from vtol_companion.control.types import Reference, VehicleState
 from vtol_companion.errors import ConfigError, ControllerError
 

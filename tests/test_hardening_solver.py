@@ -19,8 +19,7 @@ import pytest
 from vtol_companion.airframe import load_airframe
 from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.factory import build_controllers, build_rate_model, build_rotor_estimator
-from vtol_companion.control.faults import FaultInjector
-from vtol_companion.control.mpc import FAULTS
+from vtol_companion.control.faults import FAULTS, FaultInjector
 from vtol_companion.control.types import Reference, SolveResult, VehicleState
 
 RATE_HZ = 250.0

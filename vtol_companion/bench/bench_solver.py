@@ -208,7 +208,8 @@ def time_naive(model, config, seq, every: int = 1) -> dict[str, Any]:
     import osqp
 
     from vtol_companion.control.lqr import design_lqr
-    from vtol_companion.control.mpc import BUILDERS, osqp_settings
+    from vtol_companion.control.mpc import osqp_settings
+    from vtol_companion.control.qp import BUILDERS
 
     qp = BUILDERS[config.formulation](model, config, design_lqr(model, config))
     settings = osqp_settings(config)  # the controller's own (sigma and alpha included)

@@ -17,7 +17,7 @@ from typing import Any
 
 from vtol_companion.errors import ConfigError
 
-FORMULATIONS = ("prestabilised", "condensed", "sparse", "blocked")
+FORMULATIONS = ("blocked", "sparse")  # the default QP layout and the oracle the tests compare it with
 
 
 @dataclass(frozen=True)
@@ -41,9 +41,9 @@ class ControllerConfig:
     q_integral: float = 1.0  # weight on the integrated rate errors, (rad)^-2
     # --- MPC ---
     horizon: int = 20  # prediction steps H_N
-    formulation: str = "blocked"  # QP layout: "blocked", "prestabilised", "condensed" or "sparse" (docs/control.md)
-    # "blocked" only (pre-stabilised with move blocking; each count capped at the horizon): 13x cheaper ADMM
-    # iterations than "condensed" at H_N = 20, fewer of them, and still equal to the LQR when unconstrained
+    formulation: str = "blocked"  # QP layout: "blocked" or "sparse" (the tests' oracle; docs/control.md)
+    # "blocked" only (pre-stabilised with move blocking; each count capped at the horizon): fewer variables and
+    # rows than a free input at every step, and still equal to the LQR when unconstrained
     input_blocks: int = 4  # free input moves (block lengths grow; the rotor box at each block's first step)
     angle_constraint_steps: int = 5  # horizon steps with the attitude limit (step 1 always, the last always)
     rotor_lag: bool = True  # predict with the rotor lag (must match the plant: the paper's eq. 14)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from vtol_companion.airframe import Airframe
 from vtol_companion.control.config import ControllerConfig
-from vtol_companion.control.faults import FaultInjector
+from vtol_companion.control.faults import FaultInjector, FaultyMpc
 from vtol_companion.control.linear import RateModel
 from vtol_companion.control.lqr import LqrController, design_lqr
 from vtol_companion.control.mpc import MpcController
@@ -32,7 +34,8 @@ def build_controllers(
 ) -> Supervisor:
     """A :class:`Supervisor` running ``primary`` ("mpc": MPC with LQR fallback; "lqr": LQR alone).
 
-    ``model`` may be passed to reuse an already-built rate model (e.g. many runs in one process).
+    ``model`` may be passed to reuse an already-built rate model (e.g. many runs in one process);
+    ``injector`` makes MPC solves fail on purpose (:class:`~vtol_companion.control.faults.FaultyMpc`).
     """
     config = config if config is not None else ControllerConfig()
     if primary not in PRIMARIES:
@@ -40,8 +43,10 @@ def build_controllers(
     model = model if model is not None else build_rate_model(airframe, rate_hz, config)
     design = design_lqr(model, config)
     lqr = LqrController(model, config, design)
-    mpc = MpcController(model, config, design) if primary == "mpc" else None
-    return Supervisor(mpc, lqr, config, injector=injector)
+    mpc: Any = MpcController(model, config, design) if primary == "mpc" else None
+    if mpc is not None and injector is not None:
+        mpc = FaultyMpc(mpc, injector)
+    return Supervisor(mpc, lqr, config)
 
 
 def build_rotor_estimator(airframe: Airframe, rate_hz: float) -> RotorEstimator:

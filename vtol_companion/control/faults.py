@@ -1,18 +1,27 @@
-"""Deterministic fault injection for the MPC path (tests and the hardening work).
+"""Deterministic fault injection for the MPC path (tests, hardening, log replay), outside the controller.
 
-A :class:`FaultInjector` decides, per supervisor tick, whether the MPC solve should fail and how. It is
-seeded, so a failing run can be replayed exactly. Faults: ``exception`` (the solve path raises),
-``time_limit`` (as if OSQP hit its time limit), ``nonfinite`` (the QP solution is NaN), ``infeasible``.
+:class:`FaultyMpc` wraps an MPC controller: before each solve it asks its injector (:class:`FaultInjector`,
+seeded, so a failing run can be replayed exactly, or any object with ``draw() -> fault | None``) whether this
+solve fails and how. Faults: ``exception`` (the solve raises), ``time_limit`` (as if OSQP hit its time
+limit), ``nonfinite`` (the solution is NaN), ``infeasible``. The wrapped controller solves as always (its
+warm start moves on as it would live); only the outcome the supervisor sees is corrupted.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
-from vtol_companion.control.mpc import FAULTS
+from vtol_companion.control.types import SolveResult, replaced
 from vtol_companion.errors import ConfigError
+
+FAULTS = ("exception", "time_limit", "nonfinite", "infeasible")
+
+
+class InjectedFaultError(RuntimeError):
+    """Raised by :class:`FaultyMpc` for an injected ``exception`` fault."""
 
 
 class FaultInjector:
@@ -57,3 +66,33 @@ class FaultInjector:
         if fault is not None:
             self.injected[fault] = self.injected.get(fault, 0) + 1
         return fault
+
+
+class FaultyMpc:
+    """An MPC controller whose solves fail when its injector says so; everything else is the controller's.
+
+    ``last_fault`` is the fault of the latest solve (None: none), so the caller can log it.
+    """
+
+    def __init__(self, mpc: Any, injector: Any) -> None:
+        self.mpc = mpc
+        self.injector = injector
+        self.last_fault: str | None = None
+
+    def solve(self, x_s: np.ndarray, r_dev: np.ndarray, input_offset_s: np.ndarray | None = None) -> SolveResult:
+        fault = self.last_fault = self.injector.draw()
+        if fault == "exception":
+            raise InjectedFaultError("injected fault: exception in the MPC solve path")
+        res = self.mpc.solve(x_s, r_dev, input_offset_s=input_offset_s)
+        if fault == "time_limit":
+            return replaced(res, ok=False, status="time_limit")
+        if fault == "infeasible":
+            return replaced(res, ok=False, status="infeasible")
+        if fault == "nonfinite":
+            status = "nonfinite" if res.status == "solved" else res.status
+            return replaced(res, u_radps2=np.full_like(res.u_radps2, np.nan), ok=False, status=status,
+                            slack_max=float("nan"))
+        return res
+
+    def __getattr__(self, name: str) -> Any:  # the controller's own API (limits, reset, model, qp, ...)
+        return getattr(self.mpc, name)

@@ -23,7 +23,6 @@ import numpy as np
 from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.delay import DelayEstimator
 from vtol_companion.control.estimator import EstimatorModel, RateEstimator
-from vtol_companion.control.faults import FaultInjector
 from vtol_companion.control.lqr import LqrController
 from vtol_companion.control.mpc import MpcController
 from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState, all_finite
@@ -46,13 +45,11 @@ class Supervisor:
         mpc: MpcController | None,
         lqr: LqrController,
         config: ControllerConfig,
-        injector: FaultInjector | None = None,
     ):
         self.mpc = mpc
         self.lqr = lqr
         self.config = config
         self.model = lqr.model
-        self.injector = injector
         self.u_max_radps2 = self.model.omega_max_radps**2
         # the rotor-speed states of the model and which rotor each is, for the delay prediction (fixed per model)
         self._rotor_states = list(self.model.rotor_idx)
@@ -241,12 +238,12 @@ class Supervisor:
             assert lqr_res is not None
             chosen, reason = lqr_res, "ok"
         else:
-            fault = self.injector.draw() if self.injector is not None else None
             try:
-                mpc_res = self.mpc.solve(x_s, r_dev, fault=fault, input_offset_s=offset)
+                mpc_res = self.mpc.solve(x_s, r_dev, input_offset_s=offset)
             except Exception as exc:  # anything at all: fall back in this tick
                 self.last_exception = f"mpc: {exc!r}"
                 mpc_res = SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="exception")
+            fault = getattr(self.mpc, "last_fault", None)  # an injected fault (control.faults.FaultyMpc)
             good = mpc_res.ok and all_finite(mpc_res.u_radps2)
             if fault is not None:
                 extra["fault"] = fault

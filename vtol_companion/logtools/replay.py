@@ -14,7 +14,7 @@ depend on the machine's speed. ``/ctrl/command`` records the MPC's own status, i
 time every tick (also when the LQR flew); replay disables the time limit and reruns each live solve that
 ended at or over the limit with ``max_iter`` = reported count + 1 (OSQP 1.x reports ``n`` for a time-out in
 iteration ``n + 1``), which reaches the live iterate bit for bit, and re-imposes a live failure through the
-supervisor's fault-injection hook. Commands, modes and the solver's warm start then match the live run;
+fault-injection wrapper (control.faults.FaultyMpc). Commands, modes and the solver's warm start then match the live run;
 only the status text of such ticks may read ``time_limit`` where the live one read ``solved_inaccurate``.
 
 With another controller (``--controller``) or config (``--config``) the replay is a one-step
@@ -56,7 +56,7 @@ class LiveSolve:
 
 
 class RecordedOutcomes:
-    """Fault-injector stand-in for the supervisor: reproduces the live MPC solves the clock ended.
+    """Fault injector for the replayed MPC (through FaultyMpc): reproduces the live MPC solves the clock ended.
 
     ``live`` maps a core tick to a :class:`LiveSolve`. OSQP 1.x reports ``iter = n`` for a solve its time
     limit stopped in iteration ``n + 1`` (measured: that iterate equals the ``max_iter = n + 1`` one bit for
@@ -181,6 +181,7 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
                output: Path | None = None) -> dict[str, Any]:
     """Replay a log; returns the comparison (and writes ``output`` when given or when counterfactual)."""
     from vtol_companion.control.factory import build_controllers
+    from vtol_companion.control.faults import FaultyMpc
     from vtol_companion.mavlink.codec import decode_frame
     from vtol_companion.runtime.config import load_config, with_overrides
     from vtol_companion.runtime.session import build_core
@@ -205,7 +206,7 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
         mpc.set_time_limit(None)  # the wall clock is not an input of a replay (see the module doc)
     outcomes = RecordedOutcomes(live, mpc)
     if mpc is not None:
-        supervisor.injector = outcomes
+        supervisor.mpc = FaultyMpc(mpc, outcomes)
     core = build_core(cfg, airframe, controller=supervisor)
 
     ticks: list[int] = []
