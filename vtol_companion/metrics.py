@@ -150,3 +150,25 @@ def step_metrics(
         overshoot=overshoot(t_s, y, r_final, t_step_s, **kw),
         steady_state_error=steady_state_error(t_s, y, r_final, t_step_s, t_end_s=t_end_s, tail_fraction=tail_fraction),
     )
+
+
+def find_steps(t: np.ndarray, ref: np.ndarray, min_step: float) -> list[tuple[int, int, float, float]]:
+    """[(start index, end index exclusive, from, to)] for each change of ``ref`` by >= min_step.
+
+    NaN (no attitude target) is not a level: a target appearing counts as a step from the response's
+    own value at that tick only when the caller provides it; here NaN segments are skipped.
+    """
+    steps: list[tuple[int, int, float, float]] = []
+    n = len(ref)
+    change = [k for k in range(1, n)
+              if not (math.isnan(ref[k]) and math.isnan(ref[k - 1]))
+              and (math.isnan(ref[k]) != math.isnan(ref[k - 1]) or abs(ref[k] - ref[k - 1]) > 1e-12)]
+    bounds = [*change, n]
+    for i, k in enumerate(change):
+        end = bounds[i + 1]
+        before, after = ref[k - 1], ref[k]
+        if math.isnan(after) or math.isnan(before):
+            continue
+        if abs(after - before) >= min_step:
+            steps.append((k, end, float(before), float(after)))
+    return steps

@@ -17,7 +17,7 @@ import numpy as np
 
 from vtol_companion.errors import LogError
 from vtol_companion.logtools.flight import AXES, RATE_FIELDS, REF_FIELDS, Flight, percentiles, require_controller_topics
-from vtol_companion.metrics import step_metrics
+from vtol_companion.metrics import find_steps, step_metrics
 from vtol_companion.topics import TOPIC_COMMAND, TOPIC_REFERENCE, TOPIC_SOLVE, TOPIC_STATE
 
 _ANGLE_FIELDS = {"roll": "roll_rad", "pitch": "pitch_rad", "yaw": "yaw_rad"}
@@ -41,28 +41,6 @@ def _joined(flight: Flight, state_field: str, ref_field: str) -> tuple[np.ndarra
             yy.append(y[k])
             rr.append(ref_at[pt])
     return np.asarray(t), np.asarray(yy), np.asarray(rr)
-
-
-def find_steps(t: np.ndarray, ref: np.ndarray, min_step: float) -> list[tuple[int, int, float, float]]:
-    """[(start index, end index exclusive, from, to)] for each change of ``ref`` by >= min_step.
-
-    NaN (no attitude target) is not a level: a target appearing counts as a step from the response's
-    own value at that tick only when the caller provides it; here NaN segments are skipped.
-    """
-    steps: list[tuple[int, int, float, float]] = []
-    n = len(ref)
-    change = [k for k in range(1, n)
-              if not (math.isnan(ref[k]) and math.isnan(ref[k - 1]))
-              and (math.isnan(ref[k]) != math.isnan(ref[k - 1]) or abs(ref[k] - ref[k - 1]) > 1e-12)]
-    bounds = [*change, n]
-    for i, k in enumerate(change):
-        end = bounds[i + 1]
-        before, after = ref[k - 1], ref[k]
-        if math.isnan(after) or math.isnan(before):
-            continue
-        if abs(after - before) >= min_step:
-            steps.append((k, end, float(before), float(after)))
-    return steps
 
 
 def _step_metrics(t: np.ndarray, y: np.ndarray, k: int, end: int, before: float, after: float,

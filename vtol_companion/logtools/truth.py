@@ -3,7 +3,7 @@
 A simulator's ground truth (PX4 SITL: HIL_STATE_QUATERNION, SIH's true attitude and body rates, streamed on
 the companion's link) measures control; ATTITUDE's rates are the filtered, noisy gyro (PX4 SITL: std up to
 0.1 rad/s in hover, a few ms late), so a 5 % band or an overshoot read on them measures noise. The steps are
-those of ``/ctrl/reference`` in the reference phase (the same :func:`~vtol_companion.logtools.stepmetrics.find_steps`),
+those of ``/ctrl/reference`` in the reference phase (the same :func:`~vtol_companion.metrics.find_steps`),
 the response is the truth stream on its own receive times, and the metrics are
 :func:`vtol_companion.metrics.step_metrics`, the ones of the evaluation and ``vtol-log metrics``.
 """
@@ -15,8 +15,7 @@ from typing import Any
 import numpy as np
 
 from vtol_companion.logtools.flight import AXES, REF_FIELDS, Flight
-from vtol_companion.logtools.stepmetrics import find_steps
-from vtol_companion.metrics import step_metrics
+from vtol_companion.metrics import find_steps, step_metrics
 from vtol_companion.topics import TOPIC_COMMAND, TOPIC_REFERENCE
 
 TRUTH_MESSAGE = "HIL_STATE_QUATERNION"
