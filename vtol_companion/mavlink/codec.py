@@ -53,6 +53,8 @@ MSG_ID = {
 MAV_CMD_COMPONENT_ARM_DISARM = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
 MAV_CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
 MAV_CMD_DO_SET_ACTUATOR = mavlink2.MAV_CMD_DO_SET_ACTUATOR
+MAV_CMD_DO_SET_MODE = mavlink2.MAV_CMD_DO_SET_MODE
+MAV_CMD_NAV_LAND = mavlink2.MAV_CMD_NAV_LAND
 MAV_RESULT_ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 MAV_RESULT_IN_PROGRESS = mavlink2.MAV_RESULT_IN_PROGRESS
 
@@ -596,6 +598,24 @@ class FrameEncoder:
 
     def timesync(self, tc1: int, ts1: int) -> bytes:
         return self._pack(self._mav.timesync_encode(tc1, ts1))
+
+    def set_attitude_target(
+        self,
+        target: tuple[int, int],
+        time_boot_ms: int,
+        q_wxyz: Sequence[float],
+        body_rates_radps: Sequence[float],
+        thrust: float,
+        type_mask: int,
+    ) -> bytes:
+        """SET_ATTITUDE_TARGET (offboard attitude or body-rate setpoints for the autopilot's own controllers;
+        ``type_mask`` says which fields to ignore: 7 = the body rates, 128 = the attitude)."""
+        return self._pack(
+            self._mav.set_attitude_target_encode(
+                time_boot_ms & 0xFFFFFFFF, target[0], target[1], type_mask, [float(v) for v in q_wxyz],
+                *(float(v) for v in body_rates_radps), float(thrust),
+            )
+        )  # fmt: skip
 
     def param_request_read(self, target: tuple[int, int], name: str) -> bytes:
         return self._pack(self._mav.param_request_read_encode(target[0], target[1], _param_id(name), -1))
