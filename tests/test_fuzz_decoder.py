@@ -65,8 +65,9 @@ def _check_frames(frames) -> None:
 @_SETTINGS
 def test_arbitrary_bytes_never_raise_nor_yield_nonfinite_telemetry(data):
     dec = FrameDecoder()
-    _check_frames(dec.feed(data))
-    assert sum(dec.counters.values()) >= 0
+    frames = dec.feed(data)
+    _check_frames(frames)
+    assert dec.counters["frames"] == len(frames)  # every frame returned is counted, none twice
 
 
 @given(any_float, any_float, any_float, any_float, any_float, any_float)

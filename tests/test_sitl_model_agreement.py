@@ -60,7 +60,9 @@ def _commands(af, n_periods):
 
 @pytest.mark.parametrize("airframe_name", ["f450", "f450-x"])
 def test_plant_and_symbolic_model_agree_within_1e6_over_1_s(airframe_name):
-    numeric = pytest.importorskip("vtol_companion.model.numeric")
+    # Imported here, not skipped when missing: without the model this check would pass by not running.
+    from vtol_companion.model import numeric
+
     af = load_airframe(airframe_name)
     model = numeric.build_model(af)
     assert model.states[:12] == (
