@@ -37,6 +37,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="off",
         help="apply the MPC's wall-clock time limit in lockstep runs (default off: results depend only on seeds)",
     )
+    p.add_argument(
+        "--live",
+        action="store_true",
+        help="fly the delay/noise scenarios in real time over UDP against vtol-sitl (through tools/lossy_proxy.py "
+        "for the delay cells) instead of in process; default one worker",
+    )
     p.add_argument("--executor", choices=("local", "dask"), default="local", help="local processes or Dask")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (default: a LocalCluster)")
     p.add_argument("--workers", type=int, default=None, help="parallel workers (default: CPU count)")
@@ -92,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
         step_radps=args.step,
         controller_config=_controller_table(args.config),
         solver_time_limit=args.solver_time_limit == "on",
+        live=args.live,
     )
     campaign = Campaign(
         runs=args.runs,
@@ -111,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     results, summary, elapsed = run_campaign(
         campaign,
         executor=args.executor,
-        workers=args.workers,
+        workers=args.workers if args.workers is not None or not args.live else 1,
         scheduler=args.scheduler,
         progress=not args.no_progress,
     )

@@ -59,6 +59,13 @@ class Campaign:
             for v in values:
                 if v not in known:
                     raise ConfigError(f"{name}: unknown value {v!r} (known: {', '.join(known)})")
+        if self.settings.live:
+            from vtol_companion.evaluation.live import LIVE_SCENARIOS
+
+            bad = [s for s in self.scenarios if s not in LIVE_SCENARIOS]
+            if bad:
+                live = ", ".join(LIVE_SCENARIOS)
+                raise ConfigError(f"--live: scenarios {', '.join(bad)} have no live form (live: {live})")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"--seed: must be an integer >= 0, got {self.seed!r}")
         st = self.settings

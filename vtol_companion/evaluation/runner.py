@@ -31,6 +31,10 @@ def _plant_airframe(name: str):
 
 
 def run_one(spec: RunSpec) -> RunResult:
+    if spec.settings.live:
+        from vtol_companion.evaluation.live import run_live
+
+        return run_live(spec)
     if spec.cell:
         from vtol_companion.evaluation.realloop_runner import run_realloop
 

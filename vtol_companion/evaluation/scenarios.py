@@ -39,6 +39,7 @@ class CampaignSettings:
     step_radps: float = 0.5
     controller_config: dict[str, Any] = field(default_factory=dict)
     solver_time_limit: bool = False  # True: apply the deployed wall-clock limit (results then vary with load)
+    live: bool = False  # real-time runs over UDP against vtol-sitl (evaluation/live.py) instead of in process
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,47 @@
+"""A live flight through the lossy proxy at 5 ms each way (controller -> tools/lossy_proxy.py -> vtol-sitl in real
+time over UDP loopback): the round trip is measured and identified on its own (no hand setting), recorded in
+/ctrl/state and /link/status, and the 0.5 rad/s roll-rate step settles. The bound is loose on purpose (a shared
+machine's load moves real-time figures); the figures themselves belong to `vtol-companion evaluate --live`."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import start_sitl
+from test_hardening_harness import controller, lossy_proxy
+
+from vtol_companion import metrics
+from vtol_companion.recorder import open_log
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(180)]
+STEP, T0, T1 = 0.5, 2.0, 3.5  # a 1.5 s hold: a stable loop settles well inside it even on a loaded machine
+
+
+def test_live_flight_through_a_5ms_proxy_measures_its_delay_and_settles(tmp_path):
+    log = tmp_path / "live.mcap"
+    ref = f"roll_rate={STEP}@{T0},roll_rate=0@{T1}"
+    with (
+        start_sitl(initial="hover", altitude=20, seed=3) as (sitl_port, _sitl),
+        lossy_proxy(sitl_port, "--seed", "3", "--delay-ms", "5") as (_proxy, proxy_port),
+        controller(f"udpout:127.0.0.1:{proxy_port}", log, "--rate", "250", "--reference", ref,
+                   "--duration", str(T1 + 0.5)) as ctl,
+    ):
+        assert ctl.wait(timeout_s=120) == 0, ctl.stderr[-3000:]
+    states, status = {}, []
+    for topic, _log_ns, _pub_ns, p in open_log(log).messages():
+        if topic == "/ctrl/state":
+            states[p["tick"]] = p
+        elif topic == "/link/status":
+            status.append(p)
+    ticks = sorted(states)
+    t = np.array([states[k]["t_s"] for k in ticks])
+    p = np.array([states[k]["p_radps"] for k in ticks])
+    delay = np.array([states[k]["delay_s"] for k in ticks])
+    hold = (t >= T0) & (t < T1)
+    est = float(np.median(delay[hold]))
+    print(f"\nround-trip estimate in the hold: {est * 1e3:.1f} ms (proxy: 10 ms + the loop's own)")
+    assert 0.008 <= est <= 0.024, est  # 10 ms of proxy plus up to ~3 periods of sampling and scheduling
+    assert any(s.get("delay_estimate_s", -1) > 0 for s in status), status[-1:]
+    m = metrics.step_metrics(t, p, STEP, T0, t_end_s=T1 - 0.004).to_dict()
+    print(f"  settling 5 % {m['settling_time_5pct_s']} s, overshoot {m['overshoot']:.3f}")
+    assert m["settling_time_5pct_s"] is not None and m["overshoot"] < 0.5, m
