@@ -256,7 +256,8 @@ def test_px4_profile_sends_do_set_actuator_through_the_command_mapping(f450):
 
 
 def test_px4_legacy_profile_round_trips_through_the_plant_mixer(f450):
-    """The plant's side of the convention (COMMON.md): t = clamp(pinv(M_n) w, 0, 1), c = sqrt(t)."""
+    """The plant's side of the px4-legacy convention (mavlink.profiles.legacy_mixer_matrix): t = clamp(pinv(M_n) w,
+    0, 1), c = sqrt(t)."""
     ad, link, _ = _adapter(f450, "px4-legacy")
     c = np.array([0.55, 0.62, 0.58, 0.66])
     ad.send_motor_command(c, 0)

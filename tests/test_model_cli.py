@@ -1,4 +1,4 @@
-"""`vtol-companion model`: JSON contract of DESIGN.md §4, equations in text and LaTeX, options."""
+"""`vtol-companion model`: its JSON contract (docs/model.md), equations in text and LaTeX, options."""
 
 from __future__ import annotations
 

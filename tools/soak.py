@@ -10,7 +10,7 @@ the controller's (and the SITL's) resident set size from ``/proc/PID/status``. W
 the finished log: deadline misses and ticks per minute from ``/ctrl/loop``, modes from ``/ctrl/mode``, and
 whether the file is finished (not truncated). Prints a table and writes ``OUT/soak.json``.
 
-Judged against issue 7: RSS growth < 5 MB (measured from the end of the first minute, after start-up
+Judged against: RSS growth < 5 MB (measured from the end of the first minute, after start-up
 allocations, to the end), no growth of deadline misses over time (least-squares slope of misses per minute),
 and a finished log. Both processes are always reaped (try/finally, SIGTERM then SIGKILL).
 """

@@ -1,18 +1,12 @@
 """Step-response metrics: pure functions on sampled arrays ``(t_s, y)``. The evaluation and the log tools
 both use these, so a number in a log summary and in the Monte-Carlo table mean the same thing.
 
-Definitions (also in ``docs/evaluation.md``). A step from ``r_initial`` to ``r_final`` is applied at
-``t_step_s`` and held until ``t_end_s``; the *window* is the samples with ``t_step_s <= t <= t_end_s``;
-``delta = r_final - r_initial``.
-
-- **Settling time** (band ``b``, 2 % or 5 %): ``t_s - t_step_s`` for the earliest sample from which every
-  remaining sample of the window lies within ``|y - r_final| <= b |delta|``. ``nan`` if the last sample
-  of the window is outside the band (the response has not settled within the hold).
-- **Rise time** (10-90 %): time between the first crossings of ``r_initial + 0.1 delta`` and
-  ``r_initial + 0.9 delta`` (linear interpolation between samples). ``nan`` if either is never reached.
-- **Overshoot**: ``max(0, max over the window of (y - r_final) * sign(delta)) / |delta|`` (a fraction).
-- **Steady-state error**: mean of ``y - r_final`` over the last ``tail_fraction`` of the window (signed).
-- **Constraint violations**: number of samples with ``|value| > limit``.
+A step from ``r_initial`` to ``r_final`` at ``t_step_s`` is held until ``t_end_s`` (the window). Settling
+time (2 % or 5 % band of the step): from the step to the earliest sample after which the window stays in the
+band (``nan`` if its last sample is outside). Rise time: 10 % to 90 % of the step (interpolated). Overshoot:
+the largest excursion beyond ``r_final`` as a fraction of the step. Steady-state error: the mean error over
+the last ``tail_fraction`` of the window (signed). Constraint violations: samples with ``|value| > limit``.
+docs/evaluation.md gives the same definitions.
 """
 
 from __future__ import annotations

@@ -1,22 +1,13 @@
 """Pure security helpers shared by the controller and the SITL plant: signing keys, fingerprints, the
 MAVLink 2 signature check, and who may command.
 
-No pymavlink here (the MAVLink faces import it and plug these helpers in), no logging, no sockets. The
-only clock is injected (``now_10us``) so the replay checks are testable.
-
-Key files hold exactly 32 bytes, either raw or as 64 hexadecimal digits (an optional trailing newline is
-allowed); PX4's own 40-byte ``/mavlink/mavlink-signing-key.bin`` (key, then a uint64 timestamp) is read too,
-so the key on the flight controller's SD card can be copied to the companion as is. The key itself never
-leaves this module in text form: ``repr``/``str`` and :meth:`SigningKey.to_dict` show only its SHA-256
-fingerprint, which is what goes into logs and MCAP metadata. The fingerprint of a raw key file equals
-``sha256sum FILE``.
-
-Signature checking follows the MAVLink 2 signing spec (mavlink.io/en/guide/message_signing.html): a frame is
-accepted when its 48-bit SHA-256 signature matches, and its timestamp is newer than the last one accepted on
-the same (link id, sysid, compid) stream, or, for a stream not seen before, no more than one minute older
-than the local signing clock. Unlike pymavlink 2.4.x's ``MAVLink.check_signature`` (which records a
-stream's timestamp *before* comparing the signature, so one forged frame with a far-future timestamp locks
-the real sender out), :class:`SignatureVerifier` touches its stream table only after the signature matched.
+No pymavlink (the MAVLink faces plug these helpers in), no logging, no sockets; the only clock is injected
+(``now_10us``). Key files hold 32 bytes, raw or as 64 hex digits, or PX4's 40-byte
+``mavlink-signing-key.bin`` (key, then a uint64 timestamp). The key never leaves this module as text: its
+``repr``/``str`` and :meth:`SigningKey.to_dict` show only its SHA-256 fingerprint (that of a raw key file
+equals ``sha256sum FILE``). :class:`SignatureVerifier` follows the MAVLink 2 signing spec and touches its
+stream table only after a signature matched (pymavlink 2.4.x records the timestamp first, so one forged
+frame can lock the real sender out); docs/signing.md has the details.
 """
 
 from __future__ import annotations

@@ -96,7 +96,7 @@ class MpcController:
             self._solver.update_settings(time_limit=self.time_limit_s)
         except (ValueError, osqp.OSQPException) as exc:
             raise ControllerError(f"MPC: OSQP setup failed for the {self.formulation} QP: {exc!r}") from exc
-        # Per-tick overhead (measured: ~45 us of Python/numpy around a ~10 us OSQP solve, docs/control.md).
+        # Per-tick overhead: the Python/numpy around OSQP costs more than a short OSQP solve itself.
         # Everything a tick needs is one matrix-vector product with xr = [x_s; r_dev] per path, and OSQP's
         # extension object is called directly (the wrapper's update/solve re-clip the bounds and copy every info
         # field into a namespace per call: ~15 us). Same C calls, so the same iterates.

@@ -1,25 +1,14 @@
-"""`vtol-log replay`: feed the recorded rx frames, with their recorded tick instants and without sockets,
-through a fresh :class:`~vtol_companion.runtime.core.ControlCore` built from the config in the log, and
-compare the motor commands with the recorded ones.
+"""`vtol-log replay`: the recorded rx frames, with their recorded tick instants and no sockets, through a fresh
+:class:`~vtol_companion.runtime.core.ControlCore` built from the config in the log; the motor commands are
+compared with the recorded ones.
 
-Per tick ``k`` the loop recorded ``/ctrl/loop`` with the tick instant (``publish_time``) and
-``rx_frames_total`` (rx frames handed to the core so far, in ``/mavlink/rx`` order), so tick ``k`` gets
-exactly frames ``[total_{k-1}, total_k)``, decoded by the adapter's pure decoder as the live loop decoded
-them. Everything the core does depends only on these inputs, so the same controller and config give the
-same commands.
-
-One input is not in the frames: the wall clock. OSQP's time limit ends a live solve at whatever iteration
-the machine reached, so its status (``time_limit``, ``solved_inaccurate``, even ``solved``) and iterate
-depend on the machine's speed. ``/ctrl/command`` records the MPC's own status, iteration count and solve
-time every tick (also when the LQR flew); replay disables the time limit and reruns each live solve that
-ended at or over the limit with ``max_iter`` = reported count + 1 (OSQP 1.x reports ``n`` for a time-out in
-iteration ``n + 1``), which reaches the live iterate bit for bit, and re-imposes a live failure through the
-fault-injection wrapper (control.faults.FaultyMpc). Commands, modes and the solver's warm start then match the live run;
-only the status text of such ticks may read ``time_limit`` where the live one read ``solved_inaccurate``.
-
-With another controller (``--controller``) or config (``--config``) the replay is a one-step
-counterfactual: the other controller sees the recorded states (which came from the plant flying the
-recorded commands) and its commands are written to a new MCAP beside the recorded ones.
+Tick ``k`` gets exactly the frames ``[total_{k-1}, total_k)`` of ``/mavlink/rx`` (``rx_frames_total`` of
+``/ctrl/loop``), decoded by the same codec as live, so the same controller and config give the same
+commands. The one input not in the frames is the wall clock that ended a live OSQP solve at its time limit:
+replay reruns such a solve with ``max_iter`` = the recorded iteration count + 1 (the live iterate, bit for
+bit) and re-imposes a live failure through :class:`~vtol_companion.control.faults.FaultyMpc`. With another
+``--controller`` or ``--config`` the replay is a one-step counterfactual written to a new MCAP.
+docs/logs.md has the details.
 """
 
 from __future__ import annotations

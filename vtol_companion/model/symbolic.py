@@ -1,24 +1,13 @@
 """Symbolic equations of motion of a generic N-rotor VTOL airframe (paper §2-4, eq. 1-8, 11-15).
 
 Everything here is sympy and runs once, at start-up or ahead of time (see :mod:`.codegen`); nothing in
-this module may be called inside a control loop.
-
-Frames and conventions (docs/conventions.md): world NED, body FRD, ZYX Euler angles (psi, theta, phi).
-The physically correct model ("physics") is
-
-* kinematics: position rate = NED velocity; body rates ``omega = W(eta) eta_dot``;
-* rotor i at ``r_i`` (body FRD) with spin sign ``s_i`` (+1 = CW seen from above = angular velocity along
-  body +z) and speed ``Omega_i``: thrust ``-k_T Omega_i^2 z_b``, hub force
-  ``-k_H Omega_i (v_hub,i)_inplane`` with ``v_hub,i = v_body + omega x r_i``, reaction torque
-  ``-s_i k_Q Omega_i^2 z_b``, rotor momentum ``h_r = I_r sum s_i Omega_i z_b``;
-* rotation: ``I omega_dot = tau - omega x (I omega + h_r) - I_r sum s_i Omega_dot_i z_b``;
-  Euler accelerations ``eta_ddot = W^-1 (omega_dot - W_dot eta_dot)`` (no ``p = phi_dot`` assumption);
-* translation: ``m v_dot_ned = R_body2ned F_body + m g z_ned - c_d v_ned``;
-* optional rotor lag (eq. 14): ``Omega_dot_i = (sqrt(u_i) - Omega_i) / tau`` with input ``u_i = Omega_sp,i^2``;
-  without lag ``Omega_i = sqrt(u_i)``.
-
-``paper_form=True`` gives the paper's simplified eq. 15 instead (body-axis velocities identified with
-x_dot.., eq. 9-10), with Omega^2 where the printed equation has Omega; docs/model.md lists every deviation.
+this module may be called inside a control loop. Frames (docs/conventions.md): world NED, body FRD, ZYX
+Euler angles. The physically correct model ("physics") has per rotor thrust ``-k_T Omega_i^2 z_b``, hub
+force ``-k_H Omega_i`` times the in-plane hub velocity, reaction torque ``-s_i k_Q Omega_i^2 z_b`` and rotor
+momentum; rigid-body rotation with gyroscopic terms and Euler accelerations without ``p = phi_dot``;
+translation with linear drag; and the optional rotor lag of eq. 14 (``Omega_dot = (sqrt(u) - Omega) / tau``).
+``paper_form=True`` gives the paper's simplified eq. 15 instead; docs/model.md writes out both and lists
+every deviation.
 """
 
 from __future__ import annotations

@@ -47,11 +47,9 @@ def _send_report(fd: int, report: dict[str, Any], blocking: bool) -> None:
 def _lower_priority() -> None:
     """Keep the writer process from taking the CPU from the control loop.
 
-    SCHED_BATCH: a waking batch task never preempts the running one. Without it, each shipment's pipe write
-    woke this process, which preempted the loop thread on its own CPU (measured: the loop's os.write p90
-    188 us, p99 368 us; with SCHED_BATCH 14 / 55 us; with nice 10 as well 12 / 38 us). nice 10: the loop
-    (and the plant in SITL) win when the CPUs are contended; the writer needs ~7 % of a core at 500 Hz and
-    its queue holds ``queue_size`` items (65536: ~12 s of a 500 Hz flight) before anything is dropped.
+    SCHED_BATCH: a waking batch task never preempts the running one, so a shipment's pipe write does not make
+    this process preempt the loop thread on its CPU. nice 10: the loop (and the plant in SITL) win when the
+    CPUs are contended; the writer's queue holds ``queue_size`` items before anything is dropped.
     """
     with contextlib.suppress(AttributeError, OSError):  # not Linux, or a sandbox that refuses
         os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))

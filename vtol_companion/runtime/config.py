@@ -68,7 +68,7 @@ def _require(cond: bool, table: str, name: str, value: Any, why: str) -> None:
 class RunSection:
     airframe: str = "f450"  # built-in name or path of an airframe TOML file
     controller: str = "mpc"  # "mpc" (with LQR fallback) or "lqr" (LQR only)
-    reference: str = ""  # reference spec, DESIGN.md §3 (empty: hover)
+    reference: str = ""  # reference spec NAME=VALUE@T,... (runtime/reference.py; empty: hover)
     duration_s: float = 0.0  # seconds of control; 0 = until SIGINT/SIGTERM
     excite: str = ""  # identification excitation instead of the reference: "all" or axes "roll,pitch,yaw"
     excite_seed: int = 0  # seed of the excitation's phases

@@ -1,20 +1,14 @@
 """The pure control core: telemetry in, one motor command out, per tick. No socket, no clock, no logging.
 
 :meth:`ControlCore.tick` is called once per control period with the tick instant (integer ns, any fixed
-epoch) and every frame received since the previous tick. It
-
-1. keeps the latest ATTITUDE and LOCAL_POSITION_NED from the vehicle (frames from other senders, and
-   frames whose telemetry was rejected as non-finite, are ignored),
-2. evaluates the reference schedule at the time since the first tick,
-3. sets the collective thrust from the reference, with altitude hold from LOCAL_POSITION_NED when the
-   thrust reference is hover and a recent position is available,
-4. runs the supervisor (MPC with LQR fallback, or LQR) on the state formed from the latest ATTITUDE and the
-   rotor speeds estimated from the commands already sent through the lag model,
-5. or, when no ATTITUDE has arrived for longer than the failsafe timeout, holds a level hover command for
-   ``hold_s`` and then commands idle and asks for a disarm; fresh ATTITUDE resumes control.
-
-Everything depends only on the arguments, so log replay that feeds the recorded frames with the recorded
-tick instants reproduces the commands exactly.
+epoch) and every frame received since the previous tick. It keeps the latest ATTITUDE and
+LOCAL_POSITION_NED from the vehicle (other senders and rejected telemetry are ignored), evaluates the
+reference schedule (and the take-off/landing phases), sets the collective thrust (altitude hold from
+LOCAL_POSITION_NED at hover thrust), and runs the supervisor (MPC with LQR fallback, or LQR) on the latest
+attitude and the rotor speeds estimated from the commands sent. When no ATTITUDE has arrived for longer
+than the failsafe timeout it holds a level hover command for ``hold_s``, then commands idle and asks for a
+disarm; fresh ATTITUDE resumes control. Everything depends only on the arguments, so log replay that feeds
+the recorded frames with the recorded tick instants reproduces the commands exactly.
 """
 
 from __future__ import annotations

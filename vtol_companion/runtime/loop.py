@@ -1,20 +1,12 @@
 """The fixed-rate loop: absolute monotonic deadlines, drain -> core -> one motor command -> record.
 
-Tick k is due at ``t_start + k * period`` on the monotonic clock, so timing errors never accumulate
-(no drift). The wait sleeps until ``spin_margin`` before the deadline and spins the rest, because a
-``sleep`` on Linux overshoots by 50-100 µs and more on a busy machine. Each tick then
-
-1. drains every pending frame without blocking (the adapter decodes them),
-2. runs the pure :class:`~vtol_companion.runtime.core.ControlCore` on them,
-3. sends exactly one motor command in the configured output profile,
-4. does the link housekeeping that is due (heartbeat, TIMESYNC, retries, rate re-requests),
-5. hands every rx/tx frame, decoded message, controller topic and its own timing to the recorder
-   (non-blocking; the recorder's writer process -- or thread, ``[recorder] writer = "thread"`` -- does the
-   encoding and the disk work).
-
-Before control starts the same loop identifies the vehicle (HEARTBEAT from compid 1), requests the streams,
-waits for the first ATTITUDE and arms; after it, it disarms. ``stop()`` (wired to SIGINT/SIGTERM by the
-CLI) ends control at the next tick and goes through the same disarm and recorder close.
+Tick k is due at ``t_start + k * period`` on the monotonic clock, so timing errors never accumulate. The
+wait sleeps until ``spin_margin`` before the deadline and spins the rest (a Linux ``sleep`` overshoots). Each
+tick drains every pending frame without blocking, runs the pure
+:class:`~vtol_companion.runtime.core.ControlCore`, sends exactly one motor command, does the link
+housekeeping that is due, and hands every frame, topic and its own timing to the recorder (non-blocking).
+Before control the same loop identifies the vehicle, requests the streams, waits for ATTITUDE and arms;
+after it, it disarms. ``stop()`` (SIGINT/SIGTERM) ends control at the next tick through the same path.
 """
 
 from __future__ import annotations

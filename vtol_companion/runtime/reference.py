@@ -1,4 +1,4 @@
-"""Reference schedules: the ``NAME=VALUE@T`` spec of DESIGN.md §3 -> a piecewise-constant :class:`Reference`.
+"""Reference schedules: a ``NAME=VALUE@T,...`` spec -> a piecewise-constant :class:`Reference`.
 
 ``roll_rate=0.5@1.0,roll_rate=0@1.5`` means: from 1.0 s after the start of control the roll-rate reference is
 0.5 rad/s, from 1.5 s it is 0 again. Names: ``roll_rate``, ``pitch_rate``, ``yaw_rate`` (rad/s, body axes),
