@@ -1,8 +1,9 @@
-# Both targets bootstrap .venv on first use and re-install only when pyproject.toml changes.
+# The targets bootstrap .venv on first use and re-install only when pyproject.toml changes.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+DEMO_STAMP := $(VENV)/.installed-demo
 # The solver baselines (TinyMPC, DAQP) live in their own venv: tinympc pins scipy<1.12 (numpy 1.26), which must
 # never reach .venv. `make bench` builds it (tinympc compiles from source, ~2 min); `make test` never needs it.
 BENCH_VENV := .venv-bench
@@ -15,11 +16,16 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
+# The test tools (pytest, hypothesis, mavsdk, ruff, dask) only with `make test`; the demo needs the package alone.
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e '.[test]'
-	touch $(STAMP)
+	touch $(STAMP) $(DEMO_STAMP)
 
-demo: $(STAMP)
+$(DEMO_STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e .
+	touch $(DEMO_STAMP)
+
+demo: $(DEMO_STAMP)
 	$(BIN)/vtol-companion demo
 
 test: $(STAMP)

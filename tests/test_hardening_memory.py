@@ -7,7 +7,7 @@ import tracemalloc
 
 import numpy as np
 
-from vtol_companion.runtime.loop import SAMPLE_WINDOW, LoopStats, TickSamples
+from vtol_companion.runtime.loop_types import SAMPLE_WINDOW, LoopStats, TickSamples
 
 
 def test_tick_samples_keep_the_last_window_in_order():

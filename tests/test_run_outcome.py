@@ -47,3 +47,17 @@ def test_status_line_says_mode_rate_misses_delay_and_outputs():
     assert format_status({"attitude_rate_hz": -1.0}) == (
         "mode - | ATTITUDE - | misses 0 | delay - | outputs following unknown"
     )
+
+
+def test_the_demo_reports_the_sitls_refused_disarm_once_and_not_as_an_error():
+    from vtol_companion.runtime.demo import _demo_event
+
+    said: list[str] = []
+    for msg in ("armed", "MAV_CMD_COMPONENT_ARM_DISARM: MAV_RESULT_DENIED",
+                "disarm: MAV_CMD_COMPONENT_ARM_DISARM: MAV_RESULT_DENIED", "disarm failed: link down"):
+        _demo_event("mpc", msg, said.append)
+    assert said == [
+        "mpc: armed",
+        "mpc: flight done; the SITL refuses a disarm in the air (as PX4 does) and is stopped instead",
+        "mpc: disarm failed: link down",
+    ]

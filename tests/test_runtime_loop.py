@@ -18,7 +18,8 @@ from vtol_companion.errors import LinkError
 from vtol_companion.mavlink.adapter import AdapterConfig, MavlinkAdapter
 from vtol_companion.mavlink.codec import FrameDecoder
 from vtol_companion.runtime.core import ControlCore
-from vtol_companion.runtime.loop import ControlLoop, LoopSettings
+from vtol_companion.runtime.loop import ControlLoop
+from vtol_companion.runtime.loop_types import LoopSettings
 from vtol_companion.runtime.reference import ReferenceSchedule
 
 RATE = 250.0

@@ -93,7 +93,7 @@ def format_status(status: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     from vtol_companion.errors import LinkError
     from vtol_companion.runtime import outcome
-    from vtol_companion.runtime.loop import RunResult
+    from vtol_companion.runtime.loop_types import RunResult
     from vtol_companion.runtime.session import open_session
 
     cfg = config_from_args(args)

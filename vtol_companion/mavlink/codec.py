@@ -6,7 +6,8 @@ frames that arrive or leave every tick (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POS
 ACTUATOR_OUTPUT_STATUS, HEARTBEAT in; HIL_ACTUATOR_CONTROLS, COMMAND_LONG, SET_ACTUATOR_CONTROL_TARGET out)
 go through struct directly, everything else (and every signed frame) through pymavlink.
 tests/test_adapter_fastpath.py checks the two paths bit for bit against each other. This is the one module
-of vtol_companion that imports pymavlink.
+of vtol_companion that imports pymavlink, and the one source module allowed past the ~500-line rule (up to
+~900): the struct fast path has to sit beside the pymavlink path it must equal.
 """
 
 from __future__ import annotations

@@ -117,6 +117,19 @@ class Flight:
     log_path: Path | None
 
 
+_DISARM_DENIED = "MAV_CMD_COMPONENT_ARM_DISARM: MAV_RESULT_DENIED"
+
+
+def _demo_event(controller: str, msg: str, on_event: Callable[[str], None]) -> None:
+    """The loop's events with the controller's name. The demo ends in the air, where the SITL (like PX4)
+    refuses a disarm; that is the expected end of a demo flight, said once and not as an error."""
+    if msg == _DISARM_DENIED:
+        return  # the outcome line; the loop says it again as 'disarm: ...' just below
+    if msg == f"disarm: {_DISARM_DENIED}":
+        msg = "flight done; the SITL refuses a disarm in the air (as PX4 does) and is stopped instead"
+    on_event(f"{controller}: {msg}")
+
+
 def fly(cfg: RunConfig, controller: str, seed: int, on_event: Callable[[str], None], stop_flag: list) -> Flight:
     from vtol_companion.runtime.session import open_session
 
@@ -126,7 +139,7 @@ def fly(cfg: RunConfig, controller: str, seed: int, on_event: Callable[[str], No
             run=replace(cfg.run, controller=controller),
             link=replace(cfg.link, connect=f"udpout:127.0.0.1:{port}"),
         )
-        session = open_session(c, on_event=lambda m: on_event(f"{controller}: {m}"), keep_ticks=True)
+        session = open_session(c, on_event=lambda m: _demo_event(controller, m, on_event), keep_ticks=True)
         stop_flag.append(session.loop)
         try:
             result = session.run()

@@ -20,7 +20,8 @@ from vtol_companion.errors import ConfigError, LogError
 from vtol_companion.recorder import AIRFRAME_ATTACHMENT, CONFIG_ATTACHMENT, METADATA_NAME
 from vtol_companion.runtime.config import RunConfig
 from vtol_companion.runtime.core import ControlCore
-from vtol_companion.runtime.loop import ControlLoop, LoopSettings, RunResult
+from vtol_companion.runtime.loop import ControlLoop
+from vtol_companion.runtime.loop_types import LoopSettings, RunResult
 from vtol_companion.runtime.phases import FlightPhases
 from vtol_companion.runtime.reference import ReferenceSchedule
 
