@@ -1,21 +1,12 @@
 """The PX4 parameters the ``px4`` output profile depends on, and the record of what ``px4-setup`` changed.
 
 :func:`wanted_params` lists them for a vehicle: the Actuator-Set output functions on the motor outputs
-(PWM_MAIN_FUNCi = 300 + i, "Peripheral via Actuator Set i"), in SITL a Motor function on a spare output
-(without one PX4 SITL stops updating its outputs), the disarm-on-ground timers off (COM_DISARM_PRFLT: PX4
-disarms 10 s after arming when it saw no take-off of its own; COM_DISARM_LAND: its land detector could
-disarm under the companion's control) and, where wanted, arming without RC (COM_RC_IN_MODE 4).
-
-The **setup record** (TOML, :data:`RECORD_FORMAT`) keeps each changed parameter's value from before the
-first change, so the hand-back to PX4 (or a user) can restore exactly what the vehicle had::
-
-    format = "vtol-companion/px4-setup/1"
-    vehicle_sysid = 1
-    [[param]]
-    name = "PWM_MAIN_FUNC1"
-    type = "INT32"          # MAV_PARAM_TYPE name, as PX4 reported it
-    before = 101            # restore this
-    after = 301             # what px4-setup set
+(PWM_MAIN_FUNCi = 300 + i), in SITL a Motor function on a spare output (without one PX4 SITL stops updating
+its outputs), the disarm-on-ground timers off (COM_DISARM_PRFLT, COM_DISARM_LAND: PX4 would disarm under the
+companion's control) and, where wanted, arming without RC (COM_RC_IN_MODE 4). The **setup record** (TOML,
+:data:`RECORD_FORMAT`) keeps each changed parameter's value from before the first change, so the hand-back
+to PX4 (or a user) can restore exactly what the vehicle had: one ``[[param]]`` table per parameter with
+``name``, ``type`` (the MAV_PARAM_TYPE name PX4 reported), ``before`` (restore this) and ``after``.
 """
 
 from __future__ import annotations

@@ -1,23 +1,14 @@
 """Loop benchmark: the real control loop against the SITL over loopback, beside this machine's floor.
 
-The floor is a bare fixed-rate loop with the same wait strategy (sleep to ``spin_margin`` before the
-deadline, then spin; the run config's ``loop.spin_margin_s`` and ``loop.timer_slack_ns``) that per tick only
-receives one UDP datagram and sends one (to an echo subprocess).
-It is measured in the same run, half before and half after the loop, so that the load of a shared machine
-affects both alike; every loop figure is reported with its ratio to the floor's.
-
-Definitions (the same for both): jitter = wake-up time minus deadline (p99 of its absolute value);
-deadline miss = the tick's datagram/command left after the next deadline, plus ticks skipped after a stall;
-rx->tx latency = from the start of the tick's non-blocking read (which got the newest datagram/ATTITUDE)
-to the send; CPU per tick = CPU time of the loop thread per tick (and, for the loop, of the whole controller
-process, and of the recorder's writer process, which the controller's own rusage does not include).
-
-The machine section (:mod:`vtol_companion.bench.machine`, before the first floor half and after the second)
-shows this machine's own stall floor, below which no guest code can go.
-
-``--loop-repeat N`` repeats the whole machine/floor/loop/floor/machine sandwich N times; every figure and every
-ratio is reported per run and as the median over the runs (the top-level ``floor``, ``loop``, ``machine`` and
-``ratio_to_floor`` are those medians; with N = 1 they are the run's own figures).
+The floor is a bare fixed-rate loop with the loop's wait strategy (the run config's ``loop.spin_margin_s``
+and ``loop.timer_slack_ns``) that per tick only receives one UDP datagram and sends one (to an echo
+subprocess), measured in the same run, half before and half after the loop, so a shared machine's load hits
+both alike; every loop figure is reported with its ratio to the floor's. The machine section
+(:mod:`vtol_companion.bench.machine`) shows this machine's own stall floor. Jitter = wake-up minus deadline
+(p99 of its absolute value); deadline miss = the tick's send after the next deadline, plus skipped ticks;
+rx->tx = from the start of the tick's read to the send; CPU per tick of the loop thread, the controller
+process and the recorder's writer process. ``--loop-repeat N`` repeats the whole sandwich and reports every
+figure per run and as the median over the runs. docs/runtime.md describes the sections.
 """
 
 from __future__ import annotations

@@ -1,24 +1,16 @@
 """Take-off and landing under the companion's own control: the flight phases around the reference schedule.
 
 Pure (no clock, no I/O): :meth:`FlightPhases.step` is called by the control core once per tick with the tick
-instant and the latest altitude, and says what the tick flies:
-
-* ``spool_up`` (take-off only): on the ground, level attitude targets, the collective ramps from 0 to
-  ``spool_thrust`` of hover over ``spool_up_s``. A vehicle that sinks meanwhile (it was not on the ground)
-  goes straight to the climb, i.e. to altitude hold.
-* ``climb``: the altitude setpoint ramps from the ground to ``altitude_m`` above it at ``climb_rate_mps``
-  (with that rate as feed-forward), then holds there for ``settle_s``.
-* ``fly``: the reference schedule, with its times counted from the end of the climb (from the first tick
-  without take-off).
-* ``descend`` (landing, after :meth:`begin_landing`): level attitude targets, the setpoint ramps down at
-  ``descent_rate_mps`` until touchdown: for ``touchdown_s`` the vehicle is within ``touchdown_height_m`` of the
-  ground (the take-off's, else the local frame's origin), slower than ``touchdown_speed_mps``, and held more
-  than ``touchdown_lag_m`` above the descending setpoint. All three: a vehicle that merely stalls in the air
-  (e.g. a controller that cannot follow the setpoint) is never taken for landed.
-* ``landed``: idle command and one disarm request.
-
-The settings are the run config's ``[takeoff]`` table. Without take-off and landing the phase is ``fly``
-throughout and the reference runs from the first tick.
+instant and the latest altitude, and says what the tick flies: ``spool_up`` (take-off: on the ground, level,
+the collective ramps to ``spool_thrust`` of hover; a vehicle that sinks meanwhile goes straight to the
+climb), ``climb`` (the altitude setpoint ramps to ``altitude_m`` at ``climb_rate_mps`` with feed-forward,
+then holds for ``settle_s``), ``fly`` (the reference schedule, timed from the end of the climb),
+``descend`` (after :meth:`begin_landing`: level, the setpoint ramps down at ``descent_rate_mps``) and
+``landed`` (idle command, one disarm request). Touchdown needs all three for ``touchdown_s``: within
+``touchdown_height_m`` of the ground, slower than ``touchdown_speed_mps``, and held more than
+``touchdown_lag_m`` above the descending setpoint, so a vehicle that merely stalls in the air is never taken
+for landed. The settings are the run config's ``[takeoff]`` table; without take-off and landing the phase
+is ``fly`` throughout.
 """
 
 from __future__ import annotations
