@@ -28,7 +28,7 @@ from vtol_companion.bench.measure import process_cpu_ns, stats_us
 
 NAME = "sitl"
 DESCRIPTION = "SITL lockstep over UDP at 1 kHz physics, client answering every ATTITUDE, beside in-process physics"
-TARGET_SPEED_X = 20.0
+TARGET_SPEED_X = 30.0  # wall-clock speed over UDP; the speed at the median round trip is the load-robust one
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -138,6 +138,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "udp_overhead_per_tick_us": udp["round_trip"]["median_us"] - inproc["tick"]["median_us"],
         "target_speed_x": TARGET_SPEED_X,
         "meets_target": udp["speed_x"] >= TARGET_SPEED_X,
+        "meets_target_at_median": udp["speed_at_median_x"] >= TARGET_SPEED_X,
         "load_average_1m": None if load is None else load[0],
     }
 
@@ -156,6 +157,7 @@ def format_text(r: dict[str, Any]) -> str:
         f" {b['tick']['median_us']:>10.0f}us {b['tick']['p99_us']:>8.0f}us",
         f"  SITL CPU per simulated second -> {cpu} real time if it had a core to itself;"
         f" client CPU {u['client_cpu_s']:.2f} s",
-        f"  target >= {r['target_speed_x']:g}x real time over UDP: {'met' if r['meets_target'] else 'NOT met'}",
+        f"  target >= {r['target_speed_x']:g}x real time over UDP: {'met' if r['meets_target'] else 'NOT met'}"
+        f" (at the median round trip: {'met' if r.get('meets_target_at_median') else 'NOT met'})",
     ]
     return "\n".join(lines)
