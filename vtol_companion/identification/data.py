@@ -81,20 +81,28 @@ def vehicle_clock_offset(drain_ns: np.ndarray, boot_ms: np.ndarray, block_s: flo
     return boot_ns + offset, ok
 
 
-def _vehicle_topic(log: LogReader, msg: str) -> str | None:
-    """The ``/mavlink/<sys>/1/<msg>`` topic with the most messages (the autopilot's stream)."""
-    topics = {name: info["count"] for name, info in log.summary()["topics"].items()
-              if name.startswith("/mavlink/") and name.endswith(f"/1/{msg}")}
-    return max(topics, key=topics.get) if topics else None
+VEHICLE_MESSAGES = ("ATTITUDE", "LOCAL_POSITION_NED")
 
 
-def _messages(log: LogReader, topic: str, fields: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+def _read(log: LogReader) -> dict[str, list[tuple[int, int, dict]]]:
+    """One streaming pass: the commands and every autopilot's (component 1) ATTITUDE / LOCAL_POSITION_NED."""
+    wanted = {TOPIC_COMMAND} | {f"/mavlink/{s}/1/{m}" for s in range(256) for m in VEHICLE_MESSAGES}
+    out: dict[str, list[tuple[int, int, dict]]] = {}
+    for topic, log_ns, pub_ns, payload in log.messages(wanted):
+        if isinstance(payload, dict):
+            out.setdefault(topic, []).append((log_ns, pub_ns, payload))
+    return out
+
+
+def _vehicle_rows(topics: dict[str, list], msg: str, fields: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """(drain ns, field values) of ``msg`` from the autopilot that sent the most of it."""
+    names = [t for t in topics if t.endswith(f"/1/{msg}")]
+    if not names:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, len(fields)))
     times, rows = [], []
-    for _, log_ns, _, payload in log.messages(topic):
-        msg = payload.get("message", payload) if isinstance(payload, dict) else None
-        if not isinstance(msg, dict):
-            continue
-        vals = [msg.get(f) for f in fields]
+    for log_ns, _, payload in topics[max(names, key=lambda t: len(topics[t]))]:
+        m = payload.get("message", payload)
+        vals = [m.get(f) for f in fields] if isinstance(m, dict) else [None]
         if all(isinstance(v, int | float) and not isinstance(v, bool) for v in vals):
             times.append(log_ns)
             rows.append(vals)
@@ -129,9 +137,10 @@ def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> Flight
         if airframe is None:
             raise LogError(f"{log.path}: {note}; give the starting airframe with --airframe")
     meta = log.metadata.get(METADATA_NAME, {})
+    topics = _read(log)
     cmd_ns, tick_ns, cmds, modes = [], [], [], []
-    for _, sent_ns, pub_ns, payload in log.messages(TOPIC_COMMAND):
-        c = payload.get("motor_cmd_norm") if isinstance(payload, dict) else None
+    for sent_ns, pub_ns, payload in topics.get(TOPIC_COMMAND, []):
+        c = payload.get("motor_cmd_norm")
         if isinstance(c, list) and len(c) == airframe.n_rotors and all(isinstance(x, int | float) for x in c):
             cmd_ns.append(sent_ns)
             tick_ns.append(pub_ns)
@@ -150,11 +159,8 @@ def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> Flight
     if not rate_hz > 0:
         rate_hz = 1e9 / float(np.median(np.diff(cmd_ns_a))) if len(cmd_ns_a) > 1 else 250.0
 
-    att_topic = _vehicle_topic(log, "ATTITUDE")
-    if att_topic is None:
-        raise LogError(f"{log.path}: no ATTITUDE frames from the autopilot in the log")
     fields = ("time_boot_ms", "rollspeed", "pitchspeed", "yawspeed", "roll", "pitch", "yaw")
-    att_ns, att = _messages(log, att_topic, fields)
+    att_ns, att = _vehicle_rows(topics, "ATTITUDE", fields)
     if att_ns.size < 2:
         raise LogError(f"{log.path}: {att_ns.size} ATTITUDE frames from the autopilot in the log")
     order = np.argsort(att[:, 0], kind="stable")  # vehicle-time order (a drain can hold two)
@@ -162,17 +168,15 @@ def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> Flight
     att_t, timed = vehicle_clock_offset(att_ns, att[:, 0])
     keep = (att_t >= t0_ns) & (att_t <= t1_ns) & timed
     age_s = float(np.mean(att_ns[keep] - att_t[keep])) / 1e9 if keep.any() else 0.0
-    pos_topic = _vehicle_topic(log, "LOCAL_POSITION_NED")
     pos_t = np.zeros(0)
     vz = np.zeros(0)
-    if pos_topic is not None:
-        pos_ns, pos = _messages(log, pos_topic, ("time_boot_ms", "vz"))
-        if pos_ns.size:
-            pt = np.interp(pos[:, 0] * 1e6, att[:, 0] * 1e6, att_t)  # the ATTITUDE stream's clock offset
-            o = np.argsort(pt, kind="stable")
-            pt, pos = pt[o], pos[o]
-            pk = (pt >= t0_ns) & (pt <= t1_ns)
-            pos_t, vz = (pt[pk] - t0_ns) / 1e9, pos[pk, 1]
+    pos_ns, pos = _vehicle_rows(topics, "LOCAL_POSITION_NED", ("time_boot_ms", "vz"))
+    if pos_ns.size:
+        pt = np.interp(pos[:, 0] * 1e6, att[:, 0] * 1e6, att_t)  # the ATTITUDE stream's clock offset
+        o = np.argsort(pt, kind="stable")
+        pt, pos = pt[o], pos[o]
+        pk = (pt >= t0_ns) & (pt <= t1_ns)
+        pos_t, vz = (pt[pk] - t0_ns) / 1e9, pos[pk, 1]
     return FlightData(
         source=str(log.path),
         airframe=airframe,

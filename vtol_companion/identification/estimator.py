@@ -181,18 +181,19 @@ class _Problem:
         of them. Returns how many windows were dropped."""
         g = self.win.group
         counts = np.bincount(g)
-        bad_g = np.zeros(len(counts), dtype=bool)
+        score = np.zeros(len(counts))  # the worst axis' excess, in robust sigmas
         for i, X in enumerate(self.designs(tau, d)):
             y = self.win.d_rates[:, i]
             coef, *_ = np.linalg.lstsq(X, y, rcond=None)
             rms = np.sqrt(np.bincount(g, weights=(y - X @ coef) ** 2) / counts)
             med = float(np.median(rms))
             scale = 1.4826 * float(np.median(np.abs(rms - med)))
-            bad_g |= rms > med + TRIM_SIGMAS * max(scale, 1e-12)
+            score = np.maximum(score, (rms - med) / max(scale, 1e-12))
+        bad_g = score > TRIM_SIGMAS
         # with its neighbours: the stall's effect lingers in the rotor lag
         bad_g = np.convolve(bad_g.astype(int), np.ones(2 * TRIM_NEIGHBOURS + 1, dtype=int), mode="same") > 0
-        if bad_g.mean() > MAX_TRIM_FRACTION:
-            return 0  # misfit everywhere: a model problem, not a few bad instants; keep everything
+        if bad_g.mean() > MAX_TRIM_FRACTION:  # never more than this: keep the best-fitting windows
+            bad_g = score > np.quantile(score, 1.0 - MAX_TRIM_FRACTION)
         self.win = self.win.subset(~bad_g[g])
         return int(bad_g.sum())
 
@@ -245,6 +246,18 @@ class _Physical:
         self.prior_sigma = prior_sigma
         self.ratio_prior = ratio_prior  # (centre, sigma) of log(Q / T) when the torque ratio is trusted
         self.n_log = len(LOG_PARAMS)
+        self._designs: dict[float, tuple] = {}
+
+    def designs(self, tau: float) -> tuple:
+        """The rate designs and the vertical design at ``tau`` (this fit's delay), cached."""
+        hit = self._designs.get(tau)
+        if hit is None:
+            p = self.p
+            hit = (p.designs(tau, self.d), vertical_design(p.sig.lagged(tau), p.sig.t, p.data, p.m_pos, self.d))
+            if len(self._designs) > 8:
+                self._designs.clear()
+            self._designs[tau] = hit
+        return hit
 
     def unpack(self, theta: np.ndarray) -> dict[str, float]:
         vals = {k: math.exp(v) for k, v in zip(LOG_PARAMS, theta[: self.n_log], strict=True)}
@@ -254,7 +267,7 @@ class _Physical:
     def parts(self, theta: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
         v = self.unpack(theta)
         p = self.p
-        Xr, Xp, Xy = p.designs(v["tau"], self.d)
+        (Xr, Xp, Xy), (dvz, dt, xf, ivz, t_a) = self.designs(v["tau"])
         om = p.omega_max
         Ixx, Iyy, Izz, Ir = v["I_xx"], v["I_yy"], v["I_zz"], v["I_r"]
         pred_r = (v["T"] * Xr[:, 0] - (Izz - Iyy) * Xr[:, 1] - Ir * om * Xr[:, 2] - v["D_x"] * Xr[:, 3]
@@ -264,7 +277,6 @@ class _Physical:
         pred_y = (v["Q"] * Xy[:, 0] - Ir * om * Xy[:, 1] - (Iyy - Ixx) * Xy[:, 2] - v["D_z"] * Xy[:, 3]
                   + v["b_z"] * Xy[:, 4]) / Izz
         res = [p.win.d_rates[:, 0] - pred_r, p.win.d_rates[:, 1] - pred_p, p.win.d_rates[:, 2] - pred_y]
-        dvz, dt, xf, ivz, t_a = vertical_design(p.sig.lagged(v["tau"]), p.sig.t, p.data, p.m_pos, self.d)
         pred_v = GRAVITY_MPS2 * dt - v["T"] / p.mass * xf - v["c_d"] / p.mass * ivz
         res.append(dvz - pred_v)
         prior = (theta[: self.n_log] - self.prior) / self.prior_sigma
@@ -392,9 +404,27 @@ def identify(data: FlightData, *, window_s: float = 0.1, delay_max_s: float = 0.
         ratio_prior = (math.log(max(af.k_torque_Nm_per_radps2, 1e-12) / af.k_thrust_N_per_radps2), TRUSTED_LOG_SIGMA)
     phys = _Physical(prob, d, 1.0 / stds, prior, prior_sigma, ratio_prior)
     theta0 = np.array([math.log(max(start[k], 1e-12)) for k in LOG_PARAMS] + [start[k] for k in LIN_PARAMS])
-    sol = least_squares(phys.residuals, theta0, method="trf", x_scale="jac", max_nfev=200)
-    theta = sol.x
-    cov = _robust_cov(phys, theta, sol.jac)
+    # tau stays at step 1's value (its ML value with the free coefficients; the physical fit is the same model
+    # with fewer parameters), so every evaluation reuses one set of designs; its column of the Jacobian, for
+    # the covariance, is then taken at the solution.
+    i_tau = LOG_PARAMS.index("tau")
+    free = np.array([k for k in range(len(theta0)) if k != i_tau])
+
+    def full(x: np.ndarray) -> np.ndarray:
+        th = theta0.copy()
+        th[free] = x
+        return th
+
+    sol = least_squares(lambda x: phys.residuals(full(x)), theta0[free], method="trf", x_scale="jac",
+                        max_nfev=200)
+    theta = full(sol.x)
+    jac = np.zeros((sol.jac.shape[0], len(theta)))
+    jac[:, free] = sol.jac
+    step = 1e-4
+    bumped = theta.copy()
+    bumped[i_tau] += step
+    jac[:, i_tau] = (phys.residuals(bumped) - sol.fun) / step
+    cov = _robust_cov(phys, theta, jac)
     result = _result(data, prob, phys, theta, cov, d, d_sigma, split)
     result.notes.insert(0, f"commands timed at their {base}; {dropped} of {n_windows} telemetry windows dropped "
                            f"as outliers (more than {TRIM_SIGMAS:g} robust sigmas, with their neighbours)")
