@@ -1,33 +1,17 @@
 """State estimator: a Kalman filter on the controllers' own rate model, with an input-disturbance state and
 the round-trip delay in it. Pure numpy per tick (the matrices are built once, at start-up).
 
-Model (scaled units of :class:`~vtol_companion.control.linear.RateModel`, the same symbolic hover
-linearisation the LQR and the MPC use), augmented with a constant disturbance ``d``::
-
-    x' = A_c x + B_c u + E d,   d' = 0 (+ a random walk),   y = [phi, theta, p, q, r] + noise
-
-``d`` is three angular accelerations on the rate states (rad/s^2: a torque offset over the inertia, or
-whatever makes the plant differ from the model in steady state). The collective (thrust) direction is not in
-``d``: neither the rates nor the angles observe it, so it could not be estimated from ATTITUDE; altitude hold
-closes that loop. The controllers compensate it as an *input* disturbance (the disturbance-model approach of
-offset-free MPC): ``M`` is the smallest input pattern (scaled rotor units) whose steady-state angular
-acceleration is ``d``, the optimal effective input ``v = u + M d`` is the nominal problem's, and ``u = v - M d``
-goes out. In steady state that is exact (offset-free); the disturbance enters the filter on the rates
-directly rather than through the rotor lag because the yaw channel's steady-state gain is small (the rotor
-reaction and drag torques nearly cancel), and an input disturbance there was measured to trade off against
-the rotor-differential state (the yaw estimate converged to the wrong sign).
-
-Delay: the filter's state is the vehicle's state at the instant the newest measurement was sampled. With a
-round trip of ``D = n + f`` control periods (telemetry age plus command-to-actuation latency), the input acting
-over one period of that timeline is the command sent ``n + 2`` ticks ago for the first ``f`` of it and the one
-sent ``n + 1`` ticks ago for the rest (the exact ZOH split, so a fractional period is modelled, not rounded);
-:meth:`RateEstimator.predict` then advances the estimate by ``D`` periods with the commands in flight, to the
-instant the next command acts. Fractions are quantised to 1/``FRACTION_STEPS`` of a period and every
-(whole, fraction) pair's matrices cached on first use.
-
-Gain: the steady-state Kalman gain of the augmented model (discrete ARE), from the noise covariances in
-``[controller]`` (``gyro_noise_std_radps``, ``attitude_noise_std_rad``, ``accel_process_std_radps2``,
-``rotor_process_std``, ``disturbance_process_std_radps2``).
+Model (scaled units of :class:`~vtol_companion.control.linear.RateModel`): ``x' = A_c x + B_c u + E d``,
+``d' = 0`` (plus a random walk), ``y = [phi, theta, p, q, r] + noise``, with ``d`` three angular accelerations
+on the rate states (a torque offset over the inertia, or whatever makes the plant differ from the model in
+steady state; the collective is not observable from ATTITUDE and left to altitude hold). The controllers
+compensate ``d`` as an input disturbance (offset-free MPC): ``M`` is the smallest rotor pattern whose
+steady-state angular acceleration is ``d``, the nominal problem gives ``v = u + M d``, and ``u = v - M d``
+goes out. Delay: the filter's state is the vehicle's at the newest measurement's sampling instant; with a
+round trip of ``D = n + f`` periods the input over one period is the exact ZOH split of the commands sent
+``n + 2`` and ``n + 1`` ticks ago, and :meth:`RateEstimator.predict` advances the estimate by ``D`` periods
+to the instant the next command acts (fractions quantised to 1/``FRACTION_STEPS``, matrices cached). Gain:
+the steady-state Kalman gain (discrete ARE) from the ``[controller]`` noise covariances.
 """
 
 from __future__ import annotations

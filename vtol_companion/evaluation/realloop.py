@@ -1,20 +1,16 @@
 """The real loop in process: a delayed, jittery link, PX4-like sensor noise and a plant that is not the model.
 
-Scenarios (``SCENARIOS`` in ``scenarios.py``) and their cells:
-
-- ``delay``: round trip 0, 4, 8, 12 ms, split evenly between the two directions, each datagram's one-way
-  delay drawn uniformly within +-1 ms of that (so the round trip varies by +-2 ms), plus ``lossy``: 10 % loss
-  and 5 +- 5 ms each way (the proxy flight of the issue).
-- ``noise``: gyro and attitude noise of PX4 SITL's ATTITUDE in hover (``PX4_GYRO_STD_RADPS``,
-  ``PX4_ATTITUDE_STD_RAD``), with 0.5 s of hover before the step to measure the command noise.
-- ``mismatch``: the plant's airframe with the inertia +-20 %, the thrust coefficient +-15 % or the rotor time
-  constant +-30 % against the controller's nominal file.
+Scenarios (``SCENARIOS`` in ``scenarios.py``): ``delay`` (round trip 0, 4, 8, 12 ms split evenly between the
+directions, each datagram's one-way delay within +-1 ms of that; and ``lossy``: 10 % loss and 5 +- 5 ms each
+way), ``noise`` (PX4 SITL's ATTITUDE gyro and attitude noise in hover, ``PX4_GYRO_STD_RADPS``,
+``PX4_ATTITUDE_STD_RAD``, with 0.5 s of hover before the step) and ``mismatch`` (the plant's inertia +-20 %,
+thrust coefficient +-15 % or rotor time constant +-30 % against the controller's nominal file).
 
 The link is simulated at the plant's physics step (1 ms): each tick's ATTITUDE sample arrives after its
-downlink delay (the controller uses the newest sample that has arrived, and knows its age exactly, as
-TIMESYNC gives it live); each command reaches the motors after its uplink delay (the newest to arrive is
-applied, as the SITL does); TIMESYNC exchanges at 5 Hz feed the same :class:`VehicleClock` the runtime uses.
-All draws come from the run's seed, so a run is reproducible.
+downlink delay (the controller uses the newest that has arrived, and knows its age, as TIMESYNC gives it
+live); each command reaches the motors after its uplink delay (the newest to arrive is applied, as the SITL
+does); TIMESYNC exchanges at 5 Hz feed the runtime's :class:`VehicleClock`. All draws come from the run's
+seed, so a run is reproducible.
 """
 
 from __future__ import annotations
