@@ -1,9 +1,9 @@
 """What identification reads from a flight log: commands per tick, rate and attitude samples, vertical motion.
 
 * **commands**: ``/ctrl/command`` ``motor_cmd_norm`` (c in [0, 1], rotor-speed set point over omega_max) at
-  the instant the command left (its ``log_time``), held until the next one (what the vehicle was told); also
-  at the tick's deadline (``publish_time``), which is the time base of a vehicle in lockstep with the
-  commands (a lockstep simulator advances one period per command, whenever it comes);
+  the instant the command left (its ``log_time``), held until the next one (what the vehicle was told);
+  :func:`_lockstep_times` gives the alternative timing of a vehicle in lockstep with the commands (a
+  lockstep simulator advances one period per command, whenever it comes);
 * **rates and attitude**: the vehicle's decoded ``ATTITUDE`` frames at their vehicle instant
   (``time_boot_ms``) put on the host clock by :func:`vehicle_clock_offset`. The loop drains frames only at
   its ticks, so the drain instant (``log_time``) would add up to a tick of jitter;
@@ -45,7 +45,8 @@ class FlightData:
     vz_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (M,) NED, down positive
     airframe_toml: str = ""  # the starting file's text, when known (the writer copies its sources)
     telemetry_age_s: float = 0.0  # mean age of an ATTITUDE sample when the loop drained it (beyond the fastest)
-    cmd_tick_t_s: np.ndarray | None = None  # (K,) the ticks' deadlines (a lockstep vehicle's time base)
+    # the same flight timed as a vehicle in lockstep with the commands would be: (cmd_t_s, att_t_s, pos_t_s)
+    lockstep: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
     def duration_s(self) -> float:
@@ -109,6 +110,27 @@ def _vehicle_rows(topics: dict[str, list], msg: str, fields: tuple[str, ...]) ->
     return np.asarray(times, dtype=np.int64), np.asarray(rows, dtype=float).reshape(-1, len(fields))
 
 
+def _lockstep_times(cmd_ns: np.ndarray, flying: np.ndarray, att_drain_ns: np.ndarray, att_boot_ms: np.ndarray,
+                    att_keep: np.ndarray, pos_boot_ms: np.ndarray, pos_keep: np.ndarray):
+    """The flight's times if the vehicle is a simulator in lockstep with the commands: each command received
+    advances its clock by one period P, whenever it arrives, so command k acts over [b0 + k P, b0 + (k+1) P)
+    of vehicle time and a sample's instant is its ``time_boot_ms``. P is the samples' boot-time step; b0
+    follows from how many commands had been sent before each sample was drained. Seconds from the first
+    controlled command, like the rest of :class:`FlightData`; None when the samples do not step evenly."""
+    steps = np.diff(np.unique(att_boot_ms))
+    if steps.size < 10:
+        return None
+    period_s = float(np.median(steps)) / 1e3
+    if period_s <= 0:
+        return None
+    boot_s = att_boot_ms / 1e3
+    n_before = np.searchsorted(cmd_ns, att_drain_ns, side="left")
+    b0 = float(np.median(boot_s - n_before * period_s))
+    cmd_t = b0 + period_s * np.arange(len(cmd_ns))
+    t0 = cmd_t[np.argmax(flying)]
+    return cmd_t - t0, boot_s[att_keep] - t0, pos_boot_ms[pos_keep] / 1e3 - t0
+
+
 def _airframe_text(log: LogReader, airframe: Airframe | None) -> str:
     """The TOML text of the starting file: the given file's, else the log's attachment (if it is TOML)."""
     if airframe is not None:
@@ -138,12 +160,11 @@ def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> Flight
             raise LogError(f"{log.path}: {note}; give the starting airframe with --airframe")
     meta = log.metadata.get(METADATA_NAME, {})
     topics = _read(log)
-    cmd_ns, tick_ns, cmds, modes = [], [], [], []
-    for sent_ns, pub_ns, payload in topics.get(TOPIC_COMMAND, []):
+    cmd_ns, cmds, modes = [], [], []
+    for sent_ns, _, payload in topics.get(TOPIC_COMMAND, []):
         c = payload.get("motor_cmd_norm")
         if isinstance(c, list) and len(c) == airframe.n_rotors and all(isinstance(x, int | float) for x in c):
             cmd_ns.append(sent_ns)
-            tick_ns.append(pub_ns)
             cmds.append(c)
             modes.append(payload.get("mode", ""))
     if not cmd_ns:
@@ -177,12 +198,14 @@ def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> Flight
         pt, pos = pt[o], pos[o]
         pk = (pt >= t0_ns) & (pt <= t1_ns)
         pos_t, vz = (pt[pk] - t0_ns) / 1e9, pos[pk, 1]
+    lockstep = _lockstep_times(cmd_ns_a, flying, att_ns, att[:, 0], keep,
+                               pos[:, 0] if pos_ns.size else np.zeros(0), pk if pos_ns.size else np.zeros(0, bool))
     return FlightData(
         source=str(log.path),
         airframe=airframe,
         rate_hz=rate_hz,
         cmd_t_s=(cmd_ns_a - t0_ns) / 1e9,
-        cmd_tick_t_s=(np.asarray(tick_ns, dtype=np.int64) - t0_ns) / 1e9,
+        lockstep=lockstep,
         cmd_norm=np.asarray(cmds, dtype=float),
         att_t_s=(att_t[keep] - t0_ns) / 1e9,
         rates_radps=att[keep][:, 1:4],

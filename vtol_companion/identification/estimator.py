@@ -337,19 +337,21 @@ def _robust_cov(phys: _Physical, theta: np.ndarray, jac: np.ndarray) -> np.ndarr
 
 
 def _time_base(data: FlightData, window_s: float, delay_max_s: float) -> tuple[FlightData, str]:
-    """The command time base that explains the rates better: the send instants (a vehicle on its own clock)
-    or the tick deadlines (a simulator in lockstep with the commands). Compared at the starting file's tau
-    over the delay grid; the two are the same data when the loop kept its deadlines."""
-    if data.cmd_tick_t_s is None or np.allclose(data.cmd_tick_t_s, data.cmd_t_s, rtol=0, atol=1e-4):
+    """The timing that explains the rates better: the host clock (commands at their send instants, samples at
+    their vehicle instants through the clock offset: a vehicle on its own clock) or the lockstep one (a
+    simulator that advances one period per command). Compared at the starting file's tau over the delay grid."""
+    if data.lockstep is None:
         return data, "send instants"
+    cmd_t, att_t, pos_t = data.lockstep
+    lock = replace(data, cmd_t_s=cmd_t, att_t_s=att_t, pos_t_s=pos_t)
     tau = data.airframe.rotor_time_constant_s
     best = []
-    for cand in (data, replace(data, cmd_t_s=data.cmd_tick_t_s)):
+    for cand in (data, lock):
         prob = _Problem(cand, window_s, delay_max_s)
         ds = np.arange(prob.delay_min_s, prob.delay_max_s + 1e-12, 2e-3)
         best.append(min(prob.criterion(tau, float(d)) for d in ds))
     if best[1] < best[0]:
-        return replace(data, cmd_t_s=data.cmd_tick_t_s), "tick deadlines (a vehicle in lockstep with the commands)"
+        return lock, "lockstep periods (the vehicle advances one period per command)"
     return data, "send instants"
 
 
