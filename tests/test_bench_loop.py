@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 
 from vtol_companion.bench import bench_loop as bl
+from vtol_companion.bench import floor as fl
+from vtol_companion.bench import loop_targets as lt
 from vtol_companion.bench import machine as mach
 from vtol_companion.cli import main
 
@@ -106,14 +108,14 @@ def test_median_over_runs():
         {"ticks": 13, "miss_fraction": 0.3, "p": 2.0, "modes": {"mpc": 3, "lqr": 2}, "name": "x"},
         {"ticks": 11, "miss_fraction": 0.2, "p": 4.0, "modes": {"mpc": 4, "lqr": 4}, "name": "x"},
     ]
-    m = bl.median_over_runs(runs)
+    m = lt.median_over_runs(runs)
     assert m["ticks"] == 11 and isinstance(m["ticks"], int)
     assert m["miss_fraction"] == pytest.approx(0.2)
     assert m["p"] == 3.0  # NaN left out
     assert m["modes"] == {"mpc": 4, "lqr": 2}  # a missing mode counts 0
     assert m["name"] == "x"
-    assert bl.median_over_runs(runs[:2])["ticks"] == 11.5  # an even number of runs can give a half
-    assert bl.median_over_runs(runs[:1]) == runs[0]
+    assert lt.median_over_runs(runs[:2])["ticks"] == 11.5  # an even number of runs can give a half
+    assert lt.median_over_runs(runs[:1]) == runs[0]
 
 
 def _fig(miss: float, jitter: float, rxtx: float, late: float = 0.01, cpu: float = 100.0) -> dict:
@@ -130,30 +132,30 @@ def _fig(miss: float, jitter: float, rxtx: float, late: float = 0.01, cpu: float
 
 def test_late_wake_fraction_counts_late_and_skipped_ticks():
     jitter = [0, 100, 49_000, 50_000, 50_001, 1_500_000]  # two later than 50 us
-    assert bl.late_wake_fraction(jitter, 0) == pytest.approx(2 / 6)
-    assert bl.late_wake_fraction(jitter, 2) == pytest.approx(4 / 8)  # a skipped tick started late too
-    assert np.isnan(bl.late_wake_fraction([], 0))
+    assert fl.late_wake_fraction(jitter, 0) == pytest.approx(2 / 6)
+    assert fl.late_wake_fraction(jitter, 2) == pytest.approx(4 / 8)  # a skipped tick started late too
+    assert np.isnan(fl.late_wake_fraction([], 0))
 
 
 def test_budget_from_cpu_per_tick():
-    b = bl.budget(250.0, 500.0)  # 250 us per tick at 500 Hz: 12.5 % of a core; 50 % holds up to 2 kHz
+    b = lt.budget(250.0, 500.0)  # 250 us per tick at 500 Hz: 12.5 % of a core; 50 % holds up to 2 kHz
     assert b["core_fraction"] == pytest.approx(0.125) and b["max_rate_hz"] == pytest.approx(2000.0)
-    assert bl.budget(None, 500.0)["max_rate_hz"] is None and bl.budget(float("nan"), 500.0)["core_fraction"] is None
+    assert lt.budget(None, 500.0)["max_rate_hz"] is None and lt.budget(float("nan"), 500.0)["core_fraction"] is None
     loop = {"cpu_per_tick_us": 100.0, "process_cpu_per_tick_us": 150.0, "recorder_process_cpu_per_tick_us": 50.0}
-    bs = bl.budgets(loop, 1000.0)
+    bs = lt.budgets(loop, 1000.0)
     assert bs["companion"]["cpu_per_tick_us"] == 200.0 and bs["companion"]["core_fraction"] == pytest.approx(0.2)
     assert bs["loop_thread"]["max_rate_hz"] == pytest.approx(5000.0)
-    assert bl.budgets({**loop, "recorder_process_cpu_per_tick_us": None}, 1000.0)["companion"]["cpu_per_tick_us"] == 150
+    assert lt.budgets({**loop, "recorder_process_cpu_per_tick_us": None}, 1000.0)["companion"]["cpu_per_tick_us"] == 150
     assert bs["companion_work"]["cpu_per_tick_us"] is None  # no wait figure: no work-only budget
-    bs = bl.budgets({**loop, "wait_cpu_per_tick_us": 80.0}, 1000.0)  # 200 us of which 80 us the wait's spin
+    bs = lt.budgets({**loop, "wait_cpu_per_tick_us": 80.0}, 1000.0)  # 200 us of which 80 us the wait's spin
     assert bs["companion_work"]["cpu_per_tick_us"] == pytest.approx(120.0)
     assert bs["companion_work"]["max_rate_hz"] == pytest.approx(0.5 / 120e-6)
 
 
 def test_target_status_says_not_reachable_when_the_machine_bound_exceeds_the_target():
     floor, loop = _fig(0.05, 1000.0, 200.0), _fig(0.06, 1200.0, 1500.0)
-    ratio = bl._ratios(floor, loop)
-    ts = bl.target_status(floor, loop, ratio, {"stall_miss_bound_min": 0.008, "stall_miss_bound_mean": 0.0095})
+    ratio = lt.ratios(floor, loop)
+    ts = lt.target_status(floor, loop, ratio, {"stall_miss_bound_min": 0.008, "stall_miss_bound_mean": 0.0095})
     miss = ts["quiet_miss_fraction"]
     assert miss["met"] is False and miss["reachable_on_this_machine"] is False
     assert miss["machine_stall_bound"] == 0.008 and "not reachable on this machine" in miss["verdict"]
@@ -161,30 +163,30 @@ def test_target_status_says_not_reachable_when_the_machine_bound_exceeds_the_tar
     # with the hypervisor's gaps known, the bound is theirs (the guest's own waits could be removed)
     hyp = {"stall_miss_bound_min": 0.004, "stall_miss_bound_mean": 0.005}
     machine = {"stall_miss_bound_min": 0.008, "stall_miss_bound_mean": 0.0095, "hypervisor": hyp}
-    miss = bl.target_status(floor, loop, ratio, machine)["quiet_miss_fraction"]
+    miss = lt.target_status(floor, loop, ratio, machine)["quiet_miss_fraction"]
     assert miss["machine_stall_bound"] == 0.004 and miss["machine_stall_bound_all_gaps"] == 0.008
     assert miss["machine_stall_bound_source"] == "hypervisor gaps" and "hypervisor gaps alone cost" in miss["verdict"]
     rel = ts["late_wakes_and_misses_within_x_floor"]
     assert rel["met"] is True and rel["value"]["miss_fraction"] == pytest.approx(1.2)
     assert ts["cpu_per_tick_within_x_floor"]["met"] is True and ts["core_fraction_max"]["met"] is True
     # a loop that starts late twice as often as the floor, or costs 4x its CPU, or half a core
-    ts = bl.target_status(floor, _fig(0.06, 1200.0, 1500.0, late=0.02, cpu=400.0), bl._ratios(floor, loop), None)
+    ts = lt.target_status(floor, _fig(0.06, 1200.0, 1500.0, late=0.02, cpu=400.0), lt.ratios(floor, loop), None)
     assert ts["late_wakes_and_misses_within_x_floor"]["met"] is True  # the ratio given: the loop's of 0.01
-    ratio = bl._ratios(floor, _fig(0.06, 1200.0, 1500.0, late=0.02, cpu=400.0))
+    ratio = lt.ratios(floor, _fig(0.06, 1200.0, 1500.0, late=0.02, cpu=400.0))
     assert ratio["late_wake_fraction"] == pytest.approx(2.0) and ratio["cpu_per_tick_us"] == pytest.approx(4.0)
     slow = _fig(0.06, 1200.0, 1500.0, late=0.02, cpu=1000.0)
-    ts = bl.target_status(floor, slow, bl._ratios(floor, slow), None)
+    ts = lt.target_status(floor, slow, lt.ratios(floor, slow), None)
     assert not ts["late_wakes_and_misses_within_x_floor"]["met"] and not ts["cpu_per_tick_within_x_floor"]["met"]
     assert ts["core_fraction_max"]["value"] == pytest.approx(0.5) and not ts["core_fraction_max"]["met"]
-    ratio = bl._ratios(floor, loop)
+    ratio = lt.ratios(floor, loop)
     assert ts["quiet_jitter_p99_us"]["met"] is False and ts["quiet_jitter_p99_us"]["floor_value"] == 1000.0
     assert ts["rx_to_tx_p99_us"]["met"] is False
     # a quiet machine whose stalls stay below the target: not met, but not excluded either
-    ts = bl.target_status(floor, loop, ratio, {"stall_miss_bound_min": 0.0002, "stall_miss_bound_mean": 0.0003})
+    ts = lt.target_status(floor, loop, ratio, {"stall_miss_bound_min": 0.0002, "stall_miss_bound_mean": 0.0003})
     assert ts["quiet_miss_fraction"]["reachable_on_this_machine"] is True
     assert ts["quiet_miss_fraction"]["verdict"] == "not met"
     # no machine section (--loop-stall-duration 0)
-    ts = bl.target_status(floor, _fig(0.0005, 200.0, 250.0), ratio, None)
+    ts = lt.target_status(floor, _fig(0.0005, 200.0, 250.0), ratio, None)
     assert ts["quiet_miss_fraction"]["reachable_on_this_machine"] is None
     assert all(ts[k]["met"] for k in ("quiet_miss_fraction", "quiet_jitter_p99_us", "rx_to_tx_p99_us"))
 
@@ -211,7 +213,7 @@ def test_bench_loop_short_repeated_run(capsys):
     # the keys readers had before this section
     for key in ("rate_hz", "duration_s", "controller", "loadavg_before", "loadavg_after", "floor", "loop"):
         assert key in r
-    assert set(r["ratio_to_floor"]) == set(bl.RATIO_KEYS) and r["targets"] == bl.TARGETS
+    assert set(r["ratio_to_floor"]) == set(lt.RATIO_KEYS) and r["targets"] == lt.TARGETS
     assert {"ticks", "deadline_misses", "miss_fraction", "jitter_p99_us", "cpu_per_tick_us"} <= set(r["floor"])
     assert {"motor_commands", "rx_to_tx_p99_us", "recorder_dropped", "modes"} <= set(r["loop"])
     # the new ones
@@ -224,13 +226,13 @@ def test_bench_loop_short_repeated_run(capsys):
     per_run = [run_["loop"]["miss_fraction"] for run_ in r["runs"]]
     assert r["loop"]["miss_fraction"] == pytest.approx(sum(per_run) / 2)  # the median of two
     assert 0 <= r["machine"]["lost_fraction"] < 1
-    assert set(r["target_status"]) == set(bl.TARGETS)
+    assert set(r["target_status"]) == set(lt.TARGETS)
     # the floor + work baseline burns the loop's median compute per tick (so its rx->tx is at least that)
     for run_ in r["runs"]:
         fw = run_["floor_work"]
         assert fw["work_us"] == pytest.approx(run_["loop"]["compute_p50_us"], abs=0.001)
         assert fw["rx_to_tx_p50_us"] >= fw["work_us"] > 0
-    assert set(r["ratio_to_floor_work"]) == set(bl.RATIO_KEYS)
+    assert set(r["ratio_to_floor_work"]) == set(lt.RATIO_KEYS)
     text = bl.format_text(r)
     assert "per run:" in text and "machine: pure spin" in text and "targets (on the medians of 2 runs):" in text
     assert "floor + work (the loop's median compute" in text
@@ -243,9 +245,9 @@ def test_bench_loop_short_repeated_run(capsys):
 
 def test_floor_work_lengthens_each_tick_by_the_work():
     """The "floor + work" baseline: every tick's rx->tx includes the burnt CPU time (here 300 us)."""
-    echo, port = bl._echo_server()
+    echo, port = fl.echo_server()
     try:
-        out = bl.floor_loop(500.0, 0.2, 300_000, port, work_ns=300_000)
+        out = fl.floor_loop(500.0, 0.2, 300_000, port, work_ns=300_000)
     finally:
-        bl._stop(echo, port)
+        fl.stop_echo(echo, port)
     assert out["ticks"] > 0 and min(out["rxtx"]) >= 300_000

@@ -16,18 +16,23 @@ from __future__ import annotations
 import argparse
 import os
 import resource
-import socket
-import subprocess
-import sys
 import tempfile
 import time
-from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from vtol_companion.bench.floor import (
+    LATE_WAKE_NS,
+    echo_server,
+    floor_figures,
+    floor_loop,
+    late_wake_fraction,
+    stop_echo,
+)
+from vtol_companion.bench.loop_targets import TARGETS, budgets, is_number, median_over_runs, ratios, target_status
 from vtol_companion.bench.machine import (
     STALL_THRESHOLD_NS,
     _f,
@@ -40,17 +45,6 @@ from vtol_companion.bench.measure import process_cpu_ns
 
 NAME = "loop"
 DESCRIPTION = "control loop at 500 Hz against the SITL over UDP loopback, beside a bare sleep/send/receive floor"
-
-_ECHO = (
-    "import socket,sys\n"
-    "s=socket.socket(socket.AF_INET,socket.SOCK_DGRAM);s.bind(('127.0.0.1',0))\n"
-    "print(s.getsockname()[1],flush=True)\n"
-    "while True:\n"
-    "    d,a=s.recvfrom(2048)\n"
-    "    if d==b'quit':break\n"
-    "    s.sendto(d,a)\n"
-)
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop-duration", type=float, default=30.0, metavar="S", help="loop run length (default 30)")
@@ -77,153 +71,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="SCHED_FIFO priority 1-99 for the loop thread and the floor alike (default 0: normal; docs/deploy.md)",
     )
-
-
-def _pct(xs: list[int] | np.ndarray, q: float) -> float:
-    a = np.asarray(xs, dtype=float)
-    return float(np.percentile(a, q)) if a.size else float("nan")
-
-
-def floor_loop(
-    rate_hz: float,
-    duration_s: float,
-    spin_margin_ns: int,
-    port: int,
-    timer_slack_ns: int = 0,
-    work_ns: int = 0,
-    realtime_priority: int = 0,
-) -> dict[str, Any]:
-    """The bare loop: wait (sleep + spin), read one datagram (non-blocking), [work], send one.
-
-    ``timer_slack_ns`` is applied to the thread while it runs, as the control loop does with its config's
-    ``loop.timer_slack_ns`` (0 leaves it alone): the same wait strategy needs the same sleep overshoot.
-    ``work_ns`` > 0 burns that much thread CPU time between the read and the send: the "floor + work" baseline,
-    a loop that does nothing but take as long per tick as the control loop's median compute. Thread CPU time,
-    not wall time, so a stall in the middle lengthens the tick exactly as it lengthens the real loop's."""
-    from vtol_companion.runtime import realtime
-
-    sched = realtime.apply(timer_slack_ns, realtime_priority)
-    try:
-        s0 = read_schedstat()
-        out = _floor_loop(rate_hz, duration_s, spin_margin_ns, port, work_ns)
-        s1 = read_schedstat()
-    finally:
-        realtime.restore(sched)
-    out["run_queue_wait_ns"] = (s1[1] - s0[1]) if s0 is not None and s1 is not None else None
-    out["wall_ns"] = round(duration_s * 1e9)
-    return out
-
-
-def _floor_loop(rate_hz: float, duration_s: float, spin_margin_ns: int, port: int, work_ns: int = 0) -> dict[str, Any]:
-    period = round(1e9 / rate_hz)
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", 0))
-    sock.setblocking(False)
-    dest = ("127.0.0.1", port)
-    payload = bytes(40)  # the size of a HIL_ACTUATOR_CONTROLS frame is 81 B; an ATTITUDE 40 B
-    n = int(duration_s * rate_hz)
-    jitter, rxtx, cpu = [], [], []
-    misses = skipped = 0
-    t_start = time.monotonic_ns() + period
-    k = 0
-    try:
-        while k < n:
-            deadline = t_start + k * period
-            remaining = deadline - time.monotonic_ns()
-            if remaining > spin_margin_ns:
-                time.sleep((remaining - spin_margin_ns) / 1e9)
-            wake = time.monotonic_ns()
-            while wake < deadline:
-                wake = time.monotonic_ns()
-            c0 = time.thread_time_ns()
-            late = (wake - deadline) // period
-            if late >= 2:  # the same stall rule as the control loop
-                skipped += int(late)
-                misses += int(late)
-                k += int(late)
-                deadline = t_start + k * period
-            got = False
-            while True:
-                try:
-                    sock.recv(2048)
-                    got = True
-                except BlockingIOError:
-                    break
-            if work_ns > 0:
-                work_end = time.thread_time_ns() + work_ns
-                while time.thread_time_ns() < work_end:
-                    pass
-            sock.sendto(payload, dest)
-            sent = time.monotonic_ns()
-            if got:
-                rxtx.append(sent - wake)
-            if sent > deadline + period:
-                misses += 1
-            jitter.append(wake - deadline)
-            cpu.append(time.thread_time_ns() - c0)
-            k += 1
-    finally:
-        sock.close()
-    return {"ticks": len(jitter), "misses": misses, "skipped": skipped, "jitter": jitter, "rxtx": rxtx, "cpu": cpu}
-
-
-def _wait_ms_per_s(parts: list[dict[str, Any]]) -> float | None:
-    waits = [p.get("run_queue_wait_ns") for p in parts]
-    if any(w is None for w in waits):
-        return None
-    return sum(waits) / 1e6 / (sum(p["wall_ns"] for p in parts) / 1e9)
-
-
-def late_wake_fraction(jitter_ns: Sequence[int] | np.ndarray, skipped: int) -> float:
-    """Fraction of ticks that started late: woken more than :data:`LATE_WAKE_NS` after the deadline, or skipped.
-
-    Floor and loop both spin the last ``spin_margin`` up to the deadline, so nearly all their wake-ups land within
-    a clock read of it and a jitter *percentile* is ~0 for the bare floor (a ratio to it means nothing). How
-    *often* a tick starts late is what differs: the machine's stalls make the floor late now and then; a loop
-    whose tick overruns its period, or which holds the CPU when it should sleep, is late more often."""
-    j = np.asarray(jitter_ns, dtype=np.int64)
-    ticks = int(j.size) + int(skipped)
-    return (int(np.count_nonzero(j > LATE_WAKE_NS)) + int(skipped)) / ticks if ticks else float("nan")
-
-
-def _floor_figures(parts: list[dict[str, Any]]) -> dict[str, Any]:
-    jitter = [abs(j) for p in parts for j in p["jitter"]]
-    skipped = sum(p["skipped"] for p in parts)
-    ticks = sum(p["ticks"] for p in parts) + skipped
-    misses = sum(p["misses"] for p in parts)
-    rxtx = [x for p in parts for x in p["rxtx"]]
-    cpu = [x for p in parts for x in p["cpu"]]
-    return {
-        "ticks": ticks,
-        "deadline_misses": misses,
-        "miss_fraction": misses / ticks if ticks else float("nan"),
-        "jitter_p50_us": _pct(jitter, 50) / 1e3,
-        "jitter_p99_us": _pct(jitter, 99) / 1e3,
-        "late_wake_fraction": late_wake_fraction(jitter, skipped),
-        "rx_to_tx_p50_us": _pct(rxtx, 50) / 1e3,
-        "rx_to_tx_p99_us": _pct(rxtx, 99) / 1e3,
-        "cpu_per_tick_us": float(np.mean(cpu)) / 1e3 if cpu else float("nan"),
-        # time the thread was runnable but waited for a CPU (the guest scheduler's share of its lateness)
-        "run_queue_wait_ms_per_s": _wait_ms_per_s(parts),
-    }
-
-
-def _echo_server():
-    proc = subprocess.Popen([sys.executable, "-c", _ECHO], stdout=subprocess.PIPE, text=True)
-    assert proc.stdout is not None
-    port = int(proc.stdout.readline())
-    return proc, port
-
-
-def _stop(proc: subprocess.Popen, port: int | None = None) -> None:
-    if port is not None:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.sendto(b"quit", ("127.0.0.1", port))
-    try:
-        proc.wait(timeout=2)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(timeout=5)
 
 
 def control_loop(
@@ -308,175 +155,6 @@ def control_loop(
     }
 
 
-# A wake-up later than this after its deadline is a late start (the spin itself ends within ~1 us of it).
-LATE_WAKE_NS = 50_000
-RATIO_KEYS = ("miss_fraction", "late_wake_fraction", "rx_to_tx_p50_us", "rx_to_tx_p99_us", "cpu_per_tick_us")
-BUDGET_CORE_FRACTION = 0.5  # the budget line: the highest rate at which the companion takes at most this of a core
-
-# The loop's targets; the values of this block are reported unchanged under "targets". The relative ones are
-# judged against the bare floor of the same run: misses and late wake-ups within 1.5 x, loop-thread CPU per tick
-# within 3 x; the absolute ones on the loop's own figures (CPU: controller and writer processes together).
-TARGETS: dict[str, float] = {
-    "late_wakes_and_misses_within_x_floor": 1.5,
-    "cpu_per_tick_within_x_floor": 3.0,
-    "quiet_miss_fraction": 0.001,
-    "quiet_jitter_p99_us": 300.0,
-    "rx_to_tx_p99_us": 300.0,
-    "core_fraction_max": 0.4,
-}
-
-
-def budget(cpu_per_tick_us: float | None, rate_hz: float, core_fraction: float = BUDGET_CORE_FRACTION) -> dict:
-    """What a CPU cost per tick means on this machine: the share of one core it takes at ``rate_hz`` and the
-    highest rate at which it stays within ``core_fraction`` of one core (the per-tick cost is taken as
-    independent of the rate, which is conservative: a faster loop finds its caches warmer)."""
-    if cpu_per_tick_us is None or not np.isfinite(cpu_per_tick_us) or cpu_per_tick_us <= 0:
-        return {"cpu_per_tick_us": cpu_per_tick_us, "core_fraction": None, "max_rate_hz": None}
-    return {
-        "cpu_per_tick_us": cpu_per_tick_us,
-        "core_fraction": cpu_per_tick_us * 1e-6 * rate_hz,
-        "max_rate_hz": core_fraction / (cpu_per_tick_us * 1e-6),
-    }
-
-
-def budgets(loop: dict[str, Any], rate_hz: float) -> dict[str, dict]:
-    """:func:`budget` of: both processes (controller + writer, everything: ``companion``), the same without the
-    loop thread's wait (``companion_work``: what the ticks cost; the wait's spin is a fixed cost per tick set
-    by ``loop.spin_margin_s``), the controller process, and the loop thread's ticks alone."""
-    proc = loop.get("process_cpu_per_tick_us")
-    writer = loop.get("recorder_process_cpu_per_tick_us")
-    both = None if proc is None else proc + (writer or 0.0)
-    wait = loop.get("wait_cpu_per_tick_us")
-    work = None if both is None or wait is None else max(both - wait, 0.0)
-    return {
-        "companion": budget(both, rate_hz),
-        "companion_work": budget(work, rate_hz),
-        "controller_process": budget(proc, rate_hz),
-        "loop_thread": budget(loop.get("cpu_per_tick_us"), rate_hz),
-        "wait_cpu_per_tick_us": wait,
-        "core_fraction_limit": BUDGET_CORE_FRACTION,
-    }
-
-
-def _ratios(floor: dict[str, Any], loop: dict[str, Any]) -> dict[str, float]:
-    ratio = {}
-    for k in RATIO_KEYS:
-        f, v = floor[k], loop[k]
-        ratio[k] = (v / f) if f and np.isfinite(f) and f > 0 else (1.0 if v == f else float("inf"))
-    return ratio
-
-
-def _is_number(x: Any) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool)
-
-
-def _median_value(xs: list[Any]) -> Any:
-    """Median of numbers, None and NaN left out (None if nothing is left: NaN if there were NaNs only)."""
-    vals = [x for x in xs if x is not None and not (isinstance(x, float) and np.isnan(x))]
-    if not vals:
-        return None if all(x is None for x in xs) else float("nan")
-    m = float(np.median(np.asarray(vals, dtype=float)))
-    # Counts stay integers where the median is one (an even number of runs can give a half).
-    return int(m) if all(isinstance(x, int) for x in vals) and m.is_integer() else m
-
-
-def median_over_runs(dicts: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per key the median over the runs' dicts (nested dicts key by key, a missing count as 0); one run: itself."""
-    if len(dicts) == 1:
-        return dict(dicts[0])
-    out: dict[str, Any] = {}
-    for k in dicts[0]:
-        vals = [d.get(k) for d in dicts]
-        if all(isinstance(v, dict) for v in vals):
-            keys = list(dict.fromkeys(kk for v in vals for kk in v))
-            out[k] = median_over_runs([{kk: v.get(kk, 0) for kk in keys} for v in vals])
-        elif all(v is None or _is_number(v) for v in vals):
-            out[k] = _median_value(vals)
-        else:
-            out[k] = vals[0]
-    return out
-
-
-def target_status(
-    floor: dict[str, Any],
-    loop: dict[str, Any],
-    ratio: dict[str, float],
-    machine: dict[str, Any] | None,
-    targets: dict[str, float] = TARGETS,
-) -> dict[str, dict[str, Any]]:
-    """For each target: its value, the figure it is judged on (the medians), met or not, and a verdict line.
-
-    The absolute miss target is also set against the machine's own stall bound (``stall_miss_bound_min`` of
-    :func:`gap_statistics`), of the hypervisor's gaps where they are known (``machine["hypervisor"]``), else
-    of all gaps: if the bound reaches the target, no loop at this rate can meet it here."""
-    x = targets["late_wakes_and_misses_within_x_floor"]
-    rel_met = bool(ratio["late_wake_fraction"] <= x and ratio["miss_fraction"] <= x)
-    cx = targets["cpu_per_tick_within_x_floor"]
-    cpu_met = bool(ratio["cpu_per_tick_us"] <= cx)
-    out: dict[str, dict[str, Any]] = {
-        "late_wakes_and_misses_within_x_floor": {
-            "target": x,
-            "value": {"late_wake_fraction": ratio["late_wake_fraction"], "miss_fraction": ratio["miss_fraction"]},
-            "met": rel_met,
-            "verdict": "met" if rel_met else "not met",
-        },
-        "cpu_per_tick_within_x_floor": {
-            "target": cx,
-            "value": ratio["cpu_per_tick_us"],
-            "met": cpu_met,
-            "verdict": "met" if cpu_met else "not met",
-        },
-    }
-    core = loop.get("core_fraction")
-    core_met = core is not None and bool(core <= targets["core_fraction_max"])
-    out["core_fraction_max"] = {
-        "target": targets["core_fraction_max"],
-        "value": core,
-        "met": core_met,
-        "verdict": "met" if core_met else "not met",
-    }
-    miss_t = targets["quiet_miss_fraction"]
-    # The bound from the gaps outside the guest where they are known (no guest-side change removes those),
-    # else from all gaps (then a busy guest's own run-queue waits are in it too).
-    hyp = machine.get("hypervisor") if machine else None
-    src = machine and (hyp if hyp else machine)
-    bound = src.get("stall_miss_bound_min") if src else None
-    source = None if not machine else ("hypervisor gaps" if hyp else "all gaps")
-    reachable = None if bound is None or not np.isfinite(bound) else bool(bound < miss_t)
-    met = bool(loop["miss_fraction"] < miss_t)
-    if met:
-        verdict = "met"
-    elif reachable is False:
-        verdict = (
-            f"not met; not reachable on this machine (in the spins, {source} alone cost any loop at this rate"
-            f" >= {100 * bound:.3f} % misses)"
-        )
-    else:
-        verdict = "not met"
-    out["quiet_miss_fraction"] = {
-        "target": miss_t,
-        "value": loop["miss_fraction"],
-        "floor_value": floor["miss_fraction"],
-        "met": met,
-        "machine_stall_bound": bound,
-        "machine_stall_bound_mean": src.get("stall_miss_bound_mean") if src else None,
-        "machine_stall_bound_source": source,
-        "machine_stall_bound_all_gaps": machine.get("stall_miss_bound_min") if machine else None,
-        "reachable_on_this_machine": reachable,
-        "verdict": verdict,
-    }
-    for name, key in (("quiet_jitter_p99_us", "jitter_p99_us"), ("rx_to_tx_p99_us", "rx_to_tx_p99_us")):
-        met = bool(loop[key] < targets[name])
-        out[name] = {
-            "target": targets[name],
-            "value": loop[key],
-            "floor_value": floor[key],
-            "met": met,
-            "verdict": "met" if met else "not met",
-        }
-    return out
-
-
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from vtol_companion.errors import ConfigError
 
@@ -504,7 +182,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     period_ns = round(1e9 / rate)
     load_before = os.getloadavg()
     runs: list[dict[str, Any]] = []
-    echo, port = _echo_server()
+    echo, port = echo_server()
     try:
         for _ in range(repeat):
             run_load0 = os.getloadavg()
@@ -515,11 +193,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             floor_b = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, realtime_priority=prio)
             # the loop's own median compute as busy work: how much of the loop's excess over the bare floor is
             # just the length of its tick on this machine (stalls catch a longer tick more often)
-            work_ns = round(loop["compute_p50_us"] * 1e3) if _is_number(loop["compute_p50_us"]) else 0
+            work_ns = round(loop["compute_p50_us"] * 1e3) if is_number(loop["compute_p50_us"]) else 0
             floor_w = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, work_ns=work_ns, realtime_priority=prio)
             machine_b = machine_stalls(stall / 2) if stall > 0 else None
-            floor = _floor_figures([floor_a, floor_b])
-            floor_work = {**_floor_figures([floor_w]), "work_us": work_ns / 1e3}
+            floor = floor_figures([floor_a, floor_b])
+            floor_work = {**floor_figures([floor_w]), "work_us": work_ns / 1e3}
             halves = [m for m in (machine_a, machine_b) if m is not None]
             runs.append(
                 {
@@ -530,13 +208,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     "machine_after": machine_figures([machine_b], period_ns) if machine_b else None,
                     "floor": floor,
                     "loop": loop,
-                    "ratio_to_floor": _ratios(floor, loop),
+                    "ratio_to_floor": ratios(floor, loop),
                     "floor_work": floor_work,
-                    "ratio_to_floor_work": _ratios(floor_work, loop),
+                    "ratio_to_floor_work": ratios(floor_work, loop),
                 }
             )
     finally:
-        _stop(echo, port)
+        stop_echo(echo, port)
     floor = median_over_runs([r["floor"] for r in runs])
     loop = median_over_runs([r["loop"] for r in runs])
     ratio = median_over_runs([r["ratio_to_floor"] for r in runs])
