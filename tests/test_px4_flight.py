@@ -22,9 +22,13 @@ RATE_HZ = 250.0  # SIH's loop rate: PX4 updates the attitude at 250 Hz (a 200 Hz
 # by tools/px4_compare.py with the load beside it); what a test can hold without flaking is that the request
 # took effect: PX4's default on this link is about 100 Hz.
 ATTITUDE_MIN_FRACTION = 0.6
+# The LQR: this test checks the path (setup, mapping, take-off, landing, log), not the tuning; the MPC on PX4
+# SITL, on a loaded machine, hits its solver time limit and falls back often enough to flip the vehicle now
+# and then (tools/px4_compare.py measures both).
 CONFIG = f"""
 [run]
 airframe = "px4-sih-quadx"
+controller = "lqr"
 reference = "{DEMO_REFERENCE}"
 duration_s = 6.5
 [link]

@@ -35,11 +35,9 @@ class WantedParam:
 
 def wanted_params(n_rotors: int, *, sitl: bool, no_rc: bool) -> list[WantedParam]:
     """What the px4 profile needs for ``n_rotors`` motors on outputs 1..n (see the module docstring)."""
-    out = [
-        WantedParam(f"PWM_MAIN_FUNC{i}", ACTUATOR_SET_FUNCTION + i, f"output {i}: Actuator Set {i} (DO_SET_ACTUATOR)")
-        for i in range(1, n_rotors + 1)
-    ]
-    if sitl:
+    out = []
+    if sitl:  # first: while no output has a Motor function PX4 SITL stops running its output module, and the
+        # later function changes would never be applied (it rebuilds the mapping only there, and only disarmed)
         out.append(
             WantedParam(
                 f"PWM_MAIN_FUNC{n_rotors + 1}",
@@ -47,6 +45,10 @@ def wanted_params(n_rotors: int, *, sitl: bool, no_rc: bool) -> list[WantedParam
                 "SITL: one Motor function on a spare output, or PX4 stops updating the outputs",
             )
         )
+    out += [
+        WantedParam(f"PWM_MAIN_FUNC{i}", ACTUATOR_SET_FUNCTION + i, f"output {i}: Actuator Set {i} (DO_SET_ACTUATOR)")
+        for i in range(1, n_rotors + 1)
+    ]
     out.append(WantedParam("COM_DISARM_PRFLT", -1.0, "no auto-disarm 10 s after arming without PX4's own take-off"))
     out.append(WantedParam("COM_DISARM_LAND", -1.0, "no land-detector disarm while the companion flies"))
     if no_rc:

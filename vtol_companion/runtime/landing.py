@@ -6,21 +6,34 @@ from collections.abc import Callable
 
 from vtol_companion.mavlink.adapter import CommandOutcome
 from vtol_companion.mavlink.codec import MAV_CMD_COMPONENT_ARM_DISARM
-from vtol_companion.runtime.phases import FlightPhases
+from vtol_companion.runtime.phases import PHASE_CLIMB, PHASE_SPOOL_UP, FlightPhases
 
 
 class LandingExit:
     """The loop's side of ``--land``: a stop or the end of the duration starts the descent instead of ending the
-    run (a stop that comes during the descent ends it, as does a core error); a refused disarm on the ground is
-    asked again every second; the run ends once the disarm is accepted."""
+    run (a stop that comes during the descent ends it, as do a core error and outputs that never followed); a
+    refused disarm on the ground is asked again every second; the run ends once the disarm is accepted."""
 
     RETRY_NS = 1_000_000_000
 
-    def __init__(self, phases: FlightPhases) -> None:
+    def __init__(self, phases: FlightPhases, check_outputs: bool = False) -> None:
         self.phases = phases
+        self.check_outputs = check_outputs  # the profile has an output-follow check (px4)
+        self._climb_checked = False
         self.since_ns: int | None = None
         self._disarm_asked_ns: int | None = None
         self._timeout_ns = round(phases.s.landing_timeout_s * 1e9)
+
+    def takeoff_blocked(self, phase: str, outputs_following: bool | None) -> bool:
+        """A take-off must not leave the ground unless the vehicle's outputs follow the commands: False during
+        the spool-up (the follow check timed out), or anything but True at the first tick of the climb (None:
+        a profile without the check, e.g. hil, never blocks)."""
+        if phase == PHASE_SPOOL_UP:
+            return outputs_following is False
+        if phase == PHASE_CLIMB and not self._climb_checked:
+            self._climb_checked = True
+            return outputs_following is False or (outputs_following is None and self.check_outputs)
+        return False
 
     @property
     def active(self) -> bool:
@@ -28,7 +41,7 @@ class LandingExit:
 
     def instead_of(self, reason: str, now_ns: int, on_event: Callable[[str], None]) -> bool:
         """True when this stop (``reason``) starts a landing instead of ending the run."""
-        if not self.phases.s.land or self.phases.landing or reason == "core_error":
+        if not self.phases.s.land or self.phases.landing or reason in ("core_error", "outputs_not_following"):
             return False
         self.phases.begin_landing()
         self.since_ns = now_ns

@@ -261,7 +261,7 @@ class ControlLoop:
         k = 0
         prev_wake: int | None = None
         end_ns: int | None = None  # set at the first tick of the 'fly' phase (after a take-off's climb)
-        landing = LandingExit(self.core.phases)
+        landing = LandingExit(self.core.phases, check_outputs=self.adapter.config.profile == "px4")
         st = self.stats
         rec = self.rec
         self.on_event("control started")
@@ -324,6 +324,11 @@ class ControlLoop:
                     rx_to_tx = sent - wake
                     if newest_att.kernel_rx_unix_ns is not None:
                         st.telemetry_age_ns.append(sent_unix - newest_att.kernel_rx_unix_ns)
+                if landing.takeoff_blocked(out.phase, self.adapter.follow_status(tick_log_ns)) and not self._stop:
+                    # the px4 profile's outputs do not (yet) follow, e.g. PX4 never applied the output functions:
+                    # still on the ground, so no take-off; the run ends at the next tick (and disarms)
+                    self.on_event("outputs do not follow the commands (ACTUATOR_OUTPUT_STATUS): no take-off")
+                    self.stop("outputs_not_following")
                 if end_ns is None and self.s.duration_ns and out.phase == PHASE_FLY:
                     end_ns = deadline + self.s.duration_ns
                 if out.request_disarm or landing.retry_disarm_due(deadline):
