@@ -4,7 +4,7 @@ import argparse
 
 import pytest
 
-from vtol_companion.bench import bench_solver
+from vtol_companion.bench import bench_solver, solver_baselines
 from vtol_companion.control.config import FORMULATIONS
 from vtol_companion.errors import ConfigError
 
@@ -34,7 +34,7 @@ def test_bench_reports_mpc_naive_and_formulations():
 
 
 def test_missing_tinympc_interpreter_is_reported_not_raised(tmp_path):
-    out = bench_solver.time_tinympc(str(tmp_path / "no-python"), None, None, [], 5)
+    out = solver_baselines.time_tinympc(str(tmp_path / "no-python"), None, None, [], 5)
     assert out["status"] == "unavailable" and "not found" in out["reason"]
 
 

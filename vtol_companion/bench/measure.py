@@ -24,3 +24,16 @@ def process_cpu_ns(pid: int | None) -> int | None:
     except (OSError, ValueError, IndexError):
         return None
     return ticks * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
+
+
+def tick_percentiles_us(ns: list[int] | np.ndarray) -> dict[str, float | None]:
+    """p50, p99 and max (us) and the count of per-tick times in ns (None without samples)."""
+    a = np.asarray(ns, dtype=float) / 1e3  # us
+    if a.size == 0:
+        return {"p50_us": None, "p99_us": None, "max_us": None, "n": 0}
+    return {
+        "p50_us": float(np.percentile(a, 50)),
+        "p99_us": float(np.percentile(a, 99)),
+        "max_us": float(a.max()),
+        "n": int(a.size),
+    }
