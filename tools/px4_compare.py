@@ -284,7 +284,7 @@ def main() -> int:
                     log, px4_log = fly_ours(args.px4, out, i, args.rate, args.controller)
                 else:
                     log, px4_log = fly_px4(args.px4, out, i, args.rate)
-                bad = [ln for ln in px4_log.splitlines() if "failsafe" in ln.lower() or "failure" in ln.lower()]
+                bad = [ln for ln in px4_log.splitlines() if "failsafe" in ln.lower()]
                 print(f"run {i} {kind}: {log} (load {os.getloadavg()[0]:.1f})" + (f"  PX4: {bad[0]}" if bad else ""))
     ours = [analyse(p, own=False) for p in sorted(out.glob("ours-*.mcap"))]
     theirs = [analyse(p, own=True) for p in sorted(out.glob("px4-*.mcap"))]
