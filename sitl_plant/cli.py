@@ -68,7 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--linear-drag", type=float, default=None, metavar="N_PER_MPS", help="override airframe drag")
     p.add_argument(
-        "--command-timeout", type=float, default=0.2, metavar="S", help="idle motors after S without commands"
+        "--command-timeout",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="idle the Actuator-Set outputs after S without commands (default 0: never, as PX4)",
     )
     p.add_argument(
         "--profile",
@@ -136,7 +140,7 @@ def _run(args: argparse.Namespace) -> int:
         endpoint=endpoint,
         lockstep=args.lockstep,
         lockstep_period_ns=_seconds_to_ns("--lockstep-period", args.lockstep_period),
-        command_timeout_ns=_seconds_to_ns("--command-timeout", args.command_timeout),
+        command_timeout_ns=_seconds_to_ns("--command-timeout", args.command_timeout, allow_zero=True),
         initial=args.initial,
         altitude_m=args.altitude,
         profile=args.profile,

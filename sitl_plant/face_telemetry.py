@@ -11,16 +11,11 @@ import contextlib
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
-
+from sitl_plant.autopilot import Autopilot, custom_mode
 from sitl_plant.dynamics import Measurement, Plant
 from sitl_plant.wire import FaceStats, fast_pack, mavlink
 
-PX4_MAIN_MODE_OFFBOARD = 6  # PX4 custom_mode bits 16-23
 CLIENT_EXPIRY_NS = 30_000_000_000  # forget a learned client silent this long (wall clock)
-PWM_DISARMED_US = 900.0  # ACTUATOR_OUTPUT_STATUS while disarmed (PX4's PWM_MAIN_DISx default)
-PWM_MIN_US = 1000.0  # c = 0 while armed (idle)
-PWM_MAX_US = 2000.0  # c = 1
 
 # Telemetry streams: name -> (message id, default interval in us or -1 = off, clock).
 STREAMS: dict[str, tuple[int, int, str]] = {
@@ -30,6 +25,7 @@ STREAMS: dict[str, tuple[int, int, str]] = {
     "ATTITUDE_QUATERNION": (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 4_000, "sim"),
     "LOCAL_POSITION_NED": (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20_000, "sim"),
     "ACTUATOR_OUTPUT_STATUS": (mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, 20_000, "sim"),
+    "EXTENDED_SYS_STATE": (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 200_000, "sim"),
     "HIGHRES_IMU": (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, -1, "sim"),
 }
 STREAM_BY_ID = {v[0]: k for k, v in STREAMS.items()}
@@ -42,6 +38,9 @@ class TelemetryStreams:
     n: int
     armed: bool
     motor_cmd: list[float]
+    autopilot: Autopilot
+    actuator_outputs_us: Callable[[], list[float]]
+    landed_state: Callable[[], int]
     stats: FaceStats
     wall_clock_ns: Callable[[], int]
     log: Callable[[str], None]
@@ -131,7 +130,7 @@ class TelemetryStreams:
             buf = fast_pack(mav, R.MAVLink_local_position_ned_message, t_ms, *m.position_ned_m, *m.velocity_ned_mps)
         elif name == "ACTUATOR_OUTPUT_STATUS":
             cls = R.MAVLink_actuator_output_status_message
-            buf = fast_pack(mav, cls, t_ns // 1000, self.n, *self.actuator_outputs_us())
+            buf = fast_pack(mav, cls, t_ns // 1000, 2 * self.n, *self.actuator_outputs_us())
         else:
             return self._pack(self._build(name, meas))
         mav.seq = (mav.seq + 1) % 256
@@ -154,7 +153,9 @@ class TelemetryStreams:
             (x, y, z), (vx, vy, vz) = meas.position_ned_m, meas.velocity_ned_mps
             return R.MAVLink_local_position_ned_message(t_ms, x, y, z, vx, vy, vz)
         if name == "ACTUATOR_OUTPUT_STATUS":
-            return R.MAVLink_actuator_output_status_message(t_ns // 1000, self.n, self.actuator_outputs_us())
+            return R.MAVLink_actuator_output_status_message(t_ns // 1000, 2 * self.n, self.actuator_outputs_us())
+        if name == "EXTENDED_SYS_STATE":
+            return R.MAVLink_extended_sys_state_message(R.MAV_VTOL_STATE_MC, self.landed_state())
         if name == "HIGHRES_IMU":
             ax, ay, az = self.plant.specific_force_body_mps2()
             p, q, r, alt = meas.p_radps, meas.q_radps, meas.r_radps, -meas.position_ned_m[2]
@@ -166,7 +167,7 @@ class TelemetryStreams:
             base = R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (R.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
             status = R.MAV_STATE_ACTIVE if self.armed else R.MAV_STATE_STANDBY
             return R.MAVLink_heartbeat_message(
-                R.MAV_TYPE_QUADROTOR, R.MAV_AUTOPILOT_PX4, base, PX4_MAIN_MODE_OFFBOARD << 16, status, 3
+                R.MAV_TYPE_QUADROTOR, R.MAV_AUTOPILOT_PX4, base, custom_mode(self.autopilot.mode), status, 3
             )
         if name == "SYS_STATUS":
             sensors = R.MAV_SYS_STATUS_SENSOR_3D_GYRO | R.MAV_SYS_STATUS_SENSOR_3D_ACCEL
@@ -183,18 +184,6 @@ class TelemetryStreams:
                 u16(st.signature_rejected + st.not_allowed),
             )  # fmt: skip
         raise KeyError(name)  # pragma: no cover - STREAMS and _build list the same names
-
-    def actuator_outputs_us(self) -> list[float]:
-        """PX4-style PWM: 900 us disarmed; armed, the PWM PX4 makes of the actuator value v that the airframe's
-        command mapping gives for the rotor command c, 1500 + 500 v (so 1000 + 1000 c on a linear -1..1 map);
-        32 entries."""
-        if self.armed:
-            mapping = self.plant.airframe.output
-            mid, half = (PWM_MIN_US + PWM_MAX_US) / 2.0, (PWM_MAX_US - PWM_MIN_US) / 2.0
-            vals = [mid + half * float(v) for v in mapping.values(np.asarray(self.motor_cmd, dtype=float))]
-        else:
-            vals = [PWM_DISARMED_US] * self.n
-        return vals + [0.0] * (32 - self.n)
 
     def _autopilot_version(self):
         R = mavlink

@@ -6,8 +6,12 @@ answers commands, turns the three motor-command profiles into normalised motor c
 sends telemetry to every client it has heard from (:class:`~sitl_plant.face_telemetry.TelemetryStreams`).
 
 It does not own time: the simulated time is the plant's ``t_ns`` (telemetry timestamps, message
-intervals, the command timeout, TIMESYNC), and a wall clock is injected for HEARTBEAT and SYS_STATUS
+intervals, the optional command timeout, TIMESYNC), and a wall clock is injected for HEARTBEAT and SYS_STATUS
 (1 Hz of real time in every mode, so a ground station's link-loss logic sees a steady heartbeat).
+
+As PX4 (measured against PX4 SITL): motor commands persist with no timeout (``command_timeout_ns`` adds
+one, 0 = none), a disarm in the air is refused with TEMPORARILY_REJECTED and PX4's STATUSTEXT unless forced,
+and the outputs, parameters and modes are PX4's (:class:`~sitl_plant.face_outputs.FaceOutputs`).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import numpy as np
 
 from sitl_plant.dynamics import Plant
 from sitl_plant.endpoint import Endpoint
+from sitl_plant.face_outputs import FaceOutputs
 from sitl_plant.face_telemetry import STREAM_BY_ID, STREAMS, TelemetryStreams
 from sitl_plant.wire import COMPID, SYSID, DatagramDecoder, FaceStats, mavlink
 from vtol_companion.airframe import Airframe
@@ -37,6 +42,7 @@ from vtol_companion.security import (
 )
 
 FORCE_MAGIC = 21196  # param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in the air (PX4, ArduPilot)
+DISARM_DENIED_TEXT = "Disarming denied: not landed"  # PX4 commander's words
 MAX_CLIENTS = 32
 PROFILES = ("any", "hil", "px4", "px4-legacy")
 RANGE_TOL = 1e-6  # motor commands this far outside their range are rounding, clamped; further out: refused
@@ -72,7 +78,10 @@ class TorqueMixer:
 
 # What --allow restricts: everything that changes the vehicle. Telemetry requests ride on COMMAND_LONG too, so
 # a sender outside the list gets the default streams but cannot change them (nor arm, nor drive the motors).
-_COMMAND_TYPES = frozenset({"HIL_ACTUATOR_CONTROLS", "SET_ACTUATOR_CONTROL_TARGET", "COMMAND_LONG", "COMMAND_INT"})
+_COMMAND_TYPES = frozenset(
+    {"HIL_ACTUATOR_CONTROLS", "SET_ACTUATOR_CONTROL_TARGET", "COMMAND_LONG", "COMMAND_INT", "PARAM_SET"}
+)
+_PARAM_TYPES = frozenset({"PARAM_SET", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST"})
 
 
 @dataclass
@@ -87,7 +96,7 @@ class _Client:
     last_sent_ns: dict[str, int] = field(default_factory=dict)
 
 
-class MavlinkFace(TelemetryStreams):
+class MavlinkFace(TelemetryStreams, FaceOutputs):
     """Autopilot personality over UDP. Drive it with :meth:`poll`, :meth:`check_timeout`, :meth:`send_due`."""
 
     def __init__(
@@ -95,7 +104,7 @@ class MavlinkFace(TelemetryStreams):
         endpoint: Endpoint,
         plant: Plant,
         *,
-        command_timeout_ns: int = 200_000_000,
+        command_timeout_ns: int = 0,
         min_interval_ns: int | None = None,
         profile: str = "any",
         arm_command: list[float] | None = None,
@@ -107,8 +116,8 @@ class MavlinkFace(TelemetryStreams):
     ) -> None:
         if profile not in PROFILES:
             raise ConfigError(f"--profile {profile!r}: must be one of {', '.join(PROFILES)}")
-        if command_timeout_ns <= 0:
-            raise ConfigError(f"--command-timeout must be > 0 s, got {command_timeout_ns / 1e9!r}")
+        if command_timeout_ns < 0:
+            raise ConfigError(f"--command-timeout must be >= 0 s (0: none), got {command_timeout_ns / 1e9!r}")
         self.endpoint = endpoint
         self.plant = plant
         self.n = plant.n_rotors
@@ -122,9 +131,10 @@ class MavlinkFace(TelemetryStreams):
         self.mixer = TorqueMixer(plant.airframe)
         self.stats = FaceStats()
         self.armed = False
-        self.motor_cmd: list[float] = [0.0] * self.n  # what the motors are told now (normalised c)
+        self.motor_cmd: list[float] = [0.0] * self.n  # what the rotors are told now (normalised c)
         self.last_cmd_t_ns = 0
         self.timed_out = False
+        self._init_outputs()
         self._mav = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
         self._mav.robust_parsing = True
         # Signing (docs/signing.md): everything sent is signed; only correctly signed, fresh frames are
@@ -278,6 +288,10 @@ class MavlinkFace(TelemetryStreams):
             if self._for_us(msg):
                 self._ack(msg.command, mavlink.MAV_RESULT_UNSUPPORTED, client)
             return False
+        if mtype in _PARAM_TYPES:
+            if self._for_us(msg):
+                self._param_message(msg, client)
+            return False
         if mtype == "TIMESYNC":
             if msg.tc1 == 0:  # a request; tc1 != 0 is someone's reply
                 self._send(mavlink.MAVLink_timesync_message(self.plant.t_ns, msg.ts1), [client.addr])
@@ -302,8 +316,9 @@ class MavlinkFace(TelemetryStreams):
         if not self.armed:
             self.stats.ignored_disarmed += 1
             return True
-        self.motor_cmd = [0.0 if v < 0.0 else 1.0 if v > 1.0 else float(v) for v in values]
+        self.actuator_set = [0.0 if v < 0.0 else 1.0 if v > 1.0 else float(v) for v in values]
         self.last_cmd_t_ns = self.plant.t_ns
+        self.update_outputs()
         if self.timed_out:
             self.timed_out = False
             self.statustext("motor commands resumed", mavlink.MAV_SEVERITY_INFO)
@@ -333,7 +348,14 @@ class MavlinkFace(TelemetryStreams):
                 self._ack(cmd, R.MAV_RESULT_ACCEPTED, client)
             return self._motor_command(values)
         if cmd == R.MAV_CMD_COMPONENT_ARM_DISARM:
-            self._ack(cmd, self._arm_disarm(p[0], p[1]), client)
+            result = self._arm_disarm(p[0], p[1])
+            self._ack(cmd, result, client)
+            if result == R.MAV_RESULT_TEMPORARILY_REJECTED:  # after the ACK, as PX4's commander sends it
+                self.statustext(DISARM_DENIED_TEXT, R.MAV_SEVERITY_CRITICAL)
+            return False
+        result = self._mode_command(cmd, p)
+        if result is not None:
+            self._ack(cmd, result, client)
             return False
         if cmd == R.MAV_CMD_SET_MESSAGE_INTERVAL:
             self._ack(cmd, self._set_interval(p[0], p[1], client), client)
@@ -358,7 +380,7 @@ class MavlinkFace(TelemetryStreams):
         k = p[6]
         if not math.isfinite(k) or k < 0 or k != int(k):
             return mavlink.MAV_RESULT_DENIED, None
-        values = list(self.motor_cmd)
+        values = list(self.actuator_set)
         for i in range(6):
             j = 6 * int(k) + i
             v = p[i]
@@ -375,9 +397,11 @@ class MavlinkFace(TelemetryStreams):
         if p1 == 1.0:
             if not self.armed:
                 self.armed = True
+                self.actuator_set = list(self.arm_command)
                 self.motor_cmd = list(self.arm_command)
                 self.last_cmd_t_ns = self.plant.t_ns
                 self.timed_out = False
+                self.enter_mode(self.autopilot.mode)  # the hold point: where it armed
                 self.log("armed")
                 if self.on_arm:
                     self.on_arm(True)
@@ -386,13 +410,8 @@ class MavlinkFace(TelemetryStreams):
             if not self.armed:
                 return R.MAV_RESULT_ACCEPTED
             if not self.plant.on_ground and p2 != FORCE_MAGIC:
-                self.statustext("disarm denied: not landed (param2=21196 forces)")
-                return R.MAV_RESULT_DENIED
-            self.armed = False
-            self.motor_cmd = [0.0] * self.n
-            self.log("disarmed")
-            if self.on_arm:
-                self.on_arm(False)
+                return R.MAV_RESULT_TEMPORARILY_REJECTED
+            self._disarm("disarmed")
             return R.MAV_RESULT_ACCEPTED
         return R.MAV_RESULT_DENIED
 
@@ -442,11 +461,28 @@ class MavlinkFace(TelemetryStreams):
 
     # -- timeout and telemetry -----------------------------------------------------------------------------
 
+    def _disarm(self, why: str) -> None:
+        self.armed = False
+        self.actuator_set = [0.0] * self.n
+        self.motor_cmd = [0.0] * self.n
+        self._landed_since_ns = None
+        self._apply_functions()
+        self.log(why)
+        if self.on_arm:
+            self.on_arm(False)
+
     def check_timeout(self) -> None:
-        """Idle the motors if armed and no motor command arrived for the timeout (simulated time)."""
-        if self.armed and not self.timed_out and self.plant.t_ns - self.last_cmd_t_ns > self.command_timeout_ns:
+        """With a command timeout: idle the Actuator-Set outputs if armed and no motor command arrived for
+        that long (simulated time). PX4 has no such timeout; it is off by default."""
+        if (
+            self.command_timeout_ns
+            and self.armed
+            and not self.timed_out
+            and self.plant.t_ns - self.last_cmd_t_ns > self.command_timeout_ns
+        ):
             self.timed_out = True
-            self.motor_cmd = [0.0] * self.n
+            self.actuator_set = [0.0] * self.n
+            self.update_outputs()
             self.stats.command_timeouts += 1
             self.statustext(f"motor command timeout {self.command_timeout_ns / 1e9:.2f}s: motors idle")
 

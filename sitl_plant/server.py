@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 from sitl_plant.dynamics import Plant, PlantConfig
 from sitl_plant.endpoint import Endpoint
+from sitl_plant.face_outputs import AUTOPILOT_PERIOD_NS
 from sitl_plant.mavlink_face import MavlinkFace
 from vtol_companion.airframe import Airframe
 from vtol_companion.errors import ConfigError
@@ -37,7 +38,7 @@ class ServerConfig:
     endpoint: Endpoint
     lockstep: bool = False
     lockstep_period_ns: int = 4_000_000
-    command_timeout_ns: int = 200_000_000
+    command_timeout_ns: int = 0  # 0: none (PX4 keeps Actuator-Set values for ever)
     initial: str = "ground"
     altitude_m: float = 10.0
     profile: str = "any"
@@ -49,8 +50,8 @@ class ServerConfig:
             raise ConfigError(f"--initial {self.initial!r}: must be 'ground' or 'hover'")
         if self.lockstep_period_ns <= 0:
             raise ConfigError(f"--lockstep-period must be > 0 s, got {self.lockstep_period_ns / 1e9!r}")
-        if self.command_timeout_ns <= 0:
-            raise ConfigError(f"--command-timeout must be > 0 s, got {self.command_timeout_ns / 1e9!r}")
+        if self.command_timeout_ns < 0:
+            raise ConfigError(f"--command-timeout must be >= 0 s (0: none), got {self.command_timeout_ns / 1e9!r}")
 
 
 class SitlServer:
@@ -100,8 +101,20 @@ class SitlServer:
     def advance(self, duration_ns: int) -> None:
         if self.on_stand:
             self.plant.hold(duration_ns)
-        else:
-            self.plant.advance(self.face.motor_cmd, duration_ns)
+            return
+        face, plant = self.face, self.plant
+        if not face.autopilot_drives():
+            face.update_outputs()
+            plant.advance(face.motor_cmd, duration_ns)
+            return
+        # the autopilot flies: its command is renewed every AUTOPILOT_PERIOD_NS of simulated time
+        h = plant.physics_step_ns
+        chunk = max(h, AUTOPILOT_PERIOD_NS - AUTOPILOT_PERIOD_NS % h)
+        while duration_ns > 0:
+            d = min(chunk, duration_ns)
+            face.update_outputs()
+            plant.advance(face.motor_cmd, d)
+            duration_ns -= d
 
     def run(self, stop: Callable[[], bool]) -> None:
         try:
@@ -149,7 +162,7 @@ class SitlServer:
             due = face.next_due_ns()
             if due is not None:
                 nxt = min(nxt, due)
-            if face.armed and not face.timed_out:
+            if face.command_timeout_ns and face.armed and not face.timed_out:
                 nxt = min(nxt, face.last_cmd_t_ns + face.command_timeout_ns + h)
             self._wait((t0 + max(nxt, plant.t_ns + h) - self.wall_clock_ns()) / 1e9)
 

@@ -101,6 +101,7 @@ class FaceStats:
     clients_learned: int = 0
     not_allowed: int = 0  # a command from a sender outside --allow (ignored, not answered)
     signature_rejected: int = 0  # --signing-key: unsigned (and not exempt), wrongly signed or replayed frames
+    param_sets: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)

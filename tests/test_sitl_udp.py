@@ -104,7 +104,7 @@ def test_every_command_long_is_acknowledged(sitl_process):
             ((mav.MAV_CMD_COMPONENT_ARM_DISARM, 0), mav.MAV_RESULT_ACCEPTED),  # on the ground
             ((mav.MAV_CMD_COMPONENT_ARM_DISARM, 7), mav.MAV_RESULT_DENIED),
             ((31000, 1, 2, 3), mav.MAV_RESULT_UNSUPPORTED),  # a command no autopilot knows
-            ((mav.MAV_CMD_NAV_TAKEOFF,), mav.MAV_RESULT_UNSUPPORTED),
+            ((mav.MAV_CMD_DO_REPOSITION,), mav.MAV_RESULT_UNSUPPORTED),
         ]
         for (command, *params), expected in cases:
             ack = _command(conn, command, *params)
@@ -141,10 +141,11 @@ def test_arming_shows_in_the_heartbeat_and_motors_follow_commands(sitl_process):
             time.sleep(0.01)
         want = _pwm_us(0.6)
         aos = _wait(conn, "ACTUATOR_OUTPUT_STATUS", cond=lambda m: abs(m.actuator[0] - want) < 1e-2)
-        assert aos.active == 4
+        assert aos.active == 8  # outputs 1-4 Actuator Set (the rotors), 5-8 Motor 1-4 (the plant's autopilot)
         assert aos.actuator[:4] == pytest.approx([want] * 4, abs=1e-2)
-        # disarming in the air is refused unless forced (as PX4 does)
-        assert _command(conn, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == mav.MAV_RESULT_DENIED
+        # disarming in the air is refused unless forced, with PX4's result and words
+        assert _command(conn, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == mav.MAV_RESULT_TEMPORARILY_REJECTED
+        assert "Disarming denied: not landed" in _wait(conn, "STATUSTEXT", timeout=3).text
         assert _command(conn, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196).result == mav.MAV_RESULT_ACCEPTED
         _wait(conn, "HEARTBEAT", timeout=3, cond=lambda m: not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
 
@@ -270,7 +271,7 @@ def test_cli_rejects_bad_arguments_with_one_line_and_exit_2():
         ["--disturbance", "torque_rol=1@1"],
         ["--noise", "-1"],
         ["--initial", "upside-down"],
-        ["--command-timeout", "0"],
+        ["--command-timeout", "-1"],
         ["--frobnicate"],
     ):
         r = subprocess.run([sys.executable, "-m", "sitl_plant", *bad], capture_output=True, text=True, timeout=60)
