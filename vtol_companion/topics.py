@@ -25,6 +25,7 @@ TOPIC_LOOP = "/ctrl/loop"
 # Link topics; the runtime loop writes them.
 TOPIC_LINK_STATUS = "/link/status"
 TOPIC_LINK_COMMAND = "/link/command"
+TOPIC_HANDBACK = "/handback"  # vtol_companion.runtime.handback: the hand-back's milestones and their times
 
 
 def _floats(values: Any) -> list[float]:

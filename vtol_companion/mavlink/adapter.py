@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from vtol_companion.mavlink.codec import (
+    MAV_CMD_DO_SET_ACTUATOR,
     MAV_CMD_SET_MESSAGE_INTERVAL,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_IN_PROGRESS,
@@ -401,6 +402,31 @@ class MavlinkAdapter:
             # check on ACTUATOR_OUTPUT_STATUS is what tells whether the outputs move.
             self.follow.commanded(np.array(c), now_ns)
         return self._send_raw(name, buf)
+
+    def send_relay(self, signal: np.ndarray, now_ns: int) -> bytes | None:
+        """The hand-back relay: rotor output i gets the signal x_i in [0, 1] that the autopilot's Motor i
+        output carries (its own mixer's value, curve already applied): DO_SET_ACTUATOR lo + (hi - lo) x with
+        the airframe's output range (PX4 maps it onto the same PWM), HIL_ACTUATOR_CONTROLS x. None: px4-legacy
+        (no relay path)."""
+        assert self.encoder is not None, "relay before the vehicle was identified"
+        x = np.clip(np.asarray(signal, dtype=float), 0.0, 1.0)
+        if self.config.profile == "hil":
+            buf = self.encoder.hil_actuator_controls(x, now_ns // 1000, True)
+            return self._send_raw("HIL_ACTUATOR_CONTROLS", buf)
+        if self.config.profile != "px4":
+            return None
+        lo, hi = self.airframe.output.range_lo, self.airframe.output.range_hi
+        vals = [lo + (hi - lo) * float(v) for v in x] + [float("nan")] * (6 - len(x))
+        buf = self.encoder.command_long(self.target, MAV_CMD_DO_SET_ACTUATOR, [*vals[:6], 0.0])
+        return self._send_raw("COMMAND_LONG", buf)
+
+    def relay_rotor_pwm_us(self, signal: np.ndarray) -> np.ndarray:
+        """The rotor outputs' PWM (ACTUATOR_OUTPUT_STATUS) that :meth:`send_relay` of ``signal`` gives."""
+        x = np.clip(np.asarray(signal, dtype=float), 0.0, 1.0)
+        if self.config.profile == "px4":
+            lo, hi = self.airframe.output.range_lo, self.airframe.output.range_hi
+            return 1500.0 + 500.0 * (lo + (hi - lo) * x)
+        return 1000.0 + 1000.0 * x
 
     def follow_status(self, now_ns: int) -> bool | None:
         """px4 profile: True when ACTUATOR_OUTPUT_STATUS showed a recent command, False when it has not

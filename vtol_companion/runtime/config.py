@@ -157,6 +157,33 @@ class FailsafeSection:
         _require(self.hold_s >= 0, "failsafe", "hold_s", self.hold_s, "must be >= 0")
 
 
+HANDBACK_MODES = ("hold", "land")
+
+
+@dataclass(frozen=True)
+class HandbackSection:
+    enabled: bool = True  # end every run that armed by handing the motors to the autopilot (hil and px4)
+    mode: str = "hold"  # the autopilot's mode first: "hold" (then Land after hold_s) or "land"
+    hold_s: float = 5.0  # in hold this long, then Land (the autopilot lands and disarms)
+    relay_s: float = 60.0  # longest hand-back: relaying the autopilot's Motor outputs onto the rotors
+    mirror_first_output: int = 0  # 1-based output carrying Motor 1 (PWM_MAIN_FUNCi = 101); 0: n_rotors + 1
+    follow_tolerance_us: float = 25.0  # rotor outputs within this of the Motor outputs: the autopilot drives
+
+    def __post_init__(self) -> None:
+        _require(self.mode in HANDBACK_MODES, "handback", "mode", self.mode, "must be hold or land")
+        _require(self.hold_s >= 0, "handback", "hold_s", self.hold_s, "must be >= 0")
+        _require(self.relay_s > 0, "handback", "relay_s", self.relay_s, "must be > 0")
+        _require(
+            0 <= self.mirror_first_output <= 16,
+            "handback",
+            "mirror_first_output",
+            self.mirror_first_output,
+            "must be in 0..16",
+        )
+        tol = self.follow_tolerance_us
+        _require(tol > 0, "handback", "follow_tolerance_us", tol, "must be > 0")
+
+
 @dataclass(frozen=True)
 class AltitudeHoldSection:
     enabled: bool = True  # hold the altitude at which control started while the thrust reference is 1 (hover)
@@ -225,6 +252,7 @@ _SECTIONS = {
     "link": LinkSection,
     "loop": LoopSection,
     "failsafe": FailsafeSection,
+    "handback": HandbackSection,
     "altitude_hold": AltitudeHoldSection,
     "takeoff": TakeoffSection,
     "recorder": RecorderSection,
@@ -237,6 +265,7 @@ class RunConfig:
     link: LinkSection = field(default_factory=LinkSection)
     loop: LoopSection = field(default_factory=LoopSection)
     failsafe: FailsafeSection = field(default_factory=FailsafeSection)
+    handback: HandbackSection = field(default_factory=HandbackSection)
     altitude_hold: AltitudeHoldSection = field(default_factory=AltitudeHoldSection)
     takeoff: TakeoffSection = field(default_factory=TakeoffSection)
     recorder: RecorderSection = field(default_factory=RecorderSection)

@@ -62,6 +62,7 @@ class TickOutput:
     # then records: building the five dicts costs ~20-40 us of a 500 Hz tick's rx->tx path. Everything the
     # builder reads is immutable or was made fresh for this tick, so building later gives the same payloads.
     build_records: Callable[[], tuple[tuple[str, dict], ...]] = field(repr=False, compare=False)
+    hand_back: bool = False  # the failsafe's hold expired and the run hands back (instead of idle)
 
     @cached_property
     def records(self) -> tuple[tuple[str, dict], ...]:
@@ -97,8 +98,12 @@ class ControlCore:
         initial_rotor_omega_radps: float | None = None,
         controller_name: str = "mpc",
         phases: FlightPhases | None = None,
+        hand_back_on_expiry: bool = False,
     ) -> None:
         self.airframe = airframe
+        # with a hand-back to the autopilot, an expired failsafe hold keeps the level hover (never idle in the
+        # air) and asks the loop to hand back; without one it idles and asks for a disarm
+        self.hand_back_on_expiry = hand_back_on_expiry
         self.rate_hz = float(rate_hz)
         self.controller = controller
         self.controller_name = controller_name
@@ -299,6 +304,7 @@ class ControlCore:
         age_ns = None if self.attitude_tick_ns is None else tick_ns - self.attitude_tick_ns
         stale = age_ns is None or age_ns > self._timeout_ns
         request_disarm = False
+        hand_back = False
         state: VehicleState | None = None
         omega_est = self.estimator.omega_radps
         if ph.idle:  # on the ground after a landing: idle whatever the telemetry (never a hover command)
@@ -311,6 +317,9 @@ class ControlCore:
             if tick_ns - self._failsafe_since_ns < self._hold_ns:
                 what = "no ATTITUDE yet" if age_ns is None else f"no ATTITUDE for {age_ns / 1e6:.0f} ms"
                 cmd = self._fixed_command(self._u_hover, MODE_FAILSAFE, f"telemetry_stale: {what}, level hover")
+            elif self.hand_back_on_expiry:
+                cmd = self._fixed_command(self._u_hover, MODE_FAILSAFE, "telemetry_stale: hold expired, hand-back")
+                hand_back = True
             else:
                 cmd = self._fixed_command(self._u_idle, MODE_IDLE, "telemetry_stale: hold expired, idle")
                 if self.failsafe.disarm and not self._disarm_requested:
@@ -386,6 +395,7 @@ class ControlCore:
             reason=cmd.reason,
             mode_changed=changed,
             request_disarm=request_disarm,
+            hand_back=hand_back,
             attitude_fresh=fresh,
             phase=ph.phase,
             build_records=build_records,

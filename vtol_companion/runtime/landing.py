@@ -41,7 +41,9 @@ class LandingExit:
 
     def instead_of(self, reason: str, now_ns: int, on_event: Callable[[str], None]) -> bool:
         """True when this stop (``reason``) starts a landing instead of ending the run."""
-        if not self.phases.s.land or self.phases.landing or reason in ("core_error", "outputs_not_following"):
+        # blind (stale telemetry) or broken (core error): the hand-back to the autopilot, not our own landing
+        stays = reason in ("core_error", "outputs_not_following") or reason.startswith("failsafe")
+        if not self.phases.s.land or self.phases.landing or stays:
             return False
         self.phases.begin_landing()
         self.since_ns = now_ns

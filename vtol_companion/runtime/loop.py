@@ -22,6 +22,7 @@ from vtol_companion.mavlink.adapter import CommandOutcome, MavlinkAdapter, RxFra
 from vtol_companion.mavlink.codec import MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_SET_MESSAGE_INTERVAL
 from vtol_companion.runtime import realtime
 from vtol_companion.runtime.core import ControlCore, TickOutput
+from vtol_companion.runtime.handback import run_handback
 from vtol_companion.runtime.landing import LandingExit
 from vtol_companion.runtime.loop_types import Clock, LoopSettings, LoopStats, Recorder, RunResult, SystemClock
 from vtol_companion.runtime.phases import PHASE_FLY
@@ -64,10 +65,14 @@ class ControlLoop:
         self._next_status_ns = 0
         self.recorder_error = ""
         self._core_error_since: int | None = None
+        self._stop_mono_ns: int | None = None  # when the run decided to end (the hand-back is timed from it)
+        self._end_reason = ""
 
     # ---- public ---------------------------------------------------------------------------------
     def stop(self, reason: str = "stop") -> None:
-        """Async-signal-safe: only sets a flag, the loop acts on it at the next tick."""
+        """Async-signal-safe: only sets a flag (and notes the time), the loop acts on it at the next tick."""
+        if self._stop_mono_ns is None:
+            self._stop_mono_ns = self.clock.monotonic_ns()
         self._stop = True
         self._stop_reason = reason
 
@@ -91,6 +96,10 @@ class ControlLoop:
             if not self._prepare():
                 return RunResult(self.stats, self._stop_reason or "stop", self._outcomes, ticks)
             stopped_by = self._control(ticks)
+            self._end_reason = stopped_by
+        except BaseException as exc:
+            self._end_reason = f"exception: {type(exc).__name__}: {exc}"[:200]
+            raise
         finally:
             sys.setswitchinterval(switch_interval_s)
             try:
@@ -272,8 +281,10 @@ class ControlLoop:
                 if not landing.instead_of(self._stop_reason, deadline, self.on_event):
                     return self._stop_reason or "stop"
                 self._stop = False
+                self._stop_mono_ns = None
             ending = end_ns is not None and deadline >= end_ns and not landing.active
             if ending and not landing.instead_of("duration", deadline, self.on_event):
+                self._stop_mono_ns = deadline
                 return "duration"
             if landing.timed_out(deadline):
                 return "landing_timeout"
@@ -307,6 +318,8 @@ class ControlLoop:
                         self.on_event(f"error: control core raised {type(exc).__name__}: {exc}; level hover command")
                     elif deadline - self._core_error_since > self.s.core_error_hold_ns:
                         self.stop("core_error")
+                if out.hand_back and not self._stop:
+                    self.stop("failsafe: telemetry stale for the whole hold")  # the core keeps the level hover
                 armed = self.adapter.vehicle_heartbeat.armed if self.adapter.vehicle_heartbeat else True
                 self.adapter.send_motor_command(out.motor_cmd_norm, tick_log_ns, armed=armed or not self.s.arm)
                 sent = clock.monotonic_ns()
@@ -393,7 +406,23 @@ class ControlLoop:
             k += 1
 
     def _finish(self) -> None:
-        """Disarm (when we armed) with ACK handling and a timeout; keep recording while waiting."""
+        """Hand the motors back (when configured and the vehicle is armed), or disarm (when we armed) with ACK
+        handling and a timeout; keep recording while waiting."""
+        hb = self.adapter.vehicle_heartbeat
+        if (
+            self.s.handback is not None
+            and self.adapter.identified
+            and self.stats.motor_commands > 0
+            and self._end_reason != "landed"
+            and hb is not None
+            and hb.armed
+        ):
+            stop_ns = self._stop_mono_ns if self._stop_mono_ns is not None else self.clock.monotonic_ns()
+            try:
+                run_handback(self, self._end_reason or self._stop_reason or "stop", stop_ns)
+                return
+            except LinkError as exc:
+                self.on_event(f"hand-back failed: {exc}; requesting a disarm")
         if not (self.s.arm and self.adapter.identified):
             return
         try:

@@ -10,6 +10,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from vtol_companion.runtime.config import HandbackSection
 from vtol_companion.runtime.core import TickOutput
 
 
@@ -63,6 +64,7 @@ class LoopSettings:
     connect_timeout_ns: int = 10_000_000_000
     disarm_timeout_ns: int = 2_000_000_000
     core_error_hold_ns: int = 2_000_000_000  # a core that keeps raising this long ends the run (then disarm)
+    handback: HandbackSection | None = None  # None: end with a disarm request (no hand-back)
 
     @property
     def period_ns(self) -> int:

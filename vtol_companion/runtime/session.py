@@ -20,6 +20,7 @@ from vtol_companion.errors import ConfigError, LogError
 from vtol_companion.recorder import AIRFRAME_ATTACHMENT, CONFIG_ATTACHMENT, METADATA_NAME
 from vtol_companion.runtime.config import RunConfig
 from vtol_companion.runtime.core import ControlCore
+from vtol_companion.runtime.handback import PROFILES as HANDBACK_PROFILES
 from vtol_companion.runtime.loop import ControlLoop
 from vtol_companion.runtime.loop_types import LoopSettings, RunResult
 from vtol_companion.runtime.phases import FlightPhases
@@ -50,6 +51,7 @@ def build_core(cfg: RunConfig, airframe: Airframe | None = None, controller: Any
         vehicle_sysid=cfg.link.sysid,
         controller_name=cfg.run.controller,
         phases=FlightPhases(cfg.takeoff),
+        hand_back_on_expiry=cfg.handback.enabled and cfg.link.output in HANDBACK_PROFILES,
     )
 
 
@@ -226,6 +228,7 @@ def open_session(
         arm=cfg.link.arm,
         connect_timeout_ns=round(cfg.link.connect_timeout_s * 1e9),
         core_error_hold_ns=round(cfg.failsafe.hold_s * 1e9),
+        handback=cfg.handback if cfg.handback.enabled and cfg.link.output in HANDBACK_PROFILES else None,
     )
     loop = ControlLoop(
         core, adapter, settings, recorder=recorder, keep_ticks=keep_ticks, on_event=on_event, on_status=on_status
