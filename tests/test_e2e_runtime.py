@@ -112,7 +112,7 @@ def fly_step(sitl_process, tmp_path: Path, lockstep: bool) -> tuple[dict, list[d
     with sitl_process(**sitl_opts) as (port, _sitl):
         proc = companion(
             ["run", "--connect", f"udpout:127.0.0.1:{port}", "--reference", "roll_rate=0.5@1.0,roll_rate=0@1.5",
-             "--duration", "2.5", "--rate", str(RATE), "--record", str(path), *extra]
+             "--duration", "2.5", "--rate", str(RATE), "--record", str(path), "--no-handback", *extra]
         )  # fmt: skip
         try:
             rc, out, err = finish(proc)
@@ -187,7 +187,8 @@ def test_px4_output_profiles_fly_the_sitl(sitl_process, tmp_path, profile, msg_i
     with sitl_process(initial="hover", altitude=10, lockstep=True, lockstep_period=1 / RATE) as (port, _sitl):
         proc = companion(
             ["run", "--connect", f"udpout:127.0.0.1:{port}", "--output", profile, "--reference",
-             "roll_rate=0.5@0.5,roll_rate=0@1.0", "--duration", "1.6", "--config", str(cfg), "--record", str(path)]
+             "roll_rate=0.5@0.5,roll_rate=0@1.0", "--duration", "1.6", "--config", str(cfg), "--record", str(path),
+             "--no-handback"]
         )  # fmt: skip
         try:
             rc, _out, err = finish(proc)
@@ -224,6 +225,7 @@ def test_stale_telemetry_failsafe_and_resume(sitl_process, tmp_path):
                 "3.5",
                 "--record",
                 str(path),
+                "--no-handback",
             ]
         )
         try:
@@ -283,7 +285,8 @@ def test_sigkill_leaves_a_log_readable_to_about_the_last_second(sitl_process, tm
     path = tmp_path / "killed.mcap"
     writers: list[int] = []
     with sitl_process(initial="hover", altitude=10) as (port, _sitl):
-        proc = companion(["run", "--connect", f"udpout:127.0.0.1:{port}", "--duration", "30", "--record", str(path)])
+        proc = companion(["run", "--connect", f"udpout:127.0.0.1:{port}", "--duration", "30", "--record", str(path),
+                          "--no-handback"])
         try:
             wait_for_line(proc, "control started")
             time.sleep(2.5)
@@ -322,7 +325,8 @@ def test_sigkill_leaves_a_log_readable_to_about_the_last_second(sitl_process, tm
 def test_sigterm_finishes_an_indexed_log(sitl_process, tmp_path):
     path = tmp_path / "term.mcap"
     with sitl_process(initial="hover", altitude=10) as (port, _sitl):
-        proc = companion(["run", "--connect", f"udpout:127.0.0.1:{port}", "--duration", "30", "--record", str(path)])
+        proc = companion(["run", "--connect", f"udpout:127.0.0.1:{port}", "--duration", "30", "--record", str(path),
+                          "--no-handback"])
         try:
             wait_for_line(proc, "control started")
             time.sleep(1.0)

@@ -10,6 +10,8 @@ altitude within 1 m while in Hold, and landed and disarmed.
 from __future__ import annotations
 
 import math
+import os
+import re
 import signal
 import time
 from pathlib import Path
@@ -62,7 +64,7 @@ def _check(log_path: Path, reason_word: str) -> dict[str, float]:
     assert end["result"] == "landed and disarmed", end
     stop_ns = end["stop_ns"]
     in_hold = (t_pos >= stop_ns) & (t_pos <= stop_ns + HOLD_S * 1e9)
-    alt_stop = alt[np.searchsorted(t_pos, stop_ns) - 1]
+    alt_stop = alt[max(np.searchsorted(t_pos, stop_ns) - 1, 0)]  # the watchdog's log starts after the stop
     assert in_hold.sum() > 10 and np.max(np.abs(alt[in_hold] - alt_stop)) < 1.0, (alt_stop, alt[in_hold])
     assert alt[-1] < 0.05, "landed"
     return {k: end[k] for k in ("mode_acked_ms", "in_control_ms", "heartbeat_mode_ms", "disarmed_ms")}
@@ -72,7 +74,10 @@ def _check(log_path: Path, reason_word: str) -> dict[str, float]:
 def test_duration_end_in_the_air_hands_back_holds_then_lands(tmp_path):
     log = tmp_path / "duration.mcap"
     args = ("--duration", "2", "--config", _config(tmp_path))
-    with sitl(initial="hover", altitude=ALTITUDE_M) as plant, controller(_url(plant.port), log, *args) as c:
+    with (
+        sitl(initial="hover", altitude=ALTITUDE_M) as plant,
+        controller(_url(plant.port), log, *args, handback=True) as c,
+    ):
         assert c.wait(90) == 0, c.stderr
     t = _check(log, "duration")
     print(f"\nduration: {t}")
@@ -83,7 +88,10 @@ def test_duration_end_in_the_air_hands_back_holds_then_lands(tmp_path):
 def test_sigterm_hands_back(tmp_path):
     log = tmp_path / "sigterm.mcap"
     args = ("--config", _config(tmp_path))
-    with sitl(initial="hover", altitude=ALTITUDE_M) as plant, controller(_url(plant.port), log, *args) as c:
+    with (
+        sitl(initial="hover", altitude=ALTITUDE_M) as plant,
+        controller(_url(plant.port), log, *args, handback=True) as c,
+    ):
         assert wait_for_line(c.stderr_path, "control started", 60)
         time.sleep(1.5)
         c.proc.send_signal(signal.SIGTERM)
@@ -99,7 +107,7 @@ def test_the_failsafe_ends_in_a_hand_back_never_idle_in_the_air(tmp_path):
     with (
         sitl(initial="hover", altitude=ALTITUDE_M) as plant,
         lossy_proxy(plant.port, "--seed", "3") as (proxy, port),
-        controller(_url(port), log, "--config", _config(tmp_path)) as c,
+        controller(_url(port), log, "--config", _config(tmp_path), handback=True) as c,
     ):
         assert wait_for_line(c.stderr_path, "control started", 60)
         time.sleep(1.0)
@@ -114,6 +122,40 @@ def test_the_failsafe_ends_in_a_hand_back_never_idle_in_the_air(tmp_path):
     cmds = [p for topic, _, _, p in open_log(log).messages(["/ctrl/command"])]
     assert cmds and all(p["mode"] != "idle" for p in cmds), "no idle command went out in the air"
     assert alt.min() > ALTITUDE_M - 1.5 or alt[np.argmin(alt):].max() < 0.05, "no fall before the landing"
+
+
+@pytest.mark.timeout(150)
+def test_sigkill_the_watchdog_hands_back(tmp_path):
+    """The controller is SIGKILLed mid-flight: its watchdog process notices (the tick pipe's EOF), hands back
+    over the inherited socket and leaves its own finished log beside the flight log (which the writer
+    process finishes)."""
+    log = tmp_path / "sigkill.mcap"
+    args = ("--config", _config(tmp_path))
+    wd_pid = None
+    try:
+        with (
+            sitl(initial="hover", altitude=ALTITUDE_M) as plant,
+            controller(_url(plant.port), log, *args, handback=True) as c,
+        ):
+            assert wait_for_line(c.stderr_path, "control started", 60)
+            m = re.search(r"hand-back watchdog: pid (\d+)", c.stderr_path.read_text())
+            assert m, c.stderr_path.read_text()
+            wd_pid = int(m.group(1))
+            time.sleep(1.5)
+            c.proc.send_signal(signal.SIGKILL)
+            c.wait(10)
+            deadline = time.monotonic() + 60
+            while Path(f"/proc/{wd_pid}").exists() and time.monotonic() < deadline:
+                time.sleep(0.2)
+            stderr = c.stderr_path.read_text(errors="replace")
+            assert not Path(f"/proc/{wd_pid}").exists(), "the watchdog finished its hand-back and exited"
+    finally:
+        if wd_pid is not None and Path(f"/proc/{wd_pid}").exists():
+            os.kill(wd_pid, signal.SIGKILL)
+    assert not open_log(log).truncated  # the writer process finished the flight log
+    assert log.with_suffix(".watchdog.mcap").exists(), stderr[-3000:]
+    t = _check(log.with_suffix(".watchdog.mcap"), "controller died")
+    print(f"\nSIGKILL (watchdog): {t}")
 
 
 class _Raising:

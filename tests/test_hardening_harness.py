@@ -94,11 +94,16 @@ class Controller:
 
 
 @contextlib.contextmanager
-def controller(connect: str, log_path: Path, *args: str, env: dict | None = None) -> Iterator[Controller]:
-    """``vtol-companion run --connect URL --record LOG ARGS`` as a subprocess; always reaped."""
+def controller(
+    connect: str, log_path: Path, *args: str, env: dict | None = None, handback: bool = False
+) -> Iterator[Controller]:
+    """``vtol-companion run --connect URL --record LOG ARGS`` as a subprocess; always reaped. Without
+    ``handback`` the run ends with a disarm request only (``--no-handback``: the tests of other things)."""
     with tempfile.NamedTemporaryFile("w+", suffix=".stderr", delete=False) as err:
         err_path = Path(err.name)
     argv = [str(BIN / "vtol-companion"), "run", "--connect", connect, "--record", str(log_path), *args]
+    if not handback:
+        argv.append("--no-handback")
     full_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
     with open(err_path, "w") as err_fh:
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err_fh, text=True, env=full_env)

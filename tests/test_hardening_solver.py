@@ -244,7 +244,8 @@ def test_faults_through_the_runtime_fall_back_in_the_same_tick_and_are_in_the_lo
     sup = build_controllers(airframe, RATE_HZ, ControllerConfig(), injector=injector)
     with sitl(initial="hover", altitude=20, command_timeout=0.5) as plant:
         cfg = with_overrides(load_config(None), link__connect=f"udpout:127.0.0.1:{plant.port}",
-                             run__duration_s=4.0, recorder__path=str(log), loop__rate_hz=RATE_HZ)
+                             run__duration_s=4.0, recorder__path=str(log), loop__rate_hz=RATE_HZ,
+                             handback__enabled=False)
         session = open_session(cfg, controller=sup)
         try:
             result = session.run()

@@ -32,7 +32,7 @@ def sitl_flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
         res = subprocess.run(
             [sys.executable, "-c", _RUN_CLI, "run", "--connect", f"udpout:127.0.0.1:{port}",
              "--controller", "mpc", "--reference", REFERENCE, "--duration", str(DURATION_S),
-             "--record", str(path), "--quiet"],
+             "--record", str(path), "--quiet", "--no-handback"],
             capture_output=True, text=True, timeout=90,
         )
     assert path.exists()
@@ -205,7 +205,7 @@ def test_metrics_from_the_log_agree_with_the_metrics_of_the_flight_in_memory(tmp
     with start_sitl(initial="hover", altitude=10, seed=11) as (port, _proc):
         cfg = with_overrides(load_config(), link__connect=f"udpout:127.0.0.1:{port}", run__controller="mpc",
                              run__reference="roll_rate=0.5@0.4,roll_rate=0@0.9", run__duration_s=1.4,
-                             recorder__path=str(path))
+                             recorder__path=str(path), handback__enabled=False)
         session = open_session(cfg, keep_ticks=True)
         try:
             result = session.run()

@@ -19,7 +19,8 @@ pytestmark = [pytest.mark.px4_sitl, pytest.mark.timeout(120)]
 
 PX4_DEFAULTS = {
     "PWM_MAIN_FUNC1": 101, "PWM_MAIN_FUNC2": 102, "PWM_MAIN_FUNC3": 103, "PWM_MAIN_FUNC4": 104,
-    "PWM_MAIN_FUNC5": 0, "COM_DISARM_PRFLT": 10.0, "COM_DISARM_LAND": 2.0, "COM_RC_IN_MODE": 1,
+    "PWM_MAIN_FUNC5": 0, "PWM_MAIN_FUNC6": 0, "PWM_MAIN_FUNC7": 0, "PWM_MAIN_FUNC8": 0,
+    "COM_DISARM_PRFLT": 10.0, "COM_DISARM_LAND": 2.0, "COM_RC_IN_MODE": 1,
 }
 
 
@@ -37,13 +38,14 @@ def test_px4_setup_on_a_fresh_px4_then_apply_then_restore(px4_sitl, tmp_path, ca
         args[2] = px4.connect_url
         assert main(args) == 1  # differs, nothing changed
         out = capsys.readouterr().out
-        assert out.count(" differs ") == 8 and "nothing changed" in out and not record.exists()
+        assert out.count(" differs ") == 11 and "nothing changed" in out and not record.exists()
         assert _px4_value(px4, "PWM_MAIN_FUNC1") == 101
 
         assert main([*args, "--apply"]) == 0
         out = capsys.readouterr().out
-        assert "8 parameters set" in out and "PWM_MAIN_FUNC1 set to 301 (INT32)" in out
+        assert "11 parameters set" in out and "PWM_MAIN_FUNC1 set to 301 (INT32)" in out
         assert _px4_value(px4, "PWM_MAIN_FUNC1") == 301 and _px4_value(px4, "COM_RC_IN_MODE") == 4
+        assert _px4_value(px4, "PWM_MAIN_FUNC8") == 104  # Motor 4 mirrored for the hand-back
         assert _px4_value(px4, "COM_DISARM_PRFLT") == -1.0
         rec = load_record(record)
         assert rec.vehicle_sysid == px4.sysid

@@ -1,11 +1,12 @@
 """The PX4 parameters the ``px4`` output profile depends on, and the record of what ``px4-setup`` changed.
 
 :func:`wanted_params` lists them for a vehicle: the Actuator-Set output functions on the motor outputs
-(PWM_MAIN_FUNCi = 300 + i), in SITL a Motor function on a spare output (without one PX4 SITL stops updating
-its outputs), the disarm-on-ground timers off (COM_DISARM_PRFLT, COM_DISARM_LAND: PX4 would disarm under the
-companion's control) and, where wanted, arming without RC (COM_RC_IN_MODE 4). The **setup record** (TOML,
-:data:`RECORD_FORMAT`) keeps each changed parameter's value from before the first change, so the hand-back
-to PX4 (or a user) can restore exactly what the vehicle had: one ``[[param]]`` table per parameter with
+(PWM_MAIN_FUNCi = 300 + i), Motor 1..n on the spare outputs n+1..2n (PX4's own mixer keeps computing them,
+and the hand-back relays them onto the rotors: runtime/handback.py; in SITL PX4 also stops updating its
+outputs without any Motor function), the disarm-on-ground timers off (COM_DISARM_PRFLT, COM_DISARM_LAND: PX4
+would disarm under the companion's control) and, where wanted, arming without RC (COM_RC_IN_MODE 4). The
+**setup record** (TOML, :data:`RECORD_FORMAT`) keeps each changed parameter's value from before the first
+change, so a user can restore exactly what the vehicle had: one ``[[param]]`` table per parameter with
 ``name``, ``type`` (the MAV_PARAM_TYPE name PX4 reported), ``before`` (restore this) and ``after``.
 """
 
@@ -35,16 +36,17 @@ class WantedParam:
 
 def wanted_params(n_rotors: int, *, sitl: bool, no_rc: bool) -> list[WantedParam]:
     """What the px4 profile needs for ``n_rotors`` motors on outputs 1..n (see the module docstring)."""
-    out = []
-    if sitl:  # first: while no output has a Motor function PX4 SITL stops running its output module, and the
-        # later function changes would never be applied (it rebuilds the mapping only there, and only disarmed)
-        out.append(
-            WantedParam(
-                f"PWM_MAIN_FUNC{n_rotors + 1}",
-                MOTOR1_FUNCTION,
-                "SITL: one Motor function on a spare output, or PX4 stops updating the outputs",
-            )
+    # Motor 1..n on spare outputs n+1..2n, first: PX4 applies output functions only while disarmed and rebuilds
+    # its mapping only while some output has a Motor function (PX4 SITL stops its output module otherwise); in
+    # flight these are how the hand-back reaches PX4's own mixer (they must drive nothing: leave them unconnected)
+    out = [
+        WantedParam(
+            f"PWM_MAIN_FUNC{n_rotors + i}",
+            MOTOR1_FUNCTION + i - 1,
+            f"spare output {n_rotors + i}: Motor {i} (PX4's mixer, relayed by the hand-back; must be unconnected)",
         )
+        for i in range(1, n_rotors + 1)
+    ]
     out += [
         WantedParam(f"PWM_MAIN_FUNC{i}", ACTUATOR_SET_FUNCTION + i, f"output {i}: Actuator Set {i} (DO_SET_ACTUATOR)")
         for i in range(1, n_rotors + 1)

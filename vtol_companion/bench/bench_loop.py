@@ -88,6 +88,7 @@ def control_loop(
             loop=replace(base.loop, rate_hz=rate_hz, realtime_priority=realtime_priority),
             link=replace(base.link, connect=f"udpout:127.0.0.1:{port}"),
             recorder=replace(base.recorder, path=str(log_dir / "bench-loop.mcap")),
+            handback=replace(base.handback, enabled=False),  # a throw-away SITL: no hand-back to time
         )
         # CPU is counted from the start of control (not connect and arm) to the end of the run (a disarm's few
         # ticks): per tick, the controller process (every thread) and the recorder's writer process

@@ -31,6 +31,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--land", action="store_true", help="end by descending to the ground and disarming there")
     p.add_argument("--no-arm", action="store_true", help="do not arm/disarm (someone else arms the vehicle)")
+    p.add_argument(
+        "--no-handback",
+        action="store_true",
+        help="end with a disarm request only, no hand-back to the autopilot (a test stand; docs/safety.md)",
+    )
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (docs/signing.md)")
     p.add_argument(
         "--realtime-priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 of the loop thread (0: normal)"
@@ -57,6 +62,7 @@ def config_from_args(args: argparse.Namespace):
         run__airframe=args.airframe,
         link__sysid=args.sysid,
         link__arm=False if args.no_arm else None,
+        handback__enabled=False if args.no_handback else None,
         link__signing_key=args.signing_key,
         loop__realtime_priority=args.realtime_priority,
         takeoff__altitude_m=args.takeoff_altitude,

@@ -160,6 +160,23 @@ class UdpLink:
             self.sock.close()
             raise LinkError(f"--connect {url!r}: {exc.strerror or exc}") from None
 
+    @classmethod
+    def adopt(cls, sock: socket.socket, url: str) -> UdpLink:
+        """A link over a socket another process opened for ``url`` (the hand-back watchdog inherits the
+        controller's socket: same local port, so the autopilot's replies reach it). udpout's peer comes from
+        the URL; udpin's must be set (:meth:`set_peer`)."""
+        spec = parse_connection(url)
+        link = cls.__new__(cls)
+        link.url, link.listen, link.dropped_no_peer = url, spec.kind == "udpin", 0
+        link._pending = bytearray(4)
+        link.sock = sock
+        link._timestamps = True
+        link.peer = None
+        if not link.listen:
+            link.peer = socket.getaddrinfo(spec.host, spec.port, type=socket.SOCK_DGRAM)[0][4][:2]
+        sock.setblocking(False)
+        return link
+
     @property
     def local_port(self) -> int:
         return int(self.sock.getsockname()[1])

@@ -138,6 +138,7 @@ def fly(cfg: RunConfig, controller: str, seed: int, on_event: Callable[[str], No
             cfg,
             run=replace(cfg.run, controller=controller),
             link=replace(cfg.link, connect=f"udpout:127.0.0.1:{port}"),
+            handback=replace(cfg.handback, enabled=False),  # the SITL is thrown away after each flight
         )
         session = open_session(c, on_event=lambda m: _demo_event(controller, m, on_event), keep_ticks=True)
         stop_flag.append(session.loop)

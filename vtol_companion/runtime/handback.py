@@ -109,6 +109,7 @@ class Handback:
         self._land_sent_ns: int | None = None
         self._disarm_asked_ns: int | None = None
         self.relayed = 0
+        self.hold_command: np.ndarray | None = None  # sent as the relay until the first Motor outputs arrive
         self.result = ""
         self.notes: list[str] = []
 
@@ -187,11 +188,13 @@ class Handback:
         if "mode_acked" in self.t and "outputs_follow" in self.t:
             self._mark("in_control", now_ns, st)
         if self._relay is not None and self._relay_pending:
-            st.relay = self._relay
             self._sent.append(self._relay)
             self._relay_pending = False
             self.relayed += 1
             self._mark("first_relay", now_ns, st)
+        # a motor command every tick, as during control (the newest Motor outputs; the last command before
+        # the first ACTUATOR_OUTPUT_STATUS): a lockstep plant advances per command, PX4 just keeps the value
+        st.relay = self._relay if self._relay is not None else self.hold_command
         if self._last_aos_ns is not None and now_ns - self._last_aos_ns > AOS_SILENCE_NS and not self._aos_silence_said:
             self._aos_silence_said = True
             self.notes.append(f"no ACTUATOR_OUTPUT_STATUS for {AOS_SILENCE_NS / 1e9:g} s: nothing to relay")
@@ -251,11 +254,14 @@ def run_handback(loop: Any, reason: str, stop_mono_ns: int) -> Handback:
     ad, rec = loop.adapter, loop.rec
     cfg: HandbackSection = loop.s.handback
     hb = Handback(cfg, ad.airframe.n_rotors, loop.log_ns(stop_mono_ns), reason, ad.relay_rotor_pwm_us, loop.s.rate_hz)
+    hb.hold_command = loop.last_motor_cmd
     loop.on_event(f"hand-back ({reason}): autopilot mode {cfg.mode}, relaying its Motor outputs")
     deadline = loop.clock.monotonic_ns()
     while True:
         now = loop._wait_until(deadline)
         deadline += loop.s.period_ns
+        if getattr(loop, "watchdog", None) is not None:
+            loop.watchdog.tick()  # alive: the watchdog steps in only if this process dies mid-hand-back
         log_now = loop.log_ns(now)
         st = Step()
         for rx in loop._drain(now):
@@ -266,7 +272,9 @@ def run_handback(loop: Any, reason: str, stop_mono_ns: int) -> Handback:
         hb.advance(log_now, st)
         for command, params in st.commands:
             ad.send_command(command, params, log_now)
-        if st.relay is not None:
+        if st.relay is not None and st.relay is hb.hold_command:
+            ad.send_motor_command(st.relay, log_now)
+        elif st.relay is not None:
             ad.send_relay(st.relay, log_now)
         loop._flush_tx(log_now)
         for payload in st.records:

@@ -15,6 +15,9 @@ import gc
 import sys
 import time
 from collections.abc import Callable
+from typing import Any
+
+import numpy as np
 
 from vtol_companion import topics
 from vtol_companion.errors import LinkError
@@ -67,6 +70,8 @@ class ControlLoop:
         self._core_error_since: int | None = None
         self._stop_mono_ns: int | None = None  # when the run decided to end (the hand-back is timed from it)
         self._end_reason = ""
+        self.last_motor_cmd: np.ndarray | None = None  # the hand-back holds it until it relays the autopilot
+        self.watchdog: Any = None  # runtime/watchdog.Watchdog: ticked per tick, released after a clean end
 
     # ---- public ---------------------------------------------------------------------------------
     def stop(self, reason: str = "stop") -> None:
@@ -104,6 +109,8 @@ class ControlLoop:
             sys.setswitchinterval(switch_interval_s)
             try:
                 self._finish()
+                if self.watchdog is not None:
+                    self.watchdog.release()  # handed back or disarmed: nothing left for it to do
             finally:
                 realtime.restore(sched)
         return RunResult(self.stats, stopped_by, self._outcomes, ticks)
@@ -275,6 +282,9 @@ class ControlLoop:
         rec = self.rec
         self.on_event("control started")
         self._controlling = True
+        wd = self.watchdog
+        if wd is not None:
+            wd.activate(self.adapter.vehicle_sysid)
         while True:
             deadline = t_start + k * period
             if self._stop:
@@ -322,6 +332,7 @@ class ControlLoop:
                     self.stop("failsafe: telemetry stale for the whole hold")  # the core keeps the level hover
                 armed = self.adapter.vehicle_heartbeat.armed if self.adapter.vehicle_heartbeat else True
                 self.adapter.send_motor_command(out.motor_cmd_norm, tick_log_ns, armed=armed or not self.s.arm)
+                self.last_motor_cmd = out.motor_cmd_norm
                 sent = clock.monotonic_ns()
                 sent_unix = clock.unix_ns()
                 st.motor_commands += 1
@@ -380,6 +391,8 @@ class ControlLoop:
             st.modes[out.mode] = st.modes.get(out.mode, 0) + 1
             cpu = time.thread_time_ns() - cpu0
             st.cpu_ns.append(cpu)
+            if wd is not None:
+                wd.tick()
             if rec is not None:
                 rec.record(
                     TOPIC_LOOP,

@@ -137,6 +137,7 @@ class Session:
     loop: ControlLoop
     recorder: Any
     log_path: Path | None
+    watchdog: Any = None
 
     def run(self) -> RunResult:
         return self.loop.run()
@@ -144,6 +145,8 @@ class Session:
     def close(self) -> Path | None:
         """Close link and recorder (idempotent); rotate the log directory. Returns the finished log."""
         final = None
+        if self.watchdog is not None:
+            self.watchdog.close()  # released by the loop when its run ended cleanly; else it takes over
         with contextlib.suppress(OSError):
             self.adapter.close()
         if self.recorder is not None:
@@ -164,7 +167,7 @@ def open_session(
 ) -> Session:
     """Build everything for one run; raises ConfigError/LinkError/LogError with one clear line."""
     from vtol_companion.mavlink.adapter import AdapterConfig, MavlinkAdapter
-    from vtol_companion.mavlink.links import open_link, parse_connection
+    from vtol_companion.mavlink.links import UdpLink, open_link, parse_connection
 
     if not cfg.link.connect:
         raise ConfigError("link.connect: no connection given (use --connect URL)")
@@ -233,4 +236,14 @@ def open_session(
     loop = ControlLoop(
         core, adapter, settings, recorder=recorder, keep_ticks=keep_ticks, on_event=on_event, on_status=on_status
     )
-    return Session(cfg, airframe, core, adapter, loop, recorder, log_path)
+    watchdog = None
+    if settings.handback is not None and cfg.handback.watchdog and isinstance(link, UdpLink):
+        from vtol_companion.runtime.watchdog import Watchdog, watchdog_settings
+
+        try:
+            watchdog = Watchdog(link, watchdog_settings(cfg, airframe, log_path, cfg.link.sysid))
+            (on_event or (lambda _m: None))(f"hand-back watchdog: pid {watchdog.pid}")
+        except OSError as exc:  # the run goes on; only a death of the controller is then not covered
+            (on_event or (lambda _m: None))(f"warning: hand-back watchdog not started ({exc})")
+    loop.watchdog = watchdog
+    return Session(cfg, airframe, core, adapter, loop, recorder, log_path, watchdog)
