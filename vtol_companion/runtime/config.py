@@ -169,7 +169,7 @@ class HandbackSection:
     mirror_first_output: int = 0  # 1-based output carrying Motor 1 (PWM_MAIN_FUNCi = 101); 0: n_rotors + 1
     follow_tolerance_us: float = 25.0  # rotor outputs within this of the Motor outputs: the autopilot drives
     watchdog: bool = True  # a process of its own hands back when the controller dies (runtime/watchdog.py)
-    watchdog_hang_s: float = 0.5  # no control tick this long: the controller is hung, killed, handed back
+    watchdog_hang_s: float = 2.0  # no control tick this long: the controller is hung, killed, handed back
 
     def __post_init__(self) -> None:
         _require(self.mode in HANDBACK_MODES, "handback", "mode", self.mode, "must be hold or land")

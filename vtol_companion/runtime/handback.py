@@ -18,6 +18,13 @@ PWM_MAIN_FUNC5..8 = 101..104 for a quadrotor) and the hand-back
 4. after ``hold_s`` commands Land and keeps relaying until the autopilot disarms (asking for a disarm once a
    second, which PX4 accepts once its land detector says landed), at most ``relay_s``.
 
+PX4's position controller holds the motors at idle until it has taken off itself (its take-off state machine
+waits in "ready for take-off" while its land detector says landed), so a vehicle the companion lifted would
+be handed to a mixer at idle (measured in PX4 SITL: the vehicle fell 1.4-2.6 m before PX4 caught it). The loop
+therefore commands PX4's own take-off (MAV_CMD_NAV_TAKEOFF) right after arming on the px4 profile: PX4's
+controllers are then in flight, their outputs go nowhere until a hand-back (measured: 0.8-1.0 m altitude lost
+after the hand-back, PX4's thrust coming up from the low value it had while its own setpoint lay elsewhere).
+
 Every milestone's time since the stop decision is recorded (``/handback``). This module is pure: frames and
 ACK outcomes in, commands and relay signals out; :class:`vtol_companion.runtime.loop.ControlLoop` (and the
 watchdog) drive it over the link.
@@ -38,6 +45,8 @@ from vtol_companion.telemetry import ActuatorOutputStatus, Heartbeat
 from vtol_companion.topics import TOPIC_HANDBACK
 
 PROFILES = ("hil", "px4")  # output profiles with a relay path (px4-legacy has none)
+MAV_CMD_NAV_TAKEOFF = 22
+SHADOW_TAKEOFF = [0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan]  # PX4's own take-off altitude
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_REQUEST_MESSAGE = 512

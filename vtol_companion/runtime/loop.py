@@ -25,7 +25,7 @@ from vtol_companion.mavlink.adapter import CommandOutcome, MavlinkAdapter, RxFra
 from vtol_companion.mavlink.codec import MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_SET_MESSAGE_INTERVAL
 from vtol_companion.runtime import realtime
 from vtol_companion.runtime.core import ControlCore, TickOutput
-from vtol_companion.runtime.handback import run_handback
+from vtol_companion.runtime.handback import MAV_CMD_NAV_TAKEOFF, SHADOW_TAKEOFF, run_handback
 from vtol_companion.runtime.landing import LandingExit
 from vtol_companion.runtime.loop_types import Clock, LoopSettings, LoopStats, Recorder, RunResult, SystemClock
 from vtol_companion.runtime.phases import PHASE_FLY
@@ -262,6 +262,10 @@ class ControlLoop:
                     if o.command == MAV_CMD_COMPONENT_ARM_DISARM:
                         if o.accepted:
                             self.on_event("armed")
+                            if self.s.handback is not None and self.adapter.config.profile == "px4":
+                                # PX4's own controllers must leave their take-off wait (idle thrust) while
+                                # we fly, or a hand-back starts from idle: see runtime/handback.py
+                                self.adapter.send_command(MAV_CMD_NAV_TAKEOFF, SHADOW_TAKEOFF, self.log_ns(now))
                             return True
                         raise LinkError(f"arming refused: {o.describe()}")
         return False
