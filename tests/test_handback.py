@@ -21,6 +21,7 @@ import pytest
 from test_hardening_harness import controller, lossy_proxy, sitl, wait_for_line
 
 from vtol_companion.recorder import open_log
+from vtol_companion.runtime.outcome import EXIT_FAILSAFE
 
 pytestmark = [pytest.mark.e2e]
 
@@ -115,7 +116,7 @@ def test_the_failsafe_ends_in_a_hand_back_never_idle_in_the_air(tmp_path):
         assert wait_for_line(c.stderr_path, "hand-back (failsafe", 10)
         time.sleep(0.5)
         proxy.send_signal(signal.SIGUSR1)  # back
-        assert c.wait(90) == 0, c.stderr
+        assert c.wait(90) == EXIT_FAILSAFE, c.stderr  # the run says the failsafe flew
     ev, _, alt = _handback(log)
     assert ev["end"]["result"] == "landed and disarmed", ev["end"]
     assert "failsafe" in ev["end"]["reason"]

@@ -410,12 +410,14 @@ class MavlinkAdapter:
         (no relay path)."""
         assert self.encoder is not None, "relay before the vehicle was identified"
         x = np.clip(np.asarray(signal, dtype=float), 0.0, 1.0)
-        if self.config.profile == "hil":
-            buf = self.encoder.hil_actuator_controls(x, now_ns // 1000, True)
+        mapping = self.airframe.output
+        lo, hi = mapping.range_lo, mapping.range_hi
+        if self.config.profile == "hil":  # HIL carries rotor commands: the c that signal x gives on the curve
+            c = np.array([mapping.command(lo + (hi - lo) * float(v)) for v in x])
+            buf = self.encoder.hil_actuator_controls(c, now_ns // 1000, True)
             return self._send_raw("HIL_ACTUATOR_CONTROLS", buf)
         if self.config.profile != "px4":
             return None
-        lo, hi = self.airframe.output.range_lo, self.airframe.output.range_hi
         vals = [lo + (hi - lo) * float(v) for v in x] + [float("nan")] * (6 - len(x))
         buf = self.encoder.command_long(self.target, MAV_CMD_DO_SET_ACTUATOR, [*vals[:6], 0.0])
         return self._send_raw("COMMAND_LONG", buf)
@@ -423,10 +425,8 @@ class MavlinkAdapter:
     def relay_rotor_pwm_us(self, signal: np.ndarray) -> np.ndarray:
         """The rotor outputs' PWM (ACTUATOR_OUTPUT_STATUS) that :meth:`send_relay` of ``signal`` gives."""
         x = np.clip(np.asarray(signal, dtype=float), 0.0, 1.0)
-        if self.config.profile == "px4":
-            lo, hi = self.airframe.output.range_lo, self.airframe.output.range_hi
-            return 1500.0 + 500.0 * (lo + (hi - lo) * x)
-        return 1000.0 + 1000.0 * x
+        lo, hi = self.airframe.output.range_lo, self.airframe.output.range_hi
+        return 1500.0 + 500.0 * (lo + (hi - lo) * x)  # the PWM of the value (hil: of the rotor command's value)
 
     def follow_status(self, now_ns: int) -> bool | None:
         """px4 profile: True when ACTUATOR_OUTPUT_STATUS showed a recent command, False when it has not

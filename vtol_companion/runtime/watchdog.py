@@ -127,8 +127,10 @@ def watchdog_settings(cfg: Any, airframe: Any, log_path: Path | None, vehicle_sy
 
 
 class _NoCore:
-    """What ControlLoop._service reads of a core for its /link/status record (the watchdog has no core)."""
+    """The watchdog's loop has no control core; it writes no /link/status (see child_main), so nothing reads
+    more of it than this."""
 
+    mode = "watchdog"
     counters: dict[str, int] = {}  # noqa: RUF012 - never written
 
     @staticmethod
@@ -197,6 +199,7 @@ def child_main(settings_json: str) -> int:
         rec.start()
     settings = LoopSettings(rate_hz=st["rate_hz"], handback=HandbackSection(**st["handback"]))
     loop = ControlLoop(_NoCore(), adapter, settings, recorder=rec, on_event=_say)  # type: ignore[arg-type]
+    loop._next_status_ns = 1 << 62  # no /link/status: it describes a control core this process does not have
     loop.stop_detected_ms = (detected_ns - last_tick_ns) / 1e6
     try:
         run_handback(loop, f"{why}; noticed {loop.stop_detected_ms:.1f} ms after the last tick", last_tick_ns)
