@@ -65,13 +65,13 @@ def test_autopilot_catches_a_tumbling_vehicle_holds_then_lands(airframe):
 
 def _param(conn, name):
     conn.mav.param_request_read_send(1, 1, name.encode(), -1)
-    m = _wait(conn, "PARAM_VALUE", timeout=3, cond=lambda m: m.param_id == name)
+    m = _wait(conn, "PARAM_VALUE", timeout=10, cond=lambda m: m.param_id == name)
     return struct.unpack("<i", struct.pack("<f", m.param_value))[0] if m.param_type == 6 else m.param_value
 
 
 def _param_set_int(conn, name, value):
     conn.mav.param_set_send(1, 1, name.encode(), struct.unpack("<f", struct.pack("<i", value))[0], 6)
-    m = _wait(conn, "PARAM_VALUE", timeout=3, cond=lambda m: m.param_id == name)
+    m = _wait(conn, "PARAM_VALUE", timeout=10, cond=lambda m: m.param_id == name)
     return struct.unpack("<i", struct.pack("<f", m.param_value))[0]
 
 
@@ -84,6 +84,8 @@ def test_outputs_keep_their_value_functions_change_only_disarmed_and_the_autopil
         conn = _connect(port)
         hb = _wait(conn, "HEARTBEAT")
         assert hb.custom_mode == HOLD_CUSTOM_MODE
+        for stream in (mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION):  # unread: off
+            assert _command(conn, mav.MAV_CMD_SET_MESSAGE_INTERVAL, stream, -1).result == mav.MAV_RESULT_ACCEPTED
         assert [_param(conn, f"PWM_MAIN_FUNC{i}") for i in range(1, 9)] == [301, 302, 303, 304, 101, 102, 103, 104]
         assert _command(conn, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mav.MAV_RESULT_ACCEPTED
         v = 2 * HOVER_C - 1

@@ -25,7 +25,13 @@ from vtol_companion.mavlink.adapter import CommandOutcome, MavlinkAdapter, RxFra
 from vtol_companion.mavlink.codec import MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_SET_MESSAGE_INTERVAL
 from vtol_companion.runtime import realtime
 from vtol_companion.runtime.core import ControlCore, TickOutput
-from vtol_companion.runtime.handback import MAV_CMD_NAV_TAKEOFF, SHADOW_TAKEOFF, run_handback
+from vtol_companion.runtime.handback import (
+    MAV_CMD_DO_SET_MODE,
+    MAV_CMD_NAV_TAKEOFF,
+    SHADOW_TAKEOFF,
+    mode_params,
+    run_handback,
+)
 from vtol_companion.runtime.landing import LandingExit
 from vtol_companion.runtime.loop_types import Clock, LoopSettings, LoopStats, Recorder, RunResult, SystemClock
 from vtol_companion.runtime.phases import PHASE_FLY
@@ -296,10 +302,13 @@ class ControlLoop:
                     return self._stop_reason or "stop"
                 self._stop = False
                 self._stop_mono_ns = None
+                self._autopilot_lands_too(deadline)
             ending = end_ns is not None and deadline >= end_ns and not landing.active
-            if ending and not landing.instead_of("duration", deadline, self.on_event):
-                self._stop_mono_ns = deadline
-                return "duration"
+            if ending:
+                if not landing.instead_of("duration", deadline, self.on_event):
+                    self._stop_mono_ns = deadline
+                    return "duration"
+                self._autopilot_lands_too(deadline)
             if landing.timed_out(deadline):
                 return "landing_timeout"
             wake = self._wait_until(deadline)
@@ -421,6 +430,12 @@ class ControlLoop:
                 ticks.append(out)
             prev_wake = wake
             k += 1
+
+    def _autopilot_lands_too(self, now_mono: int) -> None:
+        """Our own landing starts: PX4 (commanded to take off at arming, for a hand-back) goes to Land as well,
+        or its land detector, seeing its own controllers want to climb, never agrees to the disarm."""
+        if self.s.handback is not None and self.adapter.config.profile == "px4":
+            self.adapter.send_command(MAV_CMD_DO_SET_MODE, mode_params("land"), self.log_ns(now_mono))
 
     def _finish(self) -> None:
         """Hand the motors back (when configured and the vehicle is armed), or disarm (when we armed) with ACK
