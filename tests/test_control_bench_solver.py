@@ -22,6 +22,8 @@ def test_bench_reports_mpc_naive_and_formulations():
     for side in ("mpc", "mpc_no_shortcut", "naive_rebuild", "supervisor"):
         assert h[side]["tick"]["n"] > 0 and h[side]["tick"]["p99_us"] >= h[side]["tick"]["p50_us"] > 0
     assert h["mpc"]["not_solved"] == 0
+    if "mpc_daqp" in h:  # qp_solver = "daqp" where the optional package is installed (the test extra has it)
+        assert h["mpc_daqp"]["not_solved"] == 0 and h["mpc_daqp"]["osqp_fraction"] == h["mpc"]["osqp_fraction"]
     assert 0 < h["mpc"]["osqp_fraction"] < 1  # the sequence has constrained and unconstrained ticks
     assert h["mpc_no_shortcut"]["osqp_fraction"] == 1.0
     assert h["tinympc"]["status"] == "unavailable" and "disabled" in h["tinympc"]["reason"]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import os
 import sys
 import time
@@ -256,6 +257,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "tinympc": time_tinympc(args.solver_baselines, model, cfg, seq, h),
             "qp_solvers": qp_solvers(args.solver_baselines, model, cfg, seq, args.solver_repeat),
         }
+        if importlib.util.find_spec("daqp") is not None:  # qp_solver = "daqp" (the optional package) in .venv
+            dcfg = dataclasses.replace(cfg, qp_solver="daqp")
+            entry["mpc_daqp"] = time_mpc(model, dcfg, seq, args.solver_repeat, deadline)
+            entry["supervisor_daqp"] = time_supervisor(
+                airframe, args.solver_rate, dcfg, seq, args.solver_repeat, deadline
+            )
         result["horizons"][str(h)] = entry
     for form in FORMULATIONS:
         cfg = dataclasses.replace(base, horizon=20, formulation=form)
@@ -276,7 +283,9 @@ def format_text(result: dict[str, Any]) -> str:
         f"   {'OSQP-tick p50':>13} {'p99':>8}  notes",
     ]
     for h, e in result["horizons"].items():
-        for name in ("mpc", "mpc_no_shortcut", "naive_rebuild"):
+        for name in ("mpc", "mpc_daqp", "mpc_no_shortcut", "naive_rebuild"):
+            if name not in e:
+                continue
             r = e[name]
             t = r["tick"]
             o = r.get("osqp_ticks", {})
@@ -292,11 +301,13 @@ def format_text(result: dict[str, Any]) -> str:
                 f"{h:>3} {name:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {f(b.get('p50_us')):>19} "
                 f"{f(b.get('p99_us'))}   {f(o.get('p50_us')):>13} {f(o.get('p99_us'))}  {note}"
             )
-        sv = e.get("supervisor")
-        if sv:
+        for key, label in (("supervisor", "MPC + estimator"), ("supervisor_daqp", "MPC(daqp) + est.")):
+            sv = e.get(key)
+            if not sv:
+                continue
             t = sv["tick"]
             lines.append(
-                f"{h:>3} {'MPC + estimator':16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   "
+                f"{h:>3} {label:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   "
                 f"{f(sv['tick_best_of_replays']['p50_us']):>19} {f(sv['tick_best_of_replays']['p99_us'])}   "
                 f"the supervisor's update (MPC, LQR fallback, estimator {'on' if sv['estimator'] else 'off'}, delay "
                 f"{sv['delay_ticks']}), modes {sv['modes']}, > 250 us {sv['over_250us']}"

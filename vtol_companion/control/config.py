@@ -18,6 +18,7 @@ from typing import Any
 from vtol_companion.errors import ConfigError
 
 FORMULATIONS = ("blocked", "sparse")  # the default QP layout and the oracle the tests compare it with
+QP_SOLVERS = ("osqp", "daqp")  # daqp: the optional package of that name (docs/control.md: solver timing)
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class ControllerConfig:
     slack_l1_weight: float = 1.0e2  # exact-penalty weight on the attitude slack (per scaled unit, dt*rad)
     slack_l2_weight: float = 1.0  # quadratic weight on the slack (per scaled unit^2)
     time_limit_fraction: float = 0.5  # OSQP time limit as a fraction of the control period
+    qp_solver: str = "osqp"  # the MPC's QP solver: "osqp" or "daqp" (dual active set, exact; optional package)
     osqp_eps_abs: float = 1.0e-3  # scaled units: 1e-3 of the rotor range
     osqp_eps_rel: float = 1.0e-3
     osqp_max_iter: int = 400
@@ -166,6 +168,8 @@ def _validate(c: ControllerConfig) -> None:
         raise bad("horizon", "must be an integer in [1, 400]")
     if c.formulation not in FORMULATIONS:
         raise bad("formulation", f"must be one of {', '.join(FORMULATIONS)}")
+    if c.qp_solver not in QP_SOLVERS:
+        raise bad("qp_solver", f"must be one of {', '.join(QP_SOLVERS)}")
     for name in ("input_blocks", "angle_constraint_steps"):
         v = getattr(c, name)
         if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 400:

@@ -128,6 +128,13 @@ class MpcController:
         self._y0 = np.zeros(qp.n_cons)
         ext = getattr(self._solver, "_solver", None)
         self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "warm_start", "solve", "info")) else None
+        # qp_solver = "daqp": the same QP to DAQP instead (OSQP stays set up: replay and the limits address it)
+        self._daqp = None
+        if config.qp_solver == "daqp":
+            from vtol_companion.control.qp_daqp import DaqpQp
+
+            self._daqp = DaqpQp(qp.P, qp.A, qp.q_const, qp.l0, qp.u0)
+            self._daqp.set_limits(None, self.time_limit_s)
         self._warm_xr: np.ndarray | None = None  # xr of the last shortcut tick (OSQP's iterate is stale after it)
         self._warm_zero = False  # set by reset(): start the next OSQP solve from hover
         self._box_shifted = False  # the persistent bounds of the box rows carry an input offset
@@ -138,15 +145,21 @@ class MpcController:
         live solve that the clock ended after a known number of iterations."""
         limit = self.config.osqp_max_iter if iterations is None else iterations
         self._solver.update_settings(max_iter=int(limit))
+        if self._daqp is not None:
+            self._daqp.set_limits(iterations, self.time_limit_s)
 
     def set_time_limit(self, seconds: float | None) -> None:
         """Override the solver time limit (None: no limit, for bit-reproducible lockstep evaluation)."""
         self.time_limit_s = 1e10 if seconds is None else float(seconds)
         self._solver.update_settings(time_limit=self.time_limit_s)
+        if self._daqp is not None:
+            self._daqp.set_limits(None, None if seconds is None else self.time_limit_s)
 
     def reset(self) -> None:
-        """Start the next OSQP solve from hover (e.g. after a long pause)."""
+        """Start the next OSQP solve from hover (e.g. after a long pause); DAQP from an empty active set."""
         self._warm_xr, self._warm_zero = None, True
+        if self._daqp is not None:
+            self._daqp.reset()
 
     def solve(self, x_s: np.ndarray, r_dev: np.ndarray, input_offset_s: np.ndarray | None = None) -> SolveResult:
         """One MPC evaluation for a scaled state and an output reference deviation.
@@ -210,7 +223,9 @@ class MpcController:
             elif self._warm_xr is not None:
                 warm = self._z_map @ self._warm_xr  # the last shortcut tick's solution
             self._warm_xr, self._warm_zero = None, False
-            if self._ext is not None:
+            if self._daqp is not None:
+                status, iterations, run_time, cost, z = self._daqp.solve(q, lo, hi)
+            elif self._ext is not None:
                 ext = self._ext
                 ext.update_data_vec(q=q, l=lo, u=hi)
                 if warm is not None:
@@ -223,9 +238,10 @@ class MpcController:
                     self._solver.warm_start(x=warm, y=self._y0)
                 res = self._solver.solve(raise_error=False)
                 info, z = res.info, res.x
-            status = _STATUS.get(int(info.status_val), f"status_{int(info.status_val)}")
-            iterations, run_time = int(info.iter), float(info.run_time)
-            cost = float(info.obj_val) if math.isfinite(info.obj_val) else float("nan")
+            if self._daqp is None:
+                status = _STATUS.get(int(info.status_val), f"status_{int(info.status_val)}")
+                iterations, run_time = int(info.iter), float(info.run_time)
+                cost = float(info.obj_val) if math.isfinite(info.obj_val) else float("nan")
             u_s = z[qp.u_first] + part[self._u_part]
             slack = z[qp.slack]
             slack_max = float(slack.max()) if slack.size else 0.0  # NaN if OSQP returned NaN
