@@ -219,8 +219,10 @@ def test_bench_loop_short_repeated_run(capsys):
     # the new ones
     assert r["repeat"] == 2 and len(r["runs"]) == 2 and r["stall_duration_s"] == 0.2
     for run_ in r["runs"]:
-        assert run_["machine"]["wall_s"] == pytest.approx(0.2, abs=0.01)
-        assert run_["machine_before"]["wall_s"] == pytest.approx(0.1, abs=0.01)
+        # each half spins 0.1 s; a stall at its very end (the machine's, up to its longest gap) lengthens it
+        for key, want in (("machine", 0.2), ("machine_before", 0.1)):
+            m = run_[key]
+            assert want <= m["wall_s"] <= want + 2 * (m["gap_max_us"] or 0.0) / 1e6 + 0.01, (key, m["wall_s"])
         if os.path.exists("/proc/thread-self/schedstat"):
             assert run_["machine"]["on_cpu_fraction"] is not None and run_["machine"]["hypervisor"] is not None
     per_run = [run_["loop"]["miss_fraction"] for run_ in r["runs"]]
