@@ -15,6 +15,7 @@ controlled tick.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,9 +25,10 @@ import numpy as np
 from vtol_companion.airframe import Airframe
 from vtol_companion.errors import LogError
 from vtol_companion.recorder import AIRFRAME_ATTACHMENT, METADATA_NAME, LogReader
-from vtol_companion.topics import TOPIC_COMMAND
+from vtol_companion.topics import TOPIC_COMMAND, TOPIC_REFERENCE
 
 FLYING_MODES = ("mpc", "lqr")
+FLY_PHASE = "fly"
 
 
 @dataclass(frozen=True)
@@ -82,12 +84,13 @@ def vehicle_clock_offset(drain_ns: np.ndarray, boot_ms: np.ndarray, block_s: flo
     return boot_ns + offset, ok
 
 
-VEHICLE_MESSAGES = ("ATTITUDE", "LOCAL_POSITION_NED")
+VEHICLE_MESSAGES = ("ATTITUDE", "LOCAL_POSITION_NED", "HIL_STATE_QUATERNION")
+RATE_SOURCES = ("attitude", "truth")
 
 
 def _read(log: LogReader) -> dict[str, list[tuple[int, int, dict]]]:
     """One streaming pass: the commands and every autopilot's (component 1) ATTITUDE / LOCAL_POSITION_NED."""
-    wanted = {TOPIC_COMMAND} | {f"/mavlink/{s}/1/{m}" for s in range(256) for m in VEHICLE_MESSAGES}
+    wanted = {TOPIC_COMMAND, TOPIC_REFERENCE} | {f"/mavlink/{s}/1/{m}" for s in range(256) for m in VEHICLE_MESSAGES}
     out: dict[str, list[tuple[int, int, dict]]] = {}
     for topic, log_ns, pub_ns, payload in log.messages(wanted):
         if isinstance(payload, dict):
@@ -147,10 +150,34 @@ def _airframe_text(log: LogReader, airframe: Airframe | None) -> str:
     return text
 
 
-def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> FlightData:
+def _truth_rows(topics: dict[str, list]) -> tuple[np.ndarray, np.ndarray]:
+    """HIL_STATE_QUATERNION (a simulator's true state) as ATTITUDE-like rows: boot ms, p, q, r, roll, pitch, yaw."""
+    names = [t for t in topics if t.endswith("/1/HIL_STATE_QUATERNION")]
+    times, rows = [], []
+    for log_ns, _, payload in topics[max(names, key=lambda t: len(topics[t]))] if names else []:
+        m = payload.get("message", payload)
+        qv, t_us = m.get("attitude_quaternion"), m.get("time_usec")
+        rates = [m.get(k) for k in ("rollspeed", "pitchspeed", "yawspeed")]
+        if not (isinstance(qv, list) and len(qv) == 4 and isinstance(t_us, int | float)
+                and all(isinstance(v, int | float) for v in [*qv, *rates])):
+            continue
+        w, x, y, z = (float(v) for v in qv)
+        roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+        pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        times.append(log_ns)
+        rows.append([t_us / 1e3, *rates, roll, pitch, yaw])
+    return np.asarray(times, dtype=np.int64), np.asarray(rows, dtype=float).reshape(-1, 7)
+
+
+def load_flight_data(log: LogReader, airframe: Airframe | None = None, rates: str = "attitude") -> FlightData:
     """Extract :class:`FlightData` from a log; LogError when the log lacks what identification needs.
 
-    ``airframe``: the starting file; default the one the flight used (the log's attachment)."""
+    ``airframe``: the starting file; default the one the flight used (the log's attachment). ``rates``:
+    ``attitude`` (the vehicle's ATTITUDE, what the controller flew on) or ``truth`` (a simulator's
+    HIL_STATE_QUATERNION, e.g. PX4 SIH's true state, to check identification apart from the estimator)."""
+    if rates not in RATE_SOURCES:
+        raise LogError(f"rates {rates!r}: must be one of {', '.join(RATE_SOURCES)}")
     from vtol_companion.logtools.flight import airframe_from_log
 
     text = _airframe_text(log, airframe)
@@ -160,13 +187,17 @@ def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> Flight
             raise LogError(f"{log.path}: {note}; give the starting airframe with --airframe")
     meta = log.metadata.get(METADATA_NAME, {})
     topics = _read(log)
+    # with take-off and landing (runtime/phases.py) only the "fly" phase: on the ground, or touching it, the
+    # vertical equation has a force it does not know
+    phases = {p.get("tick"): p.get("phase") for _, _, p in topics.get(TOPIC_REFERENCE, []) if "phase" in p}
     cmd_ns, cmds, modes = [], [], []
     for sent_ns, _, payload in topics.get(TOPIC_COMMAND, []):
         c = payload.get("motor_cmd_norm")
         if isinstance(c, list) and len(c) == airframe.n_rotors and all(isinstance(x, int | float) for x in c):
             cmd_ns.append(sent_ns)
             cmds.append(c)
-            modes.append(payload.get("mode", ""))
+            airborne = not phases or phases.get(payload.get("tick")) == FLY_PHASE
+            modes.append(payload.get("mode", "") if airborne else "")
     if not cmd_ns:
         raise LogError(f"{log.path}: no {TOPIC_COMMAND} messages with {airframe.n_rotors} motor commands; "
                        "identification needs a log recorded by vtol-companion run")
@@ -181,9 +212,10 @@ def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> Flight
         rate_hz = 1e9 / float(np.median(np.diff(cmd_ns_a))) if len(cmd_ns_a) > 1 else 250.0
 
     fields = ("time_boot_ms", "rollspeed", "pitchspeed", "yawspeed", "roll", "pitch", "yaw")
-    att_ns, att = _vehicle_rows(topics, "ATTITUDE", fields)
+    att_ns, att = _vehicle_rows(topics, "ATTITUDE", fields) if rates == "attitude" else _truth_rows(topics)
     if att_ns.size < 2:
-        raise LogError(f"{log.path}: {att_ns.size} ATTITUDE frames from the autopilot in the log")
+        what = "ATTITUDE" if rates == "attitude" else "HIL_STATE_QUATERNION"
+        raise LogError(f"{log.path}: {att_ns.size} {what} frames from the autopilot in the log")
     order = np.argsort(att[:, 0], kind="stable")  # vehicle-time order (a drain can hold two)
     att_ns, att = att_ns[order], att[order]
     att_t, timed = vehicle_clock_offset(att_ns, att[:, 0])

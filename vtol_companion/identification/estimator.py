@@ -47,6 +47,7 @@ MAX_REL_SIGMA = 0.10  # a value known better than this counts as identified
 PRIOR_LOG_SIGMA = 1.0
 TRUSTED_LOG_SIGMA = 0.005  # a value the user vouches for (--trust): 0.5 %
 TRUST = ("auto", "rotor-inertia", "torque-ratio", "none")
+LAG_ON = ("speed", "thrust")
 TAU_BOUNDS_S = (0.005, 0.5)
 AXES = ("roll", "pitch", "yaw")
 LOG_PARAMS = ("T", "I_xx", "I_yy", "I_zz", "Q", "I_r", "tau")
@@ -145,7 +146,7 @@ def check_excitation(data: FlightData) -> None:
 
 # ------------------------------------------------------------------------------------------ stage 1
 class _Problem:
-    def __init__(self, data: FlightData, window_s: float, delay_max_s: float) -> None:
+    def __init__(self, data: FlightData, window_s: float, delay_max_s: float, lag_on: str = "speed") -> None:
         self.data = data
         af = data.airframe
         fs = (data.att_t_s.size - 1) / max(data.duration_s, 1e-9)
@@ -155,7 +156,7 @@ class _Problem:
             raise IdentificationError(f"too little data: only {self.win.n // self.m} usable telemetry windows (gaps?)")
         self.delay_min_s = -2.0 / data.rate_hz
         self.delay_max_s = delay_max_s
-        self.sig = CommandSignals(data, float(data.att_t_s[0]) - delay_max_s - 0.01)
+        self.sig = CommandSignals(data, float(data.att_t_s[0]) - delay_max_s - 0.01, lag_on)
         fs_pos = (data.pos_t_s.size - 1) / max(float(data.pos_t_s[-1] - data.pos_t_s[0]), 1e-9)
         self.m_pos = max(1, round(0.2 * fs_pos))
         self.omega_max = af.omega_max_radps
@@ -336,7 +337,7 @@ def _robust_cov(phys: _Physical, theta: np.ndarray, jac: np.ndarray) -> np.ndarr
     return bread @ meat @ bread
 
 
-def _time_base(data: FlightData, window_s: float, delay_max_s: float) -> tuple[FlightData, str]:
+def _time_base(data: FlightData, window_s: float, delay_max_s: float, lag_on: str) -> tuple[FlightData, str]:
     """The timing that explains the rates better: the host clock (commands at their send instants, samples at
     their vehicle instants through the clock offset: a vehicle on its own clock) or the lockstep one (a
     simulator that advances one period per command). Compared at the starting file's tau over the delay grid."""
@@ -347,7 +348,7 @@ def _time_base(data: FlightData, window_s: float, delay_max_s: float) -> tuple[F
     tau = data.airframe.rotor_time_constant_s
     best = []
     for cand in (data, lock):
-        prob = _Problem(cand, window_s, delay_max_s)
+        prob = _Problem(cand, window_s, delay_max_s, lag_on)
         ds = np.arange(prob.delay_min_s, prob.delay_max_s + 1e-12, 2e-3)
         best.append(min(prob.criterion(tau, float(d)) for d in ds))
     if best[1] < best[0]:
@@ -371,19 +372,23 @@ def _yaw_split(prob: _Problem, tau: float, d: float, trust: str) -> str:
 
 
 def identify(data: FlightData, *, window_s: float = 0.1, delay_max_s: float = 0.05,
-             trust: str = "auto") -> IdentificationResult:
+             trust: str = "auto", lag_on: str = "speed") -> IdentificationResult:
     """Identify the airframe of ``data`` (raises :class:`IdentificationError` when it cannot).
 
     ``trust`` (one of ``TRUST``) names the starting file's value that splits the yaw ratios: its rotor
     inertia (a bench measurement: propeller and bell), its torque ratio k_Q/k_T (a thrust stand), nothing
     (the split then rests on the weak gyroscopic couplings, or stays at the file's), or ``auto``: the rotor
-    inertia when the file has one and the flight shows its reaction torque, else nothing."""
+    inertia when the file has one and the flight shows its reaction torque, else nothing. ``lag_on``: what
+    the rotor lag acts on, ``speed`` (a motor: thrust is the square of a lagged speed) or ``thrust`` (PX4
+    SIH lags the thrust fraction itself)."""
     if trust not in TRUST:
         raise IdentificationError(f"trust {trust!r}: must be one of {', '.join(TRUST)}")
     check_excitation(data)
     af = data.airframe
-    data, base = _time_base(data, window_s, delay_max_s)
-    prob = _Problem(data, window_s, delay_max_s)
+    if lag_on not in LAG_ON:
+        raise IdentificationError(f"lag_on {lag_on!r}: must be one of {', '.join(LAG_ON)}")
+    data, base = _time_base(data, window_s, delay_max_s, lag_on)
+    prob = _Problem(data, window_s, delay_max_s, lag_on)
     tau, d, d_sigma = prob.search()
     n_windows = int(prob.win.group.max()) + 1
     dropped = prob.trim(tau, d)

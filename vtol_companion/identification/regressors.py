@@ -119,8 +119,9 @@ def make_windows(t: np.ndarray, rates: np.ndarray, m: int, block_s: float = 1.0)
 class CommandSignals:
     """The commands on the fine grid and, per rotor time constant, the lagged-thrust integrals (cached)."""
 
-    def __init__(self, data: FlightData, t_start_s: float) -> None:
+    def __init__(self, data: FlightData, t_start_s: float, lag_on: str = "speed") -> None:
         af = data.airframe
+        self.lag_on = lag_on  # "speed": w lags c and f = w^2 (a motor); "thrust": f lags c^2 (PX4 SIH)
         self.x = np.array([r.position_m_frd[0] for r in af.rotors])
         self.y = np.array([r.position_m_frd[1] for r in af.rotors])
         self.s = np.array([float(r.spin_sign_z_frd) for r in af.rotors])
@@ -143,10 +144,15 @@ class CommandSignals:
         # exact ZOH: w[n] = a w[n-1] + (1 - a) c[n-1] (the command held over the step before n), from rest at c[0]
         b_, a_ = [0.0, 1.0 - a], [1.0, -a]
         zi = lfilter_zi(b_, a_)
-        w = np.empty_like(self.c)
-        for i in range(self.c.shape[1]):
-            w[:, i], _ = lfilter(b_, a_, self.c[:, i], zi=zi * self.c[0, i])
-        f = w * w
+        u = self.c if self.lag_on == "speed" else self.c * self.c
+        lagged = np.empty_like(u)
+        for i in range(u.shape[1]):
+            lagged[:, i], _ = lfilter(b_, a_, u[:, i], zi=zi * u[0, i])
+        if self.lag_on == "speed":
+            w, f = lagged, lagged * lagged
+        else:
+            f = lagged
+            w = np.sqrt(np.maximum(f, 0.0))
         out = {
             "L": _cumtrapz(self.t, f @ (-self.y)),
             "M": _cumtrapz(self.t, f @ self.x),
