@@ -172,3 +172,21 @@ def test_lockstep_sitl_excitation_flight_identified_by_vtol_log(sitl_process, tm
     bad = subprocess.run([sys.executable, "-c", LOG_ENTRY, "identify", str(hover_log)],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.startswith("vtol-log identify: error:")
+
+
+def test_rotor_lag_on_speed_or_on_thrust(nominal):
+    """A step of the command from 0.5 to 0.8: a motor's speed lags (thrust = lagged speed squared), PX4 SIH's
+    thrust fraction lags itself; the regressors follow the one asked for."""
+    from vtol_companion.identification.data import FlightData
+    from vtol_companion.identification.regressors import CommandSignals
+
+    t = np.arange(0.0, 1.0, 0.004)
+    c = np.where(t >= 0.2, 0.8, 0.5)[:, None].repeat(4, axis=1)
+    data = FlightData("step", nominal, 250.0, t, c, t, np.zeros((len(t), 3)), np.zeros((len(t), 3)))
+    tau = 0.05
+    for lag_on, expect in (("speed", lambda e: (0.8 - 0.3 * e) ** 2), ("thrust", lambda e: 0.64 - 0.39 * e)):
+        sig = CommandSignals(data, 0.0, lag_on)
+        f_sum = sig.lagged(tau)["F"]  # the four rotors' thrust fractions, summed
+        k = np.searchsorted(sig.t, 0.3)
+        e = np.exp(-(sig.t[k] - 0.2) / tau)
+        assert f_sum[k] / 4 == pytest.approx(expect(e), rel=2e-3), lag_on

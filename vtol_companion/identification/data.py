@@ -15,7 +15,6 @@ controlled tick.
 
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,8 +83,7 @@ def vehicle_clock_offset(drain_ns: np.ndarray, boot_ms: np.ndarray, block_s: flo
     return boot_ns + offset, ok
 
 
-VEHICLE_MESSAGES = ("ATTITUDE", "LOCAL_POSITION_NED", "HIL_STATE_QUATERNION")
-RATE_SOURCES = ("attitude", "truth")
+VEHICLE_MESSAGES = ("ATTITUDE", "LOCAL_POSITION_NED")
 
 
 def _read(log: LogReader) -> dict[str, list[tuple[int, int, dict]]]:
@@ -150,34 +148,10 @@ def _airframe_text(log: LogReader, airframe: Airframe | None) -> str:
     return text
 
 
-def _truth_rows(topics: dict[str, list]) -> tuple[np.ndarray, np.ndarray]:
-    """HIL_STATE_QUATERNION (a simulator's true state) as ATTITUDE-like rows: boot ms, p, q, r, roll, pitch, yaw."""
-    names = [t for t in topics if t.endswith("/1/HIL_STATE_QUATERNION")]
-    times, rows = [], []
-    for log_ns, _, payload in topics[max(names, key=lambda t: len(topics[t]))] if names else []:
-        m = payload.get("message", payload)
-        qv, t_us = m.get("attitude_quaternion"), m.get("time_usec")
-        rates = [m.get(k) for k in ("rollspeed", "pitchspeed", "yawspeed")]
-        if not (isinstance(qv, list) and len(qv) == 4 and isinstance(t_us, int | float)
-                and all(isinstance(v, int | float) for v in [*qv, *rates])):
-            continue
-        w, x, y, z = (float(v) for v in qv)
-        roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-        pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-        times.append(log_ns)
-        rows.append([t_us / 1e3, *rates, roll, pitch, yaw])
-    return np.asarray(times, dtype=np.int64), np.asarray(rows, dtype=float).reshape(-1, 7)
-
-
-def load_flight_data(log: LogReader, airframe: Airframe | None = None, rates: str = "attitude") -> FlightData:
+def load_flight_data(log: LogReader, airframe: Airframe | None = None) -> FlightData:
     """Extract :class:`FlightData` from a log; LogError when the log lacks what identification needs.
 
-    ``airframe``: the starting file; default the one the flight used (the log's attachment). ``rates``:
-    ``attitude`` (the vehicle's ATTITUDE, what the controller flew on) or ``truth`` (a simulator's
-    HIL_STATE_QUATERNION, e.g. PX4 SIH's true state, to check identification apart from the estimator)."""
-    if rates not in RATE_SOURCES:
-        raise LogError(f"rates {rates!r}: must be one of {', '.join(RATE_SOURCES)}")
+    ``airframe``: the starting file; default the one the flight used (the log's attachment)."""
     from vtol_companion.logtools.flight import airframe_from_log
 
     text = _airframe_text(log, airframe)
@@ -212,10 +186,9 @@ def load_flight_data(log: LogReader, airframe: Airframe | None = None, rates: st
         rate_hz = 1e9 / float(np.median(np.diff(cmd_ns_a))) if len(cmd_ns_a) > 1 else 250.0
 
     fields = ("time_boot_ms", "rollspeed", "pitchspeed", "yawspeed", "roll", "pitch", "yaw")
-    att_ns, att = _vehicle_rows(topics, "ATTITUDE", fields) if rates == "attitude" else _truth_rows(topics)
+    att_ns, att = _vehicle_rows(topics, "ATTITUDE", fields)
     if att_ns.size < 2:
-        what = "ATTITUDE" if rates == "attitude" else "HIL_STATE_QUATERNION"
-        raise LogError(f"{log.path}: {att_ns.size} {what} frames from the autopilot in the log")
+        raise LogError(f"{log.path}: {att_ns.size} ATTITUDE frames from the autopilot in the log")
     order = np.argsort(att[:, 0], kind="stable")  # vehicle-time order (a drain can hold two)
     att_ns, att = att_ns[order], att[order]
     att_t, timed = vehicle_clock_offset(att_ns, att[:, 0])

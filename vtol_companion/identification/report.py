@@ -65,12 +65,11 @@ def format_report(result: IdentificationResult, start: Airframe, out: Path | Non
 
 
 def run_identify(log, *, airframe: str | None, out: Path | None, window_s: float,
-                 trust: str = "auto", rates: str = "attitude",
-                 lag_on: str = "speed") -> tuple[IdentificationResult, Airframe, Path | None]:
+                 trust: str = "auto", lag_on: str = "speed") -> tuple[IdentificationResult, Airframe, Path | None]:
     """Identify the log's airframe and write the file (``out`` None: do not write)."""
     t0 = time.perf_counter()
     start = load_airframe(airframe) if airframe else None
-    data = load_flight_data(log, start, rates=rates)
+    data = load_flight_data(log, start)
     result = identify(data, window_s=window_s, trust=trust, lag_on=lag_on)
     text, _ = identified_airframe_toml(result, data.airframe, data.airframe_toml, Path(str(log.path)).name)
     result.elapsed_s = time.perf_counter() - t0

@@ -100,8 +100,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
 
     out = None if args.no_write else Path(args.out) if args.out else beside_log(Path(args.file), "-identified.toml")
     result, start, written = run_identify(_open(args.file), airframe=args.airframe, out=out, window_s=args.window,
-                                          trust=args.trust, rates=args.rates,
-                                          lag_on=args.lag_on)
+                                          trust=args.trust, lag_on=args.lag_on)
     if args.json:
         _print_json(result.to_dict() | {"written": str(written) if written else None})
     else:
@@ -153,8 +152,6 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpars
                    "its rotor inertia when the flight shows the rotors' reaction torque)")
     p.add_argument("--lag-on", choices=("speed", "thrust"), default="speed",
                    help="what the rotor lag acts on: speed (motors, default) or thrust (PX4 SIH)")
-    p.add_argument("--rates", choices=("attitude", "truth"), default="attitude",
-                   help="rates and attitude from ATTITUDE (default) or from a simulator's HIL_STATE_QUATERNION")
     p.add_argument("--window", type=float, default=0.1, metavar="S",
                    help="telemetry window of the windowed equations (default 0.1 s)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
