@@ -23,3 +23,16 @@ def run_exit_code_for(log_path: Path) -> int:
 
     modes = {p["mode"] for *_t, p in open_log(log_path).messages(["/ctrl/mode"])}
     return EXIT_FAILSAFE if modes & {"failsafe", "idle"} else EXIT_OK
+
+
+def hover_pwm_us(airframe: str = "f450") -> float:
+    """The PWM the SITL reports (as PX4 would) for the hover rotor command: the airframe's command mapping of c
+    (its ``[output]`` table), then PX4's 1500 + 500 v."""
+    import numpy as np
+
+    from vtol_companion.airframe import load_airframe
+    from vtol_companion.motor_output import px4_pwm_us
+
+    af = load_airframe(airframe)
+    c = af.hover_omega_radps / af.omega_max_radps
+    return float(px4_pwm_us(af.output.values(np.array([c])))[0])

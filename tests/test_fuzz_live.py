@@ -16,6 +16,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
+from proc_helpers import hover_pwm_us, run_exit_code_for
 from test_fuzz_frames import hostile_frames
 from test_hardening_harness import controller, free_udp_port, read_flight, sitl, wait_for_line
 
@@ -183,7 +184,7 @@ def test_plant_refuses_an_invalid_motor_command(values):
             pilot.drain()
         finally:
             pilot.close()
-    hover_us = 1000.0 + 1000.0 * C_HOVER
+    hover_us = hover_pwm_us()
     assert pilot.outputs, "no ACTUATOR_OUTPUT_STATUS"
     for out in pilot.outputs:
         np.testing.assert_allclose(out, [hover_us] * 4, atol=1.0)
@@ -260,8 +261,9 @@ def fuzzed_controller_flight(tmp_path_factory):
         if spoofed is not None:
             spoofed.close()
     flight = read_flight(log)
-    result = {"rc": rc, "stderr": ctl.stderr, "stdout": ctl.stdout, "sent": sent, "sent_spoofed": sent_spoofed,
-              "fuzz_s": fuzz_s, "flight": flight, "plant": plant.stats(), "got_from_controller": got_from_controller}
+    result = {"rc": rc, "log": log, "stderr": ctl.stderr, "stdout": ctl.stdout, "sent": sent,
+              "sent_spoofed": sent_spoofed, "fuzz_s": fuzz_s, "flight": flight, "plant": plant.stats(),
+              "got_from_controller": got_from_controller}
     last = flight.link_status[-1] if flight.link_status else {}
     print(f"\ncontroller: {sum(sent.values())} hostile datagrams from another address + "
           f"{sum(sent_spoofed.values()) if sent_spoofed else 'no (no raw socket)'} with the vehicle's forged source "
@@ -276,7 +278,8 @@ def fuzzed_controller_flight(tmp_path_factory):
 def test_controller_neither_crashes_nor_hangs_and_counts_rejections(fuzzed_controller_flight):
     r = fuzzed_controller_flight
     f = r["flight"]
-    assert r["rc"] == 0, r["stderr"][-3000:]
+    # (a flood on a loaded machine may starve ATTITUDE past the failsafe timeout: then the run says so, exit 6)
+    assert r["rc"] == run_exit_code_for(r["log"]), r["stderr"][-3000:]
     assert "stopped by duration" in r["stdout"]
     assert not f.truncated
     last = f.link_status[-1]

@@ -12,6 +12,7 @@ import socket
 import time
 
 import pytest
+from proc_helpers import hover_pwm_us
 from test_hardening_harness import sitl
 
 os.environ["MAVLINK20"] = "1"
@@ -24,7 +25,7 @@ pytestmark = [pytest.mark.e2e]
 KEY = bytes(range(100, 132))
 WRONG = bytes(range(1, 33))
 C_HOVER = 408.85059229281035 / 580.0
-HOVER_US = 1000.0 + 1000.0 * C_HOVER
+HOVER_US = hover_pwm_us()
 
 
 @pytest.fixture
