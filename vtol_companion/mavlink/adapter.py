@@ -419,6 +419,8 @@ class MavlinkAdapter:
         if self.config.profile != "px4":
             return None
         vals = [lo + (hi - lo) * float(v) for v in x] + [float("nan")] * (6 - len(x))
+        if self.follow is not None:
+            self.follow.sent(np.array(vals[: len(x)]), now_ns)
         buf = self.encoder.command_long(self.target, MAV_CMD_DO_SET_ACTUATOR, [*vals[:6], 0.0])
         return self._send_raw("COMMAND_LONG", buf)
 

@@ -95,19 +95,25 @@ class OutputFollowCheck:
         if self._first_motor_cmd_ns is None:
             self._first_motor_cmd_ns = now_ns
 
+    def sent(self, values: np.ndarray, now_ns: int) -> None:
+        """Values sent as they are (the hand-back's relay of the autopilot's own Motor outputs)."""
+        self._recent_cmds.append((now_ns, np.asarray(values, dtype=float)))
+
     def observe(self, aos: ActuatorOutputStatus, now_ns: int) -> None:
         n = self.n_rotors
         if aos.active < n or not self._recent_cmds:
             return
         vals = np.asarray(aos.actuator[:n])
         tol = self.tolerance
-        # Outputs are reported as the values sent (-1..1) or as the PWM PX4 makes of them (1000..2000 us).
-        for _, v in reversed(self._recent_cmds):
-            for cand, scale in ((v, 2.0), (px4_pwm_us(v), 1000.0)):
-                if np.max(np.abs(vals - cand)) <= tol * scale:
-                    self.outputs_following = True
-                    self._last_follow_ns = now_ns
-                    return
+        # Outputs are reported as the values sent (-1..1) or as the PWM PX4 makes of them (1000..2000 us). All
+        # recent commands at once: one by one cost ~4 ms per ACTUATOR_OUTPUT_STATUS when none matched (200 of
+        # them), which at 250 Hz starved the loop (found by the hand-back, which asks for 250 Hz)
+        recent = np.array([v for _, v in self._recent_cmds])
+        if np.any(np.max(np.abs(vals - recent), axis=1) <= tol * 2.0) or np.any(
+            np.max(np.abs(vals - px4_pwm_us(recent)), axis=1) <= tol * 1000.0
+        ):
+            self.outputs_following = True
+            self._last_follow_ns = now_ns
 
     def status(self, now_ns: int) -> bool | None:
         """True when ACTUATOR_OUTPUT_STATUS showed a recent command, False when it has not for ``timeout_ns``
