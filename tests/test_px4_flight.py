@@ -17,11 +17,12 @@ from vtol_companion.topics import TOPIC_COMMAND, TOPIC_LINK_STATUS, TOPIC_REFERE
 
 pytestmark = [pytest.mark.px4_sitl, pytest.mark.timeout(150)]
 
-RATE_HZ = 250.0  # SIH's loop rate: PX4 updates the attitude at 250 Hz (a 200 Hz request aliases to ~125 Hz)
-# PX4 SITL delivers 190-234 Hz of the 250 asked, depending on the machine's load (the 85 % figure is measured
-# by tools/px4_compare.py with the load beside it); what a test can hold without flaking is that the request
-# took effect: PX4's default on this link is about 100 Hz.
-ATTITUDE_MIN_FRACTION = 0.6
+RATE_HZ = 125.0
+# Half SIH's 250 Hz loop: PX4 updates the attitude at 250 Hz, so 125 Hz is every other sample (a rate that
+# is not 250/n aliases: 200 Hz asked gives ~125 Hz), and the companion's loop keeps its deadlines on a loaded
+# 2-core machine, where at 250 Hz it missed up to half of them and PX4's failure detector ended a flight.
+# At 250 Hz PX4 SITL delivers 190-234 of the 250 asked depending on the load (tools/px4_compare.py, docs).
+ATTITUDE_MIN_FRACTION = 0.85
 # The LQR: this test checks the path (setup, mapping, take-off, landing, log), not the tuning; the MPC on PX4
 # SITL, on a loaded machine, hits its solver time limit and falls back often enough to flip the vehicle now
 # and then (tools/px4_compare.py measures both).
