@@ -2,7 +2,7 @@
 
 * :mod:`.excitation` designs the excitation flight (``vtol-companion run --excite AXES``);
 * :mod:`.data` reads what identification needs from an MCAP log;
-* :mod:`.estimator` fits the parameters with uncertainties (``vtol-log identify``);
+* :mod:`.estimator` fits the parameters with uncertainties (``vtol-log identify``), :mod:`.result` what it returns;
 * :mod:`.writer` writes the identified airframe TOML (validated by the airframe loader);
 * :mod:`.simulate` flies an excitation in process against the SITL plant (tests, checks).
 """

@@ -44,7 +44,9 @@ def _tables_from_airframe(af: Airframe) -> dict[str, Any]:
 
 def _source(q: Quantity, log_name: str, extra: str = "") -> str:
     text = f"identified from {log_name} (±{q.sigma:.3g} {q.unit}, {100 * q.rel_sigma:.2f} %)"
-    if not q.identified:
+    if q.note.startswith("trusted"):
+        text += f"; {q.note}"
+    elif not q.identified:
         text += "; weakly determined by this flight, held near the starting file's value by the fit's prior"
     return text + (f"; {extra}" if extra else "")
 
@@ -120,8 +122,9 @@ def identified_airframe_toml(result: IdentificationResult, start: Airframe, star
     d["k_torque"].update(value=q["k_torque"].value, source=_source(q["k_torque"], log_name))
     d["rotor_time_constant"].update(value=q["rotor_time_constant"].value,
                                     source=_source(q["rotor_time_constant"], log_name))
-    if q["rotor_inertia"].identified:
-        d["rotor_inertia"].update(value=q["rotor_inertia"].value, source=_source(q["rotor_inertia"], log_name))
+    # always the fit's value, determined or not: the controllers use I_r/I_zz, and the fit keeps that ratio
+    # right even where it cannot say which of the two is off
+    d["rotor_inertia"].update(value=q["rotor_inertia"].value, source=_source(q["rotor_inertia"], log_name))
     if q["linear_drag"].identified and q["linear_drag"].value > 0:
         d["linear_drag"].update(value=q["linear_drag"].value, source=_source(q["linear_drag"], log_name))
     d["airframe"]["name"] = f"{start.name}-identified"
