@@ -142,6 +142,7 @@ class _FakeMpc:
         self.resets = 0
         self._solver = _FakeSolver()
         self.config = type("Cfg", (), {"osqp_max_iter": 200})()
+        self._daqp = None  # qp_solver = "osqp": no DAQP beside it
 
     def reset(self) -> None:
         self.resets += 1
