@@ -68,7 +68,11 @@ def fly_ours(build: str, out: Path, i: int, rate_hz: float, controller: str) -> 
                "--airframe", AIRFRAME, "--controller", controller, "--rate", f"{rate_hz:g}",
                "--takeoff-altitude", f"{TAKEOFF_M:g}", "--land", "--reference", DEMO_REFERENCE,
                "--duration", f"{DEMO_DURATION_S:g}", "--record", str(log), "--quiet"]  # fmt: skip
-        subprocess.run(run, capture_output=True, timeout=180, check=False)
+        try:
+            done = subprocess.run(run, capture_output=True, text=True, timeout=240, check=False)
+            (out / f"ours-{i}.stderr").write_text(done.stderr)
+        except subprocess.TimeoutExpired as exc:  # run() has killed it; the log is what it wrote
+            (out / f"ours-{i}.stderr").write_text(str(exc.stderr or ""))
         return log, px4.log_text()
 
 
