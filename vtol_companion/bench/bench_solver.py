@@ -293,7 +293,7 @@ def format_text(result: dict[str, Any]) -> str:
             note = ""
             if "osqp_fraction" in r:
                 note = (
-                    f"OSQP on {r['osqp_fraction']:.0%} of ticks, iters p50 {r['iterations_p50']:.0f} p99 "
+                    f"QP solver on {r['osqp_fraction']:.0%} of ticks, iters p50 {r['iterations_p50']:.0f} p99 "
                     f"{r['iterations_p99']:.0f} max {r['iterations_max']}, > 250 us {r['over_250us']}, over limit "
                     f"{r['over_time_limit']}, not solved {r['not_solved']}"
                 )
