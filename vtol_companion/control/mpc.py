@@ -145,21 +145,24 @@ class MpcController:
         live solve that the clock ended after a known number of iterations."""
         limit = self.config.osqp_max_iter if iterations is None else iterations
         self._solver.update_settings(max_iter=int(limit))
-        if self._daqp is not None:
-            self._daqp.set_limits(iterations, self.time_limit_s)
+        daqp = getattr(self, "_daqp", None)  # (replay's stand-in solvers run this method on their own objects)
+        if daqp is not None:
+            daqp.set_limits(iterations, self.time_limit_s)
 
     def set_time_limit(self, seconds: float | None) -> None:
         """Override the solver time limit (None: no limit, for bit-reproducible lockstep evaluation)."""
         self.time_limit_s = 1e10 if seconds is None else float(seconds)
         self._solver.update_settings(time_limit=self.time_limit_s)
-        if self._daqp is not None:
-            self._daqp.set_limits(None, None if seconds is None else self.time_limit_s)
+        daqp = getattr(self, "_daqp", None)
+        if daqp is not None:
+            daqp.set_limits(None, None if seconds is None else self.time_limit_s)
 
     def reset(self) -> None:
         """Start the next OSQP solve from hover (e.g. after a long pause); DAQP from an empty active set."""
         self._warm_xr, self._warm_zero = None, True
-        if self._daqp is not None:
-            self._daqp.reset()
+        daqp = getattr(self, "_daqp", None)
+        if daqp is not None:
+            daqp.reset()
 
     def solve(self, x_s: np.ndarray, r_dev: np.ndarray, input_offset_s: np.ndarray | None = None) -> SolveResult:
         """One MPC evaluation for a scaled state and an output reference deviation.
