@@ -26,7 +26,7 @@ from vtol_companion.runtime.outcome import EXIT_FAILSAFE
 pytestmark = [pytest.mark.e2e]
 
 ALTITUDE_M = 3.0
-HOLD_S = 2.0
+HOLD_S = 5.0  # the issue: PX4 holds within 1 m for 5 s
 
 
 def _url(port: int) -> str:

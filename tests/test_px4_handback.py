@@ -31,7 +31,7 @@ output = "px4"
 [takeoff]
 altitude_m = 2.0
 [handback]
-hold_s = 3.0
+hold_s = 5.0
 """
 
 
@@ -55,10 +55,10 @@ def _check(path: Path, sysid: int, label: str, stderr: str) -> None:
     end = ev["end"]
     assert end["result"] == "landed and disarmed", end
     i = max(np.searchsorted(t, end["stop_ns"]) - 1, 0)
-    hold = (t >= end["stop_ns"]) & (t <= end["stop_ns"] + 3e9)
+    hold = (t >= end["stop_ns"]) & (t <= end["stop_ns"] + 5e9)
     print(
         f"\n{label}: mode ACK {end['mode_acked_ms']:.1f} ms, in control {end['in_control_ms']:.1f} ms, "
-        f"altitude {alt[i]:.2f} m at the stop, {alt[hold].min():.2f}..{alt[hold].max():.2f} m in the 3 s after"
+        f"altitude {alt[i]:.2f} m at the stop, {alt[hold].min():.2f}..{alt[hold].max():.2f} m in the 5 s after"
     )
 
 

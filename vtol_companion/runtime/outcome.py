@@ -22,7 +22,10 @@ EXIT_CODES: tuple[tuple[int, str], ...] = (
     (EXIT_CORE_ERROR, "the control core kept raising and the run was ended (stopped by core_error)"),
     (EXIT_LINK_LOST, "the link failed during control (a send or receive error, the TCP peer closed)"),
     (EXIT_LANDING_TIMEOUT, "the landing did not end in a disarm in time"),
-    (EXIT_FAILSAFE, "the failsafe (level hover, then idle) flew: stale telemetry, or a core error that recovered"),
+    (
+        EXIT_FAILSAFE,
+        "the failsafe (level hover, then the hand-back or idle) flew: stale telemetry, or a core error that recovered",
+    ),
     (EXIT_RECORDER_FAILED, "the flight recorder failed (disk full, I/O error, writer process gone)"),
     (EXIT_OK, "the run ended as asked: duration, SIGINT/SIGTERM, or landed"),
 )

@@ -158,7 +158,8 @@ def child_main(settings_json: str) -> int:
         key = load_signing_key(st["signing_key"])
     sock = socket.socket(fileno=st["sock_fd"])
     pipe = st["pipe_fd"]
-    os.write(st["ready_fd"], b"1")
+    with contextlib.suppress(OSError):  # the controller may be gone already (killed while this imported)
+        os.write(st["ready_fd"], b"1")
     os.close(st["ready_fd"])
     active = False
     last_tick_ns = time.monotonic_ns()
@@ -226,4 +227,5 @@ def _kill(pid: int) -> None:
 
 
 def _say(msg: str) -> None:
-    print(f"vtol-companion watchdog: {msg}", file=sys.stderr, flush=True)
+    with contextlib.suppress(OSError):  # stderr may be a pipe whose reader died with the controller
+        print(f"vtol-companion watchdog: {msg}", file=sys.stderr, flush=True)
