@@ -27,6 +27,7 @@ $(DEMO_STAMP): pyproject.toml | $(BIN)/python
 
 demo: $(DEMO_STAMP)
 	$(BIN)/vtol-companion demo
+	$(BIN)/vtol-companion demo --link-delay-ms 5
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -16,6 +16,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=250.0, metavar="HZ", help="control rate (default 250)")
     p.add_argument("--controllers", default="mpc,lqr", help="comma-separated, in flight order (default mpc,lqr)")
     p.add_argument("--seed", type=int, default=0, help="SITL seed (default 0)")
+    p.add_argument("--realtime", action="store_true",
+                   help="fly vtol-sitl in real time (the loop a companion flies) instead of in lockstep")
+    p.add_argument("--link-delay-ms", type=float, default=0.0, metavar="MS",
+                   help="through tools/lossy_proxy.py with this delay each way (implies --realtime)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -40,7 +44,10 @@ def run(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(f"vtol-companion demo: {msg}", file=sys.stderr, flush=True)
 
-    res = run_demo(out, rate_hz=args.rate, controllers=ctrls, seed=args.seed, on_event=event)
+    if not 0.0 <= args.link_delay_ms <= 100.0:
+        raise ConfigError(f"--link-delay-ms: {args.link_delay_ms} out of range [0, 100]")
+    res = run_demo(out, rate_hz=args.rate, controllers=ctrls, seed=args.seed, on_event=event,
+                   realtime=args.realtime, link_delay_ms=args.link_delay_ms)
     if args.json:
         print(json.dumps(res, indent=2, default=float))
         return 0

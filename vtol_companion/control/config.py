@@ -32,7 +32,7 @@ class ControllerConfig:
     # --- cost (shared by LQR and MPC, so that the unconstrained MPC equals the LQR) ---
     q_roll_rate: float = 100.0  # weight on (p - p_ref)^2, (rad/s)^-2
     q_pitch_rate: float = 100.0  # weight on (q - q_ref)^2
-    q_yaw_rate: float = 100.0  # weight on (r - r_ref)^2
+    q_yaw_rate: float = 200.0  # weight on (r - r_ref)^2 (200: the yaw step as fast as with r_input = 1)
     q_thrust: float = 100.0  # weight on (thrust fraction - reference)^2
     q_rotor: float = 0.0  # weight on each scaled rotor-speed deviation from its target (damps the response)
     q_accel: float = 0.01  # weight on the angular accelerations (rad/s^2)^-2 the state implies (damping)
@@ -74,7 +74,7 @@ class ControllerConfig:
     gyro_noise_std_radps: float = 0.1  # measured-rate noise (PX4 SITL's ATTITUDE in hover: 0.05-0.1 rad/s)
     attitude_noise_std_rad: float = 0.005  # measured roll/pitch noise
     accel_process_std_radps2: float = 0.5  # unmodelled angular acceleration (model error, gusts), per axis
-    rotor_process_std: float = 0.002  # unmodelled rotor-speed change per period, fraction of omega_max
+    rotor_process_std: float = 0.001  # unmodelled rotor-speed change per period, fraction of omega_max
     disturbance_process_std_radps2: float = 0.2  # random walk of the disturbance estimate per period
     # when the innovations stop fitting the model the filter blends to the gain of this unmodelled angular
     # acceleration (control/estimator.py); accel_process_std_radps2 turns the adaptation off

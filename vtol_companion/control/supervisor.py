@@ -182,6 +182,12 @@ class Supervisor:
         est.update(y, self.delay_ticks, state.fresh)
         return est.for_controller(est.predict(self.delay_ticks))
 
+    def restart_estimate(self) -> None:
+        """Start the state estimate again from the next measurement (commands were flown that it did not see,
+        e.g. the runtime's stale-telemetry failsafe); the delay estimate and everything else are kept."""
+        if self.estimator is not None:
+            self.estimator.reset()
+
     def estimate_snapshot(self) -> tuple | None:
         """A cheap copy of what the estimator believes now (None without it); :meth:`estimate_record` turns it
         into the log's fields later (off the rx->tx path)."""

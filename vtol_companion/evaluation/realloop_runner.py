@@ -38,6 +38,7 @@ def step_time_s(scenario: str) -> float:
 
 def run_realloop(spec: RunSpec) -> RunResult:
     from sitl_plant.dynamics import Plant, PlantConfig
+    from vtol_companion.airframe import load_airframe
     from vtol_companion.control.factory import build_rotor_estimator
     from vtol_companion.control.types import Reference, VehicleState
 
@@ -48,8 +49,9 @@ def run_realloop(spec: RunSpec) -> RunResult:
     sup.reset(clear_counters=True)
     cell = cell_of(spec.scenario, spec.cell)
     est = build_rotor_estimator(airframe, st.rate_hz)
+    flown = load_airframe(st.plant_airframe) if st.plant_airframe else airframe  # evaluate --plant-airframe
     plant = Plant(
-        plant_airframe(airframe, cell),
+        plant_airframe(flown, cell),
         PlantConfig(
             physics_rate_hz=st.physics_rate_hz,
             process_noise_std=st.noise,

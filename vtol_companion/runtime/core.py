@@ -338,6 +338,9 @@ class ControlCore:
                 age_s=None if sample_age_ns is None else max(sample_age_ns, 0) / 1e9,
                 command_latency_s=None if rtt_ns is None else rtt_ns / 2e9,
             )
+            restart = getattr(self.controller, "restart_estimate", None)
+            if resumed and restart is not None:
+                restart()  # the failsafe flew its own commands meanwhile: the estimator starts again from here
             cmd = self.controller.update(state, ref_ctrl)
             if resumed and cmd.reason == "ok":
                 cmd = replaced(cmd, reason="telemetry_resumed")

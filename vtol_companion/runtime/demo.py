@@ -130,10 +130,27 @@ def _demo_event(controller: str, msg: str, on_event: Callable[[str], None]) -> N
     on_event(f"{controller}: {msg}")
 
 
-def fly(cfg: RunConfig, controller: str, seed: int, on_event: Callable[[str], None], stop_flag: list) -> Flight:
+def fly(
+    cfg: RunConfig,
+    controller: str,
+    seed: int,
+    on_event: Callable[[str], None],
+    stop_flag: list,
+    realtime: bool = False,
+    link_delay_ms: float = 0.0,
+) -> Flight:
+    """One flight against a fresh vtol-sitl: in lockstep, or in real time (``realtime``), then optionally
+    through the project's lossy proxy with ``link_delay_ms`` each way."""
     from vtol_companion.runtime.session import open_session
 
-    with sitl_subprocess(sitl_argv(seed, 1.0 / cfg.loop.rate_hz)) as (port, _proc):
+    with contextlib.ExitStack() as stack:
+        lock = None if realtime else 1.0 / cfg.loop.rate_hz
+        port, _proc = stack.enter_context(sitl_subprocess(sitl_argv(seed, lock)))
+        if link_delay_ms:
+            from vtol_companion.evaluation.live import lossy_proxy
+            from vtol_companion.evaluation.realloop import Cell
+
+            port = stack.enter_context(lossy_proxy(port, Cell("demo", one_way_s=link_delay_ms / 1e3), seed))
         c = replace(
             cfg,
             run=replace(cfg.run, controller=controller),
@@ -227,7 +244,13 @@ def run_demo(
     controllers: tuple[str, ...] = ("mpc", "lqr"),
     seed: int = 0,
     on_event: Callable[[str], None] | None = None,
+    realtime: bool = False,
+    link_delay_ms: float = 0.0,
 ) -> dict[str, Any]:
+    """Fly the demo steps with each controller. Lockstep by default; ``realtime`` flies vtol-sitl in real time
+    (the loop a companion flies), ``link_delay_ms`` adds the lossy proxy's delay each way (implies realtime)."""
+    realtime = realtime or bool(link_delay_ms)
+    tag = "" if not realtime else ("-realtime" if not link_delay_ms else f"-realtime-{link_delay_ms:g}ms")
     on_event = on_event or (lambda _m: None)
     out_dir.mkdir(parents=True, exist_ok=True)
     base = load_config()
@@ -250,17 +273,18 @@ def run_demo(
                 run=replace(base.run, reference=DEMO_REFERENCE, duration_s=DEMO_DURATION_S),
                 # lockstep: the plant advances one period per command, so a tick must never be skipped
                 # (after a stall the loop catches up in a burst instead)
-                loop=replace(base.loop, rate_hz=rate_hz, max_late_ticks=LOCKSTEP_MAX_LATE_TICKS),
-                recorder=replace(base.recorder, path=str(out_dir / f"demo-{ctrl}.mcap")),
+                loop=replace(base.loop, rate_hz=rate_hz, max_late_ticks=base.loop.max_late_ticks if realtime
+                             else LOCKSTEP_MAX_LATE_TICKS),
+                recorder=replace(base.recorder, path=str(out_dir / f"demo{tag}-{ctrl}.mcap")),
             )
             on_event(f"{ctrl}: starting a fresh vtol-sitl")
-            flights.append(fly(cfg, ctrl, seed, on_event, stop_targets))
+            flights.append(fly(cfg, ctrl, seed, on_event, stop_targets, realtime, link_delay_ms))
     finally:
         for s, h in old.items():
             signal.signal(s, h)
     if interrupted:
         raise KeyboardInterrupt(interrupted[0])
-    png = plot(flights, out_dir / "demo-rate-steps.png")
+    png = plot(flights, out_dir / f"demo{tag}-rate-steps.png")
     rows = [r for fl in flights for r in step_metrics(fl)]
     return {
         "rows": rows,
