@@ -210,7 +210,7 @@ def aggregate(results: Sequence[RunResult], campaign: Campaign, bounds: dict[str
                     entry.update(_realloop_fields(cell, rs))
                 doc_results.append(entry)
                 rise, _, _ = _stats(r.metrics["rise_time_s"] for r in rs)
-                sse, _, _ = _stats(abs(r.metrics["steady_state_error"]) for r in rs)
+                sse, _, _ = _stats(_abs_sse(rs))
                 bound = bounds.get(axis) if scenario == "table1" else None
                 solve99 = [r.solve_time_p99_s for r in rs if math.isfinite(r.solve_time_p99_s)]
                 detail.append(
@@ -242,6 +242,11 @@ def _scenario_cells(scenarios: Iterable[str]) -> list[tuple[str, str]]:
     return [(sc, cell) for sc in scenarios for cell in ([c.name for c in CELLS[sc]] if sc in CELLS else [""])]
 
 
+def _abs_sse(rs: Sequence[RunResult]) -> list[float]:
+    """|steady-state error| of the runs that have one (a live run's window can come out empty: None)."""
+    return [abs(r.metrics["steady_state_error"]) for r in rs if r.metrics["steady_state_error"] is not None]
+
+
 def _finite(values: Iterable[float]) -> list[float]:
     return [float(v) for v in values if v is not None and math.isfinite(v)]
 
@@ -260,8 +265,7 @@ def _realloop_fields(cell: str, rs: Sequence[RunResult]) -> dict:
         "rotor_limit_fraction": {"mean": float(np.mean(lim)) if lim else None, "max": max(lim, default=None)},
         "hover_cmd_std": {"mean": float(np.mean(hstd)) if hstd else None},
         "hover_limit_fraction": {"mean": float(np.mean(hlim)) if hlim else None},
-        "abs_steady_state_error": {"mean": float(np.mean([abs(r.metrics["steady_state_error"]) for r in rs]))
-                                   if rs else None},
+        "abs_steady_state_error": {"mean": _stats(_abs_sse(rs))[0]},
     }
 
 
