@@ -101,6 +101,7 @@ def run_live(spec: RunSpec) -> RunResult:
             run=replace(base.run, airframe=st.airframe, controller=spec.controller, reference=ref,
                         duration_s=t_step + spec.hold_s + LIVE_TAIL_S),
             link=replace(base.link, connect=f"udpout:127.0.0.1:{port}"),
+            handback=replace(base.handback, enabled=False),  # the SITL is thrown away after each run
             loop=replace(base.loop, rate_hz=st.rate_hz),
             controller=ctrl_cfg,
             recorder=replace(base.recorder, path=str(Path(tmp) / "live.mcap")),
