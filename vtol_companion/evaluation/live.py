@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import contextlib
 import math
-import subprocess
 import sys
 import tempfile
-from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -31,39 +29,7 @@ from vtol_companion.evaluation.scenarios import ANGLE_MARGIN_RAD, AXES, RunSpec
 LIVE_LEAD_S = 2.0  # hover after control starts before the step
 LIVE_TAIL_S = 0.3  # after the hold
 LIVE_SCENARIOS = ("delay", "noise")
-PROXY = Path(__file__).resolve().parents[2] / "tools" / "lossy_proxy.py"
 _RATE_FIELDS = ("p_radps", "q_radps", "r_radps")
-
-
-def proxy_path() -> Path:
-    if not PROXY.is_file():
-        raise ConfigError(f"--live: the lossy proxy is not at {PROXY} (run from a source checkout)")
-    return PROXY
-
-
-@contextlib.contextmanager
-def lossy_proxy(target_port: int, cell: Cell, seed: int) -> Iterator[int]:
-    """tools/lossy_proxy.py in front of the SITL with the cell's impairments; yields its client-side port."""
-    argv = [sys.executable, str(proxy_path()), "--target", f"127.0.0.1:{target_port}", "--seed", str(seed)]
-    argv += ["--delay-ms", f"{cell.one_way_s * 1e3:g}", "--jitter-ms", f"{cell.jitter_s * 1e3:g}"]
-    argv += ["--loss", f"{cell.loss:g}"]
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        if not line.startswith("lossy_proxy: listening on"):
-            raise LinkError(f"lossy proxy did not start: {line!r}")
-        yield int(line.split()[3].rsplit(":", 1)[1])
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
-        if proc.stdout is not None:
-            proc.stdout.close()
 
 
 def _sitl_argv(cell: Cell, seed: int, noise: float) -> list[str]:
@@ -79,7 +45,7 @@ def _sitl_argv(cell: Cell, seed: int, noise: float) -> list[str]:
 def run_live(spec: RunSpec) -> RunResult:
     from vtol_companion.control.config import ControllerConfig
     from vtol_companion.runtime.config import load_config
-    from vtol_companion.runtime.demo import sitl_subprocess
+    from vtol_companion.runtime.demo import lossy_proxy, sitl_subprocess
     from vtol_companion.runtime.session import open_session
     from vtol_companion.topics import TOPIC_STATE
 
@@ -95,7 +61,7 @@ def run_live(spec: RunSpec) -> RunResult:
     with tempfile.TemporaryDirectory(prefix="vtol-live-") as tmp, contextlib.ExitStack() as stack:
         port, _ = stack.enter_context(sitl_subprocess(_sitl_argv(cell, spec.seed, st.noise)))
         if cell.one_way_s or cell.jitter_s or cell.loss:
-            port = stack.enter_context(lossy_proxy(port, cell, spec.seed))
+            port = stack.enter_context(lossy_proxy(port, spec.seed, cell.one_way_s, cell.jitter_s, cell.loss))
         cfg = replace(
             base,
             run=replace(base.run, airframe=st.airframe, controller=spec.controller, reference=ref,

@@ -105,6 +105,38 @@ def sitl_subprocess(argv: list[str], ready_timeout_s: float = 30.0) -> Iterator[
         err.close()
 
 
+PROXY = Path(__file__).resolve().parents[2] / "tools" / "lossy_proxy.py"
+
+
+@contextlib.contextmanager
+def lossy_proxy(
+    target_port: int, seed: int, delay_s: float = 0.0, jitter_s: float = 0.0, loss: float = 0.0
+) -> Iterator[int]:
+    """tools/lossy_proxy.py in front of ``target_port`` with these impairments each way; yields its client-side
+    port; always stopped and reaped. (The project's proxy: from a source checkout only.)"""
+    if not PROXY.is_file():
+        raise LinkError(f"the lossy proxy is not at {PROXY} (run from a source checkout)")
+    argv = [sys.executable, str(PROXY), "--target", f"127.0.0.1:{target_port}", "--seed", str(seed)]
+    argv += ["--delay-ms", f"{delay_s * 1e3:g}", "--jitter-ms", f"{jitter_s * 1e3:g}", "--loss", f"{loss:g}"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        if not line.startswith("lossy_proxy: listening on"):
+            raise LinkError(f"lossy proxy did not start: {line!r}")
+        yield int(line.split()[3].rsplit(":", 1)[1])
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+        if proc.stdout is not None:
+            proc.stdout.close()
+
+
 @dataclass
 class Flight:
     controller: str
@@ -147,10 +179,7 @@ def fly(
         lock = None if realtime else 1.0 / cfg.loop.rate_hz
         port, _proc = stack.enter_context(sitl_subprocess(sitl_argv(seed, lock)))
         if link_delay_ms:
-            from vtol_companion.evaluation.live import lossy_proxy
-            from vtol_companion.evaluation.realloop import Cell
-
-            port = stack.enter_context(lossy_proxy(port, Cell("demo", one_way_s=link_delay_ms / 1e3), seed))
+            port = stack.enter_context(lossy_proxy(port, seed, delay_s=link_delay_ms / 1e3))
         c = replace(
             cfg,
             run=replace(cfg.run, controller=controller),
