@@ -73,7 +73,7 @@ class ControllerConfig:
     estimator: bool = True  # false: raw measured rates and the open-loop rotor estimate (no disturbance, no filter)
     gyro_noise_std_radps: float = 0.1  # measured-rate noise (PX4 SITL's ATTITUDE in hover: 0.05-0.1 rad/s)
     attitude_noise_std_rad: float = 0.005  # measured roll/pitch noise
-    accel_process_std_radps2: float = 0.5  # unmodelled angular acceleration (model error, gusts), per axis
+    accel_process_std_radps2: float = 3.0  # unmodelled angular acceleration (model error, gusts), per axis
     rotor_process_std: float = 0.001  # unmodelled rotor-speed change per period, fraction of omega_max
     disturbance_process_std_radps2: float = 0.2  # random walk of the disturbance estimate per period
     # when the innovations stop fitting the model the filter blends to the gain of this unmodelled angular
