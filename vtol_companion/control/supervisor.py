@@ -182,6 +182,21 @@ class Supervisor:
         est.update(y, self.delay_ticks, state.fresh)
         return est.for_controller(est.predict(self.delay_ticks))
 
+    def skip_ticks(self, count: int) -> None:
+        """The loop skipped ``count`` periods (a stalled machine) holding the last command: advance the estimate
+        over them as the vehicle moved (without this its timeline falls behind the clock and the prediction
+        is of a vehicle that no longer exists; measured: a sustained oscillation on a machine at load 10)."""
+        est = self.estimator
+        if est is None or count <= 0 or not est.started:
+            return
+        held = est.history[0].copy()
+        y = np.zeros(est.em.C.shape[0])
+        for _ in range(min(count, est.max_delay_ticks + 50)):
+            if self.delay is not None:
+                self.delay_ticks = self.delay.update(y, est.history, None, None, fresh=False)
+            est.update(y, self.delay_ticks, fresh=False)
+            est.record(held)
+
     def restart_estimate(self) -> None:
         """Start the state estimate again from the next measurement (commands were flown that it did not see,
         e.g. the runtime's stale-telemetry failsafe); the delay estimate and everything else are kept."""

@@ -221,6 +221,9 @@ class ControlCore:
                 self.estimator.update(self._last_u)
             if missed > 0:
                 self.counters["skipped_ticks"] += missed
+                skip = getattr(self.controller, "skip_ticks", None)
+                if skip is not None:
+                    skip(min(missed, MAX_CATCH_UP_TICKS))  # the estimator's timeline follows the clock too
         self._last_tick_ns = tick_ns
 
     def _fixed_command(self, u: np.ndarray, mode: str, reason: str) -> Command:
