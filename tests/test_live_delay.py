@@ -1,6 +1,6 @@
 """A live flight through the lossy proxy at 5 ms each way (controller -> tools/lossy_proxy.py -> vtol-sitl in real
 time over UDP loopback): the round trip is measured and identified on its own (no hand setting), recorded in
-/ctrl/state and /link/status, and the 0.5 rad/s roll-rate step settles. The bound is loose on purpose (a shared
+/ctrl/state and /link/status, and the 0.5 rad/s roll-rate step is held. The bound is loose on purpose (a shared
 machine's load moves real-time figures); the figures themselves belong to `vtol-companion evaluate --live`."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from vtol_companion import metrics
 from vtol_companion.recorder import open_log
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(180)]
-STEP, T0, T1 = 0.5, 2.0, 3.5  # a 1.5 s hold: a stable loop settles well inside it even on a loaded machine
+STEP, T0, T1 = 0.5, 2.0, 3.0  # a 1 s hold: 29 deg of roll, inside the 35 deg limit
 
 
 def test_live_flight_through_a_5ms_proxy_measures_its_delay_and_settles(tmp_path):
@@ -43,5 +43,9 @@ def test_live_flight_through_a_5ms_proxy_measures_its_delay_and_settles(tmp_path
     assert 0.008 <= est <= 0.024, est  # 10 ms of proxy plus up to ~3 periods of sampling and scheduling
     assert any(s.get("delay_estimate_s", -1) > 0 for s in status), status[-1:]
     m = metrics.step_metrics(t, p, STEP, T0, t_end_s=T1 - 0.004).to_dict()
-    print(f"  settling 5 % {m['settling_time_5pct_s']} s, overshoot {m['overshoot']:.3f}")
-    assert m["settling_time_5pct_s"] is not None and m["overshoot"] < 0.5, m
+    late = (t >= (T0 + T1) / 2) & (t < T1)  # the second half of the hold
+    rms = float(np.sqrt(np.mean((p[late] - STEP) ** 2)))
+    print(f"  settling 5 % {m['settling_time_5pct_s']} s, overshoot {m['overshoot']:.3f}, late rms {rms:.3f}")
+    # settled to within 10 % of the step in rms and no large overshoot: loose on purpose (a loaded machine
+    # skips ticks and stretches the 5 % settling; the uncompensated 12 ms loop oscillates at ~0.1 rad/s rms)
+    assert m["overshoot"] < 0.5 and rms < 0.05, (m, rms)

@@ -25,6 +25,7 @@ from vtol_companion.control.estimator import EstimatorModel
 
 AGE_SMOOTHING_S = 0.1  # averaging time of the measured telemetry age (jitter out, a delay change followed fast)
 SLEW_PERIODS_PER_S = 10.0  # the round trip in use moves towards the estimate at most this fast (no jumps mid-step)
+LATENCY_MARGIN_TICKS = 3.0  # the identified latency stays below the TIMESYNC round trip plus this (when known)
 DELAY_HYSTERESIS = 0.10  # another candidate must explain the response this much better (score ratio) to win
 WARMUP_TICKS = 25  # scores are not compared before this many fresh samples
 
@@ -47,6 +48,7 @@ class DelayEstimator:
         self._rows: dict[tuple[int, int], np.ndarray] = {}
         self.prior = 0.0  # the latency expected from the link (TIMESYNC), periods
         self.bias = 0.0  # what the response says the latency is beyond the prior, periods
+        self._prior_seen = False
         self.latency: float | None = None  # the command latency estimate, periods
         self.in_use: float | None = None  # the round trip last returned
         self.age_ticks = 0.0
@@ -89,6 +91,7 @@ class DelayEstimator:
             self.age_ticks += w * (a - self.age_ticks)
         if prior_ticks is not None and math.isfinite(prior_ticks):
             self.prior = min(max(prior_ticks, 0.0), float(self.k - 1))
+            self._prior_seen = True
         if self.latency is None:
             self.latency = self.prior
         if self.fresh_samples == 0:
@@ -120,14 +123,20 @@ class DelayEstimator:
         unless another candidate explains the response clearly (``DELAY_HYSTERESIS``) better; then the bias
         is re-learnt, so a later change of the prior (the link's delay moved) carries the estimate along."""
         s = self.score
+        if self._prior_seen:
+            # the uplink is part of the TIMESYNC round trip: a latency beyond it (plus the vehicle's own few
+            # periods) is not physical; a loop already oscillating (a stalled machine) otherwise talked the
+            # bank into 30-60 ms on a direct link, which made it worse (measured live at load 10)
+            cap = min(int(2.0 * self.prior + LATENCY_MARGIN_TICKS), self.k - 1)
+            s = s[: cap + 1]
         best = int(np.argmin(s))
-        default = min(max(self.prior + self.bias, 0.0), float(self.k - 1))
-        near = min(round(default), self.k - 1)
+        default = min(max(self.prior + self.bias, 0.0), float(len(s) - 1))
+        near = min(round(default), len(s) - 1)
         if best == near or s[best] >= (1.0 - DELAY_HYSTERESIS) * s[near]:
             self.latency = default
             return
         frac = 0.0
-        if 0 < best < self.k - 1:
+        if 0 < best < len(s) - 1:
             lo, mid, hi = s[best - 1], s[best], s[best + 1]
             curv = lo - 2.0 * mid + hi
             frac = min(max(0.5 * (lo - hi) / curv, -0.5), 0.5) if curv > 0 else 0.0
