@@ -8,18 +8,23 @@ from vtol_companion.mavlink.adapter import CommandOutcome
 from vtol_companion.mavlink.codec import MAV_CMD_COMPONENT_ARM_DISARM
 from vtol_companion.runtime.phases import PHASE_CLIMB, PHASE_SPOOL_UP, FlightPhases
 
+FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even when not landed (PX4, ArduPilot)
+
 
 class LandingExit:
     """The loop's side of ``--land``: a stop or the end of the duration starts the descent instead of ending the
     run (a stop that comes during the descent ends it, as do a core error and outputs that never followed); a
-    refused disarm on the ground is asked again every second; the run ends once the disarm is accepted."""
+    refused disarm on the ground is asked again every second, forced after 5 s on the ground with idle motors;
+    the run ends once the disarm is accepted."""
 
     RETRY_NS = 1_000_000_000
+    FORCE_AFTER_NS = 5_000_000_000
 
     def __init__(self, phases: FlightPhases, check_outputs: bool = False) -> None:
         self.phases = phases
         self.check_outputs = check_outputs  # the profile has an output-follow check (px4)
         self._climb_checked = False
+        self._landed_ns: int | None = None
         self.since_ns: int | None = None
         self._disarm_asked_ns: int | None = None
         self._timeout_ns = round(phases.s.landing_timeout_s * 1e9)
@@ -65,6 +70,16 @@ class LandingExit:
             self._disarm_asked_ns = now_ns
             return True
         return False
+
+    def disarm_params(self, now_ns: int) -> list[float]:
+        """MAV_CMD_COMPONENT_ARM_DISARM's params: a plain disarm, or once the vehicle has sat touched down with
+        idle motors for FORCE_AFTER_NS and the autopilot still refuses (PX4's land detector may never agree
+        while its own mode thinks it is flying), the forced disarm (param2 21196)."""
+        if self._landed_ns is None:
+            self._landed_ns = now_ns
+        if now_ns - self._landed_ns >= self.FORCE_AFTER_NS:
+            return [0.0, FORCE_DISARM_MAGIC]
+        return [0.0]
 
     def disarmed(self, outcomes: list[CommandOutcome], now_ns: int, on_event: Callable[[str], None]) -> bool:
         if not self.phases.landed:

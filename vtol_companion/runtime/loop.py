@@ -369,8 +369,10 @@ class ControlLoop:
                 if end_ns is None and self.s.duration_ns and out.phase == PHASE_FLY:
                     end_ns = deadline + self.s.duration_ns
                 if out.request_disarm or landing.retry_disarm_due(deadline):
-                    self.on_event(f"{out.mode}: {out.reason}; requesting disarm")
-                    self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, [0.0], self.log_ns(sent))
+                    params = landing.disarm_params(deadline)
+                    forced = " (forced: on the ground, motors idle)" if len(params) > 1 else ""
+                    self.on_event(f"{out.mode}: {out.reason}; requesting disarm{forced}")
+                    self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, params, self.log_ns(sent))
                 if out.mode_changed:
                     self.on_event(f"mode {out.mode}: {out.reason}")
             except BaseException:
