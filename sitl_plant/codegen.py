@@ -1,6 +1,6 @@
 """A generated, airframe-specialised RK4 step: the plant's hot path.
 
-The plant's equations (``dynamics._make_derivative``, the readable reference) are re-emitted here as
+The plant's equations (``equations.make_derivative``, the readable reference) are re-emitted here as
 straight-line Python with the airframe's constants folded in, zero terms dropped (rotors in the body's
 xy-plane have rz = 0; '+' layouts have rx or ry = 0) and the four RK4 stages inlined, so one physics step
 is one function call on local floats. A test checks it against the reference derivative under a plain
@@ -141,7 +141,7 @@ def generate_rk4_source(af: Airframe, linear_drag: float, with_ext: bool = True)
     """Python source of ``rk4_step(x, w_sp, ext, h) -> x_next`` for this airframe.
 
     One classical RK4 step of the plant's derivative, then the quaternion renormalised and the rotor
-    speeds clamped to [0, omega_max] (what ``dynamics.reference_rk4_step`` + ``dynamics.project`` do).
+    speeds clamped to [0, omega_max] (what ``equations.reference_rk4_step`` + ``equations.project`` do).
     ``with_ext=False``: the step for ext = 0 (the common case: no disturbance, no process noise), ~15 % fewer
     operations; ``ext`` is then not read.
     """

@@ -63,6 +63,7 @@ PURE_FILES = [  # docs/architecture.md: "pure computation has no clock, socket o
     "vtol_companion/runtime/phases.py",
     "vtol_companion/runtime/vehicle_clock.py",
     "sitl_plant/dynamics.py",
+    "sitl_plant/equations.py",
     "sitl_plant/codegen.py",
     "sitl_plant/rotation.py",
     "sitl_plant/disturbance.py",

@@ -281,10 +281,10 @@ def test_quaternion_euler_round_trip():
 def test_generated_rk4_step_equals_the_reference_derivative_under_rk4(airframe_name, drag):
     # Guards the code generator: the hot path must be the readable equations, term for term.
     from sitl_plant.codegen import make_rk4_step
-    from sitl_plant.dynamics import _make_derivative, project, reference_rk4_step
+    from sitl_plant.equations import make_derivative, project, reference_rk4_step
 
     af = load_airframe(airframe_name)
-    f = _make_derivative(af, drag)
+    f = make_derivative(af, drag)
     step = make_rk4_step(af, drag)
     step_no_ext = make_rk4_step(af, drag, with_ext=False)
     rng = np.random.default_rng(5)
