@@ -1,8 +1,9 @@
-"""The hand-back against PX4's own firmware (SITL with SIH), one PX4 for both flights: a take-off under our
-control, then (1) the end of --duration and (2) a SIGKILL of the controller. Each must end with PX4 in Hold,
-its mixer's Motor outputs relayed onto the rotors (ACTUATOR_OUTPUT_STATUS says so), then Land and PX4's
-disarm, in a finished log with /handback. The altitude PX4 loses after the hand-back is printed, not asserted:
-it depends on PX4's own state (docs/safety.md section 0 has the figures)."""
+"""The hand-back against PX4's own firmware (SITL with SIH), one PX4 for all four flights: a take-off under
+our control, then (1) the end of --duration, (2) a SIGTERM (systemd's stop), (3) a SIGKILL of the controller
+and (4) a core that starts raising in flight. Each must end with PX4 in Hold, its mixer's Motor outputs
+relayed onto the rotors (ACTUATOR_OUTPUT_STATUS says so), then Land and PX4's disarm, in a finished log with
+/handback. The altitude PX4 loses after the hand-back is printed, not asserted: it depends on PX4's own state
+(docs/safety.md section 0 has the figures)."""
 
 from __future__ import annotations
 
@@ -62,7 +63,7 @@ def _check(path: Path, sysid: int, label: str, stderr: str) -> None:
     )
 
 
-def test_px4_hands_back_after_the_duration_and_after_a_sigkill(px4_sitl, tmp_path):
+def test_px4_hands_back_after_the_duration_a_sigterm_a_sigkill_and_a_core_error(px4_sitl, tmp_path):
     cfg = tmp_path / "run.toml"
     cfg.write_text(CONFIG)
     with px4_sitl() as px4:
@@ -76,7 +77,26 @@ def test_px4_hands_back_after_the_duration_and_after_a_sigkill(px4_sitl, tmp_pat
                            timeout=200)  # fmt: skip
         assert "hand-back: autopilot in control" in r.stderr, r.stderr[-3000:]
         _check(log1, px4.sysid, "PX4, duration end", r.stderr)
-        # (2) SIGKILL: the watchdog hands back
+        # (2) SIGTERM, as systemd stops the service: the controller itself hands back before it exits
+        log_term = tmp_path / "sigterm.mcap"
+        err_term = tmp_path / "sigterm.stderr"
+        with open(err_term, "w") as fh:
+            proc = subprocess.Popen([*argv, "--record", str(log_term)], stderr=fh, text=True)
+        try:
+            deadline = time.monotonic() + 90
+            while "control started" not in err_term.read_text() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert "control started" in err_term.read_text(), err_term.read_text()[-3000:]
+            time.sleep(6.0)  # the take-off to 2 m, then flying
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+        assert "hand-back: autopilot in control" in err_term.read_text(), err_term.read_text()[-3000:]
+        _check(log_term, px4.sysid, "PX4, SIGTERM", err_term.read_text())
+        # (3) SIGKILL: the watchdog hands back
         log2 = tmp_path / "sigkill.mcap"
         err = tmp_path / "sigkill.stderr"
         with open(err, "w") as fh:
@@ -103,3 +123,23 @@ def test_px4_hands_back_after_the_duration_and_after_a_sigkill(px4_sitl, tmp_pat
                 os.kill(wd_pid, signal.SIGKILL)
         assert "watchdog: hand-back ended" in err.read_text(), err.read_text()[-3000:]
         _check(log2.with_suffix(".watchdog.mcap"), px4.sysid, "PX4, SIGKILL (watchdog)", err.read_text())
+        # (4) a core error in flight, in process: a controller that starts raising after 8 s of control
+        from test_handback import _Raising
+
+        from vtol_companion.airframe import load_airframe
+        from vtol_companion.control.factory import build_controllers
+        from vtol_companion.runtime.config import load_config, with_overrides
+        from vtol_companion.runtime.session import open_session
+
+        log4 = tmp_path / "core_error.mcap"
+        run_cfg = with_overrides(load_config(cfg), link__connect=px4.connect_url, recorder__path=str(log4))
+        inner = build_controllers(load_airframe(run_cfg.run.airframe), run_cfg.loop.rate_hz, run_cfg.controller,
+                                  primary="lqr")  # fmt: skip
+        after = int(8.0 * run_cfg.loop.rate_hz)
+        session = open_session(run_cfg, controller=_Raising(inner, after_ticks=after), on_event=lambda _e: None)
+        try:
+            result = session.run()
+        finally:
+            session.close()
+        assert result.stopped_by == "core_error", result.stopped_by
+        _check(log4, px4.sysid, "PX4, core error", "")
