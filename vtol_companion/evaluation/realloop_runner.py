@@ -18,7 +18,6 @@ from vtol_companion.evaluation.realloop import (
 )
 from vtol_companion.evaluation.results import HOVER_ALTITUDE_M, RunResult, controllers_for
 from vtol_companion.evaluation.scenarios import (
-    ANGLE_MARGIN_RAD,
     AXES,
     COMMAND_MARGIN_FRAC,
     STEP_TIME_S,
@@ -125,31 +124,21 @@ def run_realloop(spec: RunSpec) -> RunResult:
             plant.advance(link.command_at(t_ns + j * phys_ns), phys_ns)
     y = rates[:, ai]
     metrics = step_metrics(t_s, y, st.step_radps, t_step, t_end_s=t_end).to_dict()
-    max_angle = float(np.max(np.abs(angles)))
-    counters = sup.counters
-    fallbacks = sum(v for k_, v in counters.items() if k_.startswith("mpc:"))
-    ot = np.array(osqp_times)
     hold = slice(k_step, n)
     pre = slice(round(STEP_TIME_S / dt_s), k_step)
     hover_cmds = cmds[pre]
     held = delays[hold]
-    return RunResult(
-        spec=spec,
-        metrics=metrics,
-        max_angle_rad=max_angle,
-        angle_violation=max_angle > airframe.attitude_max_rad + ANGLE_MARGIN_RAD,
-        command_out_of_range=out_of_range,
-        fallbacks=int(fallbacks),
-        clamped_ticks=int(counters.get("clamped", 0)),
-        osqp_ticks=len(osqp_times),
-        solve_time_p50_s=float(np.median(ot)) if ot.size else float("nan"),
-        solve_time_p99_s=float(np.percentile(ot, 99)) if ot.size else float("nan"),
-        tick_time_p50_s=float(np.median(tick_times)),
-        tick_time_p99_s=float(np.percentile(tick_times, 99)),
-        t_s=t_s.astype(np.float32),
-        rate=y.astype(np.float32),
-        roll_rad=angles[:, 0].astype(np.float32),
-        pitch_rad=angles[:, 1].astype(np.float32),
+    return RunResult.of_run(
+        spec,
+        metrics,
+        attitude_max_rad=airframe.attitude_max_rad,
+        t_s=t_s,
+        rate=y,
+        angles=angles,
+        out_of_range=out_of_range,
+        counters=sup.counters,
+        osqp_times=osqp_times,
+        tick_times=tick_times,
         delay_estimate_s=float(np.nanmedian(held)) if np.isfinite(held).any() else math.nan,
         round_trip_s=cell.round_trip_s,
         limit_fraction=rotor_limit_fraction(cmds[hold]),

@@ -10,7 +10,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from vtol_companion.evaluation.scenarios import RunSpec
+from vtol_companion.evaluation.scenarios import ANGLE_MARGIN_RAD, RunSpec
 
 HOVER_ALTITUDE_M = 100.0  # high enough that no run reaches the ground
 
@@ -43,6 +43,45 @@ class RunResult:
     @property
     def violation(self) -> bool:
         return self.angle_violation or self.command_out_of_range
+
+    @classmethod
+    def of_run(
+        cls,
+        spec: RunSpec,
+        metrics: dict,
+        *,
+        attitude_max_rad: float,
+        t_s: np.ndarray,
+        rate: np.ndarray,
+        angles: np.ndarray,
+        out_of_range: bool,
+        counters: dict,
+        osqp_times: list[float],
+        tick_times: list[float],
+        **real_loop: float,
+    ) -> RunResult:
+        """The result of one in-process run (lockstep or real loop) from what its loop collected."""
+        max_angle = float(np.max(np.abs(angles)))
+        ot = np.array(osqp_times)
+        return cls(
+            spec=spec,
+            metrics=metrics,
+            max_angle_rad=max_angle,
+            angle_violation=max_angle > attitude_max_rad + ANGLE_MARGIN_RAD,
+            command_out_of_range=out_of_range,
+            fallbacks=int(sum(v for k, v in counters.items() if k.startswith("mpc:"))),
+            clamped_ticks=int(counters.get("clamped", 0)),
+            osqp_ticks=len(osqp_times),
+            solve_time_p50_s=float(np.median(ot)) if ot.size else math.nan,
+            solve_time_p99_s=float(np.percentile(ot, 99)) if ot.size else math.nan,
+            tick_time_p50_s=float(np.median(tick_times)),
+            tick_time_p99_s=float(np.percentile(tick_times, 99)),
+            t_s=t_s.astype(np.float32),
+            rate=rate.astype(np.float32),
+            roll_rad=angles[:, 0].astype(np.float32),
+            pitch_rad=angles[:, 1].astype(np.float32),
+            **real_loop,
+        )
 
 
 @lru_cache(maxsize=8)

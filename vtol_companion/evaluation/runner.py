@@ -11,7 +11,6 @@ import numpy as np
 
 from vtol_companion.evaluation.results import HOVER_ALTITUDE_M, RunResult, controllers_for
 from vtol_companion.evaluation.scenarios import (
-    ANGLE_MARGIN_RAD,
     AXES,
     COMMAND_MARGIN_FRAC,
     STEP_TIME_S,
@@ -87,27 +86,17 @@ def run_one(spec: RunSpec) -> RunResult:
         plant.advance(cmd.motor_cmd_norm, dt_ns)  # step() without the unused state snapshot
     y = rates[:, ai]
     metrics = step_metrics(t_s, y, st.step_radps, STEP_TIME_S, t_end_s=t_end).to_dict()
-    max_angle = float(np.max(np.abs(angles)))
-    counters = sup.counters
-    fallbacks = sum(v for k_, v in counters.items() if k_.startswith("mpc:"))
-    ot = np.array(osqp_times)
-    return RunResult(
-        spec=spec,
-        metrics=metrics,
-        max_angle_rad=max_angle,
-        angle_violation=max_angle > airframe.attitude_max_rad + ANGLE_MARGIN_RAD,
-        command_out_of_range=out_of_range,
-        fallbacks=int(fallbacks),
-        clamped_ticks=int(counters.get("clamped", 0)),
-        osqp_ticks=len(osqp_times),
-        solve_time_p50_s=float(np.median(ot)) if ot.size else float("nan"),
-        solve_time_p99_s=float(np.percentile(ot, 99)) if ot.size else float("nan"),
-        tick_time_p50_s=float(np.median(tick_times)),
-        tick_time_p99_s=float(np.percentile(tick_times, 99)),
-        t_s=t_s.astype(np.float32),
-        rate=y.astype(np.float32),
-        roll_rad=angles[:, 0].astype(np.float32),
-        pitch_rad=angles[:, 1].astype(np.float32),
+    return RunResult.of_run(
+        spec,
+        metrics,
+        attitude_max_rad=airframe.attitude_max_rad,
+        t_s=t_s,
+        rate=y,
+        angles=angles,
+        out_of_range=out_of_range,
+        counters=sup.counters,
+        osqp_times=osqp_times,
+        tick_times=tick_times,
     )
 
 
