@@ -93,16 +93,21 @@ def sitl_subprocess(argv: list[str], ready_timeout_s: float = 30.0) -> Iterator[
             raise LinkError(f"vtol-sitl did not start (exit {proc.poll()}): {tail[0]}")
         yield int(m.group(2)), proc
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
-        if proc.stdout is not None:
-            proc.stdout.close()
+        _reap(proc)
         err.close()
+
+
+def _reap(proc: subprocess.Popen) -> None:
+    """Stop a helper process (SIGTERM, then SIGKILL after 5 s), wait for it and close its stdout pipe."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+    if proc.stdout is not None:
+        proc.stdout.close()
 
 
 PROXY = Path(__file__).resolve().parents[2] / "tools" / "lossy_proxy.py"
@@ -126,15 +131,7 @@ def lossy_proxy(
             raise LinkError(f"lossy proxy did not start: {line!r}")
         yield int(line.split()[3].rsplit(":", 1)[1])
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
-        if proc.stdout is not None:
-            proc.stdout.close()
+        _reap(proc)
 
 
 @dataclass
