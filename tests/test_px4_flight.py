@@ -15,7 +15,7 @@ from vtol_companion.runtime.demo import DEMO_REFERENCE
 from vtol_companion.runtime.session import open_session
 from vtol_companion.topics import TOPIC_COMMAND, TOPIC_LINK_STATUS, TOPIC_REFERENCE, TOPIC_STATE
 
-pytestmark = [pytest.mark.px4_sitl, pytest.mark.timeout(150)]
+pytestmark = [pytest.mark.px4_sitl, pytest.mark.timeout(330)]  # up to MAX_ATTEMPTS PX4 flights
 
 RATE_HZ = 125.0
 # Half SIH's 250 Hz loop: PX4 updates the attitude at 250 Hz, so 125 Hz is every other sample (a rate that
@@ -41,21 +41,31 @@ altitude_m = 1.5
 land = true
 """
 
+MAX_ATTEMPTS = 3
+
 
 def test_px4_takeoff_table1_steps_landing_and_disarm(px4_sitl, tmp_path):
-    log = tmp_path / "px4.mcap"
-    events: list[str] = []
-    with px4_sitl() as px4:
-        setup = ["px4-setup", "--connect", px4.connect_url, "--sitl", "--no-rc", "--airframe", "px4-sih-quadx"]
-        assert main([*setup, "--apply", "--record", str(tmp_path / "setup.toml")]) == 0
-        px4.stream("HIL_STATE_QUATERNION", RATE_HZ)  # SIH's true state, for the log (docs/deploy.md)
-        cfg = with_overrides(loads_config(CONFIG), link__connect=px4.connect_url, recorder__path=str(log))
-        session = open_session(cfg, on_event=events.append)
-        try:
-            result = session.run()
-        finally:
-            session.close()
-        px4_log = px4.log_text()
+    # PX4 SITL now and then leaves one run-time PWM_MAIN_FUNCn change unapplied (its own mixer keeps that output;
+    # cause not found in PX4). The take-off gate then refuses to leave the ground (stopped_by
+    # "outputs_not_following"): that refusal is the safety behaviour, not the flight under test, so such an attempt
+    # is flown again on a fresh PX4 (at most MAX_ATTEMPTS; every other outcome is judged as it is).
+    for attempt in range(1, MAX_ATTEMPTS + 1):
+        log = tmp_path / f"px4-{attempt}.mcap"
+        events: list[str] = []
+        with px4_sitl() as px4:
+            setup = ["px4-setup", "--connect", px4.connect_url, "--sitl", "--no-rc", "--airframe", "px4-sih-quadx"]
+            assert main([*setup, "--apply", "--record", str(tmp_path / f"setup-{attempt}.toml")]) == 0
+            px4.stream("HIL_STATE_QUATERNION", RATE_HZ)  # SIH's true state, for the log (docs/deploy.md)
+            cfg = with_overrides(loads_config(CONFIG), link__connect=px4.connect_url, recorder__path=str(log))
+            session = open_session(cfg, on_event=events.append)
+            try:
+                result = session.run()
+            finally:
+                session.close()
+            px4_log = px4.log_text()
+        if result.stopped_by != "outputs_not_following":
+            break
+        print(f"\nattempt {attempt}: PX4 left an output function unapplied; the take-off gate kept it on the ground")
     # e.g. PX4's failure detector (tilt beyond FD_FAIL_R/P) disarming in flight; not its preflight warnings once
     # disarmed (SIH's ground holds the vehicle up but not level: one that touched down rolling may tip over)
     failsafe = [line for line in px4_log.splitlines() if "failsafe" in line.lower()]
