@@ -4,7 +4,6 @@ ATTITUDE came at the requested rate, and every exchange is in the MCAP."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from vtol_companion.cli import main
@@ -87,10 +86,19 @@ def test_px4_takeoff_table1_steps_landing_and_disarm(px4_sitl, tmp_path):
     assert order == ["spool_up", "climb", "fly", "descend", "landed"]
     fly_t = [t for (t, p) in rows[TOPIC_REFERENCE] if p["phase"] == "fly"]
     t_fly0, t_fly1 = fly_t[0], fly_t[-1]
-    alt = np.array([np.nan if s["altitude_m"] is None else s["altitude_m"] for _t, s in rows[TOPIC_STATE]])
-    climbed = np.array([p in ("climb", "fly") for p in phases])
-    ground = alt[np.isfinite(alt)][0]  # PX4's estimated altitude on the ground (its baro drifts a few dm)
-    assert np.nanmax(alt[climbed]) - ground > 1.2 and alt[-1] - ground < 0.3  # took off ~1.5 m; ended down
+    # took off ~1.5 m and ended on the ground, by SIH's true altitude (HIL_STATE_QUATERNION, mm): PX4's estimate
+    # drifted 0.5 m over one flight here, so "ended down" read on it failed a flight that had landed
+    truth = [
+        (t, f.fields["alt"] / 1000.0)
+        for t, b in rows["/mavlink/rx"]
+        if (f := decode_frame(bytes(b))) is not None and f.msg_name == "HIL_STATE_QUATERNION"
+    ]
+    assert truth, "no HIL_STATE_QUATERNION recorded"
+    t_climb0 = next(t for (t, p) in rows[TOPIC_REFERENCE] if p["phase"] == "climb")
+    ground = truth[0][1]
+    alt_up = max(a for t, a in truth if t_climb0 <= t <= t_fly1)
+    # (the altitude hold flies PX4's estimate to 1.5 m: 1.12 m true seen in one flight, as its baro drifts)
+    assert alt_up - ground > 0.8 and truth[-1][1] - ground < 0.15, (ground, alt_up, truth[-1][1])
 
     # the log says the outputs followed the commands (ACTUATOR_OUTPUT_STATUS against the mapped values)
     status_fly = [s for t, s in rows[TOPIC_LINK_STATUS] if t_fly0 <= t <= t_fly1]

@@ -24,6 +24,11 @@ RECORD_FORMAT = "vtol-companion/px4-setup/1"
 DEFAULT_RECORD = "px4-setup.toml"
 ACTUATOR_SET_FUNCTION = 300  # PWM_MAIN_FUNCn = 300 + i: "Peripheral via Actuator Set i" (301..306)
 MOTOR1_FUNCTION = 101
+# PX4 applies a changed PWM_MAIN_FUNCn in its output module, not at the PARAM_SET: here (PX4 SITL, 8 starts)
+# 0.0-1.0 s after the last echo, and only while disarmed. A run armed sooner keeps the old function on that
+# output until the next disarm (the take-off gate then refuses to lift). No MAVLink message shows the applied
+# function, so --apply waits this long after changing one.
+OUTPUT_FUNCTION_SETTLE_S = 2.0
 PARAM_TYPE_NAMES = ("UINT8", "INT8", "UINT16", "INT16", "UINT32", "INT32", "REAL32")
 
 
@@ -56,6 +61,11 @@ def wanted_params(n_rotors: int, *, sitl: bool, no_rc: bool) -> list[WantedParam
     if no_rc:
         out.append(WantedParam("COM_RC_IN_MODE", 4, "arming without RC"))
     return out
+
+
+def is_output_function(name: str) -> bool:
+    """PWM_MAIN_FUNCn and the like: applied by PX4's output module later (:data:`OUTPUT_FUNCTION_SETTLE_S`)."""
+    return "_FUNC" in name and name.split("_FUNC")[-1].isdigit()
 
 
 def same_value(a: float, b: float) -> bool:

@@ -48,7 +48,9 @@ def run(args: argparse.Namespace) -> int:
     from vtol_companion.mavlink.codec import PARAM_TYPE_NAMES
     from vtol_companion.px4_setup import (
         DEFAULT_RECORD,
+        OUTPUT_FUNCTION_SETTLE_S,
         ParamChange,
+        is_output_function,
         load_record,
         new_record,
         same_value,
@@ -102,6 +104,9 @@ def run(args: argparse.Namespace) -> int:
         if failed:
             raise LinkError(f"not set (no matching PARAM_VALUE echo): {', '.join(failed)}")
         print(f"{len(changes)} parameters set" if changes else "nothing to change")
+        if any(is_output_function(c.name) for c in changes):
+            print(f"waiting {OUTPUT_FUNCTION_SETTLE_S:g} s: PX4 applies output-function changes a moment later")
+            time.sleep(OUTPUT_FUNCTION_SETTLE_S)
         return 0
     finally:
         adapter.close()
