@@ -246,6 +246,7 @@ class ControlCore:
         out = {
             "timesync_rtt_ns": float(clk.rtt_ns) if clk.rtt_ns is not None else -1.0,
             "vehicle_clock_offset_ns": float(clk.offset_ns) if clk.offset_ns is not None else -1.0,
+            "vehicle_clock_rate": 1.0 + clk.drift,  # the vehicle's seconds per companion second (TIMESYNC)
         }
         snap_fn = getattr(self.controller, "estimate_snapshot", None)
         snap = snap_fn() if snap_fn is not None else None
