@@ -42,6 +42,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true", help="advance simulated time per motor command received")
     p.add_argument("--lockstep-period", type=float, default=1 / 250, metavar="S", help="time per command (1/250)")
     p.add_argument(
+        "--clock-rate",
+        type=float,
+        default=1.0,
+        metavar="R",
+        help="real time only: simulated seconds per wall second (PX4 SITL's ran at ~0.987; default 1)",
+    )
+    p.add_argument(
         "--noise",
         type=float,
         default=0.0,
@@ -146,6 +153,7 @@ def _run(args: argparse.Namespace) -> int:
         profile=args.profile,
         signing_key=signing_key,
         allow=allow,
+        clock_rate=args.clock_rate,
     )
     log = debug_log(args.quiet)
     server = SitlServer(airframe, plant_config, config, log=log)

@@ -294,7 +294,9 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
             return False
         if mtype == "TIMESYNC":
             if msg.tc1 == 0:  # a request; tc1 != 0 is someone's reply
-                self._send(mavlink.MAVLink_timesync_message(self.plant.t_ns, msg.ts1), [client.addr])
+                # tc1 = 0 would read as a request: at simulated time 0 (a client asking before the first
+                # physics step) answer 1 ns instead
+                self._send(mavlink.MAVLink_timesync_message(max(self.plant.t_ns, 1), msg.ts1), [client.addr])
             return False
         return False
 

@@ -44,6 +44,9 @@ class ServerConfig:
     profile: str = "any"
     signing_key: SigningKey | None = None  # docs/signing.md
     allow: AllowList | None = None  # who may command; None: everyone
+    # simulated seconds per wall second in real time: PX4 SITL's simulator-driven clock ran at 0.987 here, so
+    # its time_boot_ms and TIMESYNC drift 13 ms/s from the companion's clock (and its physics run as slow)
+    clock_rate: float = 1.0
 
     def __post_init__(self) -> None:
         if self.initial not in ("ground", "hover"):
@@ -52,6 +55,10 @@ class ServerConfig:
             raise ConfigError(f"--lockstep-period must be > 0 s, got {self.lockstep_period_ns / 1e9!r}")
         if self.command_timeout_ns < 0:
             raise ConfigError(f"--command-timeout must be >= 0 s (0: none), got {self.command_timeout_ns / 1e9!r}")
+        if not 0.5 <= self.clock_rate <= 2.0:
+            raise ConfigError(f"--clock-rate must be within 0.5 .. 2 (simulated s per wall s), got {self.clock_rate!r}")
+        if self.lockstep and self.clock_rate != 1.0:
+            raise ConfigError("--clock-rate applies to real time only: lockstep time is set by the commands")
 
 
 class SitlServer:
@@ -144,12 +151,17 @@ class SitlServer:
     def _run_realtime(self, stop: Callable[[], bool]) -> None:
         face, plant = self.face, self.plant
         h = plant.physics_step_ns
-        t0 = self.wall_clock_ns() - plant.t_ns
+        rate = self.config.clock_rate
+        w0, s0 = self.wall_clock_ns(), plant.t_ns
+
+        def sim_now() -> int:
+            return s0 + round((self.wall_clock_ns() - w0) * rate)
+
         warned = False
         while not stop():
             # integrate up to "now" with the command that held until now, then apply what arrived
-            self._catch_up(self.wall_clock_ns() - t0)
-            lag_ns = self.wall_clock_ns() - t0 - plant.t_ns
+            self._catch_up(sim_now())
+            lag_ns = sim_now() - plant.t_ns
             if lag_ns > 1_000_000_000 and not warned:
                 warned = True  # e.g. a physics rate this machine cannot integrate in real time
                 self.log(f"cannot keep real time: simulated time is {lag_ns / 1e9:.1f} s behind the wall clock")
@@ -164,7 +176,7 @@ class SitlServer:
                 nxt = min(nxt, due)
             if face.command_timeout_ns and face.armed and not face.timed_out:
                 nxt = min(nxt, face.last_cmd_t_ns + face.command_timeout_ns + h)
-            self._wait((t0 + max(nxt, plant.t_ns + h) - self.wall_clock_ns()) / 1e9)
+            self._wait((max(nxt, plant.t_ns + h) - sim_now()) / rate / 1e9)
 
     def _catch_up(self, target_ns: int) -> None:
         """Advance on the physics grid to ``target_ns``, stopping at every telemetry instant on the way.

@@ -49,3 +49,25 @@ def test_live_flight_through_a_5ms_proxy_measures_its_delay_and_settles(tmp_path
     # settled to within 10 % of the step in rms and no large overshoot: loose on purpose (a loaded machine
     # skips ticks and stretches the 5 % settling; the uncompensated 12 ms loop oscillates at ~0.1 rad/s rms)
     assert m["overshoot"] < 0.5 and rms < 0.05, (m, rms)
+
+
+def test_a_vehicle_clock_that_runs_slow_keeps_the_measured_age_right(tmp_path):
+    # PX4 SITL's simulator-driven clock ran at 0.987 of the wall clock: an offset without the rate let each
+    # ATTITUDE's age (and so the predictor's delay) sawtooth by up to ~5 ticks. vtol-sitl --clock-rate does the same.
+    log = tmp_path / "slow-clock.mcap"
+    with (
+        start_sitl(initial="hover", altitude=20, seed=4, clock_rate=0.987) as (sitl_port, _sitl),
+        controller(f"udpout:127.0.0.1:{sitl_port}", log, "--rate", "250", "--duration", "7") as ctl,
+    ):
+        assert ctl.wait(timeout_s=120) == 0, ctl.stderr[-3000:]
+    ages, rates = [], []
+    for topic, _log_ns, _pub_ns, p in open_log(log).messages():
+        if topic == "/ctrl/state" and p["t_s"] >= 3.0 and p.get("telemetry_age_ticks") is not None:
+            ages.append(p["telemetry_age_ticks"])
+        elif topic == "/link/status" and p.get("vehicle_clock_rate") is not None:
+            rates.append(p["vehicle_clock_rate"])
+    assert len(ages) > 500 and rates, (len(ages), rates)
+    print(f"\nclock rate {rates[-1]:.4f}; age ticks p50 {np.median(ages):.2f} p95 {np.percentile(ages, 95):.2f}")
+    assert rates[-1] == pytest.approx(0.987, abs=0.004)
+    # a direct loopback link: the age is the sampling and scheduling of ~1 period, never a growing drift
+    assert np.percentile(ages, 95) < 2.5 and max(ages) < 4.0, (np.median(ages), np.percentile(ages, 95), max(ages))
