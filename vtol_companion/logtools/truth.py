@@ -85,7 +85,8 @@ def truth_step_results(
 
 
 def hover_ticks(flight: Flight) -> np.ndarray:
-    """Mask over /ctrl/reference ticks: reference phase, all rate references 0, settled after a change."""
+    """Mask over /ctrl/reference ticks: reference phase, all rate references 0, no angle reference (a
+    levelling manoeuvre is not hover), settled ``HOVER_SETTLE_S`` after any change of either."""
     rf = flight.table(TOPIC_REFERENCE)
     if not len(rf):
         return np.zeros(0, dtype=bool)
@@ -95,7 +96,14 @@ def hover_ticks(flight: Flight) -> np.ndarray:
         fly = np.array([p in ("fly", "") for p in rf.text("phase")], dtype=bool)
     rates = np.vstack([rf.number(REF_FIELDS[a]) for a in AXES])
     zero = np.all(rates == 0.0, axis=0)
-    changed = np.r_[True, np.any(np.diff(rates, axis=1) != 0.0, axis=0)]
+    angle_names = [f"{a}_rad" for a in AXES if rf.has(f"{a}_rad")]
+    angle_set = (
+        np.any(np.vstack([np.isfinite(rf.number(n)) for n in angle_names]), axis=0)
+        if angle_names
+        else np.zeros(len(t), dtype=bool)
+    )
+    zero &= ~angle_set
+    changed = np.r_[True, np.any(np.diff(rates, axis=1) != 0.0, axis=0) | (np.diff(angle_set) != 0)]
     last_change = np.maximum.accumulate(np.where(changed, t, -np.inf))
     return fly & zero & (t - last_change >= HOVER_SETTLE_S)
 
