@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -19,7 +20,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
 from proc_helpers import gone
 
 from vtol_companion.errors import ConfigError, LogError
@@ -142,6 +146,42 @@ def test_round_trip_all_topic_kinds_metadata_and_attachments(tmp_path: Path, wri
     s = log.summary()
     assert s["topics"]["/ctrl/state"]["count"] == 50 and not s["truncated"]
     assert s["topics"]["/ctrl/state"]["rate_hz"] == pytest.approx(250.0)
+
+
+def _library_stream(path: Path, topics: set[str] | None) -> tuple[list[tuple], bool]:
+    """(topic, log time, publish time, sequence, data) of each message in file order by the mcap library's own
+    StreamReader (it splits every chunk record by record), and whether it read to the end without an error."""
+    channels, out = {}, []
+    with open(path, "rb") as f:
+        try:
+            for r in StreamReader(f, validate_crcs=True).records:
+                if isinstance(r, Channel):
+                    channels[r.id] = r.topic
+                elif isinstance(r, Message) and (topics is None or channels[r.channel_id] in topics):
+                    out.append((channels[r.channel_id], r.log_time, r.publish_time, r.sequence, bytes(r.data)))
+        except (McapError, struct.error, ValueError):
+            return out, False
+    return out, True
+
+
+def test_reader_splits_chunks_as_the_mcap_library_does_finished_and_cut(tmp_path: Path) -> None:
+    # LogReader splits chunks itself (a message is built only for a wanted topic) and skips the message
+    # indexes: the same messages, in the same order, as the library's record-by-record stream
+    path = tmp_path / "flight.mcap"
+    rec = open_recorder(path, writer="thread", chunk_size=4096)
+    rec.start()
+    _fill(rec, n=400)
+    rec.close()
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap.part"
+    cut.write_bytes(data[: len(data) * 3 // 5])
+    for f, finished in ((path, True), (cut, False)):
+        for topics in (None, {"/mavlink/rx", "/ctrl/state"}):
+            ref, complete = _library_stream(f, topics)
+            ours = [(c.topic, m.log_time, m.publish_time, m.sequence, bytes(m.data))
+                    for c, m in open_log(f).raw_messages(topics)]  # fmt: skip
+            assert complete is finished and len(ref) > 100
+            assert ours == ref
 
 
 @pytest.mark.parametrize("writer", WRITERS)

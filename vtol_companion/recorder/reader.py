@@ -19,12 +19,15 @@ import os
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 from typing import Any
 
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
 from vtol_companion.errors import LogError
 
@@ -35,6 +38,28 @@ try:  # zstd errors inside a cut-off chunk
     from zstandard import ZstdError as _ZstdError
 except ImportError:  # pragma: no cover - zstandard is a hard dependency
     _ZstdError = McapError
+
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time; then the data
+
+
+class _StreamReader(StreamReader):
+    """mcap's stream without the message indexes: they are read field by field (a third of the time of reading
+    a flight) and never used, since every read here streams in file order."""
+
+    def _read_record(self, opcode: int, length: int):
+        if opcode == Opcode.MESSAGE_INDEX:
+            if len(self._stream.read(length)) < length:  # (no bytes at all: EndOfFile from the stream)
+                raise struct.error("the file ends inside a message index")
+            return None
+        return super()._read_record(opcode, length)
+
+
+def _chunk_data(chunk: Chunk) -> bytes:
+    """A chunk's records, decompressed and checked against its CRC (as the mcap library's own split does)."""
+    stream, length = get_chunk_data_stream(chunk, validate_crc=True)
+    return stream.read(length)
+
 
 # What a stream that ends in the middle of a record can raise: EndOfFile (McapError), a short read that
 # struct cannot unpack, a chunk whose compressed bytes stop early, a CRC mismatch (ValueError).
@@ -165,7 +190,7 @@ class LogReader:
         return tail[-len(MCAP_MAGIC):] == MCAP_MAGIC and tail[0] == 0x02  # Footer opcode
 
     def _stream(self, f, emit_chunks: bool) -> StreamReader:
-        return StreamReader(f, emit_chunks=emit_chunks, validate_crcs=True, record_size_limit=1 << 31)
+        return _StreamReader(f, emit_chunks=emit_chunks, validate_crcs=True, record_size_limit=1 << 31)
 
     def _stopped(self, exc: BaseException, offset: int) -> str:
         """Handle a stream error: a cut-off tail of an unfinished file, or corruption of a finished one."""
@@ -219,32 +244,67 @@ class LogReader:
         wanted = {topics} if isinstance(topics, str) else (set(topics) if topics is not None else None)
         channels: dict[int, Channel] = {}
         with open(self.path, "rb") as f:
-            records = self._stream(f, emit_chunks=False).records
-            schemas = self._schema_names
+            # chunks come whole (CRC-checked by the stream) and are split here: a message's header is read with
+            # one struct call and only a wanted one becomes a Message (mcap's own split builds every record
+            # field by field, which was most of the time of reading a flight for one or two topics)
+            records = self._stream(f, emit_chunks=True).records
             while True:
                 try:
                     record = next(records)
+                    found = (self._chunk_messages(record, channels, wanted) if isinstance(record, Chunk)
+                             else self._record(record, channels, wanted))  # fmt: skip
                 except StopIteration:
                     return
+                except LogError:  # a finished file's message on an unknown channel: said as such
+                    raise
                 except _STREAM_ERRORS as exc:
                     self._stopped(exc, f.tell())
                     return
-                if isinstance(record, Schema):
-                    schemas[record.id] = record.name
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                    self._topic_schema[record.topic] = schemas.get(record.schema_id, "")
-                elif isinstance(record, Message):
-                    channel = channels.get(record.channel_id)
-                    if channel is None:
-                        if self._has_footer:
-                            raise LogError(f"{self.path}: corrupt MCAP file (message on unknown channel "
-                                           f"{record.channel_id})")
-                        continue
-                    if wanted is None or channel.topic in wanted:
-                        yield channel, record
-                elif isinstance(record, DataEnd | Footer):
-                    continue
+                yield from found
+
+    def _record(self, record, channels: dict[int, Channel], wanted: set[str] | None) -> list[tuple[Channel, Message]]:
+        """A record outside a chunk (or a Schema/Channel inside one): registered, or the message if wanted."""
+        if isinstance(record, Schema):
+            self._schema_names[record.id] = record.name
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+            self._topic_schema[record.topic] = self._schema_names.get(record.schema_id, "")
+        elif isinstance(record, Message):
+            channel = self._channel_of(record.channel_id, channels)
+            if channel is not None and (wanted is None or channel.topic in wanted):
+                return [(channel, record)]
+        return []
+
+    def _channel_of(self, channel_id: int, channels: dict[int, Channel]) -> Channel | None:
+        channel = channels.get(channel_id)
+        if channel is None and self._has_footer:
+            raise LogError(f"{self.path}: corrupt MCAP file (message on unknown channel {channel_id})")
+        return channel
+
+    def _chunk_messages(self, chunk: Chunk, channels: dict[int, Channel], wanted: set[str] | None
+                        ) -> list[tuple[Channel, Message]]:  # fmt: skip
+        """The wanted messages of one chunk, in order (its Schema and Channel records registered on the way)."""
+        data = _chunk_data(chunk)
+        out: list[tuple[Channel, Message]] = []
+        pos, end = 0, len(data)
+        while pos < end:
+            opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+            pos += _RECORD_HEAD.size
+            if pos + length > end:
+                raise EndOfFile(f"a record inside a chunk runs past its end ({pos + length} > {end})")
+            if opcode == Opcode.MESSAGE:
+                channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, pos)
+                channel = self._channel_of(channel_id, channels)
+                if channel is not None and (wanted is None or channel.topic in wanted):
+                    message = Message(channel_id=channel_id, log_time=log_time, publish_time=publish_time,
+                                      sequence=sequence, data=data[pos + _MESSAGE_HEAD.size : pos + length])
+                    out.append((channel, message))
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                stream = ReadDataStream(BytesIO(data[pos : pos + length]))
+                self._record(Schema.read(stream) if opcode == Opcode.SCHEMA else Channel.read(stream), channels,
+                             wanted)  # fmt: skip
+            pos += length
+        return out
 
     def schemas(self) -> dict[str, dict | None]:
         """JSON schema of each json topic (None for schema-less channels), from a streaming pass."""
