@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -15,6 +16,7 @@ from pathlib import Path
 from vtol_companion import __version__
 
 PROG = "vtol-log"
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _open(path: str):
@@ -162,6 +164,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpars
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # One BLAS thread (unless the user sets it), before numpy is first imported: the tools' matrices are small
+    # (identify: 10^4 x 5 least squares), and OpenBLAS's pool of spinning threads cost identify on a 60 s log
+    # 8 s of CPU for 5.7 s wall against 5 s for 5.2 s with one, and starves other work on a loaded machine.
+    for name in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")
     from vtol_companion.cli import dispatch
 
     parser, table = build_parser()
