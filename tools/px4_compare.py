@@ -6,6 +6,10 @@ metrics, measured on SIH's true body rates (HIL_STATE_QUATERNION).
 
     .venv/bin/python tools/px4_compare.py --px4 build/px4_sitl_default --runs 3 --out out/px4-compare
 
+``--airframe F`` (repeatable) flies ours with each airframe file in turn (e.g. the hand-written
+``px4-sih-quadx`` against one identified by ``vtol-log identify``), a table per file; ``--no-px4`` leaves out
+PX4's own flights. PX4's own flights always use ``px4-sih-quadx`` (its hover thrust only).
+
 Each flight gets a fresh PX4 instance. Ours: ``vtol-companion px4-setup --apply`` then ``vtol-companion run
 --output px4 --takeoff-altitude 2 --land``. PX4's: arm in offboard, the same climb and reference flown as
 attitude/body-rate setpoints with the collective from the same altitude loop, then PX4's own Land mode.
@@ -57,22 +61,29 @@ def _quat_from_euler(roll: float, pitch: float, yaw: float) -> list[float]:
             cr * cp * sy - sr * sp * cy]  # fmt: skip
 
 
-def fly_ours(build: str, out: Path, i: int, rate_hz: float, controller: str) -> tuple[Path, str]:
-    log = out / f"ours-{i}.mcap"
-    with px4_sitl(build, workdir=out / f"px4-ours-{i}") as px4:
+def _label(airframe: str) -> str:
+    """A file-name-safe label of an airframe name or file (the logs of each airframe: ours-LABEL-i.mcap)."""
+    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in Path(airframe).stem)
+
+
+def fly_ours(build: str, out: Path, i: int, rate_hz: float, controller: str, airframe: str = AIRFRAME
+             ) -> tuple[Path, str]:  # fmt: skip
+    name = f"ours-{_label(airframe)}-{i}"
+    log = out / f"{name}.mcap"
+    with px4_sitl(build, workdir=out / f"px4-{name}") as px4:
         setup = [str(VENV_BIN / "vtol-companion"), "px4-setup", "--connect", px4.connect_url, "--sitl", "--no-rc",
-                 "--airframe", AIRFRAME, "--apply", "--record", str(out / f"setup-{i}.toml")]  # fmt: skip
+                 "--airframe", airframe, "--apply", "--record", str(out / f"setup-{name}.toml")]  # fmt: skip
         subprocess.run(setup, check=True, capture_output=True, timeout=60)
         px4.stream("HIL_STATE_QUATERNION", rate_hz)
         run = [str(VENV_BIN / "vtol-companion"), "run", "--connect", px4.connect_url, "--output", "px4",
-               "--airframe", AIRFRAME, "--controller", controller, "--rate", f"{rate_hz:g}",
+               "--airframe", airframe, "--controller", controller, "--rate", f"{rate_hz:g}",
                "--takeoff-altitude", f"{TAKEOFF_M:g}", "--land", "--reference", DEMO_REFERENCE,
                "--duration", f"{DEMO_DURATION_S:g}", "--record", str(log), "--quiet"]  # fmt: skip
         try:
             done = subprocess.run(run, capture_output=True, text=True, timeout=240, check=False)
-            (out / f"ours-{i}.stderr").write_text(done.stderr)
+            (out / f"{name}.stderr").write_text(done.stderr)
         except subprocess.TimeoutExpired as exc:  # run() has killed it; the log is what it wrote
-            (out / f"ours-{i}.stderr").write_text(str(exc.stderr or ""))
+            (out / f"{name}.stderr").write_text(str(exc.stderr or ""))
         return log, px4.log_text()
 
 
@@ -276,24 +287,32 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--rate", type=float, default=250.0, help="control / setpoint rate (Hz)")
     ap.add_argument("--controller", choices=("mpc", "lqr"), default="mpc")
+    ap.add_argument("--airframe", action="append", metavar="F",
+                    help=f"our airframe name or TOML file; repeat for several, a table each (default {AIRFRAME})")
+    ap.add_argument("--no-px4", action="store_true", help="fly only ours, not PX4's own rate controller")
     ap.add_argument("--out", default="out/px4-compare")
     ap.add_argument("--analyse-only", action="store_true", help="only print the tables of the logs in --out")
     args = ap.parse_args()
+    airframes = args.airframe or [AIRFRAME]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if not args.analyse_only:
-        for i in range(args.runs):
-            for kind in ("ours", "px4"):
-                if kind == "ours":
-                    log, px4_log = fly_ours(args.px4, out, i, args.rate, args.controller)
+        kinds = [*airframes, *([] if args.no_px4 else [None])]
+        for i in range(args.runs):  # interleaved, so that a change of the machine's load hits every kind alike
+            for airframe in kinds:
+                if airframe is not None:
+                    log, px4_log = fly_ours(args.px4, out, i, args.rate, args.controller, airframe)
                 else:
                     log, px4_log = fly_px4(args.px4, out, i, args.rate)
                 bad = [ln for ln in px4_log.splitlines() if "failsafe" in ln.lower()]
-                print(f"run {i} {kind}: {log} (load {os.getloadavg()[0]:.1f})" + (f"  PX4: {bad[0]}" if bad else ""))
-    ours = [analyse(p, own=False) for p in sorted(out.glob("ours-*.mcap"))]
-    theirs = [analyse(p, own=True) for p in sorted(out.glob("px4-*.mcap"))]
-    print_table(f"companion ({args.controller}, px4 profile)", ours)
-    print_table("PX4 mc_rate_control (offboard body rates)", theirs)
+                print(f"run {i} {airframe or 'px4'}: {log} (load {os.getloadavg()[0]:.1f})"
+                      + (f"  PX4: {bad[0]}" if bad else ""), flush=True)  # fmt: skip
+    for airframe in airframes:
+        ours = [analyse(p, own=False) for p in sorted(out.glob(f"ours-{_label(airframe)}-*.mcap"))]
+        print_table(f"companion ({args.controller}, px4 profile, airframe {airframe})", ours)
+    if not args.no_px4:
+        theirs = [analyse(p, own=True) for p in sorted(out.glob("px4-*.mcap"))]
+        print_table("PX4 mc_rate_control (offboard body rates)", theirs)
     return 0
 
 
