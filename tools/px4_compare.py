@@ -66,6 +66,11 @@ def _label(airframe: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in Path(airframe).stem)
 
 
+def _logs(out: Path, prefix: str) -> list[Path]:
+    """The logs PREFIX-<run>.mcap in ``out`` (not those of a longer label that starts with the same text)."""
+    return sorted(p for p in out.glob(f"{prefix}-*.mcap") if p.stem[len(prefix) + 1 :].isdigit())
+
+
 def fly_ours(build: str, out: Path, i: int, rate_hz: float, controller: str, airframe: str = AIRFRAME
              ) -> tuple[Path, str]:  # fmt: skip
     name = f"ours-{_label(airframe)}-{i}"
@@ -308,10 +313,10 @@ def main() -> int:
                 print(f"run {i} {airframe or 'px4'}: {log} (load {os.getloadavg()[0]:.1f})"
                       + (f"  PX4: {bad[0]}" if bad else ""), flush=True)  # fmt: skip
     for airframe in airframes:
-        ours = [analyse(p, own=False) for p in sorted(out.glob(f"ours-{_label(airframe)}-*.mcap"))]
+        ours = [analyse(p, own=False) for p in _logs(out, f"ours-{_label(airframe)}")]
         print_table(f"companion ({args.controller}, px4 profile, airframe {airframe})", ours)
     if not args.no_px4:
-        theirs = [analyse(p, own=True) for p in sorted(out.glob("px4-*.mcap"))]
+        theirs = [analyse(p, own=True) for p in _logs(out, "px4")]
         print_table("PX4 mc_rate_control (offboard body rates)", theirs)
     return 0
 
