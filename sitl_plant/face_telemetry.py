@@ -27,7 +27,11 @@ STREAMS: dict[str, tuple[int, int, str]] = {
     "ACTUATOR_OUTPUT_STATUS": (mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, 20_000, "sim"),
     "EXTENDED_SYS_STATE": (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 200_000, "sim"),
     "HIGHRES_IMU": (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, -1, "sim"),
+    # the simulator's ground truth (off until asked for, as PX4 SITL streams SIH's): true attitude and body rates,
+    # so a flight's log can be judged on the true rates (vtol_companion.logtools.truth), not the noisy ATTITUDE
+    "HIL_STATE_QUATERNION": (mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, -1, "sim"),
 }
+TRUTH_ALT_ORIGIN_MM = 0  # HIL_STATE_QUATERNION alt (mm) at NED z = 0; lat/lon are 0 (the SITL has no geodesy)
 STREAM_BY_ID = {v[0]: k for k, v in STREAMS.items()}
 
 
@@ -163,6 +167,14 @@ class TelemetryStreams:
             return R.MAVLink_highres_imu_message(
                 t_ns // 1000, ax, ay, az, p, q, r, 0.0, 0.0, 0.0, 0.0, 0.0, alt, 25.0, 0b1000_0011_1111, 0
             )
+        if name == "HIL_STATE_QUATERNION":
+            st = self.plant.state  # the true state, without sensor noise
+            vn = st.velocity_ned_mps
+            return R.MAVLink_hil_state_quaternion_message(
+                t_ns // 1000, [float(v) for v in st.quat_wxyz], *(float(w) for w in st.omega_body_radps), 0, 0,
+                TRUTH_ALT_ORIGIN_MM - round(1000.0 * float(st.position_ned_m[2])),
+                *(round(100.0 * float(v)) for v in vn), 0, 0, 0, 0, 0,
+            )  # fmt: skip
         if name == "HEARTBEAT":
             base = R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (R.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
             status = R.MAV_STATE_ACTIVE if self.armed else R.MAV_STATE_STANDBY

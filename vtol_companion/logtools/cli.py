@@ -49,12 +49,13 @@ def cmd_metrics(args: argparse.Namespace) -> int:
     log = _open(args.file)
     from vtol_companion.logtools.flight import load_flight
     from vtol_companion.logtools.stepmetrics import flight_metrics, format_metrics
-    from vtol_companion.logtools.truth import hover_figures, truth_step_results
+    from vtol_companion.logtools.truth import hover_figures, sensor_error, truth_step_results
 
     flight = load_flight(log)
     result = flight_metrics(flight, min_step=args.min_step)
     result["true_rate_steps"] = truth_step_results(flight, args.min_step)  # None: no ground truth in the log
     result["hover"] = hover_figures(flight)
+    result["sensor_error"] = sensor_error(flight)  # None: no ground truth in the log
     if args.json:
         _print_json(result)
     else:

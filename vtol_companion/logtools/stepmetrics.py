@@ -190,6 +190,15 @@ def format_metrics(r: dict[str, Any]) -> str:
         if std:
             line += f", true rate std roll/pitch/yaw {std['roll']:.3f}/{std['pitch']:.3f}/{std['yaw']:.3f} rad/s"
         lines.append(line)
+    se = r.get("sensor_error")
+    if se:
+        lines.append(
+            f"ATTITUDE rates against the truth (best lag {se['lag_ms']:.0f} ms): error std roll/pitch/yaw "
+            + "/".join(f"{se[a]['std_radps']:.3f}" for a in ("roll", "pitch", "yaw"))
+            + " rad/s, of it below ~8 Hz (60 ms mean) "
+            + "/".join(f"{se[a]['lowpass_std_radps']:.3f}" for a in ("roll", "pitch", "yaw"))
+            + " rad/s: the true rate wanders by about that much under any rate loop"
+        )
     c = r["constraints"]
     lines.append("")
     lines.append(f"constraints (|roll|, |pitch| <= {c['attitude_max_deg']:.0f} deg; {c['airframe_source']}):")

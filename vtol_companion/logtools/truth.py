@@ -20,6 +20,8 @@ from vtol_companion.topics import TOPIC_COMMAND, TOPIC_REFERENCE
 
 TRUTH_MESSAGE = "HIL_STATE_QUATERNION"
 _TRUTH_FIELDS = {"roll": "rollspeed", "pitch": "pitchspeed", "yaw": "yawspeed"}
+SENSOR_LAGS_MS = tuple(range(0, 21))  # ATTITUDE's lag behind the truth is searched over 0..20 ms
+SENSOR_LOWPASS_S = 0.06  # the low-frequency share of ATTITUDE's error: its 60 ms running mean (below ~8 Hz)
 HOVER_SETTLE_S = 0.5  # a hover tick: reference phase, every rate reference 0, this long after the last change
 
 
@@ -125,4 +127,44 @@ def hover_figures(flight: Flight) -> dict[str, Any]:
         idx = np.clip(np.searchsorted(t_ref, truth["t_s"], side="right") - 1, 0, len(mask) - 1)
         sel = mask[idx] & (truth["t_s"] >= t_ref[0])
         out["hover_true_rate_std_radps"] = {a: float(np.nanstd(truth[a][sel])) for a in AXES}
+    return out
+
+
+def sensor_error(flight: Flight) -> dict[str, Any] | None:
+    """ATTITUDE's body rates against the truth (None without both): the lag that fits best (ms), and per axis
+    the error's std and the std of its ``SENSOR_LOWPASS_S`` running mean. The low-frequency part lies inside
+    any rate loop's bandwidth: a loop holds what it measures, so the true rate wanders by about that much and
+    no controller can settle the true rate into a tighter band."""
+    truth = truth_rates(flight)
+    topics = [t for t in flight.log.summary()["topics"] if t.endswith("/1/ATTITUDE")]
+    if truth is None or not topics or len(truth["t_s"]) < 50:
+        return None
+    t, rows = [], []
+    for _topic, log_ns, _pub, payload in flight.log.messages(topics):
+        msg = payload.get("message", payload) if isinstance(payload, dict) else None
+        if msg:
+            t.append((log_ns - flight.t0_ns) / 1e9)
+            rows.append([msg.get(_TRUTH_FIELDS[a]) for a in AXES])
+    if len(t) < 50:
+        return None
+    t_att = np.asarray(t)
+    att = np.asarray(rows, dtype=float)
+    inside = (t_att >= truth["t_s"][0] + 0.05) & (t_att <= truth["t_s"][-1])
+    t_att, att = t_att[inside], att[inside]
+    if len(t_att) < 50:
+        return None
+
+    def errors(lag_s: float) -> np.ndarray:
+        cols = [att[:, i] - np.interp(t_att - lag_s, truth["t_s"], truth[a]) for i, a in enumerate(AXES)]
+        return np.column_stack(cols)
+
+    lag_ms = min(SENSOR_LAGS_MS, key=lambda ms: float(np.nansum(np.nanvar(errors(ms / 1e3), axis=0))))
+    e = errors(lag_ms / 1e3)
+    dt = float(np.median(np.diff(t_att))) if len(t_att) > 1 else 0.0
+    w = max(round(SENSOR_LOWPASS_S / dt), 1) if dt > 0 else 1
+    out: dict[str, Any] = {"lag_ms": float(lag_ms), "samples": len(t_att)}
+    for i, a in enumerate(AXES):
+        ei = e[:, i] - np.nanmean(e[:, i])
+        low = np.convolve(ei, np.ones(w) / w, mode="valid")
+        out[a] = {"std_radps": float(np.nanstd(ei)), "lowpass_std_radps": float(np.nanstd(low))}
     return out

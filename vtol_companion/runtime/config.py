@@ -94,6 +94,7 @@ class LinkSection:
     command_timeout_s: float = 0.5  # COMMAND_ACK wait per attempt
     command_retries: int = 3  # attempts per COMMAND_LONG before giving up
     local_position_rate_hz: float = 50.0  # LOCAL_POSITION_NED request (altitude hold); 0 = do not request
+    truth_rate_hz: float = 0.0  # HIL_STATE_QUATERNION request: a simulator's ground truth, for the log; 0 = none
     signing_key: str = ""  # MAVLink 2 signing key file (docs/signing.md); empty = no signing
     disable_streams: str = "ATTITUDE_QUATERNION"  # comma-separated streams to switch off (unused, cost CPU/link)
     rate_check_window_s: float = 2.0  # window of the ATTITUDE rate check
@@ -112,6 +113,7 @@ class LinkSection:
             self.local_position_rate_hz,
             "must be >= 0",
         )
+        _require(self.truth_rate_hz >= 0, "link", "truth_rate_hz", self.truth_rate_hz, "must be >= 0")
         _require(self.rate_check_window_s > 0, "link", "rate_check_window_s", self.rate_check_window_s, "must be > 0")
         _require(
             0 < self.rate_min_fraction <= 1, "link", "rate_min_fraction", self.rate_min_fraction, "must be in (0, 1]"

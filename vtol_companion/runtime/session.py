@@ -116,6 +116,8 @@ def _extra_streams(cfg: RunConfig) -> dict[str, float]:
     streams: dict[str, float] = {}
     if cfg.link.local_position_rate_hz > 0:
         streams["LOCAL_POSITION_NED"] = cfg.link.local_position_rate_hz
+    if cfg.link.truth_rate_hz > 0:
+        streams["HIL_STATE_QUATERNION"] = cfg.link.truth_rate_hz
     for name in (n.strip() for n in cfg.link.disable_streams.split(",")):
         if name:
             try:
