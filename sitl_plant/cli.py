@@ -57,6 +57,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--gyro-noise", type=float, default=0.0, metavar="STD", help="reported body-rate noise std, rad/s")
     p.add_argument(
+        "--gyro-lowpass",
+        type=float,
+        default=0.0,
+        metavar="HZ",
+        help="2nd-order low-pass of the reported rates, as PX4's IMU_GYRO_CUTOFF (40 Hz); default 0: off",
+    )
+    p.add_argument(
         "--attitude-noise", type=float, default=0.0, metavar="STD", help="reported Euler angle noise std, rad"
     )
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (reported on the ready line)")
@@ -126,6 +133,8 @@ def _run(args: argparse.Namespace) -> int:
     for opt, v in noises:
         if not math.isfinite(v) or v < 0:
             raise VtolError(f"{opt} must be a finite number >= 0, got {v!r}")
+    if not math.isfinite(args.gyro_lowpass) or not 0 <= args.gyro_lowpass < args.physics_rate / 2:
+        raise VtolError(f"--gyro-lowpass must be >= 0 Hz and below half the physics rate, got {args.gyro_lowpass!r}")
     if args.seed < 0:
         raise VtolError(f"--seed must be >= 0, got {args.seed}")
     if not math.isfinite(args.physics_rate) or args.physics_rate <= 0:
@@ -134,6 +143,7 @@ def _run(args: argparse.Namespace) -> int:
         physics_rate_hz=args.physics_rate,
         process_noise_std=args.noise,
         gyro_noise_std_radps=args.gyro_noise,
+        gyro_lowpass_hz=args.gyro_lowpass,
         attitude_noise_std_rad=args.attitude_noise,
         seed=args.seed,
         disturbances=args.disturbance,

@@ -32,6 +32,17 @@ _NOISE_BLOCK = 256  # process-noise steps drawn at once: the same numbers as one
 _EXT_OFFSET = {"torque_body_Nm": 0, "force_ned_N": 3, "wind_ned_mps": 6}  # disturbance kind -> index in ext
 
 
+def _butterworth2(cutoff_hz: float, rate_hz: float) -> tuple[float, float, float, float, float] | None:
+    """(b0, b1, b2, a1, a2) of a 2nd-order Butterworth low-pass by the bilinear transform (prewarped); None at 0."""
+    if cutoff_hz <= 0.0:
+        return None
+    k = math.tan(math.pi * cutoff_hz / rate_hz)
+    q = 1.0 / math.sqrt(2.0)
+    norm = 1.0 / (1.0 + k / q + k * k)
+    b0 = k * k * norm
+    return b0, 2.0 * b0, b0, 2.0 * (k * k - 1.0) * norm, (1.0 - k / q + k * k) * norm
+
+
 @dataclass(frozen=True)
 class PlantConfig:
     """Plant options. Noise standard deviations are per physics step (process) or per sample (sensor).
@@ -39,6 +50,9 @@ class PlantConfig:
     - ``process_noise_std``: i.i.d. N(0, std^2) added to the three body angular accelerations (rad/s^2) and
       the three NED linear accelerations (m/s^2), drawn once per physics step and held over it.
     - ``gyro_noise_std_radps``: added to each reported body rate (p, q, r); a new sample per physics step.
+    - ``gyro_lowpass_hz``: the reported rates pass a 2nd-order Butterworth low-pass at this cutoff, run at the
+      physics rate on true rate + noise, as PX4 filters its gyro (IMU_GYRO_CUTOFF, 40 Hz by default): the
+      noise becomes coloured and the rates lag by a few ms. 0: off.
     - ``attitude_noise_std_rad``: added to each reported Euler angle (roll, pitch, yaw); likewise.
     - ``disturbances``: a tuple of :class:`Disturbance` or a spec string (see ``sitl_plant.disturbance``).
     - ``linear_drag``: airframe drag in N/(m/s); None takes the airframe file's value.
@@ -49,6 +63,7 @@ class PlantConfig:
     process_noise_std: float = 0.0
     gyro_noise_std_radps: float = 0.0
     attitude_noise_std_rad: float = 0.0
+    gyro_lowpass_hz: float = 0.0
     seed: int = 0
     disturbances: tuple[Disturbance, ...] = ()
     linear_drag: float | None = None
@@ -70,6 +85,9 @@ class PlantConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 raise ConfigError(f"PlantConfig.{name} must be a finite number >= 0, got {v!r}")
+        lp = self.gyro_lowpass_hz
+        if isinstance(lp, bool) or not isinstance(lp, int | float) or not math.isfinite(lp) or not 0 <= lp < rate / 2:
+            raise ConfigError(f"PlantConfig.gyro_lowpass_hz must be >= 0 and below half the physics rate, got {lp!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"PlantConfig.seed must be an integer >= 0, got {self.seed!r}")
         ld = self.linear_drag
@@ -160,6 +178,8 @@ class Plant:
         self._sensor_on = self.config.gyro_noise_std_radps > 0.0 or self.config.attitude_noise_std_rad > 0.0
         self._sensor_block: list[list[float]] = self._draw_sensor_block()
         self._sensor_index = 0
+        self._lpf = _butterworth2(self.config.gyro_lowpass_hz, self.config.physics_rate_hz)
+        self._lpf_state = [[0.0, 0.0, 0.0, 0.0] for _ in range(3)]  # per axis: x[k-1], x[k-2], y[k-1], y[k-2]
         self._f = make_derivative(airframe, self.linear_drag_N_per_mps)  # readable reference
         self._rk4 = make_rk4_step(airframe, self.linear_drag_N_per_mps)  # the same equations, generated
         self._rk4_no_ext = make_rk4_step(airframe, self.linear_drag_N_per_mps, with_ext=False)  # for ext = 0
@@ -199,6 +219,21 @@ class Plant:
             self._sensor_block = self._draw_sensor_block()
         self._sensor_index = i
 
+    def _filter_gyro(self, rates: list[float]) -> None:
+        """One step of the gyro low-pass on the rates this physics step's sensor would read."""
+        b0, b1, b2, a1, a2 = self._lpf
+        g = self.config.gyro_noise_std_radps
+        n = self._sensor_block[self._sensor_index] if self._sensor_on else (0.0, 0.0, 0.0)
+        for i in range(3):
+            st = self._lpf_state[i]
+            x0 = rates[i] + g * n[i]
+            y0 = b0 * x0 + b1 * st[0] + b2 * st[1] - a1 * st[2] - a2 * st[3]
+            st[1], st[0], st[3], st[2] = st[0], x0, st[2], y0
+
+    def _reset_gyro_filter(self, rates: tuple[float, float, float]) -> None:
+        """Steady state at ``rates`` (a reset or a new state: no start-up transient)."""
+        self._lpf_state = [[r, r, r, r] for r in rates]
+
     def hover_command(self) -> np.ndarray:
         """Normalised command c per rotor that holds level hover (Omega_sp = hover speed)."""
         return np.full(self.n_rotors, self.airframe.hover_omega_radps / self._omega_max)
@@ -212,6 +247,7 @@ class Plant:
         self._w_sp = [0.0] * self.n_rotors
         self._t_ns = 0
         self.on_ground = True
+        self._reset_gyro_filter((0.0, 0.0, 0.0))
 
     def reset_hover(self, altitude_m: float = 10.0, yaw_rad: float = 0.0) -> None:
         """Level hover at ``altitude_m`` above ground, at rest, rotors at hover speed; time back to 0."""
@@ -224,6 +260,7 @@ class Plant:
         self._w_sp = [w_h] * self.n_rotors
         self._t_ns = 0
         self.on_ground = False
+        self._reset_gyro_filter((0.0, 0.0, 0.0))
 
     @property
     def state(self) -> PlantState:
@@ -271,6 +308,7 @@ class Plant:
         )
         self._t_ns = int(state.t_ns)
         self.on_ground = self._x[2] >= 0.0
+        self._reset_gyro_filter(tuple(self._x[10:13]))
 
     # -- integration ---------------------------------------------------------------------------------------
 
@@ -301,7 +339,13 @@ class Plant:
         if isinstance(duration_ns, bool) or not isinstance(duration_ns, int | np.integer) or duration_ns < 0:
             raise ConfigError(f"hold duration_ns must be an integer >= 0, got {duration_ns!r}")
         self._t_ns += int(duration_ns)
-        self._advance_sensors(int(duration_ns) // self.physics_step_ns)  # the sensors keep sampling
+        steps = int(duration_ns) // self.physics_step_ns
+        if self._lpf is None:
+            self._advance_sensors(steps)  # the sensors keep sampling
+        else:
+            for _ in range(steps):  # and the gyro filter with them
+                self._advance_sensors(1)
+                self._filter_gyro(self._x[10:13])
         return self.state
 
     @property
@@ -372,6 +416,8 @@ class Plant:
         self._t_ns += dt_ns
         if self._sensor_on:
             self._advance_sensors(1)
+        if self._lpf is not None:
+            self._filter_gyro(xn[10:13])
         if xn[2] >= 0.0 or self.on_ground:
             self._ground_contact(ext)
 
@@ -413,10 +459,13 @@ class Plant:
         roll, pitch, yaw = euler_zyx_from_quat(*x[6:10])
         p, q, r = x[10:13]
         cfg = self.config
+        if self._lpf is not None:
+            p, q, r = (st[2] for st in self._lpf_state)  # the filtered reading (noise already inside)
         if self._sensor_on:
             n = self._sensor_block[self._sensor_index]
             g, a = cfg.gyro_noise_std_radps, cfg.attitude_noise_std_rad
-            p, q, r = p + g * n[0], q + g * n[1], r + g * n[2]
+            if self._lpf is None:
+                p, q, r = p + g * n[0], q + g * n[1], r + g * n[2]
         if cfg.attitude_noise_std_rad > 0.0:
             roll, pitch = roll + a * n[3], pitch + a * n[4]
             yaw = math.remainder(yaw + a * n[5], 2.0 * math.pi)

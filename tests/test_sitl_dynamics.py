@@ -194,6 +194,28 @@ def test_sensor_noise_enters_the_measurement_not_the_state(f450):
     assert np.all(plant.state.omega_body_radps == 0)
 
 
+def test_gyro_lowpass_colours_the_noise_lags_the_rate_and_keeps_a_steady_rate(f450):
+    # PX4's gyro path (IMU_GYRO_CUTOFF 40 Hz): at 1 kHz a 2nd-order Butterworth passes ~0.30 of white noise's
+    # std, with a 4 ms (one 250 Hz sample) correlation of ~0.7; a constant rate comes through unchanged
+    plant = Plant(f450, PlantConfig(gyro_noise_std_radps=0.2, gyro_lowpass_hz=40.0, seed=3))
+    plant.reset_hover()
+    p = []
+    for _ in range(20_000):
+        plant.hold(4 * MS)
+        p.append(plant.measure().p_radps)
+    p = np.array(p)
+    assert np.std(p) == pytest.approx(0.2 * 0.296, rel=0.08)
+    assert np.corrcoef(p[:-1], p[1:])[0, 1] == pytest.approx(0.70, abs=0.05)
+    quiet = Plant(f450, PlantConfig(gyro_lowpass_hz=40.0))
+    quiet.reset_hover()
+    st = quiet.state
+    quiet.set_state(PlantState(st.t_ns, st.position_ned_m, st.velocity_ned_mps, st.quat_wxyz,
+                               np.array([0.3, 0.0, 0.0]), st.rotor_omega_radps))  # fmt: skip
+    assert quiet.measure().p_radps == pytest.approx(0.3)  # the filter starts at the state's rate
+    with pytest.raises(ConfigError, match="gyro_lowpass_hz"):
+        PlantConfig(gyro_lowpass_hz=600.0)  # above half the 1 kHz physics rate
+
+
 def test_torque_step_disturbance_gives_its_angular_acceleration(f450):
     plant = Plant(f450, PlantConfig(physics_rate_hz=100_000, disturbances="torque_roll=0.05@0.01"))
     plant.reset_hover()

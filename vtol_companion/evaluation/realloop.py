@@ -25,6 +25,8 @@ from vtol_companion.runtime.vehicle_clock import VehicleClock
 
 PX4_GYRO_STD_RADPS = 0.07  # PX4 SITL (SIH) ATTITUDE rates in hover: 0.05-0.1 rad/s measured
 PX4_ATTITUDE_STD_RAD = 0.003
+PX4_GYRO_CUTOFF_HZ = 40.0  # PX4's IMU_GYRO_CUTOFF default (read from PX4 SITL)
+PX4_LPF_GYRO_STD_RADPS = 0.2  # white, before that low-pass (at the 1 kHz physics rate)
 NOISE_STEP_TIME_S = 0.6  # the noise scenario hovers 0.5 s (after 0.1 s of start) before its step
 TIMESYNC_EVERY_S = 0.2
 
@@ -39,6 +41,7 @@ class Cell:
     loss: float = 0.0  # per datagram, each direction
     gyro_std_radps: float = 0.0
     attitude_std_rad: float = 0.0
+    gyro_lowpass_hz: float = 0.0  # the plant's gyro low-pass (PX4's IMU_GYRO_CUTOFF): coloured noise, ~5 ms lag
     inertia_scale: float = 1.0
     k_thrust_scale: float = 1.0
     tau_scale: float = 1.0
@@ -53,7 +56,14 @@ CELLS: dict[str, tuple[Cell, ...]] = {
         *(Cell(f"rt{ms}ms", one_way_s=ms / 2e3, jitter_s=1e-3) for ms in (0, 4, 8, 12)),
         Cell("lossy", one_way_s=5e-3, jitter_s=5e-3, loss=0.1),
     ),
-    "noise": (Cell("px4", gyro_std_radps=PX4_GYRO_STD_RADPS, attitude_std_rad=PX4_ATTITUDE_STD_RAD),),
+    "noise": (
+        Cell("px4", gyro_std_radps=PX4_GYRO_STD_RADPS, attitude_std_rad=PX4_ATTITUDE_STD_RAD),
+        # PX4's own sensor path: white gyro noise through its 40 Hz low-pass, 0.059 rad/s after it with a lag-1
+        # (4 ms) correlation of 0.70 and ~5.6 ms of lag (PX4 SITL's ATTITUDE against SIH's truth: 0.04-0.08
+        # rad/s, 0.66, 4 ms)
+        Cell("px4-lpf", gyro_std_radps=PX4_LPF_GYRO_STD_RADPS, attitude_std_rad=PX4_ATTITUDE_STD_RAD,
+             gyro_lowpass_hz=PX4_GYRO_CUTOFF_HZ),
+    ),
     "mismatch": (
         Cell("nominal"),
         Cell("inertia+20%", inertia_scale=1.2),

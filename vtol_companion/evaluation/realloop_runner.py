@@ -56,6 +56,7 @@ def run_realloop(spec: RunSpec) -> RunResult:
             process_noise_std=st.noise,
             gyro_noise_std_radps=cell.gyro_std_radps,
             attitude_noise_std_rad=cell.attitude_std_rad,
+            gyro_lowpass_hz=cell.gyro_lowpass_hz,
             seed=spec.seed,
         ),
     )
