@@ -114,6 +114,11 @@ class EstimatorModel:
         self._split: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._part: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._pred: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        # every fraction now, at start-up: built lazily, each new fraction cost a matrix exponential (scipy's
+        # expm, ~0.1-1 ms) inside a control tick when the delay estimate first reached it (py-spy: 2 % of a
+        # 500 Hz run's loop samples)
+        for j in range(FRACTION_STEPS):
+            self.split(j)  # parts j and 16 - j with it
 
     def _kalman(self, Rn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(steady-state gain L, inverse innovation covariance, a-priori covariance) for noise ``Qn``, ``Rn``."""
@@ -175,6 +180,9 @@ class RateEstimator:
         self.em = em
         self.max_delay_ticks = int(max_delay_ticks)
         self._hist = np.zeros((self.max_delay_ticks + 3, em.m))  # row j-1: scaled command sent j ticks ago
+        for whole in range(self.max_delay_ticks + 1):  # the predictions too, for the same reason (~0.1 ms each)
+            for j in range(FRACTION_STEPS):
+                em.prediction(whole, j)
         self.z = np.zeros(em.nz)
         self.innovation = np.zeros(em.C.shape[0])
         self.started = False
