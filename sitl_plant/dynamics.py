@@ -179,7 +179,8 @@ class Plant:
         self._sensor_block: list[list[float]] = self._draw_sensor_block()
         self._sensor_index = 0
         self._lpf = _butterworth2(self.config.gyro_lowpass_hz, self.config.physics_rate_hz)
-        self._lpf_state = [[0.0, 0.0, 0.0, 0.0] for _ in range(3)]  # per axis: x[k-1], x[k-2], y[k-1], y[k-2]
+        self._lpf_state: list[list[float]] = []  # per axis: x[k-1], x[k-2], y[k-1], y[k-2]
+        self._reset_gyro_filter((0.0, 0.0, 0.0))
         self._f = make_derivative(airframe, self.linear_drag_N_per_mps)  # readable reference
         self._rk4 = make_rk4_step(airframe, self.linear_drag_N_per_mps)  # the same equations, generated
         self._rk4_no_ext = make_rk4_step(airframe, self.linear_drag_N_per_mps, with_ext=False)  # for ext = 0

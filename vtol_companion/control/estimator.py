@@ -180,7 +180,7 @@ class RateEstimator:
         self.em = em
         self.max_delay_ticks = int(max_delay_ticks)
         self._hist = np.zeros((self.max_delay_ticks + 3, em.m))  # row j-1: scaled command sent j ticks ago
-        for whole in range(self.max_delay_ticks + 1):  # the predictions too, for the same reason (~0.1 ms each)
+        for whole in range(self.max_delay_ticks + 1):  # the predictions too (208 in ~9 ms), for the same reason
             for j in range(FRACTION_STEPS):
                 em.prediction(whole, j)
         self.z = np.zeros(em.nz)

@@ -19,18 +19,16 @@ from vtol_companion.metrics import find_steps, step_metrics
 from vtol_companion.topics import TOPIC_COMMAND, TOPIC_REFERENCE
 
 TRUTH_MESSAGE = "HIL_STATE_QUATERNION"
-_TRUTH_FIELDS = {"roll": "rollspeed", "pitch": "pitchspeed", "yaw": "yawspeed"}
+_RATE_FIELDS = {"roll": "rollspeed", "pitch": "pitchspeed", "yaw": "yawspeed"}
 SENSOR_LAGS_MS = tuple(range(0, 21))  # ATTITUDE's lag behind the truth is searched over 0..20 ms
 SENSOR_LOWPASS_S = 0.06  # the low-frequency share of ATTITUDE's error: its 60 ms running mean (below ~8 Hz)
 HOVER_SETTLE_S = 0.5  # a hover tick: reference phase, every rate reference 0, this long after the last change
 
 
-def truth_rates(flight: Flight) -> dict[str, np.ndarray] | None:
-    """{"t_s", "roll", "pitch", "yaw"} from the log's HIL_STATE_QUATERNION frames, or None when it has none.
-
-    Times are receive times in seconds after the first tick (PX4 leaves HIL_STATE_QUATERNION's ``time_usec``
-    at 0), so the response includes the link's delay, as the controller sees it."""
-    topics = [t for t in flight.log.summary()["topics"] if t.endswith(f"/1/{TRUTH_MESSAGE}")]
+def _logged_rates(flight: Flight, message: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(receive ns, rows of roll/pitch/yaw rates) of the vehicle's ``message`` frames (ATTITUDE and
+    HIL_STATE_QUATERNION name the rates alike), or None when the log has none."""
+    topics = [t for t in flight.log.summary()["topics"] if t.endswith(f"/1/{message}")]
     if not topics:
         return None
     rx, rows = [], []
@@ -38,14 +36,25 @@ def truth_rates(flight: Flight) -> dict[str, np.ndarray] | None:
         msg = payload.get("message", payload) if isinstance(payload, dict) else None
         if msg:
             rx.append(log_ns)
-            rows.append([msg.get(_TRUTH_FIELDS[a]) for a in AXES])
+            rows.append([msg.get(_RATE_FIELDS[a]) for a in AXES])
     if not rows:
         return None
-    rx_ns = np.asarray(rx, dtype=np.int64)
+    return np.asarray(rx, dtype=np.int64), np.asarray(rows, dtype=float)
+
+
+def truth_rates(flight: Flight) -> dict[str, np.ndarray] | None:
+    """{"t_s", "roll", "pitch", "yaw"} from the log's HIL_STATE_QUATERNION frames, or None when it has none.
+
+    Times are receive times in seconds after the first tick (PX4 leaves HIL_STATE_QUATERNION's ``time_usec``
+    at 0), so the response includes the link's delay, as the controller sees it."""
+    logged = _logged_rates(flight, TRUTH_MESSAGE)
+    if logged is None:
+        return None
+    rx_ns, arr = logged
     # frames drained in one tick share a receive time: keep the newest of each (the stream and the loop both
     # run at about the tick rate, so this drops few)
     keep = np.r_[np.diff(rx_ns) > 0, True]
-    arr = np.asarray(rows, dtype=float)[keep]
+    arr = arr[keep]
     out = {"t_s": (rx_ns[keep] - flight.t0_ns) / 1e9}
     out.update({a: arr[:, i] for i, a in enumerate(AXES)})
     return out
@@ -136,19 +145,11 @@ def sensor_error(flight: Flight) -> dict[str, Any] | None:
     any rate loop's bandwidth: a loop holds what it measures, so the true rate wanders by about that much and
     no controller can settle the true rate into a tighter band."""
     truth = truth_rates(flight)
-    topics = [t for t in flight.log.summary()["topics"] if t.endswith("/1/ATTITUDE")]
-    if truth is None or not topics or len(truth["t_s"]) < 50:
+    logged = _logged_rates(flight, "ATTITUDE")
+    if truth is None or logged is None or len(truth["t_s"]) < 50:
         return None
-    t, rows = [], []
-    for _topic, log_ns, _pub, payload in flight.log.messages(topics):
-        msg = payload.get("message", payload) if isinstance(payload, dict) else None
-        if msg:
-            t.append((log_ns - flight.t0_ns) / 1e9)
-            rows.append([msg.get(_TRUTH_FIELDS[a]) for a in AXES])
-    if len(t) < 50:
-        return None
-    t_att = np.asarray(t)
-    att = np.asarray(rows, dtype=float)
+    t_att = (logged[0] - flight.t0_ns) / 1e9
+    att = logged[1]
     inside = (t_att >= truth["t_s"][0] + 0.05) & (t_att <= truth["t_s"][-1])
     t_att, att = t_att[inside], att[inside]
     if len(t_att) < 50:
