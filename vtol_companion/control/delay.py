@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from vtol_companion.control.estimator import EstimatorModel
+from vtol_companion.control.estimator import FRACTION_STEPS, EstimatorModel
 
 AGE_SMOOTHING_S = 0.1  # averaging time of the measured telemetry age (jitter out, a delay change followed fast)
 SLEW_PERIODS_PER_S = 10.0  # the round trip in use moves towards the estimate at most this fast (no jumps mid-step)
@@ -40,10 +40,37 @@ class DelayEstimator:
         self.age_lam = math.exp(-em.model.dt_s / AGE_SMOOTHING_S)
         self._slew = SLEW_PERIODS_PER_S * em.model.dt_s
         self._W = np.linalg.cholesky(em.S_inv)  # innovation whitening: |e W|^2 = e' S^-1 e
+        # One period of every candidate as ONE product per tick (a bank of 13 filters is tiny: numpy's per-call
+        # cost, not the arithmetic, was its price, ~20 calls a tick). Row i of X = [Z_i | u_a | u_b] holds a
+        # candidate's state and the two commands its period is driven by (the older for the first j/16);
+        # with C a selection of states,
+        #   predicted   Z+ = X M_j,            M_j = [Phi'; B_old'; B_new']
+        #   innovation  E  = y - Z+ C'
+        #   corrected   Z  = Z+ + E L' = X M_j (I - C'L') + (L y)'
+        #   whitened    e  = E W = (y W)' - X M_j C' W
+        # so X @ [M_j (I - C'L') | -M_j C' W] plus the row [(L y)' | (y W)'] gives the corrected states and the
+        # whitened innovations at once (the same quantities, in another order of summation: ~1e-16 apart).
+        nz, m = em.nz, em.m
+        self._X = np.zeros((self.k, nz + 2 * m))
+        self._Xu = self._X[:, nz:].reshape(self.k, 2, m)  # the two command columns, as (candidate, old/new, m)
+        self._out = np.empty((self.k, nz + em.p))
+        self._yLW = np.concatenate((em.L.T, self._W), axis=1)  # y @ it = [(L y)' | (y W)']
+        keep = np.eye(nz) - em.C.T @ em.L.T
+        CW = em.C.T @ self._W
+        self._step: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # j -> (predict only, predict and correct)
+        for j in range(FRACTION_STEPS):
+            Bo, Bn = em.split(j)
+            M = np.concatenate((em.Phi.T, Bo.T, Bn.T))
+            self._step[j] = (M, np.concatenate((M @ keep, -(M @ CW)), axis=1))
         self.reset()
 
+    @property
+    def Z(self) -> np.ndarray:
+        """The candidates' states (k, nz): a view into the bank's product buffer."""
+        return self._X[:, : self.em.nz]
+
     def reset(self) -> None:
-        self.Z = np.zeros((self.k, self.em.nz))
+        self._X[:] = 0.0
         self.score = np.ones(self.k)
         self._rows: dict[tuple[int, int], np.ndarray] = {}
         self.prior = 0.0  # the latency expected from the link (TIMESYNC), periods
@@ -94,28 +121,37 @@ class DelayEstimator:
             self._prior_seen = True
         if self.latency is None:
             self.latency = self.prior
+        X, nz = self._X, em.nz
         if self.fresh_samples == 0:
             if fresh:
-                self.Z[:] = 0.0
-                self.Z[:, em._meas_idx] = y_s
+                X[:, :nz] = 0.0
+                X[:, em._meas_idx] = y_s
                 self.fresh_samples = 1
             return self._step_in_use()
         whole, j = em.quantise(self.age_ticks)
-        Bo, Bn = em.split(j)
         rows = self._rows.get((whole, history.shape[0]))
-        if rows is None:  # the candidates' command rows for this whole delay (built once per value: ~3 us)
-            rows = np.minimum(np.arange(self.k) + whole, history.shape[0] - 2)
+        if rows is None:  # the candidates' command rows (older, newer) for this whole delay, built once per value
+            newer = np.minimum(np.arange(self.k) + whole, history.shape[0] - 2)
+            rows = np.stack((newer + 1, newer), axis=1)
             self._rows[(whole, history.shape[0])] = rows
-        Z = self.Z @ em.Phi.T + history[rows + 1] @ Bo.T + history[rows] @ Bn.T
+        np.take(history, rows, axis=0, out=self._Xu, mode="clip")  # (indices in range: 'clip' is not buffered)
+        predict, correct = self._step[j]
         if fresh:
-            E = y_s - Z @ em.C.T  # (k, p) innovations
-            Z = Z + E @ em.L.T
-            e = E @ self._W
-            self.score = self.lam * self.score + (1.0 - self.lam) * np.einsum("ij,ij->i", e, e)
+            out = self._out
+            np.matmul(X, correct, out=out)
+            out += y_s @ self._yLW
+            X[:, :nz] = out[:, :nz]
+            e = out[:, nz:]
+            energy = np.einsum("ij,ij->i", e, e)
+            score = self.score
+            score *= self.lam
+            energy *= 1.0 - self.lam
+            score += energy
             self.fresh_samples += 1
             if self.fresh_samples > WARMUP_TICKS:
                 self._decide()
-        self.Z = Z
+        else:
+            X[:, :nz] = X @ predict
         return self._step_in_use()
 
     def _decide(self) -> None:
@@ -129,7 +165,7 @@ class DelayEstimator:
             # bank into 30-60 ms on a direct link, which made it worse (measured live at load 10)
             cap = min(int(2.0 * self.prior + LATENCY_MARGIN_TICKS), self.k - 1)
             s = s[: cap + 1]
-        best = int(np.argmin(s))
+        best = int(s.argmin())  # (the method: np.argmin's Python wrapper costs ~0.8 us more)
         default = min(max(self.prior + self.bias, 0.0), float(len(s) - 1))
         near = min(round(default), len(s) - 1)
         if best == near or s[best] >= (1.0 - DELAY_HYSTERESIS) * s[near]:

@@ -84,7 +84,9 @@ class EstimatorModel:
         self.C[np.arange(len(meas)), meas] = 1.0
         self.y_trim = model.x_trim[meas]
         self.y_scale = model.x_scale[meas]
+        self._y_trim, self._y_scale = self.y_trim.tolist(), self.y_scale.tolist()
         self._meas_idx = meas
+        self.meas_index = np.array(meas, dtype=np.intp)  # C z = z[meas_index] (C selects states)
         # noise covariances (scaled units)
         q = np.zeros(self.nz)
         q[self.rate_idx] = (config.accel_process_std_radps2 * dt) ** 2
@@ -168,22 +170,45 @@ class EstimatorModel:
         return self._pred[key]
 
     def measurement(self, state: VehicleState) -> np.ndarray:
-        raw = np.array([state.roll_rad, state.pitch_rad, state.p_radps, state.q_radps, state.r_radps])
-        return (raw - self.y_trim) / self.y_scale
+        # element by element on Python floats (the same IEEE operations as the array expression, one numpy call
+        # instead of four on a 5-vector)
+        raw = (state.roll_rad, state.pitch_rad, state.p_radps, state.q_radps, state.r_radps)
+        return np.array([(v - t) / s for v, t, s in zip(raw, self._y_trim, self._y_scale, strict=True)])
 
 
 class RateEstimator:
     """One Kalman filter on the delayed timeline. ``update`` once per tick, ``predict`` for the controller,
-    ``record`` with the scaled command that went out."""
+    ``record`` with the scaled command that went out.
+
+    The state and the command history share one buffer, ``[z | command sent 1 tick ago | 2 ticks ago | ...]``,
+    so a prediction over ``whole + 1`` commands is one product with a contiguous slice of it, and the per-tick
+    work is a handful of numpy calls on preallocated views (on vectors this small numpy's per-call cost, not the
+    arithmetic, is the price)."""
 
     def __init__(self, em: EstimatorModel, max_delay_ticks: int):
         self.em = em
         self.max_delay_ticks = int(max_delay_ticks)
-        self._hist = np.zeros((self.max_delay_ticks + 3, em.m))  # row j-1: scaled command sent j ticks ago
-        for whole in range(self.max_delay_ticks + 1):  # the predictions too (208 in ~9 ms), for the same reason
+        nz, m = em.nz, em.m
+        self._zh = np.zeros(nz + (self.max_delay_ticks + 3) * m)
+        self.z = self._zh[:nz]  # a view: written in place, never rebound
+        self._hist = self._zh[nz:].reshape(self.max_delay_ticks + 3, m)  # row j-1: scaled command sent j ticks ago
+        # one period with the commands sent whole + 1 and whole ticks ago: B_new @ h[whole] + B_old @ h[whole + 1],
+        # one product with the two adjacent history rows
+        self._step = {j: np.concatenate(em.split(j)[::-1], axis=1) for j in range(FRACTION_STEPS)}
+        # the prediction and the controllers' view of it as one product: rows [x_s (n) | M d (m)] of
+        # [[I, T], [0, M]] @ (F z + G h) for every (whole, j); built with the predictions (208 in ~9 ms) at
+        # start-up, for the same reason (no matrix work inside a control tick on first use)
+        n = em.n
+        view = np.zeros((n + m, nz))
+        view[:n, :n] = np.eye(n)
+        view[:n, n:] = em.T
+        view[n:, n:] = em.M
+        self._view = view
+        self._controller: dict[tuple[int, int], np.ndarray] = {}
+        for whole in range(self.max_delay_ticks + 1):
             for j in range(FRACTION_STEPS):
-                em.prediction(whole, j)
-        self.z = np.zeros(em.nz)
+                F, G = em.prediction(whole, j)
+                self._controller[(whole, j)] = view @ np.concatenate((F, G), axis=1)
         self.innovation = np.zeros(em.C.shape[0])
         self.started = False
         self.energy = float(em.p)  # short EWMA of the normalised innovation energy
@@ -192,8 +217,7 @@ class RateEstimator:
         self.fast = 0.0  # blend of the fast gain in use, 0..1
 
     def reset(self) -> None:
-        self._hist[:] = 0.0
-        self.z[:] = 0.0
+        self._zh[:] = 0.0
         self.innovation[:] = 0.0
         self.started = False
         self.energy = self.baseline = float(self.em.p)
@@ -213,16 +237,17 @@ class RateEstimator:
         """Advance the filter one period on the timeline ``delay_ticks`` behind now; correct with ``y_s``
         (scaled measurement) if it is a new sample. The first call initialises from the measurement."""
         em = self.em
+        z = self.z
         if not self.started:
-            self.z[:] = 0.0
-            self.z[em._meas_idx] = y_s
+            z[:] = 0.0
+            z[em._meas_idx] = y_s
             self.started = True
             return
         whole, j = em.quantise(min(delay_ticks, self.max_delay_ticks))
-        Bo, Bn = em.split(j)
-        z = em.Phi @ self.z + Bo @ self._hist[whole + 1] + Bn @ self._hist[whole]
+        m0 = em.nz + whole * em.m
+        pred = em.Phi @ z + self._step[j] @ self._zh[m0 : m0 + 2 * em.m]
         if fresh:
-            e = y_s - em.C @ z
+            e = y_s - pred[em.meas_index]  # C selects states: y - C z exactly
             self.innovation = e
             # Innovation-adaptive gain: while the innovations look like the noise the filter has been seeing
             # (their short average near its long one) the slow gain filters it; when they stop fitting (a plant
@@ -238,8 +263,8 @@ class RateEstimator:
             ratio = self.energy / max(self.baseline, ADAPT_FLOOR * em.p)
             self.fast = min(max((ratio - ADAPT_START) / ADAPT_SPAN, 0.0), 1.0)
             gain = em.L if self.fast == 0.0 else (1.0 - self.fast) * em.L + self.fast * em.L_fast
-            z = z + gain @ e
-        self.z = z
+            pred += gain @ e
+        z[:] = pred
 
     def predict(self, delay_ticks: float) -> np.ndarray:
         """Augmented state ``delay_ticks`` after the estimate's instant, with the commands in flight."""
@@ -248,6 +273,17 @@ class RateEstimator:
             return self.z.copy()
         F, G = self.em.prediction(whole, j)
         return F @ self.z + G @ self._hist[: whole + 1].reshape(-1)
+
+    def controller_state(self, delay_ticks: float) -> tuple[np.ndarray, np.ndarray]:
+        """``for_controller(predict(delay_ticks))`` as one product (the same quantities, summed in another
+        order)."""
+        em = self.em
+        whole, j = em.quantise(min(delay_ticks, self.max_delay_ticks))
+        if whole == 0 and j == 0:
+            v = self._view @ self.z
+        else:
+            v = self._controller[(whole, j)] @ self._zh[: em.nz + (whole + 1) * em.m]
+        return v[: em.n], v[em.n :]
 
     def rotor_omega_radps(self) -> np.ndarray:
         """Estimated rotor speeds, rad/s."""

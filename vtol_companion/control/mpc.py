@@ -139,6 +139,18 @@ class MpcController:
         self._warm_zero = False  # set by reset(): start the next OSQP solve from hover
         self._box_shifted = False  # the persistent bounds of the box rows carry an input offset
         self._box_shift = np.zeros(qp.box_rows.stop - qp.box_rows.start)
+        # The shortcut with an input offset o in one product each with xro = [x_s; r_dev; o]: the box rows'
+        # margins move by -o and +o (the bounds shift by the tiled o), and the command is u_trim + scale (u_s - o)
+        # (the same sums as shifting the bounds and subtracting the offset after, in another order).
+        m, b = model.m, qp.box_rows
+        tile = np.tile(np.eye(m), ((b.stop - b.start) // m, 1))
+        off_margin = np.zeros((2 * qp.n_cons, m))
+        off_margin[b] = -tile
+        off_margin[qp.n_cons + b.start : qp.n_cons + b.stop] = tile
+        self._sc_map_off = np.ascontiguousarray(np.hstack([self._sc_map, off_margin]))
+        scale = np.diag(np.broadcast_to(np.asarray(model.u_scale, dtype=float), (m,)))
+        self._sc_u_off = np.ascontiguousarray(np.hstack([scale @ self._sc_u_map, -scale]))
+        self._nxr = nxr
 
     def set_iteration_limit(self, iterations: int | None) -> None:
         """Override OSQP's iteration limit (None: back to ``config.osqp_max_iter``); replay uses it to rerun a
@@ -171,9 +183,30 @@ class MpcController:
         ``v = u + o``, so the QP plans the nominal ``v`` with the rotor box shifted by ``o`` and returns
         ``u = v - o`` (offset-free MPC; ``None`` or zeros: the nominal problem).
         """
-        if input_offset_s is not None and input_offset_s.any():
+        # (np.logical_or.reduce: ndarray.any()'s Python wrapper costs ~1 us more on a 4-vector)
+        if input_offset_s is not None and np.logical_or.reduce(input_offset_s):
+            if self.shortcut:
+                res = self._shortcut_offset(x_s, r_dev, input_offset_s)
+                if res is not None:
+                    return res
             return self._solve_offset(x_s, r_dev, input_offset_s)
         return self._solve(x_s, r_dev, None)
+
+    def _shortcut_offset(self, x_s, r_dev, offset) -> SolveResult | None:
+        """The shortcut tick with an input offset, when the unconstrained minimiser is feasible (else None:
+        :meth:`_solve_offset` decides, as without this path)."""
+        xro = np.concatenate((x_s, r_dev, offset))
+        xr = xro[: self._nxr]
+        ss = float(xr @ xr)  # finite exactly when xr is, but for an overflow
+        if not math.isfinite(ss):
+            return None
+        if np.logical_or.reduce(self._sc_map_off @ xro < self._sc_bound):
+            return None
+        u = self._sc_u_off @ xro
+        u += self.model.u_trim
+        self._warm_xr, self._warm_zero = xr, False
+        finite = all_finite(u)
+        return SolveResult(u_radps2=u, ok=finite, status="solved" if finite else "nonfinite", slack_max=0.0)
 
     def _solve_offset(self, x_s, r_dev, offset) -> SolveResult:
         res = self._solve(x_s, r_dev, offset)
