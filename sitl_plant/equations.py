@@ -31,6 +31,7 @@ def make_derivative(af: Airframe, linear_drag: float):
     Ir = af.rotor_inertia_kgm2
     inv_tau = 1.0 / af.rotor_time_constant_s
     cd = float(linear_drag)
+    cw = float(af.angular_damping_Nm_per_radps)  # body-rate damper (PX4 SIH's SIH_KDW), 0 for most files
     g = GRAVITY_MPS2
     (I00, I01, I02), (I10, I11, I12), (I20, I21, I22) = (tuple(float(v) for v in row) for row in af.inertia_kgm2)
     J = np.linalg.inv(af.inertia)
@@ -69,7 +70,8 @@ def make_derivative(af: Airframe, linear_drag: float):
             d = (Wsi - Wi) * inv_tau
             dW.append(d)
             sdw += s * d
-        # I omega_dot = M - omega x (I omega + h_r) - I_r * sum(s dOmega) z_b
+        # I omega_dot = M - omega x (I omega + h_r) - I_r * sum(s dOmega) z_b - c_w omega
+        Mx, My, Mz = Mx - cw * p, My - cw * q, Mz - cw * r
         Lx = I00 * p + I01 * q + I02 * r
         Ly = I10 * p + I11 * q + I12 * r
         Lz = I20 * p + I21 * q + I22 * r + Ir * hz

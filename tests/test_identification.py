@@ -142,6 +142,19 @@ def test_identified_file_round_trip_loader_and_controller(noisy_result, nominal,
     assert sup.model.n > 0  # the supervisor's own self-test at hover passed
 
 
+def test_identified_file_keeps_the_starting_files_angular_damping(noisy_result):
+    """angular_damping is copied, from the file text and from values alike (the fit's is only reported)."""
+    from dataclasses import replace
+
+    start = replace(load_airframe("f450"), angular_damping_Nm_per_radps=0.02, sources={})
+    _, from_values = identified_airframe_toml(noisy_result, start, "", "flight.mcap")
+    sih = load_airframe("px4-sih-quadx")
+    _, from_text = identified_airframe_toml(noisy_result, sih, Path(sih.path).read_text(), "flight.mcap")
+    assert from_values.angular_damping_Nm_per_radps == 0.02
+    assert from_text.angular_damping_Nm_per_radps == sih.angular_damping_Nm_per_radps == 0.025
+    assert from_text.sources["angular_damping"] == sih.sources["angular_damping"]
+
+
 def test_lockstep_sitl_excitation_flight_identified_by_vtol_log(sitl_process, tmp_path, truth):
     """vtol-companion run --excite against the SITL flying the perturbed airframe (lockstep), then
     vtol-log identify on the log: the file it writes carries the truth."""

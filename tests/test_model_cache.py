@@ -15,7 +15,8 @@ from vtol_companion.model import codegen, symbolic
 OPTS = dict(n_rotors=1, rotor_lag=False, paper_form=False, full_inertia=False)
 X = np.array([0.0, 0.0, 0.0, 0.1, 0.2, -0.1, 1.0, 0.5, 0.2, 0.3, -0.2, 0.1])
 U = np.array([4.0e4])
-P = np.array([1.0, 9.80665, 0.01, 0.02, 0.03, 2e-5, 3e-7, 8e-5, 1e-5, 0.1, 0.0, 0.0, 0.0, 0.0, 1.0])
+# m, g, I_xx, I_yy, I_zz, k_T, k_Q, k_H, I_r, tau, c_d, c_w, then the rotor's r_x, r_y, r_z and spin
+P = np.array([1.0, 9.80665, 0.01, 0.02, 0.03, 2e-5, 3e-7, 8e-5, 1e-5, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
 
 
 @pytest.fixture
@@ -78,7 +79,7 @@ def test_two_processes_building_at_once_both_succeed(cache_home, tmp_path):
         "from vtol_companion.model.codegen import load_functions\n"
         "import numpy as np\n"
         "fn = load_functions(1, False, False, False)\n"
-        "print(fn.f(np.zeros(12), np.array([1.0]), np.ones(15))[0].sum())\n"
+        "print(fn.f(np.zeros(12), np.array([1.0]), np.ones(16))[0].sum())\n"
     )
     env = {"XDG_CACHE_HOME": str(tmp_path), "PATH": "/usr/bin:/bin"}
     procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,

@@ -37,7 +37,9 @@ _SCALARS: dict[str, str] = {
     "linear_drag": "N/(m/s)",
 }
 _TOP_KEYS = {"airframe", "inertia", "rotor", *_SCALARS}
-_OPTIONAL_TOP_KEYS = {"output"}  # the command mapping (vtol_companion/motor_output.py); default when absent
+# the command mapping (vtol_companion/motor_output.py) and a body-rate damper (PX4 SIH's SIH_KDW), 0 when absent
+_OPTIONAL_TOP_KEYS = {"output", "angular_damping"}
+_OPTIONAL_SCALARS: dict[str, str] = {"angular_damping": "N*m/(rad/s)"}
 _AIRFRAME_KEYS = {"name", "description", "layout"}
 _ROTOR_KEYS = {"position", "unit", "spin", "source"}
 _SPINS = {"cw", "ccw"}
@@ -75,6 +77,8 @@ class Airframe:
     linear_drag_N_per_mps: float
     rotors: tuple[Rotor, ...]
     output: OutputMapping = DEFAULT_OUTPUT  # how a command c becomes the value sent (px4 profile)
+    # aerodynamic moment -angular_damping * omega on each body axis (PX4 SIH's SIH_KDW); optional, 0 by default
+    angular_damping_Nm_per_radps: float = 0.0
     sources: dict[str, str] = field(default_factory=dict, compare=False, hash=False)
     path: str = field(default="", compare=False)
 
@@ -119,6 +123,7 @@ class Airframe:
             "omega_max_radps": self.omega_max_radps,
             "attitude_max_rad": self.attitude_max_rad,
             "linear_drag_N_per_mps": self.linear_drag_N_per_mps,
+            "angular_damping_Nm_per_radps": self.angular_damping_Nm_per_radps,
             "hover_omega_radps": self.hover_omega_radps,
             "thrust_to_weight": self.thrust_to_weight,
             "rotors": [
@@ -221,6 +226,8 @@ def _from_dict(data: dict[str, Any], origin: str) -> Airframe:
 
     sources: dict[str, str] = {}
     vals = {k: _scalar(origin, data, k, sources) for k in _SCALARS}
+    for k, unit in _OPTIONAL_SCALARS.items():
+        vals[k] = _number(origin, f"{k}.value", _sourced_value(origin, data, k, unit, sources)) if k in data else 0.0
 
     rows = _sourced_value(origin, data, "inertia", "kg*m^2", sources)
     if not (isinstance(rows, list) and len(rows) == 3 and all(isinstance(r, list) and len(r) == 3 for r in rows)):
@@ -259,7 +266,7 @@ def _from_dict(data: dict[str, Any], origin: str) -> Airframe:
     for key in ("mass", "k_thrust", "rotor_time_constant", "omega_max", "attitude_max"):
         if vals[key] <= 0:
             raise _err(origin, f"{key}.value", f"must be positive, got {vals[key]!r}")
-    for key in ("k_torque", "k_hub", "rotor_inertia", "linear_drag"):
+    for key in ("k_torque", "k_hub", "rotor_inertia", "linear_drag", "angular_damping"):
         if vals[key] < 0:
             raise _err(origin, f"{key}.value", f"must not be negative, got {vals[key]!r}")
     if vals["attitude_max"] >= 90:
@@ -279,6 +286,7 @@ def _from_dict(data: dict[str, Any], origin: str) -> Airframe:
         omega_max_radps=vals["omega_max"],
         attitude_max_rad=math.radians(vals["attitude_max"]),
         linear_drag_N_per_mps=vals["linear_drag"],
+        angular_damping_Nm_per_radps=vals["angular_damping"],
         rotors=tuple(rotors),
         output=parse_output_table(origin, data["output"]) if "output" in data else DEFAULT_OUTPUT,
         sources=sources,

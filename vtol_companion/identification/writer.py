@@ -1,9 +1,10 @@
 """The identified airframe file: the starting file with every identified value replaced and sourced.
 
 Each replaced value's ``source`` reads ``identified from LOG (+-sigma unit, rel %)``; every other value and
-source is copied from the starting file. What the format has no field for (the loop delay, angular damping,
-torque offsets) goes into the header comment. The text is parsed back by the airframe loader before it is
-returned, so a file that would not load is never written.
+source is copied from the starting file (``angular_damping`` too: the fit's damping is reported in the header
+comment, not written). What the format has no field for (the loop delay, torque offsets) goes there as well.
+The text is parsed back by the airframe loader before it is returned, so a file that would not load is never
+written.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ def _tables_from_airframe(af: Airframe) -> dict[str, Any]:
     out: dict[str, Any] = {"airframe": {"name": af.name, "description": af.description, "layout": af.layout}}
     for k in _SCALAR_ORDER:
         out[k] = {"value": vals[k], "unit": _UNITS[k], "source": src.get(k, f"copied from {af.name}")}
+    if af.angular_damping_Nm_per_radps:
+        out["angular_damping"] = {"value": af.angular_damping_Nm_per_radps, "unit": "N*m/(rad/s)",
+                                  "source": src.get("angular_damping", f"copied from {af.name}")}
     out["inertia"] = {"value": [list(r) for r in af.inertia_kgm2], "unit": "kg*m^2",
                       "source": src.get("inertia", f"copied from {af.name}")}
     out["rotor"] = [{"position": list(r.position_m_frd), "unit": "m", "spin": r.spin,
@@ -78,6 +82,10 @@ def _render(d: dict[str, Any], header: list[str]) -> str:
         vtext = "[" + ", ".join("[" + ", ".join(repr(float(x)) for x in row) + "]" for row in value) + "]" \
             if k == "inertia" else repr(float(value))
         lines += [f"[{k}]", f"value = {vtext}", f"unit = {_s(t['unit'])}", f"source = {_s(t['source'])}", ""]
+    if "angular_damping" in d:  # optional; copied (the fit's damping is too loose to write, see identify)
+        t = d["angular_damping"]
+        lines += ["[angular_damping]", f"value = {float(t['value'])!r}", f"unit = {_s(t['unit'])}",
+                  f"source = {_s(t['source'])}", ""]
     if "output" in d:  # the command mapping, copied as it stands
         lines.append("[output]")
         for k, v in d["output"].items():
@@ -142,7 +150,8 @@ def identified_airframe_toml(result: IdentificationResult, start: Airframe, star
         qd = q[f"damping_{axis}"]
         if qd.identified:
             header.append(f"Linear angular damping {axis}: {qd.value:.4g} ± {qd.sigma:.2g} N*m/(rad/s) in all, of "
-                          f"which the file's hub force (k_hub) gives {d_hub:.3g} at hover; the rest has no field")
+                          f"which the file's hub force (k_hub) gives {d_hub:.3g} at hover and its angular_damping "
+                          f"{start.angular_damping_Nm_per_radps:.3g} (copied, not fitted)")
     text = _render(d, header) + "\n"
     try:
         af = parse_airframe(text, origin=f"identified from {log_name}")

@@ -23,4 +23,4 @@ def param_names(n_rotors: int, full_inertia: bool) -> tuple[str, ...]:
     """Order of the numeric parameter vector fed to the generated functions (see numeric.param_vector)."""
     inertia = ("I_xx", "I_yy", "I_zz") + (("I_xy", "I_xz", "I_yz") if full_inertia else ())
     rotors = tuple(n for i in range(1, n_rotors + 1) for n in (f"r_x{i}", f"r_y{i}", f"r_z{i}", f"s{i}"))
-    return ("m", "g", *inertia, "k_T", "k_Q", "k_H", "I_r", "tau", "c_d", *rotors)
+    return ("m", "g", *inertia, "k_T", "k_Q", "k_H", "I_r", "tau", "c_d", "c_w", *rotors)

@@ -72,6 +72,7 @@ def param_vector(airframe: Airframe, full_inertia: bool) -> np.ndarray:
         "I_r": airframe.rotor_inertia_kgm2,
         "tau": airframe.rotor_time_constant_s,
         "c_d": airframe.linear_drag_N_per_mps,
+        "c_w": airframe.angular_damping_Nm_per_radps,
     }
     for i, rot in enumerate(airframe.rotors, start=1):
         values[f"r_x{i}"], values[f"r_y{i}"], values[f"r_z{i}"] = rot.position_m_frd
@@ -104,6 +105,11 @@ class VtolModel:
             raise ModelError(
                 f"paper_form (eq. 15) needs a diagonal inertia; airframe {airframe.name!r} has products of "
                 f"inertia {I[0, 1]!r}, {I[0, 2]!r}, {I[1, 2]!r}"
+            )
+        if paper_form and airframe.angular_damping_Nm_per_radps != 0.0:
+            raise ModelError(
+                f"paper_form (eq. 15) has no angular damping; airframe {airframe.name!r} has angular_damping "
+                f"{airframe.angular_damping_Nm_per_radps!r}"
             )
         self.airframe = airframe
         self.rotor_lag = bool(rotor_lag)

@@ -143,7 +143,7 @@ def derive(
         )
     else:
         Ib = sp.diag(P["I_xx"], P["I_yy"], P["I_zz"])
-    k_T, k_Q, k_H, I_r, tau, c_d = (P[k] for k in ("k_T", "k_Q", "k_H", "I_r", "tau", "c_d"))
+    k_T, k_Q, k_H, I_r, tau, c_d, c_w = (P[k] for k in ("k_T", "k_Q", "k_H", "I_r", "tau", "c_d", "c_w"))
     r_pos = [sp.Matrix([P[f"r_x{i}"], P[f"r_y{i}"], P[f"r_z{i}"]]) for i in range(1, n_rotors + 1)]
     spin = [P[f"s{i}"] for i in range(1, n_rotors + 1)]
 
@@ -193,7 +193,8 @@ def derive(
         h_r += I_r * spin[i] * Oi * z_b
         spin_accel += spin[i] * sp.Symbol(f"Omega{i + 1}_dot")
     omega_dot_sym = sp.Matrix(sp.symbols("p_dot q_dot r_dot"))
-    rhs_rot = tau_b - _cross(omega, Ib * omega + h_r) - I_r * spin_accel * z_b
+    # c_w: a linear aerodynamic damper on the body rates (PX4 SIH's SIH_KDW; 0 for the F450 files)
+    rhs_rot = tau_b - _cross(omega, Ib * omega + h_r) - I_r * spin_accel * z_b - c_w * omega
     omega_dot = Ib.inv() * rhs_rot if full_inertia else sp.Matrix([rhs_rot[k] / Ib[k, k] for k in range(3)])
 
     blocks.append(("eq. 1: DCM_GB = R_ned2body", sp.Symbol("DCM_GB"), R_n2b))
