@@ -13,6 +13,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from vtol_companion.fastinit import frozen_init
+
 # MAVLink identifiers the inward side needs (the common dialect's values; tests/test_adapter_fastpath.py
 # checks them against pymavlink's).
 COMPANION_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
@@ -20,6 +22,7 @@ AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 
+@frozen_init
 @dataclass(frozen=True)
 class Attitude:
     """ATTITUDE (#30): ZYX Euler angles (rad) and body rates p, q, r (rad/s)."""
@@ -33,6 +36,7 @@ class Attitude:
     r_radps: float
 
 
+@frozen_init
 @dataclass(frozen=True)
 class LocalPosition:
     """LOCAL_POSITION_NED (#32): position (m) and velocity (m/s) in the local NED frame."""

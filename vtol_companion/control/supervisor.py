@@ -58,6 +58,8 @@ class Supervisor:
         self._rotor_scale = self.model.x_scale[self._rotor_states]
         self.hover_u_radps2 = np.clip(self.model.u_trim, 0.0, self.u_max_radps2)
         self._omega_trim = np.sqrt(self.hover_u_radps2)
+        self._omega_trim_list = self._omega_trim.tolist()
+        self._u_scale = np.broadcast_to(np.asarray(self.model.u_scale, dtype=float), (self.model.m,)).tolist()
         # the Kalman filter with the input disturbance and the online delay estimate (control/estimator.py, delay.py)
         self.estimator: RateEstimator | None = None
         self.delay: DelayEstimator | None = None
@@ -165,9 +167,15 @@ class Supervisor:
         Omega_0 / 2, not 0). The lag itself is linear in the speeds, so feeding the filter the input that gives
         the true setpoint keeps its rotor states exact (as the open-loop rotor estimator's are); measured, the
         linearised input made the filter's rotor speeds wrong through every saturated step (20 % overshoot)."""
-        w0 = self._omega_trim
-        w_sp = np.sqrt(np.minimum(np.maximum(u_radps2, 0.0), self.u_max_radps2))
-        return (2.0 * w0 * (w_sp - w0)) / self.model.u_scale
+        # element by element on Python floats: the same IEEE operations as the array expression (clamp, sqrt,
+        # then (2 w0 (w_sp - w0)) / scale), one numpy call instead of six on a 4-vector
+        hi, u = self.u_max_radps2, np.asarray(u_radps2, dtype=float).tolist()
+        return np.array(
+            [
+                (2.0 * w0 * (math.sqrt(min(max(v, 0.0), hi)) - w0)) / s
+                for v, w0, s in zip(u, self._omega_trim_list, self._u_scale, strict=True)
+            ]
+        )
 
     def _estimate(self, state: VehicleState) -> tuple[np.ndarray, np.ndarray]:
         """(scaled state at the instant this tick's command acts, scaled input offset M d) from the filter."""

@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from vtol_companion.fastinit import frozen_init
+
 REFERENCE_NAMES = ("roll_rate", "pitch_rate", "yaw_rate", "thrust", "roll", "pitch", "yaw")
 
 
@@ -28,6 +30,7 @@ def all_finite(values: np.ndarray) -> bool:
     return math.isfinite(sum(vals)) or all(math.isfinite(v) for v in vals)
 
 
+@frozen_init
 @dataclass(frozen=True)
 class VehicleState:
     """What the controller knows at one tick (body FRD rates, ZYX Euler angles, estimated rotor speeds)."""
@@ -51,6 +54,7 @@ class VehicleState:
         return all_finite(scalars) and all_finite(self.rotor_omega_radps)
 
 
+@frozen_init
 @dataclass(frozen=True)
 class Reference:
     """What the controller is asked for. Rates in rad/s (body axes); thrust as a fraction of hover thrust.
@@ -68,6 +72,7 @@ class Reference:
     yaw_rad: float | None = None
 
 
+@frozen_init
 @dataclass(frozen=True)
 class SolveResult:
     """Outcome of one controller evaluation, as a value (the supervisor decides what to do with it)."""
@@ -81,6 +86,7 @@ class SolveResult:
     slack_max: float = 0.0  # largest attitude-constraint slack used (rad), MPC only
 
 
+@frozen_init
 @dataclass(frozen=True)
 class Command:
     """What leaves the supervisor: guarded motor commands plus why they are what they are."""

@@ -25,6 +25,7 @@ from vtol_companion import topics
 from vtol_companion.airframe import GRAVITY_MPS2, Airframe
 from vtol_companion.control.rotor_estimator import RotorEstimator
 from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState, replaced
+from vtol_companion.fastinit import frozen_init
 from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
 from vtol_companion.runtime.phases import FlightPhases, PhaseOutput
 from vtol_companion.runtime.reference import ReferenceSchedule
@@ -42,6 +43,7 @@ class Controller(Protocol):
     def update(self, state: VehicleState, ref: Reference) -> Command: ...
 
 
+@frozen_init
 @dataclass(frozen=True)
 class TickOutput:
     """What one tick decided, plus the controller-topic payloads to record (in order)."""

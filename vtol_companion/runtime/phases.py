@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from vtol_companion.fastinit import frozen_init
 from vtol_companion.runtime.config import TakeoffSection
 
 PHASE_SPOOL_UP = "spool_up"
@@ -27,6 +28,7 @@ PHASE_LANDED = "landed"
 SINK_ABORT_M = 0.3  # spool-up: the vehicle sank this much below where it started -> it is flying, hold altitude
 
 
+@frozen_init
 @dataclass(frozen=True)
 class PhaseOutput:
     phase: str
@@ -51,6 +53,13 @@ class FlightPhases:
         self._ramp_from_m = 0.0
         self._touch_since_ns: int | None = None
         self._disarm_requested = False
+        self._handlers = {  # per phase, built once (a dict of five bound methods per tick cost ~1.5 us)
+            PHASE_SPOOL_UP: self._spool_up,
+            PHASE_CLIMB: self._climb,
+            PHASE_FLY: self._fly,
+            PHASE_DESCEND: self._descend,
+            PHASE_LANDED: self._landed,
+        }
 
     @property
     def landing(self) -> bool:
@@ -80,28 +89,22 @@ class FlightPhases:
             if self.phase == PHASE_DESCEND and altitude_m is not None:
                 self._ramp_from_m = altitude_m
         elapsed_s = (tick_ns - self._phase_start_ns) / 1e9
-        handler = {
-            PHASE_SPOOL_UP: self._spool_up,
-            PHASE_CLIMB: self._climb,
-            PHASE_FLY: self._fly,
-            PHASE_DESCEND: self._descend,
-            PHASE_LANDED: self._landed,
-        }[self.phase]
-        return handler(tick_ns, elapsed_s, altitude_m, climb_mps)
+        return self._handlers[self.phase](tick_ns, elapsed_s, altitude_m, climb_mps)
 
-    def _out(self, **kw) -> PhaseOutput:
-        base = dict(
-            phase=self.phase,
-            reference_time_s=None,
-            altitude_setpoint_m=None,
-            climb_setpoint_mps=0.0,
-            thrust_frac=None,
-            level=True,
-            idle=False,
-            request_disarm=False,
-        )
-        base.update(kw)
-        return PhaseOutput(**base)
+    def _out(
+        self,
+        reference_time_s: float | None = None,
+        altitude_setpoint_m: float | None = None,
+        climb_setpoint_mps: float = 0.0,
+        thrust_frac: float | None = None,
+        level: bool = True,
+        idle: bool = False,
+        request_disarm: bool = False,
+    ) -> PhaseOutput:
+        return PhaseOutput(
+            self.phase, reference_time_s, altitude_setpoint_m, climb_setpoint_mps, thrust_frac, level, idle,
+            request_disarm,
+        )  # fmt: skip
 
     def _spool_up(self, tick_ns, elapsed_s, alt, _climb) -> PhaseOutput:
         if alt is not None and self._start_altitude_m is None:
