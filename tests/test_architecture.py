@@ -57,6 +57,7 @@ def test_plant_is_independent_of_the_controller_model():
 
 PURE_FILES = [  # docs/architecture.md: "pure computation has no clock, socket or logger", besides the packages
     "vtol_companion/metrics.py",
+    "vtol_companion/fastinit.py",
     "vtol_companion/telemetry.py",
     "vtol_companion/topics.py",
     "vtol_companion/runtime/core.py",
