@@ -41,10 +41,12 @@ class DelayEstimator:
         self._slew = SLEW_PERIODS_PER_S * em.model.dt_s
         self._W = np.linalg.cholesky(em.S_inv)  # innovation whitening: |e W|^2 = e' S^-1 e
         # One period of every candidate as ONE product per tick (a bank of 13 filters is tiny: numpy's per-call
-        # cost, not the arithmetic, was its price, ~20 calls a tick). Row i of X = [Z_i | u_a | u_b] holds a
-        # candidate's state and the two commands its period is driven by (the older for the first j/16);
-        # with C a selection of states,
-        #   predicted   Z+ = X M_j,            M_j = [Phi'; B_old'; B_new']
+        # cost, not the arithmetic, is its price, and after the loop's sleep each distinct numpy routine costs
+        # 10-40 us of cold caches the first time in a tick). Row i of X = [Z_i | u_new | u_old] holds a
+        # candidate's state and the two commands its period is driven by (the older for the first j/16):
+        # adjacent rows of the command history, so all candidates' command columns are one slice of a sliding
+        # window over it. With C a selection of states,
+        #   predicted   Z+ = X M_j,            M_j = [Phi'; B_new'; B_old']
         #   innovation  E  = y - Z+ C'
         #   corrected   Z  = Z+ + E L' = X M_j (I - C'L') + (L y)'
         #   whitened    e  = E W = (y W)' - X M_j C' W
@@ -52,17 +54,33 @@ class DelayEstimator:
         # whitened innovations at once (the same quantities, in another order of summation: ~1e-16 apart).
         nz, m = em.nz, em.m
         self._X = np.zeros((self.k, nz + 2 * m))
-        self._Xu = self._X[:, nz:].reshape(self.k, 2, m)  # the two command columns, as (candidate, old/new, m)
         self._out = np.empty((self.k, nz + em.p))
+        self._energy = np.empty(self.k)
+        self._weight = np.full(em.p, 1.0 - self.lam)  # (e * e) @ it = (1 - lam) |e|^2 per candidate
         self._yLW = np.concatenate((em.L.T, self._W), axis=1)  # y @ it = [(L y)' | (y W)']
         keep = np.eye(nz) - em.C.T @ em.L.T
         CW = em.C.T @ self._W
         self._step: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # j -> (predict only, predict and correct)
         for j in range(FRACTION_STEPS):
             Bo, Bn = em.split(j)
-            M = np.concatenate((em.Phi.T, Bo.T, Bn.T))
+            M = np.concatenate((em.Phi.T, Bn.T, Bo.T))
             self._step[j] = (M, np.concatenate((M @ keep, -(M @ CW)), axis=1))
+        self._windows_of: np.ndarray | None = None  # the history array the windows view reads
+        self._windows = np.empty((0, 2 * m))
         self.reset()
+
+    def _command_windows(self, history: np.ndarray) -> np.ndarray:
+        """Row r = [history[r], history[r + 1]] (commands sent r + 1 and r + 2 ticks ago), a view that follows
+        the history array in place (built once per array; a copy for a non-contiguous one)."""
+        if history is self._windows_of:
+            return self._windows
+        h = np.ascontiguousarray(history, dtype=float)
+        rows, m = h.shape
+        windows = np.lib.stride_tricks.as_strided(h, shape=(rows - 1, 2 * m), strides=(h.strides[0], h.strides[1]))
+        windows.flags.writeable = False
+        if h is history:  # the view tracks the array: keep it
+            self._windows_of, self._windows = history, windows
+        return windows
 
     @property
     def Z(self) -> np.ndarray:
@@ -72,7 +90,6 @@ class DelayEstimator:
     def reset(self) -> None:
         self._X[:] = 0.0
         self.score = np.ones(self.k)
-        self._rows: dict[tuple[int, int], np.ndarray] = {}
         self.prior = 0.0  # the latency expected from the link (TIMESYNC), periods
         self.bias = 0.0  # what the response says the latency is beyond the prior, periods
         self._prior_seen = False
@@ -129,12 +146,14 @@ class DelayEstimator:
                 self.fresh_samples = 1
             return self._step_in_use()
         whole, j = em.quantise(self.age_ticks)
-        rows = self._rows.get((whole, history.shape[0]))
-        if rows is None:  # the candidates' command rows (older, newer) for this whole delay, built once per value
-            newer = np.minimum(np.arange(self.k) + whole, history.shape[0] - 2)
-            rows = np.stack((newer + 1, newer), axis=1)
-            self._rows[(whole, history.shape[0])] = rows
-        np.take(history, rows, axis=0, out=self._Xu, mode="clip")  # (indices in range: 'clip' is not buffered)
+        # candidate i is driven by the commands sent whole + i + 1 and whole + i + 2 ticks ago, the oldest pair
+        # the history holds beyond its end
+        windows = self._command_windows(history)
+        last = windows.shape[0] - 1
+        n = min(self.k, last + 1 - whole)
+        X[:n, nz:] = windows[whole : whole + n]
+        if n < self.k:
+            X[n:, nz:] = windows[last]
         predict, correct = self._step[j]
         if fresh:
             out = self._out
@@ -142,10 +161,10 @@ class DelayEstimator:
             out += y_s @ self._yLW
             X[:, :nz] = out[:, :nz]
             e = out[:, nz:]
-            energy = np.einsum("ij,ij->i", e, e)
+            np.multiply(e, e, out=e)
+            energy = np.matmul(e, self._weight, out=self._energy)
             score = self.score
             score *= self.lam
-            energy *= 1.0 - self.lam
             score += energy
             self.fresh_samples += 1
             if self.fresh_samples > WARMUP_TICKS:

@@ -193,8 +193,14 @@ class RateEstimator:
         self.z = self._zh[:nz]  # a view: written in place, never rebound
         self._hist = self._zh[nz:].reshape(self.max_delay_ticks + 3, m)  # row j-1: scaled command sent j ticks ago
         # one period with the commands sent whole + 1 and whole ticks ago: B_new @ h[whole] + B_old @ h[whole + 1],
-        # one product with the two adjacent history rows
-        self._step = {j: np.concatenate(em.split(j)[::-1], axis=1) for j in range(FRACTION_STEPS)}
+        # one product with the two adjacent history rows; each matrix with the measured rows (C, a selection of
+        # states) appended, so the products give the predicted measurement too (exact copies of those rows)
+        sel = em.meas_index
+        self._Phi_y = np.concatenate((em.Phi, em.Phi[sel]))
+        self._step = {}
+        for j in range(FRACTION_STEPS):
+            step = np.concatenate(em.split(j)[::-1], axis=1)
+            self._step[j] = np.concatenate((step, step[sel]))
         # the prediction and the controllers' view of it as one product: rows [x_s (n) | M d (m)] of
         # [[I, T], [0, M]] @ (F z + G h) for every (whole, j); built with the predictions (208 in ~9 ms) at
         # start-up, for the same reason (no matrix work inside a control tick on first use)
@@ -244,10 +250,11 @@ class RateEstimator:
             self.started = True
             return
         whole, j = em.quantise(min(delay_ticks, self.max_delay_ticks))
-        m0 = em.nz + whole * em.m
-        pred = em.Phi @ z + self._step[j] @ self._zh[m0 : m0 + 2 * em.m]
+        m0, nz = em.nz + whole * em.m, em.nz
+        pred_y = self._Phi_y @ z + self._step[j] @ self._zh[m0 : m0 + 2 * em.m]  # [z predicted | C z predicted]
+        pred = pred_y[:nz]
         if fresh:
-            e = y_s - pred[em.meas_index]  # C selects states: y - C z exactly
+            e = y_s - pred_y[nz:]
             self.innovation = e
             # Innovation-adaptive gain: while the innovations look like the noise the filter has been seeing
             # (their short average near its long one) the slow gain filters it; when they stop fitting (a plant
