@@ -30,6 +30,18 @@ def _seconds_to_ns(name: str, value: float, allow_zero: bool = False) -> int:
     return round(value * 1e9)
 
 
+def _gyro_noise(text: str) -> tuple[float, ...]:
+    """``--gyro-noise``: one std for every axis, or three comma-separated (p, q, r)."""
+    parts = [x.strip() for x in str(text).split(",")]
+    try:
+        values = tuple(float(x) for x in parts)
+    except ValueError:
+        raise VtolError(f"--gyro-noise must be one number or three (p,q,r) in rad/s, got {text!r}") from None
+    if len(values) not in (1, 3):
+        raise VtolError(f"--gyro-noise must be one number or three (p,q,r) in rad/s, got {text!r}")
+    return values
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="Nonlinear multirotor SITL plant with the MAVLink face of a PX4 autopilot.")
     p.add_argument(
@@ -55,7 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="STD",
         help="process noise std per physics step (rad/s^2 angular, m/s^2 linear)",
     )
-    p.add_argument("--gyro-noise", type=float, default=0.0, metavar="STD", help="reported body-rate noise std, rad/s")
+    p.add_argument(
+        "--gyro-noise",
+        default="0",
+        metavar="STD",
+        help="reported body-rate noise std, rad/s: one number, or p,q,r (PX4 SIH: 0.14,0.07,0.03 at 250 Hz)",
+    )
     p.add_argument(
         "--gyro-lowpass",
         type=float,
@@ -129,7 +146,8 @@ def _run(args: argparse.Namespace) -> int:
     airframe = load_airframe(args.airframe)
     if not math.isfinite(args.altitude) or args.altitude <= 0:
         raise VtolError(f"--altitude must be a positive number of metres, got {args.altitude!r}")
-    noises = (("--noise", args.noise), ("--gyro-noise", args.gyro_noise), ("--attitude-noise", args.attitude_noise))
+    gyro = _gyro_noise(args.gyro_noise)
+    noises = (("--noise", args.noise), *(("--gyro-noise", g) for g in gyro), ("--attitude-noise", args.attitude_noise))
     for opt, v in noises:
         if not math.isfinite(v) or v < 0:
             raise VtolError(f"{opt} must be a finite number >= 0, got {v!r}")
@@ -142,7 +160,7 @@ def _run(args: argparse.Namespace) -> int:
     plant_config = PlantConfig(
         physics_rate_hz=args.physics_rate,
         process_noise_std=args.noise,
-        gyro_noise_std_radps=args.gyro_noise,
+        gyro_noise_std_radps=gyro[0] if len(gyro) == 1 else gyro,
         gyro_lowpass_hz=args.gyro_lowpass,
         attitude_noise_std_rad=args.attitude_noise,
         seed=args.seed,

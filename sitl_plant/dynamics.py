@@ -50,6 +50,8 @@ class PlantConfig:
     - ``process_noise_std``: i.i.d. N(0, std^2) added to the three body angular accelerations (rad/s^2) and
       the three NED linear accelerations (m/s^2), drawn once per physics step and held over it.
     - ``gyro_noise_std_radps``: added to each reported body rate (p, q, r); a new sample per physics step.
+      One number for all three axes, or three (p, q, r): PX4 SIH's gyro is noisier on roll than on pitch and
+      yaw (its armed noise is 0.14 / 0.07 / 0.03 rad/s per sample).
     - ``gyro_lowpass_hz``: the reported rates pass a 2nd-order Butterworth low-pass at this cutoff, run at the
       physics rate on true rate + noise, as PX4 filters its gyro (IMU_GYRO_CUTOFF, 40 Hz by default): the
       noise becomes coloured and the rates lag by a few ms. 0: off.
@@ -61,7 +63,7 @@ class PlantConfig:
 
     physics_rate_hz: float = 1000.0
     process_noise_std: float = 0.0
-    gyro_noise_std_radps: float = 0.0
+    gyro_noise_std_radps: float | tuple[float, float, float] = 0.0
     attitude_noise_std_rad: float = 0.0
     gyro_lowpass_hz: float = 0.0
     seed: int = 0
@@ -81,10 +83,16 @@ class PlantConfig:
             raise ConfigError(f"PlantConfig.physics_rate_hz must be a positive number, got {rate!r}")
         if rate > 1e6:
             raise ConfigError(f"PlantConfig.physics_rate_hz must be at most 1e6 Hz, got {rate!r}")
+        g = self.gyro_noise_std_radps
+        if isinstance(g, list | tuple):
+            if len(g) != 3:
+                raise ConfigError(f"PlantConfig.gyro_noise_std_radps must be one number or three (p, q, r), got {g!r}")
+            object.__setattr__(self, "gyro_noise_std_radps", tuple(g))
         for name in ("process_noise_std", "gyro_noise_std_radps", "attitude_noise_std_rad"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
-                raise ConfigError(f"PlantConfig.{name} must be a finite number >= 0, got {v!r}")
+            for x in v if isinstance(v, tuple) else (v,):
+                if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) or x < 0:
+                    raise ConfigError(f"PlantConfig.{name} must be finite numbers >= 0, got {v!r}")
         lp = self.gyro_lowpass_hz
         if isinstance(lp, bool) or not isinstance(lp, int | float) or not math.isfinite(lp) or not 0 <= lp < rate / 2:
             raise ConfigError(f"PlantConfig.gyro_lowpass_hz must be >= 0 and below half the physics rate, got {lp!r}")
@@ -99,6 +107,12 @@ class PlantConfig:
     @property
     def physics_step_ns(self) -> int:
         return max(1, round(1e9 / self.physics_rate_hz))
+
+    @property
+    def gyro_noise_pqr_radps(self) -> tuple[float, float, float]:
+        """The gyro noise std of each axis (p, q, r)."""
+        g = self.gyro_noise_std_radps
+        return (float(g[0]), float(g[1]), float(g[2])) if isinstance(g, tuple) else (float(g),) * 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,7 +189,8 @@ class Plant:
         process_ss, sensor_ss = np.random.SeedSequence(self.config.seed).spawn(2)
         self.rng = np.random.default_rng(process_ss)
         self.sensor_rng = np.random.default_rng(sensor_ss)
-        self._sensor_on = self.config.gyro_noise_std_radps > 0.0 or self.config.attitude_noise_std_rad > 0.0
+        self._gyro_std = self.config.gyro_noise_pqr_radps
+        self._sensor_on = max(self._gyro_std) > 0.0 or self.config.attitude_noise_std_rad > 0.0
         self._sensor_block: list[list[float]] = self._draw_sensor_block()
         self._sensor_index = 0
         self._lpf = _butterworth2(self.config.gyro_lowpass_hz, self.config.physics_rate_hz)
@@ -223,11 +238,11 @@ class Plant:
     def _filter_gyro(self, rates: list[float]) -> None:
         """One step of the gyro low-pass on the rates this physics step's sensor would read."""
         b0, b1, b2, a1, a2 = self._lpf
-        g = self.config.gyro_noise_std_radps
+        g = self._gyro_std
         n = self._sensor_block[self._sensor_index] if self._sensor_on else (0.0, 0.0, 0.0)
         for i in range(3):
             st = self._lpf_state[i]
-            x0 = rates[i] + g * n[i]
+            x0 = rates[i] + g[i] * n[i]
             y0 = b0 * x0 + b1 * st[0] + b2 * st[1] - a1 * st[2] - a2 * st[3]
             st[1], st[0], st[3], st[2] = st[0], x0, st[2], y0
 
@@ -464,9 +479,9 @@ class Plant:
             p, q, r = (st[2] for st in self._lpf_state)  # the filtered reading (noise already inside)
         if self._sensor_on:
             n = self._sensor_block[self._sensor_index]
-            g, a = cfg.gyro_noise_std_radps, cfg.attitude_noise_std_rad
+            g, a = self._gyro_std, cfg.attitude_noise_std_rad
             if self._lpf is None:
-                p, q, r = p + g * n[0], q + g * n[1], r + g * n[2]
+                p, q, r = p + g[0] * n[0], q + g[1] * n[1], r + g[2] * n[2]
         if cfg.attitude_noise_std_rad > 0.0:
             roll, pitch = roll + a * n[3], pitch + a * n[4]
             yaw = math.remainder(yaw + a * n[5], 2.0 * math.pi)

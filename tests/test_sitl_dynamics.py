@@ -216,6 +216,28 @@ def test_gyro_lowpass_colours_the_noise_lags_the_rate_and_keeps_a_steady_rate(f4
         PlantConfig(gyro_lowpass_hz=600.0)  # above half the 1 kHz physics rate
 
 
+def test_per_axis_gyro_noise_and_the_px4_sih_cell_give_sihs_attitude_noise(f450):
+    # the evaluation's px4-sih cell: SIH's 0.14 / 0.07 / 0.03 rad/s per 250 Hz sample, at 1 kHz physics, through
+    # the 40 Hz low-pass; PX4 SITL's ATTITUDE against SIH's truth was 0.082 / 0.041 / 0.017 rad/s
+    from vtol_companion.evaluation.realloop import cell_of
+
+    cell = cell_of("noise", "px4-sih")
+    g = cell.gyro_std_at(1000.0)
+    assert g == pytest.approx((0.28, 0.14, 0.06))
+    plant = Plant(f450, PlantConfig(gyro_noise_std_radps=g, gyro_lowpass_hz=cell.gyro_lowpass_hz, seed=5))
+    plant.reset_hover()
+    rows = []
+    for _ in range(20_000):
+        plant.hold(4 * MS)
+        m = plant.measure()
+        rows.append((m.p_radps, m.q_radps, m.r_radps))
+    assert np.std(np.array(rows), axis=0) == pytest.approx([0.082, 0.041, 0.017], rel=0.1)
+    with pytest.raises(ConfigError, match=r"one number or three \(p, q, r\)"):
+        PlantConfig(gyro_noise_std_radps=(0.1, 0.2))
+    with pytest.raises(ConfigError, match="gyro_noise_std_radps must be finite numbers >= 0"):
+        PlantConfig(gyro_noise_std_radps=(0.1, -0.2, 0.1))
+
+
 def test_torque_step_disturbance_gives_its_angular_acceleration(f450):
     plant = Plant(f450, PlantConfig(physics_rate_hz=100_000, disturbances="torque_roll=0.05@0.01"))
     plant.reset_hover()

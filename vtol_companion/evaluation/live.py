@@ -29,14 +29,19 @@ from vtol_companion.evaluation.scenarios import ANGLE_MARGIN_RAD, AXES, RunSpec
 LIVE_LEAD_S = 2.0  # hover after control starts before the step
 LIVE_TAIL_S = 0.3  # after the hold
 LIVE_SCENARIOS = ("delay", "noise")
+LIVE_PHYSICS_RATE_HZ = 1000.0  # the SITL's (its default)
 _RATE_FIELDS = ("p_radps", "q_radps", "r_radps")
 
 
 def _sitl_argv(cell: Cell, seed: int, noise: float) -> list[str]:
     argv = [sys.executable, "-m", "sitl_plant", "--listen", "udpin:127.0.0.1:0", "--initial", "hover"]
     argv += ["--altitude", "20", "--seed", str(seed), "--quiet", "--noise", f"{noise:g}"]
+    argv += ["--physics-rate", f"{LIVE_PHYSICS_RATE_HZ:g}"]
     if cell.gyro_std_radps:
-        argv += ["--gyro-noise", f"{cell.gyro_std_radps:g}"]
+        g = cell.gyro_std_at(LIVE_PHYSICS_RATE_HZ)
+        argv += ["--gyro-noise", ",".join(f"{x:g}" for x in (g if isinstance(g, tuple) else (g,)))]
+    if cell.gyro_lowpass_hz:
+        argv += ["--gyro-lowpass", f"{cell.gyro_lowpass_hz:g}"]
     if cell.attitude_std_rad:
         argv += ["--attitude-noise", f"{cell.attitude_std_rad:g}"]
     return argv

@@ -3,7 +3,8 @@
 Scenarios (``SCENARIOS`` in ``scenarios.py``): ``delay`` (round trip 0, 4, 8, 12 ms split evenly between the
 directions, each datagram's one-way delay within +-1 ms of that; and ``lossy``: 10 % loss and 5 +- 5 ms each
 way), ``noise`` (PX4 SITL's ATTITUDE gyro and attitude noise in hover, ``PX4_GYRO_STD_RADPS``,
-``PX4_ATTITUDE_STD_RAD``, with 0.5 s of hover before the step) and ``mismatch`` (the plant's inertia +-20 %,
+``PX4_ATTITUDE_STD_RAD``, with 0.5 s of hover before the step; ``px4-lpf`` through PX4's gyro low-pass;
+``px4-sih`` PX4 SIH's per-axis gyro noise and command timing) and ``mismatch`` (the plant's inertia +-20 %,
 thrust coefficient +-15 % or rotor time constant +-30 % against the controller's nominal file).
 
 The link is simulated at the plant's physics step (1 ms): each tick's ATTITUDE sample arrives after its
@@ -27,6 +28,12 @@ PX4_GYRO_STD_RADPS = 0.07  # PX4 SITL (SIH) ATTITUDE rates in hover: 0.05-0.1 ra
 PX4_ATTITUDE_STD_RAD = 0.003
 PX4_GYRO_CUTOFF_HZ = 40.0  # PX4's IMU_GYRO_CUTOFF default (read from PX4 SITL)
 PX4_LPF_GYRO_STD_RADPS = 0.2  # white, before that low-pass (at the 1 kHz physics rate)
+# PX4 SIH's own gyro as this build makes it, per 250 Hz SIH step (p, q, r): HIGHRES_IMU against SIH's truth in a
+# hover under the MPC gave 0.10 / 0.05 / 0.02 rad/s, i.e. SIH's armed sensor noise 0.14 / 0.07 / 0.03
+PX4_SIH_GYRO_STD_RADPS = (0.14, 0.07, 0.03)
+PX4_SIH_GYRO_RATE_HZ = 250.0
+# where a command lands among SIH's 250 Hz steps varies by about a step: modelled as 3 +- 2 ms each way
+PX4_SIH_ONE_WAY_S, PX4_SIH_JITTER_S = 3e-3, 2e-3
 NOISE_STEP_TIME_S = 0.6  # the noise scenario hovers 0.5 s (after 0.1 s of start) before its step
 TIMESYNC_EVERY_S = 0.2
 
@@ -39,7 +46,10 @@ class Cell:
     one_way_s: float = 0.0  # mean one-way delay, each direction
     jitter_s: float = 0.0  # uniform +- on each datagram's one-way delay
     loss: float = 0.0  # per datagram, each direction
-    gyro_std_radps: float = 0.0
+    gyro_std_radps: float | tuple[float, float, float] = 0.0  # one for all axes, or p, q, r
+    # > 0: gyro_std_radps is per sample of a sensor at this rate, scaled to the physics rate so that the
+    # noise's spectral density (what a rate loop sees) is the sensor's; 0: per physics step
+    gyro_rate_hz: float = 0.0
     attitude_std_rad: float = 0.0
     gyro_lowpass_hz: float = 0.0  # the plant's gyro low-pass (PX4's IMU_GYRO_CUTOFF): coloured noise, ~5 ms lag
     inertia_scale: float = 1.0
@@ -49,6 +59,14 @@ class Cell:
     @property
     def round_trip_s(self) -> float:
         return 2.0 * self.one_way_s
+
+    def gyro_std_at(self, physics_rate_hz: float) -> float | tuple[float, ...]:
+        """The plant's gyro noise std per physics step."""
+        if not self.gyro_rate_hz:
+            return self.gyro_std_radps
+        k = math.sqrt(physics_rate_hz / self.gyro_rate_hz)
+        g = self.gyro_std_radps
+        return tuple(k * x for x in g) if isinstance(g, tuple) else k * g
 
 
 CELLS: dict[str, tuple[Cell, ...]] = {
@@ -63,6 +81,11 @@ CELLS: dict[str, tuple[Cell, ...]] = {
         # rad/s, 0.66, 4 ms)
         Cell("px4-lpf", gyro_std_radps=PX4_LPF_GYRO_STD_RADPS, attitude_std_rad=PX4_ATTITUDE_STD_RAD,
              gyro_lowpass_hz=PX4_GYRO_CUTOFF_HZ),
+        # PX4 SITL with SIH as built here: its per-axis gyro noise through the 40 Hz low-pass (ATTITUDE against
+        # the truth: 0.082 / 0.041 / 0.017 in process, 0.082 / 0.041 / 0.017 on PX4) and its command timing
+        Cell("px4-sih", gyro_std_radps=PX4_SIH_GYRO_STD_RADPS, gyro_rate_hz=PX4_SIH_GYRO_RATE_HZ,
+             attitude_std_rad=PX4_ATTITUDE_STD_RAD, gyro_lowpass_hz=PX4_GYRO_CUTOFF_HZ,
+             one_way_s=PX4_SIH_ONE_WAY_S, jitter_s=PX4_SIH_JITTER_S),
     ),
     "mismatch": (
         Cell("nominal"),

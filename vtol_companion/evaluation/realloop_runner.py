@@ -54,7 +54,7 @@ def run_realloop(spec: RunSpec) -> RunResult:
         PlantConfig(
             physics_rate_hz=st.physics_rate_hz,
             process_noise_std=st.noise,
-            gyro_noise_std_radps=cell.gyro_std_radps,
+            gyro_noise_std_radps=cell.gyro_std_at(st.physics_rate_hz),
             attitude_noise_std_rad=cell.attitude_std_rad,
             gyro_lowpass_hz=cell.gyro_lowpass_hz,
             seed=spec.seed,
