@@ -36,9 +36,11 @@ def _small_state(model, rng):
     return x
 
 
+@pytest.mark.parametrize("slew", [0.0, 1000.0])
 @pytest.mark.parametrize("formulation", FORMULATIONS)
-def test_unconstrained_mpc_equals_lqr(model, formulation):
-    cfg = dataclasses.replace(ControllerConfig(), formulation=formulation, time_limit_fraction=1.0, **EXACT)
+def test_unconstrained_mpc_equals_lqr(model, formulation, slew):
+    cfg = dataclasses.replace(ControllerConfig(), formulation=formulation, time_limit_fraction=1.0, q_rotor_slew=slew,
+                              **EXACT)
     mpc = MpcController(model, cfg)
     mpc._solver.update_settings(time_limit=10.0)  # accuracy test, not a timing test
     lqr = LqrController(model, cfg)
@@ -141,3 +143,31 @@ def test_nonfinite_input_is_a_status_not_an_exception(model):
     x[0] = np.nan
     res = mpc.solve(x, model.reference_vector(0, 0, 0, 1.0))
     assert not res.ok and res.status == "nonfinite_input"
+
+
+def test_the_rotor_slew_weight_spreads_a_step_over_several_periods(model):
+    """A 0.5 rad/s roll step from hover (the LQR, i.e. the unconstrained MPC): without the slew weight the first
+    command is a large pulse that collapses or reverses the next period; with it the first command is less than
+    half as large and decays gradually without reversing."""
+    def first_commands(slew):
+        cfg = dataclasses.replace(ControllerConfig(), q_rotor_slew=slew)
+        lqr = LqrController(model, cfg)
+        A, B = model.A, model.B
+        x = np.zeros(model.n)
+        r = model.reference_vector(0.5, 0.0, 0.0, 1.0)
+        out = []
+        for _ in range(6):
+            u = lqr.control(x, r)
+            out.append(u)
+            x = A @ x + B @ u
+        return np.array(out)
+
+    sharp, smooth = first_commands(0.0), first_commands(1000.0)
+    assert np.max(np.abs(smooth[0])) < 0.5 * np.max(np.abs(sharp[0]))
+    rotor = int(np.argmax(np.abs(sharp[0])))
+    assert np.sign(sharp[1, rotor]) != np.sign(sharp[0, rotor]) or abs(sharp[1, rotor]) < 0.5 * abs(sharp[0, rotor])
+    # the same rotor: no reversal, and a gradual decay (each period at least 80 % of the one before)
+    assert np.all(np.sign(smooth[:, rotor]) == np.sign(smooth[0, rotor]))
+    assert np.all(np.abs(smooth[1:, rotor]) >= 0.8 * np.abs(smooth[:-1, rotor]))
+    with pytest.raises(Exception, match="q_rotor_slew"):
+        ControllerConfig(q_rotor_slew=-1.0)

@@ -108,3 +108,17 @@ def test_empty_spec_is_hover():
 def test_bad_reference_specs(spec, words):
     with pytest.raises(ConfigError, match=re.escape(words)):
         parse_reference_spec(spec)
+
+
+def test_a_built_in_preset_loads_by_name_and_an_unknown_name_lists_them(tmp_path, monkeypatch):
+    from vtol_companion.runtime.config import load_config, preset_names
+
+    assert {"default", "px4-sih"} <= set(preset_names())
+    cfg = load_config("px4-sih")
+    assert cfg.controller.q_rotor_slew == 1000.0 and cfg.controller.gyro_noise_std_radps == 0.3
+    assert cfg.loop == load_config().loop  # a preset sets only what it names
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "px4-sih").write_text("[loop]\nrate_hz = 100\n")  # a file of that name wins over the preset
+    assert load_config("px4-sih").loop.rate_hz == 100
+    with pytest.raises(ConfigError, match=r"--config nosuch: file not found \(built-in presets: default, px4-sih"):
+        load_config("nosuch")

@@ -71,8 +71,8 @@ def _logs(out: Path, prefix: str) -> list[Path]:
     return sorted(p for p in out.glob(f"{prefix}-*.mcap") if p.stem[len(prefix) + 1 :].isdigit())
 
 
-def fly_ours(build: str, out: Path, i: int, rate_hz: float, controller: str, airframe: str = AIRFRAME
-             ) -> tuple[Path, str]:  # fmt: skip
+def fly_ours(build: str, out: Path, i: int, rate_hz: float, controller: str, airframe: str = AIRFRAME,
+             config: str | None = None) -> tuple[Path, str]:  # fmt: skip
     name = f"ours-{_label(airframe)}-{i}"
     log = out / f"{name}.mcap"
     with px4_sitl(build, workdir=out / f"px4-{name}") as px4:
@@ -84,6 +84,8 @@ def fly_ours(build: str, out: Path, i: int, rate_hz: float, controller: str, air
                "--airframe", airframe, "--controller", controller, "--rate", f"{rate_hz:g}",
                "--takeoff-altitude", f"{TAKEOFF_M:g}", "--land", "--reference", DEMO_REFERENCE,
                "--duration", f"{DEMO_DURATION_S:g}", "--record", str(log), "--quiet"]  # fmt: skip
+        if config:
+            run += ["--config", config]
         try:
             done = subprocess.run(run, capture_output=True, text=True, timeout=240, check=False)
             (out / f"{name}.stderr").write_text(done.stderr)
@@ -295,6 +297,7 @@ def main() -> int:
     ap.add_argument("--airframe", action="append", metavar="F",
                     help=f"our airframe name or TOML file; repeat for several, a table each (default {AIRFRAME})")
     ap.add_argument("--no-px4", action="store_true", help="fly only ours, not PX4's own rate controller")
+    ap.add_argument("--config", metavar="RUN.toml", help="our run config: a file or a built-in preset (px4-sih)")
     ap.add_argument("--out", default="out/px4-compare")
     ap.add_argument("--analyse-only", action="store_true", help="only print the tables of the logs in --out")
     args = ap.parse_args()
@@ -306,7 +309,7 @@ def main() -> int:
         for i in range(args.runs):  # interleaved, so that a change of the machine's load hits every kind alike
             for airframe in kinds:
                 if airframe is not None:
-                    log, px4_log = fly_ours(args.px4, out, i, args.rate, args.controller, airframe)
+                    log, px4_log = fly_ours(args.px4, out, i, args.rate, args.controller, airframe, args.config)
                 else:
                     log, px4_log = fly_px4(args.px4, out, i, args.rate)
                 bad = [ln for ln in px4_log.splitlines() if "failsafe" in ln.lower()]

@@ -59,9 +59,11 @@ def _controller_table(path: str | None) -> dict:
 
     from vtol_companion.control.config import ControllerConfig
     from vtol_companion.errors import ConfigError
+    from vtol_companion.runtime.config import preset_names, preset_text
 
     try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        text = preset_text(path) if not Path(path).exists() and path in preset_names() else None
+        data = tomllib.loads(text if text is not None else Path(path).read_text(encoding="utf-8"))
     except OSError as exc:
         raise ConfigError(f"--config {path!r}: cannot read: {exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:

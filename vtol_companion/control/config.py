@@ -36,6 +36,9 @@ class ControllerConfig:
     q_thrust: float = 100.0  # weight on (thrust fraction - reference)^2
     q_rotor: float = 0.0  # weight on each scaled rotor-speed deviation from its target (damps the response)
     q_accel: float = 0.01  # weight on the angular accelerations (rad/s^2)^-2 the state implies (damping)
+    # weight on each rotor's commanded slew, (speed its command settles at - its speed)^2 in scaled units:
+    # spreads a torque over several periods, so that a command the link shifts or merges changes little
+    q_rotor_slew: float = 0.0
     r_input: float = 2.0  # weight on each scaled input deviation (u - u_ss) / omega_max^2 (docs/control.md: why 2)
     # --- LQR ---
     integral_action: bool = False  # LQR only: integrate the rate errors (removes model-mismatch offsets)
@@ -151,7 +154,8 @@ def _validate(c: ControllerConfig) -> None:
         v = getattr(c, f.name)
         if isinstance(v, float) and not math.isfinite(v):
             raise bad(f.name, "must be finite")
-    nonneg = ("q_roll_rate", "q_pitch_rate", "q_yaw_rate", "q_thrust", "q_rotor", "q_accel", "q_integral")
+    nonneg = ("q_roll_rate", "q_pitch_rate", "q_yaw_rate", "q_thrust", "q_rotor", "q_accel", "q_rotor_slew",
+              "q_integral")
     for name in (*nonneg, "slack_l2_weight"):
         if getattr(c, name) < 0:
             raise bad(name, "must not be negative")

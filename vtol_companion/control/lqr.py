@@ -63,7 +63,26 @@ def stage_weights(model: RateModel, config: ControllerConfig) -> tuple[np.ndarra
         Q = Q + config.q_accel * Acc.T @ Acc
     S = Cr.T @ W @ D
     R = config.r_input * np.eye(model.m) + D.T @ W @ D
+    if config.q_rotor_slew > 0 and model.rotor_idx:
+        Q, S, R = _with_rotor_slew(model, config.q_rotor_slew, pos, Q, S, R)
     return Q, S, R
+
+
+def _with_rotor_slew(model: RateModel, weight: float, pos: dict[int, int], Q, S, R):
+    """Add ``weight * ||G u - omega||^2``: each rotor's distance from the speed its command settles at (``G``
+    from the continuous rotor rows, scaled units), i.e. the commanded rotor acceleration times tau.
+
+    For a model that knows exactly when each command acts, full-for-one-period-then-reversed commands are
+    optimal. Over a real link a command acts a fraction of a period early or late, or is overwritten before
+    the vehicle applies it; one such pulse is then a large torque error that a filter which trusts its model
+    over noisy rates sees late. Penalising the slew spreads the same torque over several periods, so a
+    shifted command changes little."""
+    _, _, _, _, Acr, Bcr = model.subsystem()
+    rows = [pos[i] for i in model.rotor_idx]
+    G = -np.linalg.solve(Acr[np.ix_(rows, rows)], Bcr[rows, :])  # steady-state rotor speed per input (scaled)
+    Crot = np.zeros((len(rows), Q.shape[0]))
+    Crot[np.arange(len(rows)), rows] = 1.0
+    return Q + weight * Crot.T @ Crot, S - weight * Crot.T @ G, R + weight * G.T @ G
 
 
 def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray | None = None):

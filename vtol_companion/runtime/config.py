@@ -326,15 +326,28 @@ def loads_config(text: str, source: str = "config") -> RunConfig:
     return RunConfig.from_dict(data)
 
 
+def preset_names() -> tuple[str, ...]:
+    """The run configs built into the package (``vtol_companion/configs/NAME.toml``), by name."""
+    return tuple(sorted(f.name[:-5] for f in resources.files("vtol_companion.configs").iterdir()
+                        if f.name.endswith(".toml")))
+
+
+def preset_text(name: str) -> str:
+    return resources.files("vtol_companion.configs").joinpath(f"{name}.toml").read_text(encoding="utf-8")
+
+
 def load_config(path: str | Path | None = None) -> RunConfig:
-    """The embedded default (documented in default.toml) or a file; a file overrides only what it sets."""
+    """The embedded default (documented in default.toml), a built-in preset by name (``px4-sih``) or a file;
+    a file or preset overrides only what it sets."""
     if path is None:
         return loads_config(default_config_text(), "default.toml")
     p = Path(path)
+    if not p.exists() and str(path) in preset_names():
+        return loads_config(preset_text(str(path)), f"preset {path}")
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError(f"--config {p}: file not found") from None
+        raise ConfigError(f"--config {p}: file not found (built-in presets: {', '.join(preset_names())})") from None
     except OSError as exc:
         raise ConfigError(f"--config {p}: cannot read ({exc.strerror})") from None
     return loads_config(text, str(p))
