@@ -188,15 +188,18 @@ class FaceOutputs:
             self._refresh_autopilot()
         mapping = self.plant.airframe.output
         mid, half = (PWM_MIN_US + PWM_MAX_US) / 2.0, (PWM_MAX_US - PWM_MIN_US) / 2.0
+        cs = [self._output_value(f) for f in self.functions]
+        # the mapping once over all outputs (elementwise: the same values as one output at a time)
+        c_all = np.array([0.0 if c is None else c for c in cs])
+        signal, value = mapping.signal(c_all).tolist(), mapping.values(c_all).tolist()
         vals = []
-        for f in self.functions:
-            c = self._output_value(f)
+        for i, (f, c) in enumerate(zip(self.functions, cs, strict=True)):
             if c is None:
                 vals.append(0.0)
             elif _is_motor(f):
-                vals.append(PWM_MIN_US + (PWM_MAX_US - PWM_MIN_US) * float(mapping.signal(np.array([c]))[0]))
+                vals.append(PWM_MIN_US + (PWM_MAX_US - PWM_MIN_US) * signal[i])
             else:
-                vals.append(mid + half * float(mapping.values(np.array([c]))[0]))
+                vals.append(mid + half * value[i])
         return vals + [0.0] * (32 - 2 * self.n)
 
     def landed_state(self) -> int:

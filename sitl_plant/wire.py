@@ -26,6 +26,15 @@ _HEADER_V2 = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 
 
+def _crc_x25(data: bytes) -> int:
+    return mavlink.x25crc(data).crc
+
+
+# MAVLink's CRC-16/MCRF4XX: the C function pymavlink's x25crc wraps when fastcrc is installed, called directly
+# (x25crc builds an object and accumulates through two Python calls per frame), else x25crc itself
+crc16 = getattr(mavlink, "mcrf4xx", None) or _crc_x25
+
+
 def fast_pack(mav, msg_cls, *wire_values) -> bytes:
     """Frame one unsigned MAVLink 2 message from its payload values in wire order (arrays flattened).
 
@@ -39,7 +48,7 @@ def fast_pack(mav, msg_cls, *wire_values) -> bytes:
     header = _HEADER_V2.pack(
         0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
     )
-    crc = mavlink.x25crc(header[1:] + payload + bytes((msg_cls.crc_extra,))).crc
+    crc = crc16(header[1:] + payload + bytes((msg_cls.crc_extra,)))
     return header + payload + _CRC.pack(crc)
 
 
@@ -72,7 +81,7 @@ class _FastHil:
         plen = frame[1]
         end = 10 + plen
         (crc,) = _CRC.unpack_from(frame, end)
-        if mavlink.x25crc(frame[1:end] + bytes((_HIL_CLS.crc_extra,))).crc != crc:
+        if crc16(frame[1:end] + bytes((_HIL_CLS.crc_extra,))) != crc:
             return None
         size = _HIL_CLS.unpacker.size
         payload = frame[10:end]
