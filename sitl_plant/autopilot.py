@@ -115,5 +115,6 @@ class Autopilot:
         rate_sp = np.array([g.att * (roll_sp - roll), g.att * (pitch_sp - pitch), g.yaw * yaw_err])
         torque = self.af.inertia @ (g.rate * (rate_sp - np.asarray(state.omega_body_radps, dtype=float)))
         f = self._pinv @ np.array([thrust, *torque])
-        f = np.clip(f, 0.0, self._f_max)
-        return [math.sqrt(fi / self._kT) / self.af.omega_max_radps for fi in f]
+        # clipped to [0, f_max] on Python floats exactly as np.clip does it (NaN and -0.0 stay)
+        hi, kT, w_max = self._f_max, self._kT, self.af.omega_max_radps
+        return [math.sqrt((0.0 if fi < 0.0 else hi if fi > hi else fi) / kT) / w_max for fi in f.tolist()]
