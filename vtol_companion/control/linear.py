@@ -165,7 +165,9 @@ class RateModel:
 
     def reference_vector(self, roll_rate: float, pitch_rate: float, yaw_rate: float, thrust: float) -> np.ndarray:
         """Output reference as a deviation from the trim output (rates rad/s, thrust fraction of hover)."""
-        return np.array([roll_rate, pitch_rate, yaw_rate, thrust]) - self.y_trim
+        # element by element on Python floats (the same subtractions, one numpy call instead of two)
+        ref = (roll_rate, pitch_rate, yaw_rate, thrust)
+        return np.array([v - t for v, t in zip(ref, self.y_trim.tolist(), strict=True)])
 
     def target(self, r_dev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Steady state of eq. 20 for an output reference: (x_ss full scaled state, u_ss scaled)."""

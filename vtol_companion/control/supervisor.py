@@ -319,16 +319,20 @@ class Supervisor:
         self._mode = to
 
     def _guard(self, res: SolveResult, mode: str, reason: str, extra: dict) -> Command:
-        u = np.asarray(res.u_radps2, float)
-        # (np.clip's Python-level wrapper costs ~5 us on a 4-vector; maximum/minimum give the same values)
-        u_c = np.minimum(np.maximum(u, 0.0), self.u_max_radps2)
-        clamped = bool(np.logical_or.reduce(u_c != u))  # ndarray.any()'s Python wrapper costs ~0.5 us more
+        # On Python floats, exactly np.minimum(np.maximum(u, 0), u_max) (NaN stays NaN, -0.0 becomes 0.0),
+        # sqrt(u_c) / omega_max and (u_c != u).any(): six numpy calls on a 4-vector cost more than the
+        # arithmetic, and after the loop's sleep each distinct numpy routine costs 10-40 us cold
+        u = np.asarray(res.u_radps2, float).tolist()
+        hi, w_max = self.u_max_radps2, self.model.omega_max_radps
+        u_c = [v if v > 0.0 else 0.0 if v <= 0.0 else v for v in u]
+        u_c = [hi if v > hi else v for v in u_c]
+        clamped = any(a != b for a, b in zip(u_c, u, strict=True))
         if clamped:
             self.counters["clamped"] += 1
         self.counters[f"mode:{mode}"] += 1
         return Command(
-            u_radps2=u_c,
-            motor_cmd_norm=np.sqrt(u_c) / self.model.omega_max_radps,
+            u_radps2=np.array(u_c),
+            motor_cmd_norm=np.array([math.sqrt(v) / w_max for v in u_c]),
             mode=mode,
             reason=reason,
             solve=res,
