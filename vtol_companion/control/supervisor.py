@@ -60,6 +60,8 @@ class Supervisor:
         self._omega_trim = np.sqrt(self.hover_u_radps2)
         self._omega_trim_list = self._omega_trim.tolist()
         self._u_scale = np.broadcast_to(np.asarray(self.model.u_scale, dtype=float), (self.model.m,)).tolist()
+        names = self.model.state_names  # the estimate record's rate and rotor states (fixed per model)
+        self._record_idx = ([names.index(s) for s in ("phi_dot", "theta_dot", "psi_dot")], list(self.model.rotor_idx))
         # the Kalman filter with the input disturbance and the online delay estimate (control/estimator.py, delay.py)
         self.estimator: RateEstimator | None = None
         self.delay: DelayEstimator | None = None
@@ -229,15 +231,16 @@ class Supervisor:
             return {}
         delay, age, lat, z = snap
         m, n = self.model, self.model.n
-        x = m.x_trim + z[:n] * m.x_scale
+        x = (m.x_trim + z[:n] * m.x_scale).tolist()  # Python floats: the same values as float(x[i])
+        rates, rotors = self._record_idx
         return {
             "delay_ticks": float(delay),
             "delay_s": float(delay * m.dt_s),
             "telemetry_age_ticks": float(age),
             "command_latency_ticks": float(lat),
-            "rates_est_radps": [float(x[m.state_names.index(s)]) for s in ("phi_dot", "theta_dot", "psi_dot")],
-            "rotor_omega_est_radps": [float(x[i]) for i in m.rotor_idx],
-            "disturbance_radps2": [float(v) for v in z[n:]],
+            "rates_est_radps": [x[i] for i in rates],
+            "rotor_omega_est_radps": [x[i] for i in rotors],
+            "disturbance_radps2": z[n:].tolist(),
         }
 
     def _update(self, state: VehicleState, ref: Reference) -> Command:
