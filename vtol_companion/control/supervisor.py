@@ -248,11 +248,12 @@ class Supervisor:
             return self._failsafe("failsafe:nonfinite_state")
         if self._fixed_delay and self.estimator is None:
             self._rotor_hist.append(np.array(state.rotor_omega_radps, dtype=float))
-        targets = (ref.roll_rad, ref.pitch_rad, ref.yaw_rad)
-        if not all(v is None or math.isfinite(v) for v in targets):
-            return self._failsafe("failsafe:nonfinite_reference")
+        # (explicit tests: a generator expression per check cost more than the checks on this path)
+        for v in (ref.roll_rad, ref.pitch_rad, ref.yaw_rad):
+            if v is not None and not math.isfinite(v):
+                return self._failsafe("failsafe:nonfinite_reference")
         p, q, r = self.rate_references(state, ref)
-        if not all(math.isfinite(v) for v in (p, q, r, ref.thrust_frac)):
+        if not (math.isfinite(p) and math.isfinite(q) and math.isfinite(r) and math.isfinite(ref.thrust_frac)):
             return self._failsafe("failsafe:nonfinite_reference")
         offset = None
         if self.estimator is not None:

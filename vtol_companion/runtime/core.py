@@ -123,6 +123,7 @@ class ControlCore:
         self._u_hover = np.full(n, airframe.hover_omega_radps**2)
         self._u_idle = np.zeros(n)
         self._cos_tilt_min = math.cos(airframe.attitude_max_rad) ** 2
+        self._thrust_to_weight = airframe.thrust_to_weight  # (a chain of four properties: read once)
         self.tick_index = -1
         self.t0_ns: int | None = None
         self.attitude: Attitude | None = None
@@ -202,7 +203,7 @@ class ControlCore:
         if self.alt.enabled and self.alt.tilt_compensation and self.attitude is not None:
             tilt = math.cos(self.attitude.roll_rad) * math.cos(self.attitude.pitch_rad)
             thrust /= max(tilt, self._cos_tilt_min)
-        thrust = max(0.0, min(thrust, self.airframe.thrust_to_weight))
+        thrust = max(0.0, min(thrust, self._thrust_to_weight))
         return thrust, info
 
     def _phase(self, tick_ns: int) -> PhaseOutput:
