@@ -360,6 +360,10 @@ class FrameDecoder:
         # DecodedFrames and counters (tests/test_adapter_fastpath.py compares the two), less than half the time
         # hot (`vtol-companion bench --only codec`). ``fast_path=False`` forces pymavlink throughout.
         self.fast_path = fast_path and datagrams and self.verifier is None
+        # pymavlink's parser state is cleared before each datagram; when no parse ran since the last clear it is
+        # already the cleared state (and holds no bytes to count), so the clear is skipped: a datagram of hot
+        # frames alone never touches it
+        self._parser_clean = False
 
     def signing_stats(self) -> dict[str, int]:
         """Signature counters (empty without a key): signed_ok, bad_signature, replayed, stale, rejected."""
@@ -380,10 +384,12 @@ class FrameDecoder:
         mav.buf_index = 0
         mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
         mav.have_prefix_error = False
+        self._parser_clean = True
 
     def feed(self, data: bytes) -> list[DecodedFrame]:
         if self.datagrams:
-            self._reset()
+            if not self._parser_clean:
+                self._reset()
             n = len(data)
             # The common datagram: one unsigned MAVLink 2 frame of a hot type, whole (a PX4 sends one frame per
             # datagram; the SITL bundles a tick's frames). The same as the tiled walk below, minus the walk.
@@ -431,11 +437,13 @@ class FrameDecoder:
                         slow_from = i
                 else:
                     if slow_from >= 0:
+                        self._parser_clean = False
                         items.extend(mav.parse_buffer(data[slow_from:i]) or ())
                         slow_from = -1
                     items.append(self._decode_hot(data, i, end, spec))
                 i = end
             if slow_from >= 0:
+                self._parser_clean = False
                 items.extend(mav.parse_buffer(data[slow_from:]) or ())
         except Exception:
             # pymavlink raised on some frame: redo the whole datagram its way from a fresh parser, so the
@@ -488,6 +496,7 @@ class FrameDecoder:
 
     def _feed_pymavlink(self, data: bytes) -> list[DecodedFrame]:
         out: list[DecodedFrame] = []
+        self._parser_clean = False
         try:
             msgs = self._mav.parse_buffer(data) or []
         except Exception:  # pymavlink raises on some malformed input even in robust mode
