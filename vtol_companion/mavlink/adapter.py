@@ -322,6 +322,8 @@ class MavlinkAdapter:
         return set_param(self, name, value, param_type, **kwargs)
 
     def take_outcomes(self) -> list[CommandOutcome]:
+        if not self.outcomes:
+            return []
         out = list(self.outcomes)
         self.outcomes.clear()
         return out
@@ -362,7 +364,7 @@ class MavlinkAdapter:
         if self._stream_queue and MAV_CMD_SET_MESSAGE_INTERVAL not in self.pending:
             name, hz = self._stream_queue.pop(0)
             self.request_stream(name, hz, now_ns)
-        for cmd, pend in list(self.pending.items()):
+        for cmd, pend in list(self.pending.items()) if self.pending else ():  # (every tick: mostly empty)
             if now_ns - pend.last_sent_ns < self.config.command_timeout_ns:
                 continue
             if pend.attempts >= self.config.command_retries:
@@ -372,7 +374,8 @@ class MavlinkAdapter:
             pend.attempts += 1
             pend.last_sent_ns = now_ns
             self._send_raw("COMMAND_LONG", self.encoder.command_long(self.target, cmd, pend.params, pend.attempts - 1))
-        self.params.service(now_ns, lambda p: self._send_param(p.name, p.value, p.param_type))
+        if self.params.pending:
+            self.params.service(now_ns, lambda p: self._send_param(p.name, p.value, p.param_type))
         self._check_rate(now_ns)
 
     def _check_rate(self, now_ns: int) -> None:
