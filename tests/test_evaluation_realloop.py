@@ -61,14 +61,15 @@ def test_campaign_json_adds_cells_and_delay_estimates():
 
 @pytest.mark.parametrize("cell", [c.name for c in CELLS["noise"]])
 def test_live_noise_cells_give_the_sitl_their_noise_and_low_pass(cell):
-    """--live flies the noise cells on vtol-sitl: its arguments carry the cell's per-axis noise at the SITL's
-    physics rate and the cell's gyro low-pass (what the in-process plant gets)."""
+    """--live flies the noise cells on vtol-sitl: its arguments carry the airframe flown, the cell's per-axis
+    noise at the SITL's physics rate and the cell's gyro low-pass (what the in-process plant gets)."""
     from sitl_plant.cli import _gyro_noise, build_parser
     from vtol_companion.evaluation.live import LIVE_PHYSICS_RATE_HZ, _sitl_argv
     from vtol_companion.evaluation.realloop import cell_of
 
     c = cell_of("noise", cell)
-    args = build_parser().parse_args(_sitl_argv(c, 3, 0.2)[3:])
+    args = build_parser().parse_args(_sitl_argv(c, 3, 0.2, "px4-sih-quadx")[3:])
+    assert args.airframe == "px4-sih-quadx"  # the vehicle the controller's file describes, not the SITL's default
     want = c.gyro_std_at(LIVE_PHYSICS_RATE_HZ)
     assert _gyro_noise(args.gyro_noise) == pytest.approx(want if isinstance(want, tuple) else (want,), rel=1e-5)
     assert args.gyro_lowpass == c.gyro_lowpass_hz and args.physics_rate == LIVE_PHYSICS_RATE_HZ

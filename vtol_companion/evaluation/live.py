@@ -33,8 +33,9 @@ LIVE_PHYSICS_RATE_HZ = 1000.0  # the SITL's (its default)
 _RATE_FIELDS = ("p_radps", "q_radps", "r_radps")
 
 
-def _sitl_argv(cell: Cell, seed: int, noise: float) -> list[str]:
+def _sitl_argv(cell: Cell, seed: int, noise: float, airframe: str) -> list[str]:
     argv = [sys.executable, "-m", "sitl_plant", "--listen", "udpin:127.0.0.1:0", "--initial", "hover"]
+    argv += ["--airframe", airframe]  # the vehicle flown: --plant-airframe, else the controller's own file
     argv += ["--altitude", "20", "--seed", str(seed), "--quiet", "--noise", f"{noise:g}"]
     argv += ["--physics-rate", f"{LIVE_PHYSICS_RATE_HZ:g}"]
     if cell.gyro_std_radps:
@@ -64,7 +65,8 @@ def run_live(spec: RunSpec) -> RunResult:
     base = load_config()
     ctrl_cfg = ControllerConfig.from_dict(st.controller_config or None)
     with tempfile.TemporaryDirectory(prefix="vtol-live-") as tmp, contextlib.ExitStack() as stack:
-        port, _ = stack.enter_context(sitl_subprocess(_sitl_argv(cell, spec.seed, st.noise)))
+        flown = st.plant_airframe or st.airframe
+        port, _ = stack.enter_context(sitl_subprocess(_sitl_argv(cell, spec.seed, st.noise, flown)))
         if cell.one_way_s or cell.jitter_s or cell.loss:
             port = stack.enter_context(lossy_proxy(port, spec.seed, cell.one_way_s, cell.jitter_s, cell.loss))
         cfg = replace(
