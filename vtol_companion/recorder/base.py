@@ -122,6 +122,38 @@ class FlightRecorder:
     def _put(self, item: tuple) -> None:
         raise NotImplementedError
 
+    def _put_many(self, items: list[tuple]) -> None:
+        for item in items:
+            self._put(item)
+
+    def record_tick(
+        self,
+        rx: list[tuple[bytes, int, int, str, dict, int]],
+        rx_tx: list[bytes],
+        tx: list[bytes],
+        records: tuple[tuple[str, dict], ...],
+        rx_log_ns: int,
+        tx_log_ns: int,
+        publish_ns: int,
+    ) -> None:
+        """One control tick's items in one call, in the order the single calls would put them: per received
+        frame ``(raw, sysid, compid, msg_name, fields, seq)`` its :meth:`raw` and :meth:`decoded`, the frames
+        sent while receiving (``rx_tx``), all at ``rx_log_ns``; then the frames sent after (``tx``) and the
+        ``(topic, payload)`` records (published at ``publish_ns``) at ``tx_log_ns``. The loop records ~9
+        items a tick: one call instead of two per item."""
+        items: list[tuple] = []
+        rx_topic, tx_topic = RAW_TOPICS["rx"], RAW_TOPICS["tx"]
+        for raw, sysid, compid, msg_name, fields, seq in rx:
+            items.append((KIND_RAW, rx_topic, bytes(raw), rx_log_ns, rx_log_ns))
+            items.append((KIND_DECODED, (sysid, compid, msg_name, seq), fields, rx_log_ns, rx_log_ns))
+        for buf in rx_tx:
+            items.append((KIND_RAW, tx_topic, bytes(buf), rx_log_ns, rx_log_ns))
+        for buf in tx:
+            items.append((KIND_RAW, tx_topic, bytes(buf), tx_log_ns, tx_log_ns))
+        for topic, payload in records:
+            items.append((KIND_JSON, topic, payload, tx_log_ns, publish_ns))
+        self._put_many(items)
+
     def raw(self, direction: str, frame: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Record one MAVLink frame exactly as on the wire; ``direction`` is ``"rx"`` or ``"tx"``."""
         topic = RAW_TOPICS.get(direction)

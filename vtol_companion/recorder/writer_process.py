@@ -238,6 +238,17 @@ class ProcessFlightRecorder(FlightRecorder):
         if len(batch) >= SHIP_ITEMS or time.monotonic_ns() >= self._ship_due_ns:
             self._ship()
 
+    def _put_many(self, items: list[tuple]) -> None:
+        """As one :meth:`_put` per item, with the shipment check once (a shipment may carry a few more than
+        ``SHIP_ITEMS``)."""
+        if not self._accepting:
+            self._dropped += len(items)
+            return
+        batch = self._batch
+        batch.extend(items)
+        if len(batch) >= SHIP_ITEMS or time.monotonic_ns() >= self._ship_due_ns:
+            self._ship()
+
     def _ship(self) -> None:
         items = self._batch
         self._batch = []

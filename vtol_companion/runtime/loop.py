@@ -58,6 +58,8 @@ class ControlLoop:
         self.adapter = adapter
         self.s = settings
         self.rec = recorder
+        # the recorder's one-call-per-tick entry (vtol_companion.recorder); any other Recorder gets single calls
+        self._record_tick = getattr(recorder, "record_tick", None)
         self.clock = clock or SystemClock()
         # Log epoch: Unix time anchored once, advanced by the monotonic clock (docs/conventions.md).
         self._epoch_ns = self.clock.unix_ns() - self.clock.monotonic_ns()
@@ -382,10 +384,14 @@ class ControlLoop:
                     self._record_rx(frames, drain_tx + self.adapter.take_tx(), wake_log_ns)
                 raise
             log_now = self.log_ns(sent)
-            if rec is not None:
+            if rec is None:
+                self.adapter.take_tx()
+            elif self._record_tick is not None:  # the recorder takes the tick's items in one call
+                rx = [(f.raw, f.sysid, f.compid, f.msg_name, f.fields, f.seq) for f in (r.frame for r in frames)]
+                self._record_tick(rx, drain_tx, self.adapter.take_tx(), out.records, wake_log_ns, log_now, tick_log_ns)
+            else:
                 self._record_rx(frames, drain_tx, wake_log_ns)
-            self._flush_tx(log_now)
-            if rec is not None:
+                self._flush_tx(log_now)
                 for topic, payload in out.records:
                     rec.record(topic, payload, log_now, tick_log_ns)
             if landing.disarmed(self._service(sent), deadline, self.on_event):
