@@ -71,7 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--gyro-noise",
         default="0",
         metavar="STD",
-        help="reported body-rate noise std, rad/s: one number, or p,q,r (PX4 SIH: 0.14,0.07,0.03 at 250 Hz)",
+        help="reported body-rate noise std per physics step, rad/s: one number, or p,q,r "
+        "(PX4 SIH's 0.14,0.07,0.03 per 250 Hz sample are 0.28,0.14,0.06 at 1 kHz)",
     )
     p.add_argument(
         "--gyro-lowpass",

@@ -11,6 +11,7 @@ from vtol_companion.control.factory import build_rate_model
 from vtol_companion.control.faults import FaultInjector, FaultyMpc, InjectedFaultError
 from vtol_companion.control.lqr import LqrController
 from vtol_companion.control.mpc import MpcController
+from vtol_companion.errors import ConfigError
 from vtol_companion.evaluation.scenarios import COMMAND_MARGIN_FRAC
 
 RATE_HZ = 250.0
@@ -169,5 +170,7 @@ def test_the_rotor_slew_weight_spreads_a_step_over_several_periods(model):
     # the same rotor: no reversal, and a gradual decay (each period at least 80 % of the one before)
     assert np.all(np.sign(smooth[:, rotor]) == np.sign(smooth[0, rotor]))
     assert np.all(np.abs(smooth[1:, rotor]) >= 0.8 * np.abs(smooth[:-1, rotor]))
-    with pytest.raises(Exception, match="q_rotor_slew"):
+    with pytest.raises(ConfigError, match="q_rotor_slew"):
         ControllerConfig(q_rotor_slew=-1.0)
+    with pytest.raises(ConfigError, match=r"q_rotor_slew.*needs rotor_lag"):
+        ControllerConfig(q_rotor_slew=10.0, rotor_lag=False)

@@ -320,7 +320,7 @@ def test_quaternion_euler_round_trip():
         assert got == pytest.approx((roll, pitch, yaw), abs=1e-12)
 
 
-@pytest.mark.parametrize("airframe_name", ["f450", "f450-x"])
+@pytest.mark.parametrize("airframe_name", ["f450", "f450-x", "px4-sih-quadx"])  # the last with angular damping
 @pytest.mark.parametrize("drag", [0.0, 0.3])
 def test_generated_rk4_step_equals_the_reference_derivative_under_rk4(airframe_name, drag):
     # Guards the code generator: the hot path must be the readable equations, term for term.

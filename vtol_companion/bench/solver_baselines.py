@@ -148,7 +148,10 @@ def time_tinympc(python: str, model, config, seq, horizon: int) -> dict[str, Any
         return unavailable
     from vtol_companion.control.lqr import stage_weights
 
-    Qr, _, R = stage_weights(model, config)
+    Qr, S, R = stage_weights(model, config)
+    if np.any(S):  # TinyMPC's cost has no state-input cross term (q_rotor_slew > 0 gives one)
+        return {"status": "unavailable",
+                "reason": f"TinyMPC's cost has no state-input cross term (q_rotor_slew = {config.q_rotor_slew:g})"}
     Q = np.zeros((model.n, model.n))
     ri = list(model.rate_idx)
     Q[np.ix_(ri, ri)] = Qr

@@ -28,7 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plant-airframe", default="", metavar="F",
                    help="the vehicle the plant flies when it differs from --airframe (the controller's file), e.g. "
                    "a test truth against a nominal or identified file")
-    p.add_argument("--config", default=None, help="run-config TOML whose [controller] table is used")
+    p.add_argument("--config", default=None,
+                   help="run-config TOML (or a built-in preset: px4-sih) whose [controller] table is used")
     p.add_argument("--rate", type=float, default=250.0, help="control loop rate in Hz (default 250)")
     p.add_argument("--physics-rate", type=float, default=1000.0, help="plant physics rate in Hz (default 1000)")
     p.add_argument(
@@ -62,10 +63,11 @@ def _controller_table(path: str | None) -> dict:
     from vtol_companion.runtime.config import preset_names, preset_text
 
     try:
-        text = preset_text(path) if not Path(path).exists() and path in preset_names() else None
+        text = preset_text(path) if not Path(path).is_file() and path in preset_names() else None
         data = tomllib.loads(text if text is not None else Path(path).read_text(encoding="utf-8"))
     except OSError as exc:
-        raise ConfigError(f"--config {path!r}: cannot read: {exc.strerror}") from exc
+        raise ConfigError(f"--config {path!r}: cannot read: {exc.strerror} (built-in presets: "
+                          f"{', '.join(preset_names())})") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"--config {path!r}: not valid TOML: {exc}") from exc
     table = data.get("controller", {})

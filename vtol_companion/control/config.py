@@ -172,6 +172,8 @@ def _validate(c: ControllerConfig) -> None:
         raise bad("horizon", "must be an integer in [1, 400]")
     if c.formulation not in FORMULATIONS:
         raise bad("formulation", f"must be one of {', '.join(FORMULATIONS)}")
+    if c.q_rotor_slew > 0 and not c.rotor_lag:
+        raise bad("q_rotor_slew", "needs rotor_lag = true (it weighs the rotors' slew, which only the lag models)")
     if c.qp_solver not in QP_SOLVERS:
         raise bad("qp_solver", f"must be one of {', '.join(QP_SOLVERS)}")
     for name in ("input_blocks", "angle_constraint_steps"):

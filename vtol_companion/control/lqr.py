@@ -29,7 +29,7 @@ class LqrDesign:
     """Gains and Riccati solutions, all in scaled units on the rate subsystem."""
 
     Q: np.ndarray  # state weight C^T W C
-    S: np.ndarray  # state-input cross weight C^T W D (non-zero only without rotor lag)
+    S: np.ndarray  # state-input cross weight C^T W D (non-zero without rotor lag) and the rotor-slew term
     R: np.ndarray  # input weight R + D^T W D
     K_d: np.ndarray  # discrete gain (m, n_r) (+ integral columns when enabled)
     P_d: np.ndarray  # discrete ARE solution without integral action (MPC terminal weight)
@@ -48,7 +48,8 @@ def output_weight(config: ControllerConfig) -> np.ndarray:
 
 def stage_weights(model: RateModel, config: ControllerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(Q, S, R) on the rate subsystem for the stage cost ||y - r||_W^2 + r_input ||u - u_ss||^2
-    (+ q_rotor ||omega - omega_ss||^2 in scaled rotor speeds, + q_accel ||angular acceleration||^2)."""
+    (+ q_rotor ||omega - omega_ss||^2 in scaled rotor speeds, + q_accel ||angular acceleration||^2,
+    + q_rotor_slew ||G u - omega||^2 with the rotor lag)."""
     _, _, Cr, D, _, _ = model.subsystem()
     W = output_weight(config)
     Q = Cr.T @ W @ Cr

@@ -33,9 +33,9 @@ _ROWS = (
     ("k_torque_over_k_thrust", "k_Q / k_T", lambda a: a.k_torque_Nm_per_radps2 / a.k_thrust_N_per_radps2),
     ("rotor_time_constant", "rotor time constant tau", lambda a: a.rotor_time_constant_s),
     ("rotor_inertia", "rotor inertia I_r", lambda a: a.rotor_inertia_kgm2),
-    ("damping_roll", "angular damping roll", lambda a: hub_damping(a)[0]),
-    ("damping_pitch", "angular damping pitch", lambda a: hub_damping(a)[1]),
-    ("damping_yaw", "angular damping yaw", lambda a: hub_damping(a)[2]),
+    ("damping_roll", "angular damping roll", lambda a: hub_damping(a)[0] + a.angular_damping_Nm_per_radps),
+    ("damping_pitch", "angular damping pitch", lambda a: hub_damping(a)[1] + a.angular_damping_Nm_per_radps),
+    ("damping_yaw", "angular damping yaw", lambda a: hub_damping(a)[2] + a.angular_damping_Nm_per_radps),
     ("linear_drag", "linear drag (vertical)", lambda a: a.linear_drag_N_per_mps),
     ("torque_offset_roll", "torque offset roll", lambda a: 0.0),
     ("torque_offset_pitch", "torque offset pitch", lambda a: 0.0),
@@ -56,8 +56,9 @@ def format_report(result: IdentificationResult, start: Airframe, out: Path | Non
                  f"{'':8s} {'':12s}  ms -> [controller] delay_ticks = {result.delay_ticks}")
     lines.append("fit residuals (windows of telemetry): " + "; ".join(
         f"{f.equation} rms {f.rms:.3g} {f.unit}, VAF {f.vaf_percent:.2f} % ({f.windows})" for f in result.fits))
-    lines.append("the angular damping's start-file value is what its hub force (k_hub) gives at hover; the "
-                 "airframe format has no field for more damping or for torque offsets")
+    lines.append("the angular damping's start-file value is what its hub force (k_hub) gives at hover plus its "
+                 "angular_damping (copied into the identified file, not fitted); the airframe format has no field "
+                 "for torque offsets")
     lines.extend(result.notes)
     if out is not None:
         lines.append(f"wrote {out}")

@@ -342,7 +342,7 @@ def load_config(path: str | Path | None = None) -> RunConfig:
     if path is None:
         return loads_config(default_config_text(), "default.toml")
     p = Path(path)
-    if not p.exists() and str(path) in preset_names():
+    if not p.is_file() and str(path) in preset_names():
         return loads_config(preset_text(str(path)), f"preset {path}")
     try:
         text = p.read_text(encoding="utf-8")
