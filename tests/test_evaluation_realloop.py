@@ -70,6 +70,5 @@ def test_live_noise_cells_give_the_sitl_their_noise_and_low_pass(cell):
     c = cell_of("noise", cell)
     args = build_parser().parse_args(_sitl_argv(c, 3, 0.2, "px4-sih-quadx")[3:])
     assert args.airframe == "px4-sih-quadx"  # the vehicle the controller's file describes, not the SITL's default
-    want = c.gyro_std_at(LIVE_PHYSICS_RATE_HZ)
-    assert _gyro_noise(args.gyro_noise) == pytest.approx(want if isinstance(want, tuple) else (want,), rel=1e-5)
+    assert _gyro_noise(args.gyro_noise) == pytest.approx(c.gyro_std_at(LIVE_PHYSICS_RATE_HZ), rel=1e-5)
     assert args.gyro_lowpass == c.gyro_lowpass_hz and args.physics_rate == LIVE_PHYSICS_RATE_HZ

@@ -37,9 +37,9 @@ _SCALARS: dict[str, str] = {
     "linear_drag": "N/(m/s)",
 }
 _TOP_KEYS = {"airframe", "inertia", "rotor", *_SCALARS}
-# the command mapping (vtol_companion/motor_output.py) and a body-rate damper (PX4 SIH's SIH_KDW), 0 when absent
-_OPTIONAL_TOP_KEYS = {"output", "angular_damping"}
+# a body-rate damper (PX4 SIH's SIH_KDW), 0 when absent; and the command mapping (vtol_companion/motor_output.py)
 _OPTIONAL_SCALARS: dict[str, str] = {"angular_damping": "N*m/(rad/s)"}
+_OPTIONAL_TOP_KEYS = {"output", *_OPTIONAL_SCALARS}
 _AIRFRAME_KEYS = {"name", "description", "layout"}
 _ROTOR_KEYS = {"position", "unit", "spin", "source"}
 _SPINS = {"cw", "ccw"}

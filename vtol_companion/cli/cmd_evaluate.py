@@ -56,18 +56,14 @@ def _controller_table(path: str | None) -> dict:
     if path is None:
         return {}
     import tomllib
-    from pathlib import Path
 
     from vtol_companion.control.config import ControllerConfig
     from vtol_companion.errors import ConfigError
-    from vtol_companion.runtime.config import preset_names, preset_text
+    from vtol_companion.runtime.config import config_text
 
+    text, _ = config_text(path)  # a file or a built-in preset
     try:
-        text = preset_text(path) if not Path(path).is_file() and path in preset_names() else None
-        data = tomllib.loads(text if text is not None else Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"--config {path!r}: cannot read: {exc.strerror} (built-in presets: "
-                          f"{', '.join(preset_names())})") from exc
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"--config {path!r}: not valid TOML: {exc}") from exc
     table = data.get("controller", {})

@@ -39,8 +39,7 @@ def _sitl_argv(cell: Cell, seed: int, noise: float, airframe: str) -> list[str]:
     argv += ["--altitude", "20", "--seed", str(seed), "--quiet", "--noise", f"{noise:g}"]
     argv += ["--physics-rate", f"{LIVE_PHYSICS_RATE_HZ:g}"]
     if cell.gyro_std_radps:
-        g = cell.gyro_std_at(LIVE_PHYSICS_RATE_HZ)
-        argv += ["--gyro-noise", ",".join(f"{x:g}" for x in (g if isinstance(g, tuple) else (g,)))]
+        argv += ["--gyro-noise", ",".join(f"{x:g}" for x in cell.gyro_std_at(LIVE_PHYSICS_RATE_HZ))]
     if cell.gyro_lowpass_hz:
         argv += ["--gyro-lowpass", f"{cell.gyro_lowpass_hz:g}"]
     if cell.attitude_std_rad:

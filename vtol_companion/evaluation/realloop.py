@@ -60,13 +60,11 @@ class Cell:
     def round_trip_s(self) -> float:
         return 2.0 * self.one_way_s
 
-    def gyro_std_at(self, physics_rate_hz: float) -> float | tuple[float, ...]:
-        """The plant's gyro noise std per physics step."""
-        if not self.gyro_rate_hz:
-            return self.gyro_std_radps
-        k = math.sqrt(physics_rate_hz / self.gyro_rate_hz)
+    def gyro_std_at(self, physics_rate_hz: float) -> tuple[float, float, float]:
+        """The plant's gyro noise std per physics step, p, q, r."""
         g = self.gyro_std_radps
-        return tuple(k * x for x in g) if isinstance(g, tuple) else k * g
+        k = math.sqrt(physics_rate_hz / self.gyro_rate_hz) if self.gyro_rate_hz else 1.0
+        return tuple(k * x for x in (g if isinstance(g, tuple) else (g, g, g)))
 
 
 CELLS: dict[str, tuple[Cell, ...]] = {

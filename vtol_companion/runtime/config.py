@@ -314,10 +314,6 @@ def _toml_value(v: Any) -> str:
     raise ConfigError(f"config: cannot write {v!r} as TOML")  # pragma: no cover
 
 
-def default_config_text() -> str:
-    return resources.files("vtol_companion.configs").joinpath("default.toml").read_text(encoding="utf-8")
-
-
 def loads_config(text: str, source: str = "config") -> RunConfig:
     try:
         data = tomllib.loads(text)
@@ -336,21 +332,30 @@ def preset_text(name: str) -> str:
     return resources.files("vtol_companion.configs").joinpath(f"{name}.toml").read_text(encoding="utf-8")
 
 
+def default_config_text() -> str:
+    return preset_text("default")
+
+
+def config_text(path: str | Path) -> tuple[str, str]:
+    """(text, source name) of ``--config PATH``: a file, or a built-in preset by name (a file of that name
+    wins). Raises ConfigError naming the path when it is neither."""
+    p = Path(path)
+    if not p.is_file() and str(path) in preset_names():
+        return preset_text(str(path)), f"preset {path}"
+    try:
+        return p.read_text(encoding="utf-8"), str(p)
+    except FileNotFoundError:
+        raise ConfigError(f"--config {p}: file not found (built-in presets: {', '.join(preset_names())})") from None
+    except OSError as exc:
+        raise ConfigError(f"--config {p}: cannot read ({exc.strerror})") from None
+
+
 def load_config(path: str | Path | None = None) -> RunConfig:
     """The embedded default (documented in default.toml), a built-in preset by name (``px4-sih``) or a file;
     a file or preset overrides only what it sets."""
     if path is None:
         return loads_config(default_config_text(), "default.toml")
-    p = Path(path)
-    if not p.is_file() and str(path) in preset_names():
-        return loads_config(preset_text(str(path)), f"preset {path}")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"--config {p}: file not found (built-in presets: {', '.join(preset_names())})") from None
-    except OSError as exc:
-        raise ConfigError(f"--config {p}: cannot read ({exc.strerror})") from None
-    return loads_config(text, str(p))
+    return loads_config(*config_text(path))
 
 
 def with_overrides(cfg: RunConfig, **overrides: Any) -> RunConfig:
