@@ -11,7 +11,7 @@ import pytest
 from proc_helpers import gone
 
 from vtol_companion.errors import ConfigError
-from vtol_companion.px4_sitl import find_build
+from vtol_companion.px4_sitl import boot_params_env, find_build, parse_boot_param
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2
@@ -35,6 +35,25 @@ def test_find_build_names_what_is_missing(tmp_path):
     assert find_build(outer) == outer / "px4-sitl"
 
 
+def test_boot_params_are_checked_and_become_px4_param_variables():
+    assert boot_params_env({"IMU_GYRO_RATEMAX": 1000, "SIH_KDW": 0.03}) == {
+        "PX4_PARAM_IMU_GYRO_RATEMAX": "1000",
+        "PX4_PARAM_SIH_KDW": "0.03",
+    }
+    assert parse_boot_param("IMU_INTEG_RATE=1000") == ("IMU_INTEG_RATE", 1000)
+    assert parse_boot_param("SIH_KDW=0.03") == ("SIH_KDW", 0.03)
+    with pytest.raises(ConfigError, match="expected NAME=VALUE"):
+        parse_boot_param("IMU_INTEG_RATE")
+    with pytest.raises(ConfigError, match="SIH_KDW: value 'abc' is not a number"):
+        parse_boot_param("SIH_KDW=abc")
+    with pytest.raises(ConfigError, match="not a PX4 parameter name"):
+        boot_params_env({"imu_rate; reboot": 1})
+    with pytest.raises(ConfigError, match="not a PX4 parameter name"):
+        boot_params_env({"A_NAME_LONGER_THAN_16": 1})
+    with pytest.raises(ConfigError, match="finite number"):
+        boot_params_env({"SIH_KDW": float("nan")})
+
+
 def _heartbeat_sysid(port: int, timeout_s: float) -> int | None:
     """Listen where PX4's onboard link sends; the sysid of the first autopilot HEARTBEAT that arrives."""
     mav = mavlink2.MAVLink(None, 250, 191)
@@ -56,10 +75,11 @@ def _heartbeat_sysid(port: int, timeout_s: float) -> int | None:
 @pytest.mark.px4_sitl
 @pytest.mark.timeout(90)
 def test_px4_instance_answers_on_its_own_port_and_is_reaped(px4_sitl):
-    with px4_sitl() as px4:
+    with px4_sitl(params={"SIH_KDW": 0.03}) as px4:  # a boot parameter (PX4_PARAM_*) reaches PX4
         pid = px4.pid
         assert 10 <= px4.instance <= 99
         assert px4.connect_url == f"udpin:127.0.0.1:{px4.companion_port}"
         assert _heartbeat_sysid(px4.companion_port, 10.0) == px4.instance + 1
         assert "PWM_MAIN_FUNC1" in px4.command("param", "show", "PWM_MAIN_FUNC1")
+        assert "0.0300" in px4.command("param", "show", "SIH_KDW")
     assert gone(pid)

@@ -6,6 +6,8 @@ metrics, measured on SIH's true body rates (HIL_STATE_QUATERNION).
 
     .venv/bin/python tools/px4_compare.py --px4 build/px4_sitl_default --runs 3 --out out/px4-compare
 
+``--px4-param NAME=VALUE`` (repeatable) sets a PX4 parameter at boot for both kinds of flight, e.g. SIH at
+1 kHz instead of its 250 Hz: ``--px4-param IMU_GYRO_RATEMAX=1000 --px4-param IMU_INTEG_RATE=1000``.
 ``--airframe F`` (repeatable) flies ours with each airframe file in turn (e.g. the hand-written
 ``px4-sih-quadx`` against one identified by ``vtol-log identify``), a table per file; ``--no-px4`` leaves out
 PX4's own flights. PX4's own flights always use ``px4-sih-quadx`` (its hover thrust only).
@@ -29,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from vtol_companion.airframe import GRAVITY_MPS2, load_airframe
+from vtol_companion.errors import ConfigError
 from vtol_companion.logtools.flight import load_flight
 from vtol_companion.logtools.truth import hover_figures, hover_ticks, truth_step_results
 from vtol_companion.mavlink.adapter import AdapterConfig, MavlinkAdapter
@@ -38,7 +41,7 @@ from vtol_companion.mavlink.codec import (
     MAV_CMD_NAV_LAND,
 )
 from vtol_companion.mavlink.links import open_link
-from vtol_companion.px4_sitl import ENV_BUILD, px4_sitl
+from vtol_companion.px4_sitl import ENV_BUILD, parse_boot_param, px4_sitl
 from vtol_companion.recorder import LogReader, open_recorder
 from vtol_companion.runtime.config import AltitudeHoldSection, TakeoffSection
 from vtol_companion.runtime.demo import DEMO_DURATION_S, DEMO_REFERENCE
@@ -72,10 +75,10 @@ def _logs(out: Path, prefix: str) -> list[Path]:
 
 
 def fly_ours(build: str, out: Path, i: int, rate_hz: float, controller: str, airframe: str = AIRFRAME,
-             config: str | None = None) -> tuple[Path, str]:  # fmt: skip
+             config: str | None = None, params: dict[str, float] | None = None) -> tuple[Path, str]:  # fmt: skip
     name = f"ours-{_label(airframe)}-{i}"
     log = out / f"{name}.mcap"
-    with px4_sitl(build, workdir=out / f"px4-{name}") as px4:
+    with px4_sitl(build, workdir=out / f"px4-{name}", params=params) as px4:
         setup = [str(VENV_BIN / "vtol-companion"), "px4-setup", "--connect", px4.connect_url, "--sitl", "--no-rc",
                  "--airframe", airframe, "--apply", "--record", str(out / f"setup-{name}.toml")]  # fmt: skip
         subprocess.run(setup, check=True, capture_output=True, timeout=60)
@@ -207,9 +210,9 @@ class _Px4Flight:
                 raise RuntimeError(f"PX4 flight stuck in state {state}")
 
 
-def fly_px4(build: str, out: Path, i: int, rate_hz: float) -> tuple[Path, str]:
+def fly_px4(build: str, out: Path, i: int, rate_hz: float, params: dict[str, float] | None = None) -> tuple[Path, str]:
     log = out / f"px4-{i}.mcap"
-    with px4_sitl(build, workdir=out / f"px4-own-{i}") as px4:
+    with px4_sitl(build, workdir=out / f"px4-own-{i}", params=params) as px4:
         streams = {"LOCAL_POSITION_NED": 50.0, "ACTUATOR_OUTPUT_STATUS": 100.0, "ATTITUDE_QUATERNION": 0.0}
         ad = MavlinkAdapter(open_link(px4.connect_url), load_airframe(AIRFRAME),
                             AdapterConfig(rate_hz=rate_hz, extra_streams_hz=streams))  # fmt: skip
@@ -298,10 +301,18 @@ def main() -> int:
                     help=f"our airframe name or TOML file; repeat for several, a table each (default {AIRFRAME})")
     ap.add_argument("--no-px4", action="store_true", help="fly only ours, not PX4's own rate controller")
     ap.add_argument("--config", metavar="RUN.toml", help="our run config: a file or a built-in preset (px4-sih)")
+    ap.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
+                    help="PX4 parameter set at boot for every flight, both kinds (repeatable), e.g. "
+                    "IMU_GYRO_RATEMAX=1000 with IMU_INTEG_RATE=1000 for a 1 kHz SIH")
     ap.add_argument("--out", default="out/px4-compare")
     ap.add_argument("--analyse-only", action="store_true", help="only print the tables of the logs in --out")
     args = ap.parse_args()
     airframes = args.airframe or [AIRFRAME]
+    try:
+        params = dict(parse_boot_param(text) for text in args.px4_param)
+    except ConfigError as exc:
+        print(f"px4_compare: --px4-param: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if not args.analyse_only:
@@ -309,9 +320,9 @@ def main() -> int:
         for i in range(args.runs):  # interleaved, so that a change of the machine's load hits every kind alike
             for airframe in kinds:
                 if airframe is not None:
-                    log, px4_log = fly_ours(args.px4, out, i, args.rate, args.controller, airframe, args.config)
+                    log, px4_log = fly_ours(args.px4, out, i, args.rate, args.controller, airframe, args.config, params)
                 else:
-                    log, px4_log = fly_px4(args.px4, out, i, args.rate)
+                    log, px4_log = fly_px4(args.px4, out, i, args.rate, params)
                 bad = [ln for ln in px4_log.splitlines() if "failsafe" in ln.lower()]
                 print(f"run {i} {airframe or 'px4'}: {log} (load {os.getloadavg()[0]:.1f})"
                       + (f"  PX4: {bad[0]}" if bad else ""), flush=True)  # fmt: skip

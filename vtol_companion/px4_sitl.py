@@ -15,14 +15,16 @@ companion, ``px4-setup`` and ``run`` alike, listens there: ``udpin:127.0.0.1:POR
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +34,7 @@ ENV_BUILD = "VTOL_PX4_SITL"  # a PX4 build folder (bin/px4 and etc/), e.g. build
 READY_TEXT = "Ready for takeoff!"  # commander's line once the estimator has converged (arming allowed)
 ALREADY_RUNNING_TEXT = "PX4 server already running"
 INSTANCES = range(10, 100)
+PARAM_NAME = re.compile(r"[A-Z][A-Z0-9_]{0,15}")  # PX4 parameter names: at most 16 characters
 # UDP ports PX4 binds for instance N (etc/init.d-posix/px4-rc.mavlink): GCS, onboard, payload, gimbal, SIH display
 _PORT_BASES = (18570, 14580, 14280, 13030, 19450)
 
@@ -144,11 +147,44 @@ def _mavlink_rc(build: Path, folder: Path, companion_port: int) -> None:
     (folder / "px4-rc.mavlink").write_text("\n".join(lines) + "\n")
 
 
-def _launch(build: Path, instance: int, workdir: Path, model: str, companion_port: int) -> subprocess.Popen:
+def boot_params_env(params: Mapping[str, float] | None) -> dict[str, str]:
+    """PX4 parameters to set at boot, as PX4 SITL's rcS reads them: ``PX4_PARAM_<NAME>=<value>`` environment
+    variables, applied before the simulator and the controllers start (SIH reads its step rate,
+    ``min(IMU_GYRO_RATEMAX, IMU_INTEG_RATE)``, only then). ConfigError names a bad name or value."""
+    env: dict[str, str] = {}
+    for name, value in (params or {}).items():
+        if not PARAM_NAME.fullmatch(name):
+            raise ConfigError(f"PX4 boot parameter {name!r}: not a PX4 parameter name (A-Z, 0-9, _, at most 16)")
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise ConfigError(f"PX4 boot parameter {name}: value must be a finite number, got {value!r}")
+        env[f"PX4_PARAM_{name}"] = f"{value:g}" if isinstance(value, float) else str(value)
+    return env
+
+
+def parse_boot_param(text: str) -> tuple[str, float]:
+    """``NAME=VALUE`` (a command line's ``--px4-param``) -> (NAME, value): an int when it reads as one."""
+    name, sep, raw = text.partition("=")
+    if not sep:
+        raise ConfigError(f"PX4 parameter {text!r}: expected NAME=VALUE, e.g. IMU_GYRO_RATEMAX=1000")
+    try:
+        value: float = int(raw)
+    except ValueError:
+        try:
+            value = float(raw)
+        except ValueError:
+            raise ConfigError(f"PX4 parameter {name}: value {raw!r} is not a number") from None
+    boot_params_env({name: value})  # the same checks as at start
+    return name, value
+
+
+def _launch(
+    build: Path, instance: int, workdir: Path, model: str, companion_port: int, params: Mapping[str, float] | None
+) -> subprocess.Popen:
     rc = workdir / "rc"
     _mavlink_rc(build, rc, companion_port)
     # rcS appends etc/init.d-posix to PATH, so this folder's px4-rc.mavlink is found first
     env = dict(os.environ, PX4_SIM_MODEL=model, PX4_SIMULATOR="sihsim", PATH=f"{rc}:{os.environ.get('PATH', '')}")
+    env.update(boot_params_env(params))
     argv = [str(build / "bin" / "px4"), "-d", "-i", str(instance), "-w", str(workdir), str(build / "etc")]
     with open(workdir / "px4.log", "wb") as log:
         return subprocess.Popen(
@@ -164,14 +200,18 @@ def start_px4_sitl(
     model: str = "sihsim_quadx",
     ready_timeout_s: float = 60.0,
     rng: random.Random | None = None,
+    params: Mapping[str, float] | None = None,
 ) -> Px4Sitl:
     """Start PX4 SITL and wait for commander's ``Ready for takeoff!``.
 
     ``workdir``: where the instance's fresh working folder ``px4-iN`` (parameters, logs, dataman) is made;
     a temporary folder when None.
     ``instance``: N, or None for a free one in 10-99 (ports free and no PX4 already running as N).
+    ``params``: PX4 parameters set at boot (:func:`boot_params_env`), e.g. ``{"IMU_GYRO_RATEMAX": 1000,
+    "IMU_INTEG_RATE": 1000}`` for a 1 kHz SIH.
     Raises LinkError with the end of PX4's log when it exits or is not ready in time (and stops it).
     """
+    boot_params_env(params)  # a bad name or value fails before anything starts
     root = find_build(build)
     base = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="px4-sitl-"))
     base.mkdir(parents=True, exist_ok=True)
@@ -183,7 +223,7 @@ def start_px4_sitl(
         wd = base / f"px4-i{n}"
         wd.mkdir(parents=True, exist_ok=True)
         port = _free_udp_port()
-        sitl = Px4Sitl(root, n, wd, _launch(root, n, wd, model, port), port)
+        sitl = Px4Sitl(root, n, wd, _launch(root, n, wd, model, port, params), port)
         try:
             if _wait_ready(sitl, ready_timeout_s):
                 return sitl
