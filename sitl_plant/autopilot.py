@@ -69,8 +69,9 @@ class Autopilot:
         self.af = airframe
         self.g = gains or Gains()
         self.mode = MODE_HOLD
-        self._hold_ned = np.zeros(3)
+        self._hold = [0.0, 0.0, 0.0]  # NED position held
         self._yaw = 0.0
+        self._inertia = airframe.inertia
         n = airframe.n_rotors
         kT, kQ = airframe.k_thrust_N_per_radps2, airframe.k_torque_Nm_per_radps2
         # rotor thrusts f_i -> [total thrust, roll, pitch, yaw torque] (FRD; thrust along -z_b)
@@ -85,36 +86,46 @@ class Autopilot:
     def enter(self, mode: str, state: PlantState) -> None:
         """Switch mode; the hold point and heading are where the vehicle is now."""
         self.mode = mode
-        self._hold_ned = np.array(state.position_ned_m, dtype=float)
+        self._hold = [float(v) for v in state.position_ned_m]
         self._yaw = state.euler_zyx_rad[2]
 
     def command(self, state: PlantState) -> list[float]:
+        x = [*state.position_ned_m.tolist(), *state.velocity_ned_mps.tolist(), *state.quat_wxyz.tolist()]
+        return self.command_x(x + state.omega_body_radps.tolist())
+
+    def command_x(self, x: list[float]) -> list[float]:
+        """:meth:`command` of the plant's state vector (position, velocity, quaternion, body rates; rotor
+        speeds after them are not read), as :meth:`Plant.state_vector` gives it: no snapshot built.
+
+        Python floats where numpy did elementwise work (the same IEEE operations, so the same floats); the two
+        matrix products stay numpy's (its BLAS rounds them differently from a sum written out)."""
         g = self.g
-        p, v = state.position_ned_m, state.velocity_ned_mps
-        err = self._hold_ned - p
-        v_sp_z = LAND_SPEED_MPS if self.mode == MODE_LAND else g.pos_z / g.vel_z * err[2]
-        a = np.array(
-            [
-                g.pos_xy * err[0] - g.vel_xy * v[0],
-                g.pos_xy * err[1] - g.vel_xy * v[1],
-                g.vel_z * (v_sp_z - v[2]),
-            ]
-        )
-        a_xy = math.hypot(a[0], a[1])
+        hold = self._hold
+        e0, e1, e2 = hold[0] - x[0], hold[1] - x[1], hold[2] - x[2]
+        v_sp_z = LAND_SPEED_MPS if self.mode == MODE_LAND else g.pos_z / g.vel_z * e2
+        a0 = g.pos_xy * e0 - g.vel_xy * x[3]
+        a1 = g.pos_xy * e1 - g.vel_xy * x[4]
+        a2 = g.vel_z * (v_sp_z - x[5])
+        a_xy = math.hypot(a0, a1)
         if a_xy > ACCEL_XY_MAX_MPS2:
-            a[:2] *= ACCEL_XY_MAX_MPS2 / a_xy
-        w, x, y, z = (float(c) for c in state.quat_wxyz)
-        roll, pitch, yaw = euler_zyx_from_quat(w, x, y, z)
-        up = max(GRAVITY_MPS2 - a[2], 0.2 * GRAVITY_MPS2)  # never ask for less than 20 % of weight
+            k = ACCEL_XY_MAX_MPS2 / a_xy
+            a0, a1 = a0 * k, a1 * k
+        roll, pitch, yaw = euler_zyx_from_quat(x[6], x[7], x[8], x[9])
+        up = max(GRAVITY_MPS2 - a2, 0.2 * GRAVITY_MPS2)  # never ask for less than 20 % of weight
         c_y, s_y = math.cos(yaw), math.sin(yaw)
-        a_fwd, a_right = c_y * a[0] + s_y * a[1], -s_y * a[0] + c_y * a[1]
+        a_fwd, a_right = c_y * a0 + s_y * a1, -s_y * a0 + c_y * a1
         pitch_sp = max(-TILT_MAX_RAD, min(TILT_MAX_RAD, math.atan2(-a_fwd, up)))
         roll_sp = max(-TILT_MAX_RAD, min(TILT_MAX_RAD, math.atan2(a_right, up)))
         thrust = self.af.mass_kg * up / max(math.cos(roll) * math.cos(pitch), 0.5)
         yaw_err = math.atan2(math.sin(self._yaw - yaw), math.cos(self._yaw - yaw))
-        rate_sp = np.array([g.att * (roll_sp - roll), g.att * (pitch_sp - pitch), g.yaw * yaw_err])
-        torque = self.af.inertia @ (g.rate * (rate_sp - np.asarray(state.omega_body_radps, dtype=float)))
-        f = self._pinv @ np.array([thrust, *torque])
+        kr = g.rate
+        rate_err = [
+            kr * (g.att * (roll_sp - roll) - x[10]),
+            kr * (g.att * (pitch_sp - pitch) - x[11]),
+            kr * (g.yaw * yaw_err - x[12]),
+        ]
+        tx, ty, tz = (self._inertia @ np.array(rate_err)).tolist()
+        f = self._pinv @ np.array([thrust, tx, ty, tz])
         # clipped to [0, f_max] on Python floats exactly as np.clip does it (NaN and -0.0 stay)
         hi, kT, w_max = self._f_max, self._kT, self.af.omega_max_radps
         return [math.sqrt((0.0 if fi < 0.0 else hi if fi > hi else fi) / kT) / w_max for fi in f.tolist()]

@@ -29,6 +29,7 @@ from vtol_companion.errors import ConfigError
 
 _SENSOR_BLOCK = 256  # sensor-noise samples drawn at once (one per physics step)
 _NOISE_BLOCK = 256  # process-noise steps drawn at once: the same numbers as one draw of 6 per step, ~10x cheaper
+_new, _setattr = object.__new__, object.__setattr__
 _EXT_OFFSET = {"torque_body_Nm": 0, "force_ned_N": 3, "wind_ned_mps": 6}  # disturbance kind -> index in ext
 
 
@@ -290,6 +291,11 @@ class Plant:
             rotor_omega_radps=np.array(x[_N_RIGID:]),
         )
 
+    def state_vector(self) -> list[float]:
+        """A copy of the state as one list: NED position, velocity, quaternion [w, x, y, z], body rates (FRD),
+        rotor speeds (the layout of :class:`PlantState`'s fields, in that order), without building a snapshot."""
+        return list(self._x)
+
     def set_state(self, state: PlantState) -> None:
         """Replace the whole state (the quaternion is normalised; rotor speeds must be within limits)."""
         parts = {
@@ -488,18 +494,14 @@ class Plant:
             quat = quat_from_euler_zyx(roll, pitch, yaw)
         else:
             quat = (x[6], x[7], x[8], x[9])
-        return Measurement(
-            t_ns=self._t_ns,
-            roll_rad=roll,
-            pitch_rad=pitch,
-            yaw_rad=yaw,
-            p_radps=p,
-            q_radps=q,
-            r_radps=r,
-            quat_wxyz=quat,
-            position_ned_m=(x[0], x[1], x[2]),
-            velocity_ned_mps=(x[3], x[4], x[5]),
-        )
+        # the frozen dataclass filled in one step (its __init__ sets each field through object.__setattr__)
+        m = _new(Measurement)
+        _setattr(m, "__dict__", {
+            "t_ns": self._t_ns, "roll_rad": roll, "pitch_rad": pitch, "yaw_rad": yaw,
+            "p_radps": p, "q_radps": q, "r_radps": r, "quat_wxyz": quat,
+            "position_ned_m": (x[0], x[1], x[2]), "velocity_ned_mps": (x[3], x[4], x[5]),
+        })  # fmt: skip
+        return m
 
 
 __all__ = ["Measurement", "Plant", "PlantConfig", "PlantState"]

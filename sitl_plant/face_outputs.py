@@ -24,8 +24,6 @@ import struct
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
-
 from sitl_plant.autopilot import MODE_LAND, Autopilot, mode_from_custom
 from sitl_plant.dynamics import Plant
 from sitl_plant.wire import mavlink
@@ -41,6 +39,27 @@ _INT32 = mavlink.MAV_PARAM_TYPE_INT32
 
 def _is_motor(func: int) -> bool:
     return FUNC_MOTOR_1 <= func < FUNC_MOTOR_1 + 12
+
+
+def scalar_signal(mapping: Any) -> Callable[[float], float]:
+    """An airframe's ``output`` mapping's ``signal`` of one command on Python floats: the same IEEE operations
+    as its numpy form (clip, square, sqrt, the minimum with 1; NaN kept), so the same floats (a test checks it
+    bit for bit)."""
+    f = mapping.factor
+    one_f = 1.0 - f
+    a, b, d = one_f**2, 4.0 * f, 2.0 * f
+
+    def signal(c: float) -> float:
+        c = 0.0 if c < 0.0 else 1.0 if c > 1.0 else c
+        t = c * c
+        if f == 0.0:
+            return t
+        if f == 1.0:
+            return c
+        x = (math.sqrt(a + b * t) - one_f) / d
+        return 1.0 if x > 1.0 else x
+
+    return signal
 
 
 class FaceOutputs:
@@ -69,6 +88,9 @@ class FaceOutputs:
             self.params[f"PWM_MAIN_FUNC{i + 1}"] = (float(func), _INT32)
         self.functions: list[int] = []
         self._apply_functions(force=True)
+        mapping = self.plant.airframe.output
+        self._signal = scalar_signal(mapping)
+        self._value_lo, self._value_span = mapping.range_lo, mapping.range_hi - mapping.range_lo
 
     # -- modes ---------------------------------------------------------------------------------------------
 
@@ -98,6 +120,10 @@ class FaceOutputs:
         """PX4's mixer takes new output functions only while disarmed (it ignores them armed)."""
         if force or not self.armed:
             self.functions = [int(self.params[f"PWM_MAIN_FUNC{i + 1}"][0]) for i in range(2 * self.n)]
+            # what the functions imply, found once here rather than per physics chunk and telemetry frame
+            self._motor_on_rotor = any(_is_motor(f) for f in self.functions[: self.n])
+            self._motor_on_any = any(_is_motor(f) for f in self.functions)
+            self._rotors_from_set = self.functions[: self.n] == [FUNC_ACTUATOR_SET_1 + i for i in range(self.n)]
 
     def _param_message(self, msg: Any, client: Any) -> None:
         mtype = msg.get_type()
@@ -150,14 +176,14 @@ class FaceOutputs:
 
     def autopilot_drives(self) -> bool:
         """Whether a rotor's output carries a Motor function (the plant must then step the autopilot)."""
-        return self.armed and any(_is_motor(f) for f in self.functions[: self.n])
+        return self.armed and self._motor_on_rotor
 
     def _refresh_autopilot(self) -> None:
         t = self.plant.t_ns
         if self._autopilot_t_ns is not None and t - self._autopilot_t_ns < AUTOPILOT_PERIOD_NS:
             return
         self._autopilot_t_ns = t
-        self._autopilot_cmd = self.autopilot.command(self.plant.state)
+        self._autopilot_cmd = self.autopilot.command_x(self.plant.state_vector())
 
     def update_outputs(self) -> None:
         """Set :attr:`motor_cmd` (what rotor i is told) from output i's function; land-disarm in Land."""
@@ -173,7 +199,10 @@ class FaceOutputs:
                 self.statustext("Disarmed by landing", mavlink.MAV_SEVERITY_INFO)
                 self._disarm("disarmed by landing")
                 return
-        if self.autopilot_drives():
+        if self._rotors_from_set:  # the default: rotor i carries Actuator Set i
+            self.motor_cmd = [v or 0.0 for v in self.actuator_set]
+            return
+        if self._motor_on_rotor:
             self._refresh_autopilot()
         self.motor_cmd = [self._output_value(f) or 0.0 for f in self.functions[: self.n]]
 
@@ -184,22 +213,20 @@ class FaceOutputs:
         curve signal for the autopilot's c). Relaying x as the value lo + (hi - lo) x gives the same rotor c."""
         if not self.armed:
             return [PWM_DISARMED_US] * (2 * self.n) + [0.0] * (32 - 2 * self.n)
-        if any(_is_motor(f) for f in self.functions):
+        if self._motor_on_any:
             self._refresh_autopilot()
-        mapping = self.plant.airframe.output
+        signal = self._signal
+        lo, span = self._value_lo, self._value_span
         mid, half = (PWM_MIN_US + PWM_MAX_US) / 2.0, (PWM_MAX_US - PWM_MIN_US) / 2.0
-        cs = [self._output_value(f) for f in self.functions]
-        # the mapping once over all outputs (elementwise: the same values as one output at a time)
-        c_all = np.array([0.0 if c is None else c for c in cs])
-        signal, value = mapping.signal(c_all).tolist(), mapping.values(c_all).tolist()
         vals = []
-        for i, (f, c) in enumerate(zip(self.functions, cs, strict=True)):
+        for f in self.functions:
+            c = self._output_value(f)
             if c is None:
                 vals.append(0.0)
             elif _is_motor(f):
-                vals.append(PWM_MIN_US + (PWM_MAX_US - PWM_MIN_US) * signal[i])
+                vals.append(PWM_MIN_US + (PWM_MAX_US - PWM_MIN_US) * signal(c))
             else:
-                vals.append(mid + half * value[i])
+                vals.append(mid + half * (lo + span * signal(c)))
         return vals + [0.0] * (32 - 2 * self.n)
 
     def landed_state(self) -> int:

@@ -35,6 +35,25 @@ TRUTH_ALT_ORIGIN_MM = 0  # HIL_STATE_QUATERNION alt (mm) at NED z = 0; lat/lon a
 STREAM_BY_ID = {v[0]: k for k, v in STREAMS.items()}
 
 
+def reschedule(c: Any) -> None:
+    """After a client's stream intervals changed: its list of streams on, then :func:`reschedule_due`."""
+    c.streams_on = [(name, iv, STREAMS[name][2] == "sim") for name, iv in c.interval_ns.items() if iv is not None]
+    reschedule_due(c)
+
+
+def reschedule_due(c: Any) -> None:
+    """A client's earliest due instant per clock (None: no stream on that clock), from its schedule: what
+    :meth:`TelemetryStreams.send_due` compares with the clocks before it looks at any stream."""
+    t_sim = t_wall = None
+    for name, _, on_sim in c.streams_on:
+        t = c.next_due_ns[name]
+        if on_sim:
+            t_sim = t if t_sim is None or t < t_sim else t_sim
+        else:
+            t_wall = t if t_wall is None or t < t_wall else t_wall
+    c.sim_due_ns, c.wall_due_ns = t_sim, t_wall
+
+
 class TelemetryStreams:
     """Stream scheduling and telemetry frames; the face provides the state below."""
 
@@ -57,11 +76,9 @@ class TelemetryStreams:
         """Earliest simulated time at which a sim-clock stream is due for some client (None: nothing on)."""
         best = None
         for c in self._clients.values():
-            for name, (_, _, clock) in STREAMS.items():
-                if clock == "sim" and c.interval_ns[name] is not None:
-                    t = c.next_due_ns[name]
-                    if best is None or t < best:
-                        best = t
+            t = c.sim_due_ns
+            if t is not None and (best is None or t < best):
+                best = t
         return best
 
     def send_due(self) -> None:
@@ -71,32 +88,43 @@ class TelemetryStreams:
         now_sim, now_wall = self.plant.t_ns, self.wall_clock_ns()
         due: dict[str, list[tuple[str, int]]] = {}
         expired = []
+        sim_due = False
         for addr, c in self._clients.items():
             if not c.permanent and now_wall - c.last_heard_wall_ns > CLIENT_EXPIRY_NS:
                 expired.append(addr)
                 continue
-            for name, iv in c.interval_ns.items():
-                if iv is None:
-                    continue
-                now = now_sim if STREAMS[name][2] == "sim" else now_wall
-                t = c.next_due_ns[name]
-                if now >= t and c.last_sent_ns.get(name) != now:  # never twice with one timestamp
-                    c.last_sent_ns[name] = now
+            t_sim, t_wall = c.sim_due_ns, c.wall_due_ns
+            if (t_sim is None or now_sim < t_sim) and (t_wall is None or now_wall < t_wall):
+                continue  # nothing of this client's is due yet (the common case between telemetry instants)
+            next_due, last_sent = c.next_due_ns, c.last_sent_ns
+            for name, iv, on_sim in c.streams_on:
+                now = now_sim if on_sim else now_wall
+                t = next_due[name]
+                if now >= t and last_sent.get(name) != now:  # never twice with one timestamp
+                    last_sent[name] = now
                     due.setdefault(name, []).append(addr)
+                    sim_due = sim_due or on_sim
                     # Keep the schedule's grid through small delays (a late wake-up on a busy machine must
                     # not cost a message: the next one follows one physics step later); after a real
                     # stall, or when the lockstep period exceeds the interval, resynchronise instead.
                     t += iv
-                    c.next_due_ns[name] = t if t > now - 2 * iv else now + iv
+                    next_due[name] = t if t > now - 2 * iv else now + iv
+            reschedule_due(c)
         for addr in expired:
             self.log(f"client {addr[0]}:{addr[1]} silent for {CLIENT_EXPIRY_NS // 1_000_000_000} s: forgotten")
             del self._clients[addr]
         if not due:
             return
         # one sensor sample per instant: ATTITUDE and ATTITUDE_QUATERNION carry the same noisy reading
-        meas = self.plant.measure() if any(STREAMS[name][2] == "sim" for name in due) else None
+        meas = self.plant.measure() if sim_due else None
         # One datagram per client with all its due frames (as PX4 does): one sendto and one wake-up of
         # the client per tick instead of one per message, which is most of the cost on loopback.
+        if len(self._clients) == 1:
+            (addr,) = self._clients
+            data = b"".join([self._frame(name, meas) for name in due])
+            with contextlib.suppress(OSError):
+                self._sock.sendto(data, addr)
+            return
         per_client: dict[tuple[str, int], list[bytes]] = {}
         for name, addrs in due.items():
             buf = self._frame(name, meas)

@@ -28,7 +28,7 @@ import numpy as np
 from sitl_plant.dynamics import Plant
 from sitl_plant.endpoint import Endpoint
 from sitl_plant.face_outputs import FaceOutputs
-from sitl_plant.face_telemetry import STREAM_BY_ID, STREAMS, TelemetryStreams
+from sitl_plant.face_telemetry import STREAM_BY_ID, STREAMS, TelemetryStreams, reschedule
 from sitl_plant.wire import COMPID, SYSID, DatagramDecoder, FaceStats, mavlink
 from vtol_companion.airframe import Airframe
 from vtol_companion.errors import ConfigError, LinkError
@@ -94,6 +94,10 @@ class _Client:
     interval_ns: dict[str, int | None] = field(default_factory=dict)  # None: stream off
     next_due_ns: dict[str, int] = field(default_factory=dict)
     last_sent_ns: dict[str, int] = field(default_factory=dict)
+    # derived from the two above by face_telemetry.reschedule (kept there in step with every change)
+    streams_on: list[tuple[str, int, bool]] = field(default_factory=list)  # (name, interval, on the sim clock)
+    sim_due_ns: int | None = None  # earliest next_due_ns of a stream on the simulated clock
+    wall_due_ns: int | None = None  # likewise on the wall clock
 
 
 class MavlinkFace(TelemetryStreams, FaceOutputs):
@@ -194,6 +198,7 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
         for name, (_, default_us, clock) in STREAMS.items():
             c.interval_ns[name] = None if default_us < 0 else default_us * 1000
             c.next_due_ns[name] = now_wall if clock == "wall" else now_sim
+        reschedule(c)
         self._clients[addr] = c
         self.stats.clients_learned += 1
         self.log(f"client {addr[0]}:{addr[1]} {'(udpout)' if permanent else 'learned'}")
@@ -432,6 +437,7 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
             return mavlink.MAV_RESULT_DENIED
         now = self.wall_clock_ns() if STREAMS[name][2] == "wall" else self.plant.t_ns
         client.next_due_ns[name] = now
+        reschedule(client)
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _send_message_interval(self, msg_id: float, client: _Client) -> bool:

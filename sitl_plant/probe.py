@@ -26,6 +26,7 @@ class ProbeClient:
         rx_mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         rx_mav.robust_parsing = True
         self._splitter = DatagramDecoder(rx_mav, self._stats)
+        self._wanted: dict[str, frozenset[int]] = {}  # message type -> the id set wait_for decodes
 
     def close(self) -> None:
         self._sock.close()
@@ -69,7 +70,9 @@ class ProbeClient:
 
     def wait_for(self, mtype: str, timeout_s: float | None = None):
         """Return the next message of type ``mtype`` (others are dropped undecoded); None on timeout."""
-        wanted = frozenset({getattr(mavlink, f"MAVLINK_MSG_ID_{mtype}")})
+        wanted = self._wanted.get(mtype)
+        if wanted is None:
+            wanted = self._wanted[mtype] = frozenset({getattr(mavlink, f"MAVLINK_MSG_ID_{mtype}")})
         deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
         while time.monotonic() < deadline:
             for msg in self.receive(wanted):

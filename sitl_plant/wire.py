@@ -35,6 +35,10 @@ def _crc_x25(data: bytes) -> int:
 crc16 = getattr(mavlink, "mcrf4xx", None) or _crc_x25
 
 
+_HEADER_TAIL = struct.Struct("<BBBBBBHB")  # a MAVLink 2 header after its magic byte (what the CRC covers)
+_EXTRA = {}  # message class -> its CRC-extra byte, as bytes
+
+
 def fast_pack(mav, msg_cls, *wire_values) -> bytes:
     """Frame one unsigned MAVLink 2 message from its payload values in wire order (arrays flattened).
 
@@ -45,29 +49,24 @@ def fast_pack(mav, msg_cls, *wire_values) -> bytes:
     """
     payload = msg_cls.unpacker.pack(*wire_values).rstrip(b"\0") or b"\0"  # MAVLink 2 zero truncation
     mid = msg_cls.id
-    header = _HEADER_V2.pack(
-        0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
-    )
-    crc = crc16(header[1:] + payload + bytes((msg_cls.crc_extra,)))
-    return header + payload + _CRC.pack(crc)
+    body = _HEADER_TAIL.pack(
+        len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
+    ) + payload
+    extra = _EXTRA.get(msg_cls) or _EXTRA.setdefault(msg_cls, bytes((msg_cls.crc_extra,)))
+    return b"\xfd" + body + _CRC.pack(crc16(body + extra))
 
 
-_HIL_ID = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
-_HIL_CLS = mavlink.MAVLink_hil_actuator_controls_message
+class _FastFrame:
+    """A message of one fixed-layout type decoded without pymavlink's generic decoder: the CRC checked with
+    the message's CRC extra and the zero-truncated payload unpacked with pymavlink's own layout; it offers
+    the attributes and accessors its users read. Tests check each subclass against pymavlink."""
 
+    __slots__ = ("src_component", "src_system")
+    msg_cls: Any  # the pymavlink message class
+    msg_type = ""
 
-class _FastHil:
-    """HIL_ACTUATOR_CONTROLS decoded without pymavlink's generic decoder (the lockstep hot path).
-
-    Checks the CRC (with the message's CRC extra) and unpacks the zero-truncated payload with pymavlink's
-    own layout; offers the attributes and accessors the face uses. A test checks it against pymavlink.
-    """
-
-    __slots__ = ("controls", "flags", "mode", "src_component", "src_system", "time_usec")
-
-    @staticmethod
-    def get_type() -> str:
-        return "HIL_ACTUATOR_CONTROLS"
+    def get_type(self) -> str:
+        return self.msg_type
 
     def get_srcSystem(self) -> int:
         return self.src_system
@@ -76,21 +75,60 @@ class _FastHil:
         return self.src_component
 
     @classmethod
-    def decode(cls, frame: bytes) -> _FastHil | None:
-        """None if the CRC is wrong (the caller then lets pymavlink reject it and count it)."""
+    def _values(cls, frame: bytes) -> tuple | None:
+        """The payload's values in wire order; None if the CRC is wrong (the caller then lets pymavlink
+        reject the frame and count it)."""
+        msg_cls = cls.msg_cls
         plen = frame[1]
         end = 10 + plen
         (crc,) = _CRC.unpack_from(frame, end)
-        if crc16(frame[1:end] + bytes((_HIL_CLS.crc_extra,))) != crc:
+        if crc16(frame[1:end] + _EXTRA[msg_cls]) != crc:
             return None
-        size = _HIL_CLS.unpacker.size
+        size = msg_cls.unpacker.size
         payload = frame[10:end]
         payload = payload + bytes(size - plen) if plen < size else payload[:size]
-        vals = _HIL_CLS.unpacker.unpack(payload)  # wire order: time_usec, flags, controls[16], mode
+        return msg_cls.unpacker.unpack(payload)
+
+
+class _FastHil(_FastFrame):
+    """HIL_ACTUATOR_CONTROLS, what the face receives every lockstep tick."""
+
+    __slots__ = ("controls", "flags", "mode", "time_usec")
+    msg_cls = mavlink.MAVLink_hil_actuator_controls_message
+    msg_type = "HIL_ACTUATOR_CONTROLS"
+
+    @classmethod
+    def decode(cls, frame: bytes) -> _FastHil | None:
+        vals = cls._values(frame)  # wire order: time_usec, flags, controls[16], mode
+        if vals is None:
+            return None
         m = cls()
         m.time_usec, m.flags, m.controls, m.mode = vals[0], vals[1], vals[2:18], vals[18]
         m.src_system, m.src_component = frame[5], frame[6]
         return m
+
+
+class _FastAttitude(_FastFrame):
+    """ATTITUDE, what a lockstep client (the probe) waits for every tick."""
+
+    __slots__ = ("pitch", "pitchspeed", "roll", "rollspeed", "time_boot_ms", "yaw", "yawspeed")
+    msg_cls = mavlink.MAVLink_attitude_message
+    msg_type = "ATTITUDE"
+
+    @classmethod
+    def decode(cls, frame: bytes) -> _FastAttitude | None:
+        vals = cls._values(frame)
+        if vals is None:
+            return None
+        m = cls()
+        m.time_boot_ms, m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed = vals
+        m.src_system, m.src_component = frame[5], frame[6]
+        return m
+
+
+_FAST_DECODERS = {c.msg_cls.id: c.decode for c in (_FastHil, _FastAttitude)}
+for _c in (_FastHil, _FastAttitude):
+    _EXTRA[_c.msg_cls] = bytes((_c.msg_cls.crc_extra,))
 
 
 @dataclass
@@ -159,21 +197,20 @@ class DatagramDecoder:
                 self.stats.bad_frames += 1
                 i += 1 if bad_flags else length
                 continue
-            if magic == 0xFD:
-                msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
-                # fast path only without signing: with a key, every frame must pass pymavlink's checks
-                if msg_id == _HIL_ID and not frame[2] & 0x01 and self._mav.signing.secret_key is None:
-                    fast = _FastHil.decode(frame)
-                    if fast is not None:
-                        i += length
-                        self.stats.frames += 1
-                        out.append(fast)
-                        continue
-            else:
-                msg_id = frame[5]
+            v2 = magic == 0xFD
+            msg_id = frame[7] | frame[8] << 8 | frame[9] << 16 if v2 else frame[5]
             if only_ids is not None and msg_id not in only_ids:
                 i += length
                 continue
+            # fast path only without signing: with a key, every frame must pass pymavlink's checks
+            fast_decode = _FAST_DECODERS.get(msg_id) if v2 else None
+            if fast_decode is not None and not frame[2] & 0x01 and self._mav.signing.secret_key is None:
+                fast = fast_decode(frame)
+                if fast is not None:
+                    i += length
+                    self.stats.frames += 1
+                    out.append(fast)
+                    continue
             try:
                 msg = self._mav.decode(bytearray(frame))
             except Exception as exc:

@@ -187,8 +187,8 @@ def test_nonfinite_and_disarmed_motor_commands_do_not_reach_the_motors():
         face.close()
 
 
-def test_fast_hil_decoder_matches_pymavlink_and_rejects_bad_crc():
-    from sitl_plant.wire import _FastHil
+def test_fast_decoders_match_pymavlink_and_reject_bad_crc():
+    from sitl_plant.wire import _FastAttitude, _FastHil
 
     tx = mavlink.MAVLink(None, 42, 191)
     for controls in ([0.0] * 16, [0.1, 0.2, 0.3, 0.4] + [0.0] * 12, [float(i) / 16 for i in range(16)]):
@@ -197,9 +197,143 @@ def test_fast_hil_decoder_matches_pymavlink_and_rejects_bad_crc():
         got = _FastHil.decode(frame)
         assert list(got.controls) == ref.controls
         assert (got.time_usec, got.mode, got.flags) == (ref.time_usec, ref.mode, ref.flags)
-        assert (got.get_srcSystem(), got.get_srcComponent()) == (42, 191)
+        assert (got.get_srcSystem(), got.get_srcComponent(), got.get_type()) == (42, 191, ref.get_type())
         bad = frame[:-1] + bytes([frame[-1] ^ 1])
         assert _FastHil.decode(bad) is None
+    fields = ("time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")
+    for values in ((0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (4, 0.0, 0.0, 0.0, 0.0, 0.0, -0.5), (2**32 - 1, *range(1, 7))):
+        frame = mavlink.MAVLink_attitude_message(*values).pack(tx)
+        ref = mavlink.MAVLink(None).decode(bytearray(frame))
+        got = _FastAttitude.decode(frame)
+        assert [getattr(got, f) for f in fields] == [getattr(ref, f) for f in fields]
+        assert (got.get_srcSystem(), got.get_srcComponent(), got.get_type()) == (42, 191, ref.get_type())
+        assert _FastAttitude.decode(frame[:-2] + bytes([frame[-2] ^ 4, frame[-1]])) is None
+
+
+def test_the_decoder_skips_unwanted_frames_and_decodes_wanted_ones_fast_or_by_pymavlink():
+    from sitl_plant.wire import DatagramDecoder, FaceStats, _FastAttitude
+
+    tx = mavlink.MAVLink(None, 1, 1)
+    att = mavlink.MAVLink_attitude_message(8, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6).pack(tx)
+    quat = mavlink.MAVLink_attitude_quaternion_message(8, 1, 0, 0, 0, 0.4, 0.5, 0.6, [0.0] * 4).pack(tx)
+    dec = DatagramDecoder(mavlink.MAVLink(None), FaceStats())
+    only_att = frozenset({mavlink.MAVLINK_MSG_ID_ATTITUDE})
+    got = dec.decode(att + quat, only_att)
+    assert len(got) == 1 and isinstance(got[0], _FastAttitude) and dec.stats.frames == 1
+    got = dec.decode(att + quat)
+    assert [m.get_type() for m in got] == ["ATTITUDE", "ATTITUDE_QUATERNION"] and dec.stats.frames == 3
+
+
+def test_scalar_signal_is_the_output_mappings_signal_bit_for_bit():
+    from sitl_plant.face_outputs import scalar_signal
+    from vtol_companion.motor_output import OutputMapping
+
+    rng = np.random.default_rng(0)
+    edges = [0.0, -0.0, 1.0, math.nan, math.inf, -math.inf, 1e-300, 1.0 - 1e-16, 1.0 + 1e-16, -1e-9]
+    cs = np.concatenate([rng.uniform(-0.2, 1.2, 3000), edges])
+    for mapping in (
+        OutputMapping(),
+        OutputMapping(curve="thrust", range_lo=0.0),
+        OutputMapping(curve="rotor_speed"),
+        OutputMapping(thr_mdl_fac=0.3),
+    ):
+        signal = scalar_signal(mapping)
+        with np.errstate(invalid="ignore"):
+            want = mapping.signal(cs)
+        got = np.array([signal(float(c)) for c in cs])
+        assert got.view(np.int64).tolist() == want.view(np.int64).tolist(), mapping.describe()
+
+
+def test_telemetry_follows_each_clients_schedule_through_interval_changes():
+    """Per client and stream: sim-clock streams by plant time, wall-clock ones by wall time; an interval change
+    takes effect at once, and a second client gets its own schedule."""
+    from sitl_plant.face_telemetry import STREAMS
+    from sitl_plant.wire import DatagramDecoder, FaceStats
+
+    plant = Plant(load_airframe("f450"))
+    plant.reset_hover()
+    wall = [0]
+    face = MavlinkFace(parse_endpoint("udpin:127.0.0.1:0"), plant, wall_clock_ns=lambda: wall[0])
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    tx = mavlink.MAVLink(None, 255, 190)
+    decoder = DatagramDecoder(mavlink.MAVLink(None), FaceStats())
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+            s.settimeout(0.5)
+
+        def ask(s, name, interval_us):
+            msg_id = STREAMS[name][0]
+            s.sendto(mavlink.MAVLink_command_long_message(1, 1, 511, 0, msg_id, interval_us, 0, 0, 0, 0, 0).pack(tx),
+                     face.local_address)  # fmt: skip
+
+        def received(s):
+            counts: dict[str, int] = {}
+            s.setblocking(False)
+            try:
+                while True:
+                    for m in decoder.decode(s.recv(65535)):
+                        counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+            except BlockingIOError:
+                pass
+            return counts
+
+        def run(steps, step_ns):
+            """Both clocks on by steps; what each client received meanwhile (read as it goes: no buffer fills)."""
+            totals: list[dict[str, int]] = [{}, {}]
+            for k in range(steps):
+                plant.hold(step_ns)
+                wall[0] += step_ns
+                face.send_due()
+                if k % 10 == 9 or k == steps - 1:
+                    time.sleep(0.001)  # loopback delivery
+                    for s, tot in zip(socks, totals, strict=True):
+                        for name, n in received(s).items():
+                            tot[name] = tot.get(name, 0) + n
+            return totals
+
+        socks[0].sendto(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3).pack(tx), face.local_address)
+        time.sleep(0.05)
+        list(face.poll())
+        face.send_due()  # the first instant: every stream on is due
+        first = received(socks[0])
+        assert first["ATTITUDE"] == 1 and first["HEARTBEAT"] == 1 and "HIGHRES_IMU" not in first
+        got, _ = run(100, 1_000_000)  # 100 ms of both clocks
+        assert got["ATTITUDE"] == 25 and got["LOCAL_POSITION_NED"] == 5 and "HEARTBEAT" not in got
+        ask(socks[0], "HIGHRES_IMU", 10_000)
+        ask(socks[0], "ATTITUDE", -1)
+        ask(socks[1], "ATTITUDE", 2_000)  # a second client, learned from its command
+        time.sleep(0.05)
+        list(face.poll())
+        received(socks[0])
+        received(socks[1])
+        got0, got1 = run(100, 1_000_000)
+        assert got0["HIGHRES_IMU"] in (10, 11) and "ATTITUDE" not in got0
+        assert got1["ATTITUDE"] in (50, 51) and "HIGHRES_IMU" not in got1
+        assert face.next_due_ns() is not None and face.next_due_ns() > plant.t_ns
+        got0, got1 = run(1000, 1_000_000)  # 1 s of wall clock: one HEARTBEAT each
+        assert got0["HEARTBEAT"] == 1 and got1["HEARTBEAT"] == 1 and got1["ATTITUDE"] == 500
+    finally:
+        for s in socks:
+            s.close()
+        face.close()
+
+
+def test_a_measurement_fills_every_field_of_its_dataclass():
+    """Plant.measure builds its frozen dataclass in one step: every field set, equal to one built normally."""
+    import dataclasses
+
+    from sitl_plant.dynamics import Measurement, PlantConfig
+
+    plant = Plant(load_airframe("f450"), PlantConfig(gyro_noise_std_radps=0.1, attitude_noise_std_rad=0.01))
+    plant.reset_hover()
+    plant.advance([0.71, 0.7, 0.7, 0.69], 10_000_000)
+    m = plant.measure()
+    names = [f.name for f in dataclasses.fields(Measurement)]
+    assert list(vars(m)) == names
+    assert m == Measurement(**{n: getattr(m, n) for n in names})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        m.p_radps = 0.0
 
 
 def test_every_stream_frames_identically_on_the_fast_and_the_pymavlink_path_and_signs_when_asked():
