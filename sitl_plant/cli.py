@@ -54,6 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true", help="advance simulated time per motor command received")
     p.add_argument("--lockstep-period", type=float, default=1 / 250, metavar="S", help="time per command (1/250)")
     p.add_argument(
+        "--lockstep-spin", type=float, default=0.0003, metavar="S",
+        help="lockstep: poll this long for the next command before sleeping, while the client answers that fast"
+        " (a sleeping CPU of a virtual machine wakes slowly); 0: always sleep (0.0003)",
+    )  # fmt: skip
+    p.add_argument(
         "--clock-rate",
         type=float,
         default=1.0,
@@ -176,6 +181,7 @@ def _run(args: argparse.Namespace) -> int:
         endpoint=endpoint,
         lockstep=args.lockstep,
         lockstep_period_ns=_seconds_to_ns("--lockstep-period", args.lockstep_period),
+        lockstep_spin_ns=_seconds_to_ns("--lockstep-spin", args.lockstep_spin, allow_zero=True),
         command_timeout_ns=_seconds_to_ns("--command-timeout", args.command_timeout, allow_zero=True),
         initial=args.initial,
         altitude_m=args.altitude,

@@ -16,6 +16,7 @@ import numpy as np
 from vtol_companion.airframe import GRAVITY_MPS2, Airframe
 
 RK4Step = Callable[[list[float], list[float], tuple[float, ...], float], list[float]]
+RK4Steps = Callable[[list[float], list[float], float, int], tuple[list[float], int]]
 
 
 def _lin(terms: list[tuple[float, str]], const: str | None = None) -> str:
@@ -142,24 +143,10 @@ def _derivative_lines(af: Airframe, linear_drag: float, s: str, k: str, with_ext
     return L
 
 
-def generate_rk4_source(af: Airframe, linear_drag: float, with_ext: bool = True) -> str:
-    """Python source of ``rk4_step(x, w_sp, ext, h) -> x_next`` for this airframe.
-
-    One classical RK4 step of the plant's derivative, then the quaternion renormalised and the rotor
-    speeds clamped to [0, omega_max] (what ``equations.reference_rk4_step`` + ``equations.project`` do).
-    ``with_ext=False``: the step for ext = 0 (the common case: no disturbance, no process noise), ~15 % fewer
-    operations; ``ext`` is then not read.
-    """
+def _rk4_lines(af: Airframe, linear_drag: float, with_ext: bool) -> list[str]:
+    """The lines of one RK4 step from the locals x{i} (state), ws{j}, e{j}, h, h2 to y{i} (renormalised, clamped)."""
     n_state = 13 + af.n_rotors
-    xs = [f"x{i}" for i in range(n_state)]
-    ws = [f"ws{j}" for j in range(af.n_rotors)]
-    es = [f"e{j}" for j in range(15)]
-    body = [
-        f"{', '.join(xs)}, = x",
-        f"{', '.join(ws)}, = w_sp",
-        *([f"{', '.join(es)}, = ext"] if with_ext else []),
-        "h2 = 0.5*h",
-    ]
+    body: list[str] = []
     for stage in range(1, 5):
         if stage > 1:
             step = "h" if stage == 4 else "h2"
@@ -173,13 +160,56 @@ def generate_rk4_source(af: Airframe, linear_drag: float, with_ext: bool = True)
     om = float(af.omega_max_radps)
     for i in range(13, n_state):
         body += [f"if y{i} < 0.0:", f"    y{i} = 0.0", f"elif y{i} > {om!r}:", f"    y{i} = {om!r}"]
+    return body
+
+
+def _unpack_lines(af: Airframe, with_ext: bool) -> list[str]:
+    xs = ", ".join(f"x{i}" for i in range(13 + af.n_rotors))
+    ws = ", ".join(f"ws{j}" for j in range(af.n_rotors))
+    es = ", ".join(f"e{j}" for j in range(15))
+    return [f"{xs}, = x", f"{ws}, = w_sp", *([f"{es}, = ext"] if with_ext else []), "h2 = 0.5*h"]
+
+
+def generate_rk4_source(af: Airframe, linear_drag: float, with_ext: bool = True) -> str:
+    """Python source of ``rk4_step(x, w_sp, ext, h) -> x_next`` for this airframe.
+
+    One classical RK4 step of the plant's derivative, then the quaternion renormalised and the rotor
+    speeds clamped to [0, omega_max] (what ``equations.reference_rk4_step`` + ``equations.project`` do).
+    ``with_ext=False``: the step for ext = 0 (the common case: no disturbance, no process noise), ~15 % fewer
+    operations; ``ext`` is then not read.
+    """
+    n_state = 13 + af.n_rotors
+    body = _unpack_lines(af, with_ext) + _rk4_lines(af, linear_drag, with_ext)
     body.append(f"return [{', '.join(f'y{i}' for i in range(n_state))}]")
     return "def rk4_step(x, w_sp, ext, h):\n" + "\n".join("    " + line for line in body) + "\n"
 
 
+def generate_rk4_steps_source(af: Airframe, linear_drag: float) -> str:
+    """Python source of ``rk4_steps(x, w_sp, h, n) -> (x_next, steps)``: up to ``n`` steps of ``rk4_step``
+    with ext = 0 and the same setpoints, in one call (no list built and unpacked between steps), the same
+    floats as ``n`` calls. It stops early, after the step that reaches the ground (z >= 0), for the caller's
+    ground contact; ``steps`` is the number of steps taken."""
+    n_state = 13 + af.n_rotors
+    ys = ", ".join(f"y{i}" for i in range(n_state))
+    loop = ["for k in range(n):", *("    " + line for line in _rk4_lines(af, linear_drag, False))]
+    loop += ["    if y2 >= 0.0:", f"        return [{ys}], k + 1"]
+    loop += [f"    {', '.join(f'x{i}' for i in range(n_state))} = {ys}"]
+    body = _unpack_lines(af, False) + loop
+    body.append(f"return [{', '.join(f'x{i}' for i in range(n_state))}], n")
+    return "def rk4_steps(x, w_sp, h, n):\n" + "\n".join("    " + line for line in body) + "\n"
+
+
+def _compile(src: str, name: str, af: Airframe) -> Callable:
+    namespace: dict[str, object] = {}
+    exec(compile(src, f"<sitl_plant {name} {af.name}>", "exec"), namespace)  # generated from numbers only
+    return namespace[name]  # type: ignore[return-value]
+
+
 def make_rk4_step(af: Airframe, linear_drag: float, with_ext: bool = True) -> RK4Step:
     """Compile the generated RK4 step (done once per Plant); ``with_ext``: see :func:`generate_rk4_source`."""
-    src = generate_rk4_source(af, linear_drag, with_ext)
-    namespace: dict[str, object] = {}
-    exec(compile(src, f"<sitl_plant rk4 {af.name}>", "exec"), namespace)  # generated from numbers only
-    return namespace["rk4_step"]  # type: ignore[return-value]
+    return _compile(generate_rk4_source(af, linear_drag, with_ext), "rk4_step", af)
+
+
+def make_rk4_steps(af: Airframe, linear_drag: float) -> RK4Steps:
+    """Compile the generated multi-step RK4 (done once per Plant); see :func:`generate_rk4_steps_source`."""
+    return _compile(generate_rk4_steps_source(af, linear_drag), "rk4_steps", af)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from sitl_plant.codegen import make_rk4_step
+from sitl_plant.codegen import make_rk4_step, make_rk4_steps
 from sitl_plant.disturbance import Disturbance, parse_disturbances
 from sitl_plant.equations import N_RIGID as _N_RIGID
 from sitl_plant.equations import make_derivative
@@ -200,6 +200,7 @@ class Plant:
         self._f = make_derivative(airframe, self.linear_drag_N_per_mps)  # readable reference
         self._rk4 = make_rk4_step(airframe, self.linear_drag_N_per_mps)  # the same equations, generated
         self._rk4_no_ext = make_rk4_step(airframe, self.linear_drag_N_per_mps, with_ext=False)  # for ext = 0
+        self._rk4_steps = make_rk4_steps(airframe, self.linear_drag_N_per_mps)  # several of those in one call
         self._omega_max = airframe.omega_max_radps
         self._kT = airframe.k_thrust_N_per_radps2
         self._sigma = float(self.config.process_noise_std)
@@ -207,6 +208,8 @@ class Plant:
         self._noise_index = 0
         self._disturbances = self.config.disturbances
         self._zero_ext = (0.0,) * 15
+        # nothing to evaluate between physics steps (ext always zero, no gyro filter): they can run in one call
+        self._plain_steps = not self._disturbances and self._sigma == 0.0 and self._lpf is None
         self._x: list[float] = []
         self._t_ns = 0
         self._w_sp: list[float] = [0.0] * self.n_rotors  # rotor-speed setpoints of the last step
@@ -352,6 +355,17 @@ class Plant:
         remaining = int(duration_ns)
         h_ns = self.physics_step_ns
         while remaining > 0:
+            if self._plain_steps and remaining >= h_ns and not self.on_ground:
+                # the whole steps in one generated call: the floats of _physics_step one step at a time
+                xn, done = self._rk4_steps(self._x, w_sp, h_ns * 1e-9, remaining // h_ns)
+                self._x = xn
+                self._t_ns += done * h_ns
+                remaining -= done * h_ns
+                if self._sensor_on:
+                    self._advance_sensors(done)
+                if xn[2] >= 0.0:  # it stopped at the ground
+                    self._ground_contact(self._zero_ext)
+                continue
             dt = h_ns if remaining >= h_ns else remaining
             self._physics_step(w_sp, dt)
             remaining -= dt

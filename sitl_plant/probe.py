@@ -5,6 +5,7 @@ from __future__ import annotations
 import socket
 import time
 
+from sitl_plant.waiting import ReadableWait
 from sitl_plant.wire import COMPID, SYSID, DatagramDecoder, FaceStats, fast_pack, mavlink
 
 
@@ -12,16 +13,18 @@ class ProbeClient:
     """A minimal ground-station-side client of the face, for benchmarks and diagnostics.
 
     Sends as sysid 255 / compid 190 over its own UDP socket to ``(host, port)``; decodes what comes back
-    with the same frame splitter as the face.
+    with the same frame splitter as the face. ``spin_s``: how long a receive polls before it sleeps, while
+    replies come that fast (:class:`~sitl_plant.waiting.ReadableWait`, the lockstep SITL's own wait).
     """
 
-    def __init__(self, host: str, port: int, timeout_s: float = 2.0) -> None:
+    def __init__(self, host: str, port: int, timeout_s: float = 2.0, spin_s: float = 0.0) -> None:
         self.addr = (host, port)
         self.timeout_s = timeout_s
         self._mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=mavlink.MAV_COMP_ID_MISSIONPLANNER)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind(("127.0.0.1", 0))
-        self._sock.settimeout(timeout_s)
+        self._sock.setblocking(False)  # receive() waits in its ReadableWait
+        self._waiter = ReadableWait(self._sock.fileno(), round(spin_s * 1e9))
         self._stats = FaceStats()
         rx_mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         rx_mav.robust_parsing = True
@@ -61,10 +64,12 @@ class ProbeClient:
         self._sock.sendto(buf, self.addr)
 
     def receive(self, only_ids: frozenset[int] | None = None) -> list:
-        """One datagram's decoded messages (blocks up to the timeout; [] on timeout)."""
+        """One datagram's decoded messages (waits up to the timeout; [] on timeout)."""
+        if not self._waiter.wait(self.timeout_s):
+            return []
         try:
-            data, _ = self._sock.recvfrom(65535)
-        except TimeoutError:
+            data = self._sock.recv(65535)
+        except BlockingIOError:
             return []
         return self._splitter.decode(data, only_ids)
 

@@ -5,7 +5,8 @@
 - Lockstep: simulated time advances by ``lockstep_period_ns`` for every motor command received (any of the
   three profiles, armed or not), then the telemetry that became due is sent, stamped with simulated time.
   A client that waits for ATTITUDE before it sends its next command runs as fast as both sides can, and
-  the run is deterministic (same seed, same commands: same telemetry).
+  the run is deterministic (same seed, same commands: same telemetry). While such a client answers within
+  ``lockstep_spin_ns`` the wait for its next command polls instead of sleeping (``sitl_plant.waiting``).
 
 Initial state ``ground`` rests on the ground; ``hover`` holds the vehicle level at the altitude with its
 rotors at hover speed, frozen as on a test stand (time runs, the physics does not) until it is armed, so a
@@ -25,6 +26,7 @@ from sitl_plant.dynamics import Plant, PlantConfig
 from sitl_plant.endpoint import Endpoint
 from sitl_plant.face_outputs import AUTOPILOT_PERIOD_NS
 from sitl_plant.mavlink_face import MavlinkFace
+from sitl_plant.waiting import ReadableWait
 from vtol_companion.airframe import Airframe
 from vtol_companion.errors import ConfigError
 from vtol_companion.security import AllowList, SigningKey
@@ -38,6 +40,9 @@ class ServerConfig:
     endpoint: Endpoint
     lockstep: bool = False
     lockstep_period_ns: int = 4_000_000
+    # lockstep: how long to poll for the next command before sleeping, while the client answers that fast
+    # (sitl_plant.waiting); 0: always sleep
+    lockstep_spin_ns: int = 300_000
     command_timeout_ns: int = 0  # 0: none (PX4 keeps Actuator-Set values for ever)
     initial: str = "ground"
     altitude_m: float = 10.0
@@ -53,6 +58,8 @@ class ServerConfig:
             raise ConfigError(f"--initial {self.initial!r}: must be 'ground' or 'hover'")
         if self.lockstep_period_ns <= 0:
             raise ConfigError(f"--lockstep-period must be > 0 s, got {self.lockstep_period_ns / 1e9!r}")
+        if not 0 <= self.lockstep_spin_ns <= 10_000_000:
+            raise ConfigError(f"--lockstep-spin must be within 0 .. 0.01 s, got {self.lockstep_spin_ns / 1e9!r}")
         if self.command_timeout_ns < 0:
             raise ConfigError(f"--command-timeout must be >= 0 s (0: none), got {self.command_timeout_ns / 1e9!r}")
         if not 0.5 <= self.clock_rate <= 2.0:
@@ -84,6 +91,7 @@ class SitlServer:
             arm_command = [0.0] * self.plant.n_rotors
         self.wall_clock_ns = wall_clock_ns
         self.log = log or (lambda _msg: None)
+        self.waiter: ReadableWait | None = None  # lockstep's wait for commands (set by run)
         self.face = MavlinkFace(
             config.endpoint,
             self.plant,
@@ -139,9 +147,10 @@ class SitlServer:
 
     def _run_lockstep(self, stop: Callable[[], bool]) -> None:
         face, period = self.face, self.config.lockstep_period_ns
+        self.waiter = ReadableWait(face.fileno(), self.config.lockstep_spin_ns)
         face.send_due()
         while not stop():
-            self._wait(_IDLE_WAIT_S)
+            self.waiter.wait(_IDLE_WAIT_S)
             for _tick in face.poll():
                 self.advance(period)
                 face.check_timeout()

@@ -344,3 +344,47 @@ def test_generated_rk4_step_equals_the_reference_derivative_under_rk4(airframe_n
         # the ext-free step (the plant's common case) is the full step with ext = 0, bit for bit
         zero = (0.0,) * 15
         assert step_no_ext(x, w_sp, None, 1e-3) == step(x, w_sp, zero, 1e-3)
+
+
+@pytest.mark.parametrize("airframe_name", ["f450", "px4-sih-quadx"])
+def test_the_multi_step_rk4_is_the_single_step_repeated_and_stops_at_the_ground(airframe_name):
+    from sitl_plant.codegen import make_rk4_step, make_rk4_steps
+
+    af = load_airframe(airframe_name)
+    step, steps = make_rk4_step(af, 0.3, with_ext=False), make_rk4_steps(af, 0.3)
+    rng = np.random.default_rng(2)
+    for n in (1, 4, 7):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        x = [0.0, 0.0, -5.0, *rng.normal(size=3), *q, *rng.normal(size=3), *rng.uniform(0, 580, 4)]
+        w_sp = rng.uniform(0, 580, 4).tolist()
+        want = x
+        for _ in range(n):
+            want = step(want, w_sp, None, 1e-3)
+        assert steps(x, w_sp, 1e-3, n) == (want, n)
+    # falling at 10 m/s from 2.5 cm: the third step reaches z >= 0 and the call ends there
+    x = [0.0, 0.0, -0.025, 0.0, 0.0, 10.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    got, done = steps(x, [0.0] * 4, 1e-3, 10)
+    want = step(step(step(x, [0.0] * 4, None, 1e-3), [0.0] * 4, None, 1e-3), [0.0] * 4, None, 1e-3)
+    assert done == 3 and got == want and got[2] >= 0.0
+
+
+@pytest.mark.parametrize("initial", ["hover", "ground"])
+def test_a_plant_advances_alike_in_whole_calls_and_one_physics_step_at_a_time(initial):
+    """Plant.advance runs the whole steps of a plain plant (no ext, no gyro filter) in one generated call; the
+    same commands one _physics_step at a time give the same state bit for bit, through landings and take-offs."""
+    af = load_airframe("f450")
+    cfg = PlantConfig(gyro_noise_std_radps=0.05, seed=4)
+    fast, slow = Plant(af, cfg), Plant(af, cfg)
+    slow._plain_steps = False
+    for p in (fast, slow):
+        p.reset_hover(0.5) if initial == "hover" else p.reset_ground()
+    for k in range(400):
+        c = 0.4 if k < 150 else 0.85 if k < 250 else 0.6  # fall, touch down, take off, fall again
+        cmd = [c + 0.01 * math.sin(0.1 * k + i) for i in range(4)]
+        duration = 4_000_000 if k % 7 else 2_500_000  # a remainder step now and then
+        fast.advance(cmd, duration)
+        slow.advance(cmd, duration)
+        assert fast.state_vector() == slow.state_vector() and fast.t_ns == slow.t_ns
+        assert fast.on_ground == slow.on_ground and fast.measure() == slow.measure()
+    assert fast._plain_steps

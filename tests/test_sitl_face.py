@@ -357,3 +357,28 @@ def test_every_stream_frames_identically_on_the_fast_and_the_pymavlink_path_and_
         assert framed[2] & 0x01 and len(framed) == 12 + framed[1] + 13
     finally:
         face.close()
+
+
+def test_the_lockstep_wait_spins_only_while_the_other_side_answers_within_the_spin():
+    from sitl_plant.waiting import ReadableWait
+
+    rx, tx = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    try:
+        rx.bind(("127.0.0.1", 0))
+        rx.setblocking(False)
+        waits = {spin: ReadableWait(rx.fileno(), spin) for spin in (0, 200_000_000)}
+        for spin, w in waits.items():
+            assert not w.spinning and w.spins == 0  # the first wait sleeps
+            for _ in range(3):  # a datagram already there: a short wait, so the next one spins (if it may)
+                tx.sendto(b"x", rx.getsockname())
+                time.sleep(0.02)
+                assert w.wait(1.0)
+                rx.recv(16)
+                assert w.spinning == (spin > 0)
+            assert w.spins == (2 if spin else 0)
+        w = waits[200_000_000]
+        assert not w.wait(0.25)  # nothing comes: the spin (0.2 s), then the sleep, ends in the timeout
+        assert not w.spinning  # an answer slower than the spin: the next wait sleeps at once
+    finally:
+        rx.close()
+        tx.close()

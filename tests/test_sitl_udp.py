@@ -272,6 +272,8 @@ def test_cli_rejects_bad_arguments_with_one_line_and_exit_2():
         ["--noise", "-1"],
         ["--initial", "upside-down"],
         ["--command-timeout", "-1"],
+        ["--lockstep-spin", "-0.001"],
+        ["--lockstep-spin", "1"],
         ["--frobnicate"],
     ):
         r = subprocess.run([sys.executable, "-m", "sitl_plant", *bad], capture_output=True, text=True, timeout=60)

@@ -10,8 +10,14 @@ ATTITUDE it produced.
 Baseline: the same plant in-process (``Plant.advance`` for one lockstep period per call), half measured
 before and half after the UDP run so that a shared machine's load affects both alike.
 
+The UDP run is made twice, in the same run: with both sides' lockstep waits as shipped (a short spin before
+sleeping, ``vtol-sitl --lockstep-spin``, the probe alike: ``sitl_plant.waiting``) and, as the baseline, with
+both sides sleeping in every wait (``--lockstep-spin 0``). On a virtual machine a sleeping CPU halts and wakes
+slowly, so the second costs two wake-ups per round trip.
+
 The SITL process's CPU time per simulated second is reported too: on a loaded machine the wall-clock
-speed also counts the time the two processes wait for a CPU, the CPU figure does not.
+speed also counts the time the two processes wait for a CPU, the CPU figure does not. It is the CPU of the
+physics and the face in the sleeping run; in the spinning run it includes the spin.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from vtol_companion.bench.measure import process_cpu_ns, stats_us
 NAME = "sitl"
 DESCRIPTION = "SITL lockstep over UDP at 1 kHz physics, client answering every ATTITUDE, beside in-process physics"
 TARGET_SPEED_X = 30.0  # wall-clock speed over UDP; the speed at the median round trip is the load-robust one
+SPIN_S = 0.0003  # vtol-sitl's --lockstep-spin default
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,6 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sitl-physics-rate", type=float, default=1000.0, metavar="HZ", help="physics rate (1000)")
     p.add_argument("--sitl-period", type=float, default=0.004, metavar="S", help="lockstep period (0.004)")
     p.add_argument("--sitl-airframe", default="f450", help="airframe (f450)")
+    p.add_argument(
+        "--sitl-spin", type=float, default=SPIN_S, metavar="S",
+        help=f"both sides' lockstep spin before sleeping in the first UDP run ({SPIN_S}; the second run: 0)",
+    )  # fmt: skip
 
 
 def _inprocess(airframe, physics_rate_hz: float, period_ns: int, ticks: int) -> tuple[list[int], float]:
@@ -53,7 +64,7 @@ def _inprocess(airframe, physics_rate_hz: float, period_ns: int, ticks: int) -> 
     return times, (time.perf_counter_ns() - t_start) / 1e9
 
 
-def _lockstep_udp(args: argparse.Namespace, airframe, period_ns: int, ticks: int) -> dict[str, Any]:
+def _lockstep_udp(args: argparse.Namespace, airframe, period_ns: int, ticks: int, spin_s: float) -> dict[str, Any]:
     from sitl_plant.probe import ProbeClient
     from vtol_companion.errors import VtolError
     from vtol_companion.runtime.demo import sitl_subprocess
@@ -62,9 +73,10 @@ def _lockstep_udp(args: argparse.Namespace, airframe, period_ns: int, ticks: int
         sys.executable, "-m", "sitl_plant", "--listen", "udpin:127.0.0.1:0", "--lockstep", "--quiet",
         "--lockstep-period", repr(period_ns / 1e9), "--physics-rate", repr(args.sitl_physics_rate),
         "--initial", "hover", "--airframe", args.sitl_airframe, "--command-timeout", "10",
+        "--lockstep-spin", repr(spin_s),
     ]  # fmt: skip
     with sitl_subprocess(argv) as (port, proc):
-        client = ProbeClient("127.0.0.1", port, timeout_s=5.0)
+        client = ProbeClient("127.0.0.1", port, timeout_s=5.0, spin_s=spin_s)
         try:
             client.heartbeat()
             client.arm()
@@ -95,6 +107,7 @@ def _lockstep_udp(args: argparse.Namespace, airframe, period_ns: int, ticks: int
             sim_s = ticks * period_ns / 1e9
             sitl_cpu = None if cpu0 is None or cpu1 is None else (cpu1 - cpu0) / 1e9
             return {
+                "spin_s": spin_s,
                 "speed_x": sim_s / wall_s,
                 "speed_at_median_x": period_ns / float(np.median(rtts)),
                 "wall_s": wall_s,
@@ -113,12 +126,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     if not args.sitl_seconds > 0 or not args.sitl_period > 0 or not args.sitl_physics_rate > 0:
         raise ConfigError("--sitl-seconds, --sitl-period and --sitl-physics-rate must be positive")
+    if not 0 <= args.sitl_spin <= 0.01:
+        raise ConfigError(f"--sitl-spin must be within 0 .. 0.01 s, got {args.sitl_spin!r}")
     airframe = load_airframe(args.sitl_airframe)
     period_ns = round(args.sitl_period * 1e9)
     ticks = max(10, round(args.sitl_seconds * 1e9 / period_ns))
     half = ticks // 2
     base_a, wall_a = _inprocess(airframe, args.sitl_physics_rate, period_ns, half)
-    udp = _lockstep_udp(args, airframe, period_ns, ticks)
+    udp = _lockstep_udp(args, airframe, period_ns, ticks, args.sitl_spin)
+    udp_sleeping = _lockstep_udp(args, airframe, period_ns, ticks, 0.0)
     base_b, wall_b = _inprocess(airframe, args.sitl_physics_rate, period_ns, ticks - half)
     base_sim_s = ticks * period_ns / 1e9
     base = base_a + base_b
@@ -134,6 +150,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "simulated_s": base_sim_s,
         "airframe": airframe.name,
         "lockstep_udp": udp,
+        "baseline_lockstep_udp_sleeping": udp_sleeping,
         "baseline_inprocess_physics": inproc,
         "udp_overhead_per_tick_us": udp["round_trip"]["median_us"] - inproc["tick"]["median_us"],
         "target_speed_x": TARGET_SPEED_X,
@@ -145,18 +162,32 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def format_text(r: dict[str, Any]) -> str:
     u, b = r["lockstep_udp"], r["baseline_inprocess_physics"]
-    cpu = "n/a" if u["sitl_cpu_speed_x"] is None else f"{u['sitl_cpu_speed_x']:.1f}x"
+    z = r.get("baseline_lockstep_udp_sleeping")
     load = "n/a" if r["load_average_1m"] is None else f"{r['load_average_1m']:.2f}"
+
+    def cpu(run: dict[str, Any]) -> str:
+        return "n/a" if run["sitl_cpu_speed_x"] is None else f"{run['sitl_cpu_speed_x']:.1f}x"
+
+    def row(name: str, speed: float, at_median: float, tick: dict[str, Any]) -> str:
+        return (
+            f"  {name:36} {speed:>7.1f}x {at_median:>9.1f}x {tick['median_us']:>10.0f}us {tick['p99_us']:>8.0f}us"
+        )
+
     lines = [
         f"SITL {r['airframe']}, physics {r['physics_rate_hz']:g} Hz, lockstep period"
         f" {r['lockstep_period_s'] * 1e3:g} ms, {r['simulated_s']:g} s simulated (load average {load})",
-        f"  {'':32} {'speed':>8} {'at median':>10} {'tick median':>12} {'tick p99':>10}",
-        f"  {'lockstep over UDP (round trip)':32} {u['speed_x']:>7.1f}x {u['speed_at_median_x']:>9.1f}x"
-        f" {u['round_trip']['median_us']:>10.0f}us {u['round_trip']['p99_us']:>8.0f}us",
-        f"  {'baseline: in-process physics':32} {b['speed_x']:>7.1f}x {b['speed_at_median_x']:>9.1f}x"
-        f" {b['tick']['median_us']:>10.0f}us {b['tick']['p99_us']:>8.0f}us",
-        f"  SITL CPU per simulated second -> {cpu} real time if it had a core to itself;"
-        f" client CPU {u['client_cpu_s']:.2f} s",
+        f"  {'':36} {'speed':>8} {'at median':>10} {'tick median':>12} {'tick p99':>10}",
+        row(f"lockstep over UDP, spin {u.get('spin_s', 0) * 1e3:g} ms", u["speed_x"], u["speed_at_median_x"],
+            u["round_trip"]),
+    ]  # fmt: skip
+    if z is not None:
+        lines.append(row("baseline: UDP, both sides sleep", z["speed_x"], z["speed_at_median_x"], z["round_trip"]))
+    lines += [
+        row("baseline: in-process physics", b["speed_x"], b["speed_at_median_x"], b["tick"]),
+        f"  SITL CPU per simulated second -> {cpu(u)} real time with the spin (spin included)"
+        + ("" if z is None else f", {cpu(z)} sleeping")
+        + f"; client CPU {u['client_cpu_s']:.2f} s"
+        + ("" if z is None else f" ({z['client_cpu_s']:.2f} s sleeping)"),
         f"  target >= {r['target_speed_x']:g}x real time over UDP: {'met' if r['meets_target'] else 'NOT met'}"
         f" (at the median round trip: {'met' if r.get('meets_target_at_median') else 'NOT met'})",
     ]
