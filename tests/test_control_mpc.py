@@ -170,6 +170,17 @@ def test_the_rotor_slew_weight_spreads_a_step_over_several_periods(model):
     # the same rotor: no reversal, and a gradual decay (each period at least 80 % of the one before)
     assert np.all(np.sign(smooth[:, rotor]) == np.sign(smooth[0, rotor]))
     assert np.all(np.abs(smooth[1:, rotor]) >= 0.8 * np.abs(smooth[:-1, rotor]))
+    # the collective is not slew-weighted: a thrust step (a take-off, an altitude correction) is answered alike
+    def thrust_step(slew):
+        lqr = LqrController(model, dataclasses.replace(ControllerConfig(), q_rotor_slew=slew))
+        x, r, out = np.zeros(model.n), model.reference_vector(0.0, 0.0, 0.0, 1.2), []
+        for _ in range(6):
+            u = lqr.control(x, r)
+            out.append(u)
+            x = model.A @ x + model.B @ u
+        return np.array(out)
+
+    np.testing.assert_allclose(thrust_step(1000.0), thrust_step(0.0), atol=1e-9)
     with pytest.raises(ConfigError, match="q_rotor_slew"):
         ControllerConfig(q_rotor_slew=-1.0)
     with pytest.raises(ConfigError, match=r"q_rotor_slew.*needs rotor_lag"):

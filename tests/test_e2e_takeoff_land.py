@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from conftest import start_sitl
 
+from vtol_companion.recorder import METADATA_NAME
 from vtol_companion.recorder.reader import LogReader
 from vtol_companion.runtime.config import loads_config, with_overrides
 from vtol_companion.runtime.session import open_session
@@ -69,3 +70,7 @@ def test_takeoff_reference_landing_and_disarm_on_the_ground(tmp_path):
     landed = [c for c, r in zip(rows[TOPIC_COMMAND], rows[TOPIC_REFERENCE], strict=True) if r["phase"] == "landed"]
     assert landed and all(max(c["motor_cmd_norm"]) == 0.0 for c in landed)  # idle on the ground
     assert t_landed is not None and [r for t, r in disarms if t >= t_landed][:1] == [0]  # disarm ACCEPTED
+    # the vehicle flew its airframe file's own [controller] tuning, and the log says so (every field)
+    flown = loads_config(LogReader(log).metadata[METADATA_NAME]["config_toml"]).controller
+    assert flown.q_rotor_slew == session.cfg.controller.q_rotor_slew == 1000.0
+    assert flown.gyro_noise_std_radps == 0.3

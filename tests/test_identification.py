@@ -155,6 +155,19 @@ def test_identified_file_keeps_the_starting_files_angular_damping(noisy_result):
     assert from_text.sources["angular_damping"] == sih.sources["angular_damping"]
 
 
+def test_identified_file_keeps_the_starting_files_controller_tuning(noisy_result):
+    """The [controller] tuning is the vehicle's, not identified: copied from the file text and from values."""
+    from dataclasses import replace
+
+    sih = load_airframe("px4-sih-quadx")
+    assert sih.controller_tuning["q_rotor_slew"] == 1000.0
+    _, from_text = identified_airframe_toml(noisy_result, sih, Path(sih.path).read_text(), "flight.mcap")
+    start = replace(load_airframe("f450"), controller_tuning={"horizon": 12, "q_rotor_slew": 10.0}, sources={})
+    _, from_values = identified_airframe_toml(noisy_result, start, "", "flight.mcap")
+    assert from_text.controller_tuning == sih.controller_tuning
+    assert from_values.controller_tuning == {"horizon": 12, "q_rotor_slew": 10.0}
+
+
 def test_lockstep_sitl_excitation_flight_identified_by_vtol_log(sitl_process, tmp_path, truth):
     """vtol-companion run --excite against the SITL flying the perturbed airframe (lockstep), then
     vtol-log identify on the log: the file it writes carries the truth."""

@@ -120,5 +120,6 @@ def test_a_built_in_preset_loads_by_name_and_an_unknown_name_lists_them(tmp_path
     monkeypatch.chdir(tmp_path)
     (tmp_path / "px4-sih").write_text("[loop]\nrate_hz = 100\n")  # a file of that name wins over the preset
     assert load_config("px4-sih").loop.rate_hz == 100
-    with pytest.raises(ConfigError, match=r"--config nosuch: file not found \(built-in presets: default, px4-sih"):
+    presets = r"\(built-in presets: default, default-tuning, px4-sih"
+    with pytest.raises(ConfigError, match=r"--config nosuch: file not found " + presets):
         load_config("nosuch")

@@ -39,7 +39,9 @@ _SCALARS: dict[str, str] = {
 _TOP_KEYS = {"airframe", "inertia", "rotor", *_SCALARS}
 # a body-rate damper (PX4 SIH's SIH_KDW), 0 when absent; and the command mapping (vtol_companion/motor_output.py)
 _OPTIONAL_SCALARS: dict[str, str] = {"angular_damping": "N*m/(rad/s)"}
-_OPTIONAL_TOP_KEYS = {"output", *_OPTIONAL_SCALARS}
+# and the controller tuning this vehicle starts from: a [controller] table as in a run config (as PX4's airframe
+# files carry their gains), checked field by field where a controller is built (vtol_companion.control.config)
+_OPTIONAL_TOP_KEYS = {"output", "controller", *_OPTIONAL_SCALARS}
 _AIRFRAME_KEYS = {"name", "description", "layout"}
 _ROTOR_KEYS = {"position", "unit", "spin", "source"}
 _SPINS = {"cw", "ccw"}
@@ -79,6 +81,8 @@ class Airframe:
     output: OutputMapping = DEFAULT_OUTPUT  # how a command c becomes the value sent (px4 profile)
     # aerodynamic moment -angular_damping * omega on each body axis (PX4 SIH's SIH_KDW); optional, 0 by default
     angular_damping_Nm_per_radps: float = 0.0
+    # the [controller] fields this vehicle flies with unless the run config sets them (field -> TOML value)
+    controller_tuning: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
     sources: dict[str, str] = field(default_factory=dict, compare=False, hash=False)
     path: str = field(default="", compare=False)
 
@@ -131,6 +135,7 @@ class Airframe:
                 for i, r in enumerate(self.rotors)
             ],
             "output": self.output.to_dict(),
+            "controller": dict(self.controller_tuning),
         }
 
 
@@ -214,6 +219,18 @@ def _scalar(origin: str, data: dict[str, Any], key: str, sources: dict[str, str]
     return _number(origin, f"{key}.value", _sourced_value(origin, data, key, _SCALARS[key], sources))
 
 
+def _controller_table(origin: str, table: Any) -> dict[str, Any]:
+    """The airframe's ``[controller]`` table: field names and plain values here; each field's meaning and range
+    are checked by ControllerConfig wherever a controller is built (the SITL, which flies none, never needs
+    them)."""
+    if not isinstance(table, dict):
+        raise _err(origin, "controller", f"must be a table of controller fields, got {table!r}")
+    for key, value in table.items():
+        if isinstance(value, dict):
+            raise _err(origin, f"controller.{key}", f"must be a value, not a table, got {value!r}")
+    return dict(table)
+
+
 def _from_dict(data: dict[str, Any], origin: str) -> Airframe:
     _check_keys(origin, "", data, _TOP_KEYS | _OPTIONAL_TOP_KEYS, _TOP_KEYS)
     head = data["airframe"]
@@ -289,6 +306,7 @@ def _from_dict(data: dict[str, Any], origin: str) -> Airframe:
         angular_damping_Nm_per_radps=vals["angular_damping"],
         rotors=tuple(rotors),
         output=parse_output_table(origin, data["output"]) if "output" in data else DEFAULT_OUTPUT,
+        controller_tuning=_controller_table(origin, data.get("controller", {})),
         sources=sources,
         path=origin,
     )

@@ -52,22 +52,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
-def _controller_table(path: str | None) -> dict:
-    if path is None:
-        return {}
+def _controller_table(path: str | None, airframe: str) -> dict:
+    """The controller fields the runs fly: the airframe file's [controller] tuning, then the --config file's
+    own [controller] fields on top; {} (the defaults) when neither sets any."""
     import tomllib
 
-    from vtol_companion.control.config import ControllerConfig
+    from vtol_companion.airframe import load_airframe
+    from vtol_companion.control.config import layered_controller_config
     from vtol_companion.errors import ConfigError
     from vtol_companion.runtime.config import config_text
 
-    text, _ = config_text(path)  # a file or a built-in preset
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"--config {path!r}: not valid TOML: {exc}") from exc
-    table = data.get("controller", {})
-    return ControllerConfig.from_dict(table).to_dict()  # validated here, at the edge
+    table: dict = {}
+    if path is not None:
+        text, _ = config_text(path)  # a file or a built-in preset
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"--config {path!r}: not valid TOML: {exc}") from exc
+        table = data.get("controller", {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"--config {path!r}: [controller] must be a table, got {table!r}")
+    af = load_airframe(airframe)
+    if not table and not af.controller_tuning:
+        return {}
+    return layered_controller_config(af.controller_tuning, af.path or af.name, table).to_dict()  # validated here
 
 
 def run(args: argparse.Namespace) -> int:
@@ -96,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
         physics_rate_hz=args.physics_rate,
         noise=args.noise,
         step_radps=args.step,
-        controller_config=_controller_table(args.config),
+        controller_config=_controller_table(args.config, args.airframe),
         solver_time_limit=args.solver_time_limit == "on",
         live=args.live,
     )

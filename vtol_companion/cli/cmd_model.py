@@ -41,7 +41,7 @@ def _loop(args: argparse.Namespace) -> int:
     from vtol_companion.evaluation.realloop import PX4_GYRO_STD_RADPS
 
     af = load_airframe(args.airframe)
-    cfg = ControllerConfig.from_dict(_controller_table(args.config) or None)
+    cfg = ControllerConfig.from_dict(_controller_table(args.config, args.airframe) or None)
     model = build_rate_model(af, args.rate, cfg)
     em, design = EstimatorModel(model, cfg), design_lqr(model, cfg)
     docs = []

@@ -113,6 +113,18 @@ class ControllerConfig:
         return cls(**values)
 
 
+def layered_controller_config(airframe_tuning: dict[str, Any], airframe_origin: str,
+                              table: dict[str, Any] | None) -> ControllerConfig:
+    """The controller of a run on an airframe: the defaults, then the airframe file's ``[controller]`` table
+    (the tuning that vehicle flies with), then ``table`` (the run config's own ``[controller]`` fields) on top.
+    A bad field of the airframe's table is a ConfigError naming the airframe file."""
+    try:
+        ControllerConfig.from_dict(dict(airframe_tuning))
+    except ConfigError as exc:
+        raise ConfigError(f"airframe {airframe_origin}: [controller] table: {exc}") from None
+    return ControllerConfig.from_dict({**airframe_tuning, **(table or {})})
+
+
 _BLOCKED_DEFAULTS = {
     name: ControllerConfig.__dataclass_fields__[name].default
     for name in ("input_blocks", "angle_constraint_steps")

@@ -77,13 +77,20 @@ def _with_rotor_slew(model: RateModel, weight: float, pos: dict[int, int], Q, S,
     optimal. Over a real link a command acts a fraction of a period early or late, or is overwritten before
     the vehicle applies it; one such pulse is then a large torque error that a filter which trusts its model
     over noisy rates sees late. Penalising the slew spreads the same torque over several periods, so a
-    shifted command changes little."""
+    shifted command changes little.
+
+    Only the rotors' differential slew is weighted (the torques); the common mode, the collective thrust,
+    is left free: a take-off or an altitude correction is not slowed (with the whole slew weighted, lift-off
+    came 0.3 s late and a 1.5 m climb ended 0.4 m short), and a thrust error from a shifted command moves
+    the altitude, which its own loop holds, not the attitude."""
     _, _, _, _, Acr, Bcr = model.subsystem()
     rows = [pos[i] for i in model.rotor_idx]
+    n = len(rows)
     G = -np.linalg.solve(Acr[np.ix_(rows, rows)], Bcr[rows, :])  # steady-state rotor speed per input (scaled)
-    Crot = np.zeros((len(rows), Q.shape[0]))
-    Crot[np.arange(len(rows)), rows] = 1.0
-    return Q + weight * Crot.T @ Crot, S - weight * Crot.T @ G, R + weight * G.T @ G
+    Crot = np.zeros((n, Q.shape[0]))
+    Crot[np.arange(n), rows] = 1.0
+    P = weight * (np.eye(n) - np.full((n, n), 1.0 / n))  # projector onto the differential modes (no collective)
+    return Q + Crot.T @ P @ Crot, S - Crot.T @ P @ G, R + G.T @ P @ G
 
 
 def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray | None = None):

@@ -75,9 +75,8 @@ def run_live(spec: RunSpec) -> RunResult:
             link=replace(base.link, connect=f"udpout:127.0.0.1:{port}"),
             handback=replace(base.handback, enabled=False),  # the SITL is thrown away after each run
             loop=replace(base.loop, rate_hz=st.rate_hz),
-            controller=ctrl_cfg,
             recorder=replace(base.recorder, path=str(Path(tmp) / "live.mcap")),
-        )
+        ).with_controller(ctrl_cfg)  # the campaign's table is the whole controller (the airframe's tuning is in it)
         session = open_session(cfg, on_event=lambda _m: None, keep_ticks=True)
         try:
             result = session.run()

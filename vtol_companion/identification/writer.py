@@ -2,7 +2,8 @@
 
 Each replaced value's ``source`` reads ``identified from LOG (+-sigma unit, rel %)``; every other value and
 source is copied from the starting file (``angular_damping`` too: the fit's damping is reported in the header
-comment, not written). What the format has no field for (the loop delay, torque offsets) goes there as well.
+comment, not written; the ``[output]`` and ``[controller]`` tables as they stand). What the format has no
+field for (the loop delay, torque offsets) goes there as well.
 The text is parsed back by the airframe loader before it is returned, so a file that would not load is never
 written.
 """
@@ -39,6 +40,8 @@ def _tables_from_airframe(af: Airframe) -> dict[str, Any]:
     if af.angular_damping_Nm_per_radps:
         out["angular_damping"] = {"value": af.angular_damping_Nm_per_radps, "unit": "N*m/(rad/s)",
                                   "source": src.get("angular_damping", f"copied from {af.name}")}
+    if af.controller_tuning:
+        out["controller"] = dict(af.controller_tuning)
     out["inertia"] = {"value": [list(r) for r in af.inertia_kgm2], "unit": "kg*m^2",
                       "source": src.get("inertia", f"copied from {af.name}")}
     out["rotor"] = [{"position": list(r.position_m_frd), "unit": "m", "spin": r.spin,
@@ -68,7 +71,7 @@ def _toml_scalar(v: Any) -> str:
         return repr(v)
     if isinstance(v, list):
         return "[" + ", ".join(_toml_scalar(x) for x in v) + "]"
-    raise IdentificationError(f"cannot copy {v!r} from the starting file's [output] table")
+    raise IdentificationError(f"cannot copy {v!r} from the starting file's [output] or [controller] table")
 
 
 def _render(d: dict[str, Any], header: list[str]) -> str:
@@ -89,6 +92,11 @@ def _render(d: dict[str, Any], header: list[str]) -> str:
     if "output" in d:  # the command mapping, copied as it stands
         lines.append("[output]")
         for k, v in d["output"].items():
+            lines.append(f"{k} = {_toml_scalar(v)}")
+        lines.append("")
+    if "controller" in d:  # the vehicle's controller tuning, copied as it stands (it is not identified)
+        lines.append("[controller]")
+        for k, v in d["controller"].items():
             lines.append(f"{k} = {_toml_scalar(v)}")
         lines.append("")
     for r in d["rotor"]:

@@ -182,9 +182,13 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
     if cfg.loop.rate_hz != recorded_cfg.loop.rate_hz:
         raise ConfigError(f"--config {config_path}: loop.rate_hz = {cfg.loop.rate_hz} but the log was recorded at "
                           f"{recorded_cfg.loop.rate_hz} Hz; replay feeds the recorded ticks, so the rate must match")
+    airframe = _airframe(log, recorded_cfg) if cfg.run.airframe == recorded_cfg.run.airframe else None
+    # a log embeds every [controller] field, so this changes only a --config's controller: the airframe's
+    # [controller] tuning under that file's own fields, as a run on that airframe would fly
+    cfg = cfg.on_airframe(airframe or _airframe(log, cfg))
+    recorded_cfg = recorded_cfg.on_airframe(_airframe(log, recorded_cfg))  # a log older than a field: its default
     same = cfg == recorded_cfg
     same_control = _control_key(cfg) == _control_key(recorded_cfg)
-    airframe = _airframe(log, recorded_cfg) if cfg.run.airframe == recorded_cfg.run.airframe else None
 
     rx, loop, recorded = _read_inputs(log)
     supervisor = build_controllers(airframe or _airframe(log, cfg), cfg.loop.rate_hz, cfg.controller,

@@ -14,12 +14,16 @@ import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from vtol_companion.control.config import ControllerConfig
+from vtol_companion.control.config import ControllerConfig, layered_controller_config
 from vtol_companion.errors import ConfigError
 
+if TYPE_CHECKING:
+    from vtol_companion.airframe import Airframe
+
 CONTROLLERS = ("mpc", "lqr")
+CONTROLLER_FIELDS = tuple(sorted(f.name for f in fields(ControllerConfig)))
 PROFILES = ("hil", "px4", "px4-legacy")
 RECORDER_WRITERS = ("process", "thread")  # vtol_companion.recorder.WRITERS (not imported: config stays light)
 
@@ -274,6 +278,11 @@ class RunConfig:
     takeoff: TakeoffSection = field(default_factory=TakeoffSection)
     recorder: RecorderSection = field(default_factory=RecorderSection)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    # the [controller] fields this config sets itself: on an airframe (:meth:`on_airframe`) they win over the
+    # airframe file's own [controller] tuning, and every other field takes the airframe's value or the default.
+    # Not compared: two configs are equal when they fly alike (to_toml writes every field, so a loaded log's
+    # config sets them all)
+    controller_given: tuple[str, ...] = field(default=(), compare=False)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RunConfig:
@@ -285,7 +294,21 @@ class RunConfig:
                 raise ConfigError(f"{key}: is not a known table (known: {', '.join(known)})")
         kwargs: dict[str, Any] = {name: _table(sec, name, d.get(name)) for name, sec in _SECTIONS.items()}
         kwargs["controller"] = ControllerConfig.from_dict(d.get("controller"))
+        kwargs["controller_given"] = tuple(sorted(d.get("controller") or {}))
         return cls(**kwargs)
+
+    def with_controller(self, controller: ControllerConfig) -> RunConfig:
+        """This config flying exactly ``controller`` (every field set: an airframe's tuning no longer applies)."""
+        return replace(self, controller=controller, controller_given=CONTROLLER_FIELDS)
+
+    def on_airframe(self, airframe: Airframe) -> RunConfig:
+        """This config with its controller resolved on ``airframe``: the defaults, then the airframe file's
+        ``[controller]`` tuning, then this config's own ``[controller]`` fields. The result sets every field
+        (a log embeds it, so a replay rebuilds that controller whatever the airframe file says later)."""
+        own = self.controller.to_dict()
+        table = {k: own[k] for k in self.controller_given}
+        resolved = layered_controller_config(airframe.controller_tuning, airframe.path or airframe.name, table)
+        return self.with_controller(resolved)
 
     def to_dict(self) -> dict[str, Any]:
         out = {name: asdict(getattr(self, name)) for name in _SECTIONS}

@@ -180,6 +180,7 @@ def open_session(
 
         signing_key = load_signing_key(cfg.link.signing_key)  # ConfigError naming the file and the problem
     airframe = load_airframe(cfg.run.airframe)
+    cfg = cfg.on_airframe(airframe)  # the airframe file's [controller] tuning under the config's own fields
     core = build_core(cfg, airframe, controller)
     link = open_link(cfg.link.connect)
     try:
