@@ -4,12 +4,14 @@ in process (real plant, real controllers; no mocks)."""
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from sitl_plant.disturbance import Disturbance
 from sitl_plant.dynamics import Plant, PlantConfig
+from sitl_plant.rotation import quat_from_euler_zyx
 from vtol_companion.airframe import load_airframe
 from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.factory import build_controllers, build_rotor_estimator
@@ -24,7 +26,7 @@ TORQUE_NM = (0.02, -0.015, 0.01)
 
 
 def _fly(primary="mpc", ticks=500, delays=lambda k: (0, 0), disturbances=(), gyro=0.0, attitude=0.0,
-         ref=lambda k: Reference(), cfg=None, seed=3, timing=False):
+         ref=lambda k: Reference(), cfg=None, seed=3, timing=False, tilt_rad=0.0):
     """Closed loop: measurements d_meas ticks old, commands d_cmd ticks late (``delays(k)``). Returns a dict of
     per-tick arrays: true rates, true rotor speeds, the estimator's view and the delay in use."""
     af = load_airframe("f450")
@@ -33,6 +35,8 @@ def _fly(primary="mpc", ticks=500, delays=lambda k: (0, 0), disturbances=(), gyr
     plant = Plant(af, PlantConfig(seed=seed, gyro_noise_std_radps=gyro, attitude_noise_std_rad=attitude,
                                   disturbances=tuple(disturbances)))
     plant.reset_hover(50.0)
+    if tilt_rad:  # the same hover, rolled and pitched by tilt_rad
+        plant.set_state(replace(plant.state, quat_wxyz=np.array(quat_from_euler_zyx(tilt_rad, tilt_rad, 0.0))))
     meas, cmds = deque(maxlen=20), deque(maxlen=20)
     out = {k: [] for k in ("rates", "rotors", "est", "delay", "dist", "true_delay")}
     for k in range(ticks):
@@ -73,6 +77,18 @@ def test_estimator_converges_on_the_nonlinear_plant():
     expected = np.array(TORQUE_NM) / np.diag(af.inertia)  # the angular acceleration the torque causes
     d = np.mean([est[k]["disturbance_radps2"] for k in after], axis=0)  # (its noise averaged over 0.5 s)
     np.testing.assert_allclose(d, expected, rtol=0.10)
+
+
+@pytest.mark.parametrize("primary", ["mpc", "lqr"])
+def test_a_tilted_yaw_rate_hold_keeps_roll_and_pitch_still(primary):
+    """Tilted 14 deg in roll and pitch and turning at 0.5 rad/s, the Euler angles move with r (phi' = cos(phi)
+    tan(theta) r, theta' = -sin(phi) r) while the gyros read p = q = 0: the filter must not take that for roll
+    and pitch motion (with the hover kinematics alone it did, and the controller flew 0.3 rad/s of it)."""
+    res, _, _ = _fly(primary=primary, ticks=250, tilt_rad=0.25,
+                     ref=lambda k: Reference(yaw_rate_radps=0.5 if k >= 25 else 0.0))
+    rates = res["rates"]
+    assert abs(np.mean(rates[150:, 2]) - 0.5) < 0.05  # the yaw hold itself
+    assert np.max(np.abs(rates[:, :2])) < 0.02, np.max(np.abs(rates[:, :2]), axis=0)
 
 
 @pytest.mark.parametrize("primary", ["mpc", "lqr"])

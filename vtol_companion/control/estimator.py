@@ -16,6 +16,8 @@ the steady-state Kalman gain (discrete ARE) from the ``[controller]`` noise cova
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.linalg as sla
 
@@ -85,6 +87,8 @@ class EstimatorModel:
         self.y_trim = model.x_trim[meas]
         self.y_scale = model.x_scale[meas]
         self._y_trim, self._y_scale = self.y_trim.tolist(), self.y_scale.tolist()
+        # scaled angle change per (rad/s of Euler-angle rate beyond p, q) over one period: see RateEstimator.update
+        self._kin_gain = (dt / float(model.x_scale[self.angle_idx[0]]), dt / float(model.x_scale[self.angle_idx[1]]))
         self._meas_idx = meas
         self.meas_index = np.array(meas, dtype=np.intp)  # C z = z[meas_index] (C selects states)
         # noise covariances (scaled units)
@@ -168,6 +172,19 @@ class EstimatorModel:
             G[:, 0:m] += Gf
             self._pred[key] = (F, G)
         return self._pred[key]
+
+    def kinematics(self, y_s: np.ndarray) -> tuple[float, float]:
+        """The scaled roll and pitch change over one period that the hover linearisation (phi' = p, theta' = q)
+        leaves out, at the measured attitude and rates ``y_s``: phi' = p + sin(phi) tan(theta) q + cos(phi)
+        tan(theta) r and theta' = cos(phi) q - sin(phi) r. Tilted and turning (a yaw-rate hold at 14 deg of roll
+        and pitch) the angles move with q and r too; unmodelled, the filter took that motion, which the gyros
+        did not see, for a disturbance, and the controller flew it: 0.3 rad/s of true roll and pitch rate in a
+        0.5 rad/s yaw hold (bundled SITL, px4-sih-quadx)."""
+        t, sc = self._y_trim, self._y_scale
+        phi, theta = t[0] + float(y_s[0]) * sc[0], t[1] + float(y_s[1]) * sc[1]
+        q, r = t[3] + float(y_s[3]) * sc[3], t[4] + float(y_s[4]) * sc[4]
+        sp, cp, tt = math.sin(phi), math.cos(phi), math.tan(theta)
+        return self._kin_gain[0] * (sp * tt * q + cp * tt * r), self._kin_gain[1] * ((cp - 1.0) * q - sp * r)
 
     def measurement(self, state: VehicleState) -> np.ndarray:
         # element by element on Python floats (the same IEEE operations as the array expression, one numpy call
@@ -253,6 +270,12 @@ class RateEstimator:
         m0, nz = em.nz + whole * em.m, em.nz
         pred_y = self._Phi_y @ z + self._step[j] @ self._zh[m0 : m0 + 2 * em.m]  # [z predicted | C z predicted]
         pred = pred_y[:nz]
+        d_phi, d_theta = em.kinematics(y_s)  # the angles' motion beyond p and q (tilted and turning)
+        a0, a1 = em.angle_idx
+        pred[a0] += d_phi
+        pred[a1] += d_theta
+        pred_y[nz] += d_phi  # the predicted measurement's angle rows (phi, theta first) are copies of them
+        pred_y[nz + 1] += d_theta
         if fresh:
             e = y_s - pred_y[nz:]
             self.innovation = e
