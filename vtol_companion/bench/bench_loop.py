@@ -65,6 +65,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="repeat the whole floor/loop/floor run N times and report the medians (default 1)",
     )
     p.add_argument(
+        "--loop-spin-margin",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the wait's spin before each deadline for the loop and the floor alike (default: the run config's"
+        " loop.spin_margin_s)",
+    )
+    p.add_argument(
         "--loop-realtime-priority",
         type=int,
         default=0,
@@ -74,18 +82,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def control_loop(
-    rate_hz: float, duration_s: float, controller: str, log_dir: Path, realtime_priority: int = 0
+    rate_hz: float,
+    duration_s: float,
+    controller: str,
+    log_dir: Path,
+    realtime_priority: int = 0,
+    spin_margin_s: float | None = None,
 ) -> dict[str, Any]:
     from vtol_companion.runtime.config import load_config
     from vtol_companion.runtime.demo import sitl_argv, sitl_subprocess
     from vtol_companion.runtime.session import open_session
 
     base = load_config()
+    margin = base.loop.spin_margin_s if spin_margin_s is None else spin_margin_s
     with sitl_subprocess(sitl_argv(seed=0)) as (port, _proc):
         cfg = replace(
             base,
             run=replace(base.run, controller=controller, duration_s=duration_s),
-            loop=replace(base.loop, rate_hz=rate_hz, realtime_priority=realtime_priority),
+            loop=replace(base.loop, rate_hz=rate_hz, realtime_priority=realtime_priority, spin_margin_s=margin),
             link=replace(base.link, connect=f"udpout:127.0.0.1:{port}"),
             recorder=replace(base.recorder, path=str(log_dir / "bench-loop.mcap")),
             handback=replace(base.handback, enabled=False),  # a throw-away SITL: no hand-back to time
@@ -178,7 +192,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     # the floor waits as the loop does: the same spin margin and timer slack as the run config's loop
     loop_cfg = load_config().loop
-    spin_margin_ns = round(loop_cfg.spin_margin_s * 1e9)
+    margin_s = loop_cfg.spin_margin_s if args.loop_spin_margin is None else float(args.loop_spin_margin)
+    if not 0 <= margin_s < 1.0 / rate:
+        raise ConfigError(f"--loop-spin-margin: must be in [0, 1/rate) s, got {margin_s!r}")
+    spin_margin_ns = round(margin_s * 1e9)
     slack_ns = loop_cfg.timer_slack_ns
     period_ns = round(1e9 / rate)
     load_before = os.getloadavg()
@@ -190,7 +207,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             machine_a = machine_stalls(stall / 2) if stall > 0 else None
             floor_a = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, realtime_priority=prio)
             with tempfile.TemporaryDirectory() as tmp:
-                loop = control_loop(rate, dur, args.loop_controller, Path(tmp), realtime_priority=prio)
+                loop = control_loop(
+                    rate, dur, args.loop_controller, Path(tmp), realtime_priority=prio, spin_margin_s=margin_s
+                )
             floor_b = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, realtime_priority=prio)
             # the loop's own median compute as busy work: how much of the loop's excess over the bare floor is
             # just the length of its tick on this machine (stalls catch a longer tick more often)
@@ -287,6 +306,7 @@ def format_text(r: dict[str, Any]) -> str:
         + (f", SCHED_FIFO {r['realtime_priority']} for loop and floor" if r.get("realtime_priority") else "")
         + ")"
         + (f", {n} runs" if n > 1 else "")
+        + f", spin margin {r.get('floor_spin_margin_us', float('nan')):.0f} us"
         + f", load average {r['loadavg_before'][0]:.2f} -> {r['loadavg_after'][0]:.2f}",
         f"{'figure' + (f' (median of {n} runs)' if n > 1 else ''):<32} {'floor':>14} {'loop':>14} {'loop/floor':>11}",
     ]
