@@ -44,13 +44,17 @@ def _sanitise(obj: Any) -> Any:
     return obj
 
 
+# one encoder for every payload: json.dumps with these options builds a new JSONEncoder per call
+_ENCODER = json.JSONEncoder(default=_default, allow_nan=False, separators=(",", ":"))
+
+
 def encode_json(payload: dict) -> bytes:
     """Serialise one payload to compact UTF-8 JSON (strict: NaN/inf written as null)."""
     try:
-        text = json.dumps(payload, default=_default, allow_nan=False, separators=(",", ":"))
+        text = _ENCODER.encode(payload)
     except ValueError:
         # Fast path failed because of a non-finite float somewhere: sanitise and retry once.
-        text = json.dumps(_sanitise(payload), default=_default, allow_nan=False, separators=(",", ":"))
+        text = _ENCODER.encode(_sanitise(payload))
     return text.encode("utf-8")
 
 
