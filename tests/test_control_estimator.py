@@ -3,6 +3,7 @@ in process (real plant, real controllers; no mocks)."""
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import replace
 
@@ -89,6 +90,22 @@ def test_a_tilted_yaw_rate_hold_keeps_roll_and_pitch_still(primary):
     rates = res["rates"]
     assert abs(np.mean(rates[150:, 2]) - 0.5) < 0.05  # the yaw hold itself
     assert np.max(np.abs(rates[:, :2])) < 0.02, np.max(np.abs(rates[:, :2]), axis=0)
+
+
+def test_the_kinematics_input_is_bounded_near_90_degrees_of_pitch():
+    """A flip or a bad sample at theta ~ 90 deg must not feed tan(theta) ~ 1000 into the filter."""
+    from vtol_companion.control.estimator import KINEMATICS_MAX_PITCH_RAD, EstimatorModel
+    from vtol_companion.control.factory import build_rate_model
+
+    af = load_airframe("f450")
+    em = EstimatorModel(build_rate_model(af, RATE_HZ, ControllerConfig()), ControllerConfig())
+
+    def y(theta):
+        return em.measurement(VehicleState(0.3, theta, 0.0, 0.0, 1.0, 1.0, ()))
+
+    assert em.kinematics(y(math.radians(89.9))) == em.kinematics(y(KINEMATICS_MAX_PITCH_RAD))
+    assert all(math.isfinite(v) for v in em.kinematics(y(math.radians(89.9))))
+    assert em.kinematics(y(0.2)) != em.kinematics(y(0.3))  # below the bound it is the kinematics themselves
 
 
 @pytest.mark.parametrize("primary", ["mpc", "lqr"])

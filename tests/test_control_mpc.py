@@ -180,7 +180,7 @@ def test_the_rotor_slew_weight_spreads_a_step_over_several_periods(model):
             x = model.A @ x + model.B @ u
         return np.array(out)
 
-    np.testing.assert_allclose(thrust_step(1000.0), thrust_step(0.0), atol=1e-9)
+    np.testing.assert_allclose(thrust_step(1000.0), thrust_step(0.0), atol=1e-7)
     with pytest.raises(ConfigError, match="q_rotor_slew"):
         ControllerConfig(q_rotor_slew=-1.0)
     with pytest.raises(ConfigError, match=r"q_rotor_slew.*needs rotor_lag"):

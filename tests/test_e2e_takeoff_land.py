@@ -74,3 +74,10 @@ def test_takeoff_reference_landing_and_disarm_on_the_ground(tmp_path):
     flown = loads_config(LogReader(log).metadata[METADATA_NAME]["config_toml"]).controller
     assert flown.q_rotor_slew == session.cfg.controller.q_rotor_slew == 1000.0
     assert flown.gyro_noise_std_radps == 0.3
+    from vtol_companion.logtools.replay import replay_log
+    from vtol_companion.recorder.reader import open_log
+
+    # and a replay flies that controller again, up to the descent (which the loop, not the core, starts)
+    first_descend = next(r["tick"] for r in rows[TOPIC_REFERENCE] if r["phase"] == "descend")
+    first_diff = replay_log(open_log(log))["first_differing_tick"]
+    assert first_diff is None or first_diff >= first_descend

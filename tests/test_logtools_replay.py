@@ -265,3 +265,21 @@ def test_replay_refuses_a_config_with_another_loop_rate(sitl_flight: Path, tmp_p
     code = main(["replay", str(sitl_flight), "--config", str(cfg)])
     err = capsys.readouterr().err
     assert code == 2 and "loop.rate_hz = 500.0" in err and err.count("\n") == 1
+
+
+def test_replay_with_a_config_on_another_airframe_flies_that_airframe_and_its_tuning(
+    sitl_flight: Path, tmp_path: Path
+) -> None:
+    """--config naming another airframe: the replayed controller is that vehicle's, with its file's own
+    [controller] tuning (not the recorded vehicle's model and tuning under the other vehicle's core)."""
+    from vtol_companion.logtools.replay import replay_log
+    from vtol_companion.runtime.config import loads_config
+
+    cfg = tmp_path / "on_sih.toml"
+    cfg.write_text('[run]\nairframe = "px4-sih-quadx"\n')
+    out = tmp_path / "on_sih-replay.mcap"
+    result = replay_log(open_log(sitl_flight), config_path=str(cfg), output=out)
+    assert not result["same_control"]
+    flown = loads_config(open_log(out).metadata["vtol_companion.replay"]["config_toml"])  # what the replay flew
+    assert flown.run.airframe == "px4-sih-quadx"
+    assert flown.controller.q_rotor_slew == 1000.0  # px4-sih-quadx's own tuning

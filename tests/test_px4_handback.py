@@ -141,6 +141,7 @@ def test_px4_hands_back_after_the_duration_a_sigterm_a_sigkill_and_a_core_error(
 
             log4 = tmp_path / "core_error.mcap"
             run_cfg = with_overrides(load_config(cfg), link__connect=px4.connect_url, recorder__path=str(log4))
+            run_cfg = run_cfg.on_airframe(load_airframe(run_cfg.run.airframe))  # the tuning the CLI legs fly
             inner = build_controllers(load_airframe(run_cfg.run.airframe), run_cfg.loop.rate_hz, run_cfg.controller,
                                       primary="lqr")  # fmt: skip
             after = int(8.0 * run_cfg.loop.rate_hz)

@@ -10,7 +10,7 @@ import time
 import pytest
 from proc_helpers import gone
 
-from vtol_companion.errors import ConfigError
+from vtol_companion.errors import ConfigError, LinkError
 from vtol_companion.px4_sitl import boot_params_env, find_build, parse_boot_param
 
 os.environ["MAVLINK20"] = "1"
@@ -38,7 +38,7 @@ def test_find_build_names_what_is_missing(tmp_path):
 def test_boot_params_are_checked_and_become_px4_param_variables():
     assert boot_params_env({"IMU_GYRO_RATEMAX": 1000, "SIH_KDW": 0.03}) == {
         "PX4_PARAM_IMU_GYRO_RATEMAX": "1000",
-        "PX4_PARAM_SIH_KDW": "0.03",
+        "PX4_PARAM_SIH_KDW": "0.03",  # repr: every digit
     }
     assert parse_boot_param("IMU_INTEG_RATE=1000") == ("IMU_INTEG_RATE", 1000)
     assert parse_boot_param("SIH_KDW=0.03") == ("SIH_KDW", 0.03)
@@ -83,3 +83,12 @@ def test_px4_instance_answers_on_its_own_port_and_is_reaped(px4_sitl):
         assert "PWM_MAIN_FUNC1" in px4.command("param", "show", "PWM_MAIN_FUNC1")
         assert "0.0300" in px4.command("param", "show", "SIH_KDW")
     assert gone(pid)
+
+
+@pytest.mark.px4_sitl
+@pytest.mark.timeout(90)
+def test_a_misspelt_boot_parameter_stops_the_start(px4_sitl):
+    """PX4's rcS skips a name it does not know; the launcher reads each one back and refuses instead."""
+    misspelt = px4_sitl(params={"IMU_GYRO_RATMAX": 1000})
+    with pytest.raises(LinkError, match="IMU_GYRO_RATMAX is not a parameter"), misspelt:
+        pass

@@ -157,7 +157,7 @@ def boot_params_env(params: Mapping[str, float] | None) -> dict[str, str]:
             raise ConfigError(f"PX4 boot parameter {name!r}: not a PX4 parameter name (A-Z, 0-9, _, at most 16)")
         if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
             raise ConfigError(f"PX4 boot parameter {name}: value must be a finite number, got {value!r}")
-        env[f"PX4_PARAM_{name}"] = f"{value:g}" if isinstance(value, float) else str(value)
+        env[f"PX4_PARAM_{name}"] = repr(float(value)) if isinstance(value, float) else str(value)
     return env
 
 
@@ -226,6 +226,7 @@ def start_px4_sitl(
         sitl = Px4Sitl(root, n, wd, _launch(root, n, wd, model, port, params), port)
         try:
             if _wait_ready(sitl, ready_timeout_s):
+                _check_boot_params(sitl, params)
                 return sitl
         except BaseException:
             sitl.stop()
@@ -234,6 +235,23 @@ def start_px4_sitl(
         if instance is not None:
             break
     raise LinkError(f"PX4 SITL: no free instance (tried {len(candidates)}) in {base}")
+
+
+def _check_boot_params(sitl: Px4Sitl, params: Mapping[str, float] | None) -> None:
+    """Each boot parameter reads back as set: PX4's rcS sets them with ``param set`` and goes on past a name
+    it does not know, so a misspelt name would otherwise leave the default (a "1 kHz" run at 250 Hz)."""
+    for name, value in (params or {}).items():
+        text = sitl.command("param", "show", name)
+        m = re.search(rf"{re.escape(name)}\s*\[[^\]]*\]\s*:\s*(\S+)", text)
+        if m is None:
+            raise LinkError(f"PX4 SITL: boot parameter {name} is not a parameter of this build (param show: "
+                            f"{text.strip()[-120:]!r})")
+        try:
+            got = float(m.group(1))
+        except ValueError:
+            raise LinkError(f"PX4 SITL: boot parameter {name} reads back {m.group(1)!r}") from None
+        if not math.isclose(got, float(value), rel_tol=1e-4, abs_tol=1e-4):
+            raise LinkError(f"PX4 SITL: boot parameter {name} = {value!r} reads back {got!r}")
 
 
 def _wait_ready(sitl: Px4Sitl, timeout_s: float) -> bool:

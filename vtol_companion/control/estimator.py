@@ -33,6 +33,7 @@ ADAPT_FLOOR = 1e-3  # baseline floor (normalised energy per measurement): a nois
 FRACTION_STEPS = 16  # a delay is resolved to 1/16 of a control period (0.25 ms at 250 Hz)
 RATE_STATES = ("phi_dot", "theta_dot", "psi_dot")  # roll, pitch, yaw rate states, in that order
 MEASURED_ANGLES = ("phi", "theta")
+KINEMATICS_MAX_PITCH_RAD = math.radians(60.0)  # the Euler-kinematics input's tan(theta) bound (well past the limit)
 
 
 def _zoh(Ac: np.ndarray, Bc: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -176,15 +177,20 @@ class EstimatorModel:
     def kinematics(self, y_s: np.ndarray) -> tuple[float, float]:
         """The scaled roll and pitch change over one period that the hover linearisation (phi' = p, theta' = q)
         leaves out, at the measured attitude and rates ``y_s``: phi' = p + sin(phi) tan(theta) q + cos(phi)
-        tan(theta) r and theta' = cos(phi) q - sin(phi) r. Tilted and turning (a yaw-rate hold at 14 deg of roll
-        and pitch) the angles move with q and r too; unmodelled, the filter took that motion, which the gyros
-        did not see, for a disturbance, and the controller flew it: 0.3 rad/s of true roll and pitch rate in a
-        0.5 rad/s yaw hold (bundled SITL, px4-sih-quadx)."""
+        tan(theta) r and theta' = cos(phi) q - sin(phi) r. Tilted and turning, the angles move with q and r too;
+        unmodelled, the filter takes that motion, which the gyros do not see, for roll and pitch rate and a
+        disturbance (docs/control.md). tan(theta) is taken at |theta| <= KINEMATICS_MAX_PITCH_RAD: near 90 deg
+        (a flip, a bad sample) it would drive the filter with tens of rad/s of made-up roll rate."""
         t, sc = self._y_trim, self._y_scale
         phi, theta = t[0] + float(y_s[0]) * sc[0], t[1] + float(y_s[1]) * sc[1]
         q, r = t[3] + float(y_s[3]) * sc[3], t[4] + float(y_s[4]) * sc[4]
+        theta = min(max(theta, -KINEMATICS_MAX_PITCH_RAD), KINEMATICS_MAX_PITCH_RAD)
         sp, cp, tt = math.sin(phi), math.cos(phi), math.tan(theta)
-        return self._kin_gain[0] * (sp * tt * q + cp * tt * r), self._kin_gain[1] * ((cp - 1.0) * q - sp * r)
+        d_phi = self._kin_gain[0] * (sp * tt * q + cp * tt * r)
+        d_theta = self._kin_gain[1] * ((cp - 1.0) * q - sp * r)
+        if not (math.isfinite(d_phi) and math.isfinite(d_theta)):
+            return 0.0, 0.0
+        return d_phi, d_theta
 
     def measurement(self, state: VehicleState) -> np.ndarray:
         # element by element on Python floats (the same IEEE operations as the array expression, one numpy call

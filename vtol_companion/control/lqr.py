@@ -80,16 +80,23 @@ def _with_rotor_slew(model: RateModel, weight: float, pos: dict[int, int], Q, S,
     shifted command changes little.
 
     Only the rotors' differential slew is weighted (the torques); the common mode, the collective thrust,
-    is left free: a take-off or an altitude correction is not slowed (with the whole slew weighted, lift-off
-    came 0.3 s late and a 1.5 m climb ended 0.4 m short), and a thrust error from a shifted command moves
-    the altitude, which its own loop holds, not the attitude."""
+    is left free: a take-off or an altitude correction is not slowed, and a thrust error from a shifted
+    command moves the altitude, which its own loop holds, not the attitude. The common mode is the collective
+    only where it gives no angular acceleration (symmetric rotors at equal hover speeds); a layout where it
+    does is refused rather than half-weighted."""
     _, _, _, _, Acr, Bcr = model.subsystem()
     rows = [pos[i] for i in model.rotor_idx]
     n = len(rows)
     G = -np.linalg.solve(Acr[np.ix_(rows, rows)], Bcr[rows, :])  # steady-state rotor speed per input (scaled)
     Crot = np.zeros((n, Q.shape[0]))
     Crot[np.arange(n), rows] = 1.0
-    P = weight * (np.eye(n) - np.full((n, n), 1.0 / n))  # projector onto the differential modes (no collective)
+    ones = np.ones(n)
+    rate_rows = [pos[model.state_names.index(s)] for s in ("phi_dot", "theta_dot", "psi_dot")]  # roll, pitch, yaw rates
+    collective_accel = Acr[np.ix_(rate_rows, rows)] @ ones  # angular acceleration of an equal rotor-speed change
+    if np.max(np.abs(collective_accel)) > 1e-9 * max(1.0, float(np.max(np.abs(Acr[np.ix_(rate_rows, rows)])))):
+        raise ControllerError(f"q_rotor_slew: equal rotor speeds give an angular acceleration "
+                              f"{collective_accel.tolist()} on this airframe: the collective is not a mode of its own")
+    P = weight * (np.eye(n) - np.outer(ones, ones) / n)  # projector onto the differential modes (no collective)
     return Q + Crot.T @ P @ Crot, S - Crot.T @ P @ G, R + G.T @ P @ G
 
 

@@ -22,13 +22,16 @@ def simulate_excitation(truth: Airframe, nominal: Airframe, *, duration_s: float
                         gyro_noise_radps: float = 0.0, delay_ticks: int = 0, schedule=None) -> FlightData:
     """Fly ``nominal``'s controller on the ``truth`` plant with the excitation; the data identification reads."""
     from sitl_plant.dynamics import Plant, PlantConfig
+    from vtol_companion.control.config import layered_controller_config
     from vtol_companion.control.factory import build_controllers
     from vtol_companion.runtime.core import ControlCore
     from vtol_companion.telemetry import Attitude, LocalPosition
 
     if schedule is None:
         schedule = ExcitationSchedule(design_excitation(nominal, rate_hz, axes, duration_s=duration_s, seed=seed))
-    core = ControlCore(nominal, rate_hz, build_controllers(nominal, rate_hz), schedule)
+    # the controller a run on ``nominal`` flies: its airframe file's [controller] tuning over the defaults
+    tuning = layered_controller_config(nominal.controller_tuning, nominal.path or nominal.name, None)
+    core = ControlCore(nominal, rate_hz, build_controllers(nominal, rate_hz, tuning), schedule)
     plant = Plant(truth, PlantConfig(process_noise_std=noise, gyro_noise_std_radps=gyro_noise_radps, seed=seed))
     plant.reset_hover(HOVER_ALTITUDE_M)
     dt_ns = round(1e9 / rate_hz)

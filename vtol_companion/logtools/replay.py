@@ -169,6 +169,7 @@ def _control_key(cfg) -> tuple:
 def replay_log(log: LogReader, controller: str | None = None, config_path: str | None = None,
                output: Path | None = None) -> dict[str, Any]:
     """Replay a log; returns the comparison (and writes ``output`` when given or when counterfactual)."""
+    from vtol_companion.airframe import load_airframe
     from vtol_companion.control.factory import build_controllers
     from vtol_companion.control.faults import FaultyMpc
     from vtol_companion.mavlink.codec import decode_frame
@@ -182,16 +183,18 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
     if cfg.loop.rate_hz != recorded_cfg.loop.rate_hz:
         raise ConfigError(f"--config {config_path}: loop.rate_hz = {cfg.loop.rate_hz} but the log was recorded at "
                           f"{recorded_cfg.loop.rate_hz} Hz; replay feeds the recorded ticks, so the rate must match")
-    airframe = _airframe(log, recorded_cfg) if cfg.run.airframe == recorded_cfg.run.airframe else None
+    # the recorded vehicle (the log's own airframe file), or the one a --config names instead
+    same_airframe = cfg.run.airframe == recorded_cfg.run.airframe
+    airframe = _airframe(log, recorded_cfg) if same_airframe else load_airframe(cfg.run.airframe)
     # a log embeds every [controller] field, so this changes only a --config's controller: the airframe's
     # [controller] tuning under that file's own fields, as a run on that airframe would fly
-    cfg = cfg.on_airframe(airframe or _airframe(log, cfg))
+    cfg = cfg.on_airframe(airframe)
     recorded_cfg = recorded_cfg.on_airframe(_airframe(log, recorded_cfg))  # a log older than a field: its default
     same = cfg == recorded_cfg
     same_control = _control_key(cfg) == _control_key(recorded_cfg)
 
     rx, loop, recorded = _read_inputs(log)
-    supervisor = build_controllers(airframe or _airframe(log, cfg), cfg.loop.rate_hz, cfg.controller,
+    supervisor = build_controllers(airframe, cfg.loop.rate_hz, cfg.controller,
                                    primary=cfg.run.controller)
     mpc = getattr(supervisor, "mpc", None)
     live = clock_ended_solves(recorded, getattr(mpc, "time_limit_s", None)) if same_control else {}

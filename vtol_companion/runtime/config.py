@@ -281,7 +281,8 @@ class RunConfig:
     # the [controller] fields this config sets itself: on an airframe (:meth:`on_airframe`) they win over the
     # airframe file's own [controller] tuning, and every other field takes the airframe's value or the default.
     # Not compared: two configs are equal when they fly alike (to_toml writes every field, so a loaded log's
-    # config sets them all)
+    # config sets them all). Set a controller with with_controller, not dataclasses.replace: a replaced
+    # controller keeps the old field list, and an airframe's tuning would then win over the new values
     controller_given: tuple[str, ...] = field(default=(), compare=False)
 
     @classmethod
