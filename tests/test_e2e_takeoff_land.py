@@ -77,7 +77,5 @@ def test_takeoff_reference_landing_and_disarm_on_the_ground(tmp_path):
     from vtol_companion.logtools.replay import replay_log
     from vtol_companion.recorder.reader import open_log
 
-    # and a replay flies that controller again, up to the descent (which the loop, not the core, starts)
-    first_descend = next(r["tick"] for r in rows[TOPIC_REFERENCE] if r["phase"] == "descend")
-    first_diff = replay_log(open_log(log))["first_differing_tick"]
-    assert first_diff is None or first_diff >= first_descend
+    # and a replay flies the same commands again, the descent included (the loop began it: replay does too)
+    assert replay_log(open_log(log))["max_abs_diff"] == 0.0

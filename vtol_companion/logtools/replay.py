@@ -6,7 +6,9 @@ Tick ``k`` gets exactly the frames ``[total_{k-1}, total_k)`` of ``/mavlink/rx``
 ``/ctrl/loop``), decoded by the same codec as live, so the same controller and config give the same
 commands. The one input not in the frames is the wall clock that ended a live OSQP solve at its time limit:
 replay reruns such a solve with ``max_iter`` = the recorded iteration count + 1 (the live iterate, bit for
-bit) and re-imposes a live failure through :class:`~vtol_companion.control.faults.FaultyMpc`. With another
+bit) and re-imposes a live failure through :class:`~vtol_companion.control.faults.FaultyMpc`. The other is
+the start of a landing (``run --land``: the loop begins it at the duration's end or a stop), begun again at
+the tick where ``/ctrl/reference`` first reads ``descend``. With another
 ``--controller`` or ``--config`` the replay is a one-step counterfactual written to a new MCAP.
 docs/logs.md has the details.
 """
@@ -30,7 +32,8 @@ from vtol_companion.recorder import (
     LogReader,
     open_recorder,
 )
-from vtol_companion.topics import TOPIC_COMMAND, TOPIC_LOOP
+from vtol_companion.runtime.phases import PHASE_DESCEND
+from vtol_companion.topics import TOPIC_COMMAND, TOPIC_LOOP, TOPIC_REFERENCE
 
 # Statuses a live solve can only have got from the clock when no solve time is recorded (older logs).
 CLOCK_STATUSES = ("time_limit",)
@@ -135,14 +138,20 @@ def _airframe(log: LogReader, cfg) -> Any:
     return load_airframe(cfg.run.airframe)
 
 
-def _read_inputs(log: LogReader) -> tuple[list[bytes], list[tuple[int, int, int]], dict[int, dict]]:
-    """(rx frames in order, [(tick, tick_ns, rx_frames_total)], {tick: recorded /ctrl/command})."""
+def _read_inputs(log: LogReader) -> tuple[list[bytes], list[tuple[int, int, int]], dict[int, dict], int | None]:
+    """(rx frames in order, [(tick, tick_ns, rx_frames_total)], {tick: recorded /ctrl/command}, the tick at which
+    the run's landing began or None)."""
     rx: list[bytes] = []
     loop: list[tuple[int, int, int]] = []
     commands: dict[int, dict] = {}
     dropped = 0
-    for topic, _log_ns, pub_ns, payload in log.messages((RAW_TOPICS["rx"], TOPIC_LOOP, TOPIC_COMMAND, STATUS_TOPIC)):
-        if topic == RAW_TOPICS["rx"]:
+    landing_tick: int | None = None
+    topics = (RAW_TOPICS["rx"], TOPIC_LOOP, TOPIC_COMMAND, STATUS_TOPIC, TOPIC_REFERENCE)
+    for topic, _log_ns, pub_ns, payload in log.messages(topics):
+        if topic == TOPIC_REFERENCE:
+            if landing_tick is None and payload.get("phase") == PHASE_DESCEND:
+                landing_tick = int(payload["tick"])
+        elif topic == RAW_TOPICS["rx"]:
             rx.append(payload)
         elif topic == TOPIC_LOOP:
             if "rx_frames_total" not in payload or "tick" not in payload:
@@ -157,7 +166,7 @@ def _read_inputs(log: LogReader) -> tuple[list[bytes], list[tuple[int, int, int]
     if dropped:
         raise LogError(f"{log.path}: the recorder dropped {dropped} messages (queue overflow); the recorded "
                        f"inputs are incomplete, so a replay would not be faithful")
-    return rx, loop, commands
+    return rx, loop, commands, landing_tick
 
 
 def _control_key(cfg) -> tuple:
@@ -193,7 +202,7 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
     same = cfg == recorded_cfg
     same_control = _control_key(cfg) == _control_key(recorded_cfg)
 
-    rx, loop, recorded = _read_inputs(log)
+    rx, loop, recorded, landing_tick = _read_inputs(log)
     supervisor = build_controllers(airframe, cfg.loop.rate_hz, cfg.controller,
                                    primary=cfg.run.controller)
     mpc = getattr(supervisor, "mpc", None)
@@ -223,6 +232,8 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
                 frames.append(frame)
         prev_total = total
         outcomes.core_tick = core.tick_index + 1
+        if landing_tick is not None and tick >= landing_tick and not core.phases.landing:
+            core.phases.begin_landing()  # the run's loop began its landing (duration end, a stop) before this tick
         out = core.tick(tick_ns, frames)
         if out.tick != tick:
             raise LogError(f"{log.path}: tick numbering mismatch at recorded tick {tick} (replayed {out.tick}); "
