@@ -164,6 +164,24 @@ def _library_stream(path: Path, topics: set[str] | None) -> tuple[list[tuple], b
     return out, True
 
 
+def test_json_payloads_write_every_non_finite_float_as_null_and_keep_strings_as_they_are() -> None:
+    from vtol_companion.recorder.schema import encode_json
+
+    payload = {
+        "cost": float("nan"),
+        "nested": {"rows": [[1.0, float("inf")], (-float("inf"), np.float64("nan"))], "a": np.array([np.nan, 2.0])},
+        "note": 'NaN, Infinity and -Infinity in a "string" \\ stay',
+        "finite": [0.5, np.float32(0.25), 3],
+    }
+    assert json.loads(encode_json(payload)) == {
+        "cost": None,
+        "nested": {"rows": [[1.0, None], [None, None]], "a": [None, 2.0]},
+        "note": 'NaN, Infinity and -Infinity in a "string" \\ stay',
+        "finite": [0.5, 0.25, 3],
+    }
+    assert encode_json({"x": 1.5, "s": "plain"}) == b'{"x":1.5,"s":"plain"}'
+
+
 def test_reader_splits_chunks_as_the_mcap_library_does_finished_and_cut(tmp_path: Path) -> None:
     # LogReader splits chunks itself (a message is built only for a wanted topic) and skips the message
     # indexes: the same messages, in the same order, as the library's record-by-record stream

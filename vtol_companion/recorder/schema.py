@@ -8,7 +8,7 @@ arrays, bytes, tuples); non-finite floats become ``null`` because JSON has no Na
 from __future__ import annotations
 
 import json
-import math
+import re
 from typing import Any
 
 import numpy as np
@@ -31,30 +31,23 @@ def _default(obj: Any) -> Any:
     raise TypeError(f"value of type {type(obj).__name__} is not JSON-serialisable")
 
 
-def _sanitise(obj: Any) -> Any:
-    """Replace non-finite floats by None, recursively (slow path, used only when NaN/inf is present)."""
-    if isinstance(obj, float | np.floating):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k): _sanitise(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_sanitise(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _sanitise(obj.tolist())
-    return obj
+# One encoder for every payload (json.dumps with these options builds a new JSONEncoder per call). It writes a
+# non-finite float as the bare token NaN / Infinity / -Infinity, which the pattern below finds outside strings.
+_ENCODER = json.JSONEncoder(default=_default, separators=(",", ":"))
+_NONFINITE = re.compile(r'"(?:[^"\\]|\\.)*"|-?Infinity|NaN')
 
 
-# one encoder for every payload: json.dumps with these options builds a new JSONEncoder per call
-_ENCODER = json.JSONEncoder(default=_default, allow_nan=False, separators=(",", ":"))
+def _null_if_token(m: re.Match) -> str:
+    text = m.group()
+    return text if text[0] == '"' else "null"
 
 
 def encode_json(payload: dict) -> bytes:
     """Serialise one payload to compact UTF-8 JSON (strict: NaN/inf written as null)."""
-    try:
-        text = _ENCODER.encode(payload)
-    except ValueError:
-        # Fast path failed because of a non-finite float somewhere: sanitise and retry once.
-        text = _ENCODER.encode(_sanitise(payload))
+    text = _ENCODER.encode(payload)
+    if "NaN" in text or "Infinity" in text:
+        # a non-finite float (or those letters inside a string): its tokens become null, strings stay as they are
+        text = _NONFINITE.sub(_null_if_token, text)
     return text.encode("utf-8")
 
 
