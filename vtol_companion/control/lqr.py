@@ -70,33 +70,32 @@ def stage_weights(model: RateModel, config: ControllerConfig) -> tuple[np.ndarra
 
 
 def _with_rotor_slew(model: RateModel, weight: float, pos: dict[int, int], Q, S, R):
-    """Add ``weight * ||G u - omega||^2``: each rotor's distance from the speed its command settles at (``G``
-    from the continuous rotor rows, scaled units), i.e. the commanded rotor acceleration times tau.
+    """Add ``weight * ||D A_w (G u - omega)||^2``: the angular acceleration that the rotors' distance from the
+    speeds their commands settle at (``G u - omega``, scaled units: the commanded rotor acceleration times tau)
+    produces (``A_w``, the rate rows' rotor-speed columns), per axis over the largest axis's authority
+    (``D``), so that a unit roll or pitch mode of the rotors weighs ``weight``.
 
     For a model that knows exactly when each command acts, full-for-one-period-then-reversed commands are
     optimal. Over a real link a command acts a fraction of a period early or late, or is overwritten before
     the vehicle applies it; one such pulse is then a large torque error that a filter which trusts its model
-    over noisy rates sees late. Penalising the slew spreads the same torque over several periods, so a
-    shifted command changes little.
-
-    Only the rotors' differential slew is weighted (the torques); the common mode, the collective thrust,
-    is left free: a take-off or an altitude correction is not slowed, and a thrust error from a shifted
-    command moves the altitude, which its own loop holds, not the attitude. The common mode is the collective
-    only where it gives no angular acceleration (symmetric rotors at equal hover speeds); a layout where it
-    does is refused rather than half-weighted."""
+    over noisy rates sees late. Penalising the torque slew spreads the same torque over several periods, so a
+    shifted command changes little. Weighting the torque, not the rotor speeds, leaves free what a shifted
+    command cannot turn into an attitude error: the collective (no torque: a take-off or an altitude correction
+    is not slowed) and most of the yaw mode (rotor drag gives a tenth of the roll authority per rotor speed, so
+    a yaw step needs large speed changes and a shifted one costs little torque)."""
     _, _, _, _, Acr, Bcr = model.subsystem()
     rows = [pos[i] for i in model.rotor_idx]
     n = len(rows)
     G = -np.linalg.solve(Acr[np.ix_(rows, rows)], Bcr[rows, :])  # steady-state rotor speed per input (scaled)
     Crot = np.zeros((n, Q.shape[0]))
     Crot[np.arange(n), rows] = 1.0
-    ones = np.ones(n)
-    rate_rows = [pos[model.state_names.index(s)] for s in ("phi_dot", "theta_dot", "psi_dot")]  # roll, pitch, yaw rates
-    collective_accel = Acr[np.ix_(rate_rows, rows)] @ ones  # angular acceleration of an equal rotor-speed change
-    if np.max(np.abs(collective_accel)) > 1e-9 * max(1.0, float(np.max(np.abs(Acr[np.ix_(rate_rows, rows)])))):
-        raise ControllerError(f"q_rotor_slew: equal rotor speeds give an angular acceleration "
-                              f"{collective_accel.tolist()} on this airframe: the collective is not a mode of its own")
-    P = weight * (np.eye(n) - np.outer(ones, ones) / n)  # projector onto the differential modes (no collective)
+    rate_rows = [pos[model.state_names.index(s)] for s in ("phi_dot", "theta_dot", "psi_dot")]  # roll, pitch, yaw
+    A_w = Acr[np.ix_(rate_rows, rows)]  # angular acceleration per scaled rotor-speed deviation
+    authority = float(np.max(np.linalg.norm(A_w, axis=1)))
+    if authority <= 0.0:
+        raise ControllerError("q_rotor_slew: the rotors give no angular acceleration on this airframe")
+    Dw = A_w / authority
+    P = weight * (Dw.T @ Dw)
     return Q + Crot.T @ P @ Crot, S - Crot.T @ P @ G, R + G.T @ P @ G
 
 
