@@ -36,8 +36,9 @@ class ControllerConfig:
     q_thrust: float = 100.0  # weight on (thrust fraction - reference)^2
     q_rotor: float = 0.0  # weight on each scaled rotor-speed deviation from its target (damps the response)
     q_accel: float = 0.01  # weight on the angular accelerations (rad/s^2)^-2 the state implies (damping)
-    # weight on each rotor's commanded slew, (speed its command settles at - its speed)^2 in scaled units:
-    # spreads a torque over several periods, so that a command the link shifts or merges changes little
+    # weight on the torque the rotors' commanded slew (speed a command settles at - the speed) produces, per
+    # axis over the largest axis's authority: spreads a torque over several periods, so that a command the link
+    # shifts or merges changes little; the collective and most of the yaw mode stay free (docs/control.md)
     q_rotor_slew: float = 0.0
     r_input: float = 2.0  # weight on each scaled input deviation (u - u_ss) / omega_max^2 (docs/control.md: why 2)
     # --- LQR ---
