@@ -84,6 +84,13 @@ _COMMAND_TYPES = frozenset(
 _PARAM_TYPES = frozenset({"PARAM_SET", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST"})
 
 
+def _on_grid(t_ns: int, interval_ns: int | None) -> int:
+    """A simulated-clock stream's first due instant from ``t_ns``: the next multiple of its interval. Streams of
+    commensurate intervals then share instants, whenever each was asked for (ATTITUDE and the truth requested
+    one physics step apart leave in one datagram, not a step apart for the whole flight)."""
+    return t_ns if not interval_ns else t_ns + (-t_ns) % interval_ns
+
+
 @dataclass
 class _Client:
     addr: tuple[str, int]
@@ -196,8 +203,9 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
         c = _Client(addr=addr, permanent=permanent, last_heard_wall_ns=self.wall_clock_ns())
         now_sim, now_wall = self.plant.t_ns, self.wall_clock_ns()
         for name, (_, default_us, clock) in STREAMS.items():
-            c.interval_ns[name] = None if default_us < 0 else default_us * 1000
-            c.next_due_ns[name] = now_wall if clock == "wall" else now_sim
+            iv = None if default_us < 0 else default_us * 1000
+            c.interval_ns[name] = iv
+            c.next_due_ns[name] = now_wall if clock == "wall" else _on_grid(now_sim, iv)
         reschedule(c)
         self._clients[addr] = c
         self.stats.clients_learned += 1
@@ -435,8 +443,8 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
             client.interval_ns[name] = max(round(interval_us * 1000), self.min_interval_ns)
         else:
             return mavlink.MAV_RESULT_DENIED
-        now = self.wall_clock_ns() if STREAMS[name][2] == "wall" else self.plant.t_ns
-        client.next_due_ns[name] = now
+        wall = STREAMS[name][2] == "wall"
+        client.next_due_ns[name] = self.wall_clock_ns() if wall else _on_grid(self.plant.t_ns, client.interval_ns[name])
         reschedule(client)
         return mavlink.MAV_RESULT_ACCEPTED
 

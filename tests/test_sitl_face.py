@@ -382,3 +382,46 @@ def test_the_lockstep_wait_spins_only_while_the_other_side_answers_within_the_sp
     finally:
         rx.close()
         tx.close()
+
+
+def test_a_stream_asked_for_between_instants_joins_the_grid_of_the_others():
+    """A sim-clock stream starts at the next multiple of its interval, whenever it was asked for: the truth
+    asked for a physics step after ATTITUDE still leaves in ATTITUDE's datagrams."""
+    from sitl_plant.face_telemetry import STREAMS
+    from sitl_plant.wire import DatagramDecoder, FaceStats
+
+    plant = Plant(load_airframe("f450"))
+    plant.reset_hover()
+    face = MavlinkFace(parse_endpoint("udpin:127.0.0.1:0"), plant, wall_clock_ns=lambda: 0)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx = mavlink.MAVLink(None, 255, 190)
+    decoder = DatagramDecoder(mavlink.MAVLink(None), FaceStats())
+    try:
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(0.5)
+        sock.sendto(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3).pack(tx), face.local_address)
+        time.sleep(0.05)
+        list(face.poll())
+        plant.hold(1_000_000)  # one physics step past ATTITUDE's instant at 0
+        truth_id = STREAMS["HIL_STATE_QUATERNION"][0]
+        sock.sendto(mavlink.MAVLink_command_long_message(1, 1, 511, 0, truth_id, 4000, 0, 0, 0, 0, 0).pack(tx),
+                    face.local_address)  # fmt: skip
+        time.sleep(0.05)
+        list(face.poll())
+        sock.setblocking(False)
+        with_truth = []
+        for _ in range(40):
+            plant.hold(1_000_000)
+            face.send_due()
+            time.sleep(0.0005)
+            try:
+                while True:
+                    types = [m.get_type() for m in decoder.decode(sock.recv(65535))]
+                    if "HIL_STATE_QUATERNION" in types:
+                        with_truth.append(types)
+            except BlockingIOError:
+                pass
+        assert len(with_truth) == 10 and all("ATTITUDE" in types for types in with_truth), with_truth
+    finally:
+        sock.close()
+        face.close()
