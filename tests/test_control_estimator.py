@@ -108,6 +108,21 @@ def test_the_kinematics_input_is_bounded_near_90_degrees_of_pitch():
     assert em.kinematics(y(0.2)) != em.kinematics(y(0.3))  # below the bound it is the kinematics themselves
 
 
+def test_the_yaw_disturbance_can_walk_faster_than_roll_and_pitch():
+    from vtol_companion.control.estimator import EstimatorModel
+    from vtol_companion.control.factory import build_rate_model
+
+    cfg = ControllerConfig(disturbance_process_std_radps2=0.01, yaw_disturbance_scale=3.0)
+    em = EstimatorModel(build_rate_model(load_airframe("f450"), RATE_HZ, cfg), cfg)
+    n = em.n
+    np.testing.assert_allclose(np.diag(em.Qn)[n:], [0.01**2, 0.01**2, 0.03**2])
+    # and the filter's steady-state gain on the yaw disturbance grows with it (it learns a yaw offset faster)
+    em1 = EstimatorModel(em.model, ControllerConfig(disturbance_process_std_radps2=0.01))
+    yaw_row = em.nz - 1
+    assert np.linalg.norm(em.L[yaw_row]) > 2.0 * np.linalg.norm(em1.L[yaw_row])
+    np.testing.assert_allclose(em.L[n], em1.L[n], rtol=1e-6, atol=1e-12)  # roll's untouched
+
+
 @pytest.mark.parametrize("primary", ["mpc", "lqr"])
 def test_offset_free_tracking_under_a_constant_torque(primary):
     """A constant torque offset and a 0.5 rad/s roll-rate step: steady-state error within 1 % of the step (the

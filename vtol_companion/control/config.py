@@ -80,6 +80,9 @@ class ControllerConfig:
     accel_process_std_radps2: float = 3.0  # unmodelled angular acceleration (model error, gusts), per axis
     rotor_process_std: float = 0.001  # unmodelled rotor-speed change per period, fraction of omega_max
     disturbance_process_std_radps2: float = 0.2  # random walk of the disturbance estimate per period
+    # the yaw disturbance's random walk over roll's and pitch's: a filter that trusts its model learns a yaw
+    # offset (rotor drag, damping) only as fast as this lets it, while roll's sensor noise wants it slow
+    yaw_disturbance_scale: float = 1.0
     # when the innovations stop fitting the model the filter blends to the gain of this unmodelled angular
     # acceleration (control/estimator.py); accel_process_std_radps2 turns the adaptation off
     adaptive_accel_std_radps2: float = 120.0
@@ -209,8 +212,8 @@ def _validate(c: ControllerConfig) -> None:
     ):
         raise bad("delay_ticks", f'must be "auto" or a number in [0, delay_max_ticks = {c.delay_max_ticks}]')
     for name in ("delay_smoothing_s", "gyro_noise_std_radps", "attitude_noise_std_rad", "accel_process_std_radps2",
-                 "rotor_process_std", "disturbance_process_std_radps2", "adaptive_accel_std_radps2",
-                 "adaptive_rotor_scale"):
+                 "rotor_process_std", "disturbance_process_std_radps2", "yaw_disturbance_scale",
+                 "adaptive_accel_std_radps2", "adaptive_rotor_scale"):
         if getattr(c, name) <= 0:
             raise bad(name, "must be positive")
     if not isinstance(c.recovery_solves, int) or isinstance(c.recovery_solves, bool) or c.recovery_solves < 1:

@@ -97,7 +97,8 @@ class EstimatorModel:
         q[self.rate_idx] = (config.accel_process_std_radps2 * dt) ** 2
         q[self.angle_idx] = (config.accel_process_std_radps2 * dt * dt / 2.0 / dt) ** 2  # angles are scaled by dt
         q[rot] = config.rotor_process_std**2
-        q[n:] = (config.disturbance_process_std_radps2) ** 2
+        q[n:] = (config.disturbance_process_std_radps2) ** 2  # roll, pitch, yaw
+        q[n + 2] *= config.yaw_disturbance_scale**2
         self.Qn = np.diag(q)
         r = np.empty(len(meas))
         r[: len(self.angle_idx)] = (config.attitude_noise_std_rad / dt) ** 2
