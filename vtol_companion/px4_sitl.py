@@ -178,13 +178,13 @@ def parse_boot_param(text: str) -> tuple[str, float]:
 
 
 def _launch(
-    build: Path, instance: int, workdir: Path, model: str, companion_port: int, params: Mapping[str, float] | None
+    build: Path, instance: int, workdir: Path, model: str, companion_port: int, boot_env: dict[str, str]
 ) -> subprocess.Popen:
     rc = workdir / "rc"
     _mavlink_rc(build, rc, companion_port)
     # rcS appends etc/init.d-posix to PATH, so this folder's px4-rc.mavlink is found first
     env = dict(os.environ, PX4_SIM_MODEL=model, PX4_SIMULATOR="sihsim", PATH=f"{rc}:{os.environ.get('PATH', '')}")
-    env.update(boot_params_env(params))
+    env.update(boot_env)
     argv = [str(build / "bin" / "px4"), "-d", "-i", str(instance), "-w", str(workdir), str(build / "etc")]
     with open(workdir / "px4.log", "wb") as log:
         return subprocess.Popen(
@@ -211,7 +211,7 @@ def start_px4_sitl(
     "IMU_INTEG_RATE": 1000}`` for a 1 kHz SIH.
     Raises LinkError with the end of PX4's log when it exits or is not ready in time (and stops it).
     """
-    boot_params_env(params)  # a bad name or value fails before anything starts
+    boot_env = boot_params_env(params)  # a bad name or value fails before anything starts
     root = find_build(build)
     base = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="px4-sitl-"))
     base.mkdir(parents=True, exist_ok=True)
@@ -223,7 +223,7 @@ def start_px4_sitl(
         wd = base / f"px4-i{n}"
         wd.mkdir(parents=True, exist_ok=True)
         port = _free_udp_port()
-        sitl = Px4Sitl(root, n, wd, _launch(root, n, wd, model, port, params), port)
+        sitl = Px4Sitl(root, n, wd, _launch(root, n, wd, model, port, boot_env), port)
         try:
             if _wait_ready(sitl, ready_timeout_s):
                 _check_boot_params(sitl, params)

@@ -193,12 +193,13 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
         raise ConfigError(f"--config {config_path}: loop.rate_hz = {cfg.loop.rate_hz} but the log was recorded at "
                           f"{recorded_cfg.loop.rate_hz} Hz; replay feeds the recorded ticks, so the rate must match")
     # the recorded vehicle (the log's own airframe file), or the one a --config names instead
+    recorded_airframe = _airframe(log, recorded_cfg)
     same_airframe = cfg.run.airframe == recorded_cfg.run.airframe
-    airframe = _airframe(log, recorded_cfg) if same_airframe else load_airframe(cfg.run.airframe)
+    airframe = recorded_airframe if same_airframe else load_airframe(cfg.run.airframe)
     # a log embeds every [controller] field, so this changes only a --config's controller: the airframe's
     # [controller] tuning under that file's own fields, as a run on that airframe would fly
     cfg = cfg.on_airframe(airframe)
-    recorded_cfg = recorded_cfg.on_airframe(_airframe(log, recorded_cfg))  # a log older than a field: its default
+    recorded_cfg = recorded_cfg.on_airframe(recorded_airframe)  # a log older than a field: its default
     same = cfg == recorded_cfg
     same_control = _control_key(cfg) == _control_key(recorded_cfg)
 
