@@ -25,6 +25,7 @@ from mcap.writer import CompressionType, Writer
 from vtol_companion import __version__
 from vtol_companion.errors import LogError
 from vtol_companion.recorder.base import KIND_JSON, KIND_RAW, RAW_ENCODING, STATUS_TOPIC, FlightRecorder, Opener
+from vtol_companion.recorder.mcap_fast import message_appender
 from vtol_companion.recorder.schema import encode_json, schema_bytes
 
 PROFILE = ""  # no well-known MCAP profile fits MAVLink + JSON; Foxglove reads json channels without one
@@ -94,6 +95,7 @@ class ThreadFlightRecorder(FlightRecorder):
 
         self._stream: IO[bytes] | None = None
         self._writer: Writer | None = None
+        self._add_message: Callable[[int, int, bytes, int, int], None] | None = None  # (mcap_fast.py)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._accepting = False
@@ -134,6 +136,7 @@ class ThreadFlightRecorder(FlightRecorder):
                 )
             self._stream.flush()
             self._bytes = self._good_offset = self._stream.tell()
+            self._add_message = message_appender(self._writer) or self._writer.add_message
         except OSError as exc:
             self._close_stream_quietly()
             raise LogError(f"cannot write flight log {self.part_path}: {_describe(exc)}") from exc
@@ -277,9 +280,7 @@ class ThreadFlightRecorder(FlightRecorder):
         self._sequences[channel_id] = (seq_no + 1) % _UINT32
         publish = log_time_ns if publish_time_ns is None else publish_time_ns
         try:
-            self._writer.add_message(
-                channel_id=channel_id, log_time=int(log_time_ns), data=data, publish_time=int(publish), sequence=seq_no
-            )
+            self._add_message(channel_id, int(log_time_ns), data, int(publish), seq_no)
         except OSError as exc:
             self._fail(exc)
             return
