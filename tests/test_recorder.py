@@ -182,6 +182,28 @@ def test_json_payloads_write_every_non_finite_float_as_null_and_keep_strings_as_
     assert encode_json({"x": 1.5, "s": "plain"}) == b'{"x":1.5,"s":"plain"}'
 
 
+def test_json_payloads_read_back_as_the_stdlib_encoder_writes_them() -> None:
+    # orjson (the fast path) and the stdlib encoder: the same values for every kind of value a payload holds;
+    # what orjson refuses (an integer beyond 64 bits, a non-string key) takes the stdlib path whole
+    from vtol_companion.recorder import schema
+
+    assert schema._orjson_dumps is not None, "orjson is a dependency: the fast path must be on"
+    rng = np.random.default_rng(3)
+    cases = [
+        {"x": float(v), "tiny": float(v) * 1e-9, "huge": float(v) * 1e20} for v in rng.normal(size=50)
+    ] + [
+        {"f32": np.float32(0.1), "arr32": np.array([0.1, np.nan], dtype=np.float32), "f64": np.float64(2.5e-5)},
+        {"b": b"\x01\x02", "set": {3, 1}, "t": (1, float("-inf")), "npbool": np.bool_(True), "i16": np.int16(-3)},
+        {"nested": [{"a": [1.0, None, "NaN"]}], "mat": np.arange(6.0).reshape(2, 3), "empty": {}},
+        {"big": 2**70, "x": 1e-5},
+        {1: 2, "x": float("nan")},
+    ]
+    for payload in cases:
+        assert json.loads(schema.encode_json(payload)) == json.loads(schema._encode_stdlib(payload)), payload
+    with pytest.raises(TypeError):
+        schema.encode_json({"obj": object()})
+
+
 def test_reader_splits_chunks_as_the_mcap_library_does_finished_and_cut(tmp_path: Path) -> None:
     # LogReader splits chunks itself (a message is built only for a wanted topic) and skips the message
     # indexes: the same messages, in the same order, as the library's record-by-record stream

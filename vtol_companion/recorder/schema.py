@@ -31,8 +31,9 @@ def _default(obj: Any) -> Any:
     raise TypeError(f"value of type {type(obj).__name__} is not JSON-serialisable")
 
 
-# One encoder for every payload (json.dumps with these options builds a new JSONEncoder per call). It writes a
-# non-finite float as the bare token NaN / Infinity / -Infinity, which the pattern below finds outside strings.
+# The stdlib path: one encoder for every payload (json.dumps with these options builds a new JSONEncoder per
+# call). It writes a non-finite float as the bare token NaN / Infinity / -Infinity, which the pattern below
+# finds outside strings.
 _ENCODER = json.JSONEncoder(default=_default, separators=(",", ":"))
 _NONFINITE = re.compile(r'"(?:[^"\\]|\\.)*"|-?Infinity|NaN')
 
@@ -42,13 +43,37 @@ def _null_if_token(m: re.Match) -> str:
     return text if text[0] == '"' else "null"
 
 
-def encode_json(payload: dict) -> bytes:
-    """Serialise one payload to compact UTF-8 JSON (strict: NaN/inf written as null)."""
+def _encode_stdlib(payload: dict) -> bytes:
     text = _ENCODER.encode(payload)
     if "NaN" in text or "Infinity" in text:
         # a non-finite float (or those letters inside a string): its tokens become null, strings stay as they are
         text = _NONFINITE.sub(_null_if_token, text)
     return text.encode("utf-8")
+
+
+try:  # orjson: the same JSON values ~15x faster (the writer process encodes ~7 payloads a tick)
+    import orjson
+
+    # numpy values go through _default as with the stdlib (orjson's own numpy path writes a float32 as its
+    # float32 text, 0.1, where float() gives 0.10000000149011612)
+    _orjson_dumps = orjson.dumps
+except ImportError:  # pragma: no cover - orjson is a dependency; the stdlib path gives the same values
+    _orjson_dumps = None
+
+
+def encode_json(payload: dict) -> bytes:
+    """Serialise one payload to compact UTF-8 JSON (strict: NaN/inf written as null).
+
+    With orjson (a dependency) numbers are written as its shortest text that reads back as the same float
+    (``0.00001`` where the stdlib writes ``1e-05``); what orjson does not take (an integer beyond 64 bits, a
+    non-string key, a numpy array of an unsupported dtype) goes through the stdlib encoder, which reads back
+    to the same values."""
+    if _orjson_dumps is not None:
+        try:
+            return _orjson_dumps(payload, default=_default)
+        except TypeError:  # orjson.JSONEncodeError: the stdlib encoder decides (and raises what it raises)
+            pass
+    return _encode_stdlib(payload)
 
 
 def _type_of(value: Any) -> dict:

@@ -263,7 +263,9 @@ class ThreadFlightRecorder(FlightRecorder):
                 data = encode_json(payload)
             else:
                 sysid, compid, msg_name, seq = key
-                fields = {k: v for k, v in payload.items() if k != "mavpackettype"}
+                fields = payload  # (the codec's field dicts carry no mavpackettype; a caller's dict may)
+                if "mavpackettype" in payload:
+                    fields = {k: v for k, v in payload.items() if k != "mavpackettype"}
                 body = {
                     "header": {"system_id": int(sysid), "component_id": int(compid), "sequence": int(seq)},
                     "message": {"type": msg_name, **fields},
