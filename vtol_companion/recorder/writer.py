@@ -97,6 +97,9 @@ class ThreadFlightRecorder(FlightRecorder):
         self._writer: Writer | None = None
         self._add_message: Callable[[int, int, bytes, int, int], None] | None = None  # (mcap_fast.py)
         self._thread: threading.Thread | None = None
+        self._inline = False  # start(threaded=False): the caller's thread writes (the writer process)
+        self._next_flush_ns = 0
+        self._next_fsync_ns = 0
         self._stop = threading.Event()
         self._accepting = False
         self._closed = False
@@ -106,12 +109,14 @@ class ThreadFlightRecorder(FlightRecorder):
         self._raw_schema_id = 0
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> None:
+    def start(self, threaded: bool = True) -> None:
         """Open ``NAME.mcap.part``, write header, metadata and attachments, start the writer thread.
 
-        Raises :class:`LogError` naming the path when it cannot be created or written.
+        ``threaded=False`` (the writer process) starts no thread: the caller writes with :meth:`write_inline`
+        and :meth:`service`, on its own thread. Raises :class:`LogError` naming the path when it cannot be
+        created or written.
         """
-        if self._thread is not None or self._closed:
+        if self._thread is not None or self._inline or self._closed:
             raise LogError(f"recorder {self.path}: start() called twice")
         try:
             self.part_path.parent.mkdir(parents=True, exist_ok=True)
@@ -141,6 +146,12 @@ class ThreadFlightRecorder(FlightRecorder):
             self._close_stream_quietly()
             raise LogError(f"cannot write flight log {self.part_path}: {_describe(exc)}") from exc
         self._accepting = True
+        now = time.monotonic_ns()
+        self._next_flush_ns = now + self._flush_interval_ns
+        self._next_fsync_ns = now + self._fsync_interval_ns
+        if not threaded:
+            self._inline = True
+            return
         self._thread = threading.Thread(target=self._run, name="flight-recorder", daemon=True)
         self._thread.start()
 
@@ -155,6 +166,9 @@ class ThreadFlightRecorder(FlightRecorder):
             return self._result
         self._closed = True
         self._accepting = False
+        if self._inline:
+            self._finish()
+            return self._rename()
         if self._thread is None:
             return None
         self._stop.set()
@@ -165,6 +179,10 @@ class ThreadFlightRecorder(FlightRecorder):
             self._failed = True
             self._result = self.part_path if self.part_path.exists() else None
             return self._result
+        return self._rename()
+
+    def _rename(self) -> Path | None:
+        """After the finish: ``.part`` -> the final name (or the ``.part`` path of a failed log)."""
         if self._finished_ok:
             try:
                 os.replace(self.part_path, self.path)
@@ -212,22 +230,37 @@ class ThreadFlightRecorder(FlightRecorder):
         }
 
     # ------------------------------------------------------------------ writer thread
+    def write_inline(self, items: list[tuple]) -> None:
+        """Write ``items`` now, on the caller's thread (after ``start(threaded=False)``), counted as the queue
+        would count them (without a queue: ``queue_depth`` and ``high_water`` stay 0), then :meth:`service`."""
+        if not self._accepting:
+            self._dropped += len(items)
+            return
+        self._enqueued += len(items)
+        if not self._failed:
+            write = self._write_item
+            for item in items:
+                write(item)
+        self.service()
+
+    def service(self) -> None:
+        """The periodic work that is due: ``/recorder/status`` and a chunk flush every ``flush_interval_ns``, an
+        fsync every ``fsync_interval_ns``."""
+        now = time.monotonic_ns()
+        if not self._failed and now >= self._next_flush_ns:
+            self._write_status(final=False)
+            self._flush()
+            self._next_flush_ns = now + self._flush_interval_ns
+        if not self._failed and now >= self._next_fsync_ns:
+            self._fsync()
+            self._next_fsync_ns = now + self._fsync_interval_ns
+
     def _run(self) -> None:
-        mono = time.monotonic_ns
-        next_flush = mono() + self._flush_interval_ns
-        next_fsync = mono() + self._fsync_interval_ns
         try:
             while True:
                 stopping = self._stop.is_set()
                 more = self._write_batch()
-                now = mono()
-                if not self._failed and now >= next_flush:
-                    self._write_status(final=False)
-                    self._flush()
-                    next_flush = now + self._flush_interval_ns
-                if not self._failed and now >= next_fsync:
-                    self._fsync()
-                    next_fsync = now + self._fsync_interval_ns
+                self.service()
                 if stopping and not more:
                     break
                 if self._failed and stopping:

@@ -1,9 +1,10 @@
 """The flight recorder's writer process: the thread engine fed from a pipe, finishing the log whatever happens.
 
-It ignores SIGINT, SIGTERM and SIGHUP (the parent decides when the log ends), runs the thread engine on
-every batch it receives, and on the finish message or at EOF (the parent died) drains, finishes, fsyncs
-and renames ``.part`` -> final. It reports the engine's stats over a second pipe about every 0.1 s, at
-once when the engine fails, and at the end. It imports only the recorder, mcap and numpy.
+It ignores SIGINT, SIGTERM and SIGHUP (the parent decides when the log ends), writes every batch it receives
+with the thread engine on its own main thread (``start(threaded=False)``: no writer thread), and on the
+finish message or at EOF (the parent died) finishes, fsyncs and renames ``.part`` -> final. It reports the
+engine's stats over a second pipe about every 0.1 s, at once when the engine fails, and at the end. It
+imports only the recorder, mcap, orjson and numpy.
 """
 
 from __future__ import annotations
@@ -19,8 +20,6 @@ from vtol_companion.recorder.pipe import MSG_BATCH, MSG_FINISH, MSG_INIT, FrameR
 from vtol_companion.recorder.writer import ThreadFlightRecorder
 
 REPORT_INTERVAL_NS = 100_000_000  # child -> parent stats
-CHILD_BATCH = 256  # the engine's items per burst inside the writer process (no control loop shares its GIL)
-_BACKPRESSURE_POLL_NS = 2_000_000  # the child's wait for room in its engine's queue
 _FINAL_REPORT_TIMEOUT_NS = 30_000_000_000  # the child's blocking report writes (start, final)
 WRITER_NICE = 10  # the writer process's nice increment (see _lower_priority)
 
@@ -74,11 +73,10 @@ def child_main(data_fd: int, status_fd: int) -> int:
     msgs = init[1:]
     try:
         engine = ThreadFlightRecorder(**init[0][1])
-        engine.start()
+        engine.start(threaded=False)  # this thread writes (a second one only cost GIL hand-offs and wake-ups)
     except (ConfigError, LogError) as exc:
         _send_report(status_fd, {"start_error": str(exc)}, blocking=True)
         return 2
-    engine._batch = CHILD_BATCH
     _send_report(status_fd, _report(engine, started=True), blocking=True)
     finished = False
     crash: str | None = None
@@ -99,10 +97,10 @@ def child_main(data_fd: int, status_fd: int) -> int:
 
 
 def _child_loop(engine: ThreadFlightRecorder, reader: FrameReader, msgs: list[Any], status_fd: int) -> bool:
-    """Feed the engine until the finish message (True) or EOF (False)."""
-    put = engine._put
-    queue = engine._queue
-    room = engine._queue_size
+    """Write what arrives until the finish message (True) or EOF (False).
+
+    Each batch is written as it is read, on this thread: while a write is slow (a stalled disk) nothing more is
+    read, the pipe fills and the controller holds up to ``queue_size`` items, then drops and counts them."""
     mono = time.monotonic_ns
     next_report_ns = mono() + REPORT_INTERVAL_NS
     was_failed = False
@@ -119,22 +117,12 @@ def _child_loop(engine: ThreadFlightRecorder, reader: FrameReader, msgs: list[An
             kind = msg[0]
             if kind == MSG_BATCH:
                 engine._dropped_upstream = msg[1]
-                items = msg[2]
-                if len(queue) + len(items) <= room:
-                    for item in items:
-                        put(item)
-                    continue
-                # Back-pressure instead of dropping here: no control loop waits on this process, and a full
-                # queue stops the reading, fills the pipe and makes the parent drop (counted, bounded there).
-                # Item by item, so that a queue smaller than one batch (queue_size < SHIP_ITEMS) still drains;
-                # once the engine failed or its thread ended, put() drops and counts.
-                for item in items:
-                    while len(queue) >= room and not engine._failed and engine._thread.is_alive():
-                        time.sleep(_BACKPRESSURE_POLL_NS / 1e9)
-                    put(item)
+                engine.write_inline(msg[2])
             elif kind == MSG_FINISH:
                 engine._dropped_upstream = msg[1]
                 return True
+        if not msgs:
+            engine.service()  # a quiet pipe: the flush and the fsync are still due on time
         if reader.eof:
             return False
         now = mono()
