@@ -270,7 +270,7 @@ def run_handback(loop: Any, reason: str, stop_mono_ns: int) -> Handback:
         now = loop._wait_until(deadline)
         deadline += loop.s.period_ns
         if getattr(loop, "watchdog", None) is not None:
-            loop.watchdog.tick()  # alive: the watchdog steps in only if this process dies mid-hand-back
+            loop.watchdog.tick(now)  # alive: the watchdog steps in only if this process dies mid-hand-back
         log_now = loop.log_ns(now)
         st = Step()
         for rx in loop._drain(now):

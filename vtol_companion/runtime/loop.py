@@ -413,7 +413,7 @@ class ControlLoop:
             cpu = time.thread_time_ns() - cpu0
             st.cpu_ns.append(cpu)
             if wd is not None:
-                wd.tick()
+                wd.tick(done)
             if rec is not None:
                 rec.record(
                     TOPIC_LOOP,

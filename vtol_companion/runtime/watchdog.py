@@ -5,8 +5,10 @@ command for ever (PX4 has no timeout on Actuator-Set outputs). The watchdog outl
 
 * :class:`Watchdog` (controller side) starts a fresh interpreter at session start, hands it a duplicate of
   the link's UDP socket (same local port: the autopilot's replies reach it) and the write end of a pipe, and
-  writes one byte per control tick into that pipe (``b"t"``; ``b"a"`` when control starts, ``b"r"`` when the
-  run ended cleanly with its own hand-back or disarm). Non-blocking; a full pipe drops the byte.
+  writes a byte into that pipe as control ticks, at most every ``TICK_INTERVAL_NS`` (``b"t"``; ``b"a"`` when
+  control starts, ``b"r"`` when the run ended cleanly with its own hand-back or disarm). Non-blocking; a full
+  pipe drops the byte. (One byte per tick woke the watchdog process at the loop rate: ~37 us of its CPU per
+  tick at 500 Hz, on the cores the loop runs on.)
 * :func:`child_main` (watchdog side) imports everything it needs first (a take-over must not wait for
   imports), then waits on the pipe. It acts only while control is on: at EOF (the controller is gone: the
   kernel closes the pipe at once, whatever killed it) or when no tick came for ``hang_s`` (a hung controller:
@@ -15,8 +17,9 @@ command for ever (PX4 has no timeout on Actuator-Set outputs). The watchdog outl
   records it, with every frame it sent and received, in its own finished MCAP beside the flight log
   (``FLIGHT.watchdog.mcap``; the controller's writer process finishes the flight log itself).
 
-The times in that log's ``/handback`` count from the last tick the watchdog saw; ``detect_ms`` is how long
-after that tick it noticed. UDP links only (serial and TCP: not implemented).
+The times in that log's ``/handback`` count from the last tick byte the watchdog saw (at most
+``TICK_INTERVAL_NS`` before the controller's last tick); ``detect_ms`` is how long after that byte it
+noticed. UDP links only (serial and TCP: not implemented).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ _BOOT = (
 )
 _PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
 READY_TIMEOUT_S = 60.0
+TICK_INTERVAL_NS = 10_000_000  # the liveness byte's period (the hang timeout is seconds; EOF needs no tick)
 
 
 class Watchdog:
@@ -67,6 +71,9 @@ class Watchdog:
         os.close(ready_w)
         self._ready_r = ready_r
         self.ready = False
+        # at most one tick byte per interval, and at least 20 per hang timeout whatever it is set to
+        self._tick_interval_ns = min(TICK_INTERVAL_NS, round(settings["hang_s"] * 1e9 / 20))
+        self._next_tick_ns = 0
 
     @property
     def pid(self) -> int:
@@ -87,7 +94,12 @@ class Watchdog:
         """Control starts: from now on the watchdog hands back when the ticks stop."""
         self._send(_ACTIVE + b"%03d" % vehicle_sysid)
 
-    def tick(self) -> None:
+    def tick(self, now_ns: int | None = None) -> None:
+        """Control is alive. With ``now_ns`` (monotonic) the byte goes out only once per tick interval."""
+        if now_ns is not None:
+            if now_ns < self._next_tick_ns:
+                return
+            self._next_tick_ns = now_ns + self._tick_interval_ns
         self._send(_TICK)
 
     def release(self, timeout_s: float = 5.0) -> None:
