@@ -89,6 +89,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--attitude-noise", type=float, default=0.0, metavar="STD", help="reported Euler angle noise std, rad"
     )
+    p.add_argument(
+        "--attitude-drift-tau",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="the reported angles integrate the gyro noise, forgotten with this time constant, as an autopilot's "
+        "estimate does (PX4 SIH: 3 s); default 0: off",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (reported on the ready line)")
     p.add_argument(
         "--initial",
@@ -169,6 +177,7 @@ def _run(args: argparse.Namespace) -> int:
         gyro_noise_std_radps=gyro[0] if len(gyro) == 1 else gyro,
         gyro_lowpass_hz=args.gyro_lowpass,
         attitude_noise_std_rad=args.attitude_noise,
+        attitude_drift_tau_s=args.attitude_drift_tau,
         seed=args.seed,
         disturbances=args.disturbance,
         linear_drag=args.linear_drag,

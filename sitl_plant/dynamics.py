@@ -19,10 +19,11 @@ from typing import Any
 
 import numpy as np
 
+from sitl_plant.attitude_drift import AttitudeDrift
 from sitl_plant.codegen import make_rk4_step, make_rk4_steps
-from sitl_plant.disturbance import Disturbance, parse_disturbances
 from sitl_plant.equations import N_RIGID as _N_RIGID
 from sitl_plant.equations import make_derivative
+from sitl_plant.plant_config import PlantConfig
 from sitl_plant.rotation import euler_zyx_from_quat, quat_from_euler_zyx, rotation_body2ned
 from vtol_companion.airframe import GRAVITY_MPS2, Airframe
 from vtol_companion.errors import ConfigError
@@ -42,78 +43,6 @@ def _butterworth2(cutoff_hz: float, rate_hz: float) -> tuple[float, float, float
     norm = 1.0 / (1.0 + k / q + k * k)
     b0 = k * k * norm
     return b0, 2.0 * b0, b0, 2.0 * (k * k - 1.0) * norm, (1.0 - k / q + k * k) * norm
-
-
-@dataclass(frozen=True)
-class PlantConfig:
-    """Plant options. Noise standard deviations are per physics step (process) or per sample (sensor).
-
-    - ``process_noise_std``: i.i.d. N(0, std^2) added to the three body angular accelerations (rad/s^2) and
-      the three NED linear accelerations (m/s^2), drawn once per physics step and held over it.
-    - ``gyro_noise_std_radps``: added to each reported body rate (p, q, r); a new sample per physics step.
-      One number for all three axes, or three (p, q, r): PX4 SIH's gyro is noisier on roll than on pitch and
-      yaw (its armed noise is 0.14 / 0.07 / 0.03 rad/s per sample).
-    - ``gyro_lowpass_hz``: the reported rates pass a 2nd-order Butterworth low-pass at this cutoff, run at the
-      physics rate on true rate + noise, as PX4 filters its gyro (IMU_GYRO_CUTOFF, 40 Hz by default): the
-      noise becomes coloured and the rates lag by a few ms. 0: off.
-    - ``attitude_noise_std_rad``: added to each reported Euler angle (roll, pitch, yaw); likewise.
-    - ``disturbances``: a tuple of :class:`Disturbance` or a spec string (see ``sitl_plant.disturbance``).
-    - ``linear_drag``: airframe drag in N/(m/s); None takes the airframe file's value.
-    - ``seed``: seeds every random draw (process noise and, through a spawned stream, sensor noise).
-    """
-
-    physics_rate_hz: float = 1000.0
-    process_noise_std: float = 0.0
-    gyro_noise_std_radps: float | tuple[float, float, float] = 0.0
-    attitude_noise_std_rad: float = 0.0
-    gyro_lowpass_hz: float = 0.0
-    seed: int = 0
-    disturbances: tuple[Disturbance, ...] = ()
-    linear_drag: float | None = None
-
-    def __post_init__(self) -> None:
-        if isinstance(self.disturbances, str):
-            object.__setattr__(self, "disturbances", parse_disturbances(self.disturbances))
-        else:
-            object.__setattr__(self, "disturbances", tuple(self.disturbances))
-        for d in self.disturbances:
-            if not isinstance(d, Disturbance):
-                raise ConfigError(f"PlantConfig.disturbances: expected Disturbance entries, got {d!r}")
-        rate = self.physics_rate_hz
-        if isinstance(rate, bool) or not isinstance(rate, int | float) or not math.isfinite(rate) or rate <= 0:
-            raise ConfigError(f"PlantConfig.physics_rate_hz must be a positive number, got {rate!r}")
-        if rate > 1e6:
-            raise ConfigError(f"PlantConfig.physics_rate_hz must be at most 1e6 Hz, got {rate!r}")
-        g = self.gyro_noise_std_radps
-        if isinstance(g, list | tuple):
-            if len(g) != 3:
-                raise ConfigError(f"PlantConfig.gyro_noise_std_radps must be one number or three (p, q, r), got {g!r}")
-            object.__setattr__(self, "gyro_noise_std_radps", tuple(g))
-        for name in ("process_noise_std", "gyro_noise_std_radps", "attitude_noise_std_rad"):
-            v = getattr(self, name)
-            for x in v if isinstance(v, tuple) else (v,):
-                if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) or x < 0:
-                    raise ConfigError(f"PlantConfig.{name} must be finite numbers >= 0, got {v!r}")
-        lp = self.gyro_lowpass_hz
-        if isinstance(lp, bool) or not isinstance(lp, int | float) or not math.isfinite(lp) or not 0 <= lp < rate / 2:
-            raise ConfigError(f"PlantConfig.gyro_lowpass_hz must be >= 0 and below half the physics rate, got {lp!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ConfigError(f"PlantConfig.seed must be an integer >= 0, got {self.seed!r}")
-        ld = self.linear_drag
-        if ld is not None and (
-            isinstance(ld, bool) or not isinstance(ld, int | float) or not math.isfinite(ld) or ld < 0
-        ):
-            raise ConfigError(f"PlantConfig.linear_drag must be None or a finite number >= 0, got {ld!r}")
-
-    @property
-    def physics_step_ns(self) -> int:
-        return max(1, round(1e9 / self.physics_rate_hz))
-
-    @property
-    def gyro_noise_pqr_radps(self) -> tuple[float, float, float]:
-        """The gyro noise std of each axis (p, q, r)."""
-        g = self.gyro_noise_std_radps
-        return (float(g[0]), float(g[1]), float(g[2])) if isinstance(g, tuple) else (float(g),) * 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -196,6 +125,8 @@ class Plant:
         self._sensor_index = 0
         self._lpf = _butterworth2(self.config.gyro_lowpass_hz, self.config.physics_rate_hz)
         self._lpf_state: list[list[float]] = []  # per axis: x[k-1], x[k-2], y[k-1], y[k-2]
+        tau = self.config.attitude_drift_tau_s
+        self._drift = AttitudeDrift(tau, self.physics_step_ns * 1e-9) if tau > 0 and max(self._gyro_std) > 0 else None
         self._reset_gyro_filter((0.0, 0.0, 0.0))
         self._f = make_derivative(airframe, self.linear_drag_N_per_mps)  # readable reference
         self._rk4 = make_rk4_step(airframe, self.linear_drag_N_per_mps)  # the same equations, generated
@@ -209,7 +140,9 @@ class Plant:
         self._disturbances = self.config.disturbances
         self._zero_ext = (0.0,) * 15
         # nothing to evaluate between physics steps (ext always zero, no gyro filter): they can run in one call
-        self._plain_steps = not self._disturbances and self._sigma == 0.0 and self._lpf is None
+        self._plain_steps = (
+            not self._disturbances and self._sigma == 0.0 and self._lpf is None and self._drift is None
+        )
         self._x: list[float] = []
         self._t_ns = 0
         self._w_sp: list[float] = [0.0] * self.n_rotors  # rotor-speed setpoints of the last step
@@ -251,8 +184,14 @@ class Plant:
             st[1], st[0], st[3], st[2] = st[0], x0, st[2], y0
 
     def _reset_gyro_filter(self, rates: tuple[float, float, float]) -> None:
-        """Steady state at ``rates`` (a reset or a new state: no start-up transient)."""
+        """Steady state at ``rates`` (a reset or a new state: no start-up transient), and no attitude drift."""
         self._lpf_state = [[r, r, r, r] for r in rates]
+        if self._drift is not None:
+            self._drift.reset()
+
+    def _drift_step(self) -> None:
+        n, g = self._sensor_block[self._sensor_index], self._gyro_std
+        self._drift.step((g[0] * n[0], g[1] * n[1], g[2] * n[2]))
 
     def hover_command(self) -> np.ndarray:
         """Normalised command c per rotor that holds level hover (Omega_sp = hover speed)."""
@@ -376,12 +315,15 @@ class Plant:
             raise ConfigError(f"hold duration_ns must be an integer >= 0, got {duration_ns!r}")
         self._t_ns += int(duration_ns)
         steps = int(duration_ns) // self.physics_step_ns
-        if self._lpf is None:
+        if self._lpf is None and self._drift is None:
             self._advance_sensors(steps)  # the sensors keep sampling
         else:
-            for _ in range(steps):  # and the gyro filter with them
+            for _ in range(steps):  # and the gyro filter and the attitude drift with them
                 self._advance_sensors(1)
-                self._filter_gyro(self._x[10:13])
+                if self._lpf is not None:
+                    self._filter_gyro(self._x[10:13])
+                if self._drift is not None:
+                    self._drift_step()
         return self.state
 
     @property
@@ -454,6 +396,8 @@ class Plant:
             self._advance_sensors(1)
         if self._lpf is not None:
             self._filter_gyro(xn[10:13])
+        if self._drift is not None:
+            self._drift_step()
         if xn[2] >= 0.0 or self.on_ground:
             self._ground_contact(ext)
 
@@ -502,9 +446,13 @@ class Plant:
             g, a = self._gyro_std, cfg.attitude_noise_std_rad
             if self._lpf is None:
                 p, q, r = p + g[0] * n[0], q + g[1] * n[1], r + g[2] * n[2]
+        if self._drift is not None:
+            e = self._drift.error_rad
+            roll, pitch, yaw = roll + e[0], pitch + e[1], math.remainder(yaw + e[2], 2.0 * math.pi)
         if cfg.attitude_noise_std_rad > 0.0:
             roll, pitch = roll + a * n[3], pitch + a * n[4]
             yaw = math.remainder(yaw + a * n[5], 2.0 * math.pi)
+        if cfg.attitude_noise_std_rad > 0.0 or self._drift is not None:
             quat = quat_from_euler_zyx(roll, pitch, yaw)
         else:
             quat = (x[6], x[7], x[8], x[9])

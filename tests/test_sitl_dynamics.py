@@ -238,6 +238,32 @@ def test_per_axis_gyro_noise_and_the_px4_sih_cell_give_sihs_attitude_noise(f450)
         PlantConfig(gyro_noise_std_radps=(0.1, -0.2, 0.1))
 
 
+def test_attitude_drift_integrates_the_gyros_noise_and_forgets_it_over_tau(f450):
+    # PX4's ATTITUDE angles are EKF2's integral of its gyro: each step the angles' error moves by dt times that
+    # step's gyro noise (the sample the rates report) and decays with tau, so its std is g sqrt(dt tau / 2) and
+    # its correlation over tau exp(-1)
+    g, tau, dt = 0.2, 0.5, 1e-3
+    plant = Plant(f450, PlantConfig(gyro_noise_std_radps=g, attitude_drift_tau_s=tau, seed=4))
+    plant.reset_hover()
+    rows = []
+    for _ in range(80_000):
+        plant.hold(MS)  # the vehicle clamped level and still: the readings are the sensors' errors
+        m = plant.measure()
+        rows.append((m.roll_rad, m.pitch_rad, m.p_radps, m.q_radps))
+    a = np.array(rows)
+    assert np.diff(a[:, 0]) == pytest.approx(dt * a[1:, 2] - dt / tau * a[:-1, 0], abs=1e-12)
+    assert np.diff(a[:, 1]) == pytest.approx(dt * a[1:, 3] - dt / tau * a[:-1, 1], abs=1e-12)
+    assert np.std(a[:, :2], axis=0) == pytest.approx([g * math.sqrt(dt * tau / 2)] * 2, rel=0.2)
+    lag = round(tau / dt)
+    assert np.corrcoef(a[:-lag, 0], a[lag:, 0])[0, 1] == pytest.approx(math.exp(-1.0), abs=0.12)
+    plain = Plant(f450, PlantConfig(gyro_noise_std_radps=g, seed=4))  # off: exact angles, the same rate noise
+    plain.reset_hover()
+    plain.hold(MS)
+    assert plain.measure().roll_rad == 0.0 and plain.measure().p_radps == rows[0][2]
+    with pytest.raises(ConfigError, match=r"attitude_drift_tau_s must be 0 \(off\) or at least 10 physics steps"):
+        PlantConfig(attitude_drift_tau_s=0.005)
+
+
 def test_torque_step_disturbance_gives_its_angular_acceleration(f450):
     plant = Plant(f450, PlantConfig(physics_rate_hz=100_000, disturbances="torque_roll=0.05@0.01"))
     plant.reset_hover()

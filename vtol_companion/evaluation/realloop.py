@@ -32,6 +32,9 @@ PX4_LPF_GYRO_STD_RADPS = 0.2  # white, before that low-pass (at the 1 kHz physic
 # hover under the MPC gave 0.10 / 0.05 / 0.02 rad/s, i.e. SIH's armed sensor noise 0.14 / 0.07 / 0.03
 PX4_SIH_GYRO_STD_RADPS = (0.14, 0.07, 0.03)
 PX4_SIH_GYRO_RATE_HZ = 250.0
+# PX4 SITL's ATTITUDE angles against SIH's truth in a hover: an error of 1.2 / 0.65 deg (roll / pitch) correlated
+# 0.8 / 0.9 over 1 s, 0.5 / 0.75 over 2 s: EKF2 integrating SIH's gyro, corrected over seconds
+PX4_SIH_ATTITUDE_DRIFT_TAU_S = 3.0
 # where a command lands among SIH's 250 Hz steps varies by about a step: modelled as 3 +- 2 ms each way
 PX4_SIH_ONE_WAY_S, PX4_SIH_JITTER_S = 3e-3, 2e-3
 NOISE_STEP_TIME_S = 0.6  # the noise scenario hovers 0.5 s (after 0.1 s of start) before its step
@@ -52,6 +55,7 @@ class Cell:
     gyro_rate_hz: float = 0.0
     attitude_std_rad: float = 0.0
     gyro_lowpass_hz: float = 0.0  # the plant's gyro low-pass (PX4's IMU_GYRO_CUTOFF): coloured noise, ~5 ms lag
+    attitude_drift_tau_s: float = 0.0  # > 0: the angles integrate the gyro's noise (EKF2's estimate; sitl_plant)
     inertia_scale: float = 1.0
     k_thrust_scale: float = 1.0
     tau_scale: float = 1.0
@@ -83,7 +87,7 @@ CELLS: dict[str, tuple[Cell, ...]] = {
         # the truth: 0.082 / 0.041 / 0.017 in process, 0.082 / 0.041 / 0.017 on PX4) and its command timing
         Cell("px4-sih", gyro_std_radps=PX4_SIH_GYRO_STD_RADPS, gyro_rate_hz=PX4_SIH_GYRO_RATE_HZ,
              attitude_std_rad=PX4_ATTITUDE_STD_RAD, gyro_lowpass_hz=PX4_GYRO_CUTOFF_HZ,
-             one_way_s=PX4_SIH_ONE_WAY_S, jitter_s=PX4_SIH_JITTER_S),
+             attitude_drift_tau_s=PX4_SIH_ATTITUDE_DRIFT_TAU_S, one_way_s=PX4_SIH_ONE_WAY_S, jitter_s=PX4_SIH_JITTER_S),
     ),
     "mismatch": (
         Cell("nominal"),

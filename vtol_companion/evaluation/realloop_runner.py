@@ -57,6 +57,7 @@ def run_realloop(spec: RunSpec) -> RunResult:
             gyro_noise_std_radps=cell.gyro_std_at(st.physics_rate_hz),
             attitude_noise_std_rad=cell.attitude_std_rad,
             gyro_lowpass_hz=cell.gyro_lowpass_hz,
+            attitude_drift_tau_s=cell.attitude_drift_tau_s,
             seed=spec.seed,
         ),
     )
