@@ -62,7 +62,7 @@ def test_campaign_json_adds_cells_and_delay_estimates():
 @pytest.mark.parametrize("cell", [c.name for c in CELLS["noise"]])
 def test_live_noise_cells_give_the_sitl_their_noise_and_low_pass(cell):
     """--live flies the noise cells on vtol-sitl: its arguments carry the airframe flown, the cell's per-axis
-    noise at the SITL's physics rate and the cell's gyro low-pass (what the in-process plant gets)."""
+    noise at the SITL's physics rate, the cell's gyro low-pass and attitude drift (what the in-process plant gets)."""
     from sitl_plant.cli import _gyro_noise, build_parser
     from vtol_companion.evaluation.live import LIVE_PHYSICS_RATE_HZ, _sitl_argv
     from vtol_companion.evaluation.realloop import cell_of
@@ -72,3 +72,4 @@ def test_live_noise_cells_give_the_sitl_their_noise_and_low_pass(cell):
     assert args.airframe == "px4-sih-quadx"  # the vehicle the controller's file describes, not the SITL's default
     assert _gyro_noise(args.gyro_noise) == pytest.approx(c.gyro_std_at(LIVE_PHYSICS_RATE_HZ), rel=1e-5)
     assert args.gyro_lowpass == c.gyro_lowpass_hz and args.physics_rate == LIVE_PHYSICS_RATE_HZ
+    assert args.attitude_drift_tau == c.attitude_drift_tau_s  # the angles integrate the gyro (px4-sih: 3 s)

@@ -44,6 +44,8 @@ def _sitl_argv(cell: Cell, seed: int, noise: float, airframe: str) -> list[str]:
         argv += ["--gyro-lowpass", f"{cell.gyro_lowpass_hz:g}"]
     if cell.attitude_std_rad:
         argv += ["--attitude-noise", f"{cell.attitude_std_rad:g}"]
+    if cell.attitude_drift_tau_s:
+        argv += ["--attitude-drift-tau", f"{cell.attitude_drift_tau_s:g}"]
     return argv
 
 
