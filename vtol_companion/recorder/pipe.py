@@ -21,6 +21,7 @@ MSG_BATCH = 1
 MSG_FINISH = 2
 _HEADER = struct.Struct("<I")  # frame = little-endian u32 payload length + pickle
 POLL_SLICE_NS = 100_000_000  # longest single wait in a bounded wait
+_READ_SIZE = 1 << 20  # bytes a FrameReader takes from its pipe per read
 
 
 def pack_frame(obj: object) -> bytes:
@@ -99,7 +100,7 @@ class FrameReader:
     ``undecodable``, with the first error's text in ``undecodable_error``.
     """
 
-    def __init__(self, fd: int) -> None:
+    def __init__(self, fd: int, read_size: int = _READ_SIZE) -> None:
         self.fd = fd
         self.buf = bytearray()
         self.eof = False
@@ -107,6 +108,9 @@ class FrameReader:
         self.undecodable_error: str | None = None
         self._poll = select.poll()  # poll, not select: no FD_SETSIZE (1024) limit on the fd number
         self._poll.register(fd, select.POLLIN)
+        # one read buffer for every read: os.read(fd, 1 MiB) allocates (and maps) 1 MiB per call, ~36 us after
+        # an idle wait against ~12 us for a readv into this
+        self._chunk = memoryview(bytearray(read_size))
 
     def read(self, timeout_ns: int | None) -> list[Any]:
         """Frames that arrived within ``timeout_ns`` (None: wait for data or EOF)."""
@@ -115,13 +119,13 @@ class FrameReader:
         if not self._poll.poll(None if timeout_ns is None else timeout_ns / 1e6):
             return []
         try:
-            data = os.read(self.fd, 1 << 20)
+            got = os.readv(self.fd, [self._chunk])
         except BlockingIOError:
             return []
-        if not data:
+        if not got:
             self.eof = True
             return []
-        self.buf += data
+        self.buf += self._chunk[:got]
         out = []
         buf = self.buf
         pos = 0

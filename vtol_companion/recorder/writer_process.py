@@ -161,7 +161,7 @@ class ProcessFlightRecorder(FlightRecorder):
         os.set_blocking(w_data, False)
         os.set_blocking(r_stat, False)
         self._data_fd = w_data
-        self._reports = FrameReader(r_stat)
+        self._reports = FrameReader(r_stat, read_size=1 << 16)  # reports are < PIPE_BUF each
         deadline_ns = time.monotonic_ns() + START_TIMEOUT_NS
         first: dict[str, Any] | None = None
         try:
