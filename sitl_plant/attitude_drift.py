@@ -3,16 +3,16 @@ the truth slowly. Pure.
 
 An autopilot reports the attitude its estimator (PX4's EKF2) integrates from the gyro, corrected towards the
 accelerometer's gravity direction (and a heading reference) over seconds. Its error is then not white: its
-rate of change is the gyro's own noise, less a slow correction. On PX4 SITL with SIH (250 Hz) the ATTITUDE
-angles' error against SIH's truth in a hover had a standard deviation of 1.2 deg (roll) and 0.65 deg (pitch),
-correlated 0.8 and 0.9 over one second. A controller that fuses such angles as if they were an independent
-sensor takes the gyro's noise twice. This models each Euler angle's error ``e`` as
+rate of change is the gyro's own noise, less a slow correction. A controller that fuses such angles as if
+they were an independent sensor takes the gyro's noise twice. This models each Euler angle's error ``e`` as
 
     e[k+1] = e[k] + dt * n[k] - (dt / tau) * e[k],
 
-with ``n[k]`` the gyro noise of the axis in that physics step (the sample the rates report), so the angles
-drift with the rates' noise and forget it with the time constant ``tau`` (the body rates taken as the Euler
-rates: small angles).
+with ``n[k]`` the raw gyro-noise sample of the axis in that physics step (the one the reported rates are
+built from, before any low-pass), so the angles drift with the rates' noise and forget it with the time
+constant ``tau`` (the body rates taken as the Euler rates: small angles). Its std is ``g sqrt(dt tau / 2)``
+for a per-step noise std ``g``, its correlation over a lag L ``exp(-L / tau)``. One ``tau`` cannot match
+both of PX4 SITL's figures (docs/sitl.md): the model keeps the mechanism, not EKF2's exact error.
 """
 
 from __future__ import annotations

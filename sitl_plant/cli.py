@@ -94,8 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         metavar="S",
-        help="the reported angles integrate the gyro noise, forgotten with this time constant, as an autopilot's "
-        "estimate does (PX4 SIH: 3 s); default 0: off",
+        help="the reported angles integrate the --gyro-noise, forgotten with this time constant, as an autopilot's "
+        "estimate does (the evaluation's px4-sih cell: 3 s); default 0: off",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (reported on the ready line)")
     p.add_argument(
@@ -171,6 +171,11 @@ def _run(args: argparse.Namespace) -> int:
         raise VtolError(f"--seed must be >= 0, got {args.seed}")
     if not math.isfinite(args.physics_rate) or args.physics_rate <= 0:
         raise VtolError(f"--physics-rate must be a positive number of Hz, got {args.physics_rate!r}")
+    tau, tau_min = args.attitude_drift_tau, 10.0 / args.physics_rate
+    if not math.isfinite(tau) or not (tau == 0 or tau >= tau_min):
+        raise VtolError(
+            f"--attitude-drift-tau must be 0 (off) or at least {tau_min:g} s (10 physics steps), got {tau!r}"
+        )
     plant_config = PlantConfig(
         physics_rate_hz=args.physics_rate,
         process_noise_std=args.noise,

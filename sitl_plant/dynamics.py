@@ -190,6 +190,7 @@ class Plant:
             self._drift.reset()
 
     def _drift_step(self) -> None:
+        # one physics step of drift, also for a shorter remainder step: the sensors sample once per step
         n, g = self._sensor_block[self._sensor_index], self._gyro_std
         self._drift.step((g[0] * n[0], g[1] * n[1], g[2] * n[2]))
 

@@ -24,8 +24,9 @@ class PlantConfig:
       noise becomes coloured and the rates lag by a few ms. 0: off.
     - ``attitude_noise_std_rad``: added to each reported Euler angle (roll, pitch, yaw); likewise.
     - ``attitude_drift_tau_s``: > 0: the reported angles are also an autopilot's integrating estimate, whose
-      error is the integral of each step's gyro noise forgotten with this time constant
-      (``sitl_plant.attitude_drift``; PX4's EKF2). 0: off.
+      error is the integral of each step's raw gyro-noise sample forgotten with this time constant
+      (``sitl_plant.attitude_drift``; PX4's EKF2). With no gyro noise there is nothing to integrate and the
+      angles stay exact. 0: off.
     - ``disturbances``: a tuple of :class:`Disturbance` or a spec string (see ``sitl_plant.disturbance``).
     - ``linear_drag``: airframe drag in N/(m/s); None takes the airframe file's value.
     - ``seed``: seeds every random draw (process noise and, through a spawned stream, sensor noise).

@@ -264,6 +264,37 @@ def test_attitude_drift_integrates_the_gyros_noise_and_forgets_it_over_tau(f450)
         PlantConfig(attitude_drift_tau_s=0.005)
 
 
+@pytest.mark.parametrize("lowpass_hz", [0.0, 40.0])
+def test_attitude_drift_only_moves_the_reported_angles_in_flight(f450, lowpass_hz):
+    # flying (take-off from the ground, a climb, idle back to a touchdown) with and without the drift, same
+    # seed: the same physics and rates, and the angles differ by exactly the drift's error
+    cfg = {"gyro_noise_std_radps": (0.28, 0.14, 0.06), "gyro_lowpass_hz": lowpass_hz, "seed": 7}
+    a = Plant(f450, PlantConfig(**cfg, attitude_drift_tau_s=0.3))
+    b = Plant(f450, PlantConfig(**cfg))
+    full, idle = np.full(4, 0.9), np.full(4, 0.05)
+    for k in range(600):
+        cmd = full if k < 150 else idle  # lifts off, climbs, falls back and lands
+        a.advance(cmd, 4 * MS)
+        b.advance(cmd, 4 * MS)
+        ma, mb = a.measure(), b.measure()
+        assert np.array_equal(a.state.position_ned_m, b.state.position_ned_m)
+        assert (ma.p_radps, ma.q_radps, ma.r_radps) == (mb.p_radps, mb.q_radps, mb.r_radps)
+        e = a._drift.error_rad
+        assert (ma.roll_rad - mb.roll_rad, ma.pitch_rad - mb.pitch_rad) == pytest.approx(e[:2], abs=1e-15)
+    assert a.on_ground and b.on_ground and max(abs(x) for x in a._drift.error_rad) > 1e-4
+
+
+def test_the_px4_sih_cells_attitude_drift_is_the_documented_size():
+    # docs/sitl.md: with SIH's gyro noise and tau = 3 s the cell's angles are off by g sqrt(dt tau / 2),
+    # 0.62 / 0.31 deg on roll / pitch (PX4 SITL's own: 1.2 / 0.65 deg)
+    from vtol_companion.evaluation.realloop import cell_of
+
+    cell = cell_of("noise", "px4-sih")
+    g, dt = cell.gyro_std_at(1000.0), 1e-3
+    std_deg = [math.degrees(x * math.sqrt(dt * cell.attitude_drift_tau_s / 2)) for x in g[:2]]
+    assert std_deg == pytest.approx([0.62, 0.31], abs=0.01)
+
+
 def test_torque_step_disturbance_gives_its_angular_acceleration(f450):
     plant = Plant(f450, PlantConfig(physics_rate_hz=100_000, disturbances="torque_roll=0.05@0.01"))
     plant.reset_hover()

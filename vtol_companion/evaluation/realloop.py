@@ -33,7 +33,8 @@ PX4_LPF_GYRO_STD_RADPS = 0.2  # white, before that low-pass (at the 1 kHz physic
 PX4_SIH_GYRO_STD_RADPS = (0.14, 0.07, 0.03)
 PX4_SIH_GYRO_RATE_HZ = 250.0
 # PX4 SITL's ATTITUDE angles against SIH's truth in a hover: an error of 1.2 / 0.65 deg (roll / pitch) correlated
-# 0.8 / 0.9 over 1 s, 0.5 / 0.75 over 2 s: EKF2 integrating SIH's gyro, corrected over seconds
+# 0.8 / 0.9 over 1 s, 0.47 / 0.75 over 2 s: EKF2 integrating SIH's gyro, corrected over seconds. Driven by the
+# cell's gyro noise alone, 3 s gives roll's 2 s correlation and about half the error (0.6 / 0.3 deg)
 PX4_SIH_ATTITUDE_DRIFT_TAU_S = 3.0
 # where a command lands among SIH's 250 Hz steps varies by about a step: modelled as 3 +- 2 ms each way
 PX4_SIH_ONE_WAY_S, PX4_SIH_JITTER_S = 3e-3, 2e-3
