@@ -117,7 +117,7 @@ def test_the_yaw_disturbance_can_walk_faster_than_roll_and_pitch():
     n = em.n
     np.testing.assert_allclose(np.diag(em.Qn)[n:], [0.01**2, 0.01**2, 0.03**2])
     # and the filter's steady-state gain on the yaw disturbance grows with it (it learns a yaw offset faster)
-    em1 = EstimatorModel(em.model, ControllerConfig(disturbance_process_std_radps2=0.01))
+    em1 = EstimatorModel(em.model, ControllerConfig(disturbance_process_std_radps2=0.01, yaw_disturbance_scale=1.0))
     yaw_row = em.nz - 1
     assert np.linalg.norm(em.L[yaw_row]) > 2.0 * np.linalg.norm(em1.L[yaw_row])
     np.testing.assert_allclose(em.L[n], em1.L[n], rtol=1e-6, atol=1e-12)  # roll's untouched

@@ -77,12 +77,12 @@ class ControllerConfig:
     estimator: bool = True  # false: raw measured rates and the open-loop rotor estimate (no disturbance, no filter)
     gyro_noise_std_radps: float = 0.1  # measured-rate noise (PX4 SITL's ATTITUDE in hover: 0.05-0.1 rad/s)
     attitude_noise_std_rad: float = 0.005  # measured roll/pitch noise
-    accel_process_std_radps2: float = 3.0  # unmodelled angular acceleration (model error, gusts), per axis
+    accel_process_std_radps2: float = 1.0  # unmodelled angular acceleration (model error, gusts), per axis
     rotor_process_std: float = 0.001  # unmodelled rotor-speed change per period, fraction of omega_max
-    disturbance_process_std_radps2: float = 0.2  # random walk of the disturbance estimate per period
+    disturbance_process_std_radps2: float = 0.1  # random walk of the disturbance estimate per period
     # the yaw disturbance's random walk over roll's and pitch's: a filter that trusts its model learns a yaw
     # offset (rotor drag, damping) only as fast as this lets it, while roll's sensor noise wants it slow
-    yaw_disturbance_scale: float = 1.0
+    yaw_disturbance_scale: float = 2.0
     # when the innovations stop fitting the model the filter blends to the gain of this unmodelled angular
     # acceleration (control/estimator.py); accel_process_std_radps2 turns the adaptation off
     adaptive_accel_std_radps2: float = 120.0
