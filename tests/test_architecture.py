@@ -64,6 +64,8 @@ PURE_FILES = [  # docs/architecture.md: "pure computation has no clock, socket o
     "vtol_companion/runtime/phases.py",
     "vtol_companion/runtime/vehicle_clock.py",
     "sitl_plant/dynamics.py",
+    "sitl_plant/plant_config.py",
+    "sitl_plant/attitude_drift.py",
     "sitl_plant/equations.py",
     "sitl_plant/codegen.py",
     "sitl_plant/rotation.py",
