@@ -162,3 +162,48 @@ def test_delay_estimate_follows_a_scripted_delay_sequence(timing):
     for start, (dm, dc) in schedule:
         window = res["delay"][start + settle : start + 500]  # from 1 (1.6) s after the change to the next one
         assert np.all(np.abs(window - (dm + dc)) <= 1.0), (start, dm + dc, window.min(), window.max())
+
+
+def test_the_delay_bank_is_the_kalman_filter_of_each_candidate_written_out():
+    """The bank's stacked products (control/delay.py) against the equations of every candidate's filter, one by
+    one: Z+ = Phi z + B_new u_new + B_old u_old, e = y - C Z+, z = Z+ + L e, score = lam score + (1 - lam)
+    e' S^-1 e; predict-only ticks carry the score. The products sum in another order, so the two agree to
+    rounding (measured ~3e-15 relative over this sequence), not bit for bit; the chosen latency is the same."""
+    from vtol_companion.control.delay import DelayEstimator
+
+    af = load_airframe("f450")
+    sup = build_controllers(af, RATE_HZ, ControllerConfig(), primary="mpc")
+    em = sup.estimator.em
+    bank = DelayEstimator(em, 12, 0.5)
+    k, m = bank.k, em.m
+    hist = np.zeros((15, m))  # the main filter's history: row j - 1 = command sent j ticks ago
+    z_ref = np.zeros((k, em.nz))
+    s_ref = np.ones(k)
+    rng = np.random.default_rng(7)
+    started = False
+    for t in range(600):
+        hist[1:] = hist[:-1]
+        hist[0] = 0.3 * np.sin(t / 40 + np.arange(m)) + 0.05 * rng.standard_normal(m)
+        y = 0.2 * rng.standard_normal(em.p)
+        fresh = t % 7 != 3
+        age = 1.5 + 1.2 * math.sin(t / 90)
+        bank.update(y, hist, age, 2.0, fresh)
+        if not started:
+            if fresh:
+                z_ref[:] = 0.0
+                z_ref[:, em._meas_idx] = y
+                started = True
+            continue
+        whole, j = em.quantise(bank.age_ticks)
+        Bo, Bn = em.split(j)
+        for i in range(k):
+            r = min(whole + i, hist.shape[0] - 2)  # the oldest pair the history holds beyond its end
+            zp = em.Phi @ z_ref[i] + Bn @ hist[r] + Bo @ hist[r + 1]
+            if fresh:
+                e = y - em.C @ zp
+                zp = zp + em.L @ e
+                s_ref[i] = bank.lam * s_ref[i] + (1.0 - bank.lam) * float(e @ em.S_inv @ e)
+            z_ref[i] = zp
+        assert np.allclose(bank.Z, z_ref, rtol=1e-12, atol=1e-12), t
+        assert np.allclose(bank.score, s_ref, rtol=1e-12, atol=0.0), t
+    assert bank.fresh_samples > 500 and np.ptp(s_ref) > 0.0  # the sequence exercised the scores

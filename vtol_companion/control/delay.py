@@ -40,31 +40,47 @@ class DelayEstimator:
         self.age_lam = math.exp(-em.model.dt_s / AGE_SMOOTHING_S)
         self._slew = SLEW_PERIODS_PER_S * em.model.dt_s
         self._W = np.linalg.cholesky(em.S_inv)  # innovation whitening: |e W|^2 = e' S^-1 e
-        # One period of every candidate as ONE product per tick (a bank of 13 filters is tiny: numpy's per-call
-        # cost, not the arithmetic, is its price, and after the loop's sleep each distinct numpy routine costs
-        # 10-40 us of cold caches the first time in a tick). Row i of X = [Z_i | u_new | u_old] holds a
-        # candidate's state and the two commands its period is driven by (the older for the first j/16):
-        # adjacent rows of the command history, so all candidates' command columns are one slice of a sliding
-        # window over it. With C a selection of states,
-        #   predicted   Z+ = X M_j,            M_j = [Phi'; B_new'; B_old']
+        # One period of every candidate, its correction, its whitened innovation and its score in TWO products
+        # per tick (a bank of 13 filters is tiny: numpy's per-call cost, not the arithmetic, is its price, and
+        # after the loop's sleep each numpy call costs ~5-15 us of cold caches). Row i of a buffer holds
+        #   [Z_i (nz) | y (p) | u_new u_old (2m) | s_i]
+        # a candidate's state, the measurement, the two commands its period is driven by (the older for the
+        # first j/16: adjacent rows of the command history, so all candidates' command columns are one slice of
+        # a sliding window over it) and its score. With C a selection of states and M_j = [Phi'; B_new'; B_old'],
+        #   predicted   Z+ = [Z u] M_j
         #   innovation  E  = y - Z+ C'
-        #   corrected   Z  = Z+ + E L' = X M_j (I - C'L') + (L y)'
-        #   whitened    e  = E W = (y W)' - X M_j C' W
-        # so X @ [M_j (I - C'L') | -M_j C' W] plus the row [(L y)' | (y W)'] gives the corrected states and the
-        # whitened innovations at once (the same quantities, in another order of summation: ~1e-16 apart).
-        nz, m = em.nz, em.m
-        self._X = np.zeros((self.k, nz + 2 * m))
-        self._out = np.empty((self.k, nz + em.p))
-        self._energy = np.empty(self.k)
-        self._weight = np.full(em.p, 1.0 - self.lam)  # (e * e) @ it = (1 - lam) |e|^2 per candidate
-        self._yLW = np.concatenate((em.L.T, self._W), axis=1)  # y @ it = [(L y)' | (y W)']
+        #   corrected   Z  = Z+ + E L' = [Z u] M_j (I - C'L') + (L y)'
+        #   whitened    e  = E W = (y W)' - [Z u] M_j C' W
+        # so the row times one matrix stacked at start-up gives [Z | e | lam s] at once, written into the OTHER
+        # buffer (two buffers take turns: nothing is copied back); e * e in place; then [e * e | lam s] times
+        # [1 - lam, ..., 1 - lam, 1] is the new score, written into that buffer's score column. These are the
+        # filter equations summed in another order (~1e-16 apart; tests/test_control_estimator.py checks the
+        # bank against them written out).
+        nz, m, p = em.nz, em.m, em.p
+        self._cu = nz + p  # first command column (in a product's output: lam * score)
+        self._cs = nz + p + 2 * m  # the score column
+        width = self._cs + 1
+        self._bufs = (np.zeros((self.k, width)), np.zeros((self.k, width)))
+        self._cur = 0  # which buffer holds the current states and scores
+        self._score_weight = np.append(np.full(p, 1.0 - self.lam), 1.0)
+        LW = np.concatenate((em.L.T, self._W), axis=1)  # y @ it = [(L y)' | (y W)']
         keep = np.eye(nz) - em.C.T @ em.L.T
         CW = em.C.T @ self._W
         self._step: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # j -> (predict only, predict and correct)
         for j in range(FRACTION_STEPS):
             Bo, Bn = em.split(j)
-            M = np.concatenate((em.Phi.T, Bn.T, Bo.T))
-            self._step[j] = (M, np.concatenate((M @ keep, -(M @ CW)), axis=1))
+            M = np.concatenate((em.Phi.T, Bn.T, Bo.T))  # rows: Z, u_new, u_old
+            MK = np.concatenate((M @ keep, -(M @ CW)), axis=1)
+            correct = np.zeros((width, nz + p + 1))
+            correct[:nz, : nz + p] = MK[:nz]
+            correct[nz : nz + p, : nz + p] = LW
+            correct[self._cu : self._cs, : nz + p] = MK[nz:]
+            correct[self._cs, nz + p] = self.lam
+            predict = np.zeros((width, width))  # Z+ and the score carried over (the other columns: zeros)
+            predict[:nz, :nz] = M[:nz]
+            predict[self._cu : self._cs, :nz] = M[nz:]
+            predict[self._cs, self._cs] = 1.0
+            self._step[j] = (predict, correct)
         self._windows_of: np.ndarray | None = None  # the history array the windows view reads
         self._windows = np.empty((0, 2 * m))
         self.reset()
@@ -84,12 +100,19 @@ class DelayEstimator:
 
     @property
     def Z(self) -> np.ndarray:
-        """The candidates' states (k, nz): a view into the bank's product buffer."""
-        return self._X[:, : self.em.nz]
+        """The candidates' states (k, nz): a view into the current buffer."""
+        return self._bufs[self._cur][:, : self.em.nz]
+
+    @property
+    def score(self) -> np.ndarray:
+        """The candidates' scores (k,): a view into the current buffer."""
+        return self._bufs[self._cur][:, self._cs]
 
     def reset(self) -> None:
-        self._X[:] = 0.0
-        self.score = np.ones(self.k)
+        for buf in self._bufs:
+            buf[:] = 0.0
+        self._cur = 0
+        self._bufs[0][:, self._cs] = 1.0
         self.prior = 0.0  # the latency expected from the link (TIMESYNC), periods
         self.bias = 0.0  # what the response says the latency is beyond the prior, periods
         self._prior_seen = False
@@ -138,7 +161,8 @@ class DelayEstimator:
             self._prior_seen = True
         if self.latency is None:
             self.latency = self.prior
-        X, nz = self._X, em.nz
+        nz = em.nz
+        X = self._bufs[self._cur]
         if self.fresh_samples == 0:
             if fresh:
                 X[:, :nz] = 0.0
@@ -151,40 +175,41 @@ class DelayEstimator:
         windows = self._command_windows(history)
         last = windows.shape[0] - 1
         n = min(self.k, last + 1 - whole)
-        X[:n, nz:] = windows[whole : whole + n]
+        cu, cs = self._cu, self._cs
+        X[:n, cu:cs] = windows[whole : whole + n]
         if n < self.k:
-            X[n:, nz:] = windows[last]
+            X[n:, cu:cs] = windows[last]
         predict, correct = self._step[j]
+        self._cur ^= 1
+        nxt = self._bufs[self._cur]
         if fresh:
-            out = self._out
-            np.matmul(X, correct, out=out)
-            out += y_s @ self._yLW
-            X[:, :nz] = out[:, :nz]
-            e = out[:, nz:]
+            X[:, nz:cu] = y_s
+            np.matmul(X, correct, out=nxt[:, : cu + 1])  # [Z corrected | e whitened | lam * score]
+            e = nxt[:, nz:cu]
             np.multiply(e, e, out=e)
-            energy = np.matmul(e, self._weight, out=self._energy)
-            score = self.score
-            score *= self.lam
-            score += energy
+            np.matmul(nxt[:, nz : cu + 1], self._score_weight, out=nxt[:, cs])  # (1 - lam) |e|^2 + lam * score
             self.fresh_samples += 1
             if self.fresh_samples > WARMUP_TICKS:
                 self._decide()
         else:
-            X[:, :nz] = X @ predict
+            np.matmul(X, predict, out=nxt)  # [Z predicted | 0 | 0 | score]
         return self._step_in_use()
 
     def _decide(self) -> None:
         """The latency: the link's prior plus the bias learnt from the response (0 until it says anything),
         unless another candidate explains the response clearly (``DELAY_HYSTERESIS``) better; then the bias
         is re-learnt, so a later change of the prior (the link's delay moved) carries the estimate along."""
-        s = self.score
+        # on Python floats (one tolist instead of a numpy call per scalar; the same IEEE operations, and a
+        # latency that stays a float: a numpy scalar here made every later round() of the delay a numpy call)
+        s = self.score.tolist()
         if self._prior_seen:
             # the uplink is part of the TIMESYNC round trip: a latency beyond it (plus the vehicle's own few
             # periods) is not physical; a loop already oscillating (a stalled machine) otherwise talked the
             # bank into 30-60 ms on a direct link, which made it worse (measured live at load 10)
             cap = min(int(2.0 * self.prior + LATENCY_MARGIN_TICKS), self.k - 1)
             s = s[: cap + 1]
-        best = int(s.argmin())  # (the method: np.argmin's Python wrapper costs ~0.8 us more)
+        total = sum(s)  # scores are >= 0: NaN exactly when one is NaN; np.argmin's answer then: the first NaN
+        best = next(i for i, v in enumerate(s) if v != v) if total != total else s.index(min(s))
         default = min(max(self.prior + self.bias, 0.0), float(len(s) - 1))
         near = min(round(default), len(s) - 1)
         if best == near or s[best] >= (1.0 - DELAY_HYSTERESIS) * s[near]:
