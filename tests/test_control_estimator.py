@@ -207,3 +207,61 @@ def test_the_delay_bank_is_the_kalman_filter_of_each_candidate_written_out():
         assert np.allclose(bank.Z, z_ref, rtol=1e-12, atol=1e-12), t
         assert np.allclose(bank.score, s_ref, rtol=1e-12, atol=0.0), t
     assert bank.fresh_samples > 500 and np.ptp(s_ref) > 0.0  # the sequence exercised the scores
+
+
+def test_the_filter_step_is_the_kalman_filter_written_out():
+    """RateEstimator.step (one stacked product per tick, control/estimator.py) against the filter's equations
+    one by one: the prediction with the two commands of the period and the kinematics input, the innovation,
+    its energy and the adaptive gain's blend, the correction, then the prediction over the round trip in the
+    controllers' view. Delays over several whole periods and sixteenths, predict-only ticks, and jumps in the
+    measurement that move the filter to its fast gain. Summed in another order: equal to rounding (~1e-15)."""
+    from vtol_companion.control.estimator import ADAPT_FLOOR, ADAPT_SPAN, ADAPT_START, RateEstimator
+
+    af = load_airframe("f450")
+    sup = build_controllers(af, RATE_HZ, ControllerConfig(), primary="mpc")
+    em = sup.estimator.em
+    est = RateEstimator(em, 12)
+    n, m = em.n, em.m
+    z = np.zeros(em.nz)
+    hist = np.zeros((15, m))
+    energy = baseline = float(em.p)
+    samples = 0
+    fast_seen = 0
+    rng = np.random.default_rng(11)
+    for t in range(800):
+        y = 0.05 * rng.standard_normal(em.p) + (0.8 if (t // 100) % 2 else 0.0)  # a jump every 100 ticks
+        fresh = t % 9 != 4
+        delay = 6.0 + 5.9 * math.sin(t / 37)
+        x_s, off = est.step(y, delay, fresh)
+        if t == 0:
+            z[:] = 0.0
+            z[em._meas_idx] = y
+        else:
+            whole, j = em.quantise(min(delay, 12))
+            Bo, Bn = em.split(j)
+            pred = em.Phi @ z + Bn @ hist[whole] + Bo @ hist[whole + 1]
+            d_phi, d_theta = em.kinematics(y)
+            pred[em.angle_idx[0]] += d_phi
+            pred[em.angle_idx[1]] += d_theta
+            if fresh:
+                e = y - em.C @ pred
+                en = float(e @ em.S_inv @ e)
+                samples += 1
+                energy += max(1.0 / samples, 1.0 - em.adapt_lam) * (en - energy)
+                baseline += max(1.0 / samples, 1.0 - em.base_lam) * (en - baseline)
+                f = min(max((energy / max(baseline, ADAPT_FLOOR * em.p) - ADAPT_START) / ADAPT_SPAN, 0.0), 1.0)
+                fast_seen += f > 0.0
+                pred = pred + ((1.0 - f) * em.L + f * em.L_fast) @ e
+                assert est.fast == pytest.approx(f, rel=1e-9, abs=1e-12), t
+            z = pred
+        whole, j = em.quantise(min(delay, 12))
+        F, G = em.prediction(whole, j)
+        zp = F @ z + G @ hist[: whole + 1].reshape(-1)
+        assert np.allclose(est.z, z, rtol=0.0, atol=1e-12 * max(1.0, np.max(np.abs(z)))), t
+        assert np.allclose(x_s, zp[:n] + em.T @ zp[n:], rtol=0.0, atol=1e-12 * max(1.0, np.max(np.abs(zp)))), t
+        assert np.allclose(off, em.M @ zp[n:], rtol=0.0, atol=1e-12 * max(1.0, np.max(np.abs(zp)))), t
+        u = 0.3 * rng.standard_normal(m)
+        est.record(u)
+        hist[1:] = hist[:-1]
+        hist[0] = u
+    assert fast_seen > 20  # the jumps drove the fast gain

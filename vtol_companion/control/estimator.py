@@ -183,8 +183,9 @@ class EstimatorModel:
         disturbance (docs/control.md). tan(theta) is taken at |theta| <= KINEMATICS_MAX_PITCH_RAD: near 90 deg
         (a flip, a bad sample) it would drive the filter with tens of rad/s of made-up roll rate."""
         t, sc = self._y_trim, self._y_scale
-        phi, theta = t[0] + float(y_s[0]) * sc[0], t[1] + float(y_s[1]) * sc[1]
-        q, r = t[3] + float(y_s[3]) * sc[3], t[4] + float(y_s[4]) * sc[4]
+        y = y_s.tolist()  # (one call instead of four numpy scalar reads: the same float values)
+        phi, theta = t[0] + y[0] * sc[0], t[1] + y[1] * sc[1]
+        q, r = t[3] + y[3] * sc[3], t[4] + y[4] * sc[4]
         theta = min(max(theta, -KINEMATICS_MAX_PITCH_RAD), KINEMATICS_MAX_PITCH_RAD)
         sp, cp, tt = math.sin(phi), math.cos(phi), math.tan(theta)
         d_phi = self._kin_gain[0] * (sp * tt * q + cp * tt * r)
@@ -201,44 +202,77 @@ class EstimatorModel:
 
 
 class RateEstimator:
-    """One Kalman filter on the delayed timeline. ``update`` once per tick, ``predict`` for the controller,
-    ``record`` with the scaled command that went out.
+    """One Kalman filter on the delayed timeline. ``update`` once per tick (or :meth:`step`: the update and the
+    controllers' view of the prediction in one), ``predict`` for the controller, ``record`` with the scaled
+    command that went out.
 
-    The state and the command history share one buffer, ``[z | command sent 1 tick ago | 2 ticks ago | ...]``,
-    so a prediction over ``whole + 1`` commands is one product with a contiguous slice of it, and the per-tick
-    work is a handful of numpy calls on preallocated views (on vectors this small numpy's per-call cost, not the
-    arithmetic, is the price)."""
+    One buffer holds ``[y | kinematics (2) | z | command sent 1 tick ago | 2 ticks ago | ...]``, so a tick's
+    whole filter step -- the prediction over one period with the two commands it is driven by, the Euler
+    kinematics input, the innovation, the slow-gain correction, the whitened innovation and the controllers'
+    view of the prediction over the round trip -- is ONE product of a matrix stacked at start-up (per whole
+    periods and sixteenths of the round trip) with a prefix of that buffer (on vectors this small numpy's
+    per-call cost, not the arithmetic, is the price, and after the loop's sleep each numpy call costs ~5-15 us
+    of cold caches). Only the adaptive gain's blend (nonlinear in the innovation) is applied after it, and only
+    when it is not 0. The same equations as written in :meth:`update`'s comments, summed in another order
+    (~1e-16 apart; tests/test_control_estimator.py checks them written out)."""
 
     def __init__(self, em: EstimatorModel, max_delay_ticks: int):
         self.em = em
         self.max_delay_ticks = int(max_delay_ticks)
-        nz, m = em.nz, em.m
-        self._zh = np.zeros(nz + (self.max_delay_ticks + 3) * m)
+        nz, m, n, p = em.nz, em.m, em.n, em.p
+        self._lead = lead = p + 2
+        self._buf = np.zeros(lead + nz + (self.max_delay_ticks + 3) * m)
+        self._zh = self._buf[lead:]  # [z | history]
         self.z = self._zh[:nz]  # a view: written in place, never rebound
         self._hist = self._zh[nz:].reshape(self.max_delay_ticks + 3, m)  # row j-1: scaled command sent j ticks ago
-        # one period with the commands sent whole + 1 and whole ticks ago: B_new @ h[whole] + B_old @ h[whole + 1],
-        # one product with the two adjacent history rows; each matrix with the measured rows (C, a selection of
-        # states) appended, so the products give the predicted measurement too (exact copies of those rows)
-        sel = em.meas_index
-        self._Phi_y = np.concatenate((em.Phi, em.Phi[sel]))
-        self._step = {}
-        for j in range(FRACTION_STEPS):
-            step = np.concatenate(em.split(j)[::-1], axis=1)
-            self._step[j] = np.concatenate((step, step[sel]))
-        # the prediction and the controllers' view of it as one product: rows [x_s (n) | M d (m)] of
-        # [[I, T], [0, M]] @ (F z + G h) for every (whole, j); built with the predictions (208 in ~9 ms) at
-        # start-up, for the same reason (no matrix work inside a control tick on first use)
-        n = em.n
+        # the controllers' view of an augmented state: rows [x_s (n) | M d (m)] of [[I, T], [0, M]] z
         view = np.zeros((n + m, nz))
         view[:n, :n] = np.eye(n)
         view[:n, n:] = em.T
         view[n:, n:] = em.M
         self._view = view
+        # the prediction over the round trip and that view as one product per (whole, j): built with the
+        # predictions (208 in ~9 ms) at start-up (no matrix work inside a control tick on first use)
         self._controller: dict[tuple[int, int], np.ndarray] = {}
         for whole in range(self.max_delay_ticks + 1):
             for j in range(FRACTION_STEPS):
                 F, G = em.prediction(whole, j)
                 self._controller[(whole, j)] = view @ np.concatenate((F, G), axis=1)
+        # The tick's products, per (whole, j), over b = buffer[: lead + nz + (whole + 2) m]:
+        #   predicted  P b = Phi z + B_new u(whole + 1 ago) + B_old u(whole + 2 ago) + E k   (k: kinematics)
+        #   innovation e = y - C P b
+        #   corrected  z_slow = P b + L e                     (the slow gain)
+        #   whitened   e W' (|.|^2 = e' S^-1 e)
+        #   view       V = Ctrl_z z_new + Ctrl_h [u 1 .. whole + 1 ago]
+        # rows [z_slow | e | eW | V] for a fresh sample, [P b | V] for a prediction only; with the fast gain's
+        # share f, z_new = z_slow + f (L_fast - L) e and V += f Ctrl_z (L_fast - L) e.
+        W = np.linalg.cholesky(em.S_inv)
+        dL = em.L_fast - em.L
+        self._dL = dL
+        self._fresh: list[np.ndarray] = []
+        self._only: list[np.ndarray] = []
+        self._fast_view: list[np.ndarray] = []
+        for whole in range(self.max_delay_ticks + 1):
+            width = lead + nz + (whole + 2) * m
+            for j in range(FRACTION_STEPS):
+                Bo, Bn = em.split(j)
+                P = np.zeros((nz, width))
+                P[em.angle_idx[0], p] = 1.0  # the kinematics input on the angle states
+                P[em.angle_idx[1], p + 1] = 1.0
+                P[:, lead : lead + nz] = em.Phi
+                c_new = lead + nz + whole * m  # u sent whole + 1 ticks ago, then whole + 2
+                P[:, c_new : c_new + m] = Bn
+                P[:, c_new + m : c_new + 2 * m] = Bo
+                Y = np.zeros((p, width))
+                Y[:, :p] = np.eye(p)
+                E = Y - em.C @ P
+                ctrl = self._controller[(whole, j)]
+                Cz, Ch = ctrl[:, :nz], np.zeros((n + m, width))
+                Ch[:, lead + nz : lead + nz + (whole + 1) * m] = ctrl[:, nz:]
+                slow = P + em.L @ E
+                self._fresh.append(np.concatenate((slow, E, W.T @ E, Cz @ slow + Ch)))
+                self._only.append(np.concatenate((P, Cz @ P + Ch)))
+                self._fast_view.append(Cz @ dL)
         self.innovation = np.zeros(em.C.shape[0])
         self.started = False
         self.energy = float(em.p)  # short EWMA of the normalised innovation energy
@@ -247,8 +281,8 @@ class RateEstimator:
         self.fast = 0.0  # blend of the fast gain in use, 0..1
 
     def reset(self) -> None:
-        self._zh[:] = 0.0
-        self.innovation[:] = 0.0
+        self._buf[:] = 0.0
+        self.innovation = np.zeros(self.em.C.shape[0])
         self.started = False
         self.energy = self.baseline = float(self.em.p)
         self._samples = 0
@@ -266,42 +300,61 @@ class RateEstimator:
     def update(self, y_s: np.ndarray, delay_ticks: float, fresh: bool = True) -> None:
         """Advance the filter one period on the timeline ``delay_ticks`` behind now; correct with ``y_s``
         (scaled measurement) if it is a new sample. The first call initialises from the measurement."""
+        self._advance(y_s, delay_ticks, fresh)
+
+    def step(self, y_s: np.ndarray, delay_ticks: float, fresh: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """``update(y_s, delay_ticks, fresh)`` then ``controller_state(delay_ticks)``, in one product."""
+        v = self._advance(y_s, delay_ticks, fresh)
+        if v is None:
+            return self.controller_state(delay_ticks)
+        n = self.em.n
+        return v[:n], v[n:]
+
+    def _advance(self, y_s: np.ndarray, delay_ticks: float, fresh: bool) -> np.ndarray | None:
+        """The filter step; returns the controllers' view of the prediction (rows [x_s | M d]), None on the
+        first call (which initialises from the measurement)."""
         em = self.em
         z = self.z
         if not self.started:
             z[:] = 0.0
             z[em._meas_idx] = y_s
             self.started = True
-            return
+            return None
         whole, j = em.quantise(min(delay_ticks, self.max_delay_ticks))
-        m0, nz = em.nz + whole * em.m, em.nz
-        pred_y = self._Phi_y @ z + self._step[j] @ self._zh[m0 : m0 + 2 * em.m]  # [z predicted | C z predicted]
-        pred = pred_y[:nz]
-        d_phi, d_theta = em.kinematics(y_s)  # the angles' motion beyond p and q (tilted and turning)
-        a0, a1 = em.angle_idx
-        pred[a0] += d_phi
-        pred[a1] += d_theta
-        pred_y[nz] += d_phi  # the predicted measurement's angle rows (phi, theta first) are copies of them
-        pred_y[nz + 1] += d_theta
-        if fresh:
-            e = y_s - pred_y[nz:]
-            self.innovation = e
-            # Innovation-adaptive gain: while the innovations look like the noise the filter has been seeing
-            # (their short average near its long one) the slow gain filters it; when they stop fitting (a plant
-            # that is not the model, in a transient) the filter blends to the fast gain and follows the measured
-            # rates instead of its model. Relative to the observed baseline, not to the configured noise: a
-            # quieter sensor than configured would otherwise hide every model error below the threshold.
-            energy = float(e @ em.S_inv @ e)
-            self._samples += 1
-            w_short = max(1.0 / self._samples, 1.0 - em.adapt_lam)  # running means until the windows fill
-            w_base = max(1.0 / self._samples, 1.0 - em.base_lam)
-            self.energy += w_short * (energy - self.energy)
-            self.baseline += w_base * (energy - self.baseline)
-            ratio = self.energy / max(self.baseline, ADAPT_FLOOR * em.p)
-            self.fast = min(max((ratio - ADAPT_START) / ADAPT_SPAN, 0.0), 1.0)
-            gain = em.L if self.fast == 0.0 else (1.0 - self.fast) * em.L + self.fast * em.L_fast
-            pred += gain @ e
-        z[:] = pred
+        nz, p, m = em.nz, em.p, em.m
+        buf = self._buf
+        # the angles' motion beyond p and q (tilted and turning): an input of the product
+        buf[p : p + 2] = em.kinematics(y_s)
+        width = self._lead + nz + (whole + 2) * m
+        if not fresh:
+            out = self._only[whole * FRACTION_STEPS + j] @ buf[:width]
+            z[:] = out[:nz]
+            return out[nz:]
+        buf[:p] = y_s
+        out = self._fresh[whole * FRACTION_STEPS + j] @ buf[:width]  # [z_slow | e | eW | view]
+        e = out[nz : nz + p]
+        self.innovation = e
+        # Innovation-adaptive gain: while the innovations look like the noise the filter has been seeing
+        # (their short average near its long one) the slow gain filters it; when they stop fitting (a plant
+        # that is not the model, in a transient) the filter blends to the fast gain and follows the measured
+        # rates instead of its model. Relative to the observed baseline, not to the configured noise: a
+        # quieter sensor than configured would otherwise hide every model error below the threshold.
+        ew = out[nz + p : nz + 2 * p]
+        energy = float(ew @ ew)  # e' S^-1 e
+        self._samples += 1
+        w_short = max(1.0 / self._samples, 1.0 - em.adapt_lam)  # running means until the windows fill
+        w_base = max(1.0 / self._samples, 1.0 - em.base_lam)
+        self.energy += w_short * (energy - self.energy)
+        self.baseline += w_base * (energy - self.baseline)
+        ratio = self.energy / max(self.baseline, ADAPT_FLOOR * em.p)
+        self.fast = min(max((ratio - ADAPT_START) / ADAPT_SPAN, 0.0), 1.0)
+        view = out[nz + 2 * p :]
+        if self.fast == 0.0:
+            z[:] = out[:nz]
+        else:  # gain (1 - f) L + f L_fast = L + f (L_fast - L)
+            z[:] = out[:nz] + self.fast * (self._dL @ e)
+            view += self.fast * (self._fast_view[whole * FRACTION_STEPS + j] @ e)
+        return view
 
     def predict(self, delay_ticks: float) -> np.ndarray:
         """Augmented state ``delay_ticks`` after the estimate's instant, with the commands in flight."""

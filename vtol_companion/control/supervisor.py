@@ -189,8 +189,7 @@ class Supervisor:
             age = None if state.age_s is None else state.age_s / dt
             prior = None if state.command_latency_s is None else state.command_latency_s / dt
             self.delay_ticks = self.delay.update(y, est.history, age, prior, state.fresh)
-        est.update(y, self.delay_ticks, state.fresh)
-        return est.controller_state(self.delay_ticks)
+        return est.step(y, self.delay_ticks, state.fresh)
 
     def skip_ticks(self, count: int) -> None:
         """The loop skipped ``count`` periods (a stalled machine) holding the last command: advance the estimate
