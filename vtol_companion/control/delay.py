@@ -133,7 +133,8 @@ class DelayEstimator:
 
     def _step_in_use(self) -> float:
         """The round trip in use: the estimate, approached at a bounded rate (``SLEW_PERIODS_PER_S``)."""
-        target = self.estimate_ticks
+        # (estimate_ticks written out: two property calls less per tick)
+        target = self.age_ticks + (0.0 if self.latency is None else self.latency)
         if self.in_use is None or self.fresh_samples <= WARMUP_TICKS:  # start-up: no flight to disturb yet
             self.in_use = target
         else:

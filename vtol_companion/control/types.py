@@ -50,8 +50,14 @@ class VehicleState:
     def is_finite(self) -> bool:
         # A sum is finite only if every term is (NaN and inf propagate); a non-finite sum of finite values (an
         # overflow) is decided term by term. Every tick runs this: ~0.5 us instead of ~1.6 us.
+        # The six scalars summed as they are (floats from the decoder): all_finite's array round trip, ~2 us
+        # cold, only for the rotor vector and for scalars a sum does not take.
         scalars = (self.roll_rad, self.pitch_rad, self.yaw_rad, self.p_radps, self.q_radps, self.r_radps)
-        return all_finite(scalars) and all_finite(self.rotor_omega_radps)
+        try:
+            total = sum(scalars)
+        except TypeError:
+            return all_finite(scalars) and all_finite(self.rotor_omega_radps)
+        return (math.isfinite(total) or all_finite(scalars)) and all_finite(self.rotor_omega_radps)
 
 
 @frozen_init
