@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from functools import cached_property
 from typing import Any, Protocol
 
 import numpy as np
@@ -37,6 +36,26 @@ MODE_FAILSAFE = "failsafe"  # stale telemetry: level hover command
 MODE_IDLE = "idle"  # stale for longer than hold_s: idle command, disarm requested
 MODE_LANDED = "landed"  # touched down (runtime/phases.py): idle command, disarm requested
 MAX_CATCH_UP_TICKS = 1000  # beyond a few tau (0.1 s) more steps change nothing; bound the work after a stall
+
+
+class _Once:
+    """``functools.cached_property`` without Python 3.11's per-instance lock (an RLock round trip on every first
+    access, i.e. every tick for :attr:`TickOutput.records`): the value lands in the instance dict under the
+    same name, where later reads find it. Only the loop thread (or replay's) reads a tick's records."""
+
+    def __init__(self, func: Callable[[Any], Any]) -> None:
+        self.func = func
+        self.name = func.__name__
+        self.__doc__ = func.__doc__
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, instance: Any, owner: type | None = None) -> Any:
+        if instance is None:
+            return self
+        value = instance.__dict__[self.name] = self.func(instance)
+        return value
 
 
 class Controller(Protocol):
@@ -66,7 +85,7 @@ class TickOutput:
     build_records: Callable[[], tuple[tuple[str, dict], ...]] = field(repr=False, compare=False)
     hand_back: bool = False  # the failsafe's hold expired and the run hands back (instead of idle)
 
-    @cached_property
+    @_Once
     def records(self) -> tuple[tuple[str, dict], ...]:
         """The controller-topic payloads to record, in order (built once, on first access)."""
         return self.build_records()
