@@ -5,6 +5,7 @@ per-tick statistics it keeps (bounded: the newest ``SAMPLE_WINDOW`` ticks) and t
 from __future__ import annotations
 
 import time
+from array import array
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -79,26 +80,30 @@ class TickSamples:
     the flight. (Plain lists grew ~6.5 MB a minute at 500 Hz, found by tools/soak.py.) Iterates oldest
     first, converts to a numpy array; ``total`` counts every sample ever appended."""
 
-    __slots__ = ("_buf", "_i", "_n", "total")
+    __slots__ = ("_buf", "_i", "_n", "_size", "total")
 
     def __init__(self, capacity: int = SAMPLE_WINDOW) -> None:
-        # np.full, not np.zeros: the pages are paid for at start-up, not a few at a time during the flight
-        self._buf = np.full(capacity, 0, dtype=np.int64)
+        # array("q"), not a numpy array: storing a sample into numpy is a numpy call (six a tick, ~1 us each after
+        # the loop's sleep), into an array a plain C slot. Allocated filled, so the pages are paid for at
+        # start-up, not a few at a time during the flight.
+        self._buf = array("q", bytes(8 * capacity))
+        self._size = capacity
         self._i = 0
         self._n = 0
         self.total = 0
 
     def append(self, value: int) -> None:
         self._buf[self._i] = value
-        self._i = (self._i + 1) % self._buf.size
-        if self._n < self._buf.size:
+        self._i = (self._i + 1) % self._size
+        if self._n < self._size:
             self._n += 1
         self.total += 1
 
     def values(self) -> np.ndarray:
-        if self._n < self._buf.size:
-            return self._buf[: self._n].copy()
-        return np.concatenate((self._buf[self._i :], self._buf[: self._i]))
+        buf = np.frombuffer(self._buf, dtype=np.int64)
+        if self._n < self._size:
+            return buf[: self._n].copy()
+        return np.concatenate((buf[self._i :], buf[: self._i]))
 
     def __len__(self) -> int:
         return self._n
