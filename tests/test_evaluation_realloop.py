@@ -73,3 +73,34 @@ def test_live_noise_cells_give_the_sitl_their_noise_and_low_pass(cell):
     assert _gyro_noise(args.gyro_noise) == pytest.approx(c.gyro_std_at(LIVE_PHYSICS_RATE_HZ), rel=1e-5)
     assert args.gyro_lowpass == c.gyro_lowpass_hz and args.physics_rate == LIVE_PHYSICS_RATE_HZ
     assert args.attitude_drift_tau == c.attitude_drift_tau_s  # the angles integrate the gyro (px4-sih: 3 s)
+
+
+def test_mean_response_tracks_the_step_that_noisy_runs_hide():
+    """The px4 noise cell: single runs leave the 5 % band late in the hold (the noise the loop lets through,
+    about 0.017 rad/s here, is 1.5 sigma of the band), while the mean of the runs settles as fast as the
+    noise-free step; the spread about the mean is the rate noise. The same metrics on a synthetic set: a clean
+    first-order step plus independent noise per run."""
+    from vtol_companion.evaluation.campaign import mean_response
+    from vtol_companion.evaluation.results import RunResult
+    from vtol_companion.evaluation.scenarios import STEP_TIME_S
+
+    specs = [RunSpec("mpc", "roll", "noise", i, 100 + i, CampaignSettings(), cell="px4") for i in range(6)]
+    rs = [run_one(s) for s in specs]
+    single = [r.metrics["settling_time_5pct_s"] or 0.5 for r in rs]
+    mr = mean_response(rs, 0.6, 0.5)
+    assert mr["settling_time_5pct_s"] < 0.1 < np.mean(single), (mr, single)
+    assert 0.005 < mr["rate_noise_about_mean_radps"] < 0.05
+
+    t = np.arange(0, 0.6, 0.004)
+    clean = np.where(t >= STEP_TIME_S, 0.5 * (1 - np.exp(-(t - STEP_TIME_S) / 0.01)), 0.0)
+    rng = np.random.default_rng(0)
+    base = rs[0]
+    fake = [RunResult(**{**base.__dict__, "spec": RunSpec("mpc", "roll", "delay", i, i, CampaignSettings(),
+                                                          cell="x"),
+                         "t_s": t.astype(np.float32),
+                         "rate": (clean + 0.03 * rng.standard_normal(t.size)).astype(np.float32)})
+            for i in range(400)]
+    m = mean_response(fake, STEP_TIME_S, 0.5)
+    assert m["settling_time_5pct_s"] == pytest.approx(0.03, abs=0.006)  # 3 tau of the clean step
+    assert m["rate_noise_about_mean_radps"] == pytest.approx(0.03, rel=0.05)
+    assert mean_response(fake[:1], STEP_TIME_S, 0.5)["settling_time_5pct_s"] is None  # one run: no mean

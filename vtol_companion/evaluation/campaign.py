@@ -21,6 +21,7 @@ import numpy as np
 
 from vtol_companion.errors import ConfigError
 from vtol_companion.evaluation.realloop import CELLS
+from vtol_companion.evaluation.realloop_runner import step_time_s
 from vtol_companion.evaluation.runner import RunResult, run_batch
 from vtol_companion.evaluation.scenarios import (
     AXES,
@@ -33,6 +34,7 @@ from vtol_companion.evaluation.scenarios import (
     RunSpec,
     run_seed,
 )
+from vtol_companion.metrics import step_metrics
 
 EXECUTORS = ("local", "dask")
 
@@ -207,7 +209,8 @@ def aggregate(results: Sequence[RunResult], campaign: Campaign, bounds: dict[str
                     "fallbacks": sum(r.fallbacks for r in rs),
                 }
                 if cell:
-                    entry.update(_realloop_fields(cell, rs))
+                    t_step = STEP_TIME_S if campaign.settings.live else step_time_s(scenario)
+                    entry.update(_realloop_fields(cell, rs, t_step, campaign.settings.step_radps))
                 doc_results.append(entry)
                 rise, _, _ = _stats(r.metrics["rise_time_s"] for r in rs)
                 sse, _, _ = _stats(_abs_sse(rs))
@@ -251,9 +254,38 @@ def _finite(values: Iterable[float]) -> list[float]:
     return [float(v) for v in values if v is not None and math.isfinite(v)]
 
 
-def _realloop_fields(cell: str, rs: Sequence[RunResult]) -> dict:
-    """The real-loop scenarios' additions to a result entry: the cell, the per-run delay estimate and the
-    rotor-limit and hover-noise figures."""
+def mean_response(rs: Sequence[RunResult], t_step_s: float, step: float) -> dict:
+    """The step metrics of the runs' mean response, and the spread of the runs about it late in the hold.
+
+    With sensor noise a single run's settling time is when the noise the loop lets through last took the true
+    rate out of the band, not how fast the step was tracked (a 5 % band of a 0.5 rad/s step is +-0.025 rad/s,
+    1.5 sigma of the rate noise PX4-like gyro noise leaves): the mean of the runs (each its own seed) keeps the
+    tracking and averages the noise out, and ``rate_noise_about_mean_radps`` says how much noise there was."""
+    none = {"settling_time_5pct_s": None, "settling_time_s": None, "overshoot": None,
+            "rate_noise_about_mean_radps": None}
+    if len(rs) < 2:
+        return none
+    t = np.asarray(rs[0].t_s, dtype=float)  # live runs have their own sample times: onto the first run's
+    ys = np.array([np.interp(t, np.asarray(r.t_s, dtype=float), np.asarray(r.rate, dtype=float)) for r in rs])
+    hold_s = rs[0].spec.hold_s
+    end = min(t_step_s + hold_s, float(t[-1]))
+    if not np.all(np.isfinite(ys)) or end <= t_step_s:
+        return none
+    mean = ys.mean(axis=0)
+    m = step_metrics(t, mean, step, t_step_s, t_end_s=end)
+    late = (t >= t_step_s + hold_s / 2) & (t <= end)
+    out = {
+        "settling_time_5pct_s": m.settling_time_5pct_s,
+        "settling_time_s": m.settling_time_s,
+        "overshoot": m.overshoot,
+        "rate_noise_about_mean_radps": float(np.std(ys[:, late] - mean[late])) if late.any() else None,
+    }
+    return {k: (None if v is None or not math.isfinite(v) else float(v)) for k, v in out.items()}
+
+
+def _realloop_fields(cell: str, rs: Sequence[RunResult], t_step_s: float, step: float) -> dict:
+    """The real-loop scenarios' additions to a result entry: the cell, the per-run delay estimate, the
+    rotor-limit and hover-noise figures and the mean response."""
     est = [None if not math.isfinite(r.delay_estimate_s) else r.delay_estimate_s for r in rs]
     lim, hstd = _finite(r.limit_fraction for r in rs), _finite(r.hover_cmd_std for r in rs)
     hlim = _finite(r.hover_limit_fraction for r in rs)
@@ -266,6 +298,7 @@ def _realloop_fields(cell: str, rs: Sequence[RunResult]) -> dict:
         "hover_cmd_std": {"mean": float(np.mean(hstd)) if hstd else None},
         "hover_limit_fraction": {"mean": float(np.mean(hlim)) if hlim else None},
         "abs_steady_state_error": {"mean": _stats(_abs_sse(rs))[0]},
+        "mean_response": mean_response(rs, t_step_s, step),
     }
 
 
@@ -312,6 +345,9 @@ def format_table(summary: dict, campaign: Campaign, elapsed_s: float) -> str:
         "t_set: 2 % settling time (s), mean over settled runs; uns. = runs not settled within the hold; viol = runs "
         "with |roll|/|pitch| > 35 deg (+0.1 deg) or a rotor command out of range; fallb = MPC solves rejected; "
         "paper = Table 1; bound = time-optimal settling on the linear model; ratio = mean / bound."
+        + (" Real-loop cells: mean 5% / mean ov = 5 % settling and overshoot of the runs' mean response (the tracking,"
+           " with the noise averaged out); noise = the runs' rate std about it in the hold's second half (rad/s)."
+           if any(sc in CELLS for sc in campaign.scenarios) else "")
     )
     return "\n".join(lines)
 
@@ -323,7 +359,8 @@ def _realloop_table(summary: dict, scenario: str) -> list[str]:
     lines = ["", f"scenario {scenario} (step held {SCENARIOS[scenario]} s; evaluation/realloop.py)"]
     lines.append(
         f"{'ctrl':4} {'axis':5} {'cell':12} {'t_set 2%':>13} {'5% mean':>8} {'overshoot':>9} {'|sse|':>6} "
-        f"{'lim %':>5} {'hov std':>7} {'hov lim':>7} {'rt ms':>5} {'est ms':>6} {'viol':>4} {'max ang':>7}"
+        f"{'lim %':>5} {'hov std':>7} {'hov lim':>7} {'rt ms':>5} {'est ms':>6} {'viol':>4} {'max ang':>7} "
+        f"{'mean 5%':>7} {'mean ov':>7} {'noise':>6}"
     )
     for d in summary["detail"]:
         if d["scenario"] != scenario:
@@ -336,11 +373,14 @@ def _realloop_table(summary: dict, scenario: str) -> list[str]:
         t5, ov = f(d["settling_time_5pct_s"]["mean"]), f(d["overshoot"]["mean"], "{:.1%}")
         sse, hstd = f(d["abs_steady_state_error"]["mean"], "{:.4f}"), f(d["hover_cmd_std"]["mean"])
         hlim = f(d["hover_limit_fraction"]["mean"], "{:.1%}")
+        mr = d["mean_response"]
         lim_txt = f(None if lim is None else 100 * lim, "{:.1f}")
         rt_txt, est_txt = f(None if rt is None else rt * 1e3, "{:.1f}"), f(None if est is None else est * 1e3, "{:.2f}")
         lines.append(
             f"{d['controller']:4} {d['axis']:5} {d['cell']:12} {mean_txt:>13} {t5:>8} {ov:>9} {sse:>6} {lim_txt:>5} "
-            f"{hstd:>7} {hlim:>7} {rt_txt:>5} {est_txt:>6} {d['violations']:>4} {f(d['max_angle_deg'], '{:.1f}'):>7}"
+            f"{hstd:>7} {hlim:>7} {rt_txt:>5} {est_txt:>6} {d['violations']:>4} {f(d['max_angle_deg'], '{:.1f}'):>7} "
+            f"{f(mr['settling_time_5pct_s']):>7} {f(mr['overshoot'], '{:.1%}'):>7} "
+            f"{f(mr['rate_noise_about_mean_radps'], '{:.4f}'):>6}"
         )
     return lines
 
@@ -369,6 +409,7 @@ CSV_FIELDS = (
     "osqp_solve_time_p99_s",
     "tick_time_p50_s",
     "tick_time_p99_s",
+    "cell",  # the real-loop cell ("" for table1 and constraint)
 )
 
 
@@ -396,6 +437,7 @@ def write_csv(path: Path, results: Sequence[RunResult]) -> None:
                     "" if math.isnan(r.solve_time_p99_s) else r.solve_time_p99_s,
                     r.tick_time_p50_s,
                     r.tick_time_p99_s,
+                    r.spec.cell,
                 ]
             )
 
