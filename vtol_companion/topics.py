@@ -29,6 +29,8 @@ TOPIC_HANDBACK = "/handback"  # vtol_companion.runtime.handback: the hand-back's
 
 
 def _floats(values: Any) -> list[float]:
+    if type(values) is np.ndarray and values.dtype == np.float64 and values.ndim == 1:
+        return values.tolist()  # the common case: one numpy call instead of three (the same list)
     return np.asarray(values, dtype=float).ravel().tolist()  # Python floats, ~4x cheaper than float() per value
 
 

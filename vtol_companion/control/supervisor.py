@@ -62,6 +62,14 @@ class Supervisor:
         self._u_scale = np.broadcast_to(np.asarray(self.model.u_scale, dtype=float), (self.model.m,)).tolist()
         names = self.model.state_names  # the estimate record's rate and rotor states (fixed per model)
         self._record_idx = ([names.index(s) for s in ("phi_dot", "theta_dot", "psi_dot")], list(self.model.rotor_idx))
+        # (index, trim, scale) of those states as Python floats: the record's x = trim + z * scale on floats, the
+        # same two IEEE operations per value as the array expression, without its three numpy calls per tick
+        n = self.model.n
+        trim = np.broadcast_to(np.asarray(self.model.x_trim, dtype=float), (n,)).tolist()
+        scale = np.broadcast_to(np.asarray(self.model.x_scale, dtype=float), (n,)).tolist()
+        self._record_rates = [(i, trim[i], scale[i]) for i in self._record_idx[0]]
+        self._record_rotors = [(i, trim[i], scale[i]) for i in self._record_idx[1]]
+        self._n = n
         # the Kalman filter with the input disturbance and the online delay estimate (control/estimator.py, delay.py)
         self.estimator: RateEstimator | None = None
         self.delay: DelayEstimator | None = None
@@ -229,17 +237,15 @@ class Supervisor:
         if snap is None:
             return {}
         delay, age, lat, z = snap
-        m, n = self.model, self.model.n
-        x = (m.x_trim + z[:n] * m.x_scale).tolist()  # Python floats: the same values as float(x[i])
-        rates, rotors = self._record_idx
+        zl = z.tolist()
         return {
             "delay_ticks": float(delay),
-            "delay_s": float(delay * m.dt_s),
+            "delay_s": float(delay * self.model.dt_s),
             "telemetry_age_ticks": float(age),
             "command_latency_ticks": float(lat),
-            "rates_est_radps": [x[i] for i in rates],
-            "rotor_omega_est_radps": [x[i] for i in rotors],
-            "disturbance_radps2": z[n:].tolist(),
+            "rates_est_radps": [t + zl[i] * s for i, t, s in self._record_rates],
+            "rotor_omega_est_radps": [t + zl[i] * s for i, t, s in self._record_rotors],
+            "disturbance_radps2": zl[self._n :],
         }
 
     def _update(self, state: VehicleState, ref: Reference) -> Command:
