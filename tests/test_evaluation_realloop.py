@@ -77,22 +77,28 @@ def test_live_noise_cells_give_the_sitl_their_noise_and_low_pass(cell):
 
 def test_mean_response_tracks_the_step_that_noisy_runs_hide():
     """The px4 noise cell: single runs leave the 5 % band late in the hold (the noise the loop lets through,
-    about 0.017 rad/s here, is 1.5 sigma of the band), while the mean of the runs settles as fast as the
-    noise-free step; the spread about the mean is the rate noise. The same metrics on a synthetic set: a clean
-    first-order step plus independent noise per run."""
+    about 0.017 rad/s here, is 1.4 sigma of the band), while the mean of the runs settles as fast as the
+    noise-free step; the spread about the mean is the rate noise. ``aggregate`` takes the noise scenario's own
+    step time (0.6 s in process). Then the metric on a synthetic set: a first-order step plus independent
+    noise per run, whose late part moves (so a spread about the reference would not equal one about the mean)."""
     from vtol_companion.evaluation.campaign import mean_response
+    from vtol_companion.evaluation.realloop import NOISE_STEP_TIME_S
     from vtol_companion.evaluation.results import RunResult
     from vtol_companion.evaluation.scenarios import STEP_TIME_S
 
     specs = [RunSpec("mpc", "roll", "noise", i, 100 + i, CampaignSettings(), cell="px4") for i in range(6)]
     rs = [run_one(s) for s in specs]
     single = [r.metrics["settling_time_5pct_s"] or 0.5 for r in rs]
-    mr = mean_response(rs, 0.6, 0.5)
+    mr = mean_response(rs, NOISE_STEP_TIME_S, 0.5)
     assert mr["settling_time_5pct_s"] < 0.1 < np.mean(single), (mr, single)
-    assert 0.005 < mr["rate_noise_about_mean_radps"] < 0.05
+    assert 0.005 < mr["rate_noise_about_mean_radps"] < 0.05 and mr["runs_used"] == 6
+    camp = Campaign(runs=6, axes=("roll",), controllers=("mpc",), scenarios=("noise",))
+    entry = next(d for d in aggregate(rs, camp, {})["doc"]["results"] if d["cell"] == "px4")
+    assert entry["mean_response"] == mr  # the step at 0.6 s, not the table1 step's 0.1 s
 
     t = np.arange(0, 0.6, 0.004)
     clean = np.where(t >= STEP_TIME_S, 0.5 * (1 - np.exp(-(t - STEP_TIME_S) / 0.01)), 0.0)
+    clean = clean + np.where(t >= 0.35, 0.01 * np.sin(40.0 * t), 0.0)  # within the band, not flat
     rng = np.random.default_rng(0)
     base = rs[0]
     fake = [RunResult(**{**base.__dict__, "spec": RunSpec("mpc", "roll", "delay", i, i, CampaignSettings(),
@@ -103,4 +109,6 @@ def test_mean_response_tracks_the_step_that_noisy_runs_hide():
     m = mean_response(fake, STEP_TIME_S, 0.5)
     assert m["settling_time_5pct_s"] == pytest.approx(0.03, abs=0.006)  # 3 tau of the clean step
     assert m["rate_noise_about_mean_radps"] == pytest.approx(0.03, rel=0.05)
+    bad = [*fake[:3], RunResult(**{**fake[3].__dict__, "rate": np.full(t.size, np.nan, dtype=np.float32)})]
+    assert mean_response(bad, STEP_TIME_S, 0.5)["runs_used"] == 3  # a non-finite run is left out, not all
     assert mean_response(fake[:1], STEP_TIME_S, 0.5)["settling_time_5pct_s"] is None  # one run: no mean

@@ -88,10 +88,9 @@ class EstimatorModel:
         self.y_trim = model.x_trim[meas]
         self.y_scale = model.x_scale[meas]
         self._y_trim, self._y_scale = self.y_trim.tolist(), self.y_scale.tolist()
-        # scaled angle change per (rad/s of Euler-angle rate beyond p, q) over one period: see RateEstimator.update
+        # scaled angle change per (rad/s of Euler-angle rate beyond p, q) over one period: see RateEstimator._advance
         self._kin_gain = (dt / float(model.x_scale[self.angle_idx[0]]), dt / float(model.x_scale[self.angle_idx[1]]))
         self._meas_idx = meas
-        self.meas_index = np.array(meas, dtype=np.intp)  # C z = z[meas_index] (C selects states)
         # noise covariances (scaled units)
         q = np.zeros(self.nz)
         q[self.rate_idx] = (config.accel_process_std_radps2 * dt) ** 2
@@ -213,8 +212,8 @@ class RateEstimator:
     periods and sixteenths of the round trip) with a prefix of that buffer (on vectors this small numpy's
     per-call cost, not the arithmetic, is the price, and after the loop's sleep each numpy call costs ~5-15 us
     of cold caches). Only the adaptive gain's blend (nonlinear in the innovation) is applied after it, and only
-    when it is not 0. The same equations as written in :meth:`update`'s comments, summed in another order
-    (~1e-16 apart; tests/test_control_estimator.py checks them written out)."""
+    when it is not 0. The same equations as the products' block in ``__init__`` writes out, summed in another
+    order (~1e-14 relative at most; tests/test_control_estimator.py checks them written out)."""
 
     def __init__(self, em: EstimatorModel, max_delay_ticks: int):
         self.em = em
@@ -232,7 +231,7 @@ class RateEstimator:
         view[n:, n:] = em.M
         self._view = view
         # the prediction over the round trip and that view as one product per (whole, j): built with the
-        # predictions (208 in ~9 ms) at start-up (no matrix work inside a control tick on first use)
+        # predictions at start-up (no matrix work inside a control tick on first use)
         self._controller: dict[tuple[int, int], np.ndarray] = {}
         for whole in range(self.max_delay_ticks + 1):
             for j in range(FRACTION_STEPS):

@@ -257,30 +257,33 @@ def _finite(values: Iterable[float]) -> list[float]:
 def mean_response(rs: Sequence[RunResult], t_step_s: float, step: float) -> dict:
     """The step metrics of the runs' mean response, and the spread of the runs about it late in the hold.
 
-    With sensor noise a single run's settling time is when the noise the loop lets through last took the true
-    rate out of the band, not how fast the step was tracked (a 5 % band of a 0.5 rad/s step is +-0.025 rad/s,
-    1.5 sigma of the rate noise PX4-like gyro noise leaves): the mean of the runs (each its own seed) keeps the
-    tracking and averages the noise out, and ``rate_noise_about_mean_radps`` says how much noise there was."""
-    none = {"settling_time_5pct_s": None, "settling_time_s": None, "overshoot": None,
-            "rate_noise_about_mean_radps": None}
-    if len(rs) < 2:
-        return none
+    With sensor noise a single run's settling time is when the noise the loop lets through last took the rate
+    out of the band, not how fast the step was tracked (a 5 % band of a 0.5 rad/s step is +-0.025 rad/s, about
+    1.4 sigma of the rate noise PX4-like gyro noise leaves): the mean of the runs (each its own seed) keeps the
+    tracking and averages the noise out, and ``rate_noise_about_mean_radps`` says how much noise there was (the
+    std about the runs' own mean, scaled by sqrt(N / (N - 1)) so that it estimates one run's noise). Runs with a
+    non-finite rate are left out; ``runs_used`` says how many were averaged."""
+    out: dict = {"settling_time_5pct_s": None, "settling_time_s": None, "overshoot": None,
+                 "rate_noise_about_mean_radps": None, "runs_used": 0}
+    if not rs:
+        return out
     t = np.asarray(rs[0].t_s, dtype=float)  # live runs have their own sample times: onto the first run's
     ys = np.array([np.interp(t, np.asarray(r.t_s, dtype=float), np.asarray(r.rate, dtype=float)) for r in rs])
+    ys = ys[np.all(np.isfinite(ys), axis=1)]
+    n = len(ys)
+    out["runs_used"] = n
     hold_s = rs[0].spec.hold_s
     end = min(t_step_s + hold_s, float(t[-1]))
-    if not np.all(np.isfinite(ys)) or end <= t_step_s:
-        return none
+    if n < 2 or end <= t_step_s:
+        return out
     mean = ys.mean(axis=0)
     m = step_metrics(t, mean, step, t_step_s, t_end_s=end)
     late = (t >= t_step_s + hold_s / 2) & (t <= end)
-    out = {
-        "settling_time_5pct_s": m.settling_time_5pct_s,
-        "settling_time_s": m.settling_time_s,
-        "overshoot": m.overshoot,
-        "rate_noise_about_mean_radps": float(np.std(ys[:, late] - mean[late])) if late.any() else None,
-    }
-    return {k: (None if v is None or not math.isfinite(v) else float(v)) for k, v in out.items()}
+    spread = float(np.std(ys[:, late] - mean[late]) * math.sqrt(n / (n - 1))) if late.any() else None
+    for key, v in (("settling_time_5pct_s", m.settling_time_5pct_s), ("settling_time_s", m.settling_time_s),
+                   ("overshoot", m.overshoot), ("rate_noise_about_mean_radps", spread)):
+        out[key] = None if v is None or not math.isfinite(v) else float(v)
+    return out
 
 
 def _realloop_fields(cell: str, rs: Sequence[RunResult], t_step_s: float, step: float) -> dict:
@@ -345,8 +348,9 @@ def format_table(summary: dict, campaign: Campaign, elapsed_s: float) -> str:
         "t_set: 2 % settling time (s), mean over settled runs; uns. = runs not settled within the hold; viol = runs "
         "with |roll|/|pitch| > 35 deg (+0.1 deg) or a rotor command out of range; fallb = MPC solves rejected; "
         "paper = Table 1; bound = time-optimal settling on the linear model; ratio = mean / bound."
-        + (" Real-loop cells: mean 5% / mean ov = 5 % settling and overshoot of the runs' mean response (the tracking,"
-           " with the noise averaged out); noise = the runs' rate std about it in the hold's second half (rad/s)."
+        + (" Real-loop cells: resp 5% / resp ov = 5 % settling and overshoot of the runs' mean response (the"
+           " tracking, with the noise averaged out; the noise steps at 0.6 s in process); spread = one run's rate"
+           " std about it in the hold's second half (rad/s)."
            if any(sc in CELLS for sc in campaign.scenarios) else "")
     )
     return "\n".join(lines)
@@ -360,7 +364,7 @@ def _realloop_table(summary: dict, scenario: str) -> list[str]:
     lines.append(
         f"{'ctrl':4} {'axis':5} {'cell':12} {'t_set 2%':>13} {'5% mean':>8} {'overshoot':>9} {'|sse|':>6} "
         f"{'lim %':>5} {'hov std':>7} {'hov lim':>7} {'rt ms':>5} {'est ms':>6} {'viol':>4} {'max ang':>7} "
-        f"{'mean 5%':>7} {'mean ov':>7} {'noise':>6}"
+        f"{'resp 5%':>7} {'resp ov':>7} {'spread':>6}"
     )
     for d in summary["detail"]:
         if d["scenario"] != scenario:
