@@ -51,6 +51,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop-rate", type=float, default=500.0, metavar="HZ", help="loop rate (default 500)")
     p.add_argument("--loop-controller", choices=("mpc", "lqr"), default="mpc", help="controller (default mpc)")
     p.add_argument(
+        "--loop-qp-solver",
+        choices=("osqp", "daqp"),
+        default=None,
+        help="the MPC's QP solver for the loop run (default: the run config's [controller] qp_solver)",
+    )
+    p.add_argument(
         "--loop-stall-duration",
         type=float,
         default=5.0,
@@ -88,6 +94,7 @@ def control_loop(
     log_dir: Path,
     realtime_priority: int = 0,
     spin_margin_s: float | None = None,
+    qp_solver: str | None = None,
 ) -> dict[str, Any]:
     from vtol_companion.runtime.config import load_config
     from vtol_companion.runtime.demo import sitl_argv, sitl_subprocess
@@ -104,6 +111,12 @@ def control_loop(
             recorder=replace(base.recorder, path=str(log_dir / "bench-loop.mcap")),
             handback=replace(base.handback, enabled=False),  # a throw-away SITL: no hand-back to time
         )
+        if qp_solver is not None:  # one field of this config's own (an airframe's tuning still applies to the rest)
+            cfg = replace(
+                cfg,
+                controller=replace(cfg.controller, qp_solver=qp_solver),
+                controller_given=tuple(sorted({*cfg.controller_given, "qp_solver"})),
+            )
         # CPU is counted from the start of control (not connect and arm) to the end of the run (a disarm's few
         # ticks): per tick, the controller process (every thread) and the recorder's writer process
         marks: dict[str, Any] = {}
@@ -141,6 +154,7 @@ def control_loop(
     tick_cpu_ns = float(np.sum(st.cpu_ns.values())) * st.ticks / max(len(st.cpu_ns), 1)
     wait_us = max(0.0, (thread1 - marks["thread0"]) - tick_cpu_ns) / 1e3 / max(st.ticks, 1)
     return {
+        "qp_solver": session.cfg.controller.qp_solver,  # what the session flew (its config, resolved on the airframe)
         "ticks": ticks,
         "motor_commands": st.motor_commands,
         "deadline_misses": st.deadline_misses,
@@ -208,7 +222,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             floor_a = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, realtime_priority=prio)
             with tempfile.TemporaryDirectory() as tmp:
                 loop = control_loop(
-                    rate, dur, args.loop_controller, Path(tmp), realtime_priority=prio, spin_margin_s=margin_s
+                    rate, dur, args.loop_controller, Path(tmp), realtime_priority=prio, spin_margin_s=margin_s,
+                    qp_solver=args.loop_qp_solver,
                 )
             floor_b = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, realtime_priority=prio)
             # the loop's own median compute as busy work: how much of the loop's excess over the bare floor is
@@ -245,6 +260,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "rate_hz": rate,
         "duration_s": dur,
         "controller": args.loop_controller,
+        "qp_solver": loop["qp_solver"],
         "loadavg_before": list(load_before),
         "loadavg_after": list(os.getloadavg()),
         "floor": floor,
@@ -303,6 +319,7 @@ def format_text(r: dict[str, Any]) -> str:
     n = r.get("repeat", 1)
     out = [
         f"loop at {r['rate_hz']:.0f} Hz for {r['duration_s']:g} s ({r['controller']}"
+        + (f", {r['qp_solver']}" if r["controller"] == "mpc" and r.get("qp_solver") else "")
         + (f", SCHED_FIFO {r['realtime_priority']} for loop and floor" if r.get("realtime_priority") else "")
         + ")"
         + (f", {n} runs" if n > 1 else "")
