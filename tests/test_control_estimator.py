@@ -27,7 +27,7 @@ TORQUE_NM = (0.02, -0.015, 0.01)
 
 
 def _fly(primary="mpc", ticks=500, delays=lambda k: (0, 0), disturbances=(), gyro=0.0, attitude=0.0,
-         ref=lambda k: Reference(), cfg=None, seed=3, timing=False, tilt_rad=0.0):
+         ref=lambda k: Reference(), cfg=None, seed=3, timing=False, tilt_rad=0.0, hook=None):
     """Closed loop: measurements d_meas ticks old, commands d_cmd ticks late (``delays(k)``). Returns a dict of
     per-tick arrays: true rates, true rotor speeds, the estimator's view and the delay in use."""
     af = load_airframe("f450")
@@ -58,6 +58,8 @@ def _fly(primary="mpc", ticks=500, delays=lambda k: (0, 0), disturbances=(), gyr
         out["est"].append(rec)
         out["delay"].append(sup.delay_ticks)
         out["true_delay"].append(d_meas + d_cmd)
+        if hook is not None:
+            hook(k, sup)
     return {k: (np.array(v) if k != "est" else v) for k, v in out.items()}, sup, af
 
 
@@ -162,6 +164,32 @@ def test_delay_estimate_follows_a_scripted_delay_sequence(timing):
     for start, (dm, dc) in schedule:
         window = res["delay"][start + settle : start + 500]  # from 1 (1.6) s after the change to the next one
         assert np.all(np.abs(window - (dm + dc)) <= 1.0), (start, dm + dc, window.min(), window.max())
+
+
+def test_a_non_finite_sample_restarts_the_delay_bank_instead_of_pinning_its_latency():
+    """A NaN that reaches the bank directly (the supervisor fails safe on one before its estimate) would stay in
+    every later score and pin the latency to one candidate for good; the bank starts its candidates again from
+    the next finite sample and keeps its latency, so the estimate is back on the truth (3 ticks) after it."""
+    seen = {}
+
+    def hook(k, sup):
+        if k == 700:
+            seen["before"] = sup.delay.latency_ticks
+            p = sup.estimator.em.p
+            for _ in range(40):  # past the warm-up, so the bank decides on the non-finite scores
+                sup.delay.update(np.full(p, np.nan), sup.estimator.history, None, None, True)
+            seen["after"] = sup.delay.latency_ticks
+            seen["samples"] = sup.delay.fresh_samples
+
+    def ref(k):
+        return Reference(roll_rate_radps=(0.3, 0.0, -0.3, 0.0)[(k // 60) % 4])
+
+    res, sup, _ = _fly(ticks=1400, delays=lambda k: (1, 2), ref=ref, gyro=0.02, timing=True, hook=hook)
+    assert abs(seen["before"] - 2.0) <= 1.0, seen  # the command part, identified before the NaNs
+    assert seen["after"] == seen["before"] and seen["samples"] < 40, seen  # kept; the candidates restarted
+    assert np.all(np.isfinite(sup.delay.score)) and sup.delay.fresh_samples > 600
+    window = res["delay"][-300:]
+    assert np.all(np.abs(window - 3.0) <= 1.0), (window.min(), window.max())
 
 
 def test_the_delay_bank_is_the_kalman_filter_of_each_candidate_written_out():

@@ -196,6 +196,17 @@ class DelayEstimator:
             np.matmul(X, predict, out=nxt)  # [Z predicted | 0 | 0 | score]
         return self._step_in_use()
 
+    def _restart_bank(self) -> None:
+        """A score that is not finite (a non-finite sample or command reached the bank: the supervisor fails
+        safe on those before the estimate, so only a direct caller can) would stay so in every later EWMA and
+        pin the latency to whatever index it sits at. Start the candidates again from the next fresh sample;
+        the latency, its bias and the measured age are kept."""
+        for buf in self._bufs:
+            buf[:] = 0.0
+        self._cur = 0
+        self._bufs[0][:, self._cs] = 1.0
+        self.fresh_samples = 0
+
     def _decide(self) -> None:
         """The latency: the link's prior plus the bias learnt from the response (0 until it says anything),
         unless another candidate explains the response clearly (``DELAY_HYSTERESIS``) better; then the bias
@@ -209,8 +220,11 @@ class DelayEstimator:
             # bank into 30-60 ms on a direct link, which made it worse (measured live at load 10)
             cap = min(int(2.0 * self.prior + LATENCY_MARGIN_TICKS), self.k - 1)
             s = s[: cap + 1]
-        total = sum(s)  # scores are >= 0: NaN exactly when one is NaN; np.argmin's answer then: the first NaN
-        best = next(i for i, v in enumerate(s) if v != v) if total != total else s.index(min(s))
+        total = sum(s)  # scores are >= 0: not finite exactly when one is NaN or infinite
+        if not math.isfinite(total):
+            self._restart_bank()
+            return
+        best = s.index(min(s))
         default = min(max(self.prior + self.bias, 0.0), float(len(s) - 1))
         near = min(round(default), len(s) - 1)
         if best == near or s[best] >= (1.0 - DELAY_HYSTERESIS) * s[near]:
