@@ -9,7 +9,7 @@ compensate ``d`` as an input disturbance (offset-free MPC): ``M`` is the smalles
 steady-state angular acceleration is ``d``, the nominal problem gives ``v = u + M d``, and ``u = v - M d``
 goes out. Delay: the filter's state is the vehicle's at the newest measurement's sampling instant; with a
 round trip of ``D = n + f`` periods the input over one period is the exact ZOH split of the commands sent
-``n + 2`` and ``n + 1`` ticks ago, and :meth:`RateEstimator.predict` advances the estimate by ``D`` periods
+``n + 2`` and ``n + 1`` ticks ago, and :meth:`RateEstimator.controller_state` advances the estimate by ``D`` periods
 to the instant the next command acts (fractions quantised to 1/``FRACTION_STEPS``, matrices cached). Gain:
 the steady-state Kalman gain (discrete ARE) from the ``[controller]`` noise covariances.
 """
@@ -202,7 +202,7 @@ class EstimatorModel:
 
 class RateEstimator:
     """One Kalman filter on the delayed timeline. ``update`` once per tick (or :meth:`step`: the update and the
-    controllers' view of the prediction in one), ``predict`` for the controller, ``record`` with the scaled
+    controllers' view of the prediction in one), ``controller_state`` for the controller, ``record`` with the scaled
     command that went out.
 
     One buffer holds ``[y | kinematics (2) | z | command sent 1 tick ago | 2 ticks ago | ...]``, so a tick's
@@ -355,17 +355,10 @@ class RateEstimator:
             view += self.fast * (self._fast_view[whole * FRACTION_STEPS + j] @ e)
         return view
 
-    def predict(self, delay_ticks: float) -> np.ndarray:
-        """Augmented state ``delay_ticks`` after the estimate's instant, with the commands in flight."""
-        whole, j = self.em.quantise(min(delay_ticks, self.max_delay_ticks))
-        if whole == 0 and j == 0:
-            return self.z.copy()
-        F, G = self.em.prediction(whole, j)
-        return F @ self.z + G @ self._hist[: whole + 1].reshape(-1)
-
     def controller_state(self, delay_ticks: float) -> tuple[np.ndarray, np.ndarray]:
-        """``for_controller(predict(delay_ticks))`` as one product (the same quantities, summed in another
-        order)."""
+        """(scaled state ``x_s + T d``, scaled input offset ``M d``) in the controllers' model, of the augmented
+        state predicted ``delay_ticks`` after the estimate's instant with the commands in flight
+        (``EstimatorModel.prediction``), as one product."""
         em = self.em
         whole, j = em.quantise(min(delay_ticks, self.max_delay_ticks))
         if whole == 0 and j == 0:
@@ -384,9 +377,3 @@ class RateEstimator:
     def disturbance_radps2(self) -> np.ndarray:
         """Estimated angular-acceleration offsets (roll, pitch, yaw), rad/s^2."""
         return self.z[self.em.n :].copy()
-
-    def for_controller(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(scaled state, scaled input offset ``M d``) of an augmented state, in the controllers' model."""
-        em = self.em
-        d = z[em.n :]
-        return z[: em.n] + em.T @ d, em.M @ d
