@@ -112,3 +112,27 @@ def test_mean_response_tracks_the_step_that_noisy_runs_hide():
     bad = [*fake[:3], RunResult(**{**fake[3].__dict__, "rate": np.full(t.size, np.nan, dtype=np.float32)})]
     assert mean_response(bad, STEP_TIME_S, 0.5)["runs_used"] == 3  # a non-finite run is left out, not all
     assert mean_response(fake[:1], STEP_TIME_S, 0.5)["settling_time_5pct_s"] is None  # one run: no mean
+
+
+def test_one_live_run_through_the_proxy_reports_its_response_delay_and_how_the_loop_kept_time(tmp_path):
+    """`evaluate --live`'s run, end to end: a fresh real-time vtol-sitl, tools/lossy_proxy.py with the rt4ms
+    cell's 2 +- 1 ms each way, the runtime session; the result carries the step response on the measured rates,
+    the delay estimate, and the loop's own timing (deadline misses, wake-to-send compute) that tells a loaded
+    machine from a bad controller. Loose bounds: the figures belong to `evaluate --live`."""
+    from vtol_companion.evaluation.campaign import write_csv
+    from vtol_companion.evaluation.live import run_live
+
+    spec = RunSpec("mpc", "roll", "delay", 0, 11, CampaignSettings(live=True), cell="rt4ms")
+    res = run_live(spec)
+    assert res.metrics["settling_time_5pct_s"] is not None and res.metrics["overshoot"] < 0.5
+    assert 0.002 <= res.delay_estimate_s <= 0.030, res.delay_estimate_s  # 4 ms proxy + the loop's own
+    assert 0.0 <= res.deadline_miss_fraction < 0.5
+    assert 0.0 < res.tick_time_p50_s <= res.tick_time_p99_s  # the loop's compute, wake to send (no timing bound)
+    camp = Campaign(runs=1, axes=("roll",), controllers=("mpc",), scenarios=("delay",), settings=spec.settings)
+    entry = next(d for d in aggregate([res], camp, {})["detail"] if d.get("cell") == "rt4ms")
+    assert entry["deadline_miss_fraction"]["mean"] == pytest.approx(res.deadline_miss_fraction)
+    path = tmp_path / "runs.csv"
+    write_csv(path, [res])
+    header, row = path.read_text().splitlines()[:2]
+    assert header.split(",")[-2:] == ["cell", "deadline_miss_fraction"]
+    assert row.split(",")[-2] == "rt4ms" and float(row.split(",")[-1]) == pytest.approx(res.deadline_miss_fraction)

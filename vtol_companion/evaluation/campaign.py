@@ -292,6 +292,7 @@ def _realloop_fields(cell: str, rs: Sequence[RunResult], t_step_s: float, step: 
     est = [None if not math.isfinite(r.delay_estimate_s) else r.delay_estimate_s for r in rs]
     lim, hstd = _finite(r.limit_fraction for r in rs), _finite(r.hover_cmd_std for r in rs)
     hlim = _finite(r.hover_limit_fraction for r in rs)
+    miss = _finite(r.deadline_miss_fraction for r in rs)
     finite_est = [v for v in est if v is not None]
     return {
         "cell": cell,
@@ -302,6 +303,8 @@ def _realloop_fields(cell: str, rs: Sequence[RunResult], t_step_s: float, step: 
         "hover_limit_fraction": {"mean": float(np.mean(hlim)) if hlim else None},
         "abs_steady_state_error": {"mean": _stats(_abs_sse(rs))[0]},
         "mean_response": mean_response(rs, t_step_s, step),
+        # live: the loop's deadline misses (with skipped ticks) over its ticks, mean and worst run
+        "deadline_miss_fraction": {"mean": float(np.mean(miss)) if miss else None, "max": max(miss, default=None)},
     }
 
 
@@ -350,7 +353,8 @@ def format_table(summary: dict, campaign: Campaign, elapsed_s: float) -> str:
         "paper = Table 1; bound = time-optimal settling on the linear model; ratio = mean / bound."
         + (" Real-loop cells: resp 5% / resp ov = 5 % settling and overshoot of the runs' mean response (the"
            " tracking, with the noise averaged out; the noise steps at 0.6 s in process); spread = one run's rate"
-           " std about it in the hold's second half (rad/s)."
+           " std about it in the hold's second half (rad/s); miss % = live: the loop's deadline misses and skipped"
+           " ticks (a loaded machine shows here first; - in process)."
            if any(sc in CELLS for sc in campaign.scenarios) else "")
     )
     return "\n".join(lines)
@@ -364,7 +368,7 @@ def _realloop_table(summary: dict, scenario: str) -> list[str]:
     lines.append(
         f"{'ctrl':4} {'axis':5} {'cell':12} {'t_set 2%':>13} {'5% mean':>8} {'overshoot':>9} {'|sse|':>6} "
         f"{'lim %':>5} {'hov std':>7} {'hov lim':>7} {'rt ms':>5} {'est ms':>6} {'viol':>4} {'max ang':>7} "
-        f"{'resp 5%':>7} {'resp ov':>7} {'spread':>6}"
+        f"{'resp 5%':>7} {'resp ov':>7} {'spread':>6} {'miss %':>6}"
     )
     for d in summary["detail"]:
         if d["scenario"] != scenario:
@@ -379,12 +383,14 @@ def _realloop_table(summary: dict, scenario: str) -> list[str]:
         hlim = f(d["hover_limit_fraction"]["mean"], "{:.1%}")
         mr = d["mean_response"]
         lim_txt = f(None if lim is None else 100 * lim, "{:.1f}")
+        miss = d["deadline_miss_fraction"]["mean"]
+        miss_txt = f(None if miss is None else 100 * miss, "{:.1f}")
         rt_txt, est_txt = f(None if rt is None else rt * 1e3, "{:.1f}"), f(None if est is None else est * 1e3, "{:.2f}")
         lines.append(
             f"{d['controller']:4} {d['axis']:5} {d['cell']:12} {mean_txt:>13} {t5:>8} {ov:>9} {sse:>6} {lim_txt:>5} "
             f"{hstd:>7} {hlim:>7} {rt_txt:>5} {est_txt:>6} {d['violations']:>4} {f(d['max_angle_deg'], '{:.1f}'):>7} "
             f"{f(mr['settling_time_5pct_s']):>7} {f(mr['overshoot'], '{:.1%}'):>7} "
-            f"{f(mr['rate_noise_about_mean_radps'], '{:.4f}'):>6}"
+            f"{f(mr['rate_noise_about_mean_radps'], '{:.4f}'):>6} {miss_txt:>6}"
         )
     return lines
 
@@ -414,6 +420,7 @@ CSV_FIELDS = (
     "tick_time_p50_s",
     "tick_time_p99_s",
     "cell",  # the real-loop cell ("" for table1 and constraint)
+    "deadline_miss_fraction",  # live runs: the loop's misses and skipped ticks over its ticks ("" in process)
 )
 
 
@@ -442,6 +449,7 @@ def write_csv(path: Path, results: Sequence[RunResult]) -> None:
                     r.tick_time_p50_s,
                     r.tick_time_p99_s,
                     r.spec.cell,
+                    "" if math.isnan(r.deadline_miss_fraction) else r.deadline_miss_fraction,
                 ]
             )
 

@@ -27,7 +27,7 @@ class RunResult:
     osqp_ticks: int  # ticks that needed OSQP (the rest took the exact unconstrained shortcut)
     solve_time_p50_s: float  # OSQP-reported, over ticks that ran OSQP (nan if none)
     solve_time_p99_s: float
-    tick_time_p50_s: float  # wall time of supervisor.update per tick (this process)
+    tick_time_p50_s: float  # wall time of supervisor.update per tick (this process; live: the loop's wake to send)
     tick_time_p99_s: float
     t_s: np.ndarray  # sample times (float32)
     rate: np.ndarray  # stepped-axis body rate per tick
@@ -39,6 +39,8 @@ class RunResult:
     limit_fraction: float = math.nan  # ticks of the hold with a rotor command at 0 or 1
     hover_cmd_std: float = math.nan  # motor-command std (fraction of the range) in the hover before the step
     hover_limit_fraction: float = math.nan
+    # live runs: how the loop kept time (deadline misses and skipped ticks over all its ticks); nan in process
+    deadline_miss_fraction: float = math.nan
 
     @property
     def violation(self) -> bool:
