@@ -49,12 +49,13 @@ def test_status_line_says_mode_rate_misses_delay_and_outputs():
     )
 
 
-def test_the_demo_reports_the_sitls_refused_disarm_once_and_not_as_an_error():
+@pytest.mark.parametrize("result", ["TEMPORARILY_REJECTED", "DENIED"])  # the SITL says the first, as PX4 does
+def test_the_demo_reports_the_sitls_refused_disarm_once_and_not_as_an_error(result):
     from vtol_companion.runtime.demo import _demo_event
 
     said: list[str] = []
-    for msg in ("armed", "MAV_CMD_COMPONENT_ARM_DISARM: MAV_RESULT_DENIED",
-                "disarm: MAV_CMD_COMPONENT_ARM_DISARM: MAV_RESULT_DENIED", "disarm failed: link down"):
+    refused = f"MAV_CMD_COMPONENT_ARM_DISARM: MAV_RESULT_{result}"
+    for msg in ("armed", refused, f"disarm: {refused}", "disarm failed: link down"):
         _demo_event("mpc", msg, said.append)
     assert said == [
         "mpc: armed",

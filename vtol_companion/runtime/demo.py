@@ -146,15 +146,19 @@ class Flight:
     log_path: Path | None
 
 
-_DISARM_DENIED = "MAV_CMD_COMPONENT_ARM_DISARM: MAV_RESULT_DENIED"
+# The SITL answers a disarm in the air as PX4 does, TEMPORARILY_REJECTED ("Disarming denied: not landed");
+# DENIED is what it answered before and what other autopilots may say.
+_DISARM_DENIED = tuple(
+    f"MAV_CMD_COMPONENT_ARM_DISARM: MAV_RESULT_{r}" for r in ("TEMPORARILY_REJECTED", "DENIED")
+)
 
 
 def _demo_event(controller: str, msg: str, on_event: Callable[[str], None]) -> None:
     """The loop's events with the controller's name. The demo ends in the air, where the SITL (like PX4)
     refuses a disarm; that is the expected end of a demo flight, said once and not as an error."""
-    if msg == _DISARM_DENIED:
+    if msg in _DISARM_DENIED:
         return  # the outcome line; the loop says it again as 'disarm: ...' just below
-    if msg == f"disarm: {_DISARM_DENIED}":
+    if msg.startswith("disarm: ") and msg[len("disarm: ") :] in _DISARM_DENIED:
         msg = "flight done; the SITL refuses a disarm in the air (as PX4 does) and is stopped instead"
     on_event(f"{controller}: {msg}")
 
