@@ -3,6 +3,7 @@ runs, the targets block, and one short end-to-end run of `bench --only loop` wit
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 
@@ -207,11 +208,13 @@ def test_bad_new_options(capsys, argv, needle):
 
 @pytest.mark.e2e
 def test_bench_loop_short_repeated_run(capsys):
-    argv = ["--loop-duration", "0.4", "--loop-repeat", "2", "--loop-stall-duration", "0.2", "--loop-qp-solver", "daqp"]
+    # the solver that is not the default when its optional package is there (make test installs it)
+    solver = "daqp" if importlib.util.find_spec("daqp") else "osqp"
+    argv = ["--loop-duration", "0.4", "--loop-repeat", "2", "--loop-stall-duration", "0.2", "--loop-qp-solver", solver]
     assert main(["bench", "--only", "loop", "--json", *argv]) == 0
     r = json.loads(capsys.readouterr().out)["benchmarks"]["loop"]
     # the loop flew the solver asked for (the session's resolved config), and says so
-    assert r["qp_solver"] == "daqp" and all(run_["loop"]["qp_solver"] == "daqp" for run_ in r["runs"])
+    assert r["qp_solver"] == solver and all(run_["loop"]["qp_solver"] == solver for run_ in r["runs"])
     # the keys readers had before this section
     for key in ("rate_hz", "duration_s", "controller", "loadavg_before", "loadavg_after", "floor", "loop"):
         assert key in r
@@ -238,7 +241,7 @@ def test_bench_loop_short_repeated_run(capsys):
         assert fw["rx_to_tx_p50_us"] >= fw["work_us"] > 0
     assert set(r["ratio_to_floor_work"]) == set(lt.RATIO_KEYS)
     text = bl.format_text(r)
-    assert "(mpc, daqp)" in text
+    assert f"(mpc, {solver})" in text
     assert "per run:" in text and "machine: pure spin" in text and "targets (on the medians of 2 runs):" in text
     assert "floor + work (the loop's median compute" in text
     assert "late wake-ups" in text and "budget:" in text and "this machine holds up to" in text

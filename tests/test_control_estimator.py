@@ -174,12 +174,16 @@ def test_a_non_finite_sample_restarts_the_delay_bank_instead_of_pinning_its_late
 
     def hook(k, sup):
         if k == 700:
-            seen["before"] = sup.delay.latency_ticks
+            seen["before"], seen["in_use"] = sup.delay.latency_ticks, sup.delay.in_use
             p = sup.estimator.em.p
-            for _ in range(40):  # past the warm-up, so the bank decides on the non-finite scores
-                sup.delay.update(np.full(p, np.nan), sup.estimator.history, None, None, True)
+            # past the warm-up, so the bank decides on the non-finite scores; the age jumps by 4 periods meanwhile
+            for _ in range(40):
+                sup.delay.update(np.full(p, np.nan), sup.estimator.history, 5.0, None, True)
             seen["after"] = sup.delay.latency_ticks
             seen["samples"] = sup.delay.fresh_samples
+            # the round trip in use kept its bounded rate through the restart's new warm-up (no jump)
+            seen["moved"] = sup.delay.in_use - seen["in_use"]
+            seen["bound"] = 40 * sup.delay._slew + 1e-9
 
     def ref(k):
         return Reference(roll_rate_radps=(0.3, 0.0, -0.3, 0.0)[(k // 60) % 4])
@@ -187,6 +191,7 @@ def test_a_non_finite_sample_restarts_the_delay_bank_instead_of_pinning_its_late
     res, sup, _ = _fly(ticks=1400, delays=lambda k: (1, 2), ref=ref, gyro=0.02, timing=True, hook=hook)
     assert abs(seen["before"] - 2.0) <= 1.0, seen  # the command part, identified before the NaNs
     assert seen["after"] == seen["before"] and seen["samples"] < 40, seen  # kept; the candidates restarted
+    assert 0.0 < seen["moved"] <= seen["bound"], seen
     assert np.all(np.isfinite(sup.delay.score)) and sup.delay.fresh_samples > 600
     window = res["delay"][-300:]
     assert np.all(np.abs(window - 3.0) <= 1.0), (window.min(), window.max())

@@ -154,7 +154,8 @@ def control_loop(
     tick_cpu_ns = float(np.sum(st.cpu_ns.values())) * st.ticks / max(len(st.cpu_ns), 1)
     wait_us = max(0.0, (thread1 - marks["thread0"]) - tick_cpu_ns) / 1e3 / max(st.ticks, 1)
     return {
-        "qp_solver": session.cfg.controller.qp_solver,  # what the session flew (its config, resolved on the airframe)
+        # the MPC's QP solver the session flew (its config, resolved on the airframe); None: the LQR, no QP
+        "qp_solver": session.cfg.controller.qp_solver if controller == "mpc" else None,
         "ticks": ticks,
         "motor_commands": st.motor_commands,
         "deadline_misses": st.deadline_misses,

@@ -89,7 +89,7 @@ class ClosedLoop:
         y_map[:, xs] = em.C[:, :n]
         zk = zm + em.L @ (y_map - em.C @ zm)
         zk_v = em.L[:, self.rate_meas_rows]  # noise enters through the rate rows
-        # prediction and the control law (estimator.RateEstimator.predict, .for_controller; LQR at r = 0)
+        # prediction and the control law (RateEstimator.controller_state, EstimatorModel.prediction; LQR at r = 0)
         F, G = em.prediction(wa, ja) if (wa, ja) != (0, 0) else (np.eye(nz), np.zeros((nz, m)))
         pred = F @ zk
         pred_v = F @ zk_v

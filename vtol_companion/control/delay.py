@@ -118,6 +118,7 @@ class DelayEstimator:
         self._prior_seen = False
         self.latency: float | None = None  # the command latency estimate, periods
         self.in_use: float | None = None  # the round trip last returned
+        self._slewing = False  # the warm-up is over: the round trip in use moves at a bounded rate from then on
         self.age_ticks = 0.0
         self._ages = 0
         self.fresh_samples = 0
@@ -135,9 +136,11 @@ class DelayEstimator:
         """The round trip in use: the estimate, approached at a bounded rate (``SLEW_PERIODS_PER_S``)."""
         # (estimate_ticks written out: two property calls less per tick)
         target = self.age_ticks + (0.0 if self.latency is None else self.latency)
-        if self.in_use is None or self.fresh_samples <= WARMUP_TICKS:  # start-up: no flight to disturb yet
+        # start-up: no flight to disturb yet (once over, a bank restart's new warm-up keeps the bounded rate)
+        if self.in_use is None or (not self._slewing and self.fresh_samples <= WARMUP_TICKS):
             self.in_use = target
         else:
+            self._slewing = True
             self.in_use += min(max(target - self.in_use, -self._slew), self._slew)
         return self.in_use
 
