@@ -198,3 +198,28 @@ def test_a_core_that_keeps_raising_hands_back(tmp_path):
     t = _check(log, "core_error")
     print(f"\ncore error: {t}")
     assert not math.isnan(t["in_control_ms"])
+
+
+@pytest.mark.timeout(150)
+def test_an_attitude_beyond_the_envelope_hands_back(tmp_path):
+    """A roll torque the rotors cannot hold (the SITL's disturbance: 1.5 N m for 0.5 s, in hover at 10 m) takes the
+    vehicle past failsafe.attitude_limit_deg (60 deg, PX4's failure detector threshold): the controller has lost
+    it, so the run ends in the hand-back (exit 6, the reason in /handback), and the autopilot takes over."""
+    log = tmp_path / "attitude.mcap"
+    cfg = tmp_path / "attitude.toml"
+    cfg.write_text(f"[handback]\nhold_s = {HOLD_S}\nrelay_s = 8.0\n")
+    with (
+        sitl(initial="hover", altitude=10.0, disturbance="torque_roll=1.5@8.0~0.5") as plant,
+        controller(_url(plant.port), log, "--config", str(cfg), "--duration", "30", handback=True) as c,
+    ):
+        assert c.wait(120) == EXIT_FAILSAFE, c.stderr
+    assert "failsafe: attitude beyond 60 deg for 0.1 s" in c.stderr, c.stderr
+    ev, _, _ = _handback(log)
+    assert "attitude beyond 60 deg" in ev["end"]["reason"], ev["end"]
+    assert {"stop", "mode_acked", "in_control"} <= set(ev), ev
+    # the controller flew until the measured roll had been beyond 60 deg for 0.1 s, not longer
+    log_r = open_log(log)
+    rolls = [(ns, p["roll_rad"]) for _, ns, _, p in log_r.messages(["/ctrl/state"]) if p.get("valid")]
+    over = [ns for ns, r in rolls if abs(r) > math.radians(60.0)]
+    assert over, "the roll went beyond 60 deg"
+    assert ev["stop"]["log_ns"] - over[0] < 0.2e9, (ev["stop"]["log_ns"] - over[0]) / 1e9

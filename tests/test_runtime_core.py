@@ -4,6 +4,7 @@ rotor-estimate catch-up, and a closed loop against the in-process SITL dynamics 
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -178,3 +179,53 @@ def test_closed_loop_roll_rate_step_settles_on_the_sitl_dynamics(f450):
     t = np.arange(len(p)) / RATE
     assert np.all(np.abs(p[t < 0.2]) < 1e-6)  # hover holds before the step
     assert np.abs(p[(t > 0.5) & (t < 0.8)] - 0.5).max() < 0.02  # settled within 4 % of the step
+
+
+def _tilted(t_ns, roll_deg):
+    import math
+
+    return Attitude(t_ns, math.radians(roll_deg), 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def test_an_attitude_beyond_the_envelope_for_its_time_hands_back_and_a_glitch_does_not(f450, lqr_factory):
+    """failsafe.attitude_limit_deg (60) for attitude_limit_s (0.1 s = 25 ticks): the hand-back, with the
+    attitude in its reason; a shorter excursion (a glitch, a gust) does not; without a hand-back there is nobody
+    else to fly the vehicle, so the run goes on (counted)."""
+    fs = FailsafeSection(telemetry_timeout_s=0.1, hold_s=0.5, attitude_limit_deg=60.0, attitude_limit_s=0.1)
+    core = make_core(f450, lqr_factory, failsafe=fs, hand_back_on_expiry=True)
+    t = 0
+    for roll in [0.0] * 5 + [70.0] * 24 + [0.0] * 5:  # 24 ticks beyond: 92 ms, short of 0.1 s
+        out = core.tick(t, [_tilted(t, roll)])
+        assert not out.hand_back, (t, roll)
+        t += DT_NS
+    assert core.counters["attitude_limit_entries"] == 1
+    outs = []
+    for _ in range(26):
+        outs.append(core.tick(t, [_tilted(t, -75.0)]))
+        t += DT_NS
+    first = next(i for i, o in enumerate(outs) if o.hand_back)
+    assert first == 25  # 100 ms after the first tick beyond, not a tick earlier
+    assert outs[first].hand_back_reason == "failsafe: attitude beyond 60 deg for 0.1 s (roll -75, pitch 0 deg)"
+    alone = make_core(f450, lqr_factory, failsafe=fs, hand_back_on_expiry=False)
+    for k in range(40):
+        assert not alone.tick(k * DT_NS, [_tilted(k * DT_NS, 80.0)]).hand_back
+    off = make_core(f450, lqr_factory, failsafe=replace(fs, attitude_limit_deg=0.0), hand_back_on_expiry=True)
+    for k in range(40):
+        assert not off.tick(k * DT_NS, [_tilted(k * DT_NS, 80.0)]).hand_back
+
+
+@pytest.mark.parametrize(
+    ("fields", "needle"),
+    [
+        ({"attitude_limit_deg": 30.0}, "above the airframe's attitude limit (35 deg), got 30.0"),
+        ({"attitude_limit_deg": -1.0}, "failsafe.attitude_limit_deg: must be in [0, 180) (0: off), got -1.0"),
+        ({"attitude_limit_deg": float("nan")}, "failsafe.attitude_limit_deg: must be in [0, 180)"),
+        ({"attitude_limit_s": -0.1}, "failsafe.attitude_limit_s: must be >= 0, got -0.1"),
+    ],
+)
+def test_a_bad_attitude_limit_is_an_error_naming_the_field(f450, lqr_factory, fields, needle):
+    from vtol_companion.errors import ConfigError
+
+    with pytest.raises(ConfigError) as exc:
+        make_core(f450, lqr_factory, failsafe=FailsafeSection(**fields), hand_back_on_expiry=True)
+    assert needle in str(exc.value)

@@ -155,12 +155,22 @@ class FailsafeSection:
     telemetry_timeout_s: float = 0.1  # no ATTITUDE for longer than this -> failsafe
     hold_s: float = 2.0  # first hold a level hover command this long (telemetry may come back)...
     disarm: bool = True  # ...then command idle and, if true, request disarm
+    # The vehicle's measured roll or pitch beyond this for attitude_limit_s: the controller has lost it, and the
+    # run hands the motors back to the autopilot (only with a hand-back: without one nobody else would fly it).
+    # 60 deg is PX4's failure detector threshold (FD_FAIL_R, FD_FAIL_P); 0 turns the check off.
+    attitude_limit_deg: float = 60.0
+    attitude_limit_s: float = 0.1
 
     def __post_init__(self) -> None:
         _require(
             self.telemetry_timeout_s > 0, "failsafe", "telemetry_timeout_s", self.telemetry_timeout_s, "must be > 0"
         )
         _require(self.hold_s >= 0, "failsafe", "hold_s", self.hold_s, "must be >= 0")
+        _require(
+            0 <= self.attitude_limit_deg < 180,
+            "failsafe", "attitude_limit_deg", self.attitude_limit_deg, "must be in [0, 180) (0: off)",
+        )
+        _require(self.attitude_limit_s >= 0, "failsafe", "attitude_limit_s", self.attitude_limit_s, "must be >= 0")
 
 
 HANDBACK_MODES = ("hold", "land")

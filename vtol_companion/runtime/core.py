@@ -24,6 +24,7 @@ from vtol_companion import topics
 from vtol_companion.airframe import GRAVITY_MPS2, Airframe
 from vtol_companion.control.rotor_estimator import RotorEstimator
 from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState, replaced
+from vtol_companion.errors import ConfigError
 from vtol_companion.fastinit import frozen_init
 from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
 from vtol_companion.runtime.phases import FlightPhases, PhaseOutput
@@ -83,7 +84,8 @@ class TickOutput:
     # then records: building the five dicts costs ~20-40 us of a 500 Hz tick's rx->tx path. Everything the
     # builder reads is immutable or was made fresh for this tick, so building later gives the same payloads.
     build_records: Callable[[], tuple[tuple[str, dict], ...]] = field(repr=False, compare=False)
-    hand_back: bool = False  # the failsafe's hold expired and the run hands back (instead of idle)
+    hand_back: bool = False  # the run hands back: the failsafe's hold expired (instead of idle), or the attitude
+    hand_back_reason: str = ""  # why (the loop's stop reason; "failsafe: ...")
 
     @_Once
     def records(self) -> tuple[tuple[str, dict], ...]:
@@ -136,6 +138,15 @@ class ControlCore:
         self.vehicle_compid = vehicle_compid
         self.estimator = RotorEstimator.for_airframe(airframe, self.rate_hz, initial_rotor_omega_radps)
         self._timeout_ns = round(self.failsafe.telemetry_timeout_s * 1e9)
+        lim_deg = self.failsafe.attitude_limit_deg
+        if 0 < lim_deg <= math.degrees(airframe.attitude_max_rad):
+            raise ConfigError(
+                f"failsafe.attitude_limit_deg: must be above the airframe's attitude limit "
+                f"({math.degrees(airframe.attitude_max_rad):g} deg), got {lim_deg!r}"
+            )
+        self._attitude_limit_rad = math.radians(lim_deg)  # 0: off
+        self._attitude_limit_ns = round(self.failsafe.attitude_limit_s * 1e9)
+        self._attitude_over_since_ns: int | None = None
         self._hold_ns = round(self.failsafe.hold_s * 1e9)
         self._pos_timeout_ns = round(self.alt.position_timeout_s * 1e9)
         n = airframe.n_rotors
@@ -164,6 +175,7 @@ class ControlCore:
             "foreign_frames": 0,  # another system's autopilot (sysid is not the vehicle's)
             "other_component_frames": 0,  # not an autopilot (a GCS, a camera, a spoofer on another compid)
             "skipped_ticks": 0,
+            "attitude_limit_entries": 0,  # the measured roll or pitch went beyond failsafe.attitude_limit_deg
         }
 
     # ---- telemetry ------------------------------------------------------------------------------
@@ -311,6 +323,27 @@ class ControlCore:
             build_records=build_records,
         )
 
+    def _attitude_check(self, tick_ns: int) -> str:
+        """The hand-back's reason once the measured roll or pitch has been beyond ``failsafe.attitude_limit_deg``
+        for ``attitude_limit_s`` (the controller has lost the vehicle: the autopilot's own attitude loop is the
+        better pilot from there), else "". A single sample beyond it (a glitch) does not end the run."""
+        att = self.attitude
+        assert att is not None
+        lim = self._attitude_limit_rad
+        if abs(att.roll_rad) <= lim and abs(att.pitch_rad) <= lim:
+            self._attitude_over_since_ns = None
+            return ""
+        if self._attitude_over_since_ns is None:
+            self._attitude_over_since_ns = tick_ns
+            self.counters["attitude_limit_entries"] += 1
+        if tick_ns - self._attitude_over_since_ns < self._attitude_limit_ns:
+            return ""
+        return (
+            f"failsafe: attitude beyond {self.failsafe.attitude_limit_deg:g} deg for "
+            f"{self.failsafe.attitude_limit_s:g} s (roll {math.degrees(att.roll_rad):.0f}, pitch "
+            f"{math.degrees(att.pitch_rad):.0f} deg)"
+        )
+
     def tick(self, tick_ns: int, telemetry: Iterable[Any] = ()) -> TickOutput:
         """One control period. ``telemetry``: DecodedFrames (or bare Attitude/LocalPosition values)."""
         self.tick_index += 1
@@ -331,6 +364,7 @@ class ControlCore:
         stale = age_ns is None or age_ns > self._timeout_ns
         request_disarm = False
         hand_back = False
+        hand_back_reason = ""
         state: VehicleState | None = None
         omega_est = self.estimator.omega_radps
         if ph.idle:  # on the ground after a landing: idle whatever the telemetry (never a hover command)
@@ -345,7 +379,7 @@ class ControlCore:
                 cmd = self._fixed_command(self._u_hover, MODE_FAILSAFE, f"telemetry_stale: {what}, level hover")
             elif self.hand_back_on_expiry:
                 cmd = self._fixed_command(self._u_hover, MODE_FAILSAFE, "telemetry_stale: hold expired, hand-back")
-                hand_back = True
+                hand_back, hand_back_reason = True, "failsafe: telemetry stale for the whole hold"
             else:
                 cmd = self._fixed_command(self._u_idle, MODE_IDLE, "telemetry_stale: hold expired, idle")
                 if self.failsafe.disarm and not self._disarm_requested:
@@ -370,6 +404,9 @@ class ControlCore:
             cmd = self.controller.update(state, ref_ctrl)
             if resumed and cmd.reason == "ok":
                 cmd = replaced(cmd, reason="telemetry_resumed")
+            if self._attitude_limit_rad and self.hand_back_on_expiry:
+                hand_back_reason = self._attitude_check(tick_ns)
+                hand_back = bool(hand_back_reason)
         previous, changed = self._commit(cmd)
 
         # the closure below must not read self: the next tick replaces self.attitude
@@ -425,6 +462,7 @@ class ControlCore:
             mode_changed=changed,
             request_disarm=request_disarm,
             hand_back=hand_back,
+            hand_back_reason=hand_back_reason,
             attitude_fresh=fresh,
             phase=ph.phase,
             build_records=build_records,

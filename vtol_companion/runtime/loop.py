@@ -344,7 +344,9 @@ class ControlLoop:
                     elif deadline - self._core_error_since > self.s.core_error_hold_ns:
                         self.stop("core_error")
                 if out.hand_back and not self._stop:
-                    self.stop("failsafe: telemetry stale for the whole hold")  # the core keeps the level hover
+                    # stale telemetry (the core keeps the level hover) or the attitude beyond the envelope
+                    self.on_event(f"{out.hand_back_reason}: handing back")
+                    self.stop(out.hand_back_reason or "failsafe: hand-back")
                 armed = self.adapter.vehicle_heartbeat.armed if self.adapter.vehicle_heartbeat else True
                 self.adapter.send_motor_command(out.motor_cmd_norm, tick_log_ns, armed=armed or not self.s.arm)
                 self.last_motor_cmd = out.motor_cmd_norm

@@ -24,7 +24,8 @@ EXIT_CODES: tuple[tuple[int, str], ...] = (
     (EXIT_LANDING_TIMEOUT, "the landing did not end in a disarm in time"),
     (
         EXIT_FAILSAFE,
-        "the failsafe (level hover, then the hand-back or idle) flew: stale telemetry, or a core error that recovered",
+        "the failsafe flew: stale telemetry (level hover, then the hand-back or idle), the attitude beyond "
+        "failsafe.attitude_limit_deg (the hand-back), or a core error that recovered",
     ),
     (EXIT_RECORDER_FAILED, "the flight recorder failed (disk full, I/O error, writer process gone)"),
     (EXIT_OK, "the run ended as asked: duration, SIGINT/SIGTERM, or landed"),
@@ -41,7 +42,7 @@ def exit_code(
         return EXIT_LINK_LOST
     if stopped_by == "landing_timeout":
         return EXIT_LANDING_TIMEOUT
-    if modes.get(MODE_FAILSAFE, 0) or modes.get(MODE_IDLE, 0):
+    if modes.get(MODE_FAILSAFE, 0) or modes.get(MODE_IDLE, 0) or stopped_by.startswith("failsafe"):
         return EXIT_FAILSAFE
     if recorder_stats is not None and (recorder_stats.get("failed") or recorder_stats.get("error")):
         return EXIT_RECORDER_FAILED
