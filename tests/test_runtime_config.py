@@ -123,3 +123,17 @@ def test_a_built_in_preset_loads_by_name_and_an_unknown_name_lists_them(tmp_path
     presets = r"\(built-in presets: default, default-tuning, px4-sih"
     with pytest.raises(ConfigError, match=r"--config nosuch: file not found " + presets):
         load_config("nosuch")
+
+
+@pytest.mark.parametrize("command", [["run"], ["evaluate"], ["model"]])
+def test_the_config_help_names_every_built_in_preset(command, capsys):
+    from pathlib import Path
+
+    from vtol_companion.cli import main
+
+    presets = sorted(p.stem for p in (Path(__file__).resolve().parents[1] / "vtol_companion/configs").glob("*.toml"))
+    with pytest.raises(SystemExit):
+        main([*command, "--help"])
+    text = re.sub(r"\s+", " ", capsys.readouterr().out)
+    for name in presets:
+        assert re.search(rf"preset[^.]*\b{re.escape(name)}\b", text), (command, name)

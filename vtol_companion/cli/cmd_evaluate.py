@@ -29,7 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the vehicle the plant flies when it differs from --airframe (the controller's file), e.g. "
                    "a test truth against a nominal or identified file")
     p.add_argument("--config", default=None,
-                   help="run-config TOML (or a built-in preset: px4-sih) whose [controller] table is used")
+                   help="run-config TOML (or a built-in preset: default, default-tuning, px4-sih) whose [controller] "
+                   "table is used")
     p.add_argument("--rate", type=float, default=250.0, help="control loop rate in Hz (default 250)")
     p.add_argument("--physics-rate", type=float, default=1000.0, help="plant physics rate in Hz (default 1000)")
     p.add_argument(

@@ -25,7 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "Kalman filter, delay prediction): delay margin and noise-to-command gain")
     parser.add_argument("--rate", type=float, default=250.0, help="--loop: control rate in Hz (default 250)")
     parser.add_argument("--config", default=None, metavar="RUN.toml",
-                        help="--loop: run config (or a built-in preset: px4-sih) whose [controller] is used")
+                        help="--loop: run config (or a built-in preset: default, default-tuning, px4-sih) whose "
+                        "[controller] is used")
     parser.add_argument("--round-trip-ms", type=float, action="append", default=None, metavar="MS",
                         help="--loop: round trip the estimator assumes (repeatable; default 0, 4, 8 and 12 ms)")
 

@@ -13,7 +13,8 @@ HELP = "run the controller against a vehicle or SITL over MAVLink (SIGINT/SIGTER
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", metavar="URL", help="udpin:/udpout:/tcp:HOST:PORT or /dev/ttyAMA0,921600")
     p.add_argument("--config", metavar="FILE",
-                   help="run config TOML, or a built-in preset by name (px4-sih) (default: the embedded default.toml)")
+                   help="run config TOML, or a built-in preset by name (default, default-tuning, px4-sih) "
+                   "(default: the embedded default.toml)")
     p.add_argument("--controller", choices=("mpc", "lqr"), help="mpc (LQR fallback) or lqr")
     p.add_argument("--rate", type=float, metavar="HZ", help="control rate (default 250)")
     p.add_argument("--output", choices=("hil", "px4", "px4-legacy"), help="motor-command profile")
