@@ -41,3 +41,22 @@ def test_loop_stats_memory_does_not_grow_with_ticks():
     assert grown < 64 * 1024, grown  # a list-based store grows ~21 MB here
     s = st.summary()
     assert s["ticks"] == 100_000 and s["compute_p50_us"] > 4_000_000  # the percentiles see the recent window
+
+
+def test_soak_report_says_when_the_run_was_too_short_for_a_slope():
+    """tools/soak.py's text for a run with fewer than two full minutes: no slope to fit, said so (not 'nan')."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "soak.py"
+    spec = importlib.util.spec_from_file_location("soak_tool", path)
+    soak = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(soak)
+    analysis = {"finished": True, "size_bytes": 1, "message_count": 1, "per_minute": [], "misses_total": 0,
+                "ticks_total": 0, "misses_per_minute_slope": soak._slope([0.0], [0.0]), "mode_switches": 0}
+    r = {"minutes": 0.2, "rate_hz": 250.0, "controller": "mpc", "controller_rc": 0, "log": "x.mcap",
+         "log_analysis": analysis}
+    text = soak.format_text(r)
+    assert "slope n/a (fewer than 2 full minutes)" in text and "nan" not in text
+    analysis["misses_per_minute_slope"] = soak._slope([0.0, 1.0], [0.0, 2.0])
+    assert "slope 2.000 misses/min per min" in soak.format_text(r)

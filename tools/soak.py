@@ -248,8 +248,10 @@ def format_text(r: dict) -> str:
     a = r.get("log_analysis")
     if a:
         lines.append(f"log {r['log']}: finished={a['finished']}, {a['size_bytes']} B, {a['message_count']} messages")
-        lines.append(f"deadline misses {a['misses_total']} of {a['ticks_total']} ticks; slope "
-                     f"{a['misses_per_minute_slope']:.3f} misses/min per min; {a['mode_switches']} mode switches")
+        s = a["misses_per_minute_slope"]
+        slope = "n/a (fewer than 2 full minutes)" if s != s else f"{s:.3f} misses/min per min"
+        lines.append(f"deadline misses {a['misses_total']} of {a['ticks_total']} ticks; slope {slope}; "
+                     f"{a['mode_switches']} mode switches")
         lines.append(" minute  ticks  misses  skipped  compute max (us)")
         for b in a["per_minute"]:
             row = f" {b['minute']:6d} {b['ticks']:6d} {b['misses']:7d} {b['skipped']:8d}"

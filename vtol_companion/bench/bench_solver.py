@@ -29,7 +29,10 @@ from vtol_companion.bench.measure import tick_percentiles_us as _pcts
 from vtol_companion.bench.solver_baselines import BASELINES_PYTHON, qp_solvers, time_tinympc
 
 NAME = "solver"
-DESCRIPTION = "MPC tick (QP vectors + OSQP solve + extract) at H_N = 10/20/40 beside a naive rebuild and TinyMPC"
+DESCRIPTION = (
+    "MPC tick (QP vectors + OSQP solve + extract) at --solver-horizons (default H_N = 10/20/40) beside a naive rebuild,"
+    " DAQP and TinyMPC"
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
