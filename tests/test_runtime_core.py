@@ -209,6 +209,7 @@ def test_an_attitude_beyond_the_envelope_for_its_time_hands_back_and_a_glitch_do
     alone = make_core(f450, lqr_factory, failsafe=fs, hand_back_on_expiry=False)
     for k in range(40):
         assert not alone.tick(k * DT_NS, [_tilted(k * DT_NS, 80.0)]).hand_back
+    assert alone.counters["attitude_limit_entries"] == 1  # counted, not handed back
     off = make_core(f450, lqr_factory, failsafe=replace(fs, attitude_limit_deg=0.0), hand_back_on_expiry=True)
     for k in range(40):
         assert not off.tick(k * DT_NS, [_tilted(k * DT_NS, 80.0)]).hand_back

@@ -320,7 +320,7 @@ def format_text(r: dict[str, Any]) -> str:
     n = r.get("repeat", 1)
     out = [
         f"loop at {r['rate_hz']:.0f} Hz for {r['duration_s']:g} s ({r['controller']}"
-        + (f", {r['qp_solver']}" if r["controller"] == "mpc" and r.get("qp_solver") else "")
+        + (f", {r['qp_solver']}" if r.get("qp_solver") else "")  # None: the LQR
         + (f", SCHED_FIFO {r['realtime_priority']} for loop and floor" if r.get("realtime_priority") else "")
         + ")"
         + (f", {n} runs" if n > 1 else "")

@@ -110,7 +110,7 @@ def run_live(spec: RunSpec) -> RunResult:
     # how the loop kept time: a loaded machine (the SITL, the proxy and the controller share its cores) shows
     # here before it shows in the response
     st_loop = result.stats
-    compute_s = np.asarray(st_loop.compute_ns.values(), dtype=float) / 1e9
+    loop_summary = st_loop.summary()  # its compute percentiles (wake to send), nan without ticks
     all_ticks = st_loop.ticks + st_loop.skipped_ticks
     misses = st_loop.deadline_misses / all_ticks if all_ticks else math.nan
     return RunResult(
@@ -124,8 +124,8 @@ def run_live(spec: RunSpec) -> RunResult:
         osqp_ticks=0,
         solve_time_p50_s=math.nan,
         solve_time_p99_s=math.nan,
-        tick_time_p50_s=float(np.median(compute_s)) if compute_s.size else math.nan,
-        tick_time_p99_s=float(np.percentile(compute_s, 99)) if compute_s.size else math.nan,
+        tick_time_p50_s=loop_summary["compute_p50_us"] / 1e6,
+        tick_time_p99_s=loop_summary["compute_p99_us"] / 1e6,
         t_s=(t_s - t_step + 0.1).astype(np.float32),  # aligned with the in-process runs (step at 0.1 s)
         rate=rates[:, ai].astype(np.float32),
         roll_rad=angles[:, 0].astype(np.float32),

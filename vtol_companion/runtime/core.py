@@ -84,8 +84,13 @@ class TickOutput:
     # then records: building the five dicts costs ~20-40 us of a 500 Hz tick's rx->tx path. Everything the
     # builder reads is immutable or was made fresh for this tick, so building later gives the same payloads.
     build_records: Callable[[], tuple[tuple[str, dict], ...]] = field(repr=False, compare=False)
-    hand_back: bool = False  # the run hands back: the failsafe's hold expired (instead of idle), or the attitude
-    hand_back_reason: str = ""  # why (the loop's stop reason; "failsafe: ...")
+    # non-empty: the run hands back (the loop's stop reason, "failsafe: ..."): the failsafe's hold expired
+    # (instead of idle), or the attitude went beyond the envelope
+    hand_back_reason: str = ""
+
+    @property
+    def hand_back(self) -> bool:
+        return bool(self.hand_back_reason)
 
     @_Once
     def records(self) -> tuple[tuple[str, dict], ...]:
@@ -363,7 +368,6 @@ class ControlCore:
         age_ns = None if self.attitude_tick_ns is None else tick_ns - self.attitude_tick_ns
         stale = age_ns is None or age_ns > self._timeout_ns
         request_disarm = False
-        hand_back = False
         hand_back_reason = ""
         state: VehicleState | None = None
         omega_est = self.estimator.omega_radps
@@ -379,7 +383,7 @@ class ControlCore:
                 cmd = self._fixed_command(self._u_hover, MODE_FAILSAFE, f"telemetry_stale: {what}, level hover")
             elif self.hand_back_on_expiry:
                 cmd = self._fixed_command(self._u_hover, MODE_FAILSAFE, "telemetry_stale: hold expired, hand-back")
-                hand_back, hand_back_reason = True, "failsafe: telemetry stale for the whole hold"
+                hand_back_reason = "failsafe: telemetry stale for the whole hold"
             else:
                 cmd = self._fixed_command(self._u_idle, MODE_IDLE, "telemetry_stale: hold expired, idle")
                 if self.failsafe.disarm and not self._disarm_requested:
@@ -404,9 +408,10 @@ class ControlCore:
             cmd = self.controller.update(state, ref_ctrl)
             if resumed and cmd.reason == "ok":
                 cmd = replaced(cmd, reason="telemetry_resumed")
-            if self._attitude_limit_rad and self.hand_back_on_expiry:
-                hand_back_reason = self._attitude_check(tick_ns)
-                hand_back = bool(hand_back_reason)
+            if self._attitude_limit_rad:
+                beyond = self._attitude_check(tick_ns)  # counted either way
+                if self.hand_back_on_expiry:
+                    hand_back_reason = beyond
         previous, changed = self._commit(cmd)
 
         # the closure below must not read self: the next tick replaces self.attitude
@@ -461,7 +466,6 @@ class ControlCore:
             reason=cmd.reason,
             mode_changed=changed,
             request_disarm=request_disarm,
-            hand_back=hand_back,
             hand_back_reason=hand_back_reason,
             attitude_fresh=fresh,
             phase=ph.phase,

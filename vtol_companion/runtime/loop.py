@@ -344,9 +344,9 @@ class ControlLoop:
                     elif deadline - self._core_error_since > self.s.core_error_hold_ns:
                         self.stop("core_error")
                 if out.hand_back and not self._stop:
-                    # stale telemetry (the core keeps the level hover) or the attitude beyond the envelope
-                    self.on_event(f"{out.hand_back_reason}: handing back")
-                    self.stop(out.hand_back_reason or "failsafe: hand-back")
+                    # stale telemetry (the core keeps the level hover) or the attitude beyond the envelope; the
+                    # hand-back says its reason when it starts
+                    self.stop(out.hand_back_reason)
                 armed = self.adapter.vehicle_heartbeat.armed if self.adapter.vehicle_heartbeat else True
                 self.adapter.send_motor_command(out.motor_cmd_norm, tick_log_ns, armed=armed or not self.s.arm)
                 self.last_motor_cmd = out.motor_cmd_norm
