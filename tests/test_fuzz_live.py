@@ -126,10 +126,15 @@ def test_plant_survives_hostile_frames_and_never_acts_on_an_invalid_value():
             sent = _send_paced(fuzz, ("127.0.0.1", plant.port), hostile_frames(N_FRAMES, seed=21), SEND_RATE, tick)
             fuzz_s = time.monotonic() - t0
             # still alive and still obeying a valid client afterwards
+            # (the plant may still be working through the flood's backlog in its socket buffer on a loaded
+            # machine: the arm is asked again every 0.5 s for 5 s; a deaf or hung plant answers none of them)
             pilot.acks.clear()
-            pilot.arm()
-            t_end = time.monotonic() + 2.0
+            t_end = time.monotonic() + 5.0
+            next_arm = 0.0
             while time.monotonic() < t_end and (400, 0) not in pilot.acks:
+                if time.monotonic() >= next_arm:
+                    pilot.arm()
+                    next_arm = time.monotonic() + 0.5
                 tick()
                 time.sleep(0.01)
             assert plant.proc.poll() is None, "the plant died"
