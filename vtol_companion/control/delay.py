@@ -83,6 +83,17 @@ class DelayEstimator:
             self._step[j] = (predict, correct)
         self._windows_of: np.ndarray | None = None  # the history array the windows view reads
         self._windows = np.empty((0, 2 * m))
+        # Every slice a tick takes, made once: per buffer its measurement columns (= the whitened innovation's in a
+        # product's output), the product's output columns, [e * e | lam s], the score and state columns, and per
+        # row count n the command columns of rows :n and n:; per (whole, n) the rows of the windows that fill them
+        # (_window_rows, rebuilt with the windows). A slice is a numpy call, ~2-5 us each after the loop's sleep;
+        # the views are the same memory (the buffers are only ever written in place).
+        cu, cs = self._cu, self._cs
+        self._views = [
+            (b[:, nz:cu], b[:, : cu + 1], b[:, nz : cu + 1], b[:, cs], b[:, :nz]) for b in self._bufs
+        ]
+        self._cmd_cols = [[(b[:r, cu:cs], b[r:, cu:cs]) for r in range(self.k + 1)] for b in self._bufs]
+        self._window_rows: dict[tuple[int, int], np.ndarray] = {}
         self.reset()
 
     def _command_windows(self, history: np.ndarray) -> np.ndarray:
@@ -96,17 +107,18 @@ class DelayEstimator:
         windows.flags.writeable = False
         if h is history:  # the view tracks the array: keep it
             self._windows_of, self._windows = history, windows
+            self._window_rows = {}
         return windows
 
     @property
     def Z(self) -> np.ndarray:
         """The candidates' states (k, nz): a view into the current buffer."""
-        return self._bufs[self._cur][:, : self.em.nz]
+        return self._views[self._cur][4]
 
     @property
     def score(self) -> np.ndarray:
         """The candidates' scores (k,): a view into the current buffer."""
-        return self._bufs[self._cur][:, self._cs]
+        return self._views[self._cur][3]
 
     def reset(self) -> None:
         for buf in self._bufs:
@@ -179,19 +191,25 @@ class DelayEstimator:
         windows = self._command_windows(history)
         last = windows.shape[0] - 1
         n = min(self.k, last + 1 - whole)
-        cu, cs = self._cu, self._cs
-        X[:n, cu:cs] = windows[whole : whole + n]
+        head, rest = self._cmd_cols[self._cur][n]  # X[:n, cu:cs], X[n:, cu:cs]
+        rows = self._window_rows.get((whole, n)) if windows is self._windows else None
+        if rows is None:
+            rows = windows[whole : whole + n]
+            if windows is self._windows:
+                self._window_rows[(whole, n)] = rows
+        head[...] = rows
         if n < self.k:
-            X[n:, cu:cs] = windows[last]
+            rest[...] = windows[last]
         predict, correct = self._step[j]
+        meas = self._views[self._cur][0]  # X[:, nz:cu]
         self._cur ^= 1
         nxt = self._bufs[self._cur]
         if fresh:
-            X[:, nz:cu] = y_s
-            np.matmul(X, correct, out=nxt[:, : cu + 1])  # [Z corrected | e whitened | lam * score]
-            e = nxt[:, nz:cu]
+            meas[...] = y_s
+            e, out, tail, score, _ = self._views[self._cur]
+            np.matmul(X, correct, out=out)  # [Z corrected | e whitened | lam * score]
             np.multiply(e, e, out=e)
-            np.matmul(nxt[:, nz : cu + 1], self._score_weight, out=nxt[:, cs])  # (1 - lam) |e|^2 + lam * score
+            np.matmul(tail, self._score_weight, out=score)  # (1 - lam) |e|^2 + lam * score
             self.fresh_samples += 1
             if self.fresh_samples > WARMUP_TICKS:
                 self._decide()

@@ -224,6 +224,11 @@ class RateEstimator:
         self._zh = self._buf[lead:]  # [z | history]
         self.z = self._zh[:nz]  # a view: written in place, never rebound
         self._hist = self._zh[nz:].reshape(self.max_delay_ticks + 3, m)  # row j-1: scaled command sent j ticks ago
+        # the slices a tick writes and reads, made once (a slice is a numpy call, ~2-5 us after the loop's sleep;
+        # these are views of the same memory, which is only ever written in place)
+        self._y_slot, self._kin_slot = self._buf[:p], self._buf[p : p + 2]
+        self._prefix = [self._buf[: lead + nz + (whole + 2) * m] for whole in range(self.max_delay_ticks + 1)]
+        self._hist_new, self._hist_older, self._hist_newer = self._hist[0], self._hist[1:], self._hist[:-1]
         # the controllers' view of an augmented state: rows [x_s (n) | M d (m)] of [[I, T], [0, M]] z
         view = np.zeros((n + m, nz))
         view[:n, :n] = np.eye(n)
@@ -293,8 +298,8 @@ class RateEstimator:
 
     def record(self, u_s: np.ndarray) -> None:
         """The scaled command that was sent this tick (the trim input is 0)."""
-        self._hist[1:] = self._hist[:-1]
-        self._hist[0] = u_s
+        self._hist_older[...] = self._hist_newer  # (overlapping: numpy copies through a buffer, as before)
+        self._hist_new[...] = u_s
 
     def update(self, y_s: np.ndarray, delay_ticks: float, fresh: bool = True) -> None:
         """Advance the filter one period on the timeline ``delay_ticks`` behind now; correct with ``y_s``
@@ -320,17 +325,16 @@ class RateEstimator:
             self.started = True
             return None
         whole, j = em.quantise(min(delay_ticks, self.max_delay_ticks))
-        nz, p, m = em.nz, em.p, em.m
-        buf = self._buf
+        nz, p = em.nz, em.p
         # the angles' motion beyond p and q (tilted and turning): an input of the product
-        buf[p : p + 2] = em.kinematics(y_s)
-        width = self._lead + nz + (whole + 2) * m
+        self._kin_slot[...] = em.kinematics(y_s)
+        prefix = self._prefix[whole]  # buffer[: lead + nz + (whole + 2) m]
         if not fresh:
-            out = self._only[whole * FRACTION_STEPS + j] @ buf[:width]
+            out = self._only[whole * FRACTION_STEPS + j] @ prefix
             z[:] = out[:nz]
             return out[nz:]
-        buf[:p] = y_s
-        out = self._fresh[whole * FRACTION_STEPS + j] @ buf[:width]  # [z_slow | e | eW | view]
+        self._y_slot[...] = y_s
+        out = self._fresh[whole * FRACTION_STEPS + j] @ prefix  # [z_slow | e | eW | view]
         e = out[nz : nz + p]
         self.innovation = e
         # Innovation-adaptive gain: while the innovations look like the noise the filter has been seeing

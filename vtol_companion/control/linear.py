@@ -165,9 +165,14 @@ class RateModel:
 
     def reference_vector(self, roll_rate: float, pitch_rate: float, yaw_rate: float, thrust: float) -> np.ndarray:
         """Output reference as a deviation from the trim output (rates rad/s, thrust fraction of hover)."""
-        # element by element on Python floats (the same subtractions, one numpy call instead of two)
+        # element by element on Python floats (the same subtractions, one numpy call instead of three); the trim
+        # as floats is read once and kept beside the fields (the model is frozen, y_trim never changes)
+        trim = self.__dict__.get("_y_trim_floats")
+        if trim is None:
+            trim = self.y_trim.tolist()
+            object.__setattr__(self, "_y_trim_floats", trim)
         ref = (roll_rate, pitch_rate, yaw_rate, thrust)
-        return np.array([v - t for v, t in zip(ref, self.y_trim.tolist(), strict=True)])
+        return np.array([v - t for v, t in zip(ref, trim, strict=True)])
 
     def target(self, r_dev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Steady state of eq. 20 for an output reference: (x_ss full scaled state, u_ss scaled)."""

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from vtol_companion.control.types import float_list
 from vtol_companion.errors import ConfigError
 
 
@@ -29,7 +30,10 @@ class RotorEstimator:
         self.a = math.exp(-dt_s / tau_s)
         self.omega_max_radps = omega_max_radps
         self._u_max = omega_max_radps**2
-        self._omega = np.full(n_rotors, float(omega0_radps))
+        self._n = n_rotors
+        # Python floats, not an array: update() works element by element anyway (see there), and reading the
+        # estimate builds its array in one call
+        self._omega: list[float] = [float(omega0_radps)] * n_rotors
 
     @classmethod
     def for_airframe(cls, airframe: Any, rate_hz: float, omega0_radps: float | None = None) -> RotorEstimator:
@@ -39,23 +43,23 @@ class RotorEstimator:
 
     @property
     def omega_radps(self) -> np.ndarray:
-        return self._omega.copy()
+        return np.array(self._omega)
 
     def reset(self, omega_radps: float | np.ndarray) -> None:
-        self._omega[:] = omega_radps
+        self._omega = np.broadcast_to(np.asarray(omega_radps, dtype=float), (self._n,)).tolist()
 
-    def update(self, u_radps2: np.ndarray) -> None:
+    def update(self, u_radps2: np.ndarray | list[float]) -> None:
         """Advance by one period with the rotor-speed-squared setpoints that were sent (read ``omega_radps``).
 
         Returns nothing: every caller reads the estimate separately, and a copy per call was wasted work (the
-        runtime's core calls it up to 1000 times in one tick when it catches up after a stall)."""
+        runtime's core calls it up to 1000 times in one tick when it catches up after a stall). ``u_radps2`` may be a
+        list of floats (the core's own copy of the last command), taken as it is."""
         # On Python floats: for a handful of rotors the seven numpy calls this was (clip, isfinite, where, sqrt,
         # three products/sums) cost ~3.5 us per tick, the same arithmetic element by element ~1 us.
         a, b, hi = self.a, 1.0 - self.a, self._u_max
-        self._omega = np.array(
-            [
-                # clamped to [0, omega_max^2]; NaN -> 0 (a non-finite command never reaches a motor, nor here)
-                a * w + b * math.sqrt(v if 0.0 < v <= hi else hi if v > hi else 0.0)
-                for w, v in zip(self._omega.tolist(), np.asarray(u_radps2, float).tolist(), strict=True)
-            ]
-        )
+        u = u_radps2 if type(u_radps2) is list else float_list(u_radps2)
+        self._omega = [
+            # clamped to [0, omega_max^2]; NaN -> 0 (a non-finite command never reaches a motor, nor here)
+            a * w + b * math.sqrt(v if 0.0 < v <= hi else hi if v > hi else 0.0)
+            for w, v in zip(self._omega, u, strict=True)
+        ]

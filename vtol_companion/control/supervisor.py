@@ -25,7 +25,7 @@ from vtol_companion.control.delay import DelayEstimator
 from vtol_companion.control.estimator import EstimatorModel, RateEstimator
 from vtol_companion.control.lqr import LqrController
 from vtol_companion.control.mpc import MpcController
-from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState, all_finite
+from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState, all_finite, float_list
 from vtol_companion.errors import ControllerError
 
 
@@ -179,7 +179,7 @@ class Supervisor:
         linearised input made the filter's rotor speeds wrong through every saturated step (20 % overshoot)."""
         # element by element on Python floats: the same IEEE operations as the array expression (clamp, sqrt,
         # then (2 w0 (w_sp - w0)) / scale), one numpy call instead of six on a 4-vector
-        hi, u = self.u_max_radps2, np.asarray(u_radps2, dtype=float).tolist()
+        hi, u = self.u_max_radps2, float_list(u_radps2)
         return np.array(
             [
                 (2.0 * w0 * (math.sqrt(min(max(v, 0.0), hi)) - w0)) / s
@@ -331,7 +331,7 @@ class Supervisor:
         # On Python floats, exactly np.minimum(np.maximum(u, 0), u_max) (NaN stays NaN, -0.0 becomes 0.0),
         # sqrt(u_c) / omega_max and (u_c != u).any(): six numpy calls on a 4-vector cost more than the
         # arithmetic, and after the loop's sleep each distinct numpy routine costs 10-40 us cold
-        u = np.asarray(res.u_radps2, float).tolist()
+        u = float_list(res.u_radps2)
         hi, w_max = self.u_max_radps2, self.model.omega_max_radps
         u_c = [v if v > 0.0 else 0.0 if v <= 0.0 else v for v in u]
         u_c = [hi if v > hi else v for v in u_c]

@@ -23,10 +23,22 @@ def replaced(value: Any, **changes: Any) -> Any:
     return new
 
 
+_F64 = np.dtype(np.float64)  # (numpy keeps one instance per builtin dtype: an identity test is exact)
+
+
+def float_list(values: Any) -> list[float]:
+    """``np.asarray(values, dtype=float).ravel().tolist()``: the values as Python floats, in one numpy call (the
+    array's own ``tolist``) for the 1-D float64 arrays a tick passes around. The general path costs three calls,
+    and after the loop's sleep each costs ~5-15 us of cold caches on a slow machine."""
+    if type(values) is np.ndarray and values.ndim == 1 and values.dtype is _F64:
+        return values.tolist()
+    return np.asarray(values, dtype=float).ravel().tolist()
+
+
 def all_finite(values: np.ndarray) -> bool:
     """``np.isfinite(values).all()`` for the small vectors of a tick (~0.4 us instead of ~1.5 us): a sum is
     finite only if every term is; a non-finite sum of finite terms (an overflow) is decided term by term."""
-    vals = np.asarray(values, dtype=float).ravel().tolist()
+    vals = float_list(values)
     return math.isfinite(sum(vals)) or all(math.isfinite(v) for v in vals)
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from vtol_companion import topics
 from vtol_companion.airframe import GRAVITY_MPS2, Airframe
 from vtol_companion.control.rotor_estimator import RotorEstimator
-from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState, replaced
+from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState, float_list, replaced
 from vtol_companion.errors import ConfigError
 from vtol_companion.fastinit import frozen_init
 from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
@@ -36,6 +36,7 @@ from vtol_companion.topics import TOPIC_COMMAND, TOPIC_MODE, TOPIC_REFERENCE, TO
 MODE_FAILSAFE = "failsafe"  # stale telemetry: level hover command
 MODE_IDLE = "idle"  # stale for longer than hold_s: idle command, disarm requested
 MODE_LANDED = "landed"  # touched down (runtime/phases.py): idle command, disarm requested
+_F64 = np.dtype(np.float64)  # (numpy keeps one instance per builtin dtype: an identity test is exact)
 MAX_CATCH_UP_TICKS = 1000  # beyond a few tau (0.1 s) more steps change nothing; bound the work after a stall
 
 
@@ -96,6 +97,13 @@ class TickOutput:
     def records(self) -> tuple[tuple[str, dict], ...]:
         """The controller-topic payloads to record, in order (built once, on first access)."""
         return self.build_records()
+
+
+def _float_array(values: Any) -> np.ndarray:
+    """``np.asarray(values, dtype=float)`` without its numpy call for what a tick has: a float64 array."""
+    if type(values) is np.ndarray and values.dtype is _F64:
+        return values
+    return np.asarray(values, dtype=float)
 
 
 def _vehicle_state(
@@ -172,7 +180,7 @@ class ControlCore:
         self._period_ns = 1e9 / self.rate_hz
         self.vehicle_clock = VehicleClock()  # TIMESYNC: each ATTITUDE's age at the tick
         self._last_tick_ns: int | None = None
-        self._last_u: np.ndarray | None = None
+        self._last_u: list[float] | None = None
         self.counters: dict[str, int] = {
             "ticks": 0,
             "failsafe_entries": 0,
@@ -273,8 +281,9 @@ class ControlCore:
     def _commit(self, cmd: Command) -> tuple[str, bool]:
         """The command is going out: advance the rotor estimate with it, keep it for catch-up after a stall,
         take its mode. Returns (previous mode, whether it changed)."""
-        self.estimator.update(cmd.u_radps2)
-        self._last_u = np.asarray(cmd.u_radps2, dtype=float).copy()
+        u = float_list(cmd.u_radps2)  # a copy as Python floats: the estimator's input, and kept for catch-up
+        self.estimator.update(u)
+        self._last_u = u
         previous = self.mode
         self.mode = cmd.mode
         return previous, cmd.mode != previous
@@ -458,7 +467,7 @@ class ControlCore:
         return TickOutput(
             tick=k,
             tick_ns=tick_ns,
-            motor_cmd_norm=np.asarray(cmd.motor_cmd_norm, dtype=float),
+            motor_cmd_norm=_float_array(cmd.motor_cmd_norm),
             command=cmd,
             state=state,
             reference=ref_ctrl,
