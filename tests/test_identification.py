@@ -177,7 +177,7 @@ def test_lockstep_sitl_excitation_flight_identified_by_vtol_log(sitl_process, tm
     with sitl_process(initial="hover", altitude=20, lockstep=True, airframe=str(TRUTH_PATH)) as (port, _sitl):
         proc = subprocess.run(
             [sys.executable, "-c", ENTRY, "run", "--connect", f"udpout:127.0.0.1:{port}", "--excite",
-             "--duration", "14", "--record", str(log), "--config", str(cfg), "--quiet", "--no-handback"],
+             "--duration", "9", "--record", str(log), "--config", str(cfg), "--quiet", "--no-handback"],
             capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     from proc_helpers import run_exit_code_for
 

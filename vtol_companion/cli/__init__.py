@@ -28,7 +28,9 @@ def _commands() -> list:
     return mods
 
 
-def build_parser() -> tuple[argparse.ArgumentParser, dict]:
+def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, dict]:
+    """The whole parser; with ``command`` only that subcommand's options are added (the others keep their name
+    and help): ``bench``'s options import every benchmark module, ~0.5 s that ``run`` should not pay."""
     parser = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -36,7 +38,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
     table = {}
     for mod in _commands():
         p = sub.add_parser(mod.NAME, help=mod.HELP, description=mod.HELP)
-        mod.add_arguments(p)
+        if command is None or command == mod.NAME:
+            mod.add_arguments(p)
         table[mod.NAME] = mod
     return parser, table
 
@@ -62,7 +65,8 @@ def dispatch(prog: str, command: str, call: Callable[[], int | None]) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser, table = build_parser()
+    words = list(sys.argv[1:] if argv is None else argv)
+    parser, table = build_parser(next((w for w in words if not w.startswith("-")), None))
     args = parser.parse_args(argv)
     return dispatch(PROG, args.command, lambda: table[args.command].run(args))
 

@@ -98,11 +98,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
+    log = _open(args.file)  # first: a bad path is refused at once, not after ~4 s of importing scipy.signal
     from vtol_companion.identification.report import format_report, run_identify
     from vtol_companion.logtools.flight import beside_log
 
     out = None if args.no_write else Path(args.out) if args.out else beside_log(Path(args.file), "-identified.toml")
-    result, start, written = run_identify(_open(args.file), airframe=args.airframe, out=out, window_s=args.window,
+    result, start, written = run_identify(log, airframe=args.airframe, out=out, window_s=args.window,
                                           trust=args.trust, lag_on=args.lag_on)
     if args.json:
         _print_json(result.to_dict() | {"written": str(written) if written else None})
