@@ -1,7 +1,7 @@
 """Every way a run ends hands the rotors back to the autopilot: vtol-companion against vtol-sitl over UDP.
 
 The bundled SITL behaves like PX4 here (no command timeout, output functions fixed while armed, its own
-autopilot on the Motor outputs n+1..2n); the run ends by its duration, SIGTERM, a failsafe whose hold
+autopilot on the Motor outputs n+1..2n); the run ends by its duration, a Ctrl-C, a failsafe whose hold
 expired (link cut through tools/lossy_proxy.py longer than the hold) and a control core that keeps raising.
 Each must leave a finished log whose ``/handback`` says the autopilot took over, the vehicle held its
 altitude within 1 m while in Hold, and landed and disarmed.
@@ -86,18 +86,21 @@ def test_duration_end_in_the_air_hands_back_holds_then_lands(tmp_path):
 
 
 @pytest.mark.timeout(120)
-def test_sigterm_hands_back(tmp_path):
-    log = tmp_path / "sigterm.mcap"
+def test_ctrl_c_hands_back(tmp_path):
+    """Ctrl-C in the terminal: SIGINT to the controller's whole process group (its recorder's writer process is
+    in it and must finish the log; the watchdog has a session of its own). SIGTERM, systemd's stop, takes the
+    same path and is flown against PX4 in tests/test_px4_handback.py."""
+    log = tmp_path / "ctrl_c.mcap"
     args = ("--config", _config(tmp_path))
     with (
         sitl(initial="hover", altitude=ALTITUDE_M) as plant,
-        controller(_url(plant.port), log, *args, handback=True) as c,
+        controller(_url(plant.port), log, *args, handback=True, own_group=True) as c,
     ):
         assert wait_for_line(c.stderr_path, "control started", 60)
         time.sleep(1.5)
-        c.proc.send_signal(signal.SIGTERM)
+        os.killpg(c.proc.pid, signal.SIGINT)
         assert c.wait(90) == 0, c.stderr
-    print(f"\nSIGTERM: {_check(log, 'SIGTERM')}")
+    print(f"\nCtrl-C: {_check(log, 'SIGINT')}")
 
 
 @pytest.mark.timeout(150)

@@ -95,10 +95,17 @@ class Controller:
 
 @contextlib.contextmanager
 def controller(
-    connect: str, log_path: Path, *args: str, env: dict | None = None, handback: bool = False
+    connect: str,
+    log_path: Path,
+    *args: str,
+    env: dict | None = None,
+    handback: bool = False,
+    own_group: bool = False,
 ) -> Iterator[Controller]:
     """``vtol-companion run --connect URL --record LOG ARGS`` as a subprocess; always reaped. Without
-    ``handback`` the run ends with a disarm request only (``--no-handback``: the tests of other things)."""
+    ``handback`` the run ends with a disarm request only (``--no-handback``: the tests of other things).
+    ``own_group``: the controller leads its own process group, as in a terminal, so that
+    ``os.killpg(pid, SIGINT)`` is a Ctrl-C (it reaches the controller and every child in its group)."""
     with tempfile.NamedTemporaryFile("w+", suffix=".stderr", delete=False) as err:
         err_path = Path(err.name)
     argv = [str(BIN / "vtol-companion"), "run", "--connect", connect, "--record", str(log_path), *args]
@@ -106,7 +113,9 @@ def controller(
         argv.append("--no-handback")
     full_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
     with open(err_path, "w") as err_fh:
-        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err_fh, text=True, env=full_env)
+        proc = subprocess.Popen(
+            argv, stdout=subprocess.PIPE, stderr=err_fh, text=True, env=full_env, process_group=0 if own_group else None
+        )
     c = Controller(proc, log_path, err_path)
     try:
         yield c
