@@ -247,7 +247,7 @@ def test_replay_is_identical_through_many_live_solver_time_outs(tmp_path: Path) 
         res = subprocess.run(
             [sys.executable, "-c", _RUN_CLI, "run", "--connect", f"udpout:127.0.0.1:{port}", "--config", str(cfg),
              "--reference", "roll_rate=1.5@0.3,roll_rate=0@0.9,pitch_rate=-1.5@1.0,pitch_rate=0@1.5",
-             "--duration", "1.8", "--record", str(path), "--quiet"],
+             "--duration", "1.8", "--record", str(path), "--quiet", "--no-handback"],
             capture_output=True, text=True, timeout=90,
         )
     assert res.returncode == run_exit_code_for(path), res.stderr[-2000:]
