@@ -80,7 +80,7 @@ def _param_set_int(conn, name, value):
 def test_outputs_keep_their_value_functions_change_only_disarmed_and_the_autopilot_takes_motor_outputs(
     sitl_process,
 ):
-    with sitl_process(initial="hover", altitude=5) as (port, _):
+    with sitl_process(initial="hover", altitude=2) as (port, _):  # 2 m: the landing at 0.7 m/s takes ~3 s
         conn = _connect(port)
         hb = _wait(conn, "HEARTBEAT")
         assert hb.custom_mode == HOLD_CUSTOM_MODE
