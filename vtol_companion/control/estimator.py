@@ -329,12 +329,14 @@ class RateEstimator:
         # the angles' motion beyond p and q (tilted and turning): an input of the product
         self._kin_slot[...] = em.kinematics(y_s)
         prefix = self._prefix[whole]  # buffer[: lead + nz + (whole + 2) m]
+        # (ndarray.dot, not @: the same BLAS gemv on these C-contiguous operands, without the matmul ufunc's
+        # dispatch, ~1-2 us less per product warm and more cold; every per-tick product here and in mpc.py)
         if not fresh:
-            out = self._only[whole * FRACTION_STEPS + j] @ prefix
+            out = self._only[whole * FRACTION_STEPS + j].dot(prefix)
             z[:] = out[:nz]
             return out[nz:]
         self._y_slot[...] = y_s
-        out = self._fresh[whole * FRACTION_STEPS + j] @ prefix  # [z_slow | e | eW | view]
+        out = self._fresh[whole * FRACTION_STEPS + j].dot(prefix)  # [z_slow | e | eW | view]
         e = out[nz : nz + p]
         self.innovation = e
         # Innovation-adaptive gain: while the innovations look like the noise the filter has been seeing
@@ -343,7 +345,7 @@ class RateEstimator:
         # rates instead of its model. Relative to the observed baseline, not to the configured noise: a
         # quieter sensor than configured would otherwise hide every model error below the threshold.
         ew = out[nz + p : nz + 2 * p]
-        energy = float(ew @ ew)  # e' S^-1 e
+        energy = float(ew.dot(ew))  # e' S^-1 e
         self._samples += 1
         w_short = max(1.0 / self._samples, 1.0 - em.adapt_lam)  # running means until the windows fill
         w_base = max(1.0 / self._samples, 1.0 - em.base_lam)
@@ -355,8 +357,8 @@ class RateEstimator:
         if self.fast == 0.0:
             z[:] = out[:nz]
         else:  # gain (1 - f) L + f L_fast = L + f (L_fast - L)
-            z[:] = out[:nz] + self.fast * (self._dL @ e)
-            view += self.fast * (self._fast_view[whole * FRACTION_STEPS + j] @ e)
+            z[:] = out[:nz] + self.fast * self._dL.dot(e)
+            view += self.fast * self._fast_view[whole * FRACTION_STEPS + j].dot(e)
         return view
 
     def controller_state(self, delay_ticks: float) -> tuple[np.ndarray, np.ndarray]:
@@ -366,9 +368,9 @@ class RateEstimator:
         em = self.em
         whole, j = em.quantise(min(delay_ticks, self.max_delay_ticks))
         if whole == 0 and j == 0:
-            v = self._view @ self.z
+            v = self._view.dot(self.z)
         else:
-            v = self._controller[(whole, j)] @ self._zh[: em.nz + (whole + 1) * em.m]
+            v = self._controller[(whole, j)].dot(self._zh[: em.nz + (whole + 1) * em.m])
         return v[: em.n], v[em.n :]
 
     def rotor_omega_radps(self) -> np.ndarray:

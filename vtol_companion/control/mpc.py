@@ -24,7 +24,7 @@ from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.linear import RateModel
 from vtol_companion.control.lqr import LqrDesign, design_lqr
 from vtol_companion.control.qp import BUILDERS, INF
-from vtol_companion.control.types import SolveResult, all_finite, replaced
+from vtol_companion.control.types import SolveResult, all_finite, float_list, replaced
 from vtol_companion.errors import ControllerError
 
 _STATUS = {
@@ -183,8 +183,9 @@ class MpcController:
         ``v = u + o``, so the QP plans the nominal ``v`` with the rotor box shifted by ``o`` and returns
         ``u = v - o`` (offset-free MPC; ``None`` or zeros: the nominal problem).
         """
-        # (np.logical_or.reduce: ndarray.any()'s Python wrapper costs ~1 us more on a 4-vector)
-        if input_offset_s is not None and np.logical_or.reduce(input_offset_s):
+        # (any() of the values as Python floats: the same truth as np.logical_or.reduce, -0.0 false and NaN true,
+        # through the array's tolist instead of the ufunc reduction's set-up, ~15 us of a cold tick here)
+        if input_offset_s is not None and any(float_list(input_offset_s)):
             if self.shortcut:
                 res = self._shortcut_offset(x_s, r_dev, input_offset_s)
                 if res is not None:
@@ -197,12 +198,12 @@ class MpcController:
         :meth:`_solve_offset` decides, as without this path)."""
         xro = np.concatenate((x_s, r_dev, offset))
         xr = xro[: self._nxr]
-        ss = float(xr @ xr)  # finite exactly when xr is, but for an overflow
+        ss = float(xr.dot(xr))  # finite exactly when xr is, but for an overflow
         if not math.isfinite(ss):
             return None
-        if np.logical_or.reduce(self._sc_map_off @ xro < self._sc_bound):
+        if np.logical_or.reduce(self._sc_map_off.dot(xro) < self._sc_bound):
             return None
-        u = self._sc_u_off @ xro
+        u = self._sc_u_off.dot(xro)
         u += self.model.u_trim
         self._warm_xr, self._warm_zero = xr, False
         finite = all_finite(u)
@@ -214,7 +215,7 @@ class MpcController:
 
     def _solve(self, x_s, r_dev, offset) -> SolveResult:
         xr = np.concatenate((x_s, r_dev))
-        ss = float(xr @ xr)  # one dot product instead of an isfinite scan: a NaN or inf makes it non-finite
+        ss = float(xr.dot(xr))  # one dot product instead of an isfinite scan: a NaN or inf makes it non-finite
         if not math.isfinite(ss) and not np.isfinite(xr).all():  # (finite but huge: decided exactly)
             return SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="nonfinite_input")
         qp = self.qp
@@ -224,18 +225,18 @@ class MpcController:
             box_shift = self._box_shift  # np.tile(offset, blocks) into a preallocated buffer (np.tile: ~6 us)
             box_shift.reshape(-1, self.model.m)[:] = offset
         if offset is None:
-            feasible = not (self._sc_map @ xr < self._sc_bound).any()
+            feasible = not (self._sc_map.dot(xr) < self._sc_bound).any()
         else:
-            margin = self._sc_map @ xr
+            margin = self._sc_map.dot(xr)
             nc = qp.n_cons
             margin[qp.box_rows] -= box_shift
             margin[nc + qp.box_rows.start : nc + qp.box_rows.stop] += box_shift
             feasible = not (margin < self._sc_bound).any()
         if self.shortcut and feasible:
-            u_s, status, slack_max = self._sc_u_map @ xr, "solved", 0.0  # z*'s slacks are zero
+            u_s, status, slack_max = self._sc_u_map.dot(xr), "solved", 0.0  # z*'s slacks are zero
             self._warm_xr, self._warm_zero = xr, False
         else:
-            part = self._osqp_map @ xr
+            part = self._osqp_map.dot(xr)
             bx = part[self._b_part]
             lo, hi = self._l, self._u
             np.add(self._x_lo, bx, out=lo[self._xs])
@@ -257,7 +258,7 @@ class MpcController:
             if self._warm_zero:
                 warm = np.zeros(qp.n_vars)
             elif self._warm_xr is not None:
-                warm = self._z_map @ self._warm_xr  # the last shortcut tick's solution
+                warm = self._z_map.dot(self._warm_xr)  # the last shortcut tick's solution
             self._warm_xr, self._warm_zero = None, False
             if self._daqp is not None:
                 status, iterations, run_time, cost, z = self._daqp.solve(q, lo, hi)
