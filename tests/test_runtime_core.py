@@ -142,6 +142,33 @@ def test_same_inputs_same_commands(f450, lqr_factory):
     assert np.array_equal(runs[0], runs[1])
 
 
+def test_settling_after_the_send_gives_the_same_commands_and_estimates(f450, lqr_factory):
+    """The loop calls ``settle()`` right after each send (the rotor estimate and the filter's input history take
+    the command there, off the rx -> tx path); replay and the evaluation never call it. Both must fly the same
+    commands, through a telemetry gap (failsafe, then the estimate restarted) and a stall (catch-up), and a
+    reader of the estimates between a tick and its settle sees them settled."""
+    rng = np.random.default_rng(5)
+    seq = []
+    for k in range(300):
+        tel = [] if 100 <= k < 160 else [Attitude(k, *rng.normal(0, 0.05, 3), *rng.normal(0, 0.3, 3))]
+        seq.append(((k + 3 * (k >= 200)) * DT_NS, tel))
+    runs, rotors, histories = [], [], []
+    for settle in (False, True):
+        core = make_core(f450, lqr_factory, spec="roll_rate=0.5@0.2,roll_rate=0@0.7,yaw_rate=0.3@0.9")
+        cmds = []
+        for t, tel in seq:
+            cmds.append(core.tick(t, tel).motor_cmd_norm)
+            if settle:
+                core.settle()
+        runs.append(np.array(cmds))
+        rotors.append(core.estimator.omega_radps)  # (the property settles a run that never did)
+        histories.append(core.controller.estimator.history.copy())
+    assert np.array_equal(runs[0], runs[1])
+    assert np.array_equal(rotors[0], rotors[1])
+    assert np.array_equal(histories[0], histories[1])
+    assert np.any(histories[1])  # the filter ran and recorded commands
+
+
 def test_rotor_estimate_catches_up_over_skipped_ticks(f450, lqr_factory):
     a = make_core(f450, lqr_factory)
     b = make_core(f450, lqr_factory)

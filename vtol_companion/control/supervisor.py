@@ -71,11 +71,13 @@ class Supervisor:
         self._record_rotors = [(i, trim[i], scale[i]) for i in self._record_idx[1]]
         self._n = n
         # the Kalman filter with the input disturbance and the online delay estimate (control/estimator.py, delay.py)
-        self.estimator: RateEstimator | None = None
+        self._estimator: RateEstimator | None = None
         self.delay: DelayEstimator | None = None
+        # the command the filter's input history has not taken yet (see settle)
+        self._unsettled_u: np.ndarray | None = None
         if config.estimator:
             em = EstimatorModel(self.model, config)
-            self.estimator = RateEstimator(em, config.delay_max_ticks)
+            self._estimator = RateEstimator(em, config.delay_max_ticks)
             if config.delay_ticks == "auto":
                 self.delay = DelayEstimator(em, config.delay_max_ticks, config.delay_smoothing_s)
         self.delay_ticks = 0.0 if config.delay_ticks == "auto" else float(config.delay_ticks)  # in use this tick
@@ -97,6 +99,22 @@ class Supervisor:
             raise ControllerError(f"LQR fallback self-test at hover gave {u_s!r}, not {self.model.m} finite inputs")
 
     @property
+    def estimator(self) -> RateEstimator | None:
+        """The Kalman filter (None without it), settled: its input history holds every command returned."""
+        self.settle()
+        return self._estimator
+
+    def settle(self) -> None:
+        """Record the last command returned in the filter's input history (the scaled effective input). The
+        next :meth:`update` needs it, the command that goes out does not: the runtime's loop calls this right
+        after the send, off the rx -> tx path (~30-50 us of a cold tick on a slow machine); every method that
+        reads the history does it first when the caller did not, so any driver gets the same numbers."""
+        u = self._unsettled_u
+        if u is not None:
+            self._unsettled_u = None
+            self._estimator.record(self._effective_input_s(u))  # type: ignore[union-attr]
+
+    @property
     def primary(self) -> str:
         return "mpc" if self.mpc is not None else "lqr"
 
@@ -111,8 +129,9 @@ class Supervisor:
         """
         self._mode = self.primary
         self._good_streak = 0
-        if self.estimator is not None:
-            self.estimator.reset()
+        self._unsettled_u = None  # (recorded, then cleared by the reset below: the same history either way)
+        if self._estimator is not None:
+            self._estimator.reset()
         if self.delay is not None:
             self.delay.reset()
         d = 0 if self.config.delay_ticks == "auto" else round(self.config.delay_ticks)
@@ -161,10 +180,11 @@ class Supervisor:
         return x_s
 
     def update(self, state: VehicleState, ref: Reference) -> Command:
+        self.settle()
         self.counters["ticks"] += 1
         cmd = self._update(state, ref)
-        if self.estimator is not None:
-            self.estimator.record(self._effective_input_s(cmd.u_radps2))
+        if self._estimator is not None:
+            self._unsettled_u = cmd.u_radps2  # into the filter's input history at settle()
         elif self._fixed_delay:
             self._u_hist.append(self.model.u_scaled(cmd.u_radps2))
         return cmd
@@ -189,7 +209,7 @@ class Supervisor:
 
     def _estimate(self, state: VehicleState) -> tuple[np.ndarray, np.ndarray]:
         """(scaled state at the instant this tick's command acts, scaled input offset M d) from the filter."""
-        est = self.estimator
+        est = self._estimator
         assert est is not None
         y = est.em.measurement(state)
         dt = self.model.dt_s
@@ -203,7 +223,7 @@ class Supervisor:
         """The loop skipped ``count`` periods (a stalled machine) holding the last command: advance the estimate
         over them as the vehicle moved (without this its timeline falls behind the clock and the prediction
         is of a vehicle that no longer exists; measured: a sustained oscillation on a machine at load 10)."""
-        est = self.estimator
+        est = self.estimator  # (settled: the history's newest row is the command held)
         if est is None or count <= 0 or not est.started:
             return
         held = est.history[0].copy()
@@ -217,13 +237,14 @@ class Supervisor:
     def restart_estimate(self) -> None:
         """Start the state estimate again from the next measurement (commands were flown that it did not see,
         e.g. the runtime's stale-telemetry failsafe); the delay estimate and everything else are kept."""
-        if self.estimator is not None:
-            self.estimator.reset()
+        if self._estimator is not None:
+            self._unsettled_u = None  # (recorded, then cleared by the reset: the same history either way)
+            self._estimator.reset()
 
     def estimate_snapshot(self) -> tuple | None:
         """A cheap copy of what the estimator believes now (None without it); :meth:`estimate_record` turns it
-        into the log's fields later (off the rx->tx path)."""
-        est = self.estimator
+        into the log's fields later (off the rx->tx path). It reads the state, not the input history: no settle."""
+        est = self._estimator
         if est is None:
             return None
         d = self.delay
@@ -251,7 +272,7 @@ class Supervisor:
     def _update(self, state: VehicleState, ref: Reference) -> Command:
         if not state.is_finite():
             return self._failsafe("failsafe:nonfinite_state")
-        if self._fixed_delay and self.estimator is None:
+        if self._fixed_delay and self._estimator is None:
             self._rotor_hist.append(np.array(state.rotor_omega_radps, dtype=float))
         # (explicit tests: a generator expression per check cost more than the checks on this path)
         for v in (ref.roll_rad, ref.pitch_rad, ref.yaw_rad):
@@ -261,7 +282,7 @@ class Supervisor:
         if not (math.isfinite(p) and math.isfinite(q) and math.isfinite(r) and math.isfinite(ref.thrust_frac)):
             return self._failsafe("failsafe:nonfinite_reference")
         offset = None
-        if self.estimator is not None:
+        if self._estimator is not None:
             x_s, offset = self._estimate(state)
         else:
             x_s = self.predict(state)

@@ -149,7 +149,8 @@ class ControlCore:
         self.alt = altitude_hold or AltitudeHoldSection()
         self.vehicle_sysid = vehicle_sysid
         self.vehicle_compid = vehicle_compid
-        self.estimator = RotorEstimator.for_airframe(airframe, self.rate_hz, initial_rotor_omega_radps)
+        self._rotor = RotorEstimator.for_airframe(airframe, self.rate_hz, initial_rotor_omega_radps)
+        self._unsettled_u: list[float] | None = None  # the command the rotor estimate has not taken yet (settle)
         self._timeout_ns = round(self.failsafe.telemetry_timeout_s * 1e9)
         lim_deg = self.failsafe.attitude_limit_deg
         if 0 < lim_deg <= math.degrees(airframe.attitude_max_rad):
@@ -190,6 +191,26 @@ class ControlCore:
             "skipped_ticks": 0,
             "attitude_limit_entries": 0,  # the measured roll or pitch went beyond failsafe.attitude_limit_deg
         }
+
+    @property
+    def estimator(self) -> RotorEstimator:
+        """The rotor-speed estimate, settled (advanced with every command returned so far)."""
+        self.settle()
+        return self._rotor
+
+    def settle(self) -> None:
+        """The bookkeeping a tick leaves for after its command went out: the rotor estimate advances with the
+        command, and the controller records it in its filter's input history (``settle()`` of the controller,
+        when it has one). The next tick needs both, the command does not: the loop calls this right after the
+        send, off the rx -> tx path. :meth:`tick` (and every reader of that state) does it first when the
+        caller did not, so replay, the evaluation and the tests get the same numbers without calling it."""
+        u = self._unsettled_u
+        if u is not None:
+            self._unsettled_u = None
+            self._rotor.update(u)
+        settle = getattr(self.controller, "settle", None)
+        if settle is not None:
+            settle()
 
     # ---- telemetry ------------------------------------------------------------------------------
     def _ingest(self, tick_ns: int, items: Iterable[Any]) -> bool:
@@ -265,7 +286,7 @@ class ControlCore:
         if self._last_tick_ns is not None and self._last_u is not None:
             missed = round((tick_ns - self._last_tick_ns) / self._period_ns) - 1
             for _ in range(min(max(missed, 0), MAX_CATCH_UP_TICKS)):
-                self.estimator.update(self._last_u)
+                self._rotor.update(self._last_u)  # (settled at the start of the tick)
             if missed > 0:
                 self.counters["skipped_ticks"] += missed
                 skip = getattr(self.controller, "skip_ticks", None)
@@ -279,10 +300,10 @@ class ControlCore:
         return Command(u_radps2=u.copy(), motor_cmd_norm=c, mode=mode, reason=reason, solve=solve)
 
     def _commit(self, cmd: Command) -> tuple[str, bool]:
-        """The command is going out: advance the rotor estimate with it, keep it for catch-up after a stall,
-        take its mode. Returns (previous mode, whether it changed)."""
+        """The command is going out: the rotor estimate advances with it at :meth:`settle`; keep it for catch-up
+        after a stall, take its mode. Returns (previous mode, whether it changed)."""
         u = float_list(cmd.u_radps2)  # a copy as Python floats: the estimator's input, and kept for catch-up
-        self.estimator.update(u)
+        self._unsettled_u = u
         self._last_u = u
         previous = self.mode
         self.mode = cmd.mode
@@ -310,6 +331,7 @@ class ControlCore:
     def fault_tick(self, tick_ns: int, error: str) -> TickOutput:
         """The output for a tick whose normal path raised (a bug, never expected): the level hover command
         of the failsafe, recorded with the error as the reason, so the vehicle is never left uncommanded."""
+        self.settle()  # (a command the failed tick already committed, as the estimate would have taken it there)
         cmd = self._fixed_command(self._u_hover, MODE_FAILSAFE, f"core_error: {error}"[:200])
         self._last_tick_ns = tick_ns
         previous, changed = self._commit(cmd)
@@ -360,6 +382,7 @@ class ControlCore:
 
     def tick(self, tick_ns: int, telemetry: Iterable[Any] = ()) -> TickOutput:
         """One control period. ``telemetry``: DecodedFrames (or bare Attitude/LocalPosition values)."""
+        self.settle()  # (the last tick's bookkeeping, if the caller did not settle after its send)
         self.tick_index += 1
         k = self.tick_index
         self.counters["ticks"] += 1
@@ -379,7 +402,7 @@ class ControlCore:
         request_disarm = False
         hand_back_reason = ""
         state: VehicleState | None = None
-        omega_est = self.estimator.omega_radps
+        omega_est = self._rotor.omega_radps
         if ph.idle:  # on the ground after a landing: idle whatever the telemetry (never a hover command)
             cmd = self._fixed_command(self._u_idle, MODE_LANDED, "landed: idle on the ground")
             request_disarm = ph.request_disarm

@@ -353,6 +353,13 @@ class ControlLoop:
                 sent = clock.monotonic_ns()
                 sent_unix = clock.unix_ns()
                 st.motor_commands += 1
+                try:
+                    # what the next tick needs of this one (the rotor estimate, the filter's input history), now
+                    # that the command is out: off the rx -> tx path
+                    self.core.settle()
+                except Exception as exc:  # a bug there: counted and said; the next tick's own handling applies
+                    st.core_errors += 1
+                    self.on_event(f"error: control core raised {type(exc).__name__}: {exc} (after the send)")
                 # rx->tx: from the start of this tick's drain (which read the newest ATTITUDE) to the command leaving;
                 # telemetry age: from the kernel's receive stamp of that frame (UDP only) to the command leaving.
                 newest_att = None
