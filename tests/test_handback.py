@@ -25,17 +25,18 @@ from vtol_companion.runtime.outcome import EXIT_FAILSAFE
 
 pytestmark = [pytest.mark.e2e]
 
-ALTITUDE_M = 3.0
-HOLD_S = 5.0  # the issue: PX4 holds within 1 m for 5 s
+ALTITUDE_M = 2.0  # (the landing at 0.7 m/s is most of a test's time)
+HOLD_S = 5.0  # the issue: PX4 holds within 1 m for 5 s; the duration-end test holds that long
+SHORT_HOLD_S = 2.0  # the other exit paths: the same Hold, checked for 2 s
 
 
 def _url(port: int) -> str:
     return f"udpout:127.0.0.1:{port}"
 
 
-def _config(tmp_path: Path, **extra: str) -> str:
+def _config(tmp_path: Path, hold_s: float = SHORT_HOLD_S, **extra: str) -> str:
     path = tmp_path / "handback.toml"
-    text = f"[handback]\nhold_s = {HOLD_S}\n[failsafe]\nhold_s = 0.5\n"
+    text = f"[handback]\nhold_s = {hold_s}\n[failsafe]\nhold_s = 0.5\n"
     for table, body in extra.items():
         text += f"[{table}]\n{body}\n"
     path.write_text(text)
@@ -57,14 +58,14 @@ def _handback(log_path: Path) -> tuple[dict[str, dict], np.ndarray, np.ndarray]:
     return events, np.array(t_pos), np.array(alt)
 
 
-def _check(log_path: Path, reason_word: str) -> dict[str, float]:
+def _check(log_path: Path, reason_word: str, hold_s: float = SHORT_HOLD_S) -> dict[str, float]:
     ev, t_pos, alt = _handback(log_path)
     assert {"stop", "mode_acked", "first_relay", "outputs_follow", "in_control", "disarmed", "end"} <= set(ev), ev
     end = ev["end"]
     assert reason_word in end["reason"], end["reason"]
     assert end["result"] == "landed and disarmed", end
     stop_ns = end["stop_ns"]
-    in_hold = (t_pos >= stop_ns) & (t_pos <= stop_ns + HOLD_S * 1e9)
+    in_hold = (t_pos >= stop_ns) & (t_pos <= stop_ns + hold_s * 1e9)
     alt_stop = alt[max(np.searchsorted(t_pos, stop_ns) - 1, 0)]  # the watchdog's log starts after the stop
     assert in_hold.sum() > 10 and np.max(np.abs(alt[in_hold] - alt_stop)) < 1.0, (alt_stop, alt[in_hold])
     assert alt[-1] < 0.05, "landed"
@@ -74,13 +75,13 @@ def _check(log_path: Path, reason_word: str) -> dict[str, float]:
 @pytest.mark.timeout(120)
 def test_duration_end_in_the_air_hands_back_holds_then_lands(tmp_path):
     log = tmp_path / "duration.mcap"
-    args = ("--duration", "2", "--config", _config(tmp_path))
+    args = ("--duration", "2", "--config", _config(tmp_path, hold_s=HOLD_S))
     with (
         sitl(initial="hover", altitude=ALTITUDE_M) as plant,
         controller(_url(plant.port), log, *args, handback=True) as c,
     ):
         assert c.wait(90) == 0, c.stderr
-    t = _check(log, "duration")
+    t = _check(log, "duration", hold_s=HOLD_S)
     print(f"\nduration: {t}")
     assert "hand-back: autopilot in control" in c.stderr
 
@@ -210,9 +211,9 @@ def test_an_attitude_beyond_the_envelope_hands_back(tmp_path):
     it, so the run ends in the hand-back (exit 6, the reason in /handback), and the autopilot takes over."""
     log = tmp_path / "attitude.mcap"
     cfg = tmp_path / "attitude.toml"
-    cfg.write_text(f"[handback]\nhold_s = {HOLD_S}\nrelay_s = 8.0\n")
+    cfg.write_text(f"[handback]\nhold_s = {SHORT_HOLD_S}\nrelay_s = 4.0\n")  # the test ends once it is in control
     with (
-        sitl(initial="hover", altitude=10.0, disturbance="torque_roll=1.5@8.0~0.5") as plant,
+        sitl(initial="hover", altitude=10.0, disturbance="torque_roll=1.5@6.0~0.5") as plant,
         controller(_url(plant.port), log, "--config", str(cfg), "--duration", "30", handback=True) as c,
     ):
         assert c.wait(120) == EXIT_FAILSAFE, c.stderr
