@@ -29,9 +29,16 @@ demo: $(DEMO_STAMP)
 	$(BIN)/vtol-companion demo
 	$(BIN)/vtol-companion demo --link-delay-ms 5
 
+# The tests in two passes: those that do not depend on real time on all cores (pytest-xdist, one module per
+# worker so that module fixtures are built once), then the `realtime` ones (flights whose assertions need the
+# loop, the SITL or PX4 to keep real time) one at a time, alone on the machine: two flights at once on 2 cores
+# missed ticks and failed. Both passes always run; the target fails if either did.
+TEST_WORKERS ?= auto
 test: $(STAMP)
 	$(BIN)/ruff check .
-	MPLBACKEND=Agg $(BIN)/python -m pytest -q
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m "not realtime" -n $(TEST_WORKERS) --dist loadfile; a=$$?; \
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m realtime; b=$$?; \
+	test $$a -eq 0 -a $$b -eq 0
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

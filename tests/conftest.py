@@ -84,3 +84,4 @@ def px4_sitl(request, tmp_path):
         return start(build, workdir=tmp_path / f"px4-{next(count)}", **kwargs)
 
     return factory
+

@@ -20,6 +20,9 @@ P_NS = 2_000_000  # 500 Hz
 GAPS_NS = [30_000, 50_000, 1_000_000, 2_500_000, 4_000_000, 9_000_000]
 
 
+pytestmark = pytest.mark.realtime  # (conftest: one at a time under pytest-xdist)
+
+
 def test_gap_statistics_exact():
     s = mach.gap_statistics(GAPS_NS, wall_ns=1_000_000_000, period_ns=P_NS)  # 1 s = 500 slots
     assert s["wall_s"] == 1.0

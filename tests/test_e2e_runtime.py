@@ -24,7 +24,7 @@ from proc_helpers import gone, run_exit_code_for
 
 from vtol_companion.runtime.outcome import EXIT_FAILSAFE
 
-pytestmark = [pytest.mark.e2e, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.realtime, pytest.mark.e2e, pytest.mark.timeout(120)]
 
 RATE = 250.0
 HIL_ACTUATOR_CONTROLS = 93

@@ -14,7 +14,7 @@ from vtol_companion.runtime.config import loads_config, with_overrides
 from vtol_companion.runtime.session import open_session
 from vtol_companion.topics import TOPIC_COMMAND, TOPIC_LINK_COMMAND, TOPIC_REFERENCE, TOPIC_STATE
 
-pytestmark = [pytest.mark.e2e, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.realtime, pytest.mark.e2e, pytest.mark.timeout(120)]
 
 CONFIG = """
 [run]

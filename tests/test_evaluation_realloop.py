@@ -115,6 +115,7 @@ def test_mean_response_tracks_the_step_that_noisy_runs_hide():
 
 
 @pytest.mark.e2e
+@pytest.mark.realtime
 def test_one_live_run_through_the_proxy_reports_its_response_delay_and_how_the_loop_kept_time(tmp_path):
     """`evaluate --live`'s run, end to end: a fresh real-time vtol-sitl, tools/lossy_proxy.py with the rt4ms
     cell's 2 +- 1 ms each way, the runtime session; the result carries the step response on the measured rates,

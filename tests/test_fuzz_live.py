@@ -23,7 +23,7 @@ from test_hardening_harness import controller, free_udp_port, read_flight, sitl,
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2
 
-pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+pytestmark = [pytest.mark.realtime, pytest.mark.e2e, pytest.mark.slow]
 
 N_FRAMES = int(os.environ.get("VTOL_FUZZ_FRAMES", "3000"))
 SEND_RATE = float(os.environ.get("VTOL_FUZZ_RATE", "3000"))  # datagrams per second (paced, not a flood)

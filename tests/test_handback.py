@@ -23,7 +23,7 @@ from test_hardening_harness import controller, lossy_proxy, sitl, wait_for_line
 from vtol_companion.recorder import open_log
 from vtol_companion.runtime.outcome import EXIT_FAILSAFE
 
-pytestmark = [pytest.mark.e2e]
+pytestmark = [pytest.mark.realtime, pytest.mark.e2e]
 
 ALTITUDE_M = 2.0  # (the landing at 0.7 m/s is most of a test's time)
 HOLD_S = 5.0  # the issue: PX4 holds within 1 m for 5 s; the duration-end test holds that long

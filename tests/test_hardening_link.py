@@ -18,7 +18,7 @@ from conftest import start_sitl
 from proc_helpers import run_exit_code_for
 from test_hardening_harness import controller, lossy_proxy, read_flight, wait_for_line
 
-pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+pytestmark = [pytest.mark.realtime, pytest.mark.e2e, pytest.mark.slow]
 
 RATE_HZ = 250.0
 PERIOD_S = 1.0 / RATE_HZ

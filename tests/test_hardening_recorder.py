@@ -32,7 +32,7 @@ from test_hardening_harness import controller, read_flight, sitl, wait_for_line
 
 from vtol_companion.runtime.outcome import EXIT_FAILSAFE, EXIT_RECORDER_FAILED
 
-pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+pytestmark = [pytest.mark.realtime, pytest.mark.e2e, pytest.mark.slow]
 
 DURATION_S = 5.0
 RATE_HZ = 250.0

@@ -230,6 +230,7 @@ def test_nonfinite_attitude_target_gives_the_failsafe_command(airframe, rate_mod
 
 
 @pytest.mark.e2e
+@pytest.mark.realtime
 def test_faults_through_the_runtime_fall_back_in_the_same_tick_and_are_in_the_log(tmp_path, airframe):
     """The real loop (open_session: adapter, core, recorder) against vtol-sitl over UDP, with the fault
     injector in the supervisor: every faulted tick's command is the LQR's, and the log says so per tick."""

@@ -13,7 +13,7 @@ from test_hardening_harness import controller, lossy_proxy
 from vtol_companion import metrics
 from vtol_companion.recorder import open_log
 
-pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(180)]
+pytestmark = [pytest.mark.realtime, pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(180)]
 STEP, T0, T1 = 0.5, 2.0, 3.0  # a 1 s hold: 29 deg of roll, inside the 35 deg limit
 
 

@@ -13,7 +13,7 @@ from test_hardening_harness import BIN, controller
 
 from vtol_companion.recorder import open_log
 
-pytestmark = [pytest.mark.e2e, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.realtime, pytest.mark.e2e, pytest.mark.timeout(120)]
 GYRO_NOISE = 0.07  # rad/s, white, the SITL's --gyro-noise
 
 

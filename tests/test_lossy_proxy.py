@@ -16,6 +16,9 @@ import pytest
 PROXY = Path(__file__).resolve().parents[1] / "tools" / "lossy_proxy.py"
 
 
+pytestmark = pytest.mark.realtime  # (conftest: one at a time under pytest-xdist)
+
+
 @contextmanager
 def echo_server():
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

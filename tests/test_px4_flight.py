@@ -14,7 +14,7 @@ from vtol_companion.runtime.demo import DEMO_REFERENCE
 from vtol_companion.runtime.session import open_session
 from vtol_companion.topics import TOPIC_COMMAND, TOPIC_LINK_STATUS, TOPIC_REFERENCE, TOPIC_STATE
 
-pytestmark = [pytest.mark.px4_sitl, pytest.mark.timeout(330)]  # up to MAX_ATTEMPTS PX4 flights
+pytestmark = [pytest.mark.realtime, pytest.mark.px4_sitl, pytest.mark.timeout(330)]  # up to MAX_ATTEMPTS PX4 flights
 
 RATE_HZ = 125.0
 # Half SIH's 250 Hz loop: PX4 updates the attitude at 250 Hz, so 125 Hz is every other sample (a rate that

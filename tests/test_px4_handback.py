@@ -21,7 +21,7 @@ import pytest
 from vtol_companion.cli import main
 from vtol_companion.recorder import open_log
 
-pytestmark = [pytest.mark.px4_sitl, pytest.mark.timeout(420)]  # up to MAX_ATTEMPTS PX4 instances
+pytestmark = [pytest.mark.realtime, pytest.mark.px4_sitl, pytest.mark.timeout(420)]  # up to MAX_ATTEMPTS PX4 instances
 
 CONFIG = """
 [run]

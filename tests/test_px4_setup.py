@@ -15,7 +15,7 @@ from vtol_companion.mavlink.adapter import AdapterConfig, MavlinkAdapter
 from vtol_companion.mavlink.links import open_link
 from vtol_companion.px4_setup import load_record
 
-pytestmark = [pytest.mark.px4_sitl, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.realtime, pytest.mark.px4_sitl, pytest.mark.timeout(120)]
 
 PX4_DEFAULTS = {
     "PWM_MAIN_FUNC1": 101, "PWM_MAIN_FUNC2": 102, "PWM_MAIN_FUNC3": 103, "PWM_MAIN_FUNC4": 104,

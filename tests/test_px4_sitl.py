@@ -16,6 +16,8 @@ from vtol_companion.px4_sitl import boot_params_env, find_build, parse_boot_para
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2
 
+pytestmark = pytest.mark.realtime  # (conftest: one at a time under pytest-xdist)
+
 
 def test_find_build_names_what_is_missing(tmp_path):
     with pytest.raises(ConfigError, match="no build folder given"):

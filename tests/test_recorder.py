@@ -395,6 +395,7 @@ def _assert_prefix_up_to(log, kill_ns: int, last: int, slack_ns: int) -> list[di
     return loop
 
 
+@pytest.mark.realtime
 def test_sigkill_of_the_controller_alone_the_writer_process_finishes_the_log(tmp_path: Path) -> None:
     """With the process writer, a SIGKILLed controller no longer costs the log: the writer process sees EOF on
     its pipe, writes what it received, finishes, fsyncs and renames. Lost: only the controller's last unshipped
@@ -414,6 +415,7 @@ def test_sigkill_of_the_controller_alone_the_writer_process_finishes_the_log(tmp
     assert final["final"] is True and final["written"] == final["enqueued"] and final["dropped"] == 0
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize(("writer", "group"), [("thread", False), ("process", True)], ids=["thread", "process-group"])
 def test_sigkill_leaves_a_part_file_readable_up_to_about_a_second_before(
     tmp_path: Path, writer: str, group: bool
@@ -435,6 +437,7 @@ def test_sigkill_leaves_a_part_file_readable_up_to_about_a_second_before(
     _assert_prefix_up_to(log, kill_ns, last, 2_000_000_000)
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("writer", WRITERS)
 def test_sigterm_close_gives_a_finished_indexed_file(tmp_path: Path, writer: str) -> None:
     path = tmp_path / "term.mcap"
@@ -451,6 +454,7 @@ def test_sigterm_close_gives_a_finished_indexed_file(tmp_path: Path, writer: str
     assert final["final"] is True and final["dropped"] == 0
 
 
+@pytest.mark.realtime
 def test_process_writer_ignores_sigint_sigterm_sighup_and_yields_the_cpu(tmp_path: Path) -> None:
     """Ctrl-C, systemd's stop and a dropped SSH session (SIGHUP) reach the whole process group; the parent
     decides when the log ends (and if it dies, the writer process still finishes the log)."""

@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from vtol_companion.security import SignatureVerifier, SigningKey, install_signing, signing_timestamp_10us
 
-pytestmark = [pytest.mark.e2e]
+pytestmark = [pytest.mark.realtime, pytest.mark.e2e]
 
 KEY = bytes(range(100, 132))
 WRONG = bytes(range(1, 33))

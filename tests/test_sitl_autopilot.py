@@ -23,6 +23,9 @@ HOLD_CUSTOM_MODE = 4 << 16 | 3 << 24  # PX4 AUTO_LOITER
 LAND_CUSTOM_MODE = 4 << 16 | 6 << 24  # PX4 AUTO_LAND
 
 
+pytestmark = pytest.mark.realtime  # (conftest: one at a time under pytest-xdist)
+
+
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("airframe", ["f450", "px4-sih-quadx"])
 def test_autopilot_catches_a_tumbling_vehicle_holds_then_lands(airframe):

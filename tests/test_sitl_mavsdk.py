@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-pytestmark = pytest.mark.e2e
+pytestmark = [pytest.mark.realtime, pytest.mark.e2e]
 
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
 

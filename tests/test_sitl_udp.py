@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import common as mav
 from vtol_companion.airframe import load_airframe
 from vtol_companion.motor_output import px4_pwm_us
 
-pytestmark = pytest.mark.e2e
+pytestmark = [pytest.mark.realtime, pytest.mark.e2e]
 
 HOVER_C = 408.85059229 / 580.0  # f450 hover speed / omega_max
 
