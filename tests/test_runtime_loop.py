@@ -191,6 +191,9 @@ def test_a_stall_skips_ticks_and_stays_on_the_grid(f450, model):
     # tick 50 overran (1 miss); the next wake came 21 ms late: ticks 51-54 skipped (4 misses), 55 ran late
     assert st.skipped_ticks == 4 and st.deadline_misses == 5
     assert st.ticks + st.skipped_ticks == 125
+    # the miss fraction is over the 125 periods that passed (the skipped ones are misses too), the same
+    # figure in the run's summary, the bench and evaluate --live
+    assert st.miss_fraction() == st.summary()["miss_fraction"] == pytest.approx(5 / 125)
     late = [j for j in st.jitter_ns if j > 20_000]
     assert len(late) == 1 and late[0] < PERIOD  # only the resuming tick was late: back on the grid
 

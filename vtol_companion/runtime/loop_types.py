@@ -138,6 +138,12 @@ class LoopStats:
     core_errors: int = 0
     modes: dict[str, int] = field(default_factory=dict)
 
+    def miss_fraction(self) -> float:
+        """Deadline misses over the periods that passed: the ticks run plus the ticks skipped after a stall
+        (each skipped tick is also a miss, so this stays within [0, 1]); 0.0 before the first period."""
+        periods = self.ticks + self.skipped_ticks
+        return self.deadline_misses / periods if periods else 0.0
+
     def summary(self) -> dict[str, Any]:
         def pct(xs, q: float) -> float:
             return float(np.percentile(np.asarray(xs, dtype=float), q)) if len(xs) else float("nan")
@@ -148,7 +154,7 @@ class LoopStats:
             "deadline_misses": self.deadline_misses,
             "skipped_ticks": self.skipped_ticks,
             "core_errors": self.core_errors,
-            "miss_fraction": self.deadline_misses / self.ticks if self.ticks else 0.0,
+            "miss_fraction": self.miss_fraction(),
             "jitter_abs_p50_us": pct(np.abs(self.jitter_ns.values()), 50) / 1e3,
             "jitter_abs_p99_us": pct(np.abs(self.jitter_ns.values()), 99) / 1e3,
             "period_p50_us": pct(self.period_ns, 50) / 1e3,
