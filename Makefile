@@ -32,13 +32,15 @@ demo: $(DEMO_STAMP)
 # The tests in two passes: those that do not depend on real time on all cores (pytest-xdist, one module per
 # worker so that module fixtures are built once), then the `realtime` ones (flights whose assertions need the
 # loop, the SITL or PX4 to keep real time) one at a time, alone on the machine: two flights at once on 2 cores
-# missed ticks and failed. Both passes always run; the target fails if either did.
+# missed ticks and failed. Both passes always run; the target fails if either did (exit 5, a pass that a
+# PYTEST_ADDOPTS filter left empty, is no failure).
 TEST_WORKERS ?= auto
 test: $(STAMP)
 	$(BIN)/ruff check .
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m "not realtime" -n $(TEST_WORKERS) --dist loadfile; a=$$?; \
-	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m realtime; b=$$?; \
-	test $$a -eq 0 -a $$b -eq 0
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m realtime -n 0; b=$$?; \
+	echo "make test: pytest exit codes $$a (not realtime, $(TEST_WORKERS) workers), $$b (realtime, one at a time)"; \
+	{ [ $$a -eq 0 ] || [ $$a -eq 5 ]; } && { [ $$b -eq 0 ] || [ $$b -eq 5 ]; }
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

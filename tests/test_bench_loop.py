@@ -20,7 +20,7 @@ P_NS = 2_000_000  # 500 Hz
 GAPS_NS = [30_000, 50_000, 1_000_000, 2_500_000, 4_000_000, 9_000_000]
 
 
-pytestmark = pytest.mark.realtime  # (conftest: one at a time under pytest-xdist)
+pytestmark = pytest.mark.realtime  # (make test runs these one at a time, after the rest)
 
 
 def test_gap_statistics_exact():

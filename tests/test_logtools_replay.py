@@ -17,7 +17,7 @@ from vtol_companion.logtools.cli import main
 from vtol_companion.logtools.replay import RecordedOutcomes, replay_log
 from vtol_companion.recorder import open_log
 
-pytestmark = pytest.mark.e2e
+pytestmark = [pytest.mark.realtime, pytest.mark.e2e]  # (its flights are real-time: ticks and rise are asserted)
 
 REFERENCE = "roll_rate=0.5@0.5,roll_rate=0@1.0,pitch_rate=0.5@1.2,pitch_rate=0@1.7"
 DURATION_S = 2.2

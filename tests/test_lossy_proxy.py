@@ -16,7 +16,7 @@ import pytest
 PROXY = Path(__file__).resolve().parents[1] / "tools" / "lossy_proxy.py"
 
 
-pytestmark = pytest.mark.realtime  # (conftest: one at a time under pytest-xdist)
+pytestmark = pytest.mark.realtime  # (make test runs these one at a time, after the rest)
 
 
 @contextmanager

@@ -16,7 +16,7 @@ from vtol_companion.px4_sitl import boot_params_env, find_build, parse_boot_para
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2
 
-pytestmark = pytest.mark.realtime  # (conftest: one at a time under pytest-xdist)
+pytestmark = pytest.mark.realtime  # (make test runs these one at a time, after the rest)
 
 
 def test_find_build_names_what_is_missing(tmp_path):

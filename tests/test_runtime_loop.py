@@ -253,6 +253,45 @@ def test_a_raising_core_gets_the_hover_command_then_ends_the_run(f450, model):
     assert veh.commands[-1] == (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
 
 
+class SettleExplodingController:
+    """A controller double whose settle (run by the loop after the send) raises from the ``good``-th call on."""
+
+    def __init__(self, inner, good: int) -> None:
+        self.inner, self.good, self.calls = inner, good, 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def update(self, state, ref):
+        return self.inner.update(state, ref)
+
+    def settle(self):
+        self.calls += 1
+        if self.calls > self.good:
+            raise ZeroDivisionError("boom after the send")
+        self.inner.settle()
+
+
+def test_a_settle_that_raises_after_the_send_is_a_core_error_hover_then_the_end(f450, model):
+    """The work moved after the send (the filter's input history) can raise too: that must end like a core
+    error in the tick (level hover, then the run's end after the hold), not fly on a filter that never hears
+    of the commands (regression: it was counted and forgotten, and the next tick flew on)."""
+    clock = FakeClock()
+    veh = FakeVehicle(clock)
+    ctrl = SettleExplodingController(build_controllers(f450, RATE, primary="lqr", model=model), good=25)
+    core = ControlCore(f450, RATE, ctrl, ReferenceSchedule.from_spec(""))
+    adapter = MavlinkAdapter(veh, f450, AdapterConfig(sysid=0, rate_hz=RATE, extra_streams_hz={}))
+    events: list[str] = []
+    s = LoopSettings(rate_hz=RATE, duration_ns=2_000_000_000, core_error_hold_ns=200_000_000)
+    res = ControlLoop(core, adapter, s, clock=clock, on_event=events.append).run()
+    assert res.stopped_by == "core_error"
+    assert 50 <= res.stats.core_errors <= 53 and res.stats.ticks <= 25 + 53
+    c_hover = f450.hover_omega_radps / f450.omega_max_radps
+    assert veh.motor_cmds[30][1] == pytest.approx([c_hover] * 4, abs=1e-6)  # the failsafe's level hover
+    assert sum("control core raised ZeroDivisionError: boom after the send" in e for e in events) == 1
+    assert veh.commands[-1] == (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+
+
 def test_a_failing_send_still_records_the_frames_of_its_tick(f450, model):
     """Recording waits until the command is out; when the send itself raises, the tick's rx frames must still
     reach the log (they are the ones that explain the failure)."""

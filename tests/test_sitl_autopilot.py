@@ -23,7 +23,7 @@ HOLD_CUSTOM_MODE = 4 << 16 | 3 << 24  # PX4 AUTO_LOITER
 LAND_CUSTOM_MODE = 4 << 16 | 6 << 24  # PX4 AUTO_LAND
 
 
-pytestmark = pytest.mark.realtime  # (conftest: one at a time under pytest-xdist)
+pytestmark = pytest.mark.realtime  # (make test runs these one at a time, after the rest)
 
 
 @pytest.mark.timeout(60)

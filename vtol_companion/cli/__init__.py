@@ -2,7 +2,8 @@
 
 Subcommands live in ``cmd_<name>.py`` modules of this package, each exposing ``NAME``, ``HELP``,
 ``add_arguments(parser)`` and ``run(args) -> int``. They are discovered by name, so adding a command is
-adding a file. Heavy imports (sympy, osqp, pymavlink) happen inside ``run`` so ``--help`` stays fast.
+adding a file. Heavy imports (sympy, osqp, pymavlink) happen inside ``run``, and a command line builds only
+its own subcommand's options (``bench``'s import the benchmark modules), so a command starts fast.
 """
 
 from __future__ import annotations

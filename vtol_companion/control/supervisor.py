@@ -111,8 +111,8 @@ class Supervisor:
         reads the history does it first when the caller did not, so any driver gets the same numbers."""
         u = self._unsettled_u
         if u is not None:
-            self._unsettled_u = None
             self._estimator.record(self._effective_input_s(u))  # type: ignore[union-attr]
+            self._unsettled_u = None  # (only once recorded: a settle that raises raises again in the next update)
 
     @property
     def primary(self) -> str:

@@ -63,6 +63,10 @@ def loop_section(flight: Flight) -> dict[str, Any] | None:
     n_miss = int(np.nansum(misses)) if np.isfinite(misses).any() else None
     if np.isfinite(total).any():
         n_miss = int(np.nanmax(total))
+    # over the periods that passed: the ticks logged plus those skipped after a stall (each also a miss), as
+    # the run's own summary line counts them
+    skipped = loop.number("skipped_ticks_total")
+    periods = len(loop) + (int(np.nanmax(skipped)) if np.isfinite(skipped).any() else 0)
     us = 1e-3
     return {
         "ticks": len(loop),
@@ -71,7 +75,7 @@ def loop_section(flight: Flight) -> dict[str, Any] | None:
         "compute_us": percentiles(loop.number("compute_ns") * us),
         "rx_to_tx_us": percentiles(loop.number("rx_to_tx_ns") * us),
         "deadline_misses": n_miss,
-        "deadline_miss_pct": None if n_miss is None else 100.0 * n_miss / len(loop),
+        "deadline_miss_pct": None if n_miss is None else 100.0 * n_miss / periods,
         "rx_frames_total": int(np.nanmax(loop.number("rx_frames_total")))
         if np.isfinite(loop.number("rx_frames_total")).any() else None,
     }

@@ -13,6 +13,7 @@ the recorded frames with the recorded tick instants reproduces the commands exac
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -206,8 +207,8 @@ class ControlCore:
         caller did not, so replay, the evaluation and the tests get the same numbers without calling it."""
         u = self._unsettled_u
         if u is not None:
-            self._unsettled_u = None
             self._rotor.update(u)
+            self._unsettled_u = None  # (only once taken: a settle that raises raises again at the next tick)
         settle = getattr(self.controller, "settle", None)
         if settle is not None:
             settle()
@@ -331,7 +332,10 @@ class ControlCore:
     def fault_tick(self, tick_ns: int, error: str) -> TickOutput:
         """The output for a tick whose normal path raised (a bug, never expected): the level hover command
         of the failsafe, recorded with the error as the reason, so the vehicle is never left uncommanded."""
-        self.settle()  # (a command the failed tick already committed, as the estimate would have taken it there)
+        # (a command the failed tick already committed, as the estimate would have taken it there; the settle
+        # may be the bug itself, whose error the caller counts: the hover goes out anyway)
+        with contextlib.suppress(Exception):
+            self.settle()
         cmd = self._fixed_command(self._u_hover, MODE_FAILSAFE, f"core_error: {error}"[:200])
         self._last_tick_ns = tick_ns
         previous, changed = self._commit(cmd)

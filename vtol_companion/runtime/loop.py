@@ -124,6 +124,15 @@ class ControlLoop:
         return RunResult(self.stats, stopped_by, self._outcomes, ticks)
 
     # ---- helpers --------------------------------------------------------------------------------
+    def _core_error(self, deadline: int, exc: Exception) -> None:
+        """Count a control-core error; say the first of a spell; end the run once the spell outlasts the hold."""
+        self.stats.core_errors += 1
+        if self._core_error_since is None:
+            self._core_error_since = deadline
+            self.on_event(f"error: control core raised {type(exc).__name__}: {exc}; level hover command")
+        elif deadline - self._core_error_since > self.s.core_error_hold_ns:
+            self.stop("core_error")
+
     def _wait_until(self, deadline_mono: int) -> int:
         clock = self.clock
         remaining = deadline_mono - clock.monotonic_ns()
@@ -332,17 +341,13 @@ class ControlLoop:
             self.rx_frames_total += len(batch)
             tick_log_ns = self.log_ns(deadline)
             try:
+                tick_ok = False
                 try:
                     out = self.core.tick(tick_log_ns, [rx.frame for rx in batch])
-                    self._core_error_since = None
+                    tick_ok = True
                 except Exception as exc:  # a bug in the core must not leave the vehicle without commands
                     out = self.core.fault_tick(tick_log_ns, f"{type(exc).__name__}: {exc}")
-                    st.core_errors += 1
-                    if self._core_error_since is None:
-                        self._core_error_since = deadline
-                        self.on_event(f"error: control core raised {type(exc).__name__}: {exc}; level hover command")
-                    elif deadline - self._core_error_since > self.s.core_error_hold_ns:
-                        self.stop("core_error")
+                    self._core_error(deadline, exc)
                 if out.hand_back and not self._stop:
                     # stale telemetry (the core keeps the level hover) or the attitude beyond the envelope; the
                     # hand-back says its reason when it starts
@@ -357,9 +362,13 @@ class ControlLoop:
                     # what the next tick needs of this one (the rotor estimate, the filter's input history), now
                     # that the command is out: off the rx -> tx path
                     self.core.settle()
-                except Exception as exc:  # a bug there: counted and said; the next tick's own handling applies
-                    st.core_errors += 1
-                    self.on_event(f"error: control core raised {type(exc).__name__}: {exc} (after the send)")
+                    if tick_ok:
+                        self._core_error_since = None
+                except Exception as exc:
+                    # a bug there is a core error like one in the tick: what it failed to take stays pending, so
+                    # the next tick raises it again and flies the level hover, and the hold ends the run
+                    if tick_ok:  # (a failed tick's error is counted once)
+                        self._core_error(deadline, exc)
                 # rx->tx: from the start of this tick's drain (which read the newest ATTITUDE) to the command leaving;
                 # telemetry age: from the kernel's receive stamp of that frame (UDP only) to the command leaving.
                 newest_att = None
