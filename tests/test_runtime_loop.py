@@ -236,15 +236,20 @@ class ExplodingController:
         return self.inner.update(state, ref)
 
 
-def test_a_raising_core_gets_the_hover_command_then_ends_the_run(f450, model):
+def _fly_with(f450, double, duration_ns: int):
+    """Fly the loop on a controller double (core errors end the run after a 0.2 s hold): result, vehicle, events."""
     clock = FakeClock()
     veh = FakeVehicle(clock)
-    ctrl = ExplodingController(build_controllers(f450, RATE, primary="lqr", model=model), good=25)
-    core = ControlCore(f450, RATE, ctrl, ReferenceSchedule.from_spec(""))
+    core = ControlCore(f450, RATE, double, ReferenceSchedule.from_spec(""))
     adapter = MavlinkAdapter(veh, f450, AdapterConfig(sysid=0, rate_hz=RATE, extra_streams_hz={}))
     events: list[str] = []
-    s = LoopSettings(rate_hz=RATE, duration_ns=0, core_error_hold_ns=200_000_000)
-    res = ControlLoop(core, adapter, s, clock=clock, on_event=events.append).run()
+    s = LoopSettings(rate_hz=RATE, duration_ns=duration_ns, core_error_hold_ns=200_000_000)
+    return ControlLoop(core, adapter, s, clock=clock, on_event=events.append).run(), veh, events
+
+
+def test_a_raising_core_gets_the_hover_command_then_ends_the_run(f450, model):
+    ctrl = ExplodingController(build_controllers(f450, RATE, primary="lqr", model=model), good=25)
+    res, veh, events = _fly_with(f450, ctrl, duration_ns=0)
     assert res.stopped_by == "core_error"
     assert res.stats.core_errors == res.stats.ticks - 25 and 50 <= res.stats.core_errors <= 52
     c_hover = f450.hover_omega_radps / f450.omega_max_radps
@@ -276,14 +281,8 @@ def test_a_settle_that_raises_after_the_send_is_a_core_error_hover_then_the_end(
     """The work moved after the send (the filter's input history) can raise too: that must end like a core
     error in the tick (level hover, then the run's end after the hold), not fly on a filter that never hears
     of the commands (regression: it was counted and forgotten, and the next tick flew on)."""
-    clock = FakeClock()
-    veh = FakeVehicle(clock)
     ctrl = SettleExplodingController(build_controllers(f450, RATE, primary="lqr", model=model), good=25)
-    core = ControlCore(f450, RATE, ctrl, ReferenceSchedule.from_spec(""))
-    adapter = MavlinkAdapter(veh, f450, AdapterConfig(sysid=0, rate_hz=RATE, extra_streams_hz={}))
-    events: list[str] = []
-    s = LoopSettings(rate_hz=RATE, duration_ns=2_000_000_000, core_error_hold_ns=200_000_000)
-    res = ControlLoop(core, adapter, s, clock=clock, on_event=events.append).run()
+    res, veh, events = _fly_with(f450, ctrl, duration_ns=2_000_000_000)
     assert res.stopped_by == "core_error"
     assert 50 <= res.stats.core_errors <= 53 and res.stats.ticks <= 25 + 53
     c_hover = f450.hover_omega_radps / f450.omega_max_radps
