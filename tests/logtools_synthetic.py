@@ -58,7 +58,10 @@ def write_synthetic_log(path: Path, *, close: bool = True) -> tuple[Path, Flight
             mode = cmd_mode
         rec.record("/ctrl/loop", topics.loop_payload(k, period_ns=4_000_000, jitter_ns=(k % 5) * 10_000,
                                                        compute_ns=300_000, deadline_miss=k == 100,
-                                                       deadline_misses_total=int(k >= 100), rx_to_tx_ns=400_000,
+                                                       # one late tick (100), and a stall before tick 200 that
+                                                       # skipped 4 ticks (each a miss too)
+                                                       deadline_misses_total=int(k >= 100) + 4 * int(k >= 200),
+                                                       skipped_ticks_total=4 * int(k >= 200), rx_to_tx_ns=400_000,
                                                        rx_frames_total=k + 1), tick_ns + 60_000, tick_ns)
         p = ref_p + (p - ref_p) * math.exp(-dt / TAU_S)
     if close:

@@ -46,7 +46,7 @@ def test_summary_text_reports_topics_modes_fallbacks_and_loop(flight_log: Path, 
     assert "finished" in out and "TRUNCATED" not in out
     assert "/ctrl/state" in out and " 500 " in out
     assert "mpc -> lqr  (mpc:time_limit)" in out and "mpc:time_limit x3" in out
-    assert "deadline misses 1 (0.20 %)" in out
+    assert "deadline misses 5 (0.99 %)" in out  # over the 504 periods that passed: 500 ticks logged + 4 skipped
     assert "airframe    f450" in out
 
 
@@ -60,7 +60,8 @@ def test_summary_json_is_machine_readable(flight_log: Path, capsys) -> None:
     assert s["duration_s"] == pytest.approx(499 / RATE_HZ, abs=1e-3)
     assert s["modes"]["durations_s"]["lqr"] == pytest.approx(3 / RATE_HZ)
     assert s["modes"]["switch_reasons"] == {"mpc->lqr: mpc:time_limit": 1, "lqr->mpc: ok": 1}
-    assert s["loop"]["deadline_misses"] == 1 and s["loop"]["jitter_us"]["max"] == pytest.approx(40.0)
+    assert s["loop"]["deadline_misses"] == 5 and s["loop"]["deadline_miss_pct"] == pytest.approx(100 * 5 / 504)
+    assert s["loop"]["jitter_us"]["max"] == pytest.approx(40.0)
     assert s["solve"]["mpc"]["status"] == {"solved": 497, "time_limit": 3}
     assert s["recorder"]["dropped"] == 0 and s["recorder"]["final"] is True
 
