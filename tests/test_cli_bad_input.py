@@ -68,3 +68,23 @@ def test_a_reader_leaving_the_pipe_ends_quietly():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert (r.returncode, r.stderr) == (0, "")
+
+
+def test_a_command_builds_only_its_own_options():
+    """`run` must not pay for `bench`'s options (they import every benchmark module); `bench --help` still lists
+    them, and the top-level help lists every command. A fresh interpreter, so that nothing is imported yet."""
+    probe = (
+        "import sys\n"
+        "from vtol_companion.cli import build_parser\n"
+        "parser, table = build_parser(sys.argv[1])\n"
+        "print(any(m.startswith('vtol_companion.bench.') for m in sys.modules), sorted(table))\n"
+    )
+    for command, bench_imported in (("run", False), ("", False), ("bench", True)):
+        out = subprocess.run([sys.executable, "-c", probe, command], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        imported, names = out.stdout.split(" ", 1)
+        assert imported == str(bench_imported), (command, out.stdout)
+        assert "'bench'" in names and "'run'" in names
+    help_out = subprocess.run([sys.executable, "-c", "from vtol_companion.cli import main; main(['bench', '--help'])"],
+                              capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert "--only" in help_out.stdout and "--loop-duration" in help_out.stdout

@@ -31,7 +31,8 @@ def _commands() -> list:
 
 def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, dict]:
     """The whole parser; with ``command`` only that subcommand's options are added (the others keep their name
-    and help): ``bench``'s options import every benchmark module, ~0.5 s that ``run`` should not pay."""
+    and help; ``""``: none, enough for the top-level ``--help``): ``bench``'s options import every benchmark
+    module, ~0.5 s that ``run`` should not pay."""
     parser = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -67,7 +68,7 @@ def dispatch(prog: str, command: str, call: Callable[[], int | None]) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     words = list(sys.argv[1:] if argv is None else argv)
-    parser, table = build_parser(next((w for w in words if not w.startswith("-")), None))
+    parser, table = build_parser(next((w for w in words if not w.startswith("-")), ""))
     args = parser.parse_args(argv)
     return dispatch(PROG, args.command, lambda: table[args.command].run(args))
 
