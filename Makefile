@@ -42,7 +42,7 @@ test: $(STAMP)
 	@log=$$(mktemp); \
 	MPLBACKEND=Agg setsid $(IDLE) $(BIN)/python -m pytest -q -m "not realtime" -n $(TEST_WORKERS) --dist loadfile \
 		>$$log 2>&1 & p=$$!; \
-	trap 'kill -TERM -- -'$$p' 2>/dev/null; rm -f '$$log'' EXIT; trap 'exit 130' INT TERM; \
+	trap 'kill -TERM -'$$p' 2>/dev/null; rm -f '$$log'' EXIT; trap 'exit 130' INT TERM; \
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m realtime -n 0; b=$$?; \
 	wait $$p; a=$$?; echo "== the tests that do not depend on real time (idle class, beside the flights):"; \
 	cat $$log; echo "make test: pytest exit codes $$a (not realtime), $$b (realtime, one at a time)"; \
