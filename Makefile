@@ -29,23 +29,17 @@ demo: $(DEMO_STAMP)
 	$(BIN)/vtol-companion demo
 	$(BIN)/vtol-companion demo --link-delay-ms 5
 
-# The tests in two passes at once. The `realtime` ones (flights whose assertions need the loop, the SITL or PX4
-# to keep real time) run one at a time at normal priority; beside them every other test runs on all cores in
-# the idle scheduling class (chrt --idle: those get only the CPU the flights leave, so they never keep a flight
-# waiting; two flights at once, or flights beside tests of the same priority, missed ticks and failed). The
-# idle pass's output follows the flights'. The target fails if either pass did (exit 5, a pass that a
-# PYTEST_ADDOPTS filter left empty, is no failure); Ctrl-C or an exit stops the idle pass with its workers.
+# The tests in two passes: those that do not depend on real time on all cores (pytest-xdist, one module per
+# worker so that module fixtures are built once), then the `realtime` ones (flights whose assertions need the
+# loop, the SITL or PX4 to keep real time) one at a time, alone on the machine: two flights at once on 2 cores
+# missed ticks and failed. Both passes always run; the target fails if either did (exit 5, a pass that a
+# PYTEST_ADDOPTS filter left empty, is no failure).
 TEST_WORKERS ?= auto
-IDLE := $(shell command -v chrt >/dev/null 2>&1 && echo chrt --idle 0)
 test: $(STAMP)
 	$(BIN)/ruff check .
-	@log=$$(mktemp); \
-	MPLBACKEND=Agg setsid $(IDLE) $(BIN)/python -m pytest -q -m "not realtime" -n $(TEST_WORKERS) --dist loadfile \
-		>$$log 2>&1 & p=$$!; \
-	trap 'kill -TERM -'$$p' 2>/dev/null; rm -f '$$log'' EXIT; trap 'exit 130' INT TERM; \
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m "not realtime" -n $(TEST_WORKERS) --dist loadfile; a=$$?; \
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m realtime -n 0; b=$$?; \
-	wait $$p; a=$$?; echo "== the tests that do not depend on real time (idle class, beside the flights):"; \
-	cat $$log; echo "make test: pytest exit codes $$a (not realtime), $$b (realtime, one at a time)"; \
+	echo "make test: pytest exit codes $$a (not realtime, $(TEST_WORKERS) workers), $$b (realtime, one at a time)"; \
 	{ [ $$a -eq 0 ] || [ $$a -eq 5 ]; } && { [ $$b -eq 0 ] || [ $$b -eq 5 ]; }
 
 lint: $(STAMP)
