@@ -159,7 +159,7 @@ def control_loop(
         "ticks": ticks,
         "motor_commands": st.motor_commands,
         "deadline_misses": st.deadline_misses,
-        "miss_fraction": st.miss_fraction() if ticks else float("nan"),
+        "miss_fraction": st.miss_fraction(empty=float("nan")),
         "jitter_p50_us": s["jitter_abs_p50_us"],
         "jitter_p99_us": s["jitter_abs_p99_us"],
         "late_wake_fraction": late_wake_fraction(st.jitter_ns.values(), st.skipped_ticks),

@@ -35,6 +35,13 @@ def float_list(values: Any) -> list[float]:
     return np.asarray(values, dtype=float).ravel().tolist()
 
 
+def float_array(values: Any) -> np.ndarray:
+    """``np.asarray(values, dtype=float)`` without its numpy call for what a tick has: a float64 array."""
+    if type(values) is np.ndarray and values.dtype is _F64:
+        return values
+    return np.asarray(values, dtype=float)
+
+
 def all_finite(values: np.ndarray) -> bool:
     """``np.isfinite(values).all()`` for the small vectors of a tick (~0.4 us instead of ~1.5 us): a sum is
     finite only if every term is; a non-finite sum of finite terms (an overflow) is decided term by term."""

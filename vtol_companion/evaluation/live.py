@@ -111,7 +111,7 @@ def run_live(spec: RunSpec) -> RunResult:
     # here before it shows in the response
     st_loop = result.stats
     loop_summary = st_loop.summary()  # its compute percentiles (wake to send), nan without ticks
-    misses = st_loop.miss_fraction() if st_loop.ticks + st_loop.skipped_ticks else math.nan
+    misses = st_loop.miss_fraction(empty=math.nan)
     return RunResult(
         spec=spec,
         metrics=metrics,

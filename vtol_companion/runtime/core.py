@@ -24,7 +24,15 @@ import numpy as np
 from vtol_companion import topics
 from vtol_companion.airframe import GRAVITY_MPS2, Airframe
 from vtol_companion.control.rotor_estimator import RotorEstimator
-from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState, float_list, replaced
+from vtol_companion.control.types import (
+    Command,
+    Reference,
+    SolveResult,
+    VehicleState,
+    float_array,
+    float_list,
+    replaced,
+)
 from vtol_companion.errors import ConfigError
 from vtol_companion.fastinit import frozen_init
 from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
@@ -37,7 +45,6 @@ from vtol_companion.topics import TOPIC_COMMAND, TOPIC_MODE, TOPIC_REFERENCE, TO
 MODE_FAILSAFE = "failsafe"  # stale telemetry: level hover command
 MODE_IDLE = "idle"  # stale for longer than hold_s: idle command, disarm requested
 MODE_LANDED = "landed"  # touched down (runtime/phases.py): idle command, disarm requested
-_F64 = np.dtype(np.float64)  # (numpy keeps one instance per builtin dtype: an identity test is exact)
 MAX_CATCH_UP_TICKS = 1000  # beyond a few tau (0.1 s) more steps change nothing; bound the work after a stall
 
 
@@ -98,13 +105,6 @@ class TickOutput:
     def records(self) -> tuple[tuple[str, dict], ...]:
         """The controller-topic payloads to record, in order (built once, on first access)."""
         return self.build_records()
-
-
-def _float_array(values: Any) -> np.ndarray:
-    """``np.asarray(values, dtype=float)`` without its numpy call for what a tick has: a float64 array."""
-    if type(values) is np.ndarray and values.dtype is _F64:
-        return values
-    return np.asarray(values, dtype=float)
 
 
 def _vehicle_state(
@@ -494,7 +494,7 @@ class ControlCore:
         return TickOutput(
             tick=k,
             tick_ns=tick_ns,
-            motor_cmd_norm=_float_array(cmd.motor_cmd_norm),
+            motor_cmd_norm=float_array(cmd.motor_cmd_norm),
             command=cmd,
             state=state,
             reference=ref_ctrl,

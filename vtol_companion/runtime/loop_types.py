@@ -138,11 +138,11 @@ class LoopStats:
     core_errors: int = 0
     modes: dict[str, int] = field(default_factory=dict)
 
-    def miss_fraction(self) -> float:
+    def miss_fraction(self, empty: float = 0.0) -> float:
         """Deadline misses over the periods that passed: the ticks run plus the ticks skipped after a stall
-        (each skipped tick is also a miss, so this stays within [0, 1]); 0.0 before the first period."""
+        (each skipped tick is also a miss, so this stays within [0, 1]); ``empty`` before the first period."""
         periods = self.ticks + self.skipped_ticks
-        return self.deadline_misses / periods if periods else 0.0
+        return self.deadline_misses / periods if periods else empty
 
     def summary(self) -> dict[str, Any]:
         def pct(xs, q: float) -> float:
