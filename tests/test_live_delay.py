@@ -51,6 +51,17 @@ def test_live_flight_through_a_5ms_proxy_measures_its_delay_and_settles(tmp_path
     assert m["overshoot"] < 0.5 and rms < 0.05, (m, rms)
 
 
+def _telemetry_clock_rate(read_ns: np.ndarray, boot_ns: np.ndarray, window_s: float) -> float:
+    """The vehicle clock's rate against ours as its own ATTITUDE stream shows it over the last ``window_s``: the
+    fastest frame of each 0.2 s (queueing only ever delays one) gives (read time, stamp) pairs on a line."""
+    t = (read_ns - read_ns[-1]) / 1e9
+    keep = t >= -window_s
+    t, lag = t[keep], (read_ns[keep] - read_ns[-1]) / 1e9 - (boot_ns[keep] - boot_ns[-1]) / 1e9
+    bins = np.floor(t / 0.2)
+    fastest = [np.flatnonzero(bins == b)[np.argmin(lag[bins == b])] for b in np.unique(bins)]
+    return 1.0 - float(np.polyfit(t[fastest], lag[fastest], 1)[0])
+
+
 def test_a_vehicle_clock_that_runs_slow_keeps_the_measured_age_right(tmp_path):
     # PX4 SITL's simulator-driven clock ran at 0.987 of the wall clock: an offset without the rate let each
     # ATTITUDE's age (and so the predictor's delay) sawtooth by up to ~5 ticks. vtol-sitl --clock-rate does the same.
@@ -60,14 +71,22 @@ def test_a_vehicle_clock_that_runs_slow_keeps_the_measured_age_right(tmp_path):
         controller(f"udpout:127.0.0.1:{sitl_port}", log, "--rate", "250", "--duration", "7") as ctl,
     ):
         assert ctl.wait(timeout_s=120) == 0, ctl.stderr[-3000:]
-    ages, rates = [], []
-    for topic, _log_ns, _pub_ns, p in open_log(log).messages():
+    ages, rates, read_ns, boot_ns = [], [], [], []
+    for topic, log_ns, _pub_ns, p in open_log(log).messages():
         if topic == "/ctrl/state" and p["t_s"] >= 3.0 and p.get("telemetry_age_ticks") is not None:
             ages.append(p["telemetry_age_ticks"])
         elif topic == "/link/status" and p.get("vehicle_clock_rate") is not None:
             rates.append(p["vehicle_clock_rate"])
-    assert len(ages) > 500 and rates, (len(ages), rates)
-    print(f"\nclock rate {rates[-1]:.4f}; age ticks p50 {np.median(ages):.2f} p95 {np.percentile(ages, 95):.2f}")
-    assert rates[-1] == pytest.approx(0.987, abs=0.004)
+        elif topic.endswith("/ATTITUDE") and topic.startswith("/mavlink/"):
+            read_ns.append(log_ns)
+            boot_ns.append(p["message"]["time_boot_ms"] * 1_000_000)
+    assert len(ages) > 500 and rates and len(read_ns) > 1000, (len(ages), rates, len(read_ns))
+    # the truth: the SITL's clock as its telemetry shows it over the estimate's window (3.2 s of TIMESYNC), so a
+    # failure says which side was wrong, the estimate or the SITL's own time-keeping (a process that fell behind)
+    truth = _telemetry_clock_rate(np.array(read_ns), np.array(boot_ns), window_s=3.2)
+    print(f"\nclock rate {rates[-1]:.4f} (telemetry's own {truth:.4f}); age ticks p50 {np.median(ages):.2f} "
+          f"p95 {np.percentile(ages, 95):.2f}")
+    assert rates[-1] == pytest.approx(truth, abs=0.002), (rates[-1], truth)
+    assert truth == pytest.approx(0.987, abs=0.004), f"the SITL's clock itself ran at {truth:.4f}"
     # a direct loopback link: the age is the sampling and scheduling of ~1 period, never a growing drift
     assert np.percentile(ages, 95) < 2.5 and max(ages) < 4.0, (np.median(ages), np.percentile(ages, 95), max(ages))
