@@ -257,3 +257,52 @@ def test_a_bad_attitude_limit_is_an_error_naming_the_field(f450, lqr_factory, fi
     with pytest.raises(ConfigError) as exc:
         make_core(f450, lqr_factory, failsafe=FailsafeSection(**fields), hand_back_on_expiry=True)
     assert needle in str(exc.value)
+
+
+def _descent(core, alt_of, seconds: float, t0_ns: int = 0, climb_of=lambda _t: 0.0):
+    """Tick ``core`` with a level attitude and LOCAL_POSITION_NED altitude ``alt_of(t_s)``; the ticks' outputs."""
+    outs = []
+    for k in range(round(seconds * RATE)):
+        t_ns = t0_ns + k * DT_NS
+        t_s = k / RATE
+        pos = LocalPosition(t_ns, 0.0, 0.0, -alt_of(t_s), 0.0, 0.0, -climb_of(t_s))
+        outs.append(core.tick(t_ns, [level(t_ns), pos]))
+    return outs
+
+
+def test_a_landing_whose_altitude_estimate_reads_high_on_the_ground_ends_on_the_low_collective(f450, lqr_factory):
+    # PX4 SITL's EKF2 read 0.8-1.3 m with the vehicle on the ground (24 s of descent on the ground before it
+    # drifted back): the ground holds the vehicle up, the altitude hold asks for ever less thrust, as in PX4's own
+    # land detector (low thrust, a commanded descent, no vertical movement) that is the touchdown
+    from vtol_companion.runtime.config import TakeoffSection
+    from vtol_companion.runtime.phases import FlightPhases
+
+    core = make_core(f450, lqr_factory, phases=FlightPhases(TakeoffSection(land=True, descent_rate_mps=0.5)))
+    _descent(core, lambda _t: 3.0, 2.0)  # level flight at 3 m: the hold's correction there is 0
+    core.phases.begin_landing()
+    # the vehicle follows the setpoint down and stops where its estimate reads 1.0 m (0.3 m is "at the ground")
+    outs = _descent(core, lambda t: max(1.0, 3.0 - 0.5 * t), 12.0, t0_ns=round(2.0 * 1e9),
+                    climb_of=lambda t: -0.5 if 3.0 - 0.5 * t > 1.0 else 0.0)  # fmt: skip
+    phases = [o.phase for o in outs]
+    assert "landed" in phases, phases[-1]
+    t_landed = phases.index("landed") / RATE
+    # on the ground from 4 s; the correction reaches 70 % of its floor once the setpoint is ~2 m below (~2 s),
+    # then the 0.5 s of touchdown
+    assert 6.0 <= t_landed <= 7.5, t_landed
+    assert outs[phases.index("landed")].motor_cmd_norm.max() == 0.0  # idle
+
+
+def test_a_vehicle_lighter_than_its_file_that_stalls_in_the_air_is_not_taken_for_landed(f450, lqr_factory):
+    # 25 % lighter than the file: level flight takes a correction of -0.25, so the hold's floor (-0.3) is no low
+    # collective for it; stuck in the air at 12.45 m (it cannot descend on the floor), it must not idle
+    from vtol_companion.runtime.config import TakeoffSection
+    from vtol_companion.runtime.phases import FlightPhases
+
+    core = make_core(f450, lqr_factory, phases=FlightPhases(TakeoffSection(land=True, descent_rate_mps=0.5)))
+    core.tick(0, [level(0), LocalPosition(0, 0.0, 0.0, -10.0, 0.0, 0.0, 0.0)])  # the setpoint: 10 m
+    # it floats 2.45 m above: the PD's correction -2.45 wn^2 / g = -0.25 holds it (6 s: three averaging times)
+    _descent(core, lambda _t: 12.45, 6.0, t0_ns=DT_NS)
+    core.phases.begin_landing()
+    outs = _descent(core, lambda _t: 12.45, 10.0, t0_ns=DT_NS + round(6.0 * 1e9))
+    assert all(o.phase == "descend" for o in outs)
+    assert min(o.reference.thrust_frac for o in outs) == pytest.approx(0.7)  # the hold at its floor all along

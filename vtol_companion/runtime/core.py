@@ -36,7 +36,7 @@ from vtol_companion.control.types import (
 from vtol_companion.errors import ConfigError
 from vtol_companion.fastinit import frozen_init
 from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
-from vtol_companion.runtime.phases import FlightPhases, PhaseOutput
+from vtol_companion.runtime.phases import LOW_COLLECTIVE_FRACTION, PHASE_FLY, FlightPhases, PhaseOutput
 from vtol_companion.runtime.reference import ReferenceSchedule
 from vtol_companion.runtime.vehicle_clock import VehicleClock
 from vtol_companion.telemetry import AUTOPILOT_COMPID, Attitude, DecodedFrame, Heartbeat, LocalPosition, Timesync
@@ -46,6 +46,8 @@ MODE_FAILSAFE = "failsafe"  # stale telemetry: level hover command
 MODE_IDLE = "idle"  # stale for longer than hold_s: idle command, disarm requested
 MODE_LANDED = "landed"  # touched down (runtime/phases.py): idle command, disarm requested
 MAX_CATCH_UP_TICKS = 1000  # beyond a few tau (0.1 s) more steps change nothing; bound the work after a stall
+HOVER_CORR_TAU_S = 2.0  # averaging time of the altitude hold's correction in level flight (its hover thrust)
+HOVER_CLIMB_MAX_MPS = 0.2  # level flight for that average: climbing or sinking slower than this
 
 
 class _Once:
@@ -176,6 +178,9 @@ class ControlCore:
         self.position: LocalPosition | None = None
         self.position_tick_ns: int | None = None
         self.altitude_setpoint_m: float | None = None
+        self._collective_low = False  # the altitude hold asked for a low collective (a touchdown sign: phases.py)
+        self._hover_corr = 0.0  # the altitude hold's correction in level flight (0: the airframe file is right)
+        self._hover_corr_weight = 1.0 / (HOVER_CORR_TAU_S * self.rate_hz)
         self.mode = ""
         self._failsafe_since_ns: int | None = None
         self._disarm_requested = False
@@ -263,9 +268,18 @@ class ControlCore:
             accel = wn * wn * (self.altitude_setpoint_m - alt_m) - 2.0 * zeta * wn * climb_error
             corr = max(-self.alt.max_correction, min(self.alt.max_correction, accel / GRAVITY_MPS2))
             thrust = 1.0 + corr
+            if ph.phase == PHASE_FLY and abs(climb_mps) < HOVER_CLIMB_MAX_MPS:
+                # what holding this vehicle up takes (PX4's hover-thrust estimate): a vehicle lighter than its
+                # file flies with a negative correction, which is not a low collective
+                self._hover_corr += self._hover_corr_weight * (corr - self._hover_corr)
+            # (the next tick's phase reads it: a descent held up by the ground with the collective low is landed;
+            # a correction cannot go below -max_correction, so a vehicle much lighter than its file never reads low)
+            self._collective_low = corr - self._hover_corr <= -LOW_COLLECTIVE_FRACTION * self.alt.max_correction
             info.update(altitude_hold=True, altitude_setpoint_m=self.altitude_setpoint_m)
         elif ref.thrust_frac != 1.0:
             self.altitude_setpoint_m = None  # re-captured when the reference returns to hover
+        if not info["altitude_hold"]:
+            self._collective_low = False
         if self.alt.enabled and self.alt.tilt_compensation and self.attitude is not None:
             tilt = math.cos(self.attitude.roll_rad) * math.cos(self.attitude.pitch_rad)
             thrust /= max(tilt, self._cos_tilt_min)
@@ -277,7 +291,7 @@ class ControlCore:
         if not pos_ok:
             return self.phases.step(tick_ns, None, None)
         assert self.position is not None
-        return self.phases.step(tick_ns, -self.position.z_m, -self.position.vz_mps)
+        return self.phases.step(tick_ns, -self.position.z_m, -self.position.vz_mps, self._collective_low)
 
     # ---- the tick -------------------------------------------------------------------------------
     def _catch_up(self, tick_ns: int) -> None:

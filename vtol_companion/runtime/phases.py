@@ -6,11 +6,15 @@ the collective ramps to ``spool_thrust`` of hover; a vehicle that sinks meanwhil
 climb), ``climb`` (the altitude setpoint ramps to ``altitude_m`` at ``climb_rate_mps`` with feed-forward,
 then holds for ``settle_s``), ``fly`` (the reference schedule, timed from the end of the climb),
 ``descend`` (after :meth:`begin_landing`: level, the setpoint ramps down at ``descent_rate_mps``) and
-``landed`` (idle command, one disarm request). Touchdown needs all three for ``touchdown_s``: within
-``touchdown_height_m`` of the ground, slower than ``touchdown_speed_mps``, and held more than
-``touchdown_lag_m`` above the descending setpoint, so a vehicle that merely stalls in the air is never taken
-for landed. The settings are the run config's ``[takeoff]`` table; without take-off and landing the phase
-is ``fly`` throughout.
+``landed`` (idle command, one disarm request). Touchdown needs all three for ``touchdown_s``: slower than
+``touchdown_speed_mps``, held more than ``touchdown_lag_m`` above the descending setpoint, and either within
+``touchdown_height_m`` of the ground or asking for a low collective (the altitude hold's thrust correction
+at ``LOW_COLLECTIVE_FRACTION`` of its largest downward one or beyond), so a vehicle that merely stalls in the
+air is never taken for landed. The low collective is PX4's own ground-contact rule (its land detector: low
+thrust, a commanded descent, no vertical movement; the height only from a distance sensor): the estimated
+height alone is not enough, because an autopilot's altitude estimate drifts (PX4 SITL's EKF2 read 0.8-1.3 m
+for 24 s with the vehicle on the ground, and the descent went on until it drifted back). The settings are
+the run config's ``[takeoff]`` table; without take-off and landing the phase is ``fly`` throughout.
 """
 
 from __future__ import annotations
@@ -26,6 +30,9 @@ PHASE_FLY = "fly"
 PHASE_DESCEND = "descend"
 PHASE_LANDED = "landed"
 SINK_ABORT_M = 0.3  # spool-up: the vehicle sank this much below where it started -> it is flying, hold altitude
+# a collective this far towards the altitude hold's floor counts as low (PX4's land detector: 30 % of the way from
+# its minimum thrust to hover, i.e. 70 % of the largest downward correction)
+LOW_COLLECTIVE_FRACTION = 0.7
 
 
 @frozen_init
@@ -52,6 +59,7 @@ class FlightPhases:
         self._start_altitude_m: float | None = None
         self._ramp_from_m = 0.0
         self._touch_since_ns: int | None = None
+        self._collective_low = False
         self._disarm_requested = False
         self._handlers = {  # per phase, built once (a dict of five bound methods per tick cost ~1.5 us)
             PHASE_SPOOL_UP: self._spool_up,
@@ -81,7 +89,11 @@ class FlightPhases:
         if phase == PHASE_FLY:
             self.fly_start_ns = tick_ns
 
-    def step(self, tick_ns: int, altitude_m: float | None, climb_mps: float | None) -> PhaseOutput:
+    def step(
+        self, tick_ns: int, altitude_m: float | None, climb_mps: float | None, collective_low: bool = False
+    ) -> PhaseOutput:
+        """``collective_low``: the last tick's altitude hold asked for a low collective (see the module doc)."""
+        self._collective_low = collective_low
         if self._phase_start_ns is None:
             self._phase_start_ns = tick_ns
             if self.phase == PHASE_FLY:
@@ -147,7 +159,8 @@ class FlightPhases:
             alt is not None
             and climb is not None
             and abs(climb) < self.s.touchdown_speed_mps  # not moving...
-            and alt < ground + self.s.touchdown_height_m  # ...at the ground...
+            # ...at the ground, or held there with little thrust (an estimate that reads high on the ground)...
+            and (alt < ground + self.s.touchdown_height_m or self._collective_low)
             and alt > sp + self.s.touchdown_lag_m  # ...although the setpoint has gone on down: held up
         )
         if touching:
