@@ -34,6 +34,9 @@ altitude_m = 2.0
 [handback]
 hold_s = 5.0
 """
+# the other three legs check the same hand-back with a 2 s Hold (the 5 s one, and the altitude PX4 keeps over
+# it, are the duration end's)
+CONFIG_SHORT_HOLD = CONFIG.replace("hold_s = 5.0", "hold_s = 2.0")
 
 MAX_ATTEMPTS = 3
 
@@ -68,6 +71,8 @@ def _check(path: Path, sysid: int, label: str, stderr: str) -> None:
 def test_px4_hands_back_after_the_duration_a_sigterm_a_sigkill_and_a_core_error(px4_sitl, tmp_path):
     cfg = tmp_path / "run.toml"
     cfg.write_text(CONFIG)
+    cfg_short = tmp_path / "run-short-hold.toml"
+    cfg_short.write_text(CONFIG_SHORT_HOLD)
     # PX4 SITL now and then leaves a run-time PWM_MAIN_FUNCn change unapplied; the take-off gate then keeps the
     # vehicle on the ground (the safety behaviour, not the hand-back under test): fly again on a fresh PX4
     for attempt in range(1, MAX_ATTEMPTS + 1):
@@ -76,6 +81,7 @@ def test_px4_hands_back_after_the_duration_a_sigterm_a_sigkill_and_a_core_error(
             assert main([*setup, "--apply", "--record", str(tmp_path / f"setup-{attempt}.toml")]) == 0
             argv = [sys.executable, "-c", "import sys; from vtol_companion.cli import main; sys.exit(main())", "run",
                     "--connect", px4.connect_url, "--config", str(cfg)]  # fmt: skip
+            argv_short = [*argv[:-1], str(cfg_short)]
             # (1) the end of the duration
             log1 = tmp_path / f"duration-{attempt}.mcap"
             r = subprocess.run([*argv, "--duration", "3", "--record", str(log1)], capture_output=True, text=True,
@@ -89,13 +95,13 @@ def test_px4_hands_back_after_the_duration_a_sigterm_a_sigkill_and_a_core_error(
             log_term = tmp_path / "sigterm.mcap"
             err_term = tmp_path / "sigterm.stderr"
             with open(err_term, "w") as fh:
-                proc = subprocess.Popen([*argv, "--record", str(log_term)], stderr=fh, text=True)
+                proc = subprocess.Popen([*argv_short, "--record", str(log_term)], stderr=fh, text=True)
             try:
                 deadline = time.monotonic() + 90
                 while "control started" not in err_term.read_text() and time.monotonic() < deadline:
                     time.sleep(0.1)
                 assert "control started" in err_term.read_text(), err_term.read_text()[-3000:]
-                time.sleep(6.0)  # the take-off to 2 m, then flying
+                time.sleep(5.0)  # the take-off to 2 m (flying from ~4.3 s), then flying
                 proc.send_signal(signal.SIGTERM)
                 proc.wait(timeout=120)
             finally:
@@ -108,7 +114,7 @@ def test_px4_hands_back_after_the_duration_a_sigterm_a_sigkill_and_a_core_error(
             log2 = tmp_path / "sigkill.mcap"
             err = tmp_path / "sigkill.stderr"
             with open(err, "w") as fh:
-                proc = subprocess.Popen([*argv, "--record", str(log2)], stderr=fh, text=True)
+                proc = subprocess.Popen([*argv_short, "--record", str(log2)], stderr=fh, text=True)
             wd_pid = None
             try:
                 deadline = time.monotonic() + 90
@@ -117,7 +123,7 @@ def test_px4_hands_back_after_the_duration_a_sigterm_a_sigkill_and_a_core_error(
                 m = re.search(r"hand-back watchdog: pid (\d+)", err.read_text())
                 assert m, err.read_text()
                 wd_pid = int(m.group(1))
-                time.sleep(6.0)  # the take-off to 2 m, then flying
+                time.sleep(5.0)  # the take-off to 2 m (flying from ~4.3 s), then flying
                 proc.send_signal(signal.SIGKILL)
                 proc.wait(timeout=10)
                 deadline = time.monotonic() + 120
@@ -131,7 +137,7 @@ def test_px4_hands_back_after_the_duration_a_sigterm_a_sigkill_and_a_core_error(
                     os.kill(wd_pid, signal.SIGKILL)
             assert "watchdog: hand-back ended" in err.read_text(), err.read_text()[-3000:]
             _check(log2.with_suffix(".watchdog.mcap"), px4.sysid, "PX4, SIGKILL (watchdog)", err.read_text())
-            # (4) a core error in flight, in process: a controller that starts raising after 8 s of control
+            # (4) a core error in flight, in process: a controller that starts raising after 6 s of control
             from test_handback import _Raising
 
             from vtol_companion.airframe import load_airframe
@@ -140,11 +146,11 @@ def test_px4_hands_back_after_the_duration_a_sigterm_a_sigkill_and_a_core_error(
             from vtol_companion.runtime.session import open_session
 
             log4 = tmp_path / "core_error.mcap"
-            run_cfg = with_overrides(load_config(cfg), link__connect=px4.connect_url, recorder__path=str(log4))
+            run_cfg = with_overrides(load_config(cfg_short), link__connect=px4.connect_url, recorder__path=str(log4))
             run_cfg = run_cfg.on_airframe(load_airframe(run_cfg.run.airframe))  # the tuning the CLI legs fly
             inner = build_controllers(load_airframe(run_cfg.run.airframe), run_cfg.loop.rate_hz, run_cfg.controller,
                                       primary="lqr")  # fmt: skip
-            after = int(8.0 * run_cfg.loop.rate_hz)
+            after = int(6.0 * run_cfg.loop.rate_hz)
             session = open_session(run_cfg, controller=_Raising(inner, after_ticks=after), on_event=lambda _e: None)
             try:
                 result = session.run()
