@@ -292,17 +292,27 @@ def test_a_landing_whose_altitude_estimate_reads_high_on_the_ground_ends_on_the_
     assert outs[phases.index("landed")].motor_cmd_norm.max() == 0.0  # idle
 
 
-def test_a_vehicle_lighter_than_its_file_that_stalls_in_the_air_is_not_taken_for_landed(f450, lqr_factory):
+@pytest.mark.parametrize("begun_in", ["fly", "climb"])
+def test_a_vehicle_lighter_than_its_file_that_stalls_in_the_air_is_not_taken_for_landed(f450, lqr_factory, begun_in):
     # 25 % lighter than the file: level flight takes a correction of -0.25, so the hold's floor (-0.3) is no low
-    # collective for it; stuck in the air at 12.45 m (it cannot descend on the floor), it must not idle
+    # collective for it; stuck in the air 2.45 m above the setpoint (it cannot descend on the floor), it must not
+    # idle, whether the landing begins in the fly phase or in the climb's settle (a Ctrl-C before the reference)
     from vtol_companion.runtime.config import TakeoffSection
     from vtol_companion.runtime.phases import FlightPhases
 
-    core = make_core(f450, lqr_factory, phases=FlightPhases(TakeoffSection(land=True, descent_rate_mps=0.5)))
-    core.tick(0, [level(0), LocalPosition(0, 0.0, 0.0, -10.0, 0.0, 0.0, 0.0)])  # the setpoint: 10 m
+    if begun_in == "fly":
+        core = make_core(f450, lqr_factory, phases=FlightPhases(TakeoffSection(land=True, descent_rate_mps=0.5)))
+        core.tick(0, [level(0), LocalPosition(0, 0.0, 0.0, -10.0, 0.0, 0.0, 0.0)])  # the setpoint: 10 m
+        floating_m = 12.45
+    else:  # a take-off to 2 m (0 s spool-up, 2 s ramp), then 8 s of the climb's settle at the target
+        s = TakeoffSection(altitude_m=2.0, land=True, spool_up_s=0.0, settle_s=8.0, descent_rate_mps=0.5)
+        core = make_core(f450, lqr_factory, phases=FlightPhases(s))
+        _descent(core, lambda t: min(t, 2.0), 2.0, climb_of=lambda _t: 1.0)
+        floating_m = 4.45
     # it floats 2.45 m above: the PD's correction -2.45 wn^2 / g = -0.25 holds it (6 s: three averaging times)
-    _descent(core, lambda _t: 12.45, 6.0, t0_ns=DT_NS)
+    _descent(core, lambda _t: floating_m, 6.0, t0_ns=round(2.0 * 1e9))
+    assert core.phases.phase == begun_in
     core.phases.begin_landing()
-    outs = _descent(core, lambda _t: 12.45, 10.0, t0_ns=DT_NS + round(6.0 * 1e9))
+    outs = _descent(core, lambda _t: floating_m, 10.0, t0_ns=round(8.0 * 1e9))
     assert all(o.phase == "descend" for o in outs)
     assert min(o.reference.thrust_frac for o in outs) == pytest.approx(0.7)  # the hold at its floor all along

@@ -36,7 +36,13 @@ from vtol_companion.control.types import (
 from vtol_companion.errors import ConfigError
 from vtol_companion.fastinit import frozen_init
 from vtol_companion.runtime.config import AltitudeHoldSection, FailsafeSection
-from vtol_companion.runtime.phases import LOW_COLLECTIVE_FRACTION, PHASE_FLY, FlightPhases, PhaseOutput
+from vtol_companion.runtime.phases import (
+    LOW_COLLECTIVE_FRACTION,
+    PHASE_CLIMB,
+    PHASE_FLY,
+    FlightPhases,
+    PhaseOutput,
+)
 from vtol_companion.runtime.reference import ReferenceSchedule
 from vtol_companion.runtime.vehicle_clock import VehicleClock
 from vtol_companion.telemetry import AUTOPILOT_COMPID, Attitude, DecodedFrame, Heartbeat, LocalPosition, Timesync
@@ -268,9 +274,10 @@ class ControlCore:
             accel = wn * wn * (self.altitude_setpoint_m - alt_m) - 2.0 * zeta * wn * climb_error
             corr = max(-self.alt.max_correction, min(self.alt.max_correction, accel / GRAVITY_MPS2))
             thrust = 1.0 + corr
-            if ph.phase == PHASE_FLY and abs(climb_mps) < HOVER_CLIMB_MAX_MPS:
-                # what holding this vehicle up takes (PX4's hover-thrust estimate): a vehicle lighter than its
-                # file flies with a negative correction, which is not a low collective
+            if ph.phase in (PHASE_CLIMB, PHASE_FLY) and abs(climb_mps) < HOVER_CLIMB_MAX_MPS:
+                # what holding this vehicle up takes (PX4's hover-thrust estimate; from the climb's settle on, so a
+                # landing begun before the fly phase has it too): a vehicle lighter than its file flies with a
+                # negative correction, which is not a low collective
                 self._hover_corr += self._hover_corr_weight * (corr - self._hover_corr)
             # (the next tick's phase reads it: a descent held up by the ground with the collective low is landed;
             # a correction cannot go below -max_correction, so a vehicle much lighter than its file never reads low)
