@@ -97,6 +97,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="the reported angles integrate the --gyro-noise, forgotten with this time constant, as an autopilot's "
         "estimate does (the evaluation's px4-sih cell: 3 s); default 0: off",
     )
+    p.add_argument(
+        "--altitude-drift",
+        type=float,
+        default=0.0,
+        metavar="M_PER_S",
+        help="the reported altitude reads high by this much more per second, as an autopilot's baro-driven "
+        "estimate drifts (PX4 SITL's EKF2: ~0.1 m/s over a flight); default 0: off",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (reported on the ready line)")
     p.add_argument(
         "--initial",
@@ -176,6 +184,8 @@ def _run(args: argparse.Namespace) -> int:
         raise VtolError(
             f"--attitude-drift-tau must be 0 (off) or at least {tau_min:g} s (10 physics steps), got {tau!r}"
         )
+    if not math.isfinite(args.altitude_drift) or abs(args.altitude_drift) > 1.0:
+        raise VtolError(f"--altitude-drift must be within +-1 m/s, got {args.altitude_drift!r}")
     plant_config = PlantConfig(
         physics_rate_hz=args.physics_rate,
         process_noise_std=args.noise,
@@ -183,6 +193,7 @@ def _run(args: argparse.Namespace) -> int:
         gyro_lowpass_hz=args.gyro_lowpass,
         attitude_noise_std_rad=args.attitude_noise,
         attitude_drift_tau_s=args.attitude_drift_tau,
+        altitude_drift_mps=args.altitude_drift,
         seed=args.seed,
         disturbances=args.disturbance,
         linear_drag=args.linear_drag,

@@ -126,6 +126,7 @@ class Plant:
         self._lpf = _butterworth2(self.config.gyro_lowpass_hz, self.config.physics_rate_hz)
         self._lpf_state: list[list[float]] = []  # per axis: x[k-1], x[k-2], y[k-1], y[k-2]
         tau = self.config.attitude_drift_tau_s
+        self._alt_drift = self.config.altitude_drift_mps * 1e-9  # m of reported altitude per ns (NED z: minus)
         self._drift = AttitudeDrift(tau, self.physics_step_ns * 1e-9) if tau > 0 and max(self._gyro_std) > 0 else None
         self._reset_gyro_filter((0.0, 0.0, 0.0))
         self._f = make_derivative(airframe, self.linear_drag_N_per_mps)  # readable reference
@@ -429,7 +430,8 @@ class Plant:
     # -- sensors -------------------------------------------------------------------------------------------
 
     def measure(self) -> Measurement:
-        """Attitude and body rates with sensor noise; exact position and velocity.
+        """Attitude and body rates with sensor noise; exact position (but for ``altitude_drift_mps``) and
+        velocity.
 
         The sensors sample once per physics step (a new i.i.d. N(0, std^2) draw per axis each step, from
         its own stream ``sensor_rng``); reading them twice within a step gives the same sample. So how
@@ -462,7 +464,7 @@ class Plant:
         _setattr(m, "__dict__", {
             "t_ns": self._t_ns, "roll_rad": roll, "pitch_rad": pitch, "yaw_rad": yaw,
             "p_radps": p, "q_radps": q, "r_radps": r, "quat_wxyz": quat,
-            "position_ned_m": (x[0], x[1], x[2]), "velocity_ned_mps": (x[3], x[4], x[5]),
+            "position_ned_m": (x[0], x[1], x[2] - self._alt_drift * self._t_ns), "velocity_ned_mps": (x[3], x[4], x[5]),
         })  # fmt: skip
         return m
 

@@ -27,6 +27,10 @@ class PlantConfig:
       error is the integral of each step's raw gyro-noise sample forgotten with this time constant
       (``sitl_plant.attitude_drift``; PX4's EKF2). With no gyro noise there is nothing to integrate and the
       angles stay exact. 0: off.
+    - ``altitude_drift_mps``: the reported altitude (LOCAL_POSITION_NED's z, HIGHRES_IMU's pressure altitude)
+      reads high by this much more per simulated second, an autopilot's baro-driven estimate drifting (PX4
+      SITL's EKF2 read ~1.1 m high after a 10 s flight and 0.8-1.3 m with the vehicle on the ground); the
+      reported velocity stays exact, as EKF2's did. 0: off.
     - ``disturbances``: a tuple of :class:`Disturbance` or a spec string (see ``sitl_plant.disturbance``).
     - ``linear_drag``: airframe drag in N/(m/s); None takes the airframe file's value.
     - ``seed``: seeds every random draw (process noise and, through a spawned stream, sensor noise).
@@ -38,6 +42,7 @@ class PlantConfig:
     attitude_noise_std_rad: float = 0.0
     gyro_lowpass_hz: float = 0.0
     attitude_drift_tau_s: float = 0.0
+    altitude_drift_mps: float = 0.0
     seed: int = 0
     disturbances: tuple[Disturbance, ...] = ()
     linear_drag: float | None = None
@@ -75,6 +80,9 @@ class PlantConfig:
             raise ConfigError(
                 f"PlantConfig.attitude_drift_tau_s must be 0 (off) or at least 10 physics steps, got {tau!r}"
             )
+        ad = self.altitude_drift_mps
+        if isinstance(ad, bool) or not isinstance(ad, int | float) or not math.isfinite(ad) or abs(ad) > 1.0:
+            raise ConfigError(f"PlantConfig.altitude_drift_mps must be a number within +-1 m/s, got {ad!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"PlantConfig.seed must be an integer >= 0, got {self.seed!r}")
         ld = self.linear_drag

@@ -79,3 +79,38 @@ def test_takeoff_reference_landing_and_disarm_on_the_ground(tmp_path):
 
     # and a replay flies the same commands again, the descent included (the loop began it: replay does too)
     assert replay_log(open_log(log))["max_abs_diff"] == 0.0
+
+
+def test_a_landing_on_an_altitude_estimate_that_drifts_high_still_ends_on_the_ground(tmp_path):
+    # PX4 SITL's EKF2 read 0.8-1.3 m with the vehicle on the ground; the SITL's --altitude-drift reproduces such an
+    # estimate (0.15 m/s high). Touchdown cannot come from the estimated height then, but from PX4's own rule:
+    # held up by the ground with a low collective. The SITL accepts the disarm only on the ground (its truth).
+    log = tmp_path / "drift.mcap"
+    events: list[str] = []
+    with start_sitl(airframe="px4-sih-quadx", initial="ground", altitude_drift=0.15) as (port, _proc):
+        cfg = with_overrides(loads_config(CONFIG), link__connect=f"udpout:127.0.0.1:{port}", recorder__path=str(log))
+        session = open_session(cfg, on_event=events.append)
+        try:
+            result = session.run()
+        finally:
+            session.close()
+    assert result.stopped_by == "landed", events
+    assert "landed and disarmed" in events  # accepted: the SITL refuses a disarm in the air
+    t_descend = t_landed = alt_ground = alt_landed = None
+    for _topic, log_ns, _pt, p in LogReader(log).messages([TOPIC_REFERENCE, TOPIC_STATE]):
+        if "phase" in p:
+            phase = p["phase"]
+            if phase == "descend" and t_descend is None:
+                t_descend = log_ns
+            elif phase == "landed" and t_landed is None:
+                t_landed = log_ns
+        elif p.get("altitude_m") is not None:
+            alt_ground = p["altitude_m"] if alt_ground is None else alt_ground
+            if t_landed is not None and alt_landed is None:
+                alt_landed = p["altitude_m"]
+    assert t_descend is not None and t_landed is not None and alt_landed is not None
+    # the estimate still read well above the take-off's ground when the run called it landed
+    print(f"\nestimate {alt_landed - alt_ground:.2f} m above the take-off ground at touchdown, "
+          f"{(t_landed - t_descend) / 1e9:.1f} s after the descent began")
+    assert alt_landed - alt_ground > 0.5
+    assert (t_landed - t_descend) / 1e9 < 6.0  # 1.5 m at 1 m/s, then the touchdown: not a landing timeout

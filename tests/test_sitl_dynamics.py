@@ -445,3 +445,25 @@ def test_a_plant_advances_alike_in_whole_calls_and_one_physics_step_at_a_time(in
         assert fast.state_vector() == slow.state_vector() and fast.t_ns == slow.t_ns
         assert fast.on_ground == slow.on_ground and fast.measure() == slow.measure()
     assert fast._plain_steps
+
+
+
+def test_altitude_drift_moves_the_reported_altitude_only(f450):
+    # an autopilot's baro-driven altitude estimate drifts (PX4 SITL's EKF2: ~1.1 m high after a 10 s flight);
+    # the physics, the true state, the velocity and the other readings stay those of the plant without it
+    plants = [Plant(f450, PlantConfig(altitude_drift_mps=d, process_noise_std=0.2, seed=3)) for d in (0.0, 0.1)]
+    for plant in plants:
+        plant.reset_hover(altitude_m=5.0)
+    for k in range(1, 5001):
+        cmd = plants[0].hover_command() * (1.02 if k < 2000 else 1.0)
+        for plant in plants:
+            plant.advance(cmd, MS)
+        if k % 1000 == 0:
+            exact, drifted = (p.measure() for p in plants)
+            t_s = plants[0].t_ns / 1e9
+            assert plants[0].state.position_ned_m == pytest.approx(plants[1].state.position_ned_m, abs=0.0)
+            assert drifted.position_ned_m[2] == pytest.approx(exact.position_ned_m[2] - 0.1 * t_s, abs=1e-9)
+            assert drifted.position_ned_m[:2] == exact.position_ned_m[:2]
+            assert drifted.velocity_ned_mps == exact.velocity_ned_mps and drifted.p_radps == exact.p_radps
+    with pytest.raises(ConfigError, match=r"altitude_drift_mps must be a number within \+-1 m/s"):
+        PlantConfig(altitude_drift_mps=2.0)

@@ -274,6 +274,7 @@ def test_cli_rejects_bad_arguments_with_one_line_and_exit_2():
         ["--command-timeout", "-1"],
         ["--lockstep-spin", "-0.001"],
         ["--lockstep-spin", "1"],
+        ["--altitude-drift", "5"],
         ["--frobnicate"],
     ):
         r = subprocess.run([sys.executable, "-m", "sitl_plant", *bad], capture_output=True, text=True, timeout=60)
