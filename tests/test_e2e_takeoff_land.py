@@ -4,6 +4,8 @@ climb, descent, touchdown, idle, disarm on the ground; the log records every pha
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from conftest import start_sitl
@@ -114,3 +116,55 @@ def test_a_landing_on_an_altitude_estimate_that_drifts_high_still_ends_on_the_gr
           f"{(t_landed - t_descend) / 1e9:.1f} s after the descent began")
     assert alt_landed - alt_ground > 0.5
     assert (t_landed - t_descend) / 1e9 < 6.0  # 1.5 m at 1 m/s, then the touchdown: not a landing timeout
+
+
+def _set_output_function(port: int, output: int, function: int) -> None:
+    """PARAM_SET PWM_MAIN_FUNC<output> on the SITL (as a ground station would), waiting for its PARAM_VALUE."""
+    import os
+    import struct
+
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+    try:
+        conn.mav.heartbeat_send(6, 8, 0, 0, 0)  # MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID
+        name = f"PWM_MAIN_FUNC{output}"
+        value = struct.unpack("<f", struct.pack("<i", function))[0]  # INT32 byte-encoded in the float field
+        for _ in range(20):
+            conn.mav.param_set_send(1, 1, name.encode(), value, 6)  # MAV_PARAM_TYPE_INT32
+            msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
+            if msg is not None and msg.param_id == name:
+                assert struct.unpack("<i", struct.pack("<f", msg.param_value))[0] == function
+                return
+        raise AssertionError(f"no PARAM_VALUE for {name}")
+    finally:
+        conn.close()
+
+
+def test_a_rotor_output_the_commands_do_not_reach_keeps_the_vehicle_on_the_ground_and_disarms(tmp_path):
+    # PX4 SITL now and then leaves a PWM_MAIN_FUNCn change unapplied: that output keeps PX4's own Motor function
+    # and the companion's commands never reach that rotor. Output 1 left as Motor 1 here: ACTUATOR_OUTPUT_STATUS
+    # shows it, the take-off gate keeps the vehicle on the ground, and the run disarms there (nothing to hand back:
+    # it never flew). The autopilot's idle output equals the spool-up's first commands, so a match then is no proof
+    log = tmp_path / "blocked.mcap"
+    events: list[str] = []
+    config = CONFIG.replace('airframe = "px4-sih-quadx"', 'airframe = "px4-sih-quadx"\ncontroller = "lqr"')
+    with start_sitl(airframe="px4-sih-quadx", initial="ground") as (port, _proc):
+        _set_output_function(port, 1, 101)
+        cfg = with_overrides(loads_config(config), link__connect=f"udpout:127.0.0.1:{port}", link__output="px4",
+                             recorder__path=str(log))  # fmt: skip
+        t0 = time.monotonic()
+        session = open_session(cfg, on_event=events.append)
+        try:
+            result = session.run()
+        finally:
+            session.close()
+        wall_s = time.monotonic() - t0
+    assert result.stopped_by == "outputs_not_following", events[-12:]
+    assert "disarmed" in events and not any("hand-back" in e for e in events if "watchdog" not in e), events
+    phases = {p["phase"] for _t, _l, _p, p in LogReader(log).messages([TOPIC_REFERENCE])}
+    assert phases <= {"spool_up", "climb"}, phases
+    alt = [s["altitude_m"] for _t, _l, _p, s in LogReader(log).messages([TOPIC_STATE]) if s["altitude_m"] is not None]
+    assert max(alt) - alt[0] < 0.1  # never left the ground
+    assert wall_s < 30.0, wall_s  # no relay of a hand-back that cannot take over (60 s)

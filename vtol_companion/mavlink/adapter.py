@@ -438,6 +438,11 @@ class MavlinkAdapter:
         for ``follow_timeout`` while commands were streaming, None when undecided (or another profile)."""
         return None if self.follow is None else self.follow.status(now_ns)
 
+    def follow_distinct_status(self, now_ns: int) -> bool | None:
+        """px4 profile: the outputs showed a recent command well above idle (what a take-off needs; see
+        :class:`~vtol_companion.mavlink.profiles.OutputFollowCheck`); None for another profile."""
+        return None if self.follow is None else self.follow.distinct_status(now_ns)
+
     def status(self, now_ns: int) -> dict:
         hb = self.vehicle_heartbeat
         return {

@@ -78,26 +78,35 @@ class MotorOutput:
 
 
 class OutputFollowCheck:
-    """px4 profile: do the vehicle's outputs (ACTUATOR_OUTPUT_STATUS) show one of the recent commands?"""
+    """px4 profile: do the vehicle's outputs (ACTUATOR_OUTPUT_STATUS) show one of the recent commands?
+
+    ``status`` answers for any recent command; ``distinct_status`` only for a command sent in the last
+    ``DISTINCT_WINDOW_NS`` with every rotor above ``DISTINCT_MIN_C``: what the take-off needs, because an output
+    still driven by the autopilot shows idle on the ground, the same as the spool-up's first commands."""
+
+    DISTINCT_MIN_C = 0.2  # a rotor command this far above idle cannot be the autopilot's idle on the ground
+    DISTINCT_WINDOW_NS = 500_000_000  # and the outputs show it within this of its sending
 
     def __init__(self, n_rotors: int, tolerance: float, timeout_ns: int, mapping: OutputMapping = DEFAULT) -> None:
         self.n_rotors = n_rotors
         self.mapping = mapping
         self.tolerance = tolerance
         self.timeout_ns = timeout_ns
-        self._recent_cmds: deque[tuple[int, np.ndarray]] = deque(maxlen=200)
+        self._recent_cmds: deque[tuple[int, np.ndarray, bool]] = deque(maxlen=200)  # (sent, values, distinct)
         self.outputs_following: bool | None = None
         self._first_motor_cmd_ns: int | None = None
         self._last_follow_ns: int | None = None
+        self._last_distinct_ns: int | None = None
 
     def commanded(self, c: np.ndarray, now_ns: int) -> None:
-        self._recent_cmds.append((now_ns, self.mapping.values(c)))  # the values sent
+        distinct = bool(np.min(c) >= self.DISTINCT_MIN_C)
+        self._recent_cmds.append((now_ns, self.mapping.values(c), distinct))  # the values sent
         if self._first_motor_cmd_ns is None:
             self._first_motor_cmd_ns = now_ns
 
     def sent(self, values: np.ndarray, now_ns: int) -> None:
         """Values sent as they are (the hand-back's relay of the autopilot's own Motor outputs)."""
-        self._recent_cmds.append((now_ns, np.asarray(values, dtype=float)))
+        self._recent_cmds.append((now_ns, np.asarray(values, dtype=float), False))
 
     def observe(self, aos: ActuatorOutputStatus, now_ns: int) -> None:
         n = self.n_rotors
@@ -108,12 +117,24 @@ class OutputFollowCheck:
         # Outputs are reported as the values sent (-1..1) or as the PWM PX4 makes of them (1000..2000 us). All
         # recent commands at once: one by one cost ~4 ms per ACTUATOR_OUTPUT_STATUS when none matched (200 of
         # them), which at 250 Hz starved the loop (found by the hand-back, which asks for 250 Hz)
-        recent = np.array([v for _, v in self._recent_cmds])
-        if np.any(np.max(np.abs(vals - recent), axis=1) <= tol * 2.0) or np.any(
+        recent = np.array([v for _, v, _ in self._recent_cmds])
+        match = (np.max(np.abs(vals - recent), axis=1) <= tol * 2.0) | (
             np.max(np.abs(vals - px4_pwm_us(recent)), axis=1) <= tol * 1000.0
-        ):
+        )
+        if np.any(match):
             self.outputs_following = True
             self._last_follow_ns = now_ns
+            window = now_ns - self.DISTINCT_WINDOW_NS
+            if any(m and d and t >= window for m, (t, _, d) in zip(match.tolist(), self._recent_cmds, strict=True)):
+                self._last_distinct_ns = now_ns
+
+    def distinct_status(self, now_ns: int) -> bool | None:
+        """True when, within ``DISTINCT_WINDOW_NS``, the outputs showed a command well above idle sent in that
+        window; False otherwise once commands stream (None before)."""
+        if self._first_motor_cmd_ns is None:
+            return None
+        last = self._last_distinct_ns
+        return last is not None and now_ns - last <= self.DISTINCT_WINDOW_NS
 
     def status(self, now_ns: int) -> bool | None:
         """True when ACTUATOR_OUTPUT_STATUS showed a recent command, False when it has not for ``timeout_ns``

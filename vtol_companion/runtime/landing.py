@@ -29,15 +29,19 @@ class LandingExit:
         self._disarm_asked_ns: int | None = None
         self._timeout_ns = round(phases.s.landing_timeout_s * 1e9)
 
-    def takeoff_blocked(self, phase: str, outputs_following: bool | None) -> bool:
+    def takeoff_blocked(self, phase: str, outputs_following: bool | None, distinct: bool | None = None) -> bool:
         """A take-off must not leave the ground unless the vehicle's outputs follow the commands: False during
-        the spool-up (the follow check timed out), or anything but True at the first tick of the climb (None:
-        a profile without the check, e.g. hil, never blocks)."""
+        the spool-up (the follow check timed out), or at the first tick of the climb anything but outputs that
+        showed the spool-up's latest commands (``distinct``: well above idle and recent; a rotor output still
+        driven by the autopilot shows idle on the ground, as the spool-up's first commands do). None (a profile
+        without the check, e.g. hil) never blocks."""
         if phase == PHASE_SPOOL_UP:
             return outputs_following is False
         if phase == PHASE_CLIMB and not self._climb_checked:
             self._climb_checked = True
-            return outputs_following is False or (outputs_following is None and self.check_outputs)
+            if not self.check_outputs:
+                return outputs_following is False
+            return distinct is not True
         return False
 
     @property

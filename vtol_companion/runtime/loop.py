@@ -78,6 +78,7 @@ class ControlLoop:
         self._core_error_since: int | None = None
         self._stop_mono_ns: int | None = None  # when the run decided to end (the hand-back is timed from it)
         self._end_reason = ""
+        self._takeoff_refused = False  # the take-off gate kept the vehicle on the ground: disarm, no hand-back
         self.last_motor_cmd: np.ndarray | None = None  # the hand-back holds it until it relays the autopilot
         self.watchdog: Any = None  # runtime/watchdog.Watchdog: ticked per tick, released after a clean end
 
@@ -381,10 +382,14 @@ class ControlLoop:
                     rx_to_tx = sent - wake
                     if newest_att.kernel_rx_unix_ns is not None:
                         st.telemetry_age_ns.append(sent_unix - newest_att.kernel_rx_unix_ns)
-                if landing.takeoff_blocked(out.phase, self.adapter.follow_status(tick_log_ns)) and not self._stop:
+                blocked = landing.takeoff_blocked(
+                    out.phase, self.adapter.follow_status(tick_log_ns), self.adapter.follow_distinct_status(tick_log_ns)
+                )
+                if blocked and not self._stop:
                     # the px4 profile's outputs do not (yet) follow, e.g. PX4 never applied the output functions:
                     # still on the ground, so no take-off; the run ends at the next tick (and disarms)
                     self.on_event("outputs do not follow the commands (ACTUATOR_OUTPUT_STATUS): no take-off")
+                    self._takeoff_refused = True
                     self.stop("outputs_not_following")
                 if end_ns is None and self.s.duration_ns and out.phase == PHASE_FLY:
                     end_ns = deadline + self.s.duration_ns
@@ -472,6 +477,8 @@ class ControlLoop:
             and self.adapter.identified
             and self.stats.motor_commands > 0
             and self._end_reason != "landed"
+            # never left the ground, and a hand-back could not take over outputs that do not follow: disarm
+            and not self._takeoff_refused
             and hb is not None
             and hb.armed
         ):
