@@ -78,17 +78,17 @@ def test_a_set_completes_only_on_a_matching_echo_and_retries_a_bounded_number_of
     assert echo_matches(-1.0, REAL32, ParamValue("X", -1.0000001, REAL32, 0, 1))
 
 
-def test_wanted_params_for_sitl_and_hardware():
-    hw = {w.name: w.value for w in wanted_params(4, sitl=False, no_rc=False)}
+def test_wanted_params_are_the_same_for_sitl_and_hardware():
+    hw = {w.name: w.value for w in wanted_params(4, no_rc=False)}
     assert hw == {  # Motor 1..4 on the spare outputs 5..8 too (the hand-back's path to PX4's own mixer)
         "PWM_MAIN_FUNC1": 301, "PWM_MAIN_FUNC2": 302, "PWM_MAIN_FUNC3": 303, "PWM_MAIN_FUNC4": 304,
         "PWM_MAIN_FUNC5": 101, "PWM_MAIN_FUNC6": 102, "PWM_MAIN_FUNC7": 103, "PWM_MAIN_FUNC8": 104,
         "COM_DISARM_PRFLT": -1.0, "COM_DISARM_LAND": -1.0,
     }
-    names = [w.name for w in wanted_params(4, sitl=False, no_rc=False)]
+    names = [w.name for w in wanted_params(4, no_rc=False)]
     assert names.index("PWM_MAIN_FUNC5") < names.index("PWM_MAIN_FUNC1")  # a Motor function first (see the code)
-    sitl = {w.name: w.value for w in wanted_params(4, sitl=True, no_rc=True)}
-    assert sitl["PWM_MAIN_FUNC5"] == 101 and sitl["COM_RC_IN_MODE"] == 4
+    no_rc = {w.name: w.value for w in wanted_params(4, no_rc=True)}
+    assert no_rc == {**hw, "COM_RC_IN_MODE": 4}
 
 
 def test_setup_record_round_trip_keeps_the_first_before(tmp_path):

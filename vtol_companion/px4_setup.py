@@ -39,7 +39,7 @@ class WantedParam:
     why: str
 
 
-def wanted_params(n_rotors: int, *, sitl: bool, no_rc: bool) -> list[WantedParam]:
+def wanted_params(n_rotors: int, *, no_rc: bool) -> list[WantedParam]:
     """What the px4 profile needs for ``n_rotors`` motors on outputs 1..n (see the module docstring)."""
     # Motor 1..n on spare outputs n+1..2n, first: PX4 applies output functions only while disarmed and rebuilds
     # its mapping only while some output has a Motor function (PX4 SITL stops its output module otherwise); in

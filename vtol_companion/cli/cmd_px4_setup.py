@@ -14,7 +14,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", metavar="URL", required=True, help="udpin:/udpout:/tcp:HOST:PORT or /dev/DEV,BAUD")
     p.add_argument("--apply", action="store_true", help="set what differs (PARAM_SET, each echo verified)")
     p.add_argument("--airframe", default="f450-x", metavar="F", help="airframe (its rotor count; default f450-x)")
-    p.add_argument("--sitl", action="store_true", help="PX4 SITL: also a Motor function on the spare output n+1")
+    p.add_argument(
+        "--sitl", action="store_true",
+        help="accepted and ignored: SITL and hardware get the same parameters (Motor 1..n on the spare outputs "
+        "n+1..2n always: the hand-back needs them; on hardware leave those outputs unconnected)",
+    )  # fmt: skip
     p.add_argument("--no-rc", action="store_true", help="allow arming without RC (COM_RC_IN_MODE 4)")
     p.add_argument("--record", metavar="FILE", help="setup record to write with --apply (default px4-setup.toml)")
     p.add_argument("--sysid", type=int, default=0, metavar="N", help="vehicle system id (default: from HEARTBEAT)")
@@ -60,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
     airframe, adapter = _connect(args)
     try:
-        wanted = wanted_params(airframe.n_rotors, sitl=args.sitl, no_rc=args.no_rc)
+        wanted = wanted_params(airframe.n_rotors, no_rc=args.no_rc)
         current = {w.name: adapter.get_param(w.name, timeout_s=args.timeout) for w in wanted}
         differs = [w for w in wanted if not same_value(current[w.name].value, w.value)]
         print(f"PX4 sysid {adapter.vehicle_sysid} at {args.connect}: {len(wanted)} parameters checked")
