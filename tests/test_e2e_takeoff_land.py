@@ -168,3 +168,37 @@ def test_a_rotor_output_the_commands_do_not_reach_keeps_the_vehicle_on_the_groun
     alt = [s["altitude_m"] for _t, _l, _p, s in LogReader(log).messages([TOPIC_STATE]) if s["altitude_m"] is not None]
     assert max(alt) - alt[0] < 0.1  # never left the ground
     assert wall_s < 30.0, wall_s  # no relay of a hand-back that cannot take over (60 s)
+
+
+def test_a_rotor_output_the_commands_do_not_reach_in_the_air_hands_back_and_the_autopilot_lands(tmp_path):
+    # the same output left on Motor 1, the vehicle already flying (held at 5 m when the run starts, no take-off):
+    # ACTUATOR_OUTPUT_STATUS shows rotor 1 not following, so the autopilot's own mixer must fly all four. The
+    # hand-back relays its Motor outputs; the rotor outputs never equal the relay (output 1 is PX4's own value,
+    # without the airframe's output mapping), so Land comes unconfirmed after the hold, and the autopilot lands
+    from vtol_companion.recorder import open_log
+
+    log = tmp_path / "lost.mcap"
+    events: list[str] = []
+    config = """
+[run]
+airframe = "px4-sih-quadx"
+controller = "lqr"
+duration_s = 20
+[link]
+output = "px4"
+[handback]
+hold_s = 1.0
+"""
+    with start_sitl(airframe="px4-sih-quadx", initial="hover", altitude=5.0) as (port, _proc):
+        _set_output_function(port, 1, 101)
+        cfg = with_overrides(loads_config(config), link__connect=f"udpout:127.0.0.1:{port}", recorder__path=str(log))
+        session = open_session(cfg, on_event=events.append)
+        try:
+            result = session.run()
+        finally:
+            session.close()
+    assert result.stopped_by == "outputs_not_following", events[-12:]
+    assert result.stats.ticks < 2.5 * 250  # found within the follow timeout (1 s) of the first commands, not at 20 s
+    handback = {p["event"]: p for _t, _l, _p, p in open_log(log).messages(["/handback"])}
+    assert {"mode_acked", "land_unconfirmed", "land_commanded", "disarmed", "end"} <= set(handback), set(handback)
+    assert handback["end"]["result"].startswith("landed and disarmed"), handback["end"]

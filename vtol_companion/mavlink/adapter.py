@@ -438,6 +438,11 @@ class MavlinkAdapter:
         for ``follow_timeout`` while commands were streaming, None when undecided (or another profile)."""
         return None if self.follow is None else self.follow.status(now_ns)
 
+    def follow_lost(self, now_ns: int) -> bool:
+        """px4 profile: the outputs are reported and have not shown the commands for ``follow_timeout`` (see
+        :meth:`~vtol_companion.mavlink.profiles.OutputFollowCheck.lost`); False for another profile."""
+        return self.follow is not None and self.follow.lost(now_ns)
+
     def follow_distinct_status(self, now_ns: int) -> bool | None:
         """px4 profile: the outputs showed a recent command well above idle (what a take-off needs; see
         :class:`~vtol_companion.mavlink.profiles.OutputFollowCheck`); None for another profile."""

@@ -97,6 +97,7 @@ class OutputFollowCheck:
         self._first_motor_cmd_ns: int | None = None
         self._last_follow_ns: int | None = None
         self._last_distinct_ns: int | None = None
+        self._last_aos_ns: int | None = None  # the last ACTUATOR_OUTPUT_STATUS that reported every rotor
 
     def commanded(self, c: np.ndarray, now_ns: int) -> None:
         distinct = bool(np.min(c) >= self.DISTINCT_MIN_C)
@@ -112,6 +113,7 @@ class OutputFollowCheck:
         n = self.n_rotors
         if aos.active < n or not self._recent_cmds:
             return
+        self._last_aos_ns = now_ns
         vals = np.asarray(aos.actuator[:n])
         tol = self.tolerance
         # Outputs are reported as the values sent (-1..1) or as the PWM PX4 makes of them (1000..2000 us). All
@@ -127,6 +129,17 @@ class OutputFollowCheck:
             window = now_ns - self.DISTINCT_WINDOW_NS
             if any(m and d and t >= window for m, (t, _, d) in zip(match.tolist(), self._recent_cmds, strict=True)):
                 self._last_distinct_ns = now_ns
+
+    def lost(self, now_ns: int) -> bool:
+        """The outputs are reported (an ACTUATOR_OUTPUT_STATUS within half the timeout) and have shown none of the
+        recent commands for ``timeout_ns``: the commands do not reach the rotors. A status stream that stopped
+        is not taken for that (it proves nothing either way)."""
+        if self._first_motor_cmd_ns is None or self._last_aos_ns is None:
+            return False
+        if now_ns - self._last_aos_ns > self.timeout_ns // 2:
+            return False
+        ref = self._last_follow_ns if self._last_follow_ns is not None else self._first_motor_cmd_ns
+        return now_ns - ref > self.timeout_ns
 
     def distinct_status(self, now_ns: int) -> bool | None:
         """True when, within ``DISTINCT_WINDOW_NS``, the outputs showed a command well above idle sent in that

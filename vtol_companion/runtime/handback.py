@@ -16,7 +16,10 @@ PWM_MAIN_FUNC5..8 = 101..104 for a quadrotor) and the hand-back
 3. is "in control" once the mode is ACKed and ACTUATOR_OUTPUT_STATUS shows the rotor outputs equal to the
    Motor outputs (within ``follow_tolerance_us``); the HEARTBEAT's custom_mode confirms the mode,
 4. after ``hold_s`` commands Land and keeps relaying until the autopilot disarms (asking for a disarm once a
-   second, which PX4 accepts once its land detector says landed), at most ``relay_s``.
+   second, which PX4 accepts once its land detector says landed), at most ``relay_s``. Unconfirmed (the mode
+   ACKed but the rotor outputs never equal to the relay, e.g. an output still on PX4's Motor function shows
+   PX4's own value through another mapping), Land comes ``UNCONFIRMED_LAND_GRACE_NS`` + ``hold_s`` after the
+   ACK: relaying in Hold until ``relay_s`` and leaving the vehicle armed on frozen outputs would be worse.
 
 PX4's position controller holds the motors at idle until it has taken off itself (its take-off state machine
 waits in "ready for take-off" while its land detector says landed), so a vehicle the companion lifted would
@@ -60,6 +63,10 @@ PWM_MIN_US, PWM_RANGE_US = 1000.0, 1000.0  # a Motor output's PWM for 0 .. 1 (PW
 MODE_RETRY_NS = 500_000_000  # a refused or unanswered mode command is sent again this often
 DISARM_ASK_NS = 1_000_000_000  # in Land: ask for a (normal, not forced) disarm this often
 AOS_SILENCE_NS = 500_000_000  # no ACTUATOR_OUTPUT_STATUS this long during the relay: said once
+# the mode ACKed but the rotor outputs never shown equal to the relay (an output still on a Motor function shows
+# PX4's own value, not the relayed one, through another mapping): Land anyway this long after hold_s would have
+# ended, as staying in Hold until relay_s and leaving the vehicle armed on frozen outputs is worse
+UNCONFIRMED_LAND_GRACE_NS = 1_000_000_000
 
 
 def px4_custom_mode(mode: str) -> int:
@@ -208,8 +215,16 @@ class Handback:
             self._aos_silence_said = True
             self.notes.append(f"no ACTUATOR_OUTPUT_STATUS for {AOS_SILENCE_NS / 1e9:g} s: nothing to relay")
             st.records.append(self.payload(event="aos_silent"))
-        if "in_control" in self.t:
-            in_ctl = self.t["in_control"]
+        in_ctl = self.t.get("in_control")
+        if in_ctl is None and "mode_acked" in self.t:
+            # unconfirmed: the hold counts from the ACK, plus a grace for the confirmation that did not come
+            unconfirmed_from = self.t["mode_acked"] + UNCONFIRMED_LAND_GRACE_NS
+            if since - unconfirmed_from >= self.cfg.hold_s * 1e9:
+                in_ctl = unconfirmed_from
+                if "land_unconfirmed" not in self.t:
+                    self._mark("land_unconfirmed", now_ns, st)
+                    self.notes.append("the rotor outputs never showed the relay: Land commanded without that check")
+        if in_ctl is not None:
             if self._land_sent_ns is None and (self.cfg.mode == "land" or since - in_ctl >= self.cfg.hold_s * 1e9):
                 self._land_sent_ns = now_ns
                 if self.cfg.mode == "hold":
@@ -252,6 +267,7 @@ class Handback:
 _SAID = {
     "in_control": "autopilot in control",
     "heartbeat_mode": "HEARTBEAT shows the mode",
+    "land_unconfirmed": "the rotor outputs never showed the relay: Land anyway",
     "land_commanded": "Land commanded",
     "disarmed": "autopilot disarmed",
 }

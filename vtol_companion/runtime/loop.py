@@ -34,11 +34,14 @@ from vtol_companion.runtime.handback import (
 )
 from vtol_companion.runtime.landing import LandingExit
 from vtol_companion.runtime.loop_types import Clock, LoopSettings, LoopStats, Recorder, RunResult, SystemClock
-from vtol_companion.runtime.phases import PHASE_FLY
+from vtol_companion.runtime.phases import PHASE_FLY, PHASE_LANDED, PHASE_SPOOL_UP
 from vtol_companion.telemetry import Attitude
 from vtol_companion.topics import TOPIC_LINK_COMMAND, TOPIC_LINK_STATUS, TOPIC_LOOP
 
 GIL_SWITCH_INTERVAL_S = 0.0002  # see ControlLoop.run
+
+# phases with the vehicle on the ground, where the take-off gate (not the in-flight check) judges the outputs
+AIRBORNE_EXEMPT = (PHASE_SPOOL_UP, PHASE_LANDED)
 
 
 class ControlLoop:
@@ -390,6 +393,11 @@ class ControlLoop:
                     # still on the ground, so no take-off; the run ends at the next tick (and disarms)
                     self.on_event("outputs do not follow the commands (ACTUATOR_OUTPUT_STATUS): no take-off")
                     self._takeoff_refused = True
+                    self.stop("outputs_not_following")
+                elif out.phase not in AIRBORNE_EXEMPT and not self._stop and self.adapter.follow_lost(tick_log_ns):
+                    # in the air (or started there) and the rotors are not doing what we command (an output still
+                    # on the autopilot's Motor function, say): the autopilot's own mixer must fly them all
+                    self.on_event("outputs stopped following the commands (ACTUATOR_OUTPUT_STATUS): handing back")
                     self.stop("outputs_not_following")
                 if end_ns is None and self.s.duration_ns and out.phase == PHASE_FLY:
                     end_ns = deadline + self.s.duration_ns

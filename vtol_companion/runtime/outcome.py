@@ -25,7 +25,8 @@ EXIT_CODES: tuple[tuple[int, str], ...] = (
     (
         EXIT_FAILSAFE,
         "the failsafe flew: stale telemetry (level hover, then the hand-back or idle), the attitude beyond "
-        "failsafe.attitude_limit_deg (the hand-back), or a core error that recovered",
+        "failsafe.attitude_limit_deg (the hand-back), a core error that recovered, or rotor outputs that did not "
+        "follow the commands (no take-off, or in the air the hand-back)",
     ),
     (EXIT_RECORDER_FAILED, "the flight recorder failed (disk full, I/O error, writer process gone)"),
     (EXIT_OK, "the run ended as asked: duration, SIGINT/SIGTERM, or landed"),
@@ -42,7 +43,12 @@ def exit_code(
         return EXIT_LINK_LOST
     if stopped_by == "landing_timeout":
         return EXIT_LANDING_TIMEOUT
-    if modes.get(MODE_FAILSAFE, 0) or modes.get(MODE_IDLE, 0) or stopped_by.startswith("failsafe"):
+    if (
+        modes.get(MODE_FAILSAFE, 0)
+        or modes.get(MODE_IDLE, 0)
+        or stopped_by.startswith("failsafe")
+        or stopped_by == "outputs_not_following"
+    ):
         return EXIT_FAILSAFE
     if recorder_stats is not None and (recorder_stats.get("failed") or recorder_stats.get("error")):
         return EXIT_RECORDER_FAILED
