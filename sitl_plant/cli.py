@@ -51,6 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--airframe", default="f450", help="built-in airframe name (f450, f450-x, px4-sih-quadx) or a TOML file"
     )
     p.add_argument("--physics-rate", type=float, default=1000.0, metavar="HZ", help="RK4 rate (default 1000)")
+    p.add_argument(
+        "--physics-kernel", choices=("auto", "c", "python"), default="auto",
+        help="the RK4's implementation: c (the generated steps compiled with the system C compiler, cached, checked"
+        " bit-identical), python (the generated Python) or auto (c where it builds, else python; default)",
+    )  # fmt: skip
     p.add_argument("--lockstep", action="store_true", help="advance simulated time per motor command received")
     p.add_argument("--lockstep-period", type=float, default=1 / 250, metavar="S", help="time per command (1/250)")
     p.add_argument(
@@ -214,6 +219,7 @@ def _run(args: argparse.Namespace) -> int:
         signing_key=signing_key,
         allow=allow,
         clock_rate=args.clock_rate,
+        physics_kernel=args.physics_kernel,
     )
     log = debug_log(args.quiet)
     server = SitlServer(airframe, plant_config, config, log=log)
@@ -233,7 +239,10 @@ def _run(args: argparse.Namespace) -> int:
         extra += f" allow={allow}"
     mode = "lockstep" if args.lockstep else "realtime"
     print(f"{PROG}: listening on udpin:{host}:{port} seed={args.seed}{extra}", flush=True)
-    log(f"airframe={airframe.name} physics={args.physics_rate:g}Hz mode={mode} initial={args.initial}")
+    log(
+        f"airframe={airframe.name} physics={args.physics_rate:g}Hz kernel={server.plant.kernel_name} mode={mode}"
+        f" initial={args.initial}"
+    )
     server.run(lambda: stopping["flag"])
     stats = server.face.stats.as_dict() | server.face.security_stats()
     log("stopped: " + " ".join(f"{k}={v}" for k, v in stats.items()) + f" sim_t={server.plant.t_ns / 1e9:.3f}s")

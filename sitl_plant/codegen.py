@@ -5,11 +5,19 @@ straight-line Python with the airframe's constants folded in, zero terms dropped
 xy-plane have rz = 0; '+' layouts have rx or ry = 0) and the four RK4 stages inlined, so one physics step
 is one function call on local floats. A test checks it against the reference derivative under a plain
 RK4 to rounding error. This is the same idea as lambdify: generate once at start-up, call in the loop.
+
+The same lines also translate to C (:func:`generate_c_source`): every expression kept as written, so a C
+compiler that neither contracts ``a*b + c`` into a fused multiply-add nor reorders (``-ffp-contract=off``, no
+``-ffast-math``) computes the same IEEE doubles in the same order, bit for bit. ``sitl_plant.ckernel``
+compiles and loads it (this module stays pure: it only writes text); :class:`RK4Kernel` is what the plant
+calls, either way.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -17,6 +25,20 @@ from vtol_companion.airframe import GRAVITY_MPS2, Airframe
 
 RK4Step = Callable[[list[float], list[float], tuple[float, ...], float], list[float]]
 RK4Steps = Callable[[list[float], list[float], float, int], tuple[list[float], int]]
+
+
+@dataclass(frozen=True)
+class RK4Kernel:
+    """The three generated steps the plant calls: ``step`` (with ext), ``step_no_ext`` (ext = 0) and ``steps``
+    (several ext = 0 steps in one call); ``name`` says which implementation ('python' or 'c')."""
+
+    step: RK4Step
+    step_no_ext: RK4Step
+    steps: RK4Steps
+    name: str = "python"
+
+
+KernelFactory = Callable[[Airframe, float], RK4Kernel]
 
 
 def _lin(terms: list[tuple[float, str]], const: str | None = None) -> str:
@@ -213,3 +235,96 @@ def make_rk4_step(af: Airframe, linear_drag: float, with_ext: bool = True) -> RK
 def make_rk4_steps(af: Airframe, linear_drag: float) -> RK4Steps:
     """Compile the generated multi-step RK4 (done once per Plant); see :func:`generate_rk4_steps_source`."""
     return _compile(generate_rk4_steps_source(af, linear_drag), "rk4_steps", af)
+
+
+def make_python_kernel(af: Airframe, linear_drag: float) -> RK4Kernel:
+    """The generated Python steps (the plant's default kernel, and the oracle of the compiled one)."""
+    return RK4Kernel(
+        step=make_rk4_step(af, linear_drag),
+        step_no_ext=make_rk4_step(af, linear_drag, with_ext=False),
+        steps=make_rk4_steps(af, linear_drag),
+        name="python",
+    )
+
+
+# -- the same lines as C ----------------------------------------------------------------------------------
+
+_ASSIGN = re.compile(r"^(\w+) = (.*)$")
+_SCALE = re.compile(r"^(\w+) \*= (\w+)$")
+_BRANCH = re.compile(r"^(if|elif) (.*):$")
+_SQRT = re.compile(r"\(([^()]*)\)\*\*0\.5")
+
+
+def _c_lines(lines: list[str]) -> tuple[list[str], set[str]]:
+    """The generated Python lines as C statements (same expressions, same order), and the names assigned.
+
+    Only the forms the generator writes are accepted (assignments, ``a *= b``, one-statement ``if``/``elif``);
+    ``(...)**0.5`` becomes ``pow(..., 0.5)``, which is what CPython's float power calls."""
+    out: list[str] = []
+    names: set[str] = set()
+    for line in lines:
+        text = line.strip()
+        indent = line[: len(line) - len(line.lstrip())]
+        if m := _ASSIGN.match(text):
+            expr = _SQRT.sub(r"pow(\1, 0.5)", m.group(2))
+            if "**" in expr or re.search(r"\b(inf|nan)\b", expr):
+                raise ValueError(f"cannot translate {line.strip()!r} to C")
+            names.add(m.group(1))
+            out.append(f"{indent}{m.group(1)} = {expr};")
+        elif m := _SCALE.match(text):
+            out.append(f"{indent}{m.group(1)} *= {m.group(2)};")
+        elif m := _BRANCH.match(text):
+            out.append(f"{indent}{'if' if m.group(1) == 'if' else 'else if'} ({m.group(2)})")
+        else:
+            raise ValueError(f"cannot translate {line.strip()!r} to C")
+    return out, names
+
+
+def _c_function(head: str, prologue: list[str], body: list[str], epilogue: list[str], given: set[str]) -> str:
+    lines, names = _c_lines(body)
+    decl = sorted(names - given)
+    out = [head + " {", *("    " + p for p in prologue)]
+    if decl:
+        out.append(f"    double {', '.join(decl)};")
+    out += ["    " + line for line in lines]
+    out += ["    " + e for e in epilogue]
+    return "\n".join(out) + "\n}\n"
+
+
+def generate_c_source(af: Airframe, linear_drag: float) -> str:
+    """C source of the three steps of :class:`RK4Kernel` for this airframe, from the same generated lines:
+
+    - ``void rk4_step(const double *x, const double *w_sp, const double *ext, double h, double *y)``,
+    - ``void rk4_step_no_ext(const double *x, const double *w_sp, double h, double *y)``,
+    - ``int rk4_steps(double *x, const double *w_sp, double h, int n)`` (in place; returns the steps taken,
+      stopping after the one that reaches the ground, as :func:`generate_rk4_steps_source`).
+    """
+    n_state, n_rot = 13 + af.n_rotors, af.n_rotors
+    xs = ", ".join(f"x{i} = x[{i}]" for i in range(n_state))
+    ws = ", ".join(f"ws{j} = w_sp[{j}]" for j in range(n_rot))
+    es = ", ".join(f"e{j} = ext[{j}]" for j in range(15))
+    given = {f"x{i}" for i in range(n_state)} | {"h2"}
+    store_y = [f"y[{i}] = y{i};" for i in range(n_state)]
+    parts = ["/* generated by sitl_plant.codegen from the plant's RK4 lines; do not edit */", "#include <math.h>", ""]
+    parts.append(_c_function(
+        "void rk4_step(const double *x, const double *w_sp, const double *ext, double h, double *y)",
+        [f"const double {xs};", f"const double {ws};", f"const double {es};", "const double h2 = 0.5*h;"],
+        _rk4_lines(af, linear_drag, True), store_y, given,
+    ))  # fmt: skip
+    parts.append(_c_function(
+        "void rk4_step_no_ext(const double *x, const double *w_sp, double h, double *y)",
+        [f"const double {xs};", f"const double {ws};", "const double h2 = 0.5*h;"],
+        _rk4_lines(af, linear_drag, False), store_y, given,
+    ))  # fmt: skip
+    # rk4_steps: the no-ext lines in a loop over the state held in locals, written back at the end
+    translated, names = _c_lines(_rk4_lines(af, linear_drag, False))
+    store_x = " ".join(f"x[{i}] = y{i};" for i in range(n_state))
+    out = ["int rk4_steps(double *x, const double *w_sp, double h, int n) {", f"    double {xs};"]
+    out += [f"    const double {ws};"]
+    out += ["    const double h2 = 0.5*h;", f"    double {', '.join(sorted(names - given))};"]
+    out += ["    for (int k = 0; k < n; k++) {", *("        " + line for line in translated)]
+    out += [f"        if (y2 >= 0.0) {{ {store_x} return k + 1; }}"]
+    out += ["        " + " ".join(f"x{i} = y{i};" for i in range(n_state)), "    }"]
+    out += ["    " + " ".join(f"x[{i}] = x{i};" for i in range(n_state)), "    return n;", "}"]
+    parts.append("\n".join(out) + "\n")
+    return "\n".join(parts)

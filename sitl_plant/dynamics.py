@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from sitl_plant.attitude_drift import AttitudeDrift
-from sitl_plant.codegen import make_rk4_step, make_rk4_steps
+from sitl_plant.codegen import KernelFactory, make_python_kernel
 from sitl_plant.equations import N_RIGID as _N_RIGID
 from sitl_plant.equations import make_derivative
 from sitl_plant.plant_config import PlantConfig
@@ -107,7 +107,12 @@ class Measurement:
 class Plant:
     """The simulated vehicle. Drive it with :meth:`step`; read :attr:`state` or :meth:`measure`."""
 
-    def __init__(self, airframe: Airframe, config: PlantConfig | None = None) -> None:
+    def __init__(
+        self, airframe: Airframe, config: PlantConfig | None = None, kernel_factory: KernelFactory | None = None
+    ) -> None:
+        """``kernel_factory(airframe, linear_drag)`` builds the generated RK4 steps the plant integrates with:
+        the generated Python by default; the SITL passes ``sitl_plant.ckernel``'s, the same steps compiled
+        (bit-identical, checked when loaded)."""
         self.airframe = airframe
         self.config = config if config is not None else PlantConfig()
         drag = airframe.linear_drag_N_per_mps if self.config.linear_drag is None else self.config.linear_drag
@@ -130,9 +135,11 @@ class Plant:
         self._drift = AttitudeDrift(tau, self.physics_step_ns * 1e-9) if tau > 0 and max(self._gyro_std) > 0 else None
         self._reset_gyro_filter((0.0, 0.0, 0.0))
         self._f = make_derivative(airframe, self.linear_drag_N_per_mps)  # readable reference
-        self._rk4 = make_rk4_step(airframe, self.linear_drag_N_per_mps)  # the same equations, generated
-        self._rk4_no_ext = make_rk4_step(airframe, self.linear_drag_N_per_mps, with_ext=False)  # for ext = 0
-        self._rk4_steps = make_rk4_steps(airframe, self.linear_drag_N_per_mps)  # several of those in one call
+        kernel = (kernel_factory or make_python_kernel)(airframe, self.linear_drag_N_per_mps)
+        self.kernel_name = kernel.name  # 'python' or 'c'
+        self._rk4 = kernel.step  # the same equations, generated
+        self._rk4_no_ext = kernel.step_no_ext  # for ext = 0
+        self._rk4_steps = kernel.steps  # several of those in one call
         self._omega_max = airframe.omega_max_radps
         self._kT = airframe.k_thrust_N_per_radps2
         self._sigma = float(self.config.process_noise_std)

@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from sitl_plant.ckernel import KERNELS, kernel_factory
 from sitl_plant.dynamics import Plant, PlantConfig
 from sitl_plant.endpoint import Endpoint
 from sitl_plant.face_outputs import AUTOPILOT_PERIOD_NS
@@ -52,6 +53,9 @@ class ServerConfig:
     # simulated seconds per wall second in real time: PX4 SITL's simulator-driven clock ran at 0.987 here, so
     # its time_boot_ms and TIMESYNC drift 13 ms/s from the companion's clock (and its physics run as slow)
     clock_rate: float = 1.0
+    # the RK4 the plant integrates with (sitl_plant.ckernel): 'auto' (compiled where a C compiler builds it
+    # and it checks identical to the generated Python, else that Python), 'c' or 'python'
+    physics_kernel: str = "auto"
 
     def __post_init__(self) -> None:
         if self.initial not in ("ground", "hover"):
@@ -64,6 +68,8 @@ class ServerConfig:
             raise ConfigError(f"--command-timeout must be >= 0 s (0: none), got {self.command_timeout_ns / 1e9!r}")
         if not 0.5 <= self.clock_rate <= 2.0:
             raise ConfigError(f"--clock-rate must be within 0.5 .. 2 (simulated s per wall s), got {self.clock_rate!r}")
+        if self.physics_kernel not in KERNELS:
+            raise ConfigError(f"--physics-kernel {self.physics_kernel!r}: must be one of {', '.join(KERNELS)}")
         if self.lockstep and self.clock_rate != 1.0:
             raise ConfigError("--clock-rate applies to real time only: lockstep time is set by the commands")
 
@@ -81,7 +87,7 @@ class SitlServer:
         log: Callable[[str], None] | None = None,
     ) -> None:
         self.config = config
-        self.plant = Plant(airframe, plant_config)
+        self.plant = Plant(airframe, plant_config, kernel_factory(config.physics_kernel, log))
         self.on_stand = config.initial == "hover"
         if self.on_stand:
             self.plant.reset_hover(config.altitude_m)

@@ -1,0 +1,189 @@
+"""The plant's RK4 kernel compiled from C: the generated lines of ``sitl_plant.codegen`` built with the system
+C compiler, cached on disk, loaded with ctypes, and checked bit for bit against the generated Python before use.
+
+Why: one 1 kHz physics step of the generated Python costs ~26 us here (CPython boxes every float), so a 4 ms
+lockstep period is ~100 us of the SITL's ~230 us round trip; the same lines compiled take ~1 us per period
+with the call. Nothing is installed for it: a machine without a C compiler (or where the check fails) runs the
+generated Python, as before.
+
+Identity: the C source keeps every expression and its order (``codegen.generate_c_source``), and is built
+with ``-ffp-contract=off`` and without ``-ffast-math`` (no fused multiply-add, no reordering), so each IEEE
+double operation is the one CPython performs. :func:`load_c_kernel` does not take that on trust: it steps a
+few states with both kernels (with and without ext, through the ground) and refuses the compiled one unless
+every float is identical.
+
+Cache: ``$XDG_CACHE_HOME/vtol-companion/sitl-kernels`` (default ``~/.cache/...``), one shared object per
+hash of the C source, the compiler and its flags; built into a temporary file and ``os.replace``d, so
+SITL processes starting at once never load a half-written file. An unwritable cache builds in a temporary
+directory instead (~0.5 s per start).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import random
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+from sitl_plant.codegen import RK4Kernel, generate_c_source, make_python_kernel
+from vtol_companion.airframe import Airframe
+from vtol_companion.errors import ConfigError, VtolError
+
+KERNELS = ("auto", "c", "python")  # vtol-sitl --physics-kernel
+CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-fexcess-precision=standard")
+_COMPILERS = ("cc", "gcc", "clang")
+_BUILD_TIMEOUT_S = 60.0
+_DOUBLE_P = ctypes.POINTER(ctypes.c_double)
+
+
+class KernelUnavailableError(VtolError, RuntimeError):
+    """The compiled kernel cannot be used here (no compiler, build or load failed, or it differs)."""
+
+
+def cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "vtol-companion" / "sitl-kernels"
+
+
+def _compiler() -> str:
+    for name in _COMPILERS:
+        path = shutil.which(name)
+        if path:
+            return path
+    raise KernelUnavailableError(f"no C compiler on PATH ({', '.join(_COMPILERS)})")
+
+
+def _build(src: str, cc: str, out: Path) -> None:
+    """Compile ``src`` to the shared object ``out`` (atomically: a temporary file in its directory, renamed)."""
+    fd, tmp_so = tempfile.mkstemp(suffix=".so.tmp", dir=out.parent)
+    os.close(fd)
+    c_path = Path(tmp_so).with_suffix(".c")
+    try:
+        c_path.write_text(src, encoding="utf-8")
+        proc = subprocess.run(
+            [cc, *CFLAGS, "-o", tmp_so, str(c_path), "-lm"],
+            capture_output=True, text=True, timeout=_BUILD_TIMEOUT_S,
+        )  # fmt: skip
+        if proc.returncode != 0:
+            last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+            raise KernelUnavailableError(f"{cc} failed (exit {proc.returncode}): {last}")
+        os.replace(tmp_so, out)
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise KernelUnavailableError(f"building the C kernel with {cc}: {exc}") from exc
+    finally:
+        c_path.unlink(missing_ok=True)
+        Path(tmp_so).unlink(missing_ok=True)
+
+
+def _shared_object(src: str) -> ctypes.CDLL:
+    """The library built from ``src``: from the cache, else built there (or, with an unwritable cache, in a
+    temporary directory for this process only)."""
+    cc = _compiler()
+    key = hashlib.sha256("\0".join([src, cc, *CFLAGS, platform.machine()]).encode()).hexdigest()[:24]
+    path = cache_dir() / f"rk4-{key}.so"
+    try:
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if not os.access(path.parent, os.W_OK):
+                raise PermissionError(path.parent)
+            _build(src, cc, path)
+        return ctypes.CDLL(str(path))
+    except PermissionError:
+        with tempfile.TemporaryDirectory() as tmp:
+            private = Path(tmp) / "rk4.so"
+            _build(src, cc, private)
+            return ctypes.CDLL(str(private))  # the mapping outlives the file
+    except OSError as exc:
+        raise KernelUnavailableError(f"loading the C kernel from {path}: {exc}") from exc
+
+
+def _bind(lib: ctypes.CDLL, n_state: int, n_rotors: int) -> RK4Kernel:
+    """Python callables with the generated Python's signatures over the library's three functions."""
+    c_step, c_step0, c_steps = lib.rk4_step, lib.rk4_step_no_ext, lib.rk4_steps
+    c_step.restype = c_step0.restype = None
+    c_steps.restype = ctypes.c_int
+    c_step.argtypes = [_DOUBLE_P, _DOUBLE_P, _DOUBLE_P, ctypes.c_double, _DOUBLE_P]
+    c_step0.argtypes = [_DOUBLE_P, _DOUBLE_P, ctypes.c_double, _DOUBLE_P]
+    c_steps.argtypes = [_DOUBLE_P, _DOUBLE_P, ctypes.c_double, ctypes.c_int]
+    # one set of buffers per kernel, reused by every call (a plant steps on one thread)
+    xb, yb = (ctypes.c_double * n_state)(), (ctypes.c_double * n_state)()
+    wb, eb = (ctypes.c_double * n_rotors)(), (ctypes.c_double * 15)()
+
+    def step(x: list[float], w_sp: list[float], ext: tuple[float, ...], h: float) -> list[float]:
+        xb[:], wb[:], eb[:] = x, w_sp, ext
+        c_step(xb, wb, eb, h, yb)
+        return yb[:]
+
+    def step_no_ext(x: list[float], w_sp: list[float], ext: tuple[float, ...], h: float) -> list[float]:
+        xb[:], wb[:] = x, w_sp
+        c_step0(xb, wb, h, yb)
+        return yb[:]
+
+    def steps(x: list[float], w_sp: list[float], h: float, n: int) -> tuple[list[float], int]:
+        xb[:], wb[:] = x, w_sp
+        done = c_steps(xb, wb, h, n)
+        return xb[:], done
+
+    return RK4Kernel(step=step, step_no_ext=step_no_ext, steps=steps, name="c")
+
+
+def _check_identical(c: RK4Kernel, py: RK4Kernel, af: Airframe) -> None:
+    """Step a few states with both kernels; any float that differs (or a different step count) refuses c."""
+    rnd = random.Random(20261225)
+    w_max = af.omega_max_radps
+    for trial in range(4):
+        q = [rnd.uniform(-1.0, 1.0) for _ in range(4)]
+        qn = sum(v * v for v in q) ** 0.5
+        x = [rnd.uniform(-5.0, 5.0) for _ in range(6)] + [v / qn for v in q]
+        x += [rnd.uniform(-3.0, 3.0) for _ in range(3)]
+        x += [rnd.uniform(0.0, w_max) for _ in range(af.n_rotors)]
+        x[2] = -abs(x[2]) - 1e-3  # above the ground
+        if trial == 0:
+            x[2], x[5] = -0.01, 5.0  # falling onto it within two steps: rk4_steps stops there
+        w_sp = [rnd.uniform(0.0, w_max) if trial else 0.0 for _ in range(af.n_rotors)]
+        ext = tuple(rnd.uniform(-1.0, 1.0) for _ in range(15))
+        h = 1e-3 if trial < 3 else 7.3e-4
+        pairs = [
+            (c.step(x, w_sp, ext, h), py.step(x, w_sp, ext, h)),
+            (c.step_no_ext(x, w_sp, ext, h), py.step_no_ext(x, w_sp, ext, h)),
+            (c.steps(x, w_sp, h, 40), py.steps(x, w_sp, h, 40)),
+        ]
+        for got, want in pairs:
+            if got != want:
+                raise KernelUnavailableError(f"the compiled kernel differs from the generated Python ({af.name})")
+
+
+def load_c_kernel(af: Airframe, linear_drag: float) -> RK4Kernel:
+    """The compiled kernel for this airframe and drag, checked identical to the generated Python; raises
+    :class:`KernelUnavailableError` saying why not."""
+    lib = _shared_object(generate_c_source(af, linear_drag))
+    kernel = _bind(lib, 13 + af.n_rotors, af.n_rotors)
+    _check_identical(kernel, make_python_kernel(af, linear_drag), af)
+    return kernel
+
+
+def kernel_factory(choice: str, log: Callable[[str], None] | None = None) -> Callable[[Airframe, float], RK4Kernel]:
+    """The plant's kernel factory for ``--physics-kernel``: 'c' (the compiled one or an error), 'python' (the
+    generated Python) or 'auto' (the compiled one where it builds and checks, else Python, said in ``log``)."""
+    if choice not in KERNELS:
+        raise ConfigError(f"--physics-kernel {choice!r}: must be one of {', '.join(KERNELS)}")
+    say = log or (lambda _msg: None)
+
+    def make(af: Airframe, linear_drag: float) -> RK4Kernel:
+        if choice == "python":
+            return make_python_kernel(af, linear_drag)
+        try:
+            return load_c_kernel(af, linear_drag)
+        except KernelUnavailableError as exc:
+            if choice == "c":
+                raise ConfigError(f"--physics-kernel c: {exc}") from None
+            say(f"physics kernel: generated Python ({exc})")
+            return make_python_kernel(af, linear_drag)
+
+    return make
