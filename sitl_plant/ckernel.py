@@ -39,7 +39,6 @@ KERNELS = ("auto", "c", "python")  # vtol-sitl --physics-kernel
 CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-fexcess-precision=standard")
 _COMPILERS = ("cc", "gcc", "clang")
 _BUILD_TIMEOUT_S = 60.0
-_DOUBLE_P = ctypes.POINTER(ctypes.c_double)
 
 
 class KernelUnavailableError(VtolError, RuntimeError):
@@ -105,32 +104,32 @@ def _shared_object(src: str) -> ctypes.CDLL:
 
 def _bind(lib: ctypes.CDLL, n_state: int, n_rotors: int) -> RK4Kernel:
     """Python callables with the generated Python's signatures over the library's three functions."""
-    c_step, c_step0, c_steps = lib.rk4_step, lib.rk4_step_no_ext, lib.rk4_steps
-    c_step.restype = c_step0.restype = None
-    c_steps.restype = ctypes.c_int
-    c_step.argtypes = [_DOUBLE_P, _DOUBLE_P, _DOUBLE_P, ctypes.c_double, _DOUBLE_P]
-    c_step0.argtypes = [_DOUBLE_P, _DOUBLE_P, ctypes.c_double, _DOUBLE_P]
-    c_steps.argtypes = [_DOUBLE_P, _DOUBLE_P, ctypes.c_double, ctypes.c_int]
+    # prototypes taking buffer addresses as plain ints: ~0.7 us less per call than POINTER argtypes' checks
+    ptr, dbl = ctypes.c_void_p, ctypes.c_double
+    c_step = ctypes.CFUNCTYPE(None, ptr, ptr, ptr, dbl, ptr)(("rk4_step", lib))
+    c_step0 = ctypes.CFUNCTYPE(None, ptr, ptr, dbl, ptr)(("rk4_step_no_ext", lib))
+    c_steps = ctypes.CFUNCTYPE(ctypes.c_int, ptr, ptr, dbl, ctypes.c_int)(("rk4_steps", lib))
     # one set of buffers per kernel, reused by every call (a plant steps on one thread)
-    xb, yb = (ctypes.c_double * n_state)(), (ctypes.c_double * n_state)()
-    wb, eb = (ctypes.c_double * n_rotors)(), (ctypes.c_double * 15)()
+    xb, yb = (dbl * n_state)(), (dbl * n_state)()
+    wb, eb = (dbl * n_rotors)(), (dbl * 15)()
+    xa, ya, wa, ea = (ctypes.addressof(b) for b in (xb, yb, wb, eb))
 
     def step(x: list[float], w_sp: list[float], ext: tuple[float, ...], h: float) -> list[float]:
         xb[:], wb[:], eb[:] = x, w_sp, ext
-        c_step(xb, wb, eb, h, yb)
+        c_step(xa, wa, ea, h, ya)
         return yb[:]
 
     def step_no_ext(x: list[float], w_sp: list[float], ext: tuple[float, ...], h: float) -> list[float]:
         xb[:], wb[:] = x, w_sp
-        c_step0(xb, wb, h, yb)
+        c_step0(xa, wa, h, ya)
         return yb[:]
 
     def steps(x: list[float], w_sp: list[float], h: float, n: int) -> tuple[list[float], int]:
         xb[:], wb[:] = x, w_sp
-        done = c_steps(xb, wb, h, n)
+        done = c_steps(xa, wa, h, n)
         return xb[:], done
 
-    return RK4Kernel(step=step, step_no_ext=step_no_ext, steps=steps, name="c")
+    return RK4Kernel(step=step, step_no_ext=step_no_ext, steps=steps, name="c", owner=lib)
 
 
 def _check_identical(c: RK4Kernel, py: RK4Kernel, af: Airframe) -> None:

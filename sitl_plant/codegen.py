@@ -30,12 +30,14 @@ RK4Steps = Callable[[list[float], list[float], float, int], tuple[list[float], i
 @dataclass(frozen=True)
 class RK4Kernel:
     """The three generated steps the plant calls: ``step`` (with ext), ``step_no_ext`` (ext = 0) and ``steps``
-    (several ext = 0 steps in one call); ``name`` says which implementation ('python' or 'c')."""
+    (several ext = 0 steps in one call); ``name`` says which implementation ('python' or 'c'); ``owner`` is
+    what the callables need kept alive (the compiled library)."""
 
     step: RK4Step
     step_no_ext: RK4Step
     steps: RK4Steps
     name: str = "python"
+    owner: object = None
 
 
 KernelFactory = Callable[[Airframe, float], RK4Kernel]

@@ -97,6 +97,7 @@ class TelemetryStreams:
             if (t_sim is None or now_sim < t_sim) and (t_wall is None or now_wall < t_wall):
                 continue  # nothing of this client's is due yet (the common case between telemetry instants)
             next_due, last_sent = c.next_due_ns, c.last_sent_ns
+            t_sim = t_wall = None  # the client's earliest next instants, as reschedule_due finds them
             for name, iv, on_sim in c.streams_on:
                 now = now_sim if on_sim else now_wall
                 t = next_due[name]
@@ -108,8 +109,12 @@ class TelemetryStreams:
                     # not cost a message: the next one follows one physics step later); after a real
                     # stall, or when the lockstep period exceeds the interval, resynchronise instead.
                     t += iv
-                    next_due[name] = t if t > now - 2 * iv else now + iv
-            reschedule_due(c)
+                    t = next_due[name] = t if t > now - 2 * iv else now + iv
+                if on_sim:
+                    t_sim = t if t_sim is None or t < t_sim else t_sim
+                else:
+                    t_wall = t if t_wall is None or t < t_wall else t_wall
+            c.sim_due_ns, c.wall_due_ns = t_sim, t_wall  # reschedule_due(c) in the same pass
         for addr in expired:
             self.log(f"client {addr[0]}:{addr[1]} silent for {CLIENT_EXPIRY_NS // 1_000_000_000} s: forgotten")
             del self._clients[addr]

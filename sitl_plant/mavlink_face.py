@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import select
 import socket
 import time
 from collections.abc import Callable, Iterator
@@ -173,6 +174,8 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
             raise LinkError(f"--listen {endpoint}: cannot resolve host: {exc}") from exc
         self._sock.setblocking(False)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self._rx_poll = select.poll()  # poll(): is another datagram queued?
+        self._rx_poll.register(self._sock.fileno(), select.POLLIN)
         self.local_address: tuple[str, int] = self._sock.getsockname()
         if endpoint.mode == "udpout":
             try:
@@ -238,9 +241,16 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
 
         The caller may advance the plant at each yield, so commands take effect in the order received.
         """
+        recvfrom, pending = self._sock.recvfrom, self._rx_poll.poll
+        first = True
         while True:
+            # after a datagram, ask whether another is queued (poll, ~1 us) rather than let recvfrom fail with
+            # EAGAIN (a syscall and an exception, ~4 us): the end of every lockstep tick's drain
+            if not first and not pending(0):
+                return
+            first = False
             try:
-                data, addr = self._sock.recvfrom(65535)
+                data, addr = recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
@@ -325,13 +335,21 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
         running), so a broken or hostile sender cannot get full throttle by sending 1e9.
         """
         self.stats.motor_commands += 1
-        if len(values) != self.n or not all(-RANGE_TOL <= v <= 1.0 + RANGE_TOL for v in values):  # False for NaN
+        hi = 1.0 + RANGE_TOL
+        valid = len(values) == self.n
+        clamped = []
+        for v in values:
+            if not -RANGE_TOL <= v <= hi:  # also NaN
+                valid = False
+                break
+            clamped.append(0.0 if v < 0.0 else 1.0 if v > 1.0 else float(v))
+        if not valid:
             self.stats.bad_motor_commands += 1
             return True
         if not self.armed:
             self.stats.ignored_disarmed += 1
             return True
-        self.actuator_set = [0.0 if v < 0.0 else 1.0 if v > 1.0 else float(v) for v in values]
+        self.actuator_set = clamped
         self.last_cmd_t_ns = self.plant.t_ns
         self.update_outputs()
         if self.timed_out:

@@ -157,11 +157,14 @@ class SitlServer:
         face.send_due()
         while not stop():
             self.waiter.wait(_IDLE_WAIT_S)
+            ticked = False
             for _tick in face.poll():
                 self.advance(period)
                 face.check_timeout()
-                face.send_due()
-            face.send_due()  # new clients get their first telemetry; HEARTBEAT on the wall clock
+                face.send_due()  # what fell due, on both clocks
+                ticked = True
+            if not ticked:
+                face.send_due()  # new clients get their first telemetry; HEARTBEAT on the wall clock
 
     def _run_realtime(self, stop: Callable[[], bool]) -> None:
         face, plant = self.face, self.plant

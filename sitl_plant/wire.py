@@ -35,8 +35,14 @@ def _crc_x25(data: bytes) -> int:
 crc16 = getattr(mavlink, "mcrf4xx", None) or _crc_x25
 
 
-_HEADER_TAIL = struct.Struct("<BBBBBBHB")  # a MAVLink 2 header after its magic byte (what the CRC covers)
 _EXTRA = {}  # message class -> its CRC-extra byte, as bytes
+_PACKERS: dict[Any, tuple[Any, bytes, bytes]] = {}  # message class -> (payload packer, id bytes, CRC extra)
+
+
+def _packer(msg_cls) -> tuple[Any, bytes, bytes]:
+    mid = msg_cls.id
+    extra = _EXTRA.setdefault(msg_cls, bytes((msg_cls.crc_extra,)))
+    return _PACKERS.setdefault(msg_cls, (msg_cls.unpacker.pack, bytes((mid & 0xFF, mid >> 8 & 0xFF, mid >> 16)), extra))
 
 
 def fast_pack(mav, msg_cls, *wire_values) -> bytes:
@@ -47,12 +53,9 @@ def fast_pack(mav, msg_cls, *wire_values) -> bytes:
     three buffers per frame. Uses pymavlink's own layout (``unpacker``, ``crc_extra``, ``id``) and CRC.
     Does not advance ``mav.seq``.
     """
-    payload = msg_cls.unpacker.pack(*wire_values).rstrip(b"\0") or b"\0"  # MAVLink 2 zero truncation
-    mid = msg_cls.id
-    body = _HEADER_TAIL.pack(
-        len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
-    ) + payload
-    extra = _EXTRA.get(msg_cls) or _EXTRA.setdefault(msg_cls, bytes((msg_cls.crc_extra,)))
+    pack, mid, extra = _PACKERS.get(msg_cls) or _packer(msg_cls)
+    payload = pack(*wire_values).rstrip(b"\0") or b"\0"  # MAVLink 2 zero truncation
+    body = bytes((len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent)) + mid + payload
     return b"\xfd" + body + _CRC.pack(crc16(body + extra))
 
 
@@ -64,6 +67,12 @@ class _FastFrame:
     __slots__ = ("src_component", "src_system")
     msg_cls: Any  # the pymavlink message class
     msg_type = ""
+    # from msg_cls, set below for each subclass: its CRC-extra byte, payload size, layout and a zero payload
+    crc_extra = b""
+    size = 0
+    unpack: Any = None
+    unpack_from: Any = None
+    zeros = b""
 
     def get_type(self) -> str:
         return self.msg_type
@@ -78,16 +87,13 @@ class _FastFrame:
     def _values(cls, frame: bytes) -> tuple | None:
         """The payload's values in wire order; None if the CRC is wrong (the caller then lets pymavlink
         reject the frame and count it)."""
-        msg_cls = cls.msg_cls
         plen = frame[1]
         end = 10 + plen
-        (crc,) = _CRC.unpack_from(frame, end)
-        if crc16(frame[1:end] + _EXTRA[msg_cls]) != crc:
+        if crc16(frame[1:end] + cls.crc_extra) != frame[end] | frame[end + 1] << 8:
             return None
-        size = msg_cls.unpacker.size
-        payload = frame[10:end]
-        payload = payload + bytes(size - plen) if plen < size else payload[:size]
-        return msg_cls.unpacker.unpack(payload)
+        if plen >= cls.size:
+            return cls.unpack_from(frame, 10)
+        return cls.unpack(frame[10:end] + cls.zeros[plen:])  # the truncated zeros back
 
 
 class _FastHil(_FastFrame):
@@ -128,7 +134,9 @@ class _FastAttitude(_FastFrame):
 
 _FAST_DECODERS = {c.msg_cls.id: c.decode for c in (_FastHil, _FastAttitude)}
 for _c in (_FastHil, _FastAttitude):
-    _EXTRA[_c.msg_cls] = bytes((_c.msg_cls.crc_extra,))
+    _c.crc_extra = _EXTRA[_c.msg_cls] = bytes((_c.msg_cls.crc_extra,))
+    _c.size, _c.unpack, _c.unpack_from = _c.msg_cls.unpacker.size, _c.msg_cls.unpacker.unpack, _c.msg_cls.unpacker.unpack_from
+    _c.zeros = bytes(_c.size)
 
 
 @dataclass
@@ -169,8 +177,18 @@ class DatagramDecoder:
         ``only_ids``: decode only these message ids and skip the other frames unchecked (a client that
         needs one message need not pay for decoding the rest).
         """
+        n = len(data)
+        if n >= 12 and data[0] == 0xFD and not data[2] and n == 12 + data[1] and self._mav.signing.secret_key is None:
+            # the loop rate's datagram: one unsigned frame of a fast-path message (else the general path below)
+            msg_id = data[7] | data[8] << 8 | data[9] << 16
+            fast_decode = _FAST_DECODERS.get(msg_id)
+            if fast_decode is not None and (only_ids is None or msg_id in only_ids):
+                fast = fast_decode(data)
+                if fast is not None:
+                    self.stats.frames += 1
+                    return [fast]
         out = []
-        i, n = 0, len(data)
+        i = 0
         while i < n:
             magic = data[i]
             if magic == 0xFD:

@@ -7,8 +7,10 @@ by one lockstep period, so speed = simulated time / wall time (and, robust to st
 the speed a median round trip implies). A round trip is measured from sending a command to receiving the
 ATTITUDE it produced.
 
-Baseline: the same plant in-process (``Plant.advance`` for one lockstep period per call), half measured
-before and half after the UDP run so that a shared machine's load affects both alike.
+Baseline: the same plant in-process (``Plant.advance`` for one lockstep period per call) with the kernel the
+SITL integrates with (``--sitl-physics-kernel``, default auto: the compiled RK4 where this machine builds it,
+``sitl_plant.ckernel``), and with the generated Python beside it; half of each measured before and half after
+the UDP runs so that a shared machine's load affects all alike.
 
 The UDP run is made twice, in the same run: with both sides' lockstep waits as shipped (a short spin before
 sleeping, ``vtol-sitl --lockstep-spin``, the probe alike: ``sitl_plant.waiting``) and, as the baseline, with
@@ -47,12 +49,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--sitl-spin", type=float, default=SPIN_S, metavar="S",
         help=f"both sides' lockstep spin before sleeping in the first UDP run ({SPIN_S}; the second run: 0)",
     )  # fmt: skip
+    p.add_argument(
+        "--sitl-physics-kernel", choices=("auto", "c", "python"), default="auto",
+        help="the SITL's RK4 implementation (vtol-sitl --physics-kernel; auto)",
+    )  # fmt: skip
 
 
-def _inprocess(airframe, physics_rate_hz: float, period_ns: int, ticks: int) -> tuple[list[int], float]:
+def _inprocess(
+    airframe, physics_rate_hz: float, period_ns: int, ticks: int, kernel: str
+) -> tuple[list[int], float, str]:
+    from sitl_plant.ckernel import kernel_factory
     from sitl_plant.dynamics import Plant, PlantConfig
 
-    plant = Plant(airframe, PlantConfig(physics_rate_hz=physics_rate_hz))
+    plant = Plant(airframe, PlantConfig(physics_rate_hz=physics_rate_hz), kernel_factory(kernel))
     plant.reset_hover()
     cmd = plant.hover_command().tolist()
     times = []
@@ -61,7 +70,7 @@ def _inprocess(airframe, physics_rate_hz: float, period_ns: int, ticks: int) -> 
         t0 = time.perf_counter_ns()
         plant.advance(cmd, period_ns)
         times.append(time.perf_counter_ns() - t0)
-    return times, (time.perf_counter_ns() - t_start) / 1e9
+    return times, (time.perf_counter_ns() - t_start) / 1e9, plant.kernel_name
 
 
 def _lockstep_udp(args: argparse.Namespace, airframe, period_ns: int, ticks: int, spin_s: float) -> dict[str, Any]:
@@ -73,7 +82,7 @@ def _lockstep_udp(args: argparse.Namespace, airframe, period_ns: int, ticks: int
         sys.executable, "-m", "sitl_plant", "--listen", "udpin:127.0.0.1:0", "--lockstep", "--quiet",
         "--lockstep-period", repr(period_ns / 1e9), "--physics-rate", repr(args.sitl_physics_rate),
         "--initial", "hover", "--airframe", args.sitl_airframe, "--command-timeout", "10",
-        "--lockstep-spin", repr(spin_s),
+        "--lockstep-spin", repr(spin_s), "--physics-kernel", args.sitl_physics_kernel,
     ]  # fmt: skip
     with sitl_subprocess(argv) as (port, proc):
         client = ProbeClient("127.0.0.1", port, timeout_s=5.0, spin_s=spin_s)
@@ -132,26 +141,34 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     period_ns = round(args.sitl_period * 1e9)
     ticks = max(10, round(args.sitl_seconds * 1e9 / period_ns))
     half = ticks // 2
-    base_a, wall_a = _inprocess(airframe, args.sitl_physics_rate, period_ns, half)
+    base_a, wall_a, kernel = _inprocess(airframe, args.sitl_physics_rate, period_ns, half, args.sitl_physics_kernel)
+    py_a, py_wall_a, _ = _inprocess(airframe, args.sitl_physics_rate, period_ns, half, "python")
     udp = _lockstep_udp(args, airframe, period_ns, ticks, args.sitl_spin)
     udp_sleeping = _lockstep_udp(args, airframe, period_ns, ticks, 0.0)
-    base_b, wall_b = _inprocess(airframe, args.sitl_physics_rate, period_ns, ticks - half)
+    py_b, py_wall_b, _ = _inprocess(airframe, args.sitl_physics_rate, period_ns, ticks - half, "python")
+    base_b, wall_b, _ = _inprocess(airframe, args.sitl_physics_rate, period_ns, ticks - half, args.sitl_physics_kernel)
     base_sim_s = ticks * period_ns / 1e9
-    base = base_a + base_b
-    inproc = {
-        "speed_x": base_sim_s / (wall_a + wall_b),
-        "speed_at_median_x": period_ns / float(np.median(base)),
-        "tick": stats_us(base),
-    }
+
+    def inprocess(times: list[int], wall_s: float) -> dict[str, Any]:
+        return {
+            "speed_x": base_sim_s / wall_s,
+            "speed_at_median_x": period_ns / float(np.median(times)),
+            "tick": stats_us(times),
+        }
+
+    inproc = inprocess(base_a + base_b, wall_a + wall_b)
+    inproc_python = inprocess(py_a + py_b, py_wall_a + py_wall_b)
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {
         "physics_rate_hz": args.sitl_physics_rate,
         "lockstep_period_s": period_ns / 1e9,
         "simulated_s": base_sim_s,
         "airframe": airframe.name,
+        "physics_kernel": kernel,  # what the in-process plant got from the SITL's choice ('c' or 'python')
         "lockstep_udp": udp,
         "baseline_lockstep_udp_sleeping": udp_sleeping,
         "baseline_inprocess_physics": inproc,
+        "baseline_inprocess_physics_python": inproc_python,
         "udp_overhead_per_tick_us": udp["round_trip"]["median_us"] - inproc["tick"]["median_us"],
         "target_speed_x": TARGET_SPEED_X,
         "meets_target": udp["speed_x"] >= TARGET_SPEED_X,
@@ -162,7 +179,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def format_text(r: dict[str, Any]) -> str:
     u, b = r["lockstep_udp"], r["baseline_inprocess_physics"]
-    z = r.get("baseline_lockstep_udp_sleeping")
+    z, bp = r.get("baseline_lockstep_udp_sleeping"), r.get("baseline_inprocess_physics_python")
     load = "n/a" if r["load_average_1m"] is None else f"{r['load_average_1m']:.2f}"
 
     def cpu(run: dict[str, Any]) -> str:
@@ -183,7 +200,12 @@ def format_text(r: dict[str, Any]) -> str:
     if z is not None:
         lines.append(row("baseline: UDP, both sides sleep", z["speed_x"], z["speed_at_median_x"], z["round_trip"]))
     lines += [
-        row("baseline: in-process physics", b["speed_x"], b["speed_at_median_x"], b["tick"]),
+        row(f"baseline: in-process physics ({r.get('physics_kernel', '?')})", b["speed_x"], b["speed_at_median_x"],
+            b["tick"]),
+    ]  # fmt: skip
+    if bp is not None:
+        lines.append(row("baseline: in-process, generated Python", bp["speed_x"], bp["speed_at_median_x"], bp["tick"]))
+    lines += [
         f"  SITL CPU per simulated second -> {cpu(u)} real time with the spin (spin included)"
         + ("" if z is None else f", {cpu(z)} sleeping")
         + f"; client CPU {u['client_cpu_s']:.2f} s"
