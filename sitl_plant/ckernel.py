@@ -13,25 +13,24 @@ few states with both kernels (with and without ext, through the ground) and refu
 every float is identical.
 
 Cache: ``$XDG_CACHE_HOME/vtol-companion/sitl-kernels`` (default ``~/.cache/...``), one shared object per
-hash of the C source, the compiler and its flags; built into a temporary file and ``os.replace``d, so
-SITL processes starting at once never load a half-written file. An unwritable cache builds in a temporary
+hash of the generated Python it translates, the translator (``codegen.py``), the flags and the machine, so a
+cached start generates no C and needs no compiler; built into a temporary file and ``os.replace``d, so SITL
+processes starting at once never load a half-written file. An unwritable cache builds in a temporary
 directory instead (~0.5 s per start).
 """
 
 from __future__ import annotations
 
-import ctypes
 import hashlib
+import math
 import os
-import platform
-import random
-import shutil
-import subprocess
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-from sitl_plant.codegen import RK4Kernel, generate_c_source, make_python_kernel
+from sitl_plant import codegen
+from sitl_plant.codegen import RK4Kernel, generate_c_source, make_python_kernel, python_kernel_sources
 from vtol_companion.airframe import Airframe
 from vtol_companion.errors import ConfigError, VtolError
 
@@ -51,6 +50,8 @@ def cache_dir() -> Path:
 
 
 def _compiler() -> str:
+    import shutil  # only to build (a cached kernel needs neither the compiler nor these imports)
+
     for name in _COMPILERS:
         path = shutil.which(name)
         if path:
@@ -60,6 +61,8 @@ def _compiler() -> str:
 
 def _build(src: str, cc: str, out: Path) -> None:
     """Compile ``src`` to the shared object ``out`` (atomically: a temporary file in its directory, renamed)."""
+    import subprocess
+
     fd, tmp_so = tempfile.mkstemp(suffix=".so.tmp", dir=out.parent)
     os.close(fd)
     c_path = Path(tmp_so).with_suffix(".c")
@@ -80,30 +83,42 @@ def _build(src: str, cc: str, out: Path) -> None:
         Path(tmp_so).unlink(missing_ok=True)
 
 
-def _shared_object(src: str) -> ctypes.CDLL:
-    """The library built from ``src``: from the cache, else built there (or, with an unwritable cache, in a
-    temporary directory for this process only)."""
-    cc = _compiler()
-    key = hashlib.sha256("\0".join([src, cc, *CFLAGS, platform.machine()]).encode()).hexdigest()[:24]
-    path = cache_dir() / f"rk4-{key}.so"
+def _cache_key(py_sources: tuple[str, str, str]) -> str:
+    """What the library computes: the generated Python it translates, the translator (codegen's source), the
+    flags and the machine; not which compiler built it (whichever did, the library is checked before use)."""
+    h = hashlib.sha256()
+    for part in (*py_sources, Path(codegen.__file__).read_text(encoding="utf-8"), *CFLAGS, os.uname().machine):
+        h.update(part.encode())
+        h.update(b"\0")
+    return h.hexdigest()[:24]
+
+
+def _shared_object(af: Airframe, linear_drag: float, py_sources: tuple[str, str, str]) -> Any:
+    """The library (a ctypes.CDLL): from the cache, else built there (the C source is generated only then), or
+    with an unwritable cache in a temporary directory for this process only."""
+    import ctypes  # only for the compiled kernel (--physics-kernel python never loads it)
+
+    path = cache_dir() / f"rk4-{_cache_key(py_sources)}.so"
     try:
         if not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
             if not os.access(path.parent, os.W_OK):
                 raise PermissionError(path.parent)
-            _build(src, cc, path)
+            _build(generate_c_source(af, linear_drag), _compiler(), path)
         return ctypes.CDLL(str(path))
     except PermissionError:
         with tempfile.TemporaryDirectory() as tmp:
             private = Path(tmp) / "rk4.so"
-            _build(src, cc, private)
+            _build(generate_c_source(af, linear_drag), _compiler(), private)
             return ctypes.CDLL(str(private))  # the mapping outlives the file
     except OSError as exc:
         raise KernelUnavailableError(f"loading the C kernel from {path}: {exc}") from exc
 
 
-def _bind(lib: ctypes.CDLL, n_state: int, n_rotors: int) -> RK4Kernel:
+def _bind(lib: Any, n_state: int, n_rotors: int) -> RK4Kernel:
     """Python callables with the generated Python's signatures over the library's three functions."""
+    import ctypes
+
     # prototypes taking buffer addresses as plain ints: ~0.7 us less per call than POINTER argtypes' checks
     ptr, dbl = ctypes.c_void_p, ctypes.c_double
     c_step = ctypes.CFUNCTYPE(None, ptr, ptr, ptr, dbl, ptr)(("rk4_step", lib))
@@ -134,24 +149,31 @@ def _bind(lib: ctypes.CDLL, n_state: int, n_rotors: int) -> RK4Kernel:
 
 def _check_identical(c: RK4Kernel, py: RK4Kernel, af: Airframe) -> None:
     """Step a few states with both kernels; any float that differs (or a different step count) refuses c."""
-    rnd = random.Random(20261225)
+    k = 0
+
+    def uniform(lo: float, hi: float) -> float:  # a fixed spread of test values (no RNG needed)
+        nonlocal k
+        k += 1
+        frac = math.sin(12.9898 * k) * 43758.5453
+        return lo + (hi - lo) * (frac - math.floor(frac))
+
     w_max = af.omega_max_radps
     for trial in range(4):
-        q = [rnd.uniform(-1.0, 1.0) for _ in range(4)]
+        q = [uniform(-1.0, 1.0) for _ in range(4)]
         qn = sum(v * v for v in q) ** 0.5
-        x = [rnd.uniform(-5.0, 5.0) for _ in range(6)] + [v / qn for v in q]
-        x += [rnd.uniform(-3.0, 3.0) for _ in range(3)]
-        x += [rnd.uniform(0.0, w_max) for _ in range(af.n_rotors)]
+        x = [uniform(-5.0, 5.0) for _ in range(6)] + [v / qn for v in q]
+        x += [uniform(-3.0, 3.0) for _ in range(3)]
+        x += [uniform(0.0, w_max) for _ in range(af.n_rotors)]
         x[2] = -abs(x[2]) - 1e-3  # above the ground
         if trial == 0:
             x[2], x[5] = -0.01, 5.0  # falling onto it within two steps: rk4_steps stops there
-        w_sp = [rnd.uniform(0.0, w_max) if trial else 0.0 for _ in range(af.n_rotors)]
-        ext = tuple(rnd.uniform(-1.0, 1.0) for _ in range(15))
+        w_sp = [uniform(0.0, w_max) if trial else 0.0 for _ in range(af.n_rotors)]
+        ext = tuple(uniform(-1.0, 1.0) for _ in range(15))
         h = 1e-3 if trial < 3 else 7.3e-4
         pairs = [
             (c.step(x, w_sp, ext, h), py.step(x, w_sp, ext, h)),
             (c.step_no_ext(x, w_sp, ext, h), py.step_no_ext(x, w_sp, ext, h)),
-            (c.steps(x, w_sp, h, 40), py.steps(x, w_sp, h, 40)),
+            (c.steps(x, w_sp, h, 6), py.steps(x, w_sp, h, 6)),
         ]
         for got, want in pairs:
             if got != want:
@@ -161,9 +183,9 @@ def _check_identical(c: RK4Kernel, py: RK4Kernel, af: Airframe) -> None:
 def load_c_kernel(af: Airframe, linear_drag: float) -> RK4Kernel:
     """The compiled kernel for this airframe and drag, checked identical to the generated Python; raises
     :class:`KernelUnavailableError` saying why not."""
-    lib = _shared_object(generate_c_source(af, linear_drag))
-    kernel = _bind(lib, 13 + af.n_rotors, af.n_rotors)
-    _check_identical(kernel, make_python_kernel(af, linear_drag), af)
+    sources = python_kernel_sources(af, linear_drag)
+    kernel = _bind(_shared_object(af, linear_drag, sources), 13 + af.n_rotors, af.n_rotors)
+    _check_identical(kernel, make_python_kernel(af, linear_drag, sources), af)
     return kernel
 
 

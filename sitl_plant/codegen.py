@@ -239,12 +239,26 @@ def make_rk4_steps(af: Airframe, linear_drag: float) -> RK4Steps:
     return _compile(generate_rk4_steps_source(af, linear_drag), "rk4_steps", af)
 
 
-def make_python_kernel(af: Airframe, linear_drag: float) -> RK4Kernel:
-    """The generated Python steps (the plant's default kernel, and the oracle of the compiled one)."""
+def python_kernel_sources(af: Airframe, linear_drag: float) -> tuple[str, str, str]:
+    """The Python sources of :class:`RK4Kernel`'s three steps (step, step_no_ext, steps). They determine the
+    C source too (it is their lines translated), so ``sitl_plant.ckernel`` keys its cache on them."""
+    return (
+        generate_rk4_source(af, linear_drag),
+        generate_rk4_source(af, linear_drag, with_ext=False),
+        generate_rk4_steps_source(af, linear_drag),
+    )
+
+
+def make_python_kernel(
+    af: Airframe, linear_drag: float, sources: tuple[str, str, str] | None = None
+) -> RK4Kernel:
+    """The generated Python steps (the plant's default kernel, and the oracle of the compiled one), compiled
+    from ``sources`` (:func:`python_kernel_sources`, generated here when None)."""
+    step, step_no_ext, steps = sources or python_kernel_sources(af, linear_drag)
     return RK4Kernel(
-        step=make_rk4_step(af, linear_drag),
-        step_no_ext=make_rk4_step(af, linear_drag, with_ext=False),
-        steps=make_rk4_steps(af, linear_drag),
+        step=_compile(step, "rk4_step", af),
+        step_no_ext=_compile(step_no_ext, "rk4_step", af),
+        steps=_compile(steps, "rk4_steps", af),
         name="python",
     )
 

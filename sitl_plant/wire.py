@@ -135,7 +135,8 @@ class _FastAttitude(_FastFrame):
 _FAST_DECODERS = {c.msg_cls.id: c.decode for c in (_FastHil, _FastAttitude)}
 for _c in (_FastHil, _FastAttitude):
     _c.crc_extra = _EXTRA[_c.msg_cls] = bytes((_c.msg_cls.crc_extra,))
-    _c.size, _c.unpack, _c.unpack_from = _c.msg_cls.unpacker.size, _c.msg_cls.unpacker.unpack, _c.msg_cls.unpacker.unpack_from
+    _layout = _c.msg_cls.unpacker
+    _c.size, _c.unpack, _c.unpack_from = _layout.size, _layout.unpack, _layout.unpack_from
     _c.zeros = bytes(_c.size)
 
 

@@ -142,8 +142,9 @@ def test_the_compiled_steps_equal_the_generated_python_on_random_states(airframe
         assert c.steps(x, w_sp, 1e-3, 9) == py.steps(x, w_sp, 1e-3, 9)  # stopping at the ground alike
 
 
-def test_auto_falls_back_to_the_generated_python_without_a_compiler(monkeypatch):
+def test_auto_falls_back_to_the_generated_python_without_a_compiler(monkeypatch, tmp_path):
     ckernel = _ck()
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # nothing built yet (a cached kernel needs no compiler)
     monkeypatch.setattr(ckernel, "_COMPILERS", ("no-such-compiler-vtol",))
     said: list[str] = []
     plant = Plant(load_airframe("f450"), PlantConfig(), ckernel.kernel_factory("auto", said.append))
