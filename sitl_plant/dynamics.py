@@ -31,6 +31,7 @@ from vtol_companion.errors import ConfigError
 _SENSOR_BLOCK = 256  # sensor-noise samples drawn at once (one per physics step)
 _NOISE_BLOCK = 256  # process-noise steps drawn at once: the same numbers as one draw of 6 per step, ~10x cheaper
 _new, _setattr = object.__new__, object.__setattr__
+_INTEGER = (int, np.integer)  # what a duration in ns may be (bool excluded separately); built once, not per call
 _EXT_OFFSET = {"torque_body_Nm": 0, "force_ned_N": 3, "wind_ned_mps": 6}  # disturbance kind -> index in ext
 
 
@@ -270,7 +271,7 @@ class Plant:
         w = vals["rotor_omega_radps"]
         if min(w) < 0 or max(w) > self._omega_max:
             raise ConfigError(f"PlantState.rotor_omega_radps must be within [0, {self._omega_max}], got {w}")
-        if isinstance(state.t_ns, bool) or not isinstance(state.t_ns, int | np.integer) or state.t_ns < 0:
+        if isinstance(state.t_ns, bool) or not isinstance(state.t_ns, _INTEGER) or state.t_ns < 0:
             raise ConfigError(f"PlantState.t_ns must be an integer >= 0, got {state.t_ns!r}")
         self._x = (
             vals["position_ned_m"]
@@ -297,7 +298,7 @@ class Plant:
     def advance(self, motor_cmd_norm: Any, duration_ns: int) -> None:
         """:meth:`step` without building the returned snapshot (the SITL loop's fast path)."""
         w_sp = self._setpoints(motor_cmd_norm)
-        if isinstance(duration_ns, bool) or not isinstance(duration_ns, int | np.integer) or duration_ns < 0:
+        if isinstance(duration_ns, bool) or not isinstance(duration_ns, _INTEGER) or duration_ns < 0:
             raise ConfigError(f"step duration_ns must be an integer >= 0, got {duration_ns!r}")
         self._w_sp = w_sp
         remaining = int(duration_ns)
@@ -320,7 +321,7 @@ class Plant:
 
     def hold(self, duration_ns: int) -> PlantState:
         """Advance time by ``duration_ns`` with the state frozen: the vehicle clamped on a test stand."""
-        if isinstance(duration_ns, bool) or not isinstance(duration_ns, int | np.integer) or duration_ns < 0:
+        if isinstance(duration_ns, bool) or not isinstance(duration_ns, _INTEGER) or duration_ns < 0:
             raise ConfigError(f"hold duration_ns must be an integer >= 0, got {duration_ns!r}")
         self._t_ns += int(duration_ns)
         steps = int(duration_ns) // self.physics_step_ns
