@@ -124,6 +124,19 @@ class FaceOutputs:
             self._motor_on_rotor = any(_is_motor(f) for f in self.functions[: self.n])
             self._motor_on_any = any(_is_motor(f) for f in self.functions)
             self._rotors_from_set = self.functions[: self.n] == [FUNC_ACTUATOR_SET_1 + i for i in range(self.n)]
+            # per output, what _output_value reads: (0, -1) no function, (1, k) Actuator Set k, (2, k) Motor k
+            # (k = -1: beyond this vehicle's rotors, the value 0)
+            plan = []
+            for f in self.functions:
+                if FUNC_ACTUATOR_SET_1 <= f < FUNC_ACTUATOR_SET_1 + 6:
+                    k = f - FUNC_ACTUATOR_SET_1
+                    plan.append((1, k if k < self.n else -1))
+                elif _is_motor(f):
+                    k = f - FUNC_MOTOR_1
+                    plan.append((2, k if k < self.n else -1))
+                else:
+                    plan.append((0, -1))
+            self._output_plan = plan
 
     def _param_message(self, msg: Any, client: Any) -> None:
         mtype = msg.get_type()
@@ -218,15 +231,15 @@ class FaceOutputs:
         signal = self._signal
         lo, span = self._value_lo, self._value_span
         mid, half = (PWM_MIN_US + PWM_MAX_US) / 2.0, (PWM_MAX_US - PWM_MIN_US) / 2.0
+        aset, acmd = self.actuator_set, self._autopilot_cmd
         vals = []
-        for f in self.functions:
-            c = self._output_value(f)
-            if c is None:
+        for kind, k in self._output_plan:  # _output_value's reading of each output's function, planned once
+            if kind == 0:
                 vals.append(0.0)
-            elif _is_motor(f):
-                vals.append(PWM_MIN_US + (PWM_MAX_US - PWM_MIN_US) * signal(c))
+            elif kind == 2:
+                vals.append(PWM_MIN_US + (PWM_MAX_US - PWM_MIN_US) * signal(acmd[k] if k >= 0 else 0.0))
             else:
-                vals.append(mid + half * (lo + span * signal(c)))
+                vals.append(mid + half * (lo + span * signal(aset[k] if k >= 0 else 0.0)))
         return vals + [0.0] * (32 - 2 * self.n)
 
     def landed_state(self) -> int:

@@ -236,19 +236,20 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
 
     # -- receive -------------------------------------------------------------------------------------------
 
-    def poll(self) -> Iterator[bool]:
-        """Drain the socket; handle every frame in order. Yields once per motor command (a lockstep tick).
+    def poll(self, max_datagrams: int = 0) -> Iterator[bool]:
+        """Drain the socket (at most ``max_datagrams``; 0: all queued); handle every frame in order. Yields once
+        per motor command (a lockstep tick).
 
         The caller may advance the plant at each yield, so commands take effect in the order received.
         """
         recvfrom, pending = self._sock.recvfrom, self._rx_poll.poll
-        first = True
+        taken = 0
         while True:
             # after a datagram, ask whether another is queued (poll, ~1 us) rather than let recvfrom fail with
-            # EAGAIN (a syscall and an exception, ~4 us): the end of every lockstep tick's drain
-            if not first and not pending(0):
+            # EAGAIN (a syscall and an exception, ~4 us): the end of every drain
+            if taken and (taken == max_datagrams or not pending(0)):
                 return
-            first = False
+            taken += 1
             try:
                 data, addr = recvfrom(65535)
             except (BlockingIOError, InterruptedError):

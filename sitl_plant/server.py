@@ -158,7 +158,9 @@ class SitlServer:
         while not stop():
             self.waiter.wait(_IDLE_WAIT_S)
             ticked = False
-            for _tick in face.poll():
+            # one datagram per wait: a lockstep client's command is alone in the queue (it waits for the reply),
+            # and anything behind it makes the next wait return at once, so no poll asks whether more is queued
+            for _tick in face.poll(1):
                 self.advance(period)
                 face.check_timeout()
                 face.send_due()  # what fell due, on both clocks

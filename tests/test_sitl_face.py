@@ -425,3 +425,43 @@ def test_a_stream_asked_for_between_instants_joins_the_grid_of_the_others():
     finally:
         sock.close()
         face.close()
+
+
+@pytest.mark.parametrize(
+    "functions",
+    [
+        [301, 302, 303, 304, 101, 102, 103, 104],  # the default
+        [101, 102, 103, 104, 301, 302, 303, 304],  # the autopilot on the rotors
+        [302, 301, 305, 0, 104, 306, 0, 112],  # swapped, Actuator Set 5/6 and Motor 12 beyond 4 rotors, none
+    ],
+)
+def test_actuator_output_status_reads_each_output_function_as_output_value_does(functions):
+    # Guards the planned per-output reading of actuator_outputs_us (a hot path of ACTUATOR_OUTPUT_STATUS):
+    # the same PWM, float for float, as reading every output through _output_value.
+    from sitl_plant.face_outputs import PWM_MAX_US, PWM_MIN_US, _is_motor
+
+    plant = Plant(load_airframe("f450"))
+    plant.reset_hover()
+    face = MavlinkFace(parse_endpoint("udpin:127.0.0.1:0"), plant)
+    try:
+        for i, f in enumerate(functions):
+            face.params[f"PWM_MAIN_FUNC{i + 1}"] = (float(f), face.params[f"PWM_MAIN_FUNC{i + 1}"][1])
+        face._apply_functions()
+        face._arm_disarm(1.0, 0.0)
+        face.actuator_set = [0.1, 0.55, 0.9, 0.0]
+        got = face.actuator_outputs_us()
+        mid, half = (PWM_MIN_US + PWM_MAX_US) / 2.0, (PWM_MAX_US - PWM_MIN_US) / 2.0
+        lo, span, signal = face._value_lo, face._value_span, face._signal
+        want = []
+        for f in face.functions:
+            c = face._output_value(f)
+            if c is None:
+                want.append(0.0)
+            elif _is_motor(f):
+                want.append(PWM_MIN_US + (PWM_MAX_US - PWM_MIN_US) * signal(c))
+            else:
+                want.append(mid + half * (lo + span * signal(c)))
+        assert got == want + [0.0] * 24
+        assert len(set(got[:8])) > 3  # the functions really differ
+    finally:
+        face.close()
