@@ -124,8 +124,10 @@ class Autopilot:
             kr * (g.att * (pitch_sp - pitch) - x[11]),
             kr * (g.yaw * yaw_err - x[12]),
         ]
-        tx, ty, tz = (self._inertia @ np.array(rate_err)).tolist()
-        f = self._pinv @ np.array([thrust, tx, ty, tz])
+        # ndarray.dot: the same BLAS product as @ on these C-contiguous float64 operands, without the matmul
+        # ufunc's dispatch (~1 us each; equal to @ float for float over 1e5 random vectors per airframe here)
+        tx, ty, tz = self._inertia.dot(np.array(rate_err)).tolist()
+        f = self._pinv.dot(np.array([thrust, tx, ty, tz]))
         # clipped to [0, f_max] on Python floats exactly as np.clip does it (NaN and -0.0 stay)
         hi, kT, w_max = self._f_max, self._kT, self.af.omega_max_radps
         return [math.sqrt((0.0 if fi < 0.0 else hi if fi > hi else fi) / kT) / w_max for fi in f.tolist()]

@@ -465,3 +465,17 @@ def test_actuator_output_status_reads_each_output_function_as_output_value_does(
         assert len(set(got[:8])) > 3  # the functions really differ
     finally:
         face.close()
+
+
+@pytest.mark.parametrize("airframe_name", ["f450", "f450-x", "px4-sih-quadx"])
+def test_the_autopilots_products_by_dot_equal_matmul(airframe_name):
+    # Guards Autopilot.command_x's ndarray.dot (chosen over @ for speed): the same floats as @ would give.
+    from sitl_plant.autopilot import Autopilot
+
+    ap = Autopilot(load_airframe(airframe_name))
+    rng = np.random.default_rng(4)
+    for _ in range(2000):
+        v = rng.normal(size=3) * 10.0 ** rng.integers(-3, 3)
+        w = rng.normal(size=4) * 10.0 ** rng.integers(-3, 3)
+        assert ap._inertia.dot(v).tolist() == (ap._inertia @ v).tolist()
+        assert ap._pinv.dot(w).tolist() == (ap._pinv @ w).tolist()
