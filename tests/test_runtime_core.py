@@ -316,3 +316,54 @@ def test_a_vehicle_lighter_than_its_file_that_stalls_in_the_air_is_not_taken_for
     outs = _descent(core, lambda _t: floating_m, 10.0, t0_ns=round(8.0 * 1e9))
     assert all(o.phase == "descend" for o in outs)
     assert min(o.reference.thrust_frac for o in outs) == pytest.approx(0.7)  # the hold at its floor all along
+
+
+@pytest.mark.parametrize(
+    ("mass_scale", "begin"), [(0.8, "fly"), (0.8, "climb"), (1.0, "fly"), (1.2, "fly")], ids=str
+)
+def test_takeoff_and_an_early_landing_touch_down_on_the_ground_whatever_the_vehicle_weighs(f450, lqr_factory,
+                                                                                              mass_scale, begin):
+    # against the SITL's physics with the vehicle lighter or heavier than its file, the landing begun as soon as
+    # the fly phase starts or by a Ctrl-C in the climb (3.5 s): the low-collective touchdown, with too little level
+    # flight to know the vehicle's hover, must not take a light vehicle's apex for the ground (it idled a 20 %-light
+    # F450 4-5 m up before the level-flight samples were required)
+    import dataclasses
+
+    from sitl_plant.dynamics import Plant, PlantConfig
+    from vtol_companion.runtime.config import TakeoffSection
+    from vtol_companion.runtime.phases import FlightPhases
+
+    plant = Plant(dataclasses.replace(f450, mass_kg=f450.mass_kg * mass_scale), PlantConfig())
+    plant.reset_ground()
+    core = make_core(f450, lqr_factory, phases=FlightPhases(TakeoffSection(altitude_m=2.0, land=True)))
+    landing = False
+    for k in range(round(25.0 * RATE)):
+        st = plant.state
+        telemetry = [Attitude(k * DT_NS, *st.euler_zyx_rad, *st.omega_body_radps),
+                     LocalPosition(k * DT_NS, *st.position_ned_m, *st.velocity_ned_mps)]  # fmt: skip
+        out = core.tick(k * DT_NS, telemetry)
+        if not landing and ((begin == "fly" and out.phase == "fly") or (begin == "climb" and k >= 3.5 * RATE)):
+            core.phases.begin_landing()
+            landing = True
+        if out.phase == "landed":
+            assert -st.position_ned_m[2] < 0.15, (k / RATE, -st.position_ned_m[2])  # on the ground, not 4 m up
+            return
+        plant.step(out.motor_cmd_norm, DT_NS)
+    pytest.fail(f"no touchdown in 25 s (altitude {-plant.state.position_ned_m[2]:.2f} m)")
+
+
+def test_a_stale_telemetry_failsafe_during_a_descent_is_never_taken_for_a_touchdown(f450, lqr_factory):
+    # ATTITUDE stops at the start of the descent (LOCAL_POSITION still fresh): the failsafe flies the level hover,
+    # so the altitude hold's ever lower correction is not flown and the vehicle, held where it is, is not landed
+    from vtol_companion.runtime.config import TakeoffSection
+    from vtol_companion.runtime.phases import FlightPhases
+
+    core = make_core(f450, lqr_factory, phases=FlightPhases(TakeoffSection(land=True, descent_rate_mps=0.5)),
+                     failsafe=FailsafeSection(telemetry_timeout_s=0.1, hold_s=5.0, disarm=True))  # fmt: skip
+    _descent(core, lambda _t: 5.0, 3.0)  # level flight at 5 m: the hover correction learnt
+    core.phases.begin_landing()
+    t0 = round(3.0 * 1e9)
+    outs = [core.tick(t0 + k * DT_NS, [LocalPosition(t0 + k * DT_NS, 0.0, 0.0, -5.0, 0.0, 0.0, 0.0)])
+            for k in range(round(4.0 * RATE))]  # fmt: skip
+    assert all(o.phase == "descend" for o in outs), next(o.tick for o in outs if o.phase != "descend")
+    assert outs[-1].mode == MODE_FAILSAFE

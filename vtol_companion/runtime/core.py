@@ -187,6 +187,8 @@ class ControlCore:
         self._collective_low = False  # the altitude hold asked for a low collective (a touchdown sign: phases.py)
         self._hover_corr = 0.0  # the altitude hold's correction in level flight (0: the airframe file is right)
         self._hover_corr_weight = 1.0 / (HOVER_CORR_TAU_S * self.rate_hz)
+        self._hover_n = 0  # level-flight ticks in that average
+        self._hover_min_samples = round(HOVER_CORR_TAU_S * self.rate_hz)
         self.mode = ""
         self._failsafe_since_ns: int | None = None
         self._disarm_requested = False
@@ -255,7 +257,7 @@ class ControlCore:
         return fresh
 
     # ---- thrust ---------------------------------------------------------------------------------
-    def _thrust(self, tick_ns: int, ref: Reference, ph: PhaseOutput) -> tuple[float, dict]:
+    def _thrust(self, tick_ns: int, ref: Reference, ph: PhaseOutput, flown: bool = True) -> tuple[float, dict]:
         thrust = ref.thrust_frac
         info: dict[str, Any] = {"altitude_hold": False, "altitude_m": None, "altitude_setpoint_m": None}
         pos_ok = self.position is not None and tick_ns - (self.position_tick_ns or 0) <= self._pos_timeout_ns
@@ -274,14 +276,23 @@ class ControlCore:
             accel = wn * wn * (self.altitude_setpoint_m - alt_m) - 2.0 * zeta * wn * climb_error
             corr = max(-self.alt.max_correction, min(self.alt.max_correction, accel / GRAVITY_MPS2))
             thrust = 1.0 + corr
-            if ph.phase in (PHASE_CLIMB, PHASE_FLY) and abs(climb_mps) < HOVER_CLIMB_MAX_MPS:
-                # what holding this vehicle up takes (PX4's hover-thrust estimate; from the climb's settle on, so a
-                # landing begun before the fly phase has it too): a vehicle lighter than its file flies with a
-                # negative correction, which is not a low collective
+            ground = self.phases.ground_altitude_m
+            airborne = ground is None or alt_m > ground + self.phases.s.touchdown_height_m
+            if flown and airborne and ph.phase in (PHASE_CLIMB, PHASE_FLY) and abs(climb_mps) < HOVER_CLIMB_MAX_MPS:
+                # what holding this vehicle up takes (PX4's hover-thrust estimate), from level flight in the air
+                # (not the lift-off's ticks): a vehicle lighter than its file flies with a negative correction
+                self._hover_n += 1
                 self._hover_corr += self._hover_corr_weight * (corr - self._hover_corr)
-            # (the next tick's phase reads it: a descent held up by the ground with the collective low is landed;
-            # a correction cannot go below -max_correction, so a vehicle much lighter than its file never reads low)
-            self._collective_low = corr - self._hover_corr <= -LOW_COLLECTIVE_FRACTION * self.alt.max_correction
+            # (the next tick's phase reads it: a descent held up by the ground with the collective low is landed.)
+            # Only once HOVER_CORR_TAU_S of level flight taught the estimate (bias-corrected: it starts at 0); until
+            # then the height alone decides, as a light vehicle braking at its apex also looks "held up and low"
+            # against the file's hover (measured in process: a 20 %-light F450 idled 4-5 m up)
+            learnt = self._hover_n >= self._hover_min_samples
+            if flown and learnt:
+                hover = self._hover_corr / (1.0 - (1.0 - self._hover_corr_weight) ** self._hover_n)
+                self._collective_low = corr - hover <= -LOW_COLLECTIVE_FRACTION * self.alt.max_correction
+            else:
+                self._collective_low = False
             info.update(altitude_hold=True, altitude_setpoint_m=self.altitude_setpoint_m)
         elif ref.thrust_frac != 1.0:
             self.altitude_setpoint_m = None  # re-captured when the reference returns to hover
@@ -420,10 +431,11 @@ class ControlCore:
         ref = Reference(thrust_frac=ph.thrust_frac if ph.thrust_frac is not None else 1.0, roll_rad=0.0, pitch_rad=0.0)
         if not ph.level:
             ref = self.schedule.at(ph.reference_time_s if ph.reference_time_s is not None else t_s)
-        thrust, alt_info = self._thrust(tick_ns, ref, ph)
-        ref_ctrl = replaced(ref, thrust_frac=thrust)
         age_ns = None if self.attitude_tick_ns is None else tick_ns - self.attitude_tick_ns
         stale = age_ns is None or age_ns > self._timeout_ns
+        # (a stale tick flies the failsafe's hover, a landed one idle: their altitude-hold thrust is not flown)
+        thrust, alt_info = self._thrust(tick_ns, ref, ph, flown=not (stale or ph.idle))
+        ref_ctrl = replaced(ref, thrust_frac=thrust)
         request_disarm = False
         hand_back_reason = ""
         state: VehicleState | None = None
