@@ -89,8 +89,10 @@ def test_a_landing_on_an_altitude_estimate_that_drifts_high_still_ends_on_the_gr
     # held up by the ground with a low collective. The SITL accepts the disarm only on the ground (its truth).
     log = tmp_path / "drift.mcap"
     events: list[str] = []
+    # 3 s of the reference: the low collective counts after 2 s of level flight (the hover it is judged against)
+    config = CONFIG.replace("duration_s = 1.2", "duration_s = 3.0")
     with start_sitl(airframe="px4-sih-quadx", initial="ground", altitude_drift=0.15) as (port, _proc):
-        cfg = with_overrides(loads_config(CONFIG), link__connect=f"udpout:127.0.0.1:{port}", recorder__path=str(log))
+        cfg = with_overrides(loads_config(config), link__connect=f"udpout:127.0.0.1:{port}", recorder__path=str(log))
         session = open_session(cfg, on_event=events.append)
         try:
             result = session.run()
