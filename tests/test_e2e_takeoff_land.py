@@ -170,6 +170,14 @@ def test_a_rotor_output_the_commands_do_not_reach_keeps_the_vehicle_on_the_groun
     alt = [s["altitude_m"] for _t, _l, _p, s in LogReader(log).messages([TOPIC_STATE]) if s["altitude_m"] is not None]
     assert max(alt) - alt[0] < 0.1  # never left the ground
     assert wall_s < 30.0, wall_s  # no relay of a hand-back that cannot take over (60 s)
+    # the last motor command on the wire is idle (the climb's first command, full thrust, is not sent: PX4 would
+    # hold it on the outputs that follow until the disarm, or for ever with link.arm = false)
+    from vtol_companion.mavlink.codec import decode_frame
+
+    sent = [decode_frame(bytes(b)) for _t, _l, _p, b in LogReader(log).messages(["/mavlink/tx"])]
+    actuators = [f for f in sent if f is not None and f.msg_name == "COMMAND_LONG" and f.fields["command"] == 187]
+    last = actuators[-1].fields
+    assert max(last["param1"], last["param2"], last["param3"], last["param4"]) <= 0.0, last
 
 
 def test_a_rotor_output_the_commands_do_not_reach_in_the_air_hands_back_and_the_autopilot_lands(tmp_path):

@@ -45,6 +45,7 @@ def test_a_file_overrides_only_what_it_sets(tmp_path):
         ("[recorder]\nkeep = -1\n", "recorder.keep"),
         ("[altitude_hold]\nenabled = 1\n", "altitude_hold.enabled: must be true or false"),
         ("[controller]\nhorizon = 0\n", "controller.horizon"),
+        ("[link]\noutput = 'px4'\n[takeoff]\naltitude_m = 1\nspool_up_s = 0.2\n", "takeoff.spool_up_s: must be >= 0.5"),
         ("[loop\n", "not valid TOML"),
     ],
 )

@@ -7,6 +7,7 @@ the clock and the adapter only keeps state.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -144,7 +145,10 @@ class MavlinkAdapter:
         self.params = ParamProtocol(config.param_timeout_ns, config.param_retries)
         # px4: recent commands vs ACTUATOR_OUTPUT_STATUS
         self.follow = (
-            OutputFollowCheck(airframe.n_rotors, config.follow_tolerance, config.follow_timeout_ns, airframe.output)
+            OutputFollowCheck(
+                airframe.n_rotors, config.follow_tolerance, config.follow_timeout_ns, airframe.output,
+                history=max(200, math.ceil(config.rate_hz)),  # ~1 s of commands (0.4 s at 500 Hz was 200)
+            )
             if config.profile == "px4"
             else None
         )

@@ -81,18 +81,25 @@ class OutputFollowCheck:
     """px4 profile: do the vehicle's outputs (ACTUATOR_OUTPUT_STATUS) show one of the recent commands?
 
     ``status`` answers for any recent command; ``distinct_status`` only for a command sent in the last
-    ``DISTINCT_WINDOW_NS`` with every rotor above ``DISTINCT_MIN_C``: what the take-off needs, because an output
-    still driven by the autopilot shows idle on the ground, the same as the spool-up's first commands."""
+    ``DISTINCT_WINDOW_NS`` whose every rotor is above ``DISTINCT_MIN_C`` and at least ``DISTINCT_OF_MAX`` of the
+    largest such command so far (the spool-up ramp's end, not its start): what the take-off needs, because an
+    output still driven by the autopilot shows its idle on the ground, which equals the ramp's first commands
+    (c 0.2 is 1100 us through the default mapping, PX4's armed idle with PWM_MAIN_MIN 1100)."""
 
-    DISTINCT_MIN_C = 0.2  # a rotor command this far above idle cannot be the autopilot's idle on the ground
+    DISTINCT_MIN_C = 0.2  # every rotor this far above idle,
+    DISTINCT_OF_MAX = 0.8  # and this close to the largest command so far
     DISTINCT_WINDOW_NS = 500_000_000  # and the outputs show it within this of its sending
 
-    def __init__(self, n_rotors: int, tolerance: float, timeout_ns: int, mapping: OutputMapping = DEFAULT) -> None:
+    def __init__(
+        self, n_rotors: int, tolerance: float, timeout_ns: int, mapping: OutputMapping = DEFAULT, history: int = 200
+    ) -> None:
+        """``history``: recent commands an ACTUATOR_OUTPUT_STATUS may show (~1 s of the loop's rate)."""
         self.n_rotors = n_rotors
         self.mapping = mapping
         self.tolerance = tolerance
         self.timeout_ns = timeout_ns
-        self._recent_cmds: deque[tuple[int, np.ndarray, bool]] = deque(maxlen=200)  # (sent, values, distinct)
+        self._recent_cmds: deque[tuple[int, np.ndarray, bool]] = deque(maxlen=history)  # (sent, values, distinct)
+        self._c_low_max = 0.0  # the largest lowest-rotor command so far
         self.outputs_following: bool | None = None
         self._first_motor_cmd_ns: int | None = None
         self._last_follow_ns: int | None = None
@@ -100,7 +107,9 @@ class OutputFollowCheck:
         self._last_aos_ns: int | None = None  # the last ACTUATOR_OUTPUT_STATUS that reported every rotor
 
     def commanded(self, c: np.ndarray, now_ns: int) -> None:
-        distinct = bool(np.min(c) >= self.DISTINCT_MIN_C)
+        low = float(np.min(c))
+        self._c_low_max = max(self._c_low_max, low)
+        distinct = low >= self.DISTINCT_MIN_C and low >= self.DISTINCT_OF_MAX * self._c_low_max
         self._recent_cmds.append((now_ns, self.mapping.values(c), distinct))  # the values sent
         if self._first_motor_cmd_ns is None:
             self._first_motor_cmd_ns = now_ns

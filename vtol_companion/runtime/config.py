@@ -277,6 +277,9 @@ _SECTIONS = {
 }
 
 
+PX4_MIN_SPOOL_UP_S = 0.5
+
+
 @dataclass(frozen=True)
 class RunConfig:
     run: RunSection = field(default_factory=RunSection)
@@ -294,6 +297,16 @@ class RunConfig:
     # config sets them all). Set a controller with with_controller, not dataclasses.replace: a replaced
     # controller keeps the old field list, and an airframe's tuning would then win over the new values
     controller_given: tuple[str, ...] = field(default=(), compare=False)
+
+    def __post_init__(self) -> None:
+        # the px4 take-off gate needs ACTUATOR_OUTPUT_STATUS to show the spool-up ramp's last commands (sent and
+        # shown within 0.5 s of the climb): a shorter spool-up refuses every take-off
+        t = self.takeoff
+        if self.link.output == "px4" and t.altitude_m > 0 and t.spool_up_s < PX4_MIN_SPOOL_UP_S:
+            raise ConfigError(
+                f"takeoff.spool_up_s: must be >= {PX4_MIN_SPOOL_UP_S:g} s with link.output = \"px4\" (the take-off "
+                f"gate checks ACTUATOR_OUTPUT_STATUS against the spool-up's commands), got {t.spool_up_s!r}"
+            )
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RunConfig:

@@ -356,9 +356,23 @@ class ControlLoop:
                     # stale telemetry (the core keeps the level hover) or the attitude beyond the envelope; the
                     # hand-back says its reason when it starts
                     self.stop(out.hand_back_reason)
+                cmd = out.motor_cmd_norm
+                blocked = landing.takeoff_blocked(
+                    out.phase, self.adapter.follow_status(tick_log_ns), self.adapter.follow_distinct_status(tick_log_ns)
+                )
+                if blocked and not self._stop:
+                    # the px4 profile's outputs do not (yet) follow, e.g. PX4 never applied the output functions:
+                    # no take-off; the run ends at the next tick. On the ground (not a vehicle that sank during the
+                    # spool-up: it flies) idle instead of the climb's first command, which is full thrust and
+                    # which PX4 would hold on the outputs that do follow; then a disarm, no hand-back
+                    self.on_event("outputs do not follow the commands (ACTUATOR_OUTPUT_STATUS): no take-off")
+                    self._takeoff_refused = not self.core.phases.sank_in_spool_up
+                    if self._takeoff_refused:
+                        cmd = np.zeros_like(cmd)
+                    self.stop("outputs_not_following")
                 armed = self.adapter.vehicle_heartbeat.armed if self.adapter.vehicle_heartbeat else True
-                self.adapter.send_motor_command(out.motor_cmd_norm, tick_log_ns, armed=armed or not self.s.arm)
-                self.last_motor_cmd = out.motor_cmd_norm
+                self.adapter.send_motor_command(cmd, tick_log_ns, armed=armed or not self.s.arm)
+                self.last_motor_cmd = cmd
                 sent = clock.monotonic_ns()
                 sent_unix = clock.unix_ns()
                 st.motor_commands += 1
@@ -385,16 +399,7 @@ class ControlLoop:
                     rx_to_tx = sent - wake
                     if newest_att.kernel_rx_unix_ns is not None:
                         st.telemetry_age_ns.append(sent_unix - newest_att.kernel_rx_unix_ns)
-                blocked = landing.takeoff_blocked(
-                    out.phase, self.adapter.follow_status(tick_log_ns), self.adapter.follow_distinct_status(tick_log_ns)
-                )
-                if blocked and not self._stop:
-                    # the px4 profile's outputs do not (yet) follow, e.g. PX4 never applied the output functions:
-                    # still on the ground, so no take-off; the run ends at the next tick (and disarms)
-                    self.on_event("outputs do not follow the commands (ACTUATOR_OUTPUT_STATUS): no take-off")
-                    self._takeoff_refused = True
-                    self.stop("outputs_not_following")
-                elif out.phase not in AIRBORNE_EXEMPT and not self._stop and self.adapter.follow_lost(tick_log_ns):
+                if out.phase not in AIRBORNE_EXEMPT and not self._stop and self.adapter.follow_lost(tick_log_ns):
                     # in the air (or started there) and the rotors are not doing what we command (an output still
                     # on the autopilot's Motor function, say): the autopilot's own mixer must fly them all
                     self.on_event("outputs stopped following the commands (ACTUATOR_OUTPUT_STATUS): handing back")

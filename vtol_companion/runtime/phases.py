@@ -9,7 +9,8 @@ then holds for ``settle_s``), ``fly`` (the reference schedule, timed from the en
 ``landed`` (idle command, one disarm request). Touchdown needs all three for ``touchdown_s``: slower than
 ``touchdown_speed_mps``, held more than ``touchdown_lag_m`` above the descending setpoint, and either within
 ``touchdown_height_m`` of the ground or asking for a low collective (the altitude hold's thrust correction
-at ``LOW_COLLECTIVE_FRACTION`` of its largest downward one or beyond), so a vehicle that merely stalls in the
+``LOW_COLLECTIVE_FRACTION`` of its largest downward one or more below the correction that held the vehicle in
+level flight: the core learns that and says when it is low), so a vehicle that merely stalls in the
 air is never taken for landed. The low collective is PX4's own ground-contact rule (its land detector: low
 thrust, a commanded descent, no vertical movement; the height only from a distance sensor): the estimated
 height alone is not enough, because an autopilot's altitude estimate drifts (PX4 SITL's EKF2 read 0.8-1.3 m
@@ -60,6 +61,7 @@ class FlightPhases:
         self._ramp_from_m = 0.0
         self._touch_since_ns: int | None = None
         self._collective_low = False
+        self.sank_in_spool_up = False  # the spool-up ended because the vehicle sank: it was flying, not on the ground
         self._disarm_requested = False
         self._handlers = {  # per phase, built once (a dict of five bound methods per tick cost ~1.5 us)
             PHASE_SPOOL_UP: self._spool_up,
@@ -124,6 +126,7 @@ class FlightPhases:
             self.ground_altitude_m = alt
         sank = alt is not None and self._start_altitude_m is not None and alt < self._start_altitude_m - SINK_ABORT_M
         if elapsed_s >= self.s.spool_up_s or sank:
+            self.sank_in_spool_up = sank
             if self.ground_altitude_m is None:
                 self.ground_altitude_m = alt if alt is not None else 0.0
             self._ramp_from_m = alt if (sank and alt is not None) else self.ground_altitude_m
