@@ -33,18 +33,22 @@ descent_rate_mps = 1.0
 """
 
 
+def _fly(config: str, port: int, log, events: list[str], **overrides):
+    """One run of ``config`` against the SITL on ``port`` in this process (the session always closed)."""
+    cfg = with_overrides(loads_config(config), link__connect=f"udpout:127.0.0.1:{port}", recorder__path=str(log),
+                         **overrides)  # fmt: skip
+    session = open_session(cfg, on_event=events.append)
+    try:
+        return session, session.run()
+    finally:
+        session.close()
+
+
 def test_takeoff_reference_landing_and_disarm_on_the_ground(tmp_path):
     log = tmp_path / "tl.mcap"
     events: list[str] = []
     with start_sitl(airframe="px4-sih-quadx", initial="ground") as (port, _proc):
-        cfg = with_overrides(
-            loads_config(CONFIG), link__connect=f"udpout:127.0.0.1:{port}", recorder__path=str(log)
-        )
-        session = open_session(cfg, on_event=events.append)
-        try:
-            result = session.run()
-        finally:
-            session.close()
+        session, result = _fly(CONFIG, port, log, events)
     assert result.stopped_by == "landed", events
     assert "landed and disarmed" in events
 
@@ -92,12 +96,7 @@ def test_a_landing_on_an_altitude_estimate_that_drifts_high_still_ends_on_the_gr
     # 3 s of the reference: the low collective counts after 2 s of level flight (the hover it is judged against)
     config = CONFIG.replace("duration_s = 1.2", "duration_s = 3.0")
     with start_sitl(airframe="px4-sih-quadx", initial="ground", altitude_drift=0.15) as (port, _proc):
-        cfg = with_overrides(loads_config(config), link__connect=f"udpout:127.0.0.1:{port}", recorder__path=str(log))
-        session = open_session(cfg, on_event=events.append)
-        try:
-            result = session.run()
-        finally:
-            session.close()
+        _session, result = _fly(config, port, log, events)
     assert result.stopped_by == "landed", events
     assert "landed and disarmed" in events  # accepted: the SITL refuses a disarm in the air
     t_descend = t_landed = alt_ground = alt_landed = None
@@ -154,14 +153,8 @@ def test_a_rotor_output_the_commands_do_not_reach_keeps_the_vehicle_on_the_groun
     config = CONFIG.replace('airframe = "px4-sih-quadx"', 'airframe = "px4-sih-quadx"\ncontroller = "lqr"')
     with start_sitl(airframe="px4-sih-quadx", initial="ground") as (port, _proc):
         _set_output_function(port, 1, 101)
-        cfg = with_overrides(loads_config(config), link__connect=f"udpout:127.0.0.1:{port}", link__output="px4",
-                             recorder__path=str(log))  # fmt: skip
         t0 = time.monotonic()
-        session = open_session(cfg, on_event=events.append)
-        try:
-            result = session.run()
-        finally:
-            session.close()
+        _session, result = _fly(config, port, log, events, link__output="px4")
         wall_s = time.monotonic() - t0
     assert result.stopped_by == "outputs_not_following", events[-12:]
     assert "disarmed" in events and not any("hand-back" in e for e in events if "watchdog" not in e), events
@@ -201,12 +194,7 @@ hold_s = 1.0
 """
     with start_sitl(airframe="px4-sih-quadx", initial="hover", altitude=5.0) as (port, _proc):
         _set_output_function(port, 1, 101)
-        cfg = with_overrides(loads_config(config), link__connect=f"udpout:127.0.0.1:{port}", recorder__path=str(log))
-        session = open_session(cfg, on_event=events.append)
-        try:
-            result = session.run()
-        finally:
-            session.close()
+        _session, result = _fly(config, port, log, events)
     assert result.stopped_by == "outputs_not_following", events[-12:]
     assert result.stats.ticks < 2.5 * 250  # found within the follow timeout (1 s) of the first commands, not at 20 s
     handback = {p["event"]: p for _t, _l, _p, p in open_log(log).messages(["/handback"])}
