@@ -25,6 +25,7 @@ import hashlib
 import math
 import os
 import tempfile
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -208,3 +209,18 @@ def kernel_factory(choice: str, log: Callable[[str], None] | None = None) -> Cal
             return make_python_kernel(af, linear_drag)
 
     return make
+
+
+_SHARED: dict[tuple[int, Airframe, float], RK4Kernel] = {}
+
+
+def shared_kernel(af: Airframe, linear_drag: float) -> RK4Kernel:
+    """``kernel_factory("auto")`` for in-process users that build a plant per run (the evaluation's runners, the
+    identification simulation): one kernel per airframe, drag and thread, so it is loaded and checked once (21 ms
+    here), not per run. A kernel's buffers serve one call at a time: never shared between threads (Dask may run
+    runs in threads). Where no compiler builds it, the generated Python, silently (the same floats)."""
+    key = (threading.get_ident(), af, linear_drag)
+    kernel = _SHARED.get(key)
+    if kernel is None:
+        kernel = _SHARED[key] = kernel_factory("auto")(af, linear_drag)
+    return kernel

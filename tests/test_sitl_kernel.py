@@ -207,3 +207,31 @@ if __name__ == "__main__":  # python tests/test_sitl_kernel.py --record FILE (se
     if sys.argv[1:2] != ["--record"] or len(sys.argv) != 3:
         sys.exit("usage: python tests/test_sitl_kernel.py --record FILE")
     _record(sys.argv[2])
+
+
+def test_the_shared_kernel_is_one_per_airframe_and_thread():
+    # in-process users (evaluate's runners, the identification simulation) build a plant per run: one kernel is
+    # loaded and checked per airframe and thread, never shared across threads (its buffers serve one call)
+    import threading
+
+    from sitl_plant.ckernel import shared_kernel
+
+    af = load_airframe("f450")
+    here = shared_kernel(af, af.linear_drag_N_per_mps)
+    assert shared_kernel(af, af.linear_drag_N_per_mps) is here
+    other: list = []
+    t = threading.Thread(target=lambda: other.append(shared_kernel(af, af.linear_drag_N_per_mps)))
+    t.start()
+    t.join(timeout=30)
+    assert other and other[0] is not here and other[0].name == here.name
+    # and a plant flying it gives the floats of one flying the generated Python
+    plants = [Plant(af, PlantConfig(process_noise_std=0.2, seed=5), k) for k in (shared_kernel, None)]
+    for p in plants:
+        p.reset_hover()
+    for k in range(200):
+        cmd = plants[0].hover_command() * (1.0 + 0.01 * math.sin(k / 10))
+        for p in plants:
+            p.advance(cmd, 4_000_000)
+    a, b = plants[0].state, plants[1].state
+    assert list(a.position_ned_m) == list(b.position_ned_m) and list(a.quat_wxyz) == list(b.quat_wxyz)
+    assert list(a.rotor_omega_radps) == list(b.rotor_omega_radps)

@@ -36,6 +36,7 @@ def step_time_s(scenario: str) -> float:
 
 
 def run_realloop(spec: RunSpec) -> RunResult:
+    from sitl_plant.ckernel import shared_kernel  # the plant's RK4 compiled where it builds: the same floats
     from sitl_plant.dynamics import Plant, PlantConfig
     from vtol_companion.airframe import load_airframe
     from vtol_companion.control.factory import build_rotor_estimator
@@ -60,6 +61,7 @@ def run_realloop(spec: RunSpec) -> RunResult:
             attitude_drift_tau_s=cell.attitude_drift_tau_s,
             seed=spec.seed,
         ),
+        shared_kernel,
     )
     plant.reset_hover(HOVER_ALTITUDE_M)
     link = SimLink(cell, np.random.default_rng([spec.seed, 7]), plant.hover_command())

@@ -38,6 +38,7 @@ def run_one(spec: RunSpec) -> RunResult:
         from vtol_companion.evaluation.realloop_runner import run_realloop
 
         return run_realloop(spec)
+    from sitl_plant.ckernel import shared_kernel  # the plant's RK4 compiled where it builds: the same floats
     from sitl_plant.dynamics import Plant, PlantConfig
     from vtol_companion.control.factory import build_rotor_estimator
     from vtol_companion.control.types import Reference, VehicleState
@@ -49,7 +50,8 @@ def run_one(spec: RunSpec) -> RunResult:
     sup.reset(clear_counters=True)
     est = build_rotor_estimator(airframe, st.rate_hz)
     truth = _plant_airframe(st.plant_airframe) if st.plant_airframe else airframe
-    plant = Plant(truth, PlantConfig(physics_rate_hz=st.physics_rate_hz, process_noise_std=st.noise, seed=spec.seed))
+    config = PlantConfig(physics_rate_hz=st.physics_rate_hz, process_noise_std=st.noise, seed=spec.seed)
+    plant = Plant(truth, config, shared_kernel)
     plant.reset_hover(HOVER_ALTITUDE_M)
     dt_ns = round(1e9 / st.rate_hz)
     dt_s = dt_ns * 1e-9

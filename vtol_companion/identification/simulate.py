@@ -21,6 +21,7 @@ def simulate_excitation(truth: Airframe, nominal: Airframe, *, duration_s: float
                         axes: tuple[str, ...] = AXES, seed: int = 0, noise: float = 0.0,
                         gyro_noise_radps: float = 0.0, delay_ticks: int = 0, schedule=None) -> FlightData:
     """Fly ``nominal``'s controller on the ``truth`` plant with the excitation; the data identification reads."""
+    from sitl_plant.ckernel import shared_kernel  # the plant's RK4 compiled where it builds: the same floats
     from sitl_plant.dynamics import Plant, PlantConfig
     from vtol_companion.control.config import layered_controller_config
     from vtol_companion.control.factory import build_controllers
@@ -32,7 +33,9 @@ def simulate_excitation(truth: Airframe, nominal: Airframe, *, duration_s: float
     # the controller a run on ``nominal`` flies: its airframe file's [controller] tuning over the defaults
     tuning = layered_controller_config(nominal.controller_tuning, nominal.path or nominal.name, None)
     core = ControlCore(nominal, rate_hz, build_controllers(nominal, rate_hz, tuning), schedule)
-    plant = Plant(truth, PlantConfig(process_noise_std=noise, gyro_noise_std_radps=gyro_noise_radps, seed=seed))
+    plant = Plant(
+        truth, PlantConfig(process_noise_std=noise, gyro_noise_std_radps=gyro_noise_radps, seed=seed), shared_kernel
+    )
     plant.reset_hover(HOVER_ALTITUDE_M)
     dt_ns = round(1e9 / rate_hz)
     n = round(duration_s * rate_hz)
