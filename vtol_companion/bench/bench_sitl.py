@@ -185,26 +185,25 @@ def format_text(r: dict[str, Any]) -> str:
     def cpu(run: dict[str, Any]) -> str:
         return "n/a" if run["sitl_cpu_speed_x"] is None else f"{run['sitl_cpu_speed_x']:.1f}x"
 
-    def row(name: str, speed: float, at_median: float, tick: dict[str, Any]) -> str:
+    def row(name: str, run: dict[str, Any], tick_key: str) -> str:
+        tick = run[tick_key]
         return (
-            f"  {name:36} {speed:>7.1f}x {at_median:>9.1f}x {tick['median_us']:>10.0f}us {tick['p99_us']:>8.0f}us"
+            f"  {name:40} {run['speed_x']:>7.1f}x {run['speed_at_median_x']:>9.1f}x {tick['median_us']:>10.0f}us"
+            f" {tick['p99_us']:>8.0f}us"
         )
 
+    rows = (  # (label, run or None when not measured, its per-tick figure)
+        (f"lockstep over UDP, spin {u.get('spin_s', 0) * 1e3:g} ms", u, "round_trip"),
+        ("baseline: UDP, both sides sleep", z, "round_trip"),
+        (f"baseline: in-process physics ({r.get('physics_kernel', '?')})", b, "tick"),
+        ("baseline: in-process, generated Python", bp, "tick"),
+    )
     lines = [
         f"SITL {r['airframe']}, physics {r['physics_rate_hz']:g} Hz, lockstep period"
         f" {r['lockstep_period_s'] * 1e3:g} ms, {r['simulated_s']:g} s simulated (load average {load})",
-        f"  {'':36} {'speed':>8} {'at median':>10} {'tick median':>12} {'tick p99':>10}",
-        row(f"lockstep over UDP, spin {u.get('spin_s', 0) * 1e3:g} ms", u["speed_x"], u["speed_at_median_x"],
-            u["round_trip"]),
-    ]  # fmt: skip
-    if z is not None:
-        lines.append(row("baseline: UDP, both sides sleep", z["speed_x"], z["speed_at_median_x"], z["round_trip"]))
-    lines += [
-        row(f"baseline: in-process physics ({r.get('physics_kernel', '?')})", b["speed_x"], b["speed_at_median_x"],
-            b["tick"]),
-    ]  # fmt: skip
-    if bp is not None:
-        lines.append(row("baseline: in-process, generated Python", bp["speed_x"], bp["speed_at_median_x"], bp["tick"]))
+        f"  {'':40} {'speed':>8} {'at median':>10} {'tick median':>12} {'tick p99':>10}",
+        *(row(label, run, key) for label, run, key in rows if run is not None),
+    ]
     lines += [
         f"  SITL CPU per simulated second -> {cpu(u)} real time with the spin (spin included)"
         + ("" if z is None else f", {cpu(z)} sleeping")
