@@ -143,12 +143,8 @@ class OutputFollowCheck:
         """The outputs are reported (an ACTUATOR_OUTPUT_STATUS within half the timeout) and have shown none of the
         recent commands for ``timeout_ns``: the commands do not reach the rotors. A status stream that stopped
         is not taken for that (it proves nothing either way)."""
-        if self._first_motor_cmd_ns is None or self._last_aos_ns is None:
-            return False
-        if now_ns - self._last_aos_ns > self.timeout_ns // 2:
-            return False
-        ref = self._last_follow_ns if self._last_follow_ns is not None else self._first_motor_cmd_ns
-        return now_ns - ref > self.timeout_ns
+        reported = self._last_aos_ns is not None and now_ns - self._last_aos_ns <= self.timeout_ns // 2
+        return reported and self.status(now_ns) is False
 
     def distinct_status(self, now_ns: int) -> bool | None:
         """True when, within ``DISTINCT_WINDOW_NS``, the outputs showed a command well above idle sent in that
