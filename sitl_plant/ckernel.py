@@ -12,108 +12,43 @@ double operation is the one CPython performs. :func:`load_c_kernel` does not tak
 few states with both kernels (with and without ext, through the ground) and refuses the compiled one unless
 every float is identical.
 
-Cache: ``$XDG_CACHE_HOME/vtol-companion/sitl-kernels`` (default ``~/.cache/...``), one shared object per
-hash of the generated Python it translates, the translator (``codegen.py``), the flags and the machine, so a
-cached start generates no C and needs no compiler; built into a temporary file and ``os.replace``d, so SITL
-processes starting at once never load a half-written file. An unwritable cache builds in a temporary
-directory instead (~0.5 s per start).
+Build and cache: :mod:`vtol_companion.native` (shared with the controller's compiled estimator), under
+``$XDG_CACHE_HOME/vtol-companion/sitl-kernels`` (default ``~/.cache/...``): one shared object per hash of the
+generated Python it translates, the translator (``codegen.py``), the flags and the machine, so a cached start
+generates no C and needs no compiler; built into a temporary file and ``os.replace``d, so SITL processes
+starting at once never load a half-written file. An unwritable cache builds in a temporary directory instead
+(~0.5 s per start).
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import tempfile
 import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import vtol_companion.native as native
 from sitl_plant import codegen
 from sitl_plant.codegen import RK4Kernel, generate_c_source, make_python_kernel, python_kernel_sources
 from vtol_companion.airframe import Airframe
-from vtol_companion.errors import ConfigError, VtolError
+from vtol_companion.errors import ConfigError
 
 KERNELS = ("auto", "c", "python")  # vtol-sitl --physics-kernel
-CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-fexcess-precision=standard")
-_COMPILERS = ("cc", "gcc", "clang")
-_BUILD_TIMEOUT_S = 60.0
-
-
-class KernelUnavailableError(VtolError, RuntimeError):
-    """The compiled kernel cannot be used here (no compiler, build or load failed, or it differs)."""
+CACHE_KIND = "sitl-kernels"
+# the compiled kernel cannot be used here (no compiler, build or load failed, or it differs): native's error
+KernelUnavailableError = native.NativeUnavailableError
 
 
 def cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "vtol-companion" / "sitl-kernels"
-
-
-def _compiler() -> str:
-    import shutil  # only to build (a cached kernel needs neither the compiler nor these imports)
-
-    for name in _COMPILERS:
-        path = shutil.which(name)
-        if path:
-            return path
-    raise KernelUnavailableError(f"no C compiler on PATH ({', '.join(_COMPILERS)})")
-
-
-def _build(src: str, cc: str, out: Path) -> None:
-    """Compile ``src`` to the shared object ``out`` (atomically: a temporary file in its directory, renamed)."""
-    import subprocess
-
-    fd, tmp_so = tempfile.mkstemp(suffix=".so.tmp", dir=out.parent)
-    os.close(fd)
-    c_path = Path(tmp_so).with_suffix(".c")
-    try:
-        c_path.write_text(src, encoding="utf-8")
-        proc = subprocess.run(
-            [cc, *CFLAGS, "-o", tmp_so, str(c_path), "-lm"],
-            capture_output=True, text=True, timeout=_BUILD_TIMEOUT_S,
-        )  # fmt: skip
-        if proc.returncode != 0:
-            last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-            raise KernelUnavailableError(f"{cc} failed (exit {proc.returncode}): {last}")
-        os.replace(tmp_so, out)
-    except (OSError, subprocess.SubprocessError) as exc:
-        raise KernelUnavailableError(f"building the C kernel with {cc}: {exc}") from exc
-    finally:
-        c_path.unlink(missing_ok=True)
-        Path(tmp_so).unlink(missing_ok=True)
-
-
-def _cache_key(py_sources: tuple[str, str, str]) -> str:
-    """What the library computes: the generated Python it translates, the translator (codegen's source), the
-    flags and the machine; not which compiler built it (whichever did, the library is checked before use)."""
-    h = hashlib.sha256()
-    for part in (*py_sources, Path(codegen.__file__).read_text(encoding="utf-8"), *CFLAGS, os.uname().machine):
-        h.update(part.encode())
-        h.update(b"\0")
-    return h.hexdigest()[:24]
+    return native.cache_dir(CACHE_KIND)
 
 
 def _shared_object(af: Airframe, linear_drag: float, py_sources: tuple[str, str, str]) -> Any:
-    """The library (a ctypes.CDLL): from the cache, else built there (the C source is generated only then), or
-    with an unwritable cache in a temporary directory for this process only."""
-    import ctypes  # only for the compiled kernel (--physics-kernel python never loads it)
-
-    path = cache_dir() / f"rk4-{_cache_key(py_sources)}.so"
-    try:
-        if not path.exists():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            if not os.access(path.parent, os.W_OK):
-                raise PermissionError(path.parent)
-            _build(generate_c_source(af, linear_drag), _compiler(), path)
-        return ctypes.CDLL(str(path))
-    except PermissionError:
-        with tempfile.TemporaryDirectory() as tmp:
-            private = Path(tmp) / "rk4.so"
-            _build(generate_c_source(af, linear_drag), _compiler(), private)
-            return ctypes.CDLL(str(private))  # the mapping outlives the file
-    except OSError as exc:
-        raise KernelUnavailableError(f"loading the C kernel from {path}: {exc}") from exc
+    """The library (a ctypes.CDLL), cached by what it computes: the generated Python it translates and the
+    translator (codegen's source); the C source is generated only when it is built (vtol_companion.native)."""
+    key = (*py_sources, Path(codegen.__file__).read_text(encoding="utf-8"))
+    return native.load_library(CACHE_KIND, "rk4", key, lambda: generate_c_source(af, linear_drag))
 
 
 def _bind(lib: Any, n_state: int, n_rotors: int) -> RK4Kernel:

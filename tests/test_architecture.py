@@ -44,9 +44,9 @@ def test_only_the_wire_module_imports_pymavlink_in_sitl_plant():
 
 
 def test_plant_is_independent_of_the_controller_model():
-    # The SITL may share the airframe loader, the error root and the signing-key helpers, never the
-    # equations or the controllers.
-    allowed = {"vtol_companion.airframe", "vtol_companion.errors", "vtol_companion.security"}
+    # The SITL may share the airframe loader, the error root, the signing-key helpers and the C-kernel
+    # build (vtol_companion.native: compile, cache, load), never the equations or the controllers.
+    allowed = {"vtol_companion.airframe", "vtol_companion.errors", "vtol_companion.security", "vtol_companion.native"}
     bad = []
     for p in _modules("sitl_plant"):
         for n in _imports(p):

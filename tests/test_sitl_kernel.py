@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 
 from sitl_plant.dynamics import Plant, PlantConfig
+from vtol_companion import native
 from vtol_companion.airframe import load_airframe
 from vtol_companion.errors import ConfigError
 
@@ -145,7 +146,7 @@ def test_the_compiled_steps_equal_the_generated_python_on_random_states(airframe
 def test_auto_falls_back_to_the_generated_python_without_a_compiler(monkeypatch, tmp_path):
     ckernel = _ck()
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # nothing built yet (a cached kernel needs no compiler)
-    monkeypatch.setattr(ckernel, "_COMPILERS", ("no-such-compiler-vtol",))
+    monkeypatch.setattr(native, "COMPILERS", ("no-such-compiler-vtol",))
     said: list[str] = []
     plant = Plant(load_airframe("f450"), PlantConfig(), ckernel.kernel_factory("auto", said.append))
     assert plant.kernel_name == "python"
@@ -188,10 +189,10 @@ def test_the_cache_builds_once_and_survives_an_unwritable_directory(tmp_path, mo
     ckernel.load_c_kernel(af, 0.1)
     assert sorted(ckernel.cache_dir().iterdir()) == built  # loaded, not rebuilt
     # a cache directory this process may not write: built in a temporary directory, nothing left in the cache
-    elsewhere, real_access = tmp_path / "elsewhere", ckernel.os.access
+    elsewhere, real_access = tmp_path / "elsewhere", native.os.access
     monkeypatch.setenv("XDG_CACHE_HOME", str(elsewhere))
     monkeypatch.setattr(
-        ckernel.os, "access", lambda p, m: False if str(p).startswith(str(elsewhere)) else real_access(p, m)
+        native.os, "access", lambda p, m: False if str(p).startswith(str(elsewhere)) else real_access(p, m)
     )
     assert ckernel.load_c_kernel(af, 0.1).name == "c"
     assert list(ckernel.cache_dir().iterdir()) == []
