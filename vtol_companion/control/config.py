@@ -19,6 +19,7 @@ from vtol_companion.errors import ConfigError
 
 FORMULATIONS = ("blocked", "sparse")  # the default QP layout and the oracle the tests compare it with
 QP_SOLVERS = ("osqp", "daqp")  # daqp: the optional package of that name (docs/control.md: solver timing)
+ESTIMATOR_KERNELS = ("auto", "c", "numpy")  # estimator_kernel (docs/control.md: the estimator's cost)
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,9 @@ class ControllerConfig:
     delay_smoothing_s: float = 0.5  # averaging time of the measured age and of the identification scores
     # --- state estimator (control/estimator.py): Kalman filter with an input-disturbance state ---
     estimator: bool = True  # false: raw measured rates and the open-loop rotor estimate (no disturbance, no filter)
+    # what computes the estimate each tick: "c" (control/estimator_kernel.py, compiled at start-up; an error where it
+    # cannot be), "numpy" (the reference), "auto" (c where a compiler builds it and the start-up check agrees)
+    estimator_kernel: str = "numpy"
     gyro_noise_std_radps: float = 0.1  # measured-rate noise (PX4 SITL's ATTITUDE in hover: 0.05-0.1 rad/s)
     attitude_noise_std_rad: float = 0.005  # measured roll/pitch noise
     accel_process_std_radps2: float = 1.0  # unmodelled angular acceleration (model error, gusts), per axis
@@ -192,6 +196,8 @@ def _validate(c: ControllerConfig) -> None:
         raise bad("q_rotor_slew", "needs rotor_lag = true (it weighs the rotors' slew, which only the lag models)")
     if c.qp_solver not in QP_SOLVERS:
         raise bad("qp_solver", f"must be one of {', '.join(QP_SOLVERS)}")
+    if c.estimator_kernel not in ESTIMATOR_KERNELS:
+        raise bad("estimator_kernel", f"must be one of {', '.join(ESTIMATOR_KERNELS)}")
     for name in ("input_blocks", "angle_constraint_steps"):
         v = getattr(c, name)
         if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 400:

@@ -1,7 +1,9 @@
-"""Build the controllers for an airframe at a loop rate. sympy runs here, once, at start-up."""
+"""Build the controllers for an airframe at a loop rate. sympy runs here, once, at start-up, and so does the C
+compiler of the compiled estimator (``estimator_kernel``; cached on disk, so usually only loaded)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from vtol_companion.airframe import Airframe
@@ -31,11 +33,13 @@ def build_controllers(
     primary: str = "mpc",
     injector: FaultInjector | None = None,
     model: RateModel | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> Supervisor:
     """A :class:`Supervisor` running ``primary`` ("mpc": MPC with LQR fallback; "lqr": LQR alone).
 
     ``model`` may be passed to reuse an already-built rate model (e.g. many runs in one process);
-    ``injector`` makes MPC solves fail on purpose (:class:`~vtol_companion.control.faults.FaultyMpc`).
+    ``injector`` makes MPC solves fail on purpose (:class:`~vtol_companion.control.faults.FaultyMpc`);
+    ``log`` is told why the estimate is numpy's when ``estimator_kernel = "auto"`` could not compile it.
     """
     config = config if config is not None else ControllerConfig()
     if primary not in PRIMARIES:
@@ -46,7 +50,34 @@ def build_controllers(
     mpc: Any = MpcController(model, config, design) if primary == "mpc" else None
     if mpc is not None and injector is not None:
         mpc = FaultyMpc(mpc, injector)
-    return Supervisor(mpc, lqr, config)
+    library, note = estimator_library(config) if config.estimator else (None, "")
+    sup = Supervisor(mpc, lqr, config, estimator_library=library)
+    sup.estimator_kernel_note = sup.estimator_kernel_note or note
+    if log is not None and sup.estimator_kernel_note:
+        log(sup.estimator_kernel_note)
+    return sup
+
+
+_LIBRARY: list[Any] = []  # the compiled estimator, loaded once per process
+
+
+def estimator_library(config: ControllerConfig) -> tuple[Any, str]:
+    """(the compiled estimator's library or None, why None) for ``config.estimator_kernel``: "numpy" never loads
+    it, "c" raises a ConfigError where it cannot be built or loaded, "auto" falls back to numpy with the reason."""
+    if config.estimator_kernel == "numpy":
+        return None, ""
+    import vtol_companion.native as native  # the compiler, at start-up only (a cached library is only loaded)
+    from vtol_companion.control.estimator_kernel import LIBRARY_KIND, c_source
+
+    if not _LIBRARY:
+        try:
+            src = c_source()
+            _LIBRARY.append(native.load_library(LIBRARY_KIND, "estimator", (src,), lambda: src))
+        except native.NativeUnavailableError as exc:
+            if config.estimator_kernel == "c":
+                raise ConfigError(f'controller.estimator_kernel = "c": {exc}') from None
+            return None, f"estimator kernel: numpy ({exc})"
+    return _LIBRARY[0], ""
 
 
 def build_rotor_estimator(airframe: Airframe, rate_hz: float) -> RotorEstimator:

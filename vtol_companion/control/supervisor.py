@@ -17,12 +17,21 @@ from __future__ import annotations
 
 import math
 from collections import Counter, deque
+from typing import Any
 
 import numpy as np
 
 from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.delay import DelayEstimator
 from vtol_companion.control.estimator import EstimatorModel, RateEstimator
+from vtol_companion.control.estimator_kernel import (
+    CHECK_RTOL,
+    CHECK_TICKS,
+    CHECKED,
+    EstimatorKernel,
+    SharedDelayEstimator,
+    SharedRateEstimator,
+)
 from vtol_companion.control.lqr import LqrController
 from vtol_companion.control.mpc import MpcController
 from vtol_companion.control.types import Command, Reference, SolveResult, VehicleState, all_finite, float_list
@@ -45,7 +54,10 @@ class Supervisor:
         mpc: MpcController | None,
         lqr: LqrController,
         config: ControllerConfig,
+        estimator_library: Any = None,
     ):
+        """``estimator_library``: the compiled estimator (``control/estimator_kernel.py``'s C source, loaded by the
+        factory), used after a start-up check against the numpy path; None computes the estimate with numpy."""
         self.mpc = mpc
         self.lqr = lqr
         self.config = config
@@ -75,16 +87,20 @@ class Supervisor:
         self.delay: DelayEstimator | None = None
         # the command the filter's input history has not taken yet (see settle)
         self._unsettled_u: np.ndarray | None = None
+        # the compiled estimate (None: numpy's), and which one runs ("c", "numpy"; "off" without the estimator)
+        self._kernel: EstimatorKernel | None = None
+        self.estimator_kernel = "numpy" if config.estimator else "off"
+        self.estimator_kernel_note = ""  # why not "c" when the config let it be (the factory says it once)
         if config.estimator:
-            em = EstimatorModel(self.model, config)
-            self._estimator = RateEstimator(em, config.delay_max_ticks)
-            if config.delay_ticks == "auto":
-                self.delay = DelayEstimator(em, config.delay_max_ticks, config.delay_smoothing_s)
+            self._em = EstimatorModel(self.model, config)
+            self._build_estimator(estimator_library)
         self.delay_ticks = 0.0 if config.delay_ticks == "auto" else float(config.delay_ticks)  # in use this tick
         self.counters: Counter[str] = Counter()
         self.last_exception: str = ""
         self.reset()
         self._check_fallback()
+        if self._kernel is not None:
+            self._check_kernel()
 
     def _check_fallback(self) -> None:
         """Evaluate the LQR once at hover: while the MPC flies the LQR is not evaluated, so a broken fallback
@@ -97,6 +113,82 @@ class Supervisor:
             raise ControllerError(f"LQR fallback self-test at hover raised {type(exc).__name__}: {exc}") from exc
         if u_s.shape != (self.model.m,) or not np.isfinite(u_s).all():
             raise ControllerError(f"LQR fallback self-test at hover gave {u_s!r}, not {self.model.m} finite inputs")
+
+    def _build_estimator(self, library: Any) -> None:
+        """The filter and the delay bank: the numpy classes, or with ``library`` their shared-state variants
+        and the compiled kernel over them (control/estimator_kernel.py)."""
+        c, em = self.config, self._em
+        shared = library is not None
+        self._estimator = (SharedRateEstimator if shared else RateEstimator)(em, c.delay_max_ticks)
+        if c.delay_ticks == "auto":
+            bank = SharedDelayEstimator if shared else DelayEstimator
+            self.delay = bank(em, c.delay_max_ticks, c.delay_smoothing_s)
+        if shared:
+            self._kernel = EstimatorKernel(library, self._estimator, self.delay,  # type: ignore[arg-type]
+                                           self.u_max_radps2, self._omega_trim_list, self._u_scale)
+            self.estimator_kernel = "c"
+        else:
+            self._kernel = None
+            self.estimator_kernel = "numpy"
+
+    def _check_kernel(self) -> None:
+        """The compiled estimate against the numpy one, once per library and dimensions in a process: the same
+        pseudo-random sequence (attitude and rate samples with jumps that drive the fast gain, ages and latencies
+        given or not, predict-only ticks, saturated commands) through :meth:`_estimate` and :meth:`settle` on both
+        paths; any value further apart than ``CHECK_RTOL`` refuses the kernel: an error with ``estimator_kernel
+        = "c"``, the numpy estimate (and a note saying why) with "auto"."""
+        kernel = self._kernel
+        assert kernel is not None
+        if kernel.signature not in CHECKED:
+            CHECKED[kernel.signature] = self._kernel_difference(kernel)
+        why = CHECKED[kernel.signature]
+        if why is None:
+            return
+        if self.config.estimator_kernel == "c":
+            raise ControllerError(f"controller.estimator_kernel = \"c\": the compiled estimator {why}")
+        self._build_estimator(None)
+        self.reset()
+        self.estimator_kernel_note = f"estimator kernel: numpy (the compiled estimator {why})"
+
+    def _kernel_difference(self, kernel: EstimatorKernel) -> str | None:
+        """None if the kernel and the numpy path agree over the check's sequence, else what differed."""
+        rng = np.random.default_rng(15)
+        dt, hover, hi = self.model.dt_s, self.hover_u_radps2, self.u_max_radps2
+        states, commands = [], []
+        for t in range(CHECK_TICKS):
+            jump = 0.3 if (t // 40) % 2 else 0.0
+            v = (0.05 * rng.standard_normal(5) + jump).tolist()
+            age = None if t % 13 == 6 else float(rng.uniform(0.0, 3.0)) * dt
+            latency = None if t % 5 == 2 else float(rng.uniform(0.0, 2.0)) * dt
+            states.append(VehicleState(v[0], v[1], 0.0, v[2], v[3], v[4], (), age_s=age, command_latency_s=latency,
+                                       fresh=t % 7 != 3))
+            commands.append(np.clip(hover * (1.0 + 0.4 * rng.standard_normal(self.model.m)), -0.1 * hi, 1.1 * hi))
+        delay0 = self.delay_ticks
+        traces = []
+        for use in (None, kernel):
+            self._kernel = use
+            self.reset()
+            self.delay_ticks = delay0
+            rows = []
+            for st_, u in zip(states, commands, strict=True):
+                x_s, off = self._estimate(st_)
+                d = self.delay
+                bank = [] if d is None else [d.latency_ticks, d.age_ticks, *d.score.tolist(), *d.Z.ravel().tolist()]
+                rows.append([self.delay_ticks, *x_s.tolist(), *off.tolist(), *self._estimator.z.tolist(),  # type: ignore[union-attr]
+                             self._estimator.fast, *bank])  # type: ignore[union-attr]
+                self._unsettled_u = u
+                self.settle()
+            traces.append(np.array(rows))
+        self._kernel = kernel
+        self.reset()
+        self.delay_ticks = delay0
+        ref, got = traces
+        scale = np.maximum(np.abs(ref).max(axis=0), 1.0)
+        bad = np.abs(got - ref) > CHECK_RTOL * scale
+        if not np.isfinite(got).all() or bad.any():
+            t, col = np.argwhere(bad | ~np.isfinite(got))[0]
+            return f"differs from the numpy estimate (tick {t}, value {col}: {got[t, col]!r} vs {ref[t, col]!r})"
+        return None
 
     @property
     def estimator(self) -> RateEstimator | None:
@@ -111,7 +203,10 @@ class Supervisor:
         reads the history does it first when the caller did not, so any driver gets the same numbers."""
         u = self._unsettled_u
         if u is not None:
-            self._estimator.record(self._effective_input_s(u))  # type: ignore[union-attr]
+            if self._kernel is not None:
+                self._kernel.record(float_list(u))  # the same floats as below, in C
+            else:
+                self._estimator.record(self._effective_input_s(u))  # type: ignore[union-attr]
             self._unsettled_u = None  # (only once recorded: a settle that raises raises again in the next update)
 
     @property
@@ -209,6 +304,10 @@ class Supervisor:
 
     def _estimate(self, state: VehicleState) -> tuple[np.ndarray, np.ndarray]:
         """(scaled state at the instant this tick's command acts, scaled input offset M d) from the filter."""
+        k = self._kernel
+        if k is not None:  # the lines below in one call (control/estimator_kernel.py)
+            self.delay_ticks = k.tick(state, self.delay_ticks)
+            return k.x_s, k.offset
         est = self._estimator
         assert est is not None
         y = est.em.measurement(state)
