@@ -28,6 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
         ("duration", {"mpc": 10, "failsafe": 1}, False, {"failed": True, "error": "x"}, o.EXIT_FAILSAFE),
         ("failsafe: attitude beyond 60 deg for 0.1 s (roll 94)", {"mpc": 10}, False, None, o.EXIT_FAILSAFE),
         ("outputs_not_following", {"lqr": 250}, False, None, o.EXIT_FAILSAFE),
+        ("autopilot_disarmed", {"mpc": 10, "failsafe": 2}, False, None, o.EXIT_AUTOPILOT_DISARMED),
+        ("autopilot_disarmed", {"mpc": 10}, False, {"failed": True, "error": "x"}, o.EXIT_AUTOPILOT_DISARMED),
     ],
 )
 def test_exit_code_is_the_first_row_that_applies(stopped_by, modes, link_lost, rec, code):

@@ -34,6 +34,7 @@ from vtol_companion.runtime.handback import (
 )
 from vtol_companion.runtime.landing import LandingExit
 from vtol_companion.runtime.loop_types import Clock, LoopSettings, LoopStats, Recorder, RunResult, SystemClock
+from vtol_companion.runtime.outcome import STOP_AUTOPILOT_DISARMED
 from vtol_companion.runtime.phases import PHASE_FLY, PHASE_LANDED, PHASE_SPOOL_UP
 from vtol_companion.telemetry import Attitude
 from vtol_companion.topics import TOPIC_LINK_COMMAND, TOPIC_LINK_STATUS, TOPIC_LOOP
@@ -82,6 +83,7 @@ class ControlLoop:
         self._stop_mono_ns: int | None = None  # when the run decided to end (the hand-back is timed from it)
         self._end_reason = ""
         self._takeoff_refused = False  # the take-off gate kept the vehicle on the ground: disarm, no hand-back
+        self._autopilot_disarmed = False  # the autopilot disarmed during control: nothing to hand back or disarm
         self.last_motor_cmd: np.ndarray | None = None  # the hand-back holds it until it relays the autopilot
         self.watchdog: Any = None  # runtime/watchdog.Watchdog: ticked per tick, released after a clean end
 
@@ -310,6 +312,11 @@ class ControlLoop:
         wd = self.watchdog
         if wd is not None:
             wd.activate(self.adapter.vehicle_sysid)
+        # the autopilot's arming as its HEARTBEAT shows it: once armed during control, a disarm ends the run, when
+        # we armed it (with link.arm = false the pilot's arming is the switch: our commands stream before it too)
+        last_hb: Any = None
+        seen_armed = False
+        watch_disarm = self.s.arm
         while True:
             deadline = t_start + k * period
             if self._stop:
@@ -340,6 +347,26 @@ class ControlLoop:
             wake_log_ns = self.log_ns(wake)
             frames = self.adapter.drain(wake_log_ns)
             drain_tx = self.adapter.take_tx()  # e.g. TIMESYNC answers sent while draining
+            hb = self.adapter.vehicle_heartbeat
+            if watch_disarm and hb is not last_hb:  # (a new HEARTBEAT: 1 Hz)
+                last_hb = hb
+                if hb is not None and hb.armed:
+                    seen_armed = True
+                elif hb is not None and seen_armed:
+                    # The autopilot disarmed while we control (a pilot, its own failsafe or land detector): no
+                    # command goes out from here, so a later re-arm (the pilot's own flight) never meets ours.
+                    if rec is not None:
+                        self._record_rx(frames, drain_tx, wake_log_ns)  # (the pending ones were, when drained)
+                    self._stop_mono_ns = deadline
+                    self._autopilot_disarmed = True
+                    if self.core.phases.landed:
+                        self.on_event("landed: the autopilot disarmed the vehicle on the ground")
+                        return "landed"
+                    during = " during the landing, before our touchdown" if landing.active else ""
+                    self.on_event(
+                        f"the autopilot disarmed the vehicle{during} (HEARTBEAT): control stopped, no more commands"
+                    )
+                    return STOP_AUTOPILOT_DISARMED
             batch = self._pending + frames
             self._pending = []
             self.rx_frames_total += len(batch)
@@ -501,8 +528,8 @@ class ControlLoop:
                 return
             except LinkError as exc:
                 self.on_event(f"hand-back failed: {exc}; requesting a disarm")
-        if not (self.s.arm and self.adapter.identified):
-            return
+        if not (self.s.arm and self.adapter.identified) or self._autopilot_disarmed:
+            return  # (after the autopilot's disarm our own could only ever disarm a pilot who re-armed)
         try:
             now = self.clock.monotonic_ns()
             self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, [0.0], self.log_ns(now))

@@ -17,11 +17,20 @@ EXIT_LINK_LOST = 4
 EXIT_LANDING_TIMEOUT = 5
 EXIT_FAILSAFE = 6
 EXIT_RECORDER_FAILED = 7
+EXIT_AUTOPILOT_DISARMED = 8
+
+STOP_AUTOPILOT_DISARMED = "autopilot_disarmed"  # ControlLoop's stop reason: the autopilot disarmed during control
 
 EXIT_CODES: tuple[tuple[int, str], ...] = (
     (EXIT_CORE_ERROR, "the control core kept raising and the run was ended (stopped by core_error)"),
     (EXIT_LINK_LOST, "the link failed during control (a send or receive error, the TCP peer closed)"),
     (EXIT_LANDING_TIMEOUT, "the landing did not end in a disarm in time"),
+    (
+        EXIT_AUTOPILOT_DISARMED,
+        "the autopilot disarmed the vehicle we armed, during control (a pilot, its own failsafe, or its land"
+        " detector before our touchdown): no command was sent after its HEARTBEAT showed it (stopped by"
+        " autopilot_disarmed)",
+    ),
     (
         EXIT_FAILSAFE,
         "the failsafe flew: stale telemetry (level hover, then the hand-back or idle), the attitude beyond "
@@ -43,6 +52,8 @@ def exit_code(
         return EXIT_LINK_LOST
     if stopped_by == "landing_timeout":
         return EXIT_LANDING_TIMEOUT
+    if stopped_by == STOP_AUTOPILOT_DISARMED:
+        return EXIT_AUTOPILOT_DISARMED
     if (
         modes.get(MODE_FAILSAFE, 0)
         or modes.get(MODE_IDLE, 0)
