@@ -57,6 +57,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the MPC's QP solver for the loop run (default: the run config's [controller] qp_solver)",
     )
     p.add_argument(
+        "--loop-estimator-kernel",
+        choices=("auto", "c", "numpy"),
+        default=None,
+        help="what computes the estimate for the loop run (default: the run config's [controller] estimator_kernel)",
+    )
+    p.add_argument(
         "--loop-stall-duration",
         type=float,
         default=5.0,
@@ -95,6 +101,7 @@ def control_loop(
     realtime_priority: int = 0,
     spin_margin_s: float | None = None,
     qp_solver: str | None = None,
+    estimator_kernel: str | None = None,
 ) -> dict[str, Any]:
     from vtol_companion.runtime.config import load_config
     from vtol_companion.runtime.demo import sitl_argv, sitl_subprocess
@@ -111,12 +118,14 @@ def control_loop(
             recorder=replace(base.recorder, path=str(log_dir / "bench-loop.mcap")),
             handback=replace(base.handback, enabled=False),  # a throw-away SITL: no hand-back to time
         )
-        if qp_solver is not None:  # one field of this config's own (an airframe's tuning still applies to the rest)
-            cfg = replace(
-                cfg,
-                controller=replace(cfg.controller, qp_solver=qp_solver),
-                controller_given=tuple(sorted({*cfg.controller_given, "qp_solver"})),
-            )
+        # one field of this config's own each (an airframe's tuning still applies to the rest)
+        for key, value in (("qp_solver", qp_solver), ("estimator_kernel", estimator_kernel)):
+            if value is not None:
+                cfg = replace(
+                    cfg,
+                    controller=replace(cfg.controller, **{key: value}),
+                    controller_given=tuple(sorted({*cfg.controller_given, key})),
+                )
         # CPU is counted from the start of control (not connect and arm) to the end of the run (a disarm's few
         # ticks): per tick, the controller process (every thread) and the recorder's writer process
         marks: dict[str, Any] = {}
@@ -156,6 +165,8 @@ def control_loop(
     return {
         # the MPC's QP solver the session flew (its config, resolved on the airframe); None: the LQR, no QP
         "qp_solver": session.cfg.controller.qp_solver if controller == "mpc" else None,
+        # which estimate ran: "c" (compiled), "numpy" ("off": no estimator)
+        "estimator_kernel": getattr(session.core.controller, "estimator_kernel", "numpy"),
         "ticks": ticks,
         "motor_commands": st.motor_commands,
         "deadline_misses": st.deadline_misses,
@@ -224,7 +235,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             with tempfile.TemporaryDirectory() as tmp:
                 loop = control_loop(
                     rate, dur, args.loop_controller, Path(tmp), realtime_priority=prio, spin_margin_s=margin_s,
-                    qp_solver=args.loop_qp_solver,
+                    qp_solver=args.loop_qp_solver, estimator_kernel=args.loop_estimator_kernel,
                 )
             floor_b = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, realtime_priority=prio)
             # the loop's own median compute as busy work: how much of the loop's excess over the bare floor is
@@ -262,6 +273,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "duration_s": dur,
         "controller": args.loop_controller,
         "qp_solver": loop["qp_solver"],
+        "estimator_kernel": loop["estimator_kernel"],
         "loadavg_before": list(load_before),
         "loadavg_after": list(os.getloadavg()),
         "floor": floor,
@@ -321,6 +333,7 @@ def format_text(r: dict[str, Any]) -> str:
     out = [
         f"loop at {r['rate_hz']:.0f} Hz for {r['duration_s']:g} s ({r['controller']}"
         + (f", {r['qp_solver']}" if r.get("qp_solver") else "")  # None: the LQR
+        + (f", {r['estimator_kernel']} estimator" if r.get("estimator_kernel") else "")
         + (f", SCHED_FIFO {r['realtime_priority']} for loop and floor" if r.get("realtime_priority") else "")
         + ")"
         + (f", {n} runs" if n > 1 else "")

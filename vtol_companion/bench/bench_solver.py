@@ -184,6 +184,7 @@ def time_supervisor(airframe, rate_hz: float, config, seq, repeat: int, deadline
         # of what the machine adds, as for the MPC alone
         "tick_best_of_replays": _pcts(a.reshape(repeat, -1).min(axis=0)),
         "estimator": bool(config.estimator),
+        "estimator_kernel": sup.estimator_kernel,  # which estimate ran: "c" (compiled) or "numpy"
         "delay_ticks": str(config.delay_ticks),
         "modes": modes,
         "over_time_limit": int((a > deadline_s * 1e9).sum()),
@@ -253,6 +254,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         entry = {
             "mpc": time_mpc(model, cfg, seq, args.solver_repeat, deadline, baseline=True),
             "supervisor": time_supervisor(airframe, args.solver_rate, cfg, seq, args.solver_repeat, deadline),
+            # the same with the numpy estimate (the compiled one's reference and fallback): its gain in every run
+            "supervisor_numpy": time_supervisor(
+                airframe, args.solver_rate, dataclasses.replace(cfg, estimator_kernel="numpy"), seq,
+                args.solver_repeat, deadline,
+            ),
             "mpc_no_shortcut": time_mpc(
                 model, dataclasses.replace(cfg, unconstrained_shortcut=False), seq, 1, deadline
             ),
@@ -304,15 +310,18 @@ def format_text(result: dict[str, Any]) -> str:
                 f"{h:>3} {name:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {f(b.get('p50_us')):>19} "
                 f"{f(b.get('p99_us'))}   {f(o.get('p50_us')):>13} {f(o.get('p99_us'))}  {note}"
             )
-        for key, label in (("supervisor", "MPC + estimator"), ("supervisor_daqp", "MPC(daqp) + est.")):
+        rows = (("supervisor", "MPC + estimator"), ("supervisor_numpy", "MPC + est. numpy"),
+                ("supervisor_daqp", "MPC(daqp) + est."))
+        for key, label in rows:
             sv = e.get(key)
-            if not sv:
-                continue
+            if not sv or (key == "supervisor_numpy" and e["supervisor"].get("estimator_kernel") == "numpy"):
+                continue  # (the numpy row only beside a compiled default: otherwise it is the row above)
             t = sv["tick"]
             lines.append(
                 f"{h:>3} {label:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   "
                 f"{f(sv['tick_best_of_replays']['p50_us']):>19} {f(sv['tick_best_of_replays']['p99_us'])}   "
-                f"the supervisor's update (MPC, LQR fallback, estimator {'on' if sv['estimator'] else 'off'}, delay "
+                f"the supervisor's update (MPC, LQR fallback, estimator "
+                f"{sv.get('estimator_kernel', 'numpy') if sv['estimator'] else 'off'}, delay "
                 f"{sv['delay_ticks']}), modes {sv['modes']}, > 250 us {sv['over_250us']}"
             )
         if "fixed_workload" in e["mpc"]:

@@ -78,7 +78,7 @@ class ControllerConfig:
     estimator: bool = True  # false: raw measured rates and the open-loop rotor estimate (no disturbance, no filter)
     # what computes the estimate each tick: "c" (control/estimator_kernel.py, compiled at start-up; an error where it
     # cannot be), "numpy" (the reference), "auto" (c where a compiler builds it and the start-up check agrees)
-    estimator_kernel: str = "numpy"
+    estimator_kernel: str = "auto"
     gyro_noise_std_radps: float = 0.1  # measured-rate noise (PX4 SITL's ATTITUDE in hover: 0.05-0.1 rad/s)
     attitude_noise_std_rad: float = 0.005  # measured roll/pitch noise
     accel_process_std_radps2: float = 1.0  # unmodelled angular acceleration (model error, gusts), per axis

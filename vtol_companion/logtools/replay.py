@@ -15,7 +15,7 @@ docs/logs.md has the details.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -169,6 +169,16 @@ def _read_inputs(log: LogReader) -> tuple[list[bytes], list[tuple[int, int, int]
     return rx, loop, commands, landing_tick
 
 
+def _recorded_estimate(log: LogReader, controller: Any) -> Any:
+    """``controller`` with ``estimator_kernel = "auto"`` resolved as the flight's was: the compiled estimate and
+    numpy's agree to ~1e-13, not bit for bit, so a replay runs the one that flew (the log's metadata says which;
+    a log from before the compiled one existed: numpy's). The compiled one where this machine has it, else numpy's."""
+    if controller.estimator_kernel != "auto":
+        return controller
+    flown = log.metadata.get(METADATA_NAME, {}).get("estimator_kernel", "numpy")
+    return replace(controller, estimator_kernel="auto" if flown == "c" else "numpy")
+
+
 def _control_key(cfg) -> tuple:
     """What of a run config shapes the commands (the link and recorder sections otherwise do not)."""
     return (cfg.run.controller, cfg.run.reference, cfg.run.airframe, cfg.loop.rate_hz, cfg.controller,
@@ -204,7 +214,7 @@ def replay_log(log: LogReader, controller: str | None = None, config_path: str |
     same_control = _control_key(cfg) == _control_key(recorded_cfg)
 
     rx, loop, recorded, landing_tick = _read_inputs(log)
-    supervisor = build_controllers(airframe, cfg.loop.rate_hz, cfg.controller,
+    supervisor = build_controllers(airframe, cfg.loop.rate_hz, _recorded_estimate(log, cfg.controller),
                                    primary=cfg.run.controller)
     mpc = getattr(supervisor, "mpc", None)
     live = clock_ended_solves(recorded, getattr(mpc, "time_limit_s", None)) if same_control else {}

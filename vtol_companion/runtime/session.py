@@ -33,14 +33,16 @@ LOG_PREFIX = "flight-"
 RECORDER_CHUNK_SIZE = 4 << 20
 
 
-def build_core(cfg: RunConfig, airframe: Airframe | None = None, controller: Any = None) -> ControlCore:
-    """The pure control core exactly as a run with ``cfg`` builds it (replay calls this too)."""
+def build_core(cfg: RunConfig, airframe: Airframe | None = None, controller: Any = None,
+               log: Callable[[str], None] | None = None) -> ControlCore:
+    """The pure control core exactly as a run with ``cfg`` builds it (replay calls this too); ``log`` hears why
+    the estimate is numpy's where ``estimator_kernel = "auto"`` could not use the compiled one."""
     from vtol_companion.control.factory import build_controllers  # sympy at start-up only
 
     airframe = airframe or load_airframe(cfg.run.airframe)
     rate_hz = cfg.loop.rate_hz
     if controller is None:
-        controller = build_controllers(airframe, rate_hz, cfg.controller, primary=cfg.run.controller)
+        controller = build_controllers(airframe, rate_hz, cfg.controller, primary=cfg.run.controller, log=log)
     return ControlCore(
         airframe,
         rate_hz,
@@ -181,7 +183,7 @@ def open_session(
         signing_key = load_signing_key(cfg.link.signing_key)  # ConfigError naming the file and the problem
     airframe = load_airframe(cfg.run.airframe)
     cfg = cfg.on_airframe(airframe)  # the airframe file's [controller] tuning under the config's own fields
-    core = build_core(cfg, airframe, controller)
+    core = build_core(cfg, airframe, controller, log=on_event)
     link = open_link(cfg.link.connect)
     try:
         adapter_cfg = AdapterConfig(
@@ -209,6 +211,8 @@ def open_session(
                     f"recorder: cannot create the log directory {log_path.parent} ({exc.strerror or exc})"
                 ) from None
             metadata = run_metadata(cfg, airframe)
+            # which estimate ran ("c" or "numpy": the two agree to ~1e-13, not bit for bit): replay uses the same
+            metadata[METADATA_NAME]["estimator_kernel"] = getattr(core.controller, "estimator_kernel", "numpy")
             if signing_key is not None:  # the fingerprint only: the key never goes into a log
                 metadata[METADATA_NAME]["signing_key_fingerprint_sha256"] = signing_key.fingerprint
             recorder = open_recorder(
