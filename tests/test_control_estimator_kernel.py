@@ -104,8 +104,8 @@ def _random_states(rng, ticks, dt):
 @pytest.mark.parametrize("delay_ticks", ["auto", 3.4])
 def test_the_compiled_estimate_is_the_numpy_one_over_a_long_random_sequence(delay_ticks):
     """4000 ticks of noisy samples with steps (the adaptive gain blends), ages and TIMESYNC latencies given or
-    not, predict-only ticks and commands that saturate both ways; a stalled loop (skip_ticks) and a restarted
-    estimate (restart_estimate) on the way, which run the numpy methods on the kernel's state."""
+    not, predict-only ticks and commands that saturate both ways; stalled loops (skip_ticks) and a restarted
+    estimate (restart_estimate, the numpy method on the kernel's state) on the way."""
     ref, c = _pair(ControllerConfig(delay_ticks=delay_ticks))
     cmp = _Compare(ref, c)
     rng = np.random.default_rng(21)
@@ -115,9 +115,9 @@ def test_the_compiled_estimate_is_the_numpy_one_over_a_long_random_sequence(dela
         u = np.clip(hover * (1.0 + 0.3 * rng.standard_normal(ref.model.m)), -0.05 * hi, 1.05 * hi)
         cmp.tick(st, u)
         fast_ticks += ref._estimator.fast > 0.0
-        if t == 1500:
+        if t % 500 == 250:  # a stalled loop: 1 to 57 ticks held (the bank and the filter predict only)
             for sup in (ref, c):
-                sup.skip_ticks(4)
+                sup.skip_ticks(1 + 8 * (t // 500))
         if t == 2500:
             for sup in (ref, c):
                 sup.restart_estimate()

@@ -530,6 +530,13 @@ class EstimatorKernel:
         self.c_tick(self.table)
         return self.out[0]
 
+    def predict(self, delay_ticks: float) -> float:
+        """A tick without a sample (``Supervisor.skip_ticks``): the bank and the filter predict only, from the
+        zero scaled measurement (the trim, which scales to exactly 0); returns the round trip in use."""
+        self.inp[:] = (*self.est.em._y_trim, math.nan, math.nan, 0.0, delay_ticks)
+        self.c_tick(self.table)
+        return self.out[0]
+
     def record(self, u_radps2: list[float]) -> None:
         """The command returned (rad^2/s^2) into the filter's input history as its effective scaled input."""
         self.uin[:] = u_radps2

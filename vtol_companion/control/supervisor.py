@@ -327,10 +327,14 @@ class Supervisor:
             return
         held = est.history[0].copy()
         y = np.zeros(est.em.C.shape[0])
+        k = self._kernel
         for _ in range(min(count, est.max_delay_ticks + 50)):
-            if self.delay is not None:
-                self.delay_ticks = self.delay.update(y, est.history, None, None, fresh=False)
-            est.update(y, self.delay_ticks, fresh=False)
+            if k is not None:  # the same predict-only steps, in one call
+                self.delay_ticks = k.predict(self.delay_ticks)
+            else:
+                if self.delay is not None:
+                    self.delay_ticks = self.delay.update(y, est.history, None, None, fresh=False)
+                est.update(y, self.delay_ticks, fresh=False)
             est.record(held)
 
     def restart_estimate(self) -> None:
