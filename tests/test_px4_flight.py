@@ -71,6 +71,9 @@ def test_px4_takeoff_table1_steps_landing_and_disarm(px4_sitl, tmp_path):
     assert not failsafe, failsafe
     assert result.stopped_by == "landed", events[-10:]
     assert "landed and disarmed" in events and "Disarmed by external command" in px4_log
+    # the disarm waited for PX4's land detector (EXTENDED_SYS_STATE on the ground) or was the forced one: no
+    # refused plain disarm, each a critical "Disarming denied: not landed" on the pilot's ground station
+    assert "Disarming denied" not in px4_log, [line for line in px4_log.splitlines() if "Disarming" in line]
 
     topics = [TOPIC_REFERENCE, TOPIC_STATE, TOPIC_COMMAND, TOPIC_LINK_STATUS, "/mavlink/rx", "/mavlink/tx"]
     rows: dict[str, list] = {t: [] for t in topics}

@@ -158,4 +158,8 @@ def test_px4_hands_back_after_the_duration_a_sigterm_a_sigkill_and_a_core_error(
                 session.close()
             assert result.stopped_by == "core_error", result.stopped_by
             _check(log4, px4.sysid, "PX4, core error", "")
+            # every leg's disarm waited for PX4's land detector (EXTENDED_SYS_STATE): no refused plain disarm, each
+            # a critical "Disarming denied: not landed" on the pilot's ground station
+            denied = [line for line in px4.log_text().splitlines() if "Disarming denied" in line]
+            assert not denied, denied
             break

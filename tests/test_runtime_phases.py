@@ -104,3 +104,21 @@ def test_takeoff_settings_are_validated():
         TakeoffSection(altitude_m=-1.0)
     with pytest.raises(ConfigError, match=r"takeoff\.descent_rate_mps"):
         TakeoffSection(descent_rate_mps=0.0)
+
+
+def test_after_touchdown_the_disarm_waits_for_the_autopilots_land_detector_until_the_forced_one():
+    from vtol_companion.runtime.landing import LandingExit
+    from vtol_companion.telemetry import MAV_LANDED_STATE_ON_GROUND
+
+    ph = FlightPhases(TakeoffSection(land=True))
+    exit_ = LandingExit(ph)
+    said: list[str] = []
+    assert not exit_.autopilot_disagrees(2, said.append)  # in the air: the failsafe's own disarm is not held back
+    ph.phase = "landed"
+    assert not exit_.autopilot_disagrees(None, said.append)  # no EXTENDED_SYS_STATE: ask, as without it
+    assert not exit_.autopilot_disagrees(MAV_LANDED_STATE_ON_GROUND, said.append)
+    assert exit_.autopilot_disagrees(4, said.append) and exit_.autopilot_disagrees(2, said.append)  # landing, air
+    assert len(said) == 1 and "waiting for the autopilot's land detector" in said[0]
+    # the forced disarm still comes FORCE_AFTER_NS after the first request on the ground (loop.py sends it anyway)
+    assert exit_.disarm_params(0) == [0.0]
+    assert len(exit_.disarm_params(LandingExit.FORCE_AFTER_NS)) == 2

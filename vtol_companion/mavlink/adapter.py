@@ -41,6 +41,8 @@ from vtol_companion.telemetry import (
     Timesync,
 )
 
+LANDED_STATE_MAX_AGE_NS = 1_000_000_000  # an EXTENDED_SYS_STATE older than this (5 Hz from PX4) is not news
+
 
 @dataclass
 class RxFrame:
@@ -127,6 +129,9 @@ class MavlinkAdapter:
         self._anon_encoder: FrameEncoder | None = None  # HEARTBEAT before the vehicle's sysid is known
         self.vehicle_heartbeat: Heartbeat | None = None
         self.last_heartbeat_rx_ns: int | None = None
+        # EXTENDED_SYS_STATE's landed_state (MAV_LANDED_STATE_*: PX4's land detector; 5 Hz by default) and when
+        self._landed_state: int | None = None
+        self._landed_state_ns = 0
         self.pending: dict[int, PendingCommand] = {}
         self.outcomes: deque[CommandOutcome] = deque(maxlen=64)
         self.status_texts: deque[StatusText] = deque(maxlen=32)
@@ -263,6 +268,17 @@ class MavlinkAdapter:
             self.params.observe(tel, now_ns)
         elif isinstance(tel, ActuatorOutputStatus) and self.follow is not None:
             self.follow.observe(tel, now_ns)
+        elif tel is None and frame.msg_name == "EXTENDED_SYS_STATE" and not frame.rejected:
+            state = frame.fields.get("landed_state")
+            if isinstance(state, int):
+                self._landed_state, self._landed_state_ns = state, now_ns
+
+    def landed_state(self, now_ns: int, max_age_ns: int = LANDED_STATE_MAX_AGE_NS) -> int | None:
+        """The vehicle's MAV_LANDED_STATE (EXTENDED_SYS_STATE) if one arrived within ``max_age_ns``, else None
+        (not streamed, or not lately)."""
+        if self._landed_state is None or now_ns - self._landed_state_ns > max_age_ns:
+            return None
+        return self._landed_state
 
     # ---- tx --------------------------------------------------------------------------------------
     def _send_raw(self, name: str, buf: bytes) -> bytes:

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from vtol_companion.runtime.config import HandbackSection
-from vtol_companion.telemetry import ActuatorOutputStatus, Heartbeat
+from vtol_companion.telemetry import MAV_LANDED_STATE_ON_GROUND, ActuatorOutputStatus, Heartbeat
 from vtol_companion.topics import TOPIC_HANDBACK
 
 PROFILES = ("hil", "px4")  # output profiles with a relay path (px4-legacy has none)
@@ -184,7 +184,8 @@ class Handback:
                 self._mode_sent_ns = None  # retried by step()
 
     # ---- the tick -------------------------------------------------------------------------------
-    def advance(self, now_ns: int, st: Step) -> Step:
+    def advance(self, now_ns: int, st: Step, landed_state: int | None = None) -> Step:
+        """One tick. ``landed_state``: the vehicle's MAV_LANDED_STATE (EXTENDED_SYS_STATE) if recent, else None."""
         since = now_ns - self.stop_ns
         if self.phase == "start":
             self.phase = "relay"
@@ -232,6 +233,10 @@ class Handback:
                     st.commands.append((MAV_CMD_DO_SET_MODE, mode_params("land")))
                     self._mark("land_commanded", now_ns, st)
             ask_due = self._disarm_asked_ns is None or now_ns - self._disarm_asked_ns >= DISARM_ASK_NS
+            # PX4 accepts a plain disarm once its land detector says on the ground, and answers each earlier one
+            # with a critical "Disarming denied: not landed" on the pilot's ground station: ask only then, where
+            # the vehicle streams its landed state (without it, once a second as before)
+            ask_due = ask_due and (landed_state is None or landed_state == MAV_LANDED_STATE_ON_GROUND)
             if self._land_sent_ns is not None and ask_due and now_ns - self._land_sent_ns >= DISARM_ASK_NS:
                 st.commands.append((MAV_CMD_COMPONENT_ARM_DISARM, [0.0]))
                 self._disarm_asked_ns = now_ns
@@ -294,7 +299,7 @@ def run_handback(loop: Any, reason: str, stop_mono_ns: int) -> Handback:
                 hb.observe(rx.frame.telemetry, log_now, st)
         for o in loop._service(now):
             hb.on_outcome(o.command, o.result, log_now, st)
-        hb.advance(log_now, st)
+        hb.advance(log_now, st, ad.landed_state(log_now))
         for command, params in st.commands:
             ad.send_command(command, params, log_now)
         if st.relay is not None and st.relay is hb.hold_command:

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from vtol_companion.mavlink.adapter import CommandOutcome
 from vtol_companion.mavlink.codec import MAV_CMD_COMPONENT_ARM_DISARM
 from vtol_companion.runtime.phases import PHASE_CLIMB, PHASE_SPOOL_UP, FlightPhases
+from vtol_companion.telemetry import MAV_LANDED_STATE_ON_GROUND
 
 FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even when not landed (PX4, ArduPilot)
 
@@ -27,6 +28,7 @@ class LandingExit:
         self._landed_ns: int | None = None
         self.since_ns: int | None = None
         self._disarm_asked_ns: int | None = None
+        self._waiting_said = False
         self._timeout_ns = round(phases.s.landing_timeout_s * 1e9)
 
     def takeoff_blocked(self, phase: str, outputs_following: bool | None, distinct: bool | None = None) -> bool:
@@ -84,6 +86,22 @@ class LandingExit:
         if now_ns - self._landed_ns >= self.FORCE_AFTER_NS:
             return [0.0, FORCE_DISARM_MAGIC]
         return [0.0]
+
+    def autopilot_disagrees(self, landed_state: int | None, on_event: Callable[[str], None]) -> bool:
+        """On the ground after our touchdown, while the vehicle's own land detector (EXTENDED_SYS_STATE, PX4 and
+        the bundled SITL stream it) says it is not on the ground: a plain disarm would be refused (PX4 answers
+        TEMPORARILY_REJECTED with a critical "Disarming denied: not landed" for the pilot's ground station each
+        time), so it waits for the land detector, and the forced disarm still comes after FORCE_AFTER_NS. False
+        without a landed state (not streamed: ask as before) and off the ground (the failsafe's own disarm)."""
+        if not self.phases.landed or landed_state is None or landed_state == MAV_LANDED_STATE_ON_GROUND:
+            return False
+        if not self._waiting_said:
+            self._waiting_said = True
+            on_event(
+                f"landed: waiting for the autopilot's land detector (landed_state {landed_state}) before the disarm; "
+                f"forced after {self.FORCE_AFTER_NS / 1e9:g} s on the ground"
+            )
+        return True
 
     def disarmed(self, outcomes: list[CommandOutcome], now_ns: int, on_event: Callable[[str], None]) -> bool:
         if not self.phases.landed:

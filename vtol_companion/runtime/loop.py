@@ -435,9 +435,13 @@ class ControlLoop:
                     end_ns = deadline + self.s.duration_ns
                 if out.request_disarm or landing.retry_disarm_due(deadline):
                     params = landing.disarm_params(deadline)
-                    forced = " (forced: on the ground, motors idle)" if len(params) > 1 else ""
-                    self.on_event(f"{out.mode}: {out.reason}; requesting disarm{forced}")
-                    self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, params, self.log_ns(sent))
+                    forced = len(params) > 1
+                    if forced or not landing.autopilot_disagrees(
+                        self.adapter.landed_state(tick_log_ns), self.on_event
+                    ):
+                        note = " (forced: on the ground, motors idle)" if forced else ""
+                        self.on_event(f"{out.mode}: {out.reason}; requesting disarm{note}")
+                        self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, params, self.log_ns(sent))
                 if out.mode_changed:
                     self.on_event(f"mode {out.mode}: {out.reason}")
             except BaseException:
