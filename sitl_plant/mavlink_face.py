@@ -137,6 +137,7 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
         self.min_interval_ns = int(min_interval_ns if min_interval_ns is not None else plant.physics_step_ns)
         self.profile = profile
         self.arm_command = list(arm_command) if arm_command is not None else [0.0] * self.n
+        self.actuator_set_latched = False  # a DO_SET_ACTUATOR value was stored (kept across disarm and arm, as PX4)
         self.wall_clock_ns = wall_clock_ns
         self.on_arm = on_arm
         self.log = log or (lambda _msg: None)
@@ -328,7 +329,7 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
     def _for_us(msg) -> bool:
         return msg.target_system in (0, SYSID) and msg.target_component in (0, COMPID)
 
-    def _motor_command(self, values: list[float]) -> bool:
+    def _motor_command(self, values: list[float], latch: bool = False) -> bool:
         """Apply normalised commands c in [0, 1] if armed. Always a lockstep tick.
 
         A command with any value non-finite or outside [0, 1] (beyond a rounding tolerance) is invalid: it
@@ -351,6 +352,7 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
             self.stats.ignored_disarmed += 1
             return True
         self.actuator_set = clamped
+        self.actuator_set_latched = self.actuator_set_latched or latch
         self.last_cmd_t_ns = self.plant.t_ns
         self.update_outputs()
         if self.timed_out:
@@ -380,7 +382,7 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
                 self._ack(cmd, R.MAV_RESULT_DENIED, client)
             else:
                 self._ack(cmd, R.MAV_RESULT_ACCEPTED, client)
-            return self._motor_command(values)
+            return self._motor_command(values, latch=True)
         if cmd == R.MAV_CMD_COMPONENT_ARM_DISARM:
             result = self._arm_disarm(p[0], p[1])
             self._ack(cmd, result, client)
@@ -431,8 +433,12 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
         if p1 == 1.0:
             if not self.armed:
                 self.armed = True
-                self.actuator_set = list(self.arm_command)
-                self.motor_cmd = list(self.arm_command)
+                if self.actuator_set_latched:
+                    # as PX4's Actuator-Set outputs: the last DO_SET_ACTUATOR value again (PX4 ramps to it in 0.5 s)
+                    self.update_outputs()
+                else:
+                    self.actuator_set = list(self.arm_command)
+                    self.motor_cmd = list(self.arm_command)
                 self.last_cmd_t_ns = self.plant.t_ns
                 self.timed_out = False
                 self.enter_mode(self.autopilot.mode)  # the hold point: where it armed
@@ -498,7 +504,8 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
 
     def _disarm(self, why: str) -> None:
         self.armed = False
-        self.actuator_set = [0.0] * self.n
+        if not self.actuator_set_latched:  # (PX4 keeps a DO_SET_ACTUATOR value across a disarm: see arming)
+            self.actuator_set = [0.0] * self.n
         self.motor_cmd = [0.0] * self.n
         self._landed_since_ns = None
         self._apply_functions()

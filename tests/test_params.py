@@ -83,7 +83,7 @@ def test_wanted_params_are_the_same_for_sitl_and_hardware():
     assert hw == {  # Motor 1..4 on the spare outputs 5..8 too (the hand-back's path to PX4's own mixer)
         "PWM_MAIN_FUNC1": 301, "PWM_MAIN_FUNC2": 302, "PWM_MAIN_FUNC3": 303, "PWM_MAIN_FUNC4": 304,
         "PWM_MAIN_FUNC5": 101, "PWM_MAIN_FUNC6": 102, "PWM_MAIN_FUNC7": 103, "PWM_MAIN_FUNC8": 104,
-        "COM_DISARM_PRFLT": -1.0, "COM_DISARM_LAND": -1.0,
+        "COM_DISARM_PRFLT": -1.0, "COM_DISARM_LAND": -1.0, "COM_PREARM_MODE": 0,
     }
     names = [w.name for w in wanted_params(4, no_rc=False)]
     assert names.index("PWM_MAIN_FUNC5") < names.index("PWM_MAIN_FUNC1")  # a Motor function first (see the code)

@@ -479,3 +479,35 @@ def test_the_autopilots_products_by_dot_equal_matmul(airframe_name):
         w = rng.normal(size=4) * 10.0 ** rng.integers(-3, 3)
         assert ap._inertia.dot(v).tolist() == (ap._inertia @ v).tolist()
         assert ap._pinv.dot(w).tolist() == (ap._pinv @ w).tolist()
+
+
+def test_a_do_set_actuator_value_survives_a_disarm_and_comes_back_at_the_next_arming_as_in_px4():
+    # PX4's Actuator-Set outputs keep the last DO_SET_ACTUATOR value across a disarm and give it again at the
+    # next arming (src/lib/mixer_module FunctionActuatorSet: only a new command changes it): a companion that
+    # stops leaves that value for whoever re-arms. Disarmed, the outputs are at their disarmed value.
+    plant = Plant(load_airframe("f450"))
+    face = MavlinkFace(parse_endpoint("udpin:127.0.0.1:0"), plant)
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        tx = mavlink.MAVLink(None, 255, 190)
+
+        def send(msg):
+            client.sendto(msg.pack(tx), face.local_address)
+            time.sleep(0.05)
+            list(face.poll())
+
+        def arm(on: bool):
+            send(mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1.0 if on else 0.0, 0, 0, 0, 0, 0, 0))
+
+        arm(True)
+        assert face.motor_cmd == [0.0] * 4  # never commanded: the arming's idle
+        value = float(face.plant.airframe.output.values(np.array([0.6]))[0])  # rotor command 0.6 as a value
+        send(mavlink.MAVLink_command_long_message(1, 1, 187, 0, *[value] * 4, math.nan, math.nan, 0.0))
+        assert face.motor_cmd == pytest.approx([0.6] * 4)
+        arm(False)
+        assert not face.armed and face.motor_cmd == [0.0] * 4
+        arm(True)
+        assert face.motor_cmd == pytest.approx([0.6] * 4), "the latched value again, as PX4 gives it"
+    finally:
+        client.close()
+        face.close()

@@ -4,7 +4,8 @@
 (PWM_MAIN_FUNCi = 300 + i), Motor 1..n on the spare outputs n+1..2n (PX4's own mixer keeps computing them,
 and the hand-back relays them onto the rotors: runtime/handback.py; in SITL PX4 also stops updating its
 outputs without any Motor function), the disarm-on-ground timers off (COM_DISARM_PRFLT, COM_DISARM_LAND: PX4
-would disarm under the companion's control) and, where wanted, arming without RC (COM_RC_IN_MODE 4). The
+would disarm under the companion's control), never prearmed (COM_PREARM_MODE 0: PX4 drives Actuator-Set outputs
+while prearmed and disarmed) and, where wanted, arming without RC (COM_RC_IN_MODE 4). The
 **setup record** (TOML, :data:`RECORD_FORMAT`) keeps each changed parameter's value from before the first
 change, so a user can restore exactly what the vehicle had: one ``[[param]]`` table per parameter with
 ``name``, ``type`` (the MAV_PARAM_TYPE name PX4 reported), ``before`` (restore this) and ``after``.
@@ -58,6 +59,9 @@ def wanted_params(n_rotors: int, *, no_rc: bool) -> list[WantedParam]:
     ]
     out.append(WantedParam("COM_DISARM_PRFLT", -1.0, "no auto-disarm 10 s after arming without PX4's own take-off"))
     out.append(WantedParam("COM_DISARM_LAND", -1.0, "no land-detector disarm while the companion flies"))
+    # PX4 drives Actuator-Set outputs while prearmed (FunctionActuatorSet allows prearm control; only Motor
+    # functions do not): with a safety button or COM_PREARM_MODE 2 the rotors would take our values disarmed
+    out.append(WantedParam("COM_PREARM_MODE", 0, "never prearmed: Actuator-Set outputs (the rotors) move only armed"))
     if no_rc:
         out.append(WantedParam("COM_RC_IN_MODE", 4, "arming without RC"))
     return out

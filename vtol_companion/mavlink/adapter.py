@@ -41,7 +41,17 @@ from vtol_companion.telemetry import (
     Timesync,
 )
 
+MAV_AUTOPILOT_INVALID = 8
+MAV_TYPE_GCS = 6
+MAV_TYPE_ONBOARD_CONTROLLER = 18
 LANDED_STATE_MAX_AGE_NS = 1_000_000_000  # an EXTENDED_SYS_STATE older than this (5 Hz from PX4) is not news
+
+
+def _from_an_autopilot(hb: Heartbeat) -> bool:
+    """A HEARTBEAT an autopilot sends: not one of a ground station or a companion (ours included) that shares the
+    vehicle's ids (MAV_AUTOPILOT_INVALID, MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER): its armed flag is not the
+    vehicle's."""
+    return hb.autopilot != MAV_AUTOPILOT_INVALID and hb.type not in (MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER)
 
 
 @dataclass
@@ -168,7 +178,7 @@ class MavlinkAdapter:
         return self.encoder is not None and self.vehicle_heartbeat is not None
 
     def _adopt_vehicle(self, frame: DecodedFrame, now_ns: int) -> None:
-        if frame.compid != self.config.target_compid:
+        if frame.compid != self.config.target_compid or not _from_an_autopilot(frame.telemetry):
             return
         if self.vehicle_sysid and frame.sysid != self.vehicle_sysid:
             return
@@ -226,6 +236,7 @@ class MavlinkAdapter:
     def _is_autopilot_heartbeat(self, f: DecodedFrame) -> bool:
         return (
             isinstance(f.telemetry, Heartbeat)
+            and _from_an_autopilot(f.telemetry)
             and f.compid == self.config.target_compid
             and (not self.config.sysid or f.sysid == self.config.sysid)
         )

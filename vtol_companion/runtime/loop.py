@@ -28,6 +28,8 @@ from vtol_companion.runtime.core import ControlCore, TickOutput
 from vtol_companion.runtime.handback import (
     MAV_CMD_DO_SET_MODE,
     MAV_CMD_NAV_TAKEOFF,
+    MAV_CMD_REQUEST_MESSAGE,
+    MSG_ID_HEARTBEAT,
     SHADOW_TAKEOFF,
     mode_params,
     run_handback,
@@ -83,7 +85,8 @@ class ControlLoop:
         self._stop_mono_ns: int | None = None  # when the run decided to end (the hand-back is timed from it)
         self._end_reason = ""
         self._takeoff_refused = False  # the take-off gate kept the vehicle on the ground: disarm, no hand-back
-        self._autopilot_disarmed = False  # the autopilot disarmed during control: nothing to hand back or disarm
+        self._vehicle_is_disarmed = False  # it disarmed during control: nothing to hand back or disarm
+        self._disarm_sent = False  # the loop asked for a disarm (landed, or the failsafe's idle)
         self.last_motor_cmd: np.ndarray | None = None  # the hand-back holds it until it relays the autopilot
         self.watchdog: Any = None  # runtime/watchdog.Watchdog: ticked per tick, released after a clean end
 
@@ -179,6 +182,23 @@ class ControlLoop:
         self.adapter.service(log_now)
         self._flush_tx(log_now)
         outs = self.adapter.take_outcomes()
+        self._record_outcomes(outs, log_now)
+        if (self.rec is not None or self.on_status is not None) and log_now >= self._next_status_ns:
+            self._next_status_ns = log_now + 1_000_000_000
+            self._check_recorder()
+            status = self.adapter.status(log_now)
+            status.update({f"core_{k}": v for k, v in self.core.counters.items()})
+            status.update(self.core.link_timing())  # the round trip: TIMESYNC, the estimator's delay
+            status["deadline_misses"] = self.stats.deadline_misses
+            status["mode"] = self.core.mode
+            if self.rec is not None:
+                self.rec.record(TOPIC_LINK_STATUS, status, log_now, log_now)
+            if self.on_status is not None and self._controlling:
+                self.on_status(status)
+        return outs
+
+    def _record_outcomes(self, outs: list[CommandOutcome], log_now: int) -> None:
+        """Say and log (``/link/command``) the COMMAND_ACK outcomes of one drain."""
         for o in outs:
             text = o.describe()
             self._outcomes.append(text)
@@ -196,19 +216,6 @@ class ControlLoop:
                     log_now,
                     log_now,
                 )
-        if (self.rec is not None or self.on_status is not None) and log_now >= self._next_status_ns:
-            self._next_status_ns = log_now + 1_000_000_000
-            self._check_recorder()
-            status = self.adapter.status(log_now)
-            status.update({f"core_{k}": v for k, v in self.core.counters.items()})
-            status.update(self.core.link_timing())  # the round trip: TIMESYNC, the estimator's delay
-            status["deadline_misses"] = self.stats.deadline_misses
-            status["mode"] = self.core.mode
-            if self.rec is not None:
-                self.rec.record(TOPIC_LINK_STATUS, status, log_now, log_now)
-            if self.on_status is not None and self._controlling:
-                self.on_status(status)
-        return outs
 
     def _check_recorder(self) -> None:
         """Say once (and keep flying) when the recorder failed, e.g. disk full or an I/O error."""
@@ -316,6 +323,7 @@ class ControlLoop:
         # we armed it (with link.arm = false the pilot's arming is the switch: our commands stream before it too)
         last_hb: Any = None
         seen_armed = False
+        disarm_seen = False  # a HEARTBEAT showed the vehicle disarmed; the next one decides
         watch_disarm = self.s.arm
         while True:
             deadline = t_start + k * period
@@ -348,25 +356,20 @@ class ControlLoop:
             frames = self.adapter.drain(wake_log_ns)
             drain_tx = self.adapter.take_tx()  # e.g. TIMESYNC answers sent while draining
             hb = self.adapter.vehicle_heartbeat
-            if watch_disarm and hb is not last_hb:  # (a new HEARTBEAT: 1 Hz)
+            if watch_disarm and hb is not last_hb:  # (a new HEARTBEAT: 1 Hz, or the one asked for below)
                 last_hb = hb
                 if hb is not None and hb.armed:
                     seen_armed = True
+                    if disarm_seen:
+                        disarm_seen = False
+                        self.on_event("a HEARTBEAT showed the vehicle disarmed, the next one armed: control goes on")
+                elif hb is not None and seen_armed and not disarm_seen:
+                    # one HEARTBEAT is no proof (a stray or forged frame with the vehicle's ids ends control for
+                    # good, with nothing left to fly): ask the autopilot for a fresh one, which confirms it
+                    disarm_seen = True
+                    self.adapter.send_command(MAV_CMD_REQUEST_MESSAGE, [float(MSG_ID_HEARTBEAT)], wake_log_ns)
                 elif hb is not None and seen_armed:
-                    # The autopilot disarmed while we control (a pilot, its own failsafe or land detector): no
-                    # command goes out from here, so a later re-arm (the pilot's own flight) never meets ours.
-                    if rec is not None:
-                        self._record_rx(frames, drain_tx, wake_log_ns)  # (the pending ones were, when drained)
-                    self._stop_mono_ns = deadline
-                    self._autopilot_disarmed = True
-                    if self.core.phases.landed:
-                        self.on_event("landed: the autopilot disarmed the vehicle on the ground")
-                        return "landed"
-                    during = " during the landing, before our touchdown" if landing.active else ""
-                    self.on_event(
-                        f"the autopilot disarmed the vehicle{during} (HEARTBEAT): control stopped, no more commands"
-                    )
-                    return STOP_AUTOPILOT_DISARMED
+                    return self._vehicle_disarmed(frames, drain_tx, wake_log_ns, deadline, landing)
             batch = self._pending + frames
             self._pending = []
             self.rx_frames_total += len(batch)
@@ -442,6 +445,7 @@ class ControlLoop:
                         note = " (forced: on the ground, motors idle)" if forced else ""
                         self.on_event(f"{out.mode}: {out.reason}; requesting disarm{note}")
                         self.adapter.send_command(MAV_CMD_COMPONENT_ARM_DISARM, params, self.log_ns(sent))
+                        self._disarm_sent = True
                 if out.mode_changed:
                     self.on_event(f"mode {out.mode}: {out.reason}")
             except BaseException:
@@ -506,6 +510,36 @@ class ControlLoop:
             prev_wake = wake
             k += 1
 
+    def _vehicle_disarmed(
+        self, frames: list[RxFrame], drain_tx: list[bytes], wake_log_ns: int, deadline: int, landing: LandingExit
+    ) -> str:
+        """Two HEARTBEATs in a row show the vehicle disarmed during control: the stop reason. No motor command
+        goes out from here (so a pilot's re-arm never meets ours), but one idle command where PX4 latches the
+        outputs (px4, px4-legacy: an Actuator-Set output keeps its last value across a disarm and gives it again
+        at the next arming); no hand-back (nothing armed to hand to) and no disarm of ours in _finish."""
+        if self.rec is not None:
+            self._record_rx(frames, drain_tx, wake_log_ns)  # (the pending ones were, when drained)
+        self._stop_mono_ns = deadline
+        self._vehicle_is_disarmed = True
+        outs = self.adapter.take_outcomes()  # what this drain answered (the disarm's ACK, say): logged, said
+        self._record_outcomes(outs, wake_log_ns)
+        latched = self.adapter.config.profile != "hil"
+        if latched and self.adapter.encoder is not None:
+            now_log = self.log_ns(self.clock.monotonic_ns())
+            self.adapter.send_motor_command(np.zeros(self.adapter.airframe.n_rotors), now_log, armed=False)
+            self._flush_tx(now_log)
+        tail = "; one idle command for PX4's latched outputs" if latched else ""
+        if self.core.phases.landed:
+            if not landing.disarmed(outs, deadline, self.on_event):
+                self.on_event(f"landed and disarmed (the vehicle's HEARTBEAT){tail}")
+            return "landed"
+        if self._disarm_sent:  # ours: the failsafe's idle after its expired hold
+            self.on_event(f"failsafe: the vehicle disarmed as asked (telemetry stale, idle){tail}")
+            return "failsafe: disarmed after the hold"
+        during = " during the landing, before our touchdown" if landing.active else ""
+        self.on_event(f"the autopilot disarmed the vehicle{during} (HEARTBEAT, confirmed): control stopped{tail}")
+        return STOP_AUTOPILOT_DISARMED
+
     def _autopilot_lands_too(self, now_mono: int) -> None:
         """Our own landing starts: PX4 (commanded to take off at arming, for a hand-back) goes to Land as well,
         or its land detector, seeing its own controllers want to climb, never agrees to the disarm."""
@@ -532,7 +566,7 @@ class ControlLoop:
                 return
             except LinkError as exc:
                 self.on_event(f"hand-back failed: {exc}; requesting a disarm")
-        if not (self.s.arm and self.adapter.identified) or self._autopilot_disarmed:
+        if not (self.s.arm and self.adapter.identified) or self._vehicle_is_disarmed:
             return  # (after the autopilot's disarm our own could only ever disarm a pilot who re-armed)
         try:
             now = self.clock.monotonic_ns()

@@ -172,6 +172,6 @@ class LoopStats:
 @dataclass
 class RunResult:
     stats: LoopStats
-    stopped_by: str  # "duration", "stop", "link", "landed", "landing_timeout", ...
+    stopped_by: str  # "duration", "stop", "link", "landed", "landing_timeout", "autopilot_disarmed", ...
     outcomes: list[str]
     ticks: list[TickOutput] = field(default_factory=list)  # only when keep_ticks=True

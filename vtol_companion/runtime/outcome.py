@@ -27,9 +27,9 @@ EXIT_CODES: tuple[tuple[int, str], ...] = (
     (EXIT_LANDING_TIMEOUT, "the landing did not end in a disarm in time"),
     (
         EXIT_AUTOPILOT_DISARMED,
-        "the autopilot disarmed the vehicle we armed, during control (a pilot, its own failsafe, or its land"
-        " detector before our touchdown): no command was sent after its HEARTBEAT showed it (stopped by"
-        " autopilot_disarmed)",
+        "the autopilot disarmed the vehicle we armed, during control (a pilot or ground station, or its own"
+        " disarm): confirmed by a second HEARTBEAT, after which no motor command but one idle (px4) went out"
+        " (stopped by autopilot_disarmed)",
     ),
     (
         EXIT_FAILSAFE,
