@@ -371,6 +371,22 @@ def test_vehicle_sysid_is_learned_from_the_autopilot_heartbeat(f450):
     assert link.sent_msgs()[-1].sysid == 7  # the companion uses the vehicle's sysid
 
 
+def test_a_heartbeat_with_the_vehicles_ids_but_not_an_autopilots_is_not_the_vehicles(f450):
+    # e.g. a ground station or a second companion misconfigured with sysid 1 / compid 1: its (disarmed) HEARTBEAT
+    # must not become the vehicle's arming state, which ends control (runtime/loop.py) and decides the hand-back
+    ad, link, mav = _adapter(f450)
+    link.inbox.append(pack(mav, mav.heartbeat_encode(2, 12, mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, 0, 4)))
+    ad.drain(1)
+    assert ad.vehicle_heartbeat.armed
+    for mav_type, autopilot in ((6, 12), (18, 12), (2, mavlink2.MAV_AUTOPILOT_INVALID)):  # GCS, onboard, invalid
+        link.inbox.append(pack(mav, mav.heartbeat_encode(mav_type, autopilot, 0, 0, 4)))
+        ad.drain(2)
+        assert ad.vehicle_heartbeat.armed, (mav_type, autopilot)
+    link.inbox.append(pack(mav, mav.heartbeat_encode(2, 12, 0, 0, 3)))  # the autopilot's own disarm counts
+    ad.drain(3)
+    assert not ad.vehicle_heartbeat.armed
+
+
 def test_unknown_profile_is_refused(f450):
     with pytest.raises(LinkError, match="profile 'pwm'"):
         MavlinkAdapter(MemLink(), f450, AdapterConfig(sysid=1, profile="pwm"))
