@@ -4,9 +4,10 @@ of the prediction) in ONE ctypes call per tick, and the input history's update (
 
 Why: both estimator classes are one stacked matrix product per tick already, and on vectors this small what
 is left is Python's and numpy's per-call cost (2-4 us per numpy call hot, 5-15 us after the loop's sleep):
-``Supervisor._estimate`` took p50 ~75 us hot, ~240 us after a 1.5 ms sleep at 500 Hz here; the same work in C
-is a few microseconds. The numpy classes (``control/estimator.py``, ``control/delay.py``) stay the reference
-and the fallback (``[controller] estimator_kernel``): this module does not reimplement their set-up.
+``Supervisor._estimate`` took p50 ~72 us hot, ~190-240 us after a 1.5 ms sleep at 500 Hz here; the same work
+in C takes ~8 us hot, ~21-28 us after the sleep (docs/control.md: the estimator's cost per tick). The numpy
+classes (``control/estimator.py``, ``control/delay.py``) stay the reference and the fallback (``[controller]
+estimator_kernel``): this module does not reimplement their set-up.
 
 How: the kernel works on the numpy classes' own memory. :class:`SharedRateEstimator` and
 :class:`SharedDelayEstimator` are the numpy classes with their scalar state (the filter's started flag, the
@@ -14,17 +15,18 @@ innovation energies and the fast-gain share; the bank's current buffer, prior, b
 age and sample counts) kept in a ctypes array the C side reads and writes: every numpy method still works on
 them (``reset``, ``skip_ticks``, a direct ``update``) and reads what the kernel wrote, and the kernel reads what
 they wrote. Every matrix and buffer is handed to C once, at start-up, as a table of pointers into those arrays
-(:class:`EstimatorKernel`); a tick writes 9 floats into an input array and calls ``est_tick(table)``. The
+(:class:`EstimatorKernel`); a tick writes 9 floats into an input array and calls ``est_tick(table)`` (a
+skipped tick, ``predict``, the same without a sample; ``settle``, ``est_record``). The
 prototypes are ``PYFUNCTYPE``: the call keeps the GIL (a few microseconds of C; releasing it would let
 another thread, e.g. the recorder's, take the loop thread's GIL for up to the switch interval).
 
 Identity: the same IEEE operations in the same order for every scalar expression (Python's ``min``/``max``
 semantics, round-half-even, libm's sin/cos/tan/sqrt), compiled without fused multiply-add or fast-math
 (:mod:`vtol_companion.native`); the matrix products sum in row order, not BLAS's, so states and outputs agree
-with the numpy path to rounding (~1e-15 relative; tests/test_control_estimator_kernel.py bounds it at 1e-12
-over long random and closed-loop sequences, and the delay bank's discrete decisions are the same).
-:meth:`EstimatorKernel.check` runs a short random sequence through both paths at start-up; the supervisor
-refuses the kernel if they differ.
+with the numpy path to rounding (~1e-13 relative at most; tests/test_control_estimator_kernel.py bounds it at
+1e-12 over long random and closed-loop sequences, and the delay bank's discrete decisions are the same).
+``Supervisor._check_kernel`` runs a short pseudo-random sequence through both paths at start-up (once per
+process and dimensions: :data:`CHECKED`) and refuses the kernel if they differ.
 """
 
 from __future__ import annotations
@@ -59,9 +61,9 @@ _PTRS = ("INTS", "DBLS", "BUF", "FRESH", "ONLY", "FASTV", "CTRL", "VIEW", "DL", 
          "MEAS", "BANK0", "BANK1", "PRED", "CORR", "SW", "DEL", "IN", "OUT", "UIN", "WTRIM", "USCALE", "SCRATCH")
 _EST = ("started", "energy", "baseline", "samples", "fast")  # RateEstimator's scalar state
 _DEL = ("cur", "prior", "bias", "prior_seen", "latency", "in_use", "slewing", "age_ticks", "ages", "fresh_samples")
+_IN = ("roll", "pitch", "p", "q", "r", "age_s", "latency_s", "fresh", "delay_fixed")  # a tick's input (NaN: None)
 # the start-up check's verdicts in this process: EstimatorKernel.signature -> None (agrees) or the difference
 CHECKED: dict[tuple, str | None] = {}
-_IN = ("roll", "pitch", "p", "q", "r", "age_s", "latency_s", "fresh", "delay_fixed")  # a tick's input (NaN: None)
 
 _C_BODY = r"""
 #include <math.h>
@@ -541,3 +543,48 @@ class EstimatorKernel:
         """The command returned (rad^2/s^2) into the filter's input history as its effective scaled input."""
         self.uin[:] = u_radps2
         self.c_record(self.table)
+
+
+def difference_from_numpy(sup: Any, kernel: EstimatorKernel) -> str | None:
+    """The start-up check: None if ``kernel`` and the numpy path of the supervisor ``sup`` (built on the kernel's
+    shared-state estimators) agree over :data:`CHECK_TICKS` of a fixed pseudo-random sequence (samples with
+    jumps that drive the fast gain, ages and latencies given or not, predict-only ticks, saturated commands),
+    run through ``sup._estimate`` and ``sup.settle`` once with each; else what differed. Leaves ``sup`` reset.
+    Relative to each quantity's largest magnitude over the sequence (at least 1), bound :data:`CHECK_RTOL`."""
+    rng = np.random.default_rng(15)
+    dt, hover, hi = sup.model.dt_s, sup.hover_u_radps2, sup.u_max_radps2
+    states, commands = [], []
+    for t in range(CHECK_TICKS):
+        jump = 0.3 if (t // 40) % 2 else 0.0
+        v = (0.05 * rng.standard_normal(5) + jump).tolist()
+        age = None if t % 13 == 6 else float(rng.uniform(0.0, 3.0)) * dt
+        latency = None if t % 5 == 2 else float(rng.uniform(0.0, 2.0)) * dt
+        states.append(VehicleState(v[0], v[1], 0.0, v[2], v[3], v[4], (), age_s=age, command_latency_s=latency,
+                                   fresh=t % 7 != 3))
+        commands.append(np.clip(hover * (1.0 + 0.4 * rng.standard_normal(sup.model.m)), -0.1 * hi, 1.1 * hi))
+    delay0 = sup.delay_ticks
+    traces = []
+    for use in (None, kernel):
+        sup._kernel = use
+        sup.reset()
+        sup.delay_ticks = delay0
+        rows = []
+        for st_, u in zip(states, commands, strict=True):
+            x_s, off = sup._estimate(st_)
+            d = sup.delay
+            bank = [] if d is None else [d.latency_ticks, d.age_ticks, *d.score.tolist(), *d.Z.ravel().tolist()]
+            est = sup._estimator
+            rows.append([sup.delay_ticks, *x_s.tolist(), *off.tolist(), *est.z.tolist(), est.fast, *bank])
+            sup._unsettled_u = u
+            sup.settle()
+        traces.append(np.array(rows))
+    sup._kernel = kernel
+    sup.reset()
+    sup.delay_ticks = delay0
+    ref, got = traces
+    scale = np.maximum(np.abs(ref).max(axis=0), 1.0)
+    bad = np.abs(got - ref) > CHECK_RTOL * scale
+    if not np.isfinite(got).all() or bad.any():
+        t, col = np.argwhere(bad | ~np.isfinite(got))[0]
+        return f"differs from the numpy estimate (tick {t}, value {col}: {got[t, col]!r} vs {ref[t, col]!r})"
+    return None

@@ -25,12 +25,11 @@ from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.delay import DelayEstimator
 from vtol_companion.control.estimator import EstimatorModel, RateEstimator
 from vtol_companion.control.estimator_kernel import (
-    CHECK_RTOL,
-    CHECK_TICKS,
     CHECKED,
     EstimatorKernel,
     SharedDelayEstimator,
     SharedRateEstimator,
+    difference_from_numpy,
 )
 from vtol_companion.control.lqr import LqrController
 from vtol_companion.control.mpc import MpcController
@@ -140,7 +139,7 @@ class Supervisor:
         kernel = self._kernel
         assert kernel is not None
         if kernel.signature not in CHECKED:
-            CHECKED[kernel.signature] = self._kernel_difference(kernel)
+            CHECKED[kernel.signature] = difference_from_numpy(self, kernel)
         why = CHECKED[kernel.signature]
         if why is None:
             return
@@ -149,46 +148,6 @@ class Supervisor:
         self._build_estimator(None)
         self.reset()
         self.estimator_kernel_note = f"estimator kernel: numpy (the compiled estimator {why})"
-
-    def _kernel_difference(self, kernel: EstimatorKernel) -> str | None:
-        """None if the kernel and the numpy path agree over the check's sequence, else what differed."""
-        rng = np.random.default_rng(15)
-        dt, hover, hi = self.model.dt_s, self.hover_u_radps2, self.u_max_radps2
-        states, commands = [], []
-        for t in range(CHECK_TICKS):
-            jump = 0.3 if (t // 40) % 2 else 0.0
-            v = (0.05 * rng.standard_normal(5) + jump).tolist()
-            age = None if t % 13 == 6 else float(rng.uniform(0.0, 3.0)) * dt
-            latency = None if t % 5 == 2 else float(rng.uniform(0.0, 2.0)) * dt
-            states.append(VehicleState(v[0], v[1], 0.0, v[2], v[3], v[4], (), age_s=age, command_latency_s=latency,
-                                       fresh=t % 7 != 3))
-            commands.append(np.clip(hover * (1.0 + 0.4 * rng.standard_normal(self.model.m)), -0.1 * hi, 1.1 * hi))
-        delay0 = self.delay_ticks
-        traces = []
-        for use in (None, kernel):
-            self._kernel = use
-            self.reset()
-            self.delay_ticks = delay0
-            rows = []
-            for st_, u in zip(states, commands, strict=True):
-                x_s, off = self._estimate(st_)
-                d = self.delay
-                bank = [] if d is None else [d.latency_ticks, d.age_ticks, *d.score.tolist(), *d.Z.ravel().tolist()]
-                rows.append([self.delay_ticks, *x_s.tolist(), *off.tolist(), *self._estimator.z.tolist(),  # type: ignore[union-attr]
-                             self._estimator.fast, *bank])  # type: ignore[union-attr]
-                self._unsettled_u = u
-                self.settle()
-            traces.append(np.array(rows))
-        self._kernel = kernel
-        self.reset()
-        self.delay_ticks = delay0
-        ref, got = traces
-        scale = np.maximum(np.abs(ref).max(axis=0), 1.0)
-        bad = np.abs(got - ref) > CHECK_RTOL * scale
-        if not np.isfinite(got).all() or bad.any():
-            t, col = np.argwhere(bad | ~np.isfinite(got))[0]
-            return f"differs from the numpy estimate (tick {t}, value {col}: {got[t, col]!r} vs {ref[t, col]!r})"
-        return None
 
     @property
     def estimator(self) -> RateEstimator | None:
