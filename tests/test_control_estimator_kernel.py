@@ -203,3 +203,23 @@ def test_a_kernel_that_differs_is_refused(monkeypatch):
     assert said and "differs from the numpy estimate" in said[0]
     with pytest.raises(ControllerError, match="differs from the numpy estimate"):
         build_controllers(af, RATE_HZ, ControllerConfig(estimator_kernel="c"))
+
+
+def test_a_replay_runs_the_estimate_the_flight_ran():
+    """The compiled and the numpy estimate agree to ~1e-13, not bit for bit, and a replay must be identical: it
+    resolves "auto" to what the log's metadata says flew (a log from before the compiled one existed: numpy's);
+    a kernel named explicitly (a --config) is kept."""
+    from vtol_companion.logtools.replay import _recorded_estimate
+    from vtol_companion.recorder import METADATA_NAME
+
+    class Log:
+        def __init__(self, meta):
+            self.metadata = {METADATA_NAME: meta}
+
+    auto = ControllerConfig()
+    assert auto.estimator_kernel == "auto"
+    assert _recorded_estimate(Log({"estimator_kernel": "c"}), auto).estimator_kernel == "auto"
+    assert _recorded_estimate(Log({"estimator_kernel": "numpy"}), auto).estimator_kernel == "numpy"
+    assert _recorded_estimate(Log({}), auto).estimator_kernel == "numpy"
+    forced = ControllerConfig(estimator_kernel="c")
+    assert _recorded_estimate(Log({"estimator_kernel": "numpy"}), forced) is forced
