@@ -223,3 +223,18 @@ def test_a_replay_runs_the_estimate_the_flight_ran():
     assert _recorded_estimate(Log({}), auto).estimator_kernel == "numpy"
     forced = ControllerConfig(estimator_kernel="c")
     assert _recorded_estimate(Log({"estimator_kernel": "numpy"}), forced) is forced
+
+
+def test_a_library_without_the_kernel_is_refused(monkeypatch):
+    """A cached library that loads but is not this kernel (symbols missing: a foreign or truncated build) must not
+    stop the controller: "auto" estimates with numpy and says why, "c" is an error."""
+    import ctypes
+
+    monkeypatch.setattr(factory, "_LIBRARY", [ctypes.CDLL(None)])  # this process's own symbols: no est_tick
+    af = load_airframe("f450")
+    said: list[str] = []
+    sup = build_controllers(af, RATE_HZ, ControllerConfig(estimator_kernel="auto"), log=said.append)
+    assert sup.estimator_kernel == "numpy" and sup._kernel is None
+    assert said and "cannot be bound here" in said[0] and "est_tick" in said[0]
+    with pytest.raises(ControllerError, match="cannot be bound here"):
+        build_controllers(af, RATE_HZ, ControllerConfig(estimator_kernel="c"))

@@ -52,6 +52,7 @@ from vtol_companion.control.types import VehicleState
 LIBRARY_KIND = "estimator-kernels"  # native.cache_dir(kind)
 CHECK_TICKS = 160  # the start-up check's sequence (past the bank's warm-up, so its decision runs too)
 CHECK_RTOL = 1e-9  # the start-up check's bound (the tests' is 1e-12): a miscompiled kernel is far outside it
+GEMM_MAX = 4096  # the C side's accumulator for the delay bank's product (candidates x bank width)
 
 # The tables the C side indexes (their #defines are generated from these, so the two cannot disagree).
 _INTS = ("N", "M", "NZ", "P", "LEAD", "DMAX", "FSTEPS", "K", "HROWS", "CU", "CS", "WD", "HAS_DELAY", "WARMUP")
@@ -114,7 +115,6 @@ static void gemv(const double *restrict A, const double *restrict x, long rows, 
 /* OUT = X A (X rows x inner with row stride ldx, A inner x cols, OUT rows with row stride ldo): every entry
    summed in the order of A's rows, accumulated in a local array (no aliasing: the compiler may vectorise over
    the columns, which changes no sum) */
-#define GEMM_MAX 4096
 static void gemm(const double *restrict X, long ldx, const double *restrict A, long rows, long inner, long cols,
                  double *restrict out, long ldo) {
     double acc[GEMM_MAX];
@@ -373,6 +373,7 @@ def c_source() -> str:
     defines += [f"#define E_{name} {i}" for i, name in enumerate(_EST)]
     defines += [f"#define L_{name} {i}" for i, name in enumerate(_DEL)]
     defines += [f"#define IN_{name} {i}" for i, name in enumerate(_IN)]
+    defines.append(f"#define GEMM_MAX {GEMM_MAX}")
     return "/* vtol_companion.control.estimator_kernel: generated, do not edit */\n" + "\n".join(defines) + _C_BODY
 
 
@@ -464,6 +465,9 @@ class EstimatorKernel:
         n, m, nz, p = em.n, em.m, em.nz, em.p
         if p > 16:
             raise ValueError(f"estimator kernel: {p} measurements (the C side holds 16)")
+        if delay is not None and delay.k * delay._bufs[0].shape[1] > GEMM_MAX:
+            raise ValueError(f"estimator kernel: a delay bank of {delay.k} x {delay._bufs[0].shape[1]} (the C side "
+                             f"holds {GEMM_MAX} values)")
         self.est, self.delay = est, delay
         steps = FRACTION_STEPS
         dmax = est.max_delay_ticks

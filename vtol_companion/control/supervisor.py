@@ -123,8 +123,12 @@ class Supervisor:
             bank = SharedDelayEstimator if shared else DelayEstimator
             self.delay = bank(em, c.delay_max_ticks, c.delay_smoothing_s)
         if shared:
-            self._kernel = EstimatorKernel(library, self._estimator, self.delay,  # type: ignore[arg-type]
-                                           self.u_max_radps2, self._omega_trim_list, self._u_scale)
+            try:
+                self._kernel = EstimatorKernel(library, self._estimator, self.delay,  # type: ignore[arg-type]
+                                               self.u_max_radps2, self._omega_trim_list, self._u_scale)
+            except (AttributeError, ValueError, OSError) as exc:  # a library without the symbols, a shape it lacks
+                self._refuse_kernel(f"cannot be bound here ({exc})")
+                return
             self.estimator_kernel = "c"
         else:
             self._kernel = None
@@ -141,12 +145,16 @@ class Supervisor:
         if kernel.signature not in CHECKED:
             CHECKED[kernel.signature] = difference_from_numpy(self, kernel)
         why = CHECKED[kernel.signature]
-        if why is None:
-            return
+        if why is not None:
+            self._refuse_kernel(why)
+            self.reset()
+
+    def _refuse_kernel(self, why: str) -> None:
+        """The compiled estimate cannot be used (``why``): an error with ``estimator_kernel = "c"``, else the numpy
+        estimate and a note saying why."""
         if self.config.estimator_kernel == "c":
             raise ControllerError(f"controller.estimator_kernel = \"c\": the compiled estimator {why}")
         self._build_estimator(None)
-        self.reset()
         self.estimator_kernel_note = f"estimator kernel: numpy (the compiled estimator {why})"
 
     @property
