@@ -244,7 +244,7 @@ def test_bench_loop_short_repeated_run(capsys):
         assert fw["rx_to_tx_p50_us"] >= fw["work_us"] > 0
     assert set(r["ratio_to_floor_work"]) == set(lt.RATIO_KEYS)
     text = bl.format_text(r)
-    assert f"(mpc, {solver})" in text
+    assert f"(mpc, {solver}, " in text and " estimator)" in text  # the solver and the estimate that flew
     assert "per run:" in text and "machine: pure spin" in text and "targets (on the medians of 2 runs):" in text
     assert "floor + work (the loop's median compute" in text
     assert "late wake-ups" in text and "budget:" in text and "this machine holds up to" in text
