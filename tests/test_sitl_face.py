@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import time
@@ -134,16 +135,24 @@ def test_probe_client_counts_a_corrupt_frame_instead_of_raising():
         probe.close()
 
 
-def test_nonfinite_and_disarmed_motor_commands_do_not_reach_the_motors():
+@contextlib.contextmanager
+def _face_and_sender(hover: bool = False):
+    """A face on loopback and ``send(msg)``: one datagram to it from a ground station (sysid 255); closed after."""
     plant = Plant(load_airframe("f450"))
-    plant.reset_hover()
+    if hover:
+        plant.reset_hover()
     face = MavlinkFace(parse_endpoint("udpin:127.0.0.1:0"), plant)
     client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx = mavlink.MAVLink(None, 255, 190)
     try:
-        tx = mavlink.MAVLink(None, 255, 190)
+        yield face, lambda msg: client.sendto(msg.pack(tx), face.local_address)
+    finally:
+        client.close()
+        face.close()
 
-        def send(msg):
-            client.sendto(msg.pack(tx), face.local_address)
+
+def test_nonfinite_and_disarmed_motor_commands_do_not_reach_the_motors():
+    with _face_and_sender(hover=True) as (face, send):
 
         def drain():
             time.sleep(0.05)  # loopback delivery; the count below does not depend on timing beyond that
@@ -182,9 +191,6 @@ def test_nonfinite_and_disarmed_motor_commands_do_not_reach_the_motors():
         send(mavlink.MAVLink_set_actuator_control_target_message(0, 0, 7, 1, [0, 0, 0, 0.2, 0, 0, 0, 0]))
         assert drain() == 0
         assert face.motor_cmd == [1.0, 0.0, 0.5, 0.5]
-    finally:
-        client.close()
-        face.close()
 
 
 def test_fast_decoders_match_pymavlink_and_reject_bad_crc():
@@ -485,14 +491,10 @@ def test_a_do_set_actuator_value_survives_a_disarm_and_comes_back_at_the_next_ar
     # PX4's Actuator-Set outputs keep the last DO_SET_ACTUATOR value across a disarm and give it again at the
     # next arming (src/lib/mixer_module FunctionActuatorSet: only a new command changes it): a companion that
     # stops leaves that value for whoever re-arms. Disarmed, the outputs are at their disarmed value.
-    plant = Plant(load_airframe("f450"))
-    face = MavlinkFace(parse_endpoint("udpin:127.0.0.1:0"), plant)
-    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        tx = mavlink.MAVLink(None, 255, 190)
+    with _face_and_sender() as (face, send_now):
 
         def send(msg):
-            client.sendto(msg.pack(tx), face.local_address)
+            send_now(msg)
             time.sleep(0.05)
             list(face.poll())
 
@@ -508,6 +510,3 @@ def test_a_do_set_actuator_value_survives_a_disarm_and_comes_back_at_the_next_ar
         assert not face.armed and face.motor_cmd == [0.0] * 4
         arm(True)
         assert face.motor_cmd == pytest.approx([0.6] * 4), "the latched value again, as PX4 gives it"
-    finally:
-        client.close()
-        face.close()
