@@ -387,6 +387,21 @@ def test_a_heartbeat_with_the_vehicles_ids_but_not_an_autopilots_is_not_the_vehi
     assert not ad.vehicle_heartbeat.armed
 
 
+def test_the_landed_state_is_the_latest_recent_extended_sys_state_and_undefined_is_none(f450):
+    ad, link, mav = _adapter(f450)
+    assert ad.landed_state(0) is None  # not streamed
+    link.inbox.append(pack(mav, mav.extended_sys_state_encode(0, mavlink2.MAV_LANDED_STATE_ON_GROUND)))
+    ad.drain(10)
+    assert ad.landed_state(10) == mavlink2.MAV_LANDED_STATE_ON_GROUND
+    assert ad.landed_state(10 + 2_000_000_000) is None  # not lately
+    link.inbox.append(pack(mav, mav.extended_sys_state_encode(0, mavlink2.MAV_LANDED_STATE_UNDEFINED)))
+    ad.drain(20)  # an autopilot without a land detector: not a refusal to wait for
+    assert ad.landed_state(20) == mavlink2.MAV_LANDED_STATE_ON_GROUND
+    link.inbox.append(pack(mav, mav.extended_sys_state_encode(0, mavlink2.MAV_LANDED_STATE_LANDING)))
+    ad.drain(30)
+    assert ad.landed_state(30) == mavlink2.MAV_LANDED_STATE_LANDING
+
+
 def test_unknown_profile_is_refused(f450):
     with pytest.raises(LinkError, match="profile 'pwm'"):
         MavlinkAdapter(MemLink(), f450, AdapterConfig(sysid=1, profile="pwm"))

@@ -44,6 +44,7 @@ from vtol_companion.telemetry import (
 MAV_AUTOPILOT_INVALID = 8
 MAV_TYPE_GCS = 6
 MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_LANDED_STATE_UNDEFINED = 0
 LANDED_STATE_MAX_AGE_NS = 1_000_000_000  # an EXTENDED_SYS_STATE older than this (5 Hz from PX4) is not news
 
 
@@ -281,7 +282,7 @@ class MavlinkAdapter:
             self.follow.observe(tel, now_ns)
         elif tel is None and frame.msg_name == "EXTENDED_SYS_STATE" and not frame.rejected:
             state = frame.fields.get("landed_state")
-            if isinstance(state, int):
+            if isinstance(state, int) and state != MAV_LANDED_STATE_UNDEFINED:  # (no land detector: as not streamed)
                 self._landed_state, self._landed_state_ns = state, now_ns
 
     def landed_state(self, now_ns: int, max_age_ns: int = LANDED_STATE_MAX_AGE_NS) -> int | None:
