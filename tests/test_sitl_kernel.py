@@ -198,6 +198,46 @@ def test_the_cache_builds_once_and_survives_an_unwritable_directory(tmp_path, mo
     assert list(ckernel.cache_dir().iterdir()) == []
 
 
+def test_a_broken_cache_is_rebuilt_and_an_unusable_one_never_escapes_as_anything_but_unavailable(tmp_path, monkeypatch):
+    import ctypes
+
+    _c_factory()  # (a compiler is needed; skips without one)
+    src = "int probe(void) { return 7; }\n"
+
+    def load(kind: str):
+        return native.load_library(kind, "probe", (src, kind), lambda: src)
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    # a cached file that does not load (truncated, foreign; never loaded by this process, whose dlopen would
+    # hand back the mapping it has): built again in its place, then loaded
+    path = native.cache_dir("probe-broken") / f"probe-{native.cache_key((src, 'probe-broken'))}.so"
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"not an ELF file")
+    assert load("probe-broken").probe() == 7 and path.read_bytes()[:4] == b"\x7fELF"
+    # a read-only way to the cache (mkdir raises EROFS, not PermissionError): a temporary directory instead
+    real_mkdir = Path.mkdir
+
+    def refuse(self, *a, **k):
+        if str(self).startswith(str(tmp_path / "ro")):
+            raise OSError(30, "Read-only file system", str(self))
+        return real_mkdir(self, *a, **k)
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "ro"))
+    monkeypatch.setattr(Path, "mkdir", refuse)
+    assert load("probe-ro").probe() == 7
+    # ... and a temporary directory whose files cannot be mapped (a noexec /tmp): unavailable, not an OSError
+    real_cdll = ctypes.CDLL
+
+    def noexec(name, *a, **k):
+        if str(name).startswith(native.tempfile.gettempdir()):
+            raise OSError(f"{name}: failed to map segment from shared object")
+        return real_cdll(name, *a, **k)
+
+    monkeypatch.setattr(ctypes, "CDLL", noexec)
+    with pytest.raises(native.NativeUnavailableError, match="failed to map segment"):
+        load("probe-noexec")
+
+
 def _record(path: str) -> None:
     cases = {name: _fly(name) for name in CASES}
     meta = {"period_ns": PERIOD_NS, "ticks": TICKS, "record_every": RECORD_EVERY}

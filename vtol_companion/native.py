@@ -6,7 +6,8 @@ Shared by the SITL plant's compiled RK4 (``sitl_plant.ckernel``) and the control
 Python reference before use (this module only builds and loads).
 
 Flags: ``-O2 -std=c99``, no fused multiply-add (``-ffp-contract=off``), no fast-math and standard excess
-precision, so each IEEE double operation of the source is the one written. Nothing is installed for it: a
+precision, so each IEEE double operation of the source is the one written (on SSE2 and ARM targets; an x87-only
+i386 build would evaluate in long double). Nothing is installed for it: a
 machine without a C compiler gets the error and its caller runs its Python path.
 
 Cache: ``$XDG_CACHE_HOME/vtol-companion/<kind>`` (default ``~/.cache/...``), one shared object per hash of what
@@ -19,6 +20,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import struct
+import sysconfig
 import tempfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -80,7 +83,9 @@ def cache_key(parts: Iterable[str]) -> str:
     """What a library computes: the caller's parts (its source, or what the source is generated from), the
     flags and the machine; not which compiler built it (whichever did, the library is checked before use)."""
     h = hashlib.sha256()
-    for part in (*parts, *CFLAGS, os.uname().machine):
+    # the machine as the userland sees it: a 32-bit userland on a 64-bit kernel (Raspberry Pi OS armhf on an
+    # aarch64 kernel) reports the kernel's uname machine, so the pointer size is in the key too
+    for part in (*parts, *CFLAGS, os.uname().machine, str(struct.calcsize("P")), sysconfig.get_platform()):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()[:24]
@@ -88,22 +93,30 @@ def cache_key(parts: Iterable[str]) -> str:
 
 def load_library(kind: str, stem: str, key_parts: Iterable[str], source: Callable[[], str]) -> Any:
     """The library (a ctypes.CDLL) ``<stem>-<key>.so`` of ``cache_dir(kind)``: from the cache, else built there
-    from ``source()`` (called only then), or with an unwritable cache in a temporary directory for this process
-    only. Raises :class:`NativeUnavailableError` saying why not."""
+    from ``source()`` (called only then); a cached file that does not load (truncated, foreign, a newer libc) is
+    built again once in its place; with an unusable cache (unwritable, read-only) it is built in a temporary
+    directory for this process only. Raises :class:`NativeUnavailableError` saying why not, never anything else
+    (the callers' "auto" falls back to their Python path on it)."""
     import ctypes
 
     path = cache_dir(kind) / f"{stem}-{cache_key(key_parts)}.so"
     try:
-        if not path.exists():
+        try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            if not os.access(path.parent, os.W_OK):
-                raise PermissionError(path.parent)
-            build(source(), find_compiler(), path)
+            writable = os.access(path.parent, os.W_OK)
+        except OSError:  # EROFS, EACCES, ... on the way to the cache: as an unwritable one
+            writable = False
+        if not writable:
+            with tempfile.TemporaryDirectory() as tmp:
+                private = Path(tmp) / f"{stem}.so"
+                build(source(), find_compiler(), private)
+                return ctypes.CDLL(str(private))  # the mapping outlives the file
+        if path.exists():
+            try:
+                return ctypes.CDLL(str(path))
+            except OSError:
+                pass  # a cached file that does not load: built again below (build replaces it atomically)
+        build(source(), find_compiler(), path)
         return ctypes.CDLL(str(path))
-    except PermissionError:
-        with tempfile.TemporaryDirectory() as tmp:
-            private = Path(tmp) / f"{stem}.so"
-            build(source(), find_compiler(), private)
-            return ctypes.CDLL(str(private))  # the mapping outlives the file
-    except OSError as exc:
-        raise NativeUnavailableError(f"loading the C kernel from {path}: {exc}") from exc
+    except OSError as exc:  # e.g. a noexec temporary directory, or a library that still does not load
+        raise NativeUnavailableError(f"loading the C kernel ({path.name}): {exc}") from exc
