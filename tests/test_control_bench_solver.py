@@ -33,6 +33,11 @@ def test_bench_reports_mpc_naive_and_formulations():
     assert set(res["formulations_at_H20"]) == set(FORMULATIONS)
     text = bench_solver.format_text(res)
     assert "naive_rebuild" in text and "tinympc" in text
+    # the MPC tick the default does not run, beside it (or why not: no compiler here)
+    other = h["mpc_other_kernel"]
+    assert other.get("status") == "unavailable" or other["osqp_fraction"] == h["mpc"]["osqp_fraction"]
+    sv = h["supervisor_other_mpc_kernel"]
+    assert sv.get("status") == "unavailable" or sv["mpc_kernel"] != h["supervisor"]["mpc_kernel"]
 
 
 def test_missing_tinympc_interpreter_is_reported_not_raised(tmp_path):

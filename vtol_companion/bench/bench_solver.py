@@ -86,14 +86,25 @@ def fixed_workload() -> None:
         v /= np.abs(v).max()
 
 
+def _mpc_controller(model, config):
+    """The MPC as the factory builds it: with the compiled tick where ``config.mpc_kernel`` asks for it."""
+    from vtol_companion.control.factory import mpc_library
+    from vtol_companion.control.mpc import MpcController
+
+    return MpcController(model, config, library=mpc_library(config)[0])
+
+
+def other_mpc_kernel(config) -> str:
+    """The MPC tick the default does not run, for the row beside it: numpy beside the compiled one, else c."""
+    return "numpy" if config.mpc_kernel != "numpy" else "c"
+
+
 def time_mpc(model, config, seq, repeat: int, deadline_s: float, baseline: bool = False) -> dict[str, Any]:
     """Every tick of ``seq``, ``repeat`` times. The replays are identical computations (OSQP is deterministic
     and each replay starts from :meth:`MpcController.reset`), so the per-tick minimum over replays is the
     tick's cost with most machine noise removed: its percentiles are reported beside the raw ones. With
     ``baseline`` the fixed workload is timed after every tick too (same run, same load)."""
-    from vtol_companion.control.mpc import MpcController
-
-    mpc = MpcController(model, config)
+    mpc = _mpc_controller(model, config)
     mpc.set_time_limit(None)
     per_tick = np.zeros((repeat, len(seq)), dtype=np.int64)
     fixed_ns: list[int] = []
@@ -186,6 +197,7 @@ def time_supervisor(airframe, rate_hz: float, config, seq, repeat: int, deadline
         "estimator": bool(config.estimator),
         "estimator_kernel": sup.estimator_kernel,  # which estimate ran: "c" (compiled) or "numpy"
         "delay_ticks": str(config.delay_ticks),
+        "mpc_kernel": getattr(sup, "mpc_kernel", "numpy"),  # which MPC tick ran: "c" (compiled) or "numpy"
         "modes": modes,
         "over_time_limit": int((a > deadline_s * 1e9).sum()),
         "over_250us": int((a > 250e3).sum()),
@@ -216,6 +228,16 @@ def time_naive(model, config, seq, every: int = 1) -> dict[str, Any]:
         _ = res.x[qp.u_first] + qp.u0_x @ x + qp.u0_r @ r
         ns.append(time.perf_counter_ns() - t0)
     return {"tick": _pcts(ns), "sampled_every": every}
+
+
+def _time_or_reason(timed, *args: Any) -> dict[str, Any]:
+    """``timed(*args)``, or why it could not run (the compiled MPC tick where no compiler builds it)."""
+    from vtol_companion.errors import VtolError
+
+    try:
+        return timed(*args)
+    except VtolError as exc:
+        return {"status": "unavailable", "reason": str(exc)}
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -251,6 +273,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     }
     for h in horizons:
         cfg = dataclasses.replace(base, horizon=h)
+        ocfg = dataclasses.replace(cfg, mpc_kernel=other_mpc_kernel(cfg))
         entry = {
             "mpc": time_mpc(model, cfg, seq, args.solver_repeat, deadline, baseline=True),
             "supervisor": time_supervisor(airframe, args.solver_rate, cfg, seq, args.solver_repeat, deadline),
@@ -258,6 +281,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "supervisor_numpy": time_supervisor(
                 airframe, args.solver_rate, dataclasses.replace(cfg, estimator_kernel="numpy"), seq,
                 args.solver_repeat, deadline,
+            ),
+            # the MPC tick the default does not run (numpy beside the compiled one): its gain in every run
+            "mpc_other_kernel": _time_or_reason(time_mpc, model, ocfg, seq, args.solver_repeat, deadline),
+            "supervisor_other_mpc_kernel": _time_or_reason(
+                time_supervisor, airframe, args.solver_rate, ocfg, seq, args.solver_repeat, deadline
             ),
             "mpc_no_shortcut": time_mpc(
                 model, dataclasses.replace(cfg, unconstrained_shortcut=False), seq, 1, deadline
@@ -292,10 +320,13 @@ def format_text(result: dict[str, Any]) -> str:
         f"   {'OSQP-tick p50':>13} {'p99':>8}  notes",
     ]
     for h, e in result["horizons"].items():
-        for name in ("mpc", "mpc_daqp", "mpc_no_shortcut", "naive_rebuild"):
-            if name not in e:
+        kernel = e["supervisor"].get("mpc_kernel", "numpy")
+        for name in ("mpc", "mpc_other_kernel", "mpc_daqp", "mpc_no_shortcut", "naive_rebuild"):
+            if name not in e or "tick" not in e[name]:
                 continue
             r = e[name]
+            label = {"mpc": f"mpc ({kernel})", "mpc_other_kernel": f"mpc ({'c' if kernel == 'numpy' else 'numpy'})"}
+            name = label.get(name, name)
             t = r["tick"]
             o = r.get("osqp_ticks", {})
             b = r.get("tick_best_of_replays", {})
@@ -310,17 +341,20 @@ def format_text(result: dict[str, Any]) -> str:
                 f"{h:>3} {name:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   {f(b.get('p50_us')):>19} "
                 f"{f(b.get('p99_us'))}   {f(o.get('p50_us')):>13} {f(o.get('p99_us'))}  {note}"
             )
+        other = "MPC c + est." if kernel == "numpy" else "MPC numpy + est."
         rows = (("supervisor", "MPC + estimator"), ("supervisor_numpy", "MPC + est. numpy"),
-                ("supervisor_daqp", "MPC(daqp) + est."))
+                ("supervisor_other_mpc_kernel", other), ("supervisor_daqp", "MPC(daqp) + est."))
         for key, label in rows:
             sv = e.get(key)
-            if not sv or (key == "supervisor_numpy" and e["supervisor"].get("estimator_kernel") == "numpy"):
+            if not sv or "tick" not in sv:
+                continue
+            if key == "supervisor_numpy" and e["supervisor"].get("estimator_kernel") == "numpy":
                 continue  # (the numpy row only beside a compiled default: otherwise it is the row above)
             t = sv["tick"]
             lines.append(
                 f"{h:>3} {label:16} {f(t['p50_us'])} {f(t['p99_us'])} {f(t['max_us'])}   "
                 f"{f(sv['tick_best_of_replays']['p50_us']):>19} {f(sv['tick_best_of_replays']['p99_us'])}   "
-                f"the supervisor's update (MPC, LQR fallback, estimator "
+                f"the supervisor's update (MPC {sv.get('mpc_kernel', 'numpy')}, LQR fallback, estimator "
                 f"{sv.get('estimator_kernel', 'numpy') if sv['estimator'] else 'off'}, delay "
                 f"{sv['delay_ticks']}), modes {sv['modes']}, > 250 us {sv['over_250us']}"
             )

@@ -20,6 +20,7 @@ from vtol_companion.errors import ConfigError
 FORMULATIONS = ("blocked", "sparse")  # the default QP layout and the oracle the tests compare it with
 QP_SOLVERS = ("osqp", "daqp")  # daqp: the optional package of that name (docs/control.md: solver timing)
 ESTIMATOR_KERNELS = ("auto", "c", "numpy")  # estimator_kernel (docs/control.md: the estimator's cost)
+MPC_KERNELS = ("auto", "c", "numpy")  # mpc_kernel (docs/control.md: the MPC's cost per tick)
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,10 @@ class ControllerConfig:
     osqp_sigma: float = 1e-6  # ADMM primal regularisation
     osqp_alpha: float = 1.6  # ADMM over-relaxation, in (0, 2)
     unconstrained_shortcut: bool = True  # skip OSQP when the QP's unconstrained minimiser is feasible (exact)
+    # what computes the MPC's tick around OSQP (reference, shortcut, OSQP's vectors): "c" (control/mpc_kernel.py,
+    # compiled at start-up; an error where it cannot be), "numpy" (the reference), "auto" (c where it builds and
+    # the start-up check agrees)
+    mpc_kernel: str = "numpy"
     # --- supervisor ---
     recovery_solves: int = 10  # consecutive good MPC solves needed to leave the LQR fallback
     # round-trip delay (telemetry age + command latency) in control periods, predicted out: "auto" measures and
@@ -198,6 +203,8 @@ def _validate(c: ControllerConfig) -> None:
         raise bad("qp_solver", f"must be one of {', '.join(QP_SOLVERS)}")
     if c.estimator_kernel not in ESTIMATOR_KERNELS:
         raise bad("estimator_kernel", f"must be one of {', '.join(ESTIMATOR_KERNELS)}")
+    if c.mpc_kernel not in MPC_KERNELS:
+        raise bad("mpc_kernel", f"must be one of {', '.join(MPC_KERNELS)}")
     for name in ("input_blocks", "angle_constraint_steps"):
         v = getattr(c, name)
         if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 400:

@@ -47,7 +47,12 @@ def build_controllers(
     model = model if model is not None else build_rate_model(airframe, rate_hz, config)
     design = design_lqr(model, config)
     lqr = LqrController(model, config, design)
-    mpc: Any = MpcController(model, config, design) if primary == "mpc" else None
+    mpc: Any = None
+    mpc_note = ""
+    if primary == "mpc":
+        mpc_lib, mpc_note = mpc_library(config)
+        mpc = MpcController(model, config, design, library=mpc_lib)
+        mpc_note = mpc.kernel_note or mpc_note
     if mpc is not None and injector is not None:
         mpc = FaultyMpc(mpc, injector)
     library, note = estimator_library(config) if config.estimator else (None, "")
@@ -55,6 +60,8 @@ def build_controllers(
     sup.estimator_kernel_note = sup.estimator_kernel_note or note
     if log is not None and sup.estimator_kernel_note:
         log(sup.estimator_kernel_note)
+    if log is not None and mpc_note:
+        log(mpc_note)
     return sup
 
 
@@ -78,6 +85,27 @@ def estimator_library(config: ControllerConfig) -> tuple[Any, str]:
                 raise ConfigError(f'controller.estimator_kernel = "c": {exc}') from None
             return None, f"estimator kernel: numpy ({exc})"
     return _LIBRARY[0], ""
+
+
+_MPC_LIBRARY: list[Any] = []  # the compiled MPC tick, loaded once per process
+
+
+def mpc_library(config: ControllerConfig) -> tuple[Any, str]:
+    """(the compiled MPC tick's library or None, why None) for ``config.mpc_kernel``, as :func:`estimator_library`."""
+    if config.mpc_kernel == "numpy":
+        return None, ""
+    import vtol_companion.native as native
+    from vtol_companion.control.mpc_kernel import LIBRARY_KIND, c_source
+
+    if not _MPC_LIBRARY:
+        try:
+            src = c_source()
+            _MPC_LIBRARY.append(native.load_library(LIBRARY_KIND, "mpc", (src,), lambda: src))
+        except native.NativeUnavailableError as exc:
+            if config.mpc_kernel == "c":
+                raise ConfigError(f'controller.mpc_kernel = "c": {exc}') from None
+            return None, f"MPC kernel: numpy ({exc})"
+    return _MPC_LIBRARY[0], ""
 
 
 def build_rotor_estimator(airframe: Airframe, rate_hz: float) -> RotorEstimator:

@@ -15,7 +15,9 @@ gives the cost, the constraints and the layouts in full.
 
 from __future__ import annotations
 
+import ctypes
 import math
+from typing import Any
 
 import numpy as np
 import osqp
@@ -23,6 +25,7 @@ import osqp
 from vtol_companion.control.config import ControllerConfig
 from vtol_companion.control.linear import RateModel
 from vtol_companion.control.lqr import LqrDesign, design_lqr
+from vtol_companion.control.mpc_kernel import NONFINITE, SHORTCUT, MpcKernel
 from vtol_companion.control.qp import BUILDERS, INF
 from vtol_companion.control.types import SolveResult, all_finite, float_list, replaced
 from vtol_companion.errors import ControllerError
@@ -68,7 +71,11 @@ class MpcController:
         config: ControllerConfig,
         design: LqrDesign | None = None,
         formulation: str | None = None,
+        library: Any = None,
     ):
+        """``library``: the compiled tick (``control/mpc_kernel.py``'s C source, loaded by the factory), used after
+        a start-up check against the numpy path (``mpc_kernel``: "c" raises where it is refused, else numpy's
+        and :attr:`kernel_note` says why); None runs the numpy path."""
         self.model = model
         self.config = config
         self.design = design if design is not None else design_lqr(model, config)
@@ -137,6 +144,7 @@ class MpcController:
             self._daqp.set_limits(None, self.time_limit_s)
         self._warm_xr: np.ndarray | None = None  # xr of the last shortcut tick (OSQP's iterate is stale after it)
         self._warm_zero = False  # set by reset(): start the next OSQP solve from hover
+        self._st = (ctypes.c_double * 1)()  # _box_shifted, in memory the compiled tick shares
         self._box_shifted = False  # the persistent bounds of the box rows carry an input offset
         self._box_shift = np.zeros(qp.box_rows.stop - qp.box_rows.start)
         # The shortcut with an input offset o in one product each with xro = [x_s; r_dev; o]: the box rows'
@@ -151,6 +159,55 @@ class MpcController:
         scale = np.diag(np.broadcast_to(np.asarray(model.u_scale, dtype=float), (m,)))
         self._sc_u_off = np.ascontiguousarray(np.hstack([scale @ self._sc_u_map, -scale]))
         self._nxr = nxr
+        self._kernel: MpcKernel | None = None
+        self.kernel = "numpy"  # which computes the tick: "c" (control/mpc_kernel.py) or "numpy"
+        self.kernel_note = ""  # why not "c" when the config let it be
+        # the shortcut's results but for u (the fields _shortcut_offset and _solve give it)
+        self._sc_ok = SolveResult(u_radps2=np.zeros(model.m), ok=True, status="solved", slack_max=0.0)
+        self._sc_bad = SolveResult(u_radps2=np.zeros(model.m), ok=False, status="nonfinite", slack_max=0.0)
+        if library is not None:
+            self._bind_kernel(library)
+
+    @property
+    def _box_shifted(self) -> bool:
+        return self._st[0] != 0.0
+
+    @_box_shifted.setter
+    def _box_shifted(self, value: bool) -> None:
+        self._st[0] = 1.0 if value else 0.0
+
+    def _bind_kernel(self, library: Any) -> None:
+        """The compiled tick over this controller's arrays, checked against the numpy path once per library and
+        dimensions in a process (``mpc_kernel.CHECKED``); refused: an error with ``mpc_kernel = "c"``, else numpy's
+        and a note."""
+        from vtol_companion.control import mpc_kernel
+
+        try:
+            kernel = mpc_kernel.MpcKernel(library, self)
+        except (AttributeError, ValueError, OSError) as exc:  # a library without the symbol, a shape it lacks
+            self._refuse_kernel(f"cannot be bound here ({exc})")
+            return
+        if kernel.signature not in mpc_kernel.CHECKED:
+            mpc_kernel.CHECKED[kernel.signature] = mpc_kernel.difference_from_numpy(self, kernel)
+        why = mpc_kernel.CHECKED[kernel.signature]
+        self._kernel = None
+        self.reset()
+        if why is not None:
+            self._refuse_kernel(why)
+            return
+        self._kernel, self.kernel = kernel, "c"
+
+    def _refuse_kernel(self, why: str) -> None:
+        if self.config.mpc_kernel == "c":
+            raise ControllerError(f'controller.mpc_kernel = "c": the compiled MPC tick {why}')
+        self._kernel, self.kernel = None, "numpy"
+        self.kernel_note = f"MPC kernel: numpy (the compiled MPC tick {why})"
+
+    def bind_inputs(self, x_s: np.ndarray | None, offset: np.ndarray | None) -> None:
+        """Arrays the compiled tick reads in place when they are :meth:`solve`'s arguments (the compiled
+        estimator's persistent outputs); None unbinds. No effect on the numpy path."""
+        if self._kernel is not None:
+            self._kernel.bind(x_s, offset)
 
     def set_iteration_limit(self, iterations: int | None) -> None:
         """Override OSQP's iteration limit (None: back to ``config.osqp_max_iter``); replay uses it to rerun a
@@ -183,6 +240,10 @@ class MpcController:
         ``v = u + o``, so the QP plans the nominal ``v`` with the rotor box shifted by ``o`` and returns
         ``u = v - o`` (offset-free MPC; ``None`` or zeros: the nominal problem).
         """
+        k = self._kernel
+        if k is not None:
+            k.inp[:] = [*float_list(r_dev), 0.0 if input_offset_s is None else 1.0, 1.0]
+            return self._kernel_tick(k, x_s, input_offset_s)
         # (any() of the values as Python floats: the same truth as np.logical_or.reduce, -0.0 false and NaN true,
         # through the array's tolist instead of the ufunc reduction's set-up, ~15 us of a cold tick here)
         if input_offset_s is not None and any(float_list(input_offset_s)):
@@ -192,6 +253,32 @@ class MpcController:
                     return res
             return self._solve_offset(x_s, r_dev, input_offset_s)
         return self._solve(x_s, r_dev, None)
+
+    def solve_reference(self, x_s: np.ndarray, roll_rate: float, pitch_rate: float, yaw_rate: float, thrust: float,
+                        input_offset_s: np.ndarray | None = None) -> SolveResult:
+        """:meth:`solve` for ``r_dev = model.reference_vector(roll_rate, pitch_rate, yaw_rate, thrust)``: with the
+        compiled tick the reference's subtractions run in it too (the same floats)."""
+        k = self._kernel
+        if k is None or k.p != 4:
+            return self.solve(x_s, self.model.reference_vector(roll_rate, pitch_rate, yaw_rate, thrust), input_offset_s)
+        k.inp[:] = (roll_rate, pitch_rate, yaw_rate, thrust, 0.0 if input_offset_s is None else 1.0, 0.0)
+        return self._kernel_tick(k, x_s, input_offset_s)
+
+    def _kernel_tick(self, k: MpcKernel, x_s: np.ndarray, offset: np.ndarray | None) -> SolveResult:
+        """:meth:`solve` through the compiled tick (``k.inp`` filled): the shortcut whole, else OSQP on the
+        vectors it built, then the numpy path's extraction."""
+        code = k.tick(x_s, offset)
+        out = k.out
+        if code == SHORTCUT:
+            self._warm_xr, self._warm_zero = k.warm, False  # (k.warm: rewritten only by a later shortcut tick)
+            return replaced(self._sc_ok if out[2] != 0.0 else self._sc_bad, u_radps2=k.u.copy())
+        if code == NONFINITE:
+            return SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="nonfinite_input")
+        status, iterations, run_time, cost, u_s, slack_max = self._osqp(k.q, self._l, self._u, k.part)
+        res = self._result(self.model.u_physical(u_s), status, iterations, run_time, cost, slack_max)
+        if out[1] != 0.0:
+            return replaced(res, u_radps2=res.u_radps2 - offset * self.model.u_scale)
+        return res
 
     def _shortcut_offset(self, x_s, r_dev, offset) -> SolveResult | None:
         """The shortcut tick with an input offset, when the unconstrained minimiser is feasible (else None:
@@ -254,35 +341,10 @@ class MpcController:
                 np.clip(lo, -INF, INF, out=lo)
                 np.clip(hi, -INF, INF, out=hi)
             q = part[self._q_part] + qp.q_const
-            warm = None
-            if self._warm_zero:
-                warm = np.zeros(qp.n_vars)
-            elif self._warm_xr is not None:
-                warm = self._z_map.dot(self._warm_xr)  # the last shortcut tick's solution
-            self._warm_xr, self._warm_zero = None, False
-            if self._daqp is not None:
-                status, iterations, run_time, cost, z = self._daqp.solve(q, lo, hi)
-            elif self._ext is not None:
-                ext = self._ext
-                ext.update_data_vec(q=q, l=lo, u=hi)
-                if warm is not None:
-                    ext.warm_start(warm, self._y0)
-                ext.solve()
-                info, z = ext.info, ext.solution.x
-            else:  # pragma: no cover - an OSQP build without the extension attribute
-                self._solver.update(q=q, l=lo, u=hi)
-                if warm is not None:
-                    self._solver.warm_start(x=warm, y=self._y0)
-                res = self._solver.solve(raise_error=False)
-                info, z = res.info, res.x
-            if self._daqp is None:
-                status = _STATUS.get(int(info.status_val), f"status_{int(info.status_val)}")
-                iterations, run_time = int(info.iter), float(info.run_time)
-                cost = float(info.obj_val) if math.isfinite(info.obj_val) else float("nan")
-            u_s = z[qp.u_first] + part[self._u_part]
-            slack = z[qp.slack]
-            slack_max = float(slack.max()) if slack.size else 0.0  # NaN if OSQP returned NaN
-        u = self.model.u_physical(u_s)
+            status, iterations, run_time, cost, u_s, slack_max = self._osqp(q, lo, hi, part)
+        return self._result(self.model.u_physical(u_s), status, iterations, run_time, cost, slack_max)
+
+    def _result(self, u, status, iterations, run_time, cost, slack_max) -> SolveResult:
         finite = all_finite(u)
         if status == "solved" and not finite:
             status = "nonfinite"
@@ -295,3 +357,38 @@ class MpcController:
             cost=cost,
             slack_max=max(slack_max, 0.0) if math.isfinite(slack_max) else slack_max,
         )
+
+    def _osqp(self, q, lo, hi, part) -> tuple[str, int, float, float, np.ndarray, float]:
+        """One QP solve on the tick's vectors (warm-started as the last tick left it): (status, iterations, run
+        time, cost, the first input u_s scaled, the largest slack)."""
+        qp = self.qp
+        iterations, run_time, cost = 0, 0.0, float("nan")
+        warm = None
+        if self._warm_zero:
+            warm = np.zeros(qp.n_vars)
+        elif self._warm_xr is not None:
+            warm = self._z_map.dot(self._warm_xr)  # the last shortcut tick's solution
+        self._warm_xr, self._warm_zero = None, False
+        if self._daqp is not None:
+            status, iterations, run_time, cost, z = self._daqp.solve(q, lo, hi)
+        elif self._ext is not None:
+            ext = self._ext
+            ext.update_data_vec(q=q, l=lo, u=hi)
+            if warm is not None:
+                ext.warm_start(warm, self._y0)
+            ext.solve()
+            info, z = ext.info, ext.solution.x
+        else:  # pragma: no cover - an OSQP build without the extension attribute
+            self._solver.update(q=q, l=lo, u=hi)
+            if warm is not None:
+                self._solver.warm_start(x=warm, y=self._y0)
+            res = self._solver.solve(raise_error=False)
+            info, z = res.info, res.x
+        if self._daqp is None:
+            status = _STATUS.get(int(info.status_val), f"status_{int(info.status_val)}")
+            iterations, run_time = int(info.iter), float(info.run_time)
+            cost = float(info.obj_val) if math.isfinite(info.obj_val) else float("nan")
+        u_s = z[qp.u_first] + part[self._u_part]
+        slack = z[qp.slack]
+        slack_max = float(slack.max()) if slack.size else 0.0  # NaN if OSQP returned NaN
+        return status, iterations, run_time, cost, u_s, slack_max

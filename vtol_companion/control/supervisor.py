@@ -100,6 +100,21 @@ class Supervisor:
         self._check_fallback()
         if self._kernel is not None:
             self._check_kernel()
+        self._bind_mpc()
+
+    @property
+    def mpc_kernel(self) -> str:
+        """Which computes the MPC's tick: "c" (control/mpc_kernel.py), "numpy", or "off" (no MPC)."""
+        return "off" if self.mpc is None else getattr(self.mpc, "kernel", "numpy")
+
+    def _bind_mpc(self) -> None:
+        """The compiled MPC tick (when the MPC is the plain controller with it) reads the compiled estimate's
+        outputs in place and takes the references themselves (:meth:`MpcController.solve_reference`)."""
+        mpc = self.mpc
+        self._mpc_fast = type(mpc) is MpcController and mpc._kernel is not None
+        if self._mpc_fast:
+            k = self._kernel
+            mpc.bind_inputs(None if k is None else k.x_s, None if k is None else k.offset)  # type: ignore[union-attr]
 
     def _check_fallback(self) -> None:
         """Evaluate the LQR once at hover: while the MPC flies the LQR is not evaluated, so a broken fallback
@@ -356,11 +371,13 @@ class Supervisor:
             x_s, offset = self._estimate(state)
         else:
             x_s = self.predict(state)
-        r_dev = self.model.reference_vector(p, q, r, ref.thrust_frac)
         # An LQR with integral action is evaluated every tick (its integrator must stay current); a plain one is
         # stateless, so it is evaluated only in the ticks it flies -- still in the same tick as the MPC's
         # failure. (That saves ~25 us of a 500 Hz tick's rx->tx path while the MPC flies.)
-        lqr_res = self._lqr(x_s, r_dev, offset) if self.lqr.design.n_integral or self.mpc is None else None
+        lqr_every = self.lqr.design.n_integral or self.mpc is None
+        fast = self._mpc_fast  # the compiled MPC tick takes the references themselves (the same r_dev floats)
+        r_dev = None if fast and not lqr_every else self.model.reference_vector(p, q, r, ref.thrust_frac)
+        lqr_res = self._lqr(x_s, r_dev, offset) if lqr_every else None
 
         extra: dict = {}
         if self.mpc is None:
@@ -368,7 +385,10 @@ class Supervisor:
             chosen, reason = lqr_res, "ok"
         else:
             try:
-                mpc_res = self.mpc.solve(x_s, r_dev, input_offset_s=offset)
+                if r_dev is None:
+                    mpc_res = self.mpc.solve_reference(x_s, p, q, r, ref.thrust_frac, input_offset_s=offset)
+                else:
+                    mpc_res = self.mpc.solve(x_s, r_dev, input_offset_s=offset)
             except Exception as exc:  # anything at all: fall back in this tick
                 self.last_exception = f"mpc: {exc!r}"
                 mpc_res = SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="exception")
@@ -394,7 +414,11 @@ class Supervisor:
                 reason = f"mpc:{mpc_res.status}" if not good else f"recovering:{self._good_streak}"
             chosen = mpc_res
             if self._mode != "mpc":
-                chosen = lqr_res if lqr_res is not None else self._lqr(x_s, r_dev, offset)
+                if lqr_res is None:
+                    if r_dev is None:
+                        r_dev = self.model.reference_vector(p, q, r, ref.thrust_frac)
+                    lqr_res = self._lqr(x_s, r_dev, offset)
+                chosen = lqr_res
             extra["mpc"] = mpc_res
         # The MPC flies only when ``good``, which already checked its command finite; the LQR's is checked here.
         if self._mode != "mpc" and not all_finite(chosen.u_radps2):

@@ -170,13 +170,19 @@ def _read_inputs(log: LogReader) -> tuple[list[bytes], list[tuple[int, int, int]
 
 
 def _recorded_estimate(log: LogReader, controller: Any) -> Any:
-    """``controller`` with ``estimator_kernel = "auto"`` resolved as the flight's was: the compiled estimate and
-    numpy's agree to ~1e-13, not bit for bit, so a replay runs the one that flew (the log's metadata says which;
-    a log from before the compiled one existed: numpy's). The compiled one where this machine has it, else numpy's."""
-    if controller.estimator_kernel != "auto":
-        return controller
-    flown = log.metadata.get(METADATA_NAME, {}).get("estimator_kernel", "numpy")
-    return replace(controller, estimator_kernel="auto" if flown == "c" else "numpy")
+    """``controller`` with ``estimator_kernel = "auto"`` and ``mpc_kernel = "auto"`` resolved as the flight's were:
+    the compiled estimate and MPC tick agree with numpy's to ~1e-13, not bit for bit, so a replay runs the ones
+    that flew (the log's metadata says which; a log from before a compiled one existed: numpy's). The compiled
+    one where this machine has it, else numpy's."""
+    meta = log.metadata.get(METADATA_NAME, {})
+    if controller.estimator_kernel == "auto":
+        flown = meta.get("estimator_kernel", "numpy")
+        controller = replace(controller, estimator_kernel="auto" if flown == "c" else "numpy")
+    # the compiled MPC tick likewise (metadata mpc_kernel; a log without it: numpy's, the only one there was)
+    if controller.mpc_kernel == "auto":
+        flown = meta.get("mpc_kernel", "numpy")
+        controller = replace(controller, mpc_kernel="auto" if flown == "c" else "numpy")
+    return controller
 
 
 def _control_key(cfg) -> tuple:

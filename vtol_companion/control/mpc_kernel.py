@@ -1,0 +1,331 @@
+"""The MPC's per-tick numerics around OSQP compiled from C: the reference vector, the unconstrained shortcut (with
+and without an input offset: the minimiser's feasibility test and the command) and, on the ticks it fails, the
+OSQP tick's vectors (``part = osqp_map @ xr``, the bounds with the box shift and the clip, ``q``) in ONE ctypes
+call per tick. OSQP itself, its warm start and the extraction of its solution stay in Python
+(``MpcController._osqp``): those ticks cost OSQP's solve, not numpy's glue.
+
+Why: on the shortcut tick (a hover, most ticks) ``MpcController`` is a handful of numpy calls on vectors of 4-30
+values (concatenate, a product with the stacked shortcut map, a compare and reduce, another product, the
+finiteness test, the result), ~30 us hot and ~100 us after the loop's sleep here; the same work in C is a few
+microseconds. The numpy path (``control/mpc.py``) stays the reference and the fallback (``[controller]
+mpc_kernel``); this module does not reimplement its set-up.
+
+How (the pattern of ``control/estimator_kernel.py``): every matrix is handed to C once, at start-up, as a table of
+pointers into the controller's own numpy arrays (the OSQP bounds ``_l``/``_u`` included, written in place); a
+tick writes the reference (or a given ``r_dev``) and two flags into an input array, points the table's ``XS``
+and ``OFF`` slots at the state and offset (the compiled estimator's persistent outputs when they are the
+arguments: no copy), and calls ``mpc_tick(table)``. The out array holds the decision, the offset flag, the
+finiteness and the command. The prototype is ``PYFUNCTYPE`` (the GIL kept, as the estimator's).
+
+Identity: the same IEEE operations per element as the numpy expressions, the products summed in row order (not
+BLAS's), compiled without fused multiply-add or fast-math (:mod:`vtol_companion.native`): commands agree with
+the numpy path to rounding (tests/test_control_mpc_kernel.py bounds them at 1e-12 relative over random and
+closed-loop sequences, with the same shortcut decisions every tick). :func:`difference_from_numpy` runs a
+pseudo-random sequence through both paths once per process and dimensions (:data:`CHECKED`) before use.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+from typing import Any
+
+import numpy as np
+
+LIBRARY_KIND = "mpc-kernels"  # native.cache_dir(kind)
+CHECK_TICKS = 120
+CHECK_RTOL = 1e-9  # the start-up check's bound (the tests' is 1e-12)
+
+# decisions (out[O_code])
+OSQP, SHORTCUT, NONFINITE = 0.0, 1.0, 2.0
+
+_INTS = ("N", "M", "P", "NXR", "NC", "NV", "NB", "XS0", "B0", "B1", "BOX_IN", "SHORTCUT")
+_DBLS = ("CLIP_FREE_SS", "INF")
+_PTRS = ("INTS", "DBLS", "IN", "OUT", "XS", "OFF", "XRO", "MARGIN", "SC_MAP", "SC_MAP_OFF", "SC_BOUND", "SC_U",
+         "SC_U_OFF", "OSQP_MAP", "PART", "Q", "Q_CONST", "LO", "HI", "L0", "U0", "X_LO", "X_HI", "U_TRIM",
+         "U_SCALE", "Y_TRIM", "WARM", "ST")
+_IN = ("has_off", "given")  # after the p reference values: an offset passed; r_dev given (else ref - y_trim)
+_OUT = ("code", "has_off", "finite")  # then the command (m)
+_ST = ("box_shifted",)
+# the start-up check's verdicts in this process: MpcKernel.signature -> None (agrees) or the difference
+CHECKED: dict[tuple, str | None] = {}
+
+_C_BODY = r"""
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+typedef void *const *Table;
+
+/* out[r] = sum_c A[r, c] x[c] (C order), each summed in column order, four rows at a time */
+static void gemv(const double *restrict A, const double *restrict x, long rows, long cols, double *restrict out) {
+    long r = 0;
+    for (; r + 4 <= rows; r += 4) {
+        const double *a0 = A + r * cols, *a1 = a0 + cols, *a2 = a1 + cols, *a3 = a2 + cols;
+        double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+        for (long c = 0; c < cols; c++) {
+            double xc = x[c];
+            s0 += a0[c] * xc;
+            s1 += a1[c] * xc;
+            s2 += a2[c] * xc;
+            s3 += a3[c] * xc;
+        }
+        out[r] = s0;
+        out[r + 1] = s1;
+        out[r + 2] = s2;
+        out[r + 3] = s3;
+    }
+    for (; r < rows; r++) {
+        const double *a = A + r * cols;
+        double s = 0.0;
+        for (long c = 0; c < cols; c++) s += a[c] * x[c];
+        out[r] = s;
+    }
+}
+
+/* not (margin < bound).any(): a NaN margin compares false, as numpy's */
+static int feasible(const double *margin, const double *bound, long rows) {
+    for (long i = 0; i < rows; i++)
+        if (margin[i] < bound[i]) return 0;
+    return 1;
+}
+
+static int all_finite(const double *v, long k) {
+    for (long i = 0; i < k; i++)
+        if (!isfinite(v[i])) return 0;
+    return 1;
+}
+
+/* MpcController.solve up to OSQP: out = [code | has_off | finite | u (m)] */
+void mpc_tick(Table V) {
+    const int64_t *I = V[V_INTS];
+    const double *K = V[V_DBLS], *in = V[V_IN], *xs = V[V_XS], *off = V[V_OFF];
+    const double *ut = V[V_U_TRIM], *us = V[V_U_SCALE], *bound = V[V_SC_BOUND];
+    double *out = V[V_OUT], *xro = V[V_XRO], *margin = V[V_MARGIN], *u = out + 3;
+    long n = I[I_N], m = I[I_M], p = I[I_P], nxr = I[I_NXR], nc = I[I_NC];
+    memcpy(xro, xs, (size_t)n * sizeof(double));
+    if (in[p + IN_given] != 0.0) {
+        memcpy(xro + n, in, (size_t)p * sizeof(double));
+    } else {
+        const double *yt = V[V_Y_TRIM];
+        for (long i = 0; i < p; i++) xro[n + i] = in[i] - yt[i]; /* RateModel.reference_vector */
+    }
+    int has_off = 0;
+    if (in[p + IN_has_off] != 0.0) { /* any(offset): -0.0 false, NaN true */
+        for (long i = 0; i < m; i++) {
+            xro[nxr + i] = off[i];
+            if (off[i] != 0.0) has_off = 1;
+        }
+    }
+    out[OUT_has_off] = has_off;
+    double ss = 0.0;
+    for (long i = 0; i < nxr; i++) ss += xro[i] * xro[i];
+    if (has_off && I[I_SHORTCUT] && isfinite(ss)) { /* MpcController._shortcut_offset */
+        gemv(V[V_SC_MAP_OFF], xro, 2 * nc, nxr + m, margin);
+        if (feasible(margin, bound, 2 * nc)) {
+            gemv(V[V_SC_U_OFF], xro, m, nxr + m, u);
+            for (long i = 0; i < m; i++) u[i] += ut[i];
+            memcpy(V[V_WARM], xro, (size_t)nxr * sizeof(double));
+            out[OUT_finite] = all_finite(u, m);
+            out[OUT_code] = CODE_SHORTCUT;
+            return;
+        }
+    }
+    /* MpcController._solve */
+    if (!isfinite(ss) && !all_finite(xro, nxr)) {
+        out[OUT_code] = CODE_NONFINITE;
+        return;
+    }
+    long b0 = I[I_B0], b1 = I[I_B1];
+    gemv(V[V_SC_MAP], xro, 2 * nc, nxr, margin);
+    if (has_off) {
+        for (long k = b0; k < b1; k++) {
+            double o = off[(k - b0) % m];
+            margin[k] -= o;
+            margin[nc + k] += o;
+        }
+    }
+    if (I[I_SHORTCUT] && feasible(margin, bound, 2 * nc)) {
+        double u_s[64];
+        gemv(V[V_SC_U], xro, m, nxr, u_s);
+        for (long i = 0; i < m; i++) u[i] = ut[i] + u_s[i] * us[i];
+        out[OUT_finite] = all_finite(u, m);
+        if (has_off)
+            for (long i = 0; i < m; i++) u[i] = u[i] - off[i] * us[i];
+        memcpy(V[V_WARM], xro, (size_t)nxr * sizeof(double));
+        out[OUT_code] = CODE_SHORTCUT;
+        return;
+    }
+    /* the OSQP tick's vectors: part = osqp_map @ xr, the bounds, q */
+    long nv = I[I_NV], nb = I[I_NB], xs0 = I[I_XS0];
+    double *part = V[V_PART], *lo = V[V_LO], *hi = V[V_HI], *st = V[V_ST], *q = V[V_Q];
+    const double *xlo = V[V_X_LO], *xhi = V[V_X_HI], *qc = V[V_Q_CONST];
+    gemv(V[V_OSQP_MAP], xro, nv + nb + m, nxr, part);
+    for (long i = 0; i < nb; i++) {
+        lo[xs0 + i] = xlo[i] + part[nv + i];
+        hi[xs0 + i] = xhi[i] + part[nv + i];
+    }
+    if (has_off || st[ST_box_shifted] != 0.0) {
+        const double *l0 = V[V_L0], *u0 = V[V_U0];
+        for (long k = b0; k < b1; k++) {
+            double s = has_off ? off[(k - b0) % m] : 0.0;
+            double bl = I[I_BOX_IN] ? lo[k] : l0[k], bh = I[I_BOX_IN] ? hi[k] : u0[k];
+            lo[k] = bl + s;
+            hi[k] = bh + s;
+        }
+        st[ST_box_shifted] = has_off;
+    }
+    if (ss > K[D_CLIP_FREE_SS] || !isfinite(ss)) { /* np.clip(., -INF, INF): NaN stays NaN */
+        double inf = K[D_INF];
+        for (long i = 0; i < nc; i++) {
+            lo[i] = lo[i] < -inf ? -inf : (lo[i] > inf ? inf : lo[i]);
+            hi[i] = hi[i] < -inf ? -inf : (hi[i] > inf ? inf : hi[i]);
+        }
+    }
+    for (long i = 0; i < nv; i++) q[i] = part[i] + qc[i];
+    out[OUT_code] = CODE_OSQP;
+}
+"""
+
+
+def c_source() -> str:
+    """The kernel's C source: the index tables' #defines, then the body."""
+    defines = [f"#define I_{name} {i}" for i, name in enumerate(_INTS)]
+    defines += [f"#define D_{name} {i}" for i, name in enumerate(_DBLS)]
+    defines += [f"#define V_{name} {i}" for i, name in enumerate(_PTRS)]
+    defines += [f"#define IN_{name} {i}" for i, name in enumerate(_IN)]
+    defines += [f"#define OUT_{name} {i}" for i, name in enumerate(_OUT)]
+    defines += [f"#define ST_{name} {i}" for i, name in enumerate(_ST)]
+    defines += [f"#define CODE_OSQP {OSQP}", f"#define CODE_SHORTCUT {SHORTCUT}", f"#define CODE_NONFINITE {NONFINITE}"]
+    return "/* vtol_companion.control.mpc_kernel: generated, do not edit */\n" + "\n".join(defines) + _C_BODY
+
+
+def _addr(a: np.ndarray) -> int:
+    if a.dtype not in (np.float64, np.int64) or not a.flags.c_contiguous:
+        raise ValueError(f"MPC kernel: an operand is not a C-contiguous 64-bit array ({a.dtype}, {a.shape})")
+    return int(a.ctypes.data)
+
+
+class MpcKernel:
+    """The compiled tick over an :class:`~vtol_companion.control.mpc.MpcController`'s own arrays. After
+    :meth:`tick`, ``out[0]`` is the decision (:data:`SHORTCUT`: ``u`` holds the command; :data:`OSQP`: the
+    controller's ``_l``/``_u``, :attr:`q` and :attr:`part` hold the OSQP tick's vectors; :data:`NONFINITE`)."""
+
+    def __init__(self, lib: Any, mpc: Any):
+        model, qp = mpc.model, mpc.qp
+        n, m, p = model.n, model.m, model.p
+        if m > 64:
+            raise ValueError(f"MPC kernel: {m} inputs (the C side holds 64)")
+        nxr, nc, nv, nb = n + p, qp.n_cons, qp.n_vars, len(qp.x_rows)
+        b, xs = qp.box_rows, mpc._xs
+        ints = {"N": n, "M": m, "P": p, "NXR": nxr, "NC": nc, "NV": nv, "NB": nb, "XS0": xs.start,
+                "B0": b.start, "B1": b.stop, "BOX_IN": int(b.start >= xs.start and b.stop <= xs.stop),
+                "SHORTCUT": int(bool(mpc.shortcut))}
+        from vtol_companion.control.qp import INF
+
+        self._ints = np.array([ints[k] for k in _INTS], dtype=np.int64)
+        self._dbls = np.array([float(mpc._clip_free_ss), float(INF)])
+        self._u_trim = np.ascontiguousarray(np.broadcast_to(np.asarray(model.u_trim, dtype=float), (m,)))
+        self._u_scale = np.ascontiguousarray(np.broadcast_to(np.asarray(model.u_scale, dtype=float), (m,)))
+        self._y_trim = np.ascontiguousarray(np.asarray(model.y_trim, dtype=float))
+        self._q_const = np.ascontiguousarray(qp.q_const, dtype=float)
+        self._l0, self._u0 = np.ascontiguousarray(qp.l0, dtype=float), np.ascontiguousarray(qp.u0, dtype=float)
+        self._x_lo, self._x_hi = np.ascontiguousarray(mpc._x_lo), np.ascontiguousarray(mpc._x_hi)
+        self._xro = np.zeros(nxr + m)
+        self._margin = np.zeros(2 * nc)
+        self.part = np.zeros(nv + nb + m)  # osqp_map @ xr of the last OSQP tick
+        self.q = np.zeros(nv)
+        self.warm = np.zeros(nxr)  # xr of the last shortcut tick (the controller's _warm_xr then)
+        self.xs_buf, self.off_buf = np.zeros(n), np.zeros(m)  # the state and offset when not bound ones
+        self.inp = (ctypes.c_double * (p + len(_IN)))()
+        self.out = (ctypes.c_double * (len(_OUT) + m))()
+        self.st = mpc._st  # the controller's _box_shifted (ctypes, len(_ST))
+        self.u = np.ctypeslib.as_array(self.out)[len(_OUT) :]  # the command: copied into each result
+        self.p = p
+        ptrs = {"INTS": _addr(self._ints), "DBLS": _addr(self._dbls), "IN": ctypes.addressof(self.inp),
+                "OUT": ctypes.addressof(self.out), "XS": _addr(self.xs_buf), "OFF": _addr(self.off_buf),
+                "XRO": _addr(self._xro), "MARGIN": _addr(self._margin), "SC_MAP": _addr(mpc._sc_map),
+                "SC_MAP_OFF": _addr(mpc._sc_map_off), "SC_BOUND": _addr(mpc._sc_bound), "SC_U": _addr(mpc._sc_u_map),
+                "SC_U_OFF": _addr(mpc._sc_u_off), "OSQP_MAP": _addr(mpc._osqp_map), "PART": _addr(self.part),
+                "Q": _addr(self.q), "Q_CONST": _addr(self._q_const), "LO": _addr(mpc._l), "HI": _addr(mpc._u),
+                "L0": _addr(self._l0), "U0": _addr(self._u0), "X_LO": _addr(self._x_lo), "X_HI": _addr(self._x_hi),
+                "U_TRIM": _addr(self._u_trim), "U_SCALE": _addr(self._u_scale), "Y_TRIM": _addr(self._y_trim),
+                "WARM": _addr(self.warm), "ST": ctypes.addressof(self.st)}
+        self._ptrs = (ctypes.c_void_p * len(_PTRS))(*[ptrs[k] for k in _PTRS])
+        self._xs_slot, self._off_slot = _PTRS.index("XS"), _PTRS.index("OFF")
+        self._xs_addr, self._off_addr = ptrs["XS"], ptrs["OFF"]
+        self._bound: tuple[Any, Any, int, int] = (None, None, 0, 0)
+        self.table = ctypes.addressof(self._ptrs)
+        self.signature = (getattr(lib, "_name", id(lib)), tuple(self._ints.tolist()))
+        self.c_tick = ctypes.PYFUNCTYPE(None, ctypes.c_void_p)(("mpc_tick", lib))
+        self._lib = lib
+
+    def bind(self, x_s: np.ndarray | None, offset: np.ndarray | None) -> None:
+        """Arrays that are read in place when they are the arguments (the compiled estimator's persistent
+        outputs): float64, C-contiguous, alive as long as this kernel is used with them."""
+        if x_s is None or offset is None:
+            self._bound = (None, None, 0, 0)
+            return
+        self._bound = (x_s, offset, _addr(x_s), _addr(offset))
+
+    def tick(self, x_s: np.ndarray, offset: np.ndarray | None) -> float:
+        """Run the tick on ``inp`` (filled by the caller) for ``x_s`` and ``offset``; returns the decision."""
+        bx, bo, ax, ao = self._bound
+        ptrs = self._ptrs
+        if x_s is bx:
+            ptrs[self._xs_slot] = ax
+        else:
+            self.xs_buf[:] = x_s
+            ptrs[self._xs_slot] = self._xs_addr
+        if offset is not None:
+            if offset is bo:
+                ptrs[self._off_slot] = ao
+            else:
+                self.off_buf[:] = offset
+                ptrs[self._off_slot] = self._off_addr
+        self.c_tick(self.table)
+        return self.out[0]
+
+
+def difference_from_numpy(mpc: Any, kernel: MpcKernel) -> str | None:
+    """The start-up check: None if ``kernel`` and the numpy path of ``mpc`` agree over :data:`CHECK_TICKS` of a
+    fixed pseudo-random sequence (states and references near hover and far from it, so that both the shortcut
+    and OSQP run, offsets none, zero and not, one non-finite state), run through ``mpc.solve`` once with each
+    from a reset, without the time limit; else what differed. The same decision (shortcut or not, status) every
+    tick and commands within :data:`CHECK_RTOL` of the largest. Leaves ``mpc`` reset with its time limit."""
+    rng = np.random.default_rng(15)
+    model = mpc.model
+    n, m, p = model.n, model.m, model.p
+    seq = []
+    for t in range(CHECK_TICKS):
+        big = (0.003, 0.3, 0.02, 2.0)[(t // 15) % 4]  # the shortcut's, OSQP's, the boundary's, far
+        x_s = big * rng.standard_normal(n)
+        r_dev = big * rng.standard_normal(p)
+        off = None if t % 3 == 0 else (np.zeros(m) if t % 3 == 1 else big * rng.standard_normal(m))
+        if t == CHECK_TICKS - 7:
+            x_s[0] = math.nan
+        seq.append((x_s, r_dev, off))
+    limit = mpc.time_limit_s
+    traces = []
+    try:
+        for use in (None, kernel):
+            mpc._kernel = use
+            mpc.set_time_limit(None)
+            mpc.reset()
+            traces.append([mpc.solve(x.copy(), r.copy(), None if o is None else o.copy()) for x, r, o in seq])
+    finally:
+        mpc._kernel = kernel
+        mpc.set_time_limit(limit)
+        mpc.reset()
+    ref, got = traces
+    scale = max(max((float(np.nanmax(np.abs(a.u_radps2))) for a in ref if np.isfinite(a.u_radps2).any()),
+                    default=1.0), 1.0)
+    for t, (a, b) in enumerate(zip(ref, got, strict=True)):
+        if (a.status, a.ok, a.iterations == 0) != (b.status, b.ok, b.iterations == 0):
+            return (f"differs from the numpy MPC (tick {t}: {b.status}, {b.iterations} iterations vs {a.status}, "
+                    f"{a.iterations})")
+        ua, ub = np.asarray(a.u_radps2), np.asarray(b.u_radps2)
+        far = (np.abs(np.nan_to_num(ub - ua)) > CHECK_RTOL * scale).any()
+        if far or not np.array_equal(np.isnan(ua), np.isnan(ub)):
+            return f"differs from the numpy MPC (tick {t}: u {ub.tolist()!r} vs {ua.tolist()!r})"
+    return None
