@@ -62,6 +62,19 @@ def _same(a, b) -> float:
     return float(np.nanmax(np.abs(ub - ua))) / scale
 
 
+def _check_guard(mpc, res) -> bool:
+    """The compiled shortcut's guard numbers for ``res`` against Supervisor._guard's Python floats (bit for bit);
+    returns whether it clamped."""
+    _, u_c, c, clamped = mpc.guarded
+    u = res.u_radps2.tolist()
+    hi, w_max = mpc.model.omega_max_radps**2, mpc.model.omega_max_radps
+    ref_c = [hi if v > hi else v for v in (v if v > 0.0 else 0.0 if v <= 0.0 else v for v in u)]
+    assert np.array_equal(u_c, ref_c, equal_nan=True), (u_c, ref_c)
+    assert np.array_equal(c, [math.sqrt(v) / w_max for v in ref_c], equal_nan=True)
+    assert clamped == any(a != b for a, b in zip(ref_c, u, strict=True))
+    return clamped
+
+
 @pytest.mark.filterwarnings("ignore:overflow encountered")  # (the numpy path's dot of the 1e160 state)
 @pytest.mark.parametrize("formulation", ["blocked", "sparse"])
 def test_the_compiled_tick_is_the_numpy_one_over_a_random_sequence(formulation):
@@ -71,7 +84,7 @@ def test_the_compiled_tick_is_the_numpy_one_over_a_random_sequence(formulation):
     ref, c = _pair(ControllerConfig(formulation=formulation))
     rng = np.random.default_rng(7)
     n, m = ref.model.n, ref.model.m
-    worst, worst_osqp, shortcut, osqp = 0.0, 0.0, 0, 0
+    worst, worst_osqp, shortcut, osqp, clamped = 0.0, 0.0, 0, 0, 0
     y_trim = ref.model.y_trim.tolist()
     for t in range(3000):
         size = (0.003, 0.3, 2.0, 0.02)[(t // 50) % 4]
@@ -93,6 +106,8 @@ def test_the_compiled_tick_is_the_numpy_one_over_a_random_sequence(formulation):
         else:
             b = c.solve_reference(x_s.copy(), *refs, None if off is None else off.copy())
         assert a.iterations == b.iterations, t
+        if c.guarded is not None and c.guarded[0] is b:  # a shortcut's guard in C: Supervisor._guard's floats exactly
+            clamped += _check_guard(c, b)
         if a.iterations == 0:
             worst = max(worst, _same(a, b))
         else:
@@ -100,7 +115,7 @@ def test_the_compiled_tick_is_the_numpy_one_over_a_random_sequence(formulation):
         if a.status == "solved":
             shortcut += a.iterations == 0
             osqp += a.iterations > 0
-    assert shortcut > 300 and osqp > 300, (shortcut, osqp)
+    assert shortcut > 300 and osqp > 300 and clamped > 20, (shortcut, osqp, clamped)
     assert worst < BOUND and worst_osqp < OSQP_BOUND, (worst, worst_osqp)
 
 
@@ -141,7 +156,9 @@ def test_the_compiled_tick_follows_the_numpy_one_in_closed_loop():
         phase = (k // 80) % 4
         r = Reference(roll_rate_radps=(1.5, 0.0, -1.5, 0.0)[phase], pitch_rate_radps=(0.0, 0.4, 0.0, -0.4)[phase])
         a, b = ref.update(st, r), c.update(st, r)
-        assert (a.mode, a.reason) == (b.mode, b.reason), k
+        assert (a.mode, a.reason, a.clamped) == (b.mode, b.reason, b.clamped), k
+        scale = max(1.0, float(np.max(a.motor_cmd_norm)))
+        assert float(np.max(np.abs(b.motor_cmd_norm - a.motor_cmd_norm))) <= OSQP_BOUND * scale, k
         assert a.solve.iterations == b.solve.iterations, k
         gap = max(_same(a.solve, b.solve),
                   float(np.max(np.abs(b.u_radps2 - a.u_radps2))) / max(1.0, float(np.max(np.abs(a.u_radps2)))))

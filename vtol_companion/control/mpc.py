@@ -160,6 +160,8 @@ class MpcController:
         self._sc_u_off = np.ascontiguousarray(np.hstack([scale @ self._sc_u_map, -scale]))
         self._nxr = nxr
         self._kernel: MpcKernel | None = None
+        # (result, u_c, c, clamped) of the last compiled shortcut tick: Supervisor._guard's numbers for that result
+        self.guarded: tuple | None = None
         self.kernel = "numpy"  # which computes the tick: "c" (control/mpc_kernel.py) or "numpy"
         self.kernel_note = ""  # why not "c" when the config let it be
         # the shortcut's results but for u (the fields _shortcut_offset and _solve give it)
@@ -271,13 +273,35 @@ class MpcController:
         out = k.out
         if code == SHORTCUT:
             self._warm_xr, self._warm_zero = k.warm, False  # (k.warm: rewritten only by a later shortcut tick)
-            return replaced(self._sc_ok if out[2] != 0.0 else self._sc_bad, u_radps2=k.u.copy())
+            block = k.block.copy()  # this tick's own: a result outlives the next tick
+            m = self.model.m
+            res = replaced(self._sc_ok if out[2] != 0.0 else self._sc_bad, u_radps2=block[:m])
+            self.guarded = (res, block[m : 2 * m], block[2 * m :], out[3] != 0.0)  # Supervisor._guard's numbers
+            return res
         if code == NONFINITE:
             return SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="nonfinite_input")
-        status, iterations, run_time, cost, u_s, slack_max = self._osqp(k.q, self._l, self._u, k.part)
-        res = self._result(self.model.u_physical(u_s), status, iterations, run_time, cost, slack_max)
-        if out[1] != 0.0:
-            return replaced(res, u_radps2=res.u_radps2 - offset * self.model.u_scale)
+        warm = None  # as _osqp's, the last shortcut's solution computed in C (k.warm_z)
+        if self._warm_zero:
+            warm = np.zeros(self.qp.n_vars)
+        elif self._warm_xr is not None:
+            warm = k.warm_z if self._warm_xr is k.warm else self._z_map.dot(self._warm_xr)
+        status, iterations, run_time, cost, z = self._qp_run(k.q, self._l, self._u, warm)
+        k.z[:] = z
+        k.c_finish(k.table)  # _osqp's extraction, _result's finiteness, the offset and the guard
+        block = k.block.copy()
+        m, finite, slack_max = self.model.m, out[2] != 0.0, out[4]
+        if status == "solved" and not finite:
+            status = "nonfinite"
+        res = SolveResult(
+            u_radps2=block[:m],
+            ok=status == "solved" and finite,
+            status=status,
+            iterations=iterations,
+            solve_time_s=run_time,
+            cost=cost,
+            slack_max=max(slack_max, 0.0) if math.isfinite(slack_max) else slack_max,
+        )
+        self.guarded = (res, block[m : 2 * m], block[2 * m :], out[3] != 0.0)
         return res
 
     def _shortcut_offset(self, x_s, r_dev, offset) -> SolveResult | None:
@@ -362,13 +386,22 @@ class MpcController:
         """One QP solve on the tick's vectors (warm-started as the last tick left it): (status, iterations, run
         time, cost, the first input u_s scaled, the largest slack)."""
         qp = self.qp
-        iterations, run_time, cost = 0, 0.0, float("nan")
         warm = None
         if self._warm_zero:
             warm = np.zeros(qp.n_vars)
         elif self._warm_xr is not None:
             warm = self._z_map.dot(self._warm_xr)  # the last shortcut tick's solution
+        status, iterations, run_time, cost, z = self._qp_run(q, lo, hi, warm)
+        u_s = z[qp.u_first] + part[self._u_part]
+        slack = z[qp.slack]
+        slack_max = float(slack.max()) if slack.size else 0.0  # NaN if OSQP returned NaN
+        return status, iterations, run_time, cost, u_s, slack_max
+
+    def _qp_run(self, q, lo, hi, warm) -> tuple[str, int, float, float, np.ndarray]:
+        """The QP solver on the tick's vectors, warm-started from ``warm`` (None: its own last iterate): (status,
+        iterations, run time, cost, the solution z)."""
         self._warm_xr, self._warm_zero = None, False
+        iterations, run_time, cost = 0, 0.0, float("nan")
         if self._daqp is not None:
             status, iterations, run_time, cost, z = self._daqp.solve(q, lo, hi)
         elif self._ext is not None:
@@ -388,7 +421,4 @@ class MpcController:
             status = _STATUS.get(int(info.status_val), f"status_{int(info.status_val)}")
             iterations, run_time = int(info.iter), float(info.run_time)
             cost = float(info.obj_val) if math.isfinite(info.obj_val) else float("nan")
-        u_s = z[qp.u_first] + part[self._u_part]
-        slack = z[qp.slack]
-        slack_max = float(slack.max()) if slack.size else 0.0  # NaN if OSQP returned NaN
-        return status, iterations, run_time, cost, u_s, slack_max
+        return status, iterations, run_time, cost, z

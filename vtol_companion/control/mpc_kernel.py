@@ -1,8 +1,10 @@
 """The MPC's per-tick numerics around OSQP compiled from C: the reference vector, the unconstrained shortcut (with
 and without an input offset: the minimiser's feasibility test and the command) and, on the ticks it fails, the
-OSQP tick's vectors (``part = osqp_map @ xr``, the bounds with the box shift and the clip, ``q``) in ONE ctypes
-call per tick. OSQP itself, its warm start and the extraction of its solution stay in Python
-(``MpcController._osqp``): those ticks cost OSQP's solve, not numpy's glue.
+OSQP tick's vectors (``part = osqp_map @ xr``, the bounds with the box shift and the clip, ``q``, the warm start
+from the last shortcut) in ONE ctypes call per tick (``mpc_tick``); on those ticks OSQP's solve is called from
+Python as before (``MpcController._qp_run``) and one more call (``mpc_finish``) extracts the first input, the
+largest slack and the command. Both also compute ``Supervisor._guard``'s clamped command, normalised motor command
+and clamp flag for the result (``MpcController.guarded``), the same floats as its Python.
 
 Why: on the shortcut tick (a hover, most ticks) ``MpcController`` is a handful of numpy calls on vectors of 4-30
 values (concatenate, a product with the stacked shortcut map, a compare and reduce, another product, the
@@ -39,13 +41,14 @@ CHECK_RTOL = 1e-9  # the start-up check's bound (the tests' is 1e-12)
 # decisions (out[O_code])
 OSQP, SHORTCUT, NONFINITE = 0.0, 1.0, 2.0
 
-_INTS = ("N", "M", "P", "NXR", "NC", "NV", "NB", "XS0", "B0", "B1", "BOX_IN", "SHORTCUT")
-_DBLS = ("CLIP_FREE_SS", "INF")
+_INTS = ("N", "M", "P", "NXR", "NC", "NV", "NB", "XS0", "B0", "B1", "BOX_IN", "SHORTCUT", "UF0", "SL0", "SL1")
+_DBLS = ("CLIP_FREE_SS", "INF", "U_MAX", "W_MAX")
 _PTRS = ("INTS", "DBLS", "IN", "OUT", "XS", "OFF", "XRO", "MARGIN", "SC_MAP", "SC_MAP_OFF", "SC_BOUND", "SC_U",
          "SC_U_OFF", "OSQP_MAP", "PART", "Q", "Q_CONST", "LO", "HI", "L0", "U0", "X_LO", "X_HI", "U_TRIM",
-         "U_SCALE", "Y_TRIM", "WARM", "ST")
+         "U_SCALE", "Y_TRIM", "WARM", "ST", "Z_MAP", "WARM_Z", "Z")
 _IN = ("has_off", "given")  # after the p reference values: an offset passed; r_dev given (else ref - y_trim)
-_OUT = ("code", "has_off", "finite")  # then the command (m)
+# then [u | u_c | c], m each: the command, the guard's clamped command and normalised motor command
+_OUT = ("code", "has_off", "finite", "clamped", "slack_max")
 _ST = ("box_shifted",)
 # the start-up check's verdicts in this process: MpcKernel.signature -> None (agrees) or the difference
 CHECKED: dict[tuple, str | None] = {}
@@ -96,12 +99,28 @@ static int all_finite(const double *v, long k) {
     return 1;
 }
 
-/* MpcController.solve up to OSQP: out = [code | has_off | finite | u (m)] */
+/* Supervisor._guard's numbers for a shortcut's command: u_c = min(max(u, 0), u_max) with NaN kept, c = sqrt(u_c)
+   / omega_max, clamped = any(u_c != u) */
+static void guard(Table V, double *out, long m) {
+    const double *K = V[V_DBLS], *u = out + OUT_U;
+    double *uc = out + OUT_U + m, *c = out + OUT_U + 2 * m;
+    int clamped = 0;
+    for (long i = 0; i < m; i++) {
+        double v = u[i] > 0.0 ? u[i] : (u[i] <= 0.0 ? 0.0 : u[i]);
+        v = v > K[D_U_MAX] ? K[D_U_MAX] : v;
+        if (v != u[i]) clamped = 1;
+        uc[i] = v;
+        c[i] = sqrt(v) / K[D_W_MAX];
+    }
+    out[OUT_clamped] = clamped;
+}
+
+/* MpcController.solve up to OSQP: out = [code | has_off | finite | clamped | u | u_c | c (m each)] */
 void mpc_tick(Table V) {
     const int64_t *I = V[V_INTS];
     const double *K = V[V_DBLS], *in = V[V_IN], *xs = V[V_XS], *off = V[V_OFF];
     const double *ut = V[V_U_TRIM], *us = V[V_U_SCALE], *bound = V[V_SC_BOUND];
-    double *out = V[V_OUT], *xro = V[V_XRO], *margin = V[V_MARGIN], *u = out + 3;
+    double *out = V[V_OUT], *xro = V[V_XRO], *margin = V[V_MARGIN], *u = out + OUT_U;
     long n = I[I_N], m = I[I_M], p = I[I_P], nxr = I[I_NXR], nc = I[I_NC];
     memcpy(xro, xs, (size_t)n * sizeof(double));
     if (in[p + IN_given] != 0.0) {
@@ -127,6 +146,7 @@ void mpc_tick(Table V) {
             for (long i = 0; i < m; i++) u[i] += ut[i];
             memcpy(V[V_WARM], xro, (size_t)nxr * sizeof(double));
             out[OUT_finite] = all_finite(u, m);
+            guard(V, out, m);
             out[OUT_code] = CODE_SHORTCUT;
             return;
         }
@@ -153,6 +173,7 @@ void mpc_tick(Table V) {
         if (has_off)
             for (long i = 0; i < m; i++) u[i] = u[i] - off[i] * us[i];
         memcpy(V[V_WARM], xro, (size_t)nxr * sizeof(double));
+        guard(V, out, m);
         out[OUT_code] = CODE_SHORTCUT;
         return;
     }
@@ -183,7 +204,31 @@ void mpc_tick(Table V) {
         }
     }
     for (long i = 0; i < nv; i++) q[i] = part[i] + qc[i];
+    gemv(V[V_Z_MAP], V[V_WARM], nv, nxr, V[V_WARM_Z]); /* the last shortcut's solution: the warm start if it is */
     out[OUT_code] = CODE_OSQP;
+}
+
+/* after the QP solve (its solution in Z): the first input, the largest slack, the command (less the offset) and
+   its guard, as MpcController._osqp's extraction and _result */
+void mpc_finish(Table V) {
+    const int64_t *I = V[V_INTS];
+    const double *z = V[V_Z], *part = V[V_PART], *ut = V[V_U_TRIM], *us = V[V_U_SCALE], *off = V[V_OFF];
+    double *out = V[V_OUT], *u = out + OUT_U;
+    long m = I[I_M], uf = I[I_UF0], pu = I[I_NV] + I[I_NB];
+    for (long i = 0; i < m; i++) u[i] = ut[i] + (z[uf + i] + part[pu + i]) * us[i];
+    double smax = 0.0;
+    if (I[I_SL1] > I[I_SL0]) { /* np.max: NaN if any is */
+        smax = z[I[I_SL0]];
+        for (long i = I[I_SL0]; i < I[I_SL1]; i++) {
+            if (isnan(z[i])) { smax = z[i]; break; }
+            if (z[i] > smax) smax = z[i];
+        }
+    }
+    out[OUT_slack_max] = smax;
+    out[OUT_finite] = all_finite(u, m);
+    if (out[OUT_has_off] != 0.0)
+        for (long i = 0; i < m; i++) u[i] = u[i] - off[i] * us[i];
+    guard(V, out, m);
 }
 """
 
@@ -195,6 +240,7 @@ def c_source() -> str:
     defines += [f"#define V_{name} {i}" for i, name in enumerate(_PTRS)]
     defines += [f"#define IN_{name} {i}" for i, name in enumerate(_IN)]
     defines += [f"#define OUT_{name} {i}" for i, name in enumerate(_OUT)]
+    defines.append(f"#define OUT_U {len(_OUT)}")
     defines += [f"#define ST_{name} {i}" for i, name in enumerate(_ST)]
     defines += [f"#define CODE_OSQP {OSQP}", f"#define CODE_SHORTCUT {SHORTCUT}", f"#define CODE_NONFINITE {NONFINITE}"]
     return "/* vtol_companion.control.mpc_kernel: generated, do not edit */\n" + "\n".join(defines) + _C_BODY
@@ -220,11 +266,15 @@ class MpcKernel:
         b, xs = qp.box_rows, mpc._xs
         ints = {"N": n, "M": m, "P": p, "NXR": nxr, "NC": nc, "NV": nv, "NB": nb, "XS0": xs.start,
                 "B0": b.start, "B1": b.stop, "BOX_IN": int(b.start >= xs.start and b.stop <= xs.stop),
-                "SHORTCUT": int(bool(mpc.shortcut))}
+                "SHORTCUT": int(bool(mpc.shortcut)), "UF0": qp.u_first.start, "SL0": qp.slack.start,
+                "SL1": qp.slack.stop}
+        if qp.u_first.stop - qp.u_first.start != m or (qp.u_first.step or 1) != 1 or (qp.slack.step or 1) != 1:
+            raise ValueError("MPC kernel: the first input or the slacks are not a contiguous slice")
         from vtol_companion.control.qp import INF
 
         self._ints = np.array([ints[k] for k in _INTS], dtype=np.int64)
-        self._dbls = np.array([float(mpc._clip_free_ss), float(INF)])
+        w_max = float(model.omega_max_radps)
+        self._dbls = np.array([float(mpc._clip_free_ss), float(INF), w_max**2, w_max])  # (u_max as the supervisor's)
         self._u_trim = np.ascontiguousarray(np.broadcast_to(np.asarray(model.u_trim, dtype=float), (m,)))
         self._u_scale = np.ascontiguousarray(np.broadcast_to(np.asarray(model.u_scale, dtype=float), (m,)))
         self._y_trim = np.ascontiguousarray(np.asarray(model.y_trim, dtype=float))
@@ -236,11 +286,15 @@ class MpcKernel:
         self.part = np.zeros(nv + nb + m)  # osqp_map @ xr of the last OSQP tick
         self.q = np.zeros(nv)
         self.warm = np.zeros(nxr)  # xr of the last shortcut tick (the controller's _warm_xr then)
+        self.warm_z = np.zeros(nv)  # z_map @ warm, computed on each OSQP tick
+        self.z = np.zeros(nv)  # the QP's solution, copied in for mpc_finish
         self.xs_buf, self.off_buf = np.zeros(n), np.zeros(m)  # the state and offset when not bound ones
         self.inp = (ctypes.c_double * (p + len(_IN)))()
-        self.out = (ctypes.c_double * (len(_OUT) + m))()
+        self.out = (ctypes.c_double * (len(_OUT) + 3 * m))()
         self.st = mpc._st  # the controller's _box_shifted (ctypes, len(_ST))
-        self.u = np.ctypeslib.as_array(self.out)[len(_OUT) :]  # the command: copied into each result
+        # [u | u_c | c] of a shortcut tick: copied into each result (u) and its guard (u_c, c)
+        self.block = np.ctypeslib.as_array(self.out)[len(_OUT) :]
+        self.u = self.block[:m]
         self.p = p
         ptrs = {"INTS": _addr(self._ints), "DBLS": _addr(self._dbls), "IN": ctypes.addressof(self.inp),
                 "OUT": ctypes.addressof(self.out), "XS": _addr(self.xs_buf), "OFF": _addr(self.off_buf),
@@ -250,14 +304,17 @@ class MpcKernel:
                 "Q": _addr(self.q), "Q_CONST": _addr(self._q_const), "LO": _addr(mpc._l), "HI": _addr(mpc._u),
                 "L0": _addr(self._l0), "U0": _addr(self._u0), "X_LO": _addr(self._x_lo), "X_HI": _addr(self._x_hi),
                 "U_TRIM": _addr(self._u_trim), "U_SCALE": _addr(self._u_scale), "Y_TRIM": _addr(self._y_trim),
-                "WARM": _addr(self.warm), "ST": ctypes.addressof(self.st)}
+                "WARM": _addr(self.warm), "ST": ctypes.addressof(self.st), "Z_MAP": _addr(mpc._z_map),
+                "WARM_Z": _addr(self.warm_z), "Z": _addr(self.z)}
         self._ptrs = (ctypes.c_void_p * len(_PTRS))(*[ptrs[k] for k in _PTRS])
         self._xs_slot, self._off_slot = _PTRS.index("XS"), _PTRS.index("OFF")
         self._xs_addr, self._off_addr = ptrs["XS"], ptrs["OFF"]
         self._bound: tuple[Any, Any, int, int] = (None, None, 0, 0)
         self.table = ctypes.addressof(self._ptrs)
         self.signature = (getattr(lib, "_name", id(lib)), tuple(self._ints.tolist()))
-        self.c_tick = ctypes.PYFUNCTYPE(None, ctypes.c_void_p)(("mpc_tick", lib))
+        proto = ctypes.PYFUNCTYPE(None, ctypes.c_void_p)  # keeps the GIL (see the module doc)
+        self.c_tick = proto(("mpc_tick", lib))
+        self.c_finish = proto(("mpc_finish", lib))
         self._lib = lib
 
     def bind(self, x_s: np.ndarray | None, offset: np.ndarray | None) -> None:

@@ -446,17 +446,22 @@ class Supervisor:
         # On Python floats, exactly np.minimum(np.maximum(u, 0), u_max) (NaN stays NaN, -0.0 becomes 0.0),
         # sqrt(u_c) / omega_max and (u_c != u).any(): six numpy calls on a 4-vector cost more than the
         # arithmetic, and after the loop's sleep each distinct numpy routine costs 10-40 us cold
-        u = float_list(res.u_radps2)
-        hi, w_max = self.u_max_radps2, self.model.omega_max_radps
-        u_c = [v if v > 0.0 else 0.0 if v <= 0.0 else v for v in u]
-        u_c = [hi if v > hi else v for v in u_c]
-        clamped = any(a != b for a, b in zip(u_c, u, strict=True))
+        g = self.mpc.guarded if self._mpc_fast else None  # type: ignore[union-attr]
+        if g is not None and g[0] is res:  # the compiled MPC tick's shortcut guarded its command (the same floats)
+            _, u_arr, c_arr, clamped = g
+        else:
+            u = float_list(res.u_radps2)
+            hi, w_max = self.u_max_radps2, self.model.omega_max_radps
+            u_c = [v if v > 0.0 else 0.0 if v <= 0.0 else v for v in u]
+            u_c = [hi if v > hi else v for v in u_c]
+            clamped = any(a != b for a, b in zip(u_c, u, strict=True))
+            u_arr, c_arr = np.array(u_c), np.array([math.sqrt(v) / w_max for v in u_c])
         if clamped:
             self.counters["clamped"] += 1
         self.counters[f"mode:{mode}"] += 1
         return Command(
-            u_radps2=np.array(u_c),
-            motor_cmd_norm=np.array([math.sqrt(v) / w_max for v in u_c]),
+            u_radps2=u_arr,
+            motor_cmd_norm=c_arr,
             mode=mode,
             reason=reason,
             solve=res,
