@@ -213,6 +213,7 @@ def open_session(
             metadata = run_metadata(cfg, airframe)
             # which estimate ran ("c" or "numpy": the two agree to ~1e-13, not bit for bit): replay uses the same
             metadata[METADATA_NAME]["estimator_kernel"] = getattr(core.controller, "estimator_kernel", "numpy")
+            metadata[METADATA_NAME]["mpc_kernel"] = getattr(core.controller, "mpc_kernel", "numpy")
             if signing_key is not None:  # the fingerprint only: the key never goes into a log
                 metadata[METADATA_NAME]["signing_key_fingerprint_sha256"] = signing_key.fingerprint
             recorder = open_recorder(
