@@ -221,7 +221,7 @@ def test_a_replay_runs_the_estimate_the_flight_ran():
     assert _recorded_estimate(Log({"estimator_kernel": "c"}), auto).estimator_kernel == "auto"
     assert _recorded_estimate(Log({"estimator_kernel": "numpy"}), auto).estimator_kernel == "numpy"
     assert _recorded_estimate(Log({}), auto).estimator_kernel == "numpy"
-    forced = ControllerConfig(estimator_kernel="c")
+    forced = ControllerConfig(estimator_kernel="c", mpc_kernel="numpy")
     assert _recorded_estimate(Log({"estimator_kernel": "numpy"}), forced) is forced
 
 

@@ -71,7 +71,7 @@ class ControllerConfig:
     # what computes the MPC's tick around OSQP (reference, shortcut, OSQP's vectors): "c" (control/mpc_kernel.py,
     # compiled at start-up; an error where it cannot be), "numpy" (the reference), "auto" (c where it builds and
     # the start-up check agrees)
-    mpc_kernel: str = "numpy"
+    mpc_kernel: str = "auto"
     # --- supervisor ---
     recovery_solves: int = 10  # consecutive good MPC solves needed to leave the LQR fallback
     # round-trip delay (telemetry age + command latency) in control periods, predicted out: "auto" measures and
