@@ -160,18 +160,23 @@ def test_any_exception_type_from_the_solve_path_falls_back_in_the_same_tick(airf
     sup = build_controllers(airframe, RATE_HZ, ControllerConfig(), model=rate_model)
     loop = ClosedLoop(airframe, sup)
     loop.tick(Reference())
-    real_solve = sup.mpc.solve
 
     def broken(*a, **kw):
         raise exc("boom")
 
-    sup.mpc.solve = broken
+    _replace_the_mpc_solve(sup, broken)
     for _ in range(20):
         _, cmd = loop.tick(Reference(roll_rate_radps=0.5))
         assert cmd.mode == "lqr" and cmd.reason == "mpc:exception"
         assert np.all(np.isfinite(cmd.u_radps2))
     assert exc.__name__ in sup.last_exception
-    sup.mpc.solve = real_solve
+
+
+def _replace_the_mpc_solve(sup, fake) -> None:
+    """Both of the MPC's entries (``solve``, and ``solve_reference``, the compiled tick's: mpc_kernel = "c") give
+    ``fake``'s answer, whichever the supervisor calls."""
+    sup.mpc.solve = fake
+    sup.mpc.solve_reference = fake
 
 
 @pytest.mark.parametrize(
@@ -188,7 +193,7 @@ def test_a_lying_solver_cannot_get_an_invalid_command_out(airframe, rate_model, 
     sup = build_controllers(airframe, RATE_HZ, ControllerConfig(), model=rate_model)
     loop = ClosedLoop(airframe, sup)
     loop.tick(Reference())
-    sup.mpc.solve = lambda *a, **kw: SolveResult(u_radps2=u.copy(), ok=True, status="solved")
+    _replace_the_mpc_solve(sup, lambda *a, **kw: SolveResult(u_radps2=u.copy(), ok=True, status="solved"))
     _, cmd = loop.tick(Reference())
     out = np.asarray(cmd.u_radps2)
     assert np.all(np.isfinite(out)) and np.all(out >= 0) and np.all(out <= sup.u_max_radps2)

@@ -80,10 +80,25 @@ class FaultyMpc:
         self.last_fault: str | None = None
 
     def solve(self, x_s: np.ndarray, r_dev: np.ndarray, input_offset_s: np.ndarray | None = None) -> SolveResult:
+        fault = self._draw()
+        return self._faulted(fault, self.mpc.solve(x_s, r_dev, input_offset_s=input_offset_s))
+
+    def solve_reference(self, x_s: np.ndarray, roll_rate: float, pitch_rate: float, yaw_rate: float, thrust: float,
+                        input_offset_s: np.ndarray | None = None) -> SolveResult:
+        """The controller's :meth:`~vtol_companion.control.mpc.MpcController.solve_reference` (the compiled
+        tick's entry), with the same faults as :meth:`solve` (replay's re-imposed time limits among them)."""
+        fault = self._draw()
+        res = self.mpc.solve_reference(x_s, roll_rate, pitch_rate, yaw_rate, thrust, input_offset_s=input_offset_s)
+        return self._faulted(fault, res)
+
+    def _draw(self) -> str | None:
         fault = self.last_fault = self.injector.draw()
         if fault == "exception":
             raise InjectedFaultError("injected fault: exception in the MPC solve path")
-        res = self.mpc.solve(x_s, r_dev, input_offset_s=input_offset_s)
+        return fault
+
+    @staticmethod
+    def _faulted(fault: str | None, res: SolveResult) -> SolveResult:
         if fault == "time_limit":
             return replaced(res, ok=False, status="time_limit")
         if fault == "infeasible":
