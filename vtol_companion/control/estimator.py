@@ -346,6 +346,17 @@ class RateEstimator:
         # quieter sensor than configured would otherwise hide every model error below the threshold.
         ew = out[nz + p : nz + 2 * p]
         energy = float(ew.dot(ew))  # e' S^-1 e
+        view = out[nz + 2 * p :]
+        if not math.isfinite(energy):
+            # a finite but absurd sample (1e306 rad/s: the supervisor fails safe only on non-finite ones) would
+            # stay in every later EWMA and make the fast gain's share NaN, so the state NaN for good: take the slow
+            # correction this tick and start the filter again from the next sample (as the delay bank restarts)
+            z[:] = out[:nz]
+            self.started = False
+            self.energy = self.baseline = float(em.p)
+            self._samples = 0
+            self.fast = 0.0
+            return view
         self._samples += 1
         w_short = max(1.0 / self._samples, 1.0 - em.adapt_lam)  # running means until the windows fill
         w_base = max(1.0 / self._samples, 1.0 - em.base_lam)
@@ -353,7 +364,6 @@ class RateEstimator:
         self.baseline += w_base * (energy - self.baseline)
         ratio = self.energy / max(self.baseline, ADAPT_FLOOR * em.p)
         self.fast = min(max((ratio - ADAPT_START) / ADAPT_SPAN, 0.0), 1.0)
-        view = out[nz + 2 * p :]
         if self.fast == 0.0:
             z[:] = out[:nz]
         else:  # gain (1 - f) L + f L_fast = L + f (L_fast - L)

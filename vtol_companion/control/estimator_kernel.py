@@ -50,7 +50,18 @@ from vtol_companion.control.estimator import (
 from vtol_companion.control.types import VehicleState
 
 LIBRARY_KIND = "estimator-kernels"  # native.cache_dir(kind)
-CHECK_TICKS = 160  # the start-up check's sequence (past the bank's warm-up, so its decision runs too)
+# the start-up check's sequence (control periods; difference_from_numpy): long enough for the bank's warm-up, a
+# candidate switch, a restart and a second warm-up
+CHECK_TICKS = 360
+CHECK_AGE_TICKS = 3.0  # measured age: whole periods >= 2, so the candidates past the command history are used
+CHECK_PRIOR_TICKS = 1.0  # the TIMESYNC prior (the candidates up to 2 x it + 3 are compared)
+CHECK_LATENCY_TICKS = 3.0  # the true latency (the bank must switch to it from the prior's)
+CHECK_HOLD_TICKS = 4  # each command is held this many periods
+CHECK_NOISE = 0.01  # measurement noise, scaled units
+CHECK_STEPS_AT = (200,)  # sensor steps (30 periods each) that drive the fast gain
+CHECK_STEPS = (0.05, 0.2, 0.8, 3.2)  # their sizes tried (scaled units) until the fast gain blends in
+CHECK_SKIP_AT = 150  # three predict-only ticks (skip_ticks) after this one
+CHECK_POISON_AT = 250  # the finite but absurd sample
 CHECK_RTOL = 1e-9  # the start-up check's bound (the tests' is 1e-12): a miscompiled kernel is far outside it
 GEMM_MAX = 4096  # the C side's accumulator for the delay bank's product (candidates x bank width)
 
@@ -139,16 +150,18 @@ static void gemm(const double *restrict X, long ldx, const double *restrict A, l
 
 /* EstimatorModel.quantise(d): (whole periods, sixteenths) */
 static void quantise(const int64_t *I, double d, long *whole, long *j) {
+    if (!(d >= 0.0)) d = 0.0; /* (NaN: Python raises; EstimatorKernel.tick refuses one before it gets here) */
     long q = (long)py_round(py_max(d, 0.0) * (double)I[I_FSTEPS]);
     *whole = q / I[I_FSTEPS];
     *j = q % I[I_FSTEPS];
 }
 
-/* EstimatorModel.kinematics(y) */
-static void kinematics(Table V, const double *y, double *kin) {
+/* EstimatorModel.kinematics(y); -1 (nothing written) where Python's math.sin raises (an infinite roll) */
+static int kinematics(Table V, const double *y, double *kin) {
     const double *K = V[V_DBLS], *t = V[V_YTRIM], *sc = V[V_YSCALE];
     double phi = t[0] + y[0] * sc[0], theta = t[1] + y[1] * sc[1];
     double q = t[3] + y[3] * sc[3], r = t[4] + y[4] * sc[4];
+    if (isinf(phi)) return -1;
     theta = py_min(py_max(theta, -K[D_KIN_MAX]), K[D_KIN_MAX]);
     double sp = sin(phi), cp = cos(phi), tt = tan(theta);
     double d_phi = K[D_KIN_G0] * (sp * tt * q + cp * tt * r);
@@ -156,6 +169,7 @@ static void kinematics(Table V, const double *y, double *kin) {
     if (!(isfinite(d_phi) && isfinite(d_theta))) d_phi = d_theta = 0.0;
     kin[0] = d_phi;
     kin[1] = d_theta;
+    return 0;
 }
 
 /* RateEstimator.controller_state(delay) into out (n + m) */
@@ -170,8 +184,8 @@ static void controller_state(Table V, double delay, double *out) {
         gemv(((const double *const *)V[V_CTRL])[whole * I[I_FSTEPS] + j], zh, n + m, nz + (whole + 1) * m, out);
 }
 
-/* RateEstimator.step(y, delay, fresh) -> the controllers' view (n + m) in out */
-static void rate_step(Table V, const double *y, double delay, int fresh, double *out) {
+/* RateEstimator.step(y, delay, fresh) -> the controllers' view (n + m) in out; -1: math.sin would raise */
+static int rate_step(Table V, const double *y, double delay, int fresh, double *out) {
     const int64_t *I = V[V_INTS], *meas = V[V_MEAS];
     const double *K = V[V_DBLS];
     long n = I[I_N], m = I[I_M], nz = I[I_NZ], p = I[I_P], lead = I[I_LEAD], nv = n + m;
@@ -181,17 +195,17 @@ static void rate_step(Table V, const double *y, double delay, int fresh, double 
         for (long i = 0; i < p; i++) z[meas[i]] = y[i];
         st[E_started] = 1.0;
         controller_state(V, delay, out);
-        return;
+        return 0;
     }
     long whole, j;
     quantise(I, py_min(delay, (double)I[I_DMAX]), &whole, &j);
     long idx = whole * I[I_FSTEPS] + j, width = lead + nz + (whole + 2) * m;
-    kinematics(V, y, buf + p);
+    if (kinematics(V, y, buf + p)) return -1;
     if (!fresh) {
         gemv(((const double *const *)V[V_ONLY])[idx], buf, nz + nv, width, scr);
         memcpy(z, scr, (size_t)nz * sizeof(double));
         memcpy(out, scr + nz, (size_t)nv * sizeof(double));
-        return;
+        return 0;
     }
     memcpy(buf, y, (size_t)p * sizeof(double));
     gemv(((const double *const *)V[V_FRESH])[idx], buf, nz + 2 * p + nv, width, scr);
@@ -199,6 +213,15 @@ static void rate_step(Table V, const double *y, double delay, int fresh, double 
     memcpy(V[V_INNOV], e, (size_t)p * sizeof(double));
     double energy = 0.0;
     for (long i = 0; i < p; i++) energy += ew[i] * ew[i];
+    if (!isfinite(energy)) { /* the filter starts again from the next sample (RateEstimator._advance) */
+        memcpy(z, scr, (size_t)nz * sizeof(double));
+        memcpy(out, view, (size_t)nv * sizeof(double));
+        st[E_started] = 0.0;
+        st[E_energy] = st[E_baseline] = (double)p;
+        st[E_samples] = 0.0;
+        st[E_fast] = 0.0;
+        return 0;
+    }
     st[E_samples] += 1.0;
     double w_short = py_max(1.0 / st[E_samples], K[D_ADAPT_W]);
     double w_base = py_max(1.0 / st[E_samples], K[D_BASE_W]);
@@ -210,13 +233,14 @@ static void rate_step(Table V, const double *y, double delay, int fresh, double 
     if (fast == 0.0) {
         memcpy(z, scr, (size_t)nz * sizeof(double));
         memcpy(out, view, (size_t)nv * sizeof(double));
-        return;
+        return 0;
     }
     double *tmp = scr + nz + 2 * p + nv;
     gemv(V[V_DL], e, nz, p, tmp);
     for (long i = 0; i < nz; i++) z[i] = scr[i] + fast * tmp[i];
     gemv(((const double *const *)V[V_FASTV])[idx], e, nv, p, tmp);
     for (long i = 0; i < nv; i++) out[i] = view[i] + fast * tmp[i];
+    return 0;
 }
 
 /* DelayEstimator._step_in_use() */
@@ -338,18 +362,19 @@ static double delay_update(Table V, const double *y, double age, double prior, i
     return step_in_use(V);
 }
 
-/* Supervisor._estimate: the measurement, the round trip, the filter step; out = [delay | x_s + T d | M d] */
-void est_tick(Table V) {
+/* Supervisor._estimate: the measurement, the round trip, the filter step; out = [delay | x_s + T d | M d];
+   -1 where the numpy path raises ValueError (math.sin of an infinite roll: the bank has updated, the filter not) */
+int est_tick(Table V) {
     const int64_t *I = V[V_INTS];
     const double *K = V[V_DBLS], *in = V[V_IN], *t = V[V_YTRIM], *sc = V[V_YSCALE];
-    double *out = V[V_OUT], y[16];
+    double *out = V[V_OUT], y[5];
     long p = I[I_P];
     for (long i = 0; i < p; i++) y[i] = (in[i] - t[i]) / sc[i];
     int fresh = in[IN_fresh] != 0.0;
     double delay = in[IN_delay_fixed];
     if (I[I_HAS_DELAY]) delay = delay_update(V, y, in[IN_age_s] / K[D_DT], in[IN_latency_s] / K[D_DT], fresh);
     out[0] = delay;
-    rate_step(V, y, delay, fresh, out + 1);
+    return rate_step(V, y, delay, fresh, out + 1);
 }
 
 /* Supervisor.settle: RateEstimator.record(Supervisor._effective_input_s(u)) for u in UIN (rad^2/s^2) */
@@ -463,8 +488,8 @@ class EstimatorKernel:
                  u_max_radps2: float, omega_trim_radps: list[float], u_scale: list[float]):
         em = est.em
         n, m, nz, p = em.n, em.m, em.nz, em.p
-        if p > 16:
-            raise ValueError(f"estimator kernel: {p} measurements (the C side holds 16)")
+        if p != 5:  # the input array and EstimatorModel.kinematics: roll, pitch, p, q, r
+            raise ValueError(f"estimator kernel: {p} measurements (the C side takes exactly 5)")
         if delay is not None and delay.k * delay._bufs[0].shape[1] > GEMM_MAX:
             raise ValueError(f"estimator kernel: a delay bank of {delay.k} x {delay._bufs[0].shape[1]} (the C side "
                              f"holds {GEMM_MAX} values)")
@@ -498,7 +523,9 @@ class EstimatorKernel:
         self.out = (ctypes.c_double * (1 + n + m))()
         self.uin = (ctypes.c_double * m)()
         out_np = np.ctypeslib.as_array(self.out)
-        self.x_s, self.offset = out_np[1 : 1 + n], out_np[1 + n :]  # views of out: rewritten each tick
+        # views of out, NOT copies: the next tick, predict or reset of the kernel's state overwrites them (what
+        # Supervisor._estimate returns with the kernel; copy them to keep a tick's values)
+        self.x_s, self.offset = out_np[1 : 1 + n], out_np[1 + n :]
         if delay is not None:
             self._pred = _table([_addr(delay._step[j][0]) for j in range(steps)])
             self._corr = _table([_addr(delay._step[j][1]) for j in range(steps)])
@@ -522,23 +549,31 @@ class EstimatorKernel:
         # for any matrices of them)
         self.signature = (getattr(lib, "_name", id(lib)), tuple(self._ints.tolist()))
         proto = ctypes.PYFUNCTYPE(None, ctypes.c_void_p)  # keeps the GIL (see the module doc)
-        self.c_tick = proto(("est_tick", lib))
+        self.c_tick = ctypes.PYFUNCTYPE(ctypes.c_int, ctypes.c_void_p)(("est_tick", lib))  # -1: see tick
         self.c_record = proto(("est_record", lib))
         self._lib = lib  # the library outlives the function pointers
 
     def tick(self, state: VehicleState, delay_ticks: float) -> float:
         """``Supervisor._estimate``'s numerics for one sample: returns the round trip in use (periods); ``x_s``
-        and ``offset`` then hold the controllers' view. ``delay_ticks``: the fixed round trip (no delay bank)."""
+        and ``offset`` then hold the controllers' view (views: the next call overwrites them). ``delay_ticks``:
+        the fixed round trip (no delay bank). ValueError where the numpy path raises one: a NaN fixed round trip
+        (nothing changed), an infinite roll (math.sin's domain: the delay bank has taken the sample, the filter
+        not)."""
+        if self.delay is None and math.isnan(delay_ticks):
+            raise ValueError("estimator kernel: the round trip is NaN")
         a, c = state.age_s, state.command_latency_s
         self.inp[:] = (state.roll_rad, state.pitch_rad, state.p_radps, state.q_radps, state.r_radps,
                        math.nan if a is None else a, math.nan if c is None else c, 1.0 if state.fresh else 0.0,
                        delay_ticks)  # fmt: skip
-        self.c_tick(self.table)
+        if self.c_tick(self.table):
+            raise ValueError(f"estimator kernel: roll {state.roll_rad!r} rad is out of sin's domain")
         return self.out[0]
 
     def predict(self, delay_ticks: float) -> float:
         """A tick without a sample (``Supervisor.skip_ticks``): the bank and the filter predict only, from the
         zero scaled measurement (the trim, which scales to exactly 0); returns the round trip in use."""
+        if self.delay is None and math.isnan(delay_ticks):
+            raise ValueError("estimator kernel: the round trip is NaN")
         self.inp[:] = (*self.est.em._y_trim, math.nan, math.nan, 0.0, delay_ticks)
         self.c_tick(self.table)
         return self.out[0]
@@ -549,46 +584,130 @@ class EstimatorKernel:
         self.c_record(self.table)
 
 
-def difference_from_numpy(sup: Any, kernel: EstimatorKernel) -> str | None:
-    """The start-up check: None if ``kernel`` and the numpy path of the supervisor ``sup`` (built on the kernel's
-    shared-state estimators) agree over :data:`CHECK_TICKS` of a fixed pseudo-random sequence (samples with
-    jumps that drive the fast gain, ages and latencies given or not, predict-only ticks, saturated commands),
-    run through ``sup._estimate`` and ``sup.settle`` once with each; else what differed. Leaves ``sup`` reset.
-    Relative to each quantity's largest magnitude over the sequence (at least 1), bound :data:`CHECK_RTOL`."""
+def _check_sequence(sup: Any, step: float) -> tuple[list[VehicleState], list[np.ndarray]]:
+    """The start-up check's samples and commands: the estimator's own model (``Phi``, ``Gam``) driven by the
+    commands with a known round trip (:data:`CHECK_AGE_TICKS` of measured age plus :data:`CHECK_LATENCY_TICKS`,
+    not the TIMESYNC prior's :data:`CHECK_PRIOR_TICKS`, so the delay bank must leave its default candidate),
+    small noise, sensor steps of ``step`` (scaled units: the fast gain), ages and latencies given or not,
+    predict-only ticks, held commands that saturate both ways, and at :data:`CHECK_POISON_AT` a finite but
+    absurd roll rate (both filters restart). Periods and scaled units throughout: any rate and tuning."""
     rng = np.random.default_rng(15)
+    est = sup._estimator
+    em = est.em
     dt, hover, hi = sup.model.dt_s, sup.hover_u_radps2, sup.u_max_radps2
-    states, commands = [], []
+    trim, scale = np.asarray(em.y_trim, dtype=float), np.asarray(em.y_scale, dtype=float)
+    lag = int(CHECK_AGE_TICKS + CHECK_LATENCY_TICKS) + 1  # the command that drives the period (see delay.py)
+    x = np.zeros(em.nz)
+    u = np.full(sup.model.m, hover)
+    states: list[VehicleState] = []
+    commands: list[np.ndarray] = []
+    inputs: list[np.ndarray] = []
     for t in range(CHECK_TICKS):
-        jump = 0.3 if (t // 40) % 2 else 0.0
-        v = (0.05 * rng.standard_normal(5) + jump).tolist()
-        age = None if t % 13 == 6 else float(rng.uniform(0.0, 3.0)) * dt
-        latency = None if t % 5 == 2 else float(rng.uniform(0.0, 2.0)) * dt
+        if t >= lag:
+            x = em.Phi @ x + em.Gam @ inputs[t - lag]
+        on = any(a <= t < a + 30 for a in CHECK_STEPS_AT)
+        y = em.C @ x + CHECK_NOISE * rng.standard_normal(em.p) + (step if on else 0.0)
+        v = (trim + y * scale).tolist()
+        if t == CHECK_POISON_AT:
+            v[2] = 1e306  # finite: passes the supervisor's guard; the innovation energy and the scores overflow
+        age = None if t % 13 == 6 else float(CHECK_AGE_TICKS + rng.uniform(-0.2, 0.2)) * dt
+        latency = None if t % 5 == 2 else CHECK_PRIOR_TICKS * dt
         states.append(VehicleState(v[0], v[1], 0.0, v[2], v[3], v[4], (), age_s=age, command_latency_s=latency,
                                    fresh=t % 7 != 3))
-        commands.append(np.clip(hover * (1.0 + 0.4 * rng.standard_normal(sup.model.m)), -0.1 * hi, 1.1 * hi))
+        if t % CHECK_HOLD_TICKS == 0:  # held a few periods: the rotors follow, the candidates' responses differ
+            u = np.clip(hover * (1.0 + 1.5 * rng.standard_normal(sup.model.m)), -0.1 * hi, 1.1 * hi)
+        commands.append(u)
+        inputs.append(sup._effective_input_s(u))
+    return states, commands
+
+
+def _check_run(sup: Any, use: EstimatorKernel | None, states: list[VehicleState],
+               commands: list[np.ndarray]) -> tuple[np.ndarray, set[str]]:
+    """The sequence through ``sup._estimate`` and ``sup.settle`` (and ``skip_ticks`` after
+    :data:`CHECK_SKIP_AT`) on the numpy path (``use`` None) or the kernel: per tick every state the two share,
+    and which of the branches the check must cover were taken."""
+    sup._kernel = use
+    sup.reset()
+    rows, seen = [], set()
+    est, d = sup._estimator, sup.delay
+    for t, (st_, u) in enumerate(zip(states, commands, strict=True)):
+        before = (d.bias, d.fresh_samples) if d is not None else (0.0, 0)
+        x_s, off = sup._estimate(st_)
+        row = [sup.delay_ticks, *x_s.tolist(), *off.tolist(), *est.z.tolist(), est.fast, est.energy, est.baseline,
+               float(est._samples), float(est.started), *est.innovation.tolist(), *est.history.ravel().tolist()]
+        if est.fast > 0.0:
+            seen.add("fast gain")
+        if d is not None:
+            row += [d.latency_ticks, d.age_ticks, d.prior, d.bias, -1.0 if d.in_use is None else d.in_use,
+                    float(d.fresh_samples), *d.score.tolist(), *d.Z.ravel().tolist()]
+            if d.bias != before[0]:
+                seen.add("candidate switch")
+                if d.latency_ticks != round(d.latency_ticks):
+                    seen.add("parabola fraction")
+            if est.em.quantise(d.age_ticks)[0] >= 2 and d.fresh_samples > 1:
+                seen.add("rest rows")
+            if before[1] > WARMUP_TICKS and d.fresh_samples == 0:
+                seen.add("bank restart")
+        if t == CHECK_POISON_AT and not est.started:
+            seen.add("filter restart")
+        rows.append(row)
+        sup._unsettled_u = u
+        sup.settle()
+        if t == CHECK_SKIP_AT:
+            if est.started:
+                seen.add("predict")
+            sup.skip_ticks(3)
+            skipped = [sup.delay_ticks, *est.z.tolist(), *est.history.ravel().tolist()]
+            if d is not None:
+                skipped += [d.latency_ticks, d.age_ticks, float(d.fresh_samples), *d.score.tolist(),
+                            *d.Z.ravel().tolist()]
+            rows.append(skipped)
+    width = max(len(r) for r in rows)
+    return np.array([r + [0.0] * (width - len(r)) for r in rows]), seen
+
+
+def difference_from_numpy(sup: Any, kernel: EstimatorKernel) -> str | None:
+    """The start-up check: None if ``kernel`` and the numpy path of the supervisor ``sup`` (built on the kernel's
+    shared-state estimators) agree over :func:`_check_sequence`, run through ``sup._estimate``, ``sup.settle``
+    and ``sup.skip_ticks`` once with each; else what differed. Every branch of the tick must be taken on the
+    numpy path (the fast gain's blend, the bank's candidate switch with its parabola fraction, the candidates
+    beyond the command history, the bank's and the filter's restart, predict-only ticks): the sensor steps grow
+    (:data:`CHECK_STEPS`) until they are, and a kernel is refused if no sequence covers them. Leaves ``sup``
+    reset. Relative to each quantity's largest magnitude over the sequence (at least 1; the absurd sample's
+    tick relative to its own values), bound :data:`CHECK_RTOL`."""
     delay0 = sup.delay_ticks
-    traces = []
-    for use in (None, kernel):
-        sup._kernel = use
+    need = {"fast gain", "predict", "filter restart"}
+    if sup.delay is not None:
+        need |= {"candidate switch", "parabola fraction", "rest rows", "bank restart"}
+    missing: set[str] = set(need)
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):  # (the absurd sample overflows, on purpose)
+            for step in CHECK_STEPS:
+                states, commands = _check_sequence(sup, step)
+                sup.delay_ticks = delay0
+                ref, seen = _check_run(sup, None, states, commands)
+                missing = need - seen
+                if not missing:
+                    break
+            else:
+                return f"was not checked: the start-up sequence did not reach {', '.join(sorted(missing))}"
+            sup.delay_ticks = delay0
+            got, _ = _check_run(sup, kernel, states, commands)
+    finally:
+        sup._kernel = kernel
         sup.reset()
         sup.delay_ticks = delay0
-        rows = []
-        for st_, u in zip(states, commands, strict=True):
-            x_s, off = sup._estimate(st_)
-            d = sup.delay
-            bank = [] if d is None else [d.latency_ticks, d.age_ticks, *d.score.tolist(), *d.Z.ravel().tolist()]
-            est = sup._estimator
-            rows.append([sup.delay_ticks, *x_s.tolist(), *off.tolist(), *est.z.tolist(), est.fast, *bank])
-            sup._unsettled_u = u
-            sup.settle()
-        traces.append(np.array(rows))
-    sup._kernel = kernel
-    sup.reset()
-    sup.delay_ticks = delay0
-    ref, got = traces
-    scale = np.maximum(np.abs(ref).max(axis=0), 1.0)
-    bad = np.abs(got - ref) > CHECK_RTOL * scale
-    if not np.isfinite(got).all() or bad.any():
-        t, col = np.argwhere(bad | ~np.isfinite(got))[0]
+    if got.shape != ref.shape:
+        return f"differs from the numpy estimate (the trace's shape {got.shape} vs {ref.shape})"
+    poison = CHECK_POISON_AT + (CHECK_POISON_AT > CHECK_SKIP_AT)  # its row (the skip adds one)
+    normal = np.ones(ref.shape[0], dtype=bool)
+    normal[poison] = False
+    fin = np.isfinite(ref)
+    scale = np.maximum(np.where(fin & normal[:, None], np.abs(ref), 0.0).max(axis=0), 1.0)
+    tol = np.where(normal[:, None], CHECK_RTOL * scale, CHECK_RTOL * np.maximum(np.abs(ref), 1.0))
+    with np.errstate(invalid="ignore"):
+        bad = ~((np.abs(got - ref) <= tol) | (got == ref) | (np.isnan(got) & np.isnan(ref)))
+    if bad.any():
+        t, col = np.argwhere(bad)[0]
         return f"differs from the numpy estimate (tick {t}, value {col}: {got[t, col]!r} vs {ref[t, col]!r})"
     return None
