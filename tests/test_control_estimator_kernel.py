@@ -67,8 +67,11 @@ class _Compare:
         qa, qb = (self._quantities(sup, out) for sup, out in zip((self.ref, self.c), outs, strict=True))
         for key, a in qa.items():
             a, b = np.asarray(a, dtype=float), np.asarray(qb[key], dtype=float)
-            scale = max(1.0, float(np.max(np.abs(a))))
-            gap = float(np.max(np.abs(a - b))) / scale if a.size else 0.0
+            fin = np.isfinite(a)
+            scale = max(1.0, float(np.max(np.abs(a[fin])))) if fin.any() else 1.0
+            with np.errstate(invalid="ignore"):  # (the same infinity on both sides agrees)
+                diff = np.where(a == b, 0.0, np.abs(a - b))
+            gap = float(np.max(diff)) / scale if a.size else 0.0
             assert gap <= BOUND, (key, gap, a, b)
             self.worst = max(self.worst, gap)
         # the discrete state: the same exactly
@@ -110,11 +113,19 @@ def test_the_compiled_estimate_is_the_numpy_one_over_a_long_random_sequence(dela
     cmp = _Compare(ref, c)
     rng = np.random.default_rng(21)
     hi, hover = ref.u_max_radps2, ref.hover_u_radps2
-    fast_ticks = 0
+    fast_ticks = restarts = 0
     for t, st in enumerate(_random_states(rng, 4000, ref.model.dt_s)):
         u = np.clip(hover * (1.0 + 0.3 * rng.standard_normal(ref.model.m)), -0.05 * hi, 1.05 * hi)
         cmp.tick(st, u)
         fast_ticks += ref._estimator.fast > 0.0
+        if t in (1200, 3300):  # a finite but absurd rate: the scores overflow (the bank restarts, the filter too)
+            bank = [] if ref.delay is None else [ref.delay, c.delay]
+            assert all(d.fresh_samples > 25 for d in bank)
+            with np.errstate(over="ignore", invalid="ignore"):
+                cmp.tick(replace(st, p_radps=1e306), None)
+            assert all(d.fresh_samples == 0 for d in bank)
+            assert not ref._estimator.started and not c._estimator.started
+            restarts += 1
         if t % 500 == 250:  # a stalled loop: 1 to 57 ticks held (the bank and the filter predict only)
             for sup in (ref, c):
                 sup.skip_ticks(1 + 8 * (t // 500))
@@ -122,6 +133,7 @@ def test_the_compiled_estimate_is_the_numpy_one_over_a_long_random_sequence(dela
             for sup in (ref, c):
                 sup.restart_estimate()
     assert fast_ticks > 50  # the sequence drove the fast gain
+    assert restarts == 2
     if delay_ticks == "auto":
         assert cmp.changed[0] == cmp.changed[1]  # every decision taken in the same tick (values: within BOUND)
         assert cmp.decisions >= 3, cmp.decisions
@@ -238,3 +250,92 @@ def test_a_library_without_the_kernel_is_refused(monkeypatch):
     assert said and "cannot be bound here" in said[0] and "est_tick" in said[0]
     with pytest.raises(ControllerError, match="cannot be bound here"):
         build_controllers(af, RATE_HZ, ControllerConfig(estimator_kernel="c"))
+
+
+# (name, original C, mutant): each a bug the start-up check must refuse, at the live rates
+MUTANTS = [
+    ("fast gain sign", "z[i] = scr[i] + fast * tmp[i];", "z[i] = scr[i] - fast * tmp[i];"),
+    ("fast view sign", "out[i] = view[i] + fast * tmp[i];", "out[i] = view[i] - fast * tmp[i];"),
+    ("parabola fraction 0", "py_max((double)best + frac, 0.0)", "py_max((double)best + 0.0 * frac, 0.0)"),
+    ("switch without bias", "    L[L_bias] = L[L_latency] - L[L_prior];\n", "\n"),
+    ("rest rows", "(i < rows ? whole + i : last)", "(whole + i)"),
+    ("restart keeps samples", "    L[L_fresh_samples] = 0.0;\n}", "    L[L_fresh_samples] = 1.0;\n}"),
+    ("restart keeps scores", "    memset(b0, 0, (size_t)(k * wd) * sizeof(double));\n", "\n"),
+    ("filter restart skipped", "if (!isfinite(energy)) {", "if (0) {"),
+]
+
+
+@pytest.mark.parametrize("rate_hz", [500.0, 250.0])
+@pytest.mark.parametrize("name,original,mutant", MUTANTS, ids=[m[0] for m in MUTANTS])
+def test_the_start_up_check_refuses_a_mutated_kernel(monkeypatch, tmp_path, rate_hz, name, original, mutant):
+    """Guards the start-up check's coverage: each mutant is built into a temporary cache by the same build path
+    and must be refused (with "c" an error naming the difference) -- a branch the check's sequence never takes
+    (at 500 Hz the fast gain, the bank's switch and restart were once never reached) would let it fly."""
+    from vtol_companion.control import estimator_kernel, supervisor
+
+    _pair(rate_hz=rate_hz)  # (skips without a compiler)
+    src = estimator_kernel.c_source()
+    assert src.count(original) == 1, name
+    bad = src.replace(original, mutant)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    lib = native.load_library(estimator_kernel.LIBRARY_KIND, "estimator", (bad,), lambda: bad)
+    monkeypatch.setattr(factory, "_LIBRARY", [lib])
+    monkeypatch.setattr(supervisor, "CHECKED", {})
+    with pytest.raises(ControllerError, match="differs from the numpy estimate"):
+        build_controllers(load_airframe("f450"), rate_hz, ControllerConfig(estimator_kernel="c"))
+
+
+@pytest.mark.parametrize("rate_hz", [500.0, 250.0])
+def test_the_start_up_check_accepts_the_kernel_and_covers_every_branch(monkeypatch, rate_hz):
+    """The unmutated kernel passes the check at the live rates, and the numpy run of the check's sequence takes
+    every branch the check asserts (the check itself refuses a kernel otherwise)."""
+    from vtol_companion.control import estimator_kernel, supervisor
+
+    ref, _ = _pair(rate_hz=rate_hz)
+    monkeypatch.setattr(supervisor, "CHECKED", {})
+    c = build_controllers(load_airframe("f450"), rate_hz, ControllerConfig(estimator_kernel="c"))
+    assert c.estimator_kernel == "c"
+    with np.errstate(over="ignore", invalid="ignore"):
+        states, commands = estimator_kernel._check_sequence(ref, estimator_kernel.CHECK_STEPS[0])
+        _, seen = estimator_kernel._check_run(ref, None, states, commands)
+    assert seen >= {"fast gain", "predict", "filter restart", "candidate switch", "parabola fraction", "rest rows",
+                    "bank restart"}, seen
+
+
+def test_a_kernel_is_refused_when_the_check_cannot_cover_it(monkeypatch):
+    """A sequence that never restarts the filters (no absurd sample in it) checks nothing there: refused."""
+    from vtol_companion.control import estimator_kernel, supervisor
+
+    _pair()
+    monkeypatch.setattr(estimator_kernel, "CHECK_POISON_AT", 10 * estimator_kernel.CHECK_TICKS)
+    monkeypatch.setattr(supervisor, "CHECKED", {})
+    with pytest.raises(ControllerError, match="did not reach bank restart, filter restart"):
+        build_controllers(load_airframe("f450"), RATE_HZ, ControllerConfig(estimator_kernel="c"))
+
+
+def test_bad_direct_inputs_fail_as_the_numpy_path_does():
+    """A direct caller (the supervisor fails safe on non-finite samples first): an infinite roll raises ValueError
+    on both paths and leaves both usable; a NaN fixed round trip raises on both; 4 measurements are refused."""
+    ref, c = _pair(ControllerConfig(delay_ticks=2.0))
+    cmp = _Compare(ref, c)
+    good = VehicleState(0.01, 0.0, 0.0, 0.1, 0.0, 0.0, ())
+    for _ in range(3):
+        cmp.tick(good, np.full(ref.model.m, ref.hover_u_radps2))
+    for sup in (ref, c):
+        with pytest.raises(ValueError):
+            sup._estimate(replace(good, roll_rad=math.inf))
+        sup.delay_ticks = math.nan
+        with pytest.raises(ValueError):
+            sup._estimate(good)
+        sup.delay_ticks = 2.0
+    cmp.tick(good, None)
+    with pytest.raises(ValueError, match="5"):
+        from vtol_companion.control.estimator_kernel import EstimatorKernel
+
+        est = c._estimator
+        monkey = type("EM", (), {"n": est.em.n, "m": est.em.m, "nz": est.em.nz, "p": 4})
+        object.__setattr__(est, "em", monkey)
+        try:
+            EstimatorKernel(c._kernel._lib, est, None, 1.0, [1.0] * est.em.m, [1.0] * est.em.m)
+        finally:
+            object.__setattr__(est, "em", ref._estimator.em)
