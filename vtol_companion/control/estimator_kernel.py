@@ -25,8 +25,9 @@ semantics, round-half-even, libm's sin/cos/tan/sqrt), compiled without fused mul
 (:mod:`vtol_companion.native`); the matrix products sum in row order, not BLAS's, so states and outputs agree
 with the numpy path to rounding (~1e-13 relative at most; tests/test_control_estimator_kernel.py bounds it at
 1e-12 over long random and closed-loop sequences, and the delay bank's discrete decisions are the same).
-``Supervisor._check_kernel`` runs a short pseudo-random sequence through both paths at start-up (once per
-process and dimensions: :data:`CHECKED`) and refuses the kernel if they differ.
+``Supervisor._check_kernel`` runs :func:`difference_from_numpy`'s sequence through both paths at start-up (once
+per process and dimensions: :data:`CHECKED`; one that takes every branch of the tick at any rate) and refuses
+the kernel if they differ, or if the sequence did not take every branch.
 """
 
 from __future__ import annotations
