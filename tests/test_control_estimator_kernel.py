@@ -296,8 +296,8 @@ def test_the_start_up_check_accepts_the_kernel_and_covers_every_branch(monkeypat
     c = build_controllers(load_airframe("f450"), rate_hz, ControllerConfig(estimator_kernel="c"))
     assert c.estimator_kernel == "c"
     with np.errstate(over="ignore", invalid="ignore"):
-        states, commands = estimator_kernel._check_sequence(ref, estimator_kernel.CHECK_STEPS[0])
-        _, seen = estimator_kernel._check_run(ref, None, states, commands)
+        sequence = estimator_kernel._check_sequence(ref, estimator_kernel.CHECK_STEPS[0])
+        _, seen = estimator_kernel._check_run(ref, None, *sequence)
     assert seen >= {"fast gain", "predict", "filter restart", "candidate switch", "parabola fraction", "rest rows",
                     "bank restart"}, seen
 

@@ -60,7 +60,8 @@ CHECK_LATENCY_TICKS = 3.0  # the true latency (the bank must switch to it from t
 CHECK_HOLD_TICKS = 4  # each command is held this many periods
 CHECK_NOISE = 0.01  # measurement noise, scaled units
 CHECK_STEPS_AT = (200,)  # sensor steps (30 periods each) that drive the fast gain
-CHECK_STEPS = (0.05, 0.2, 0.8, 3.2)  # their sizes tried (scaled units) until the fast gain blends in
+CHECK_STEPS = (0.05, 0.4, 3.2)  # their sizes tried (scaled units) until the fast gain blends in
+CHECK_STRETCH = (1, 2, 4)  # and the sequence's lengths (x CHECK_TICKS) until the bank switches (fast rates)
 CHECK_SKIP_AT = 150  # three predict-only ticks (skip_ticks) after this one
 CHECK_POISON_AT = 250  # the finite but absurd sample
 CHECK_RTOL = 1e-9  # the start-up check's bound (the tests' is 1e-12): a miscompiled kernel is far outside it
@@ -585,13 +586,15 @@ class EstimatorKernel:
         self.c_record(self.table)
 
 
-def _check_sequence(sup: Any, step: float) -> tuple[list[VehicleState], list[np.ndarray]]:
+def _check_sequence(sup: Any, step: float, stretch: int = 1) -> tuple[list[VehicleState], list[np.ndarray], int, int]:
     """The start-up check's samples and commands: the estimator's own model (``Phi``, ``Gam``) driven by the
     commands with a known round trip (:data:`CHECK_AGE_TICKS` of measured age plus :data:`CHECK_LATENCY_TICKS`,
     not the TIMESYNC prior's :data:`CHECK_PRIOR_TICKS`, so the delay bank must leave its default candidate),
     small noise, sensor steps of ``step`` (scaled units: the fast gain), ages and latencies given or not,
     predict-only ticks, held commands that saturate both ways, and at :data:`CHECK_POISON_AT` a finite but
-    absurd roll rate (both filters restart). Periods and scaled units throughout: any rate and tuning."""
+    absurd roll rate (both filters restart). Periods and scaled units throughout: any rate and tuning; every
+    length and time ``stretch`` times longer. Returns (samples, commands, the tick after which three are
+    skipped, the absurd sample's tick)."""
     rng = np.random.default_rng(15)
     est = sup._estimator
     em = est.em
@@ -603,29 +606,30 @@ def _check_sequence(sup: Any, step: float) -> tuple[list[VehicleState], list[np.
     states: list[VehicleState] = []
     commands: list[np.ndarray] = []
     inputs: list[np.ndarray] = []
-    for t in range(CHECK_TICKS):
+    poison_at, steps_at = CHECK_POISON_AT * stretch, [a * stretch for a in CHECK_STEPS_AT]
+    for t in range(CHECK_TICKS * stretch):
         if t >= lag:
             x = em.Phi @ x + em.Gam @ inputs[t - lag]
-        on = any(a <= t < a + 30 for a in CHECK_STEPS_AT)
+        on = any(a <= t < a + 30 * stretch for a in steps_at)
         y = em.C @ x + CHECK_NOISE * rng.standard_normal(em.p) + (step if on else 0.0)
         v = (trim + y * scale).tolist()
-        if t == CHECK_POISON_AT:
+        if t == poison_at:
             v[2] = 1e306  # finite: passes the supervisor's guard; the innovation energy and the scores overflow
         age = None if t % 13 == 6 else float(CHECK_AGE_TICKS + rng.uniform(-0.2, 0.2)) * dt
         latency = None if t % 5 == 2 else CHECK_PRIOR_TICKS * dt
         states.append(VehicleState(v[0], v[1], 0.0, v[2], v[3], v[4], (), age_s=age, command_latency_s=latency,
-                                   fresh=t % 7 != 3))
+                                   fresh=t % 7 != 3 or t == poison_at))
         if t % CHECK_HOLD_TICKS == 0:  # held a few periods: the rotors follow, the candidates' responses differ
             u = np.clip(hover * (1.0 + 1.5 * rng.standard_normal(sup.model.m)), -0.1 * hi, 1.1 * hi)
         commands.append(u)
         inputs.append(sup._effective_input_s(u))
-    return states, commands
+    return states, commands, CHECK_SKIP_AT * stretch, poison_at
 
 
-def _check_run(sup: Any, use: EstimatorKernel | None, states: list[VehicleState],
-               commands: list[np.ndarray]) -> tuple[np.ndarray, set[str]]:
-    """The sequence through ``sup._estimate`` and ``sup.settle`` (and ``skip_ticks`` after
-    :data:`CHECK_SKIP_AT`) on the numpy path (``use`` None) or the kernel: per tick every state the two share,
+def _check_run(sup: Any, use: EstimatorKernel | None, states: list[VehicleState], commands: list[np.ndarray],
+               skip_at: int, poison_at: int) -> tuple[np.ndarray, set[str]]:
+    """The sequence through ``sup._estimate`` and ``sup.settle`` (and ``skip_ticks`` after ``skip_at``; the
+    absurd sample at ``poison_at``) on the numpy path (``use`` None) or the kernel: per tick every state the two share,
     and which of the branches the check must cover were taken."""
     sup._kernel = use
     sup.reset()
@@ -649,12 +653,12 @@ def _check_run(sup: Any, use: EstimatorKernel | None, states: list[VehicleState]
                 seen.add("rest rows")
             if before[1] > WARMUP_TICKS and d.fresh_samples == 0:
                 seen.add("bank restart")
-        if t == CHECK_POISON_AT and not est.started:
+        if t == poison_at and not est.started:
             seen.add("filter restart")
         rows.append(row)
         sup._unsettled_u = u
         sup.settle()
-        if t == CHECK_SKIP_AT:
+        if t == skip_at:
             if est.started:
                 seen.add("predict")
             sup.skip_ticks(3)
@@ -673,7 +677,8 @@ def difference_from_numpy(sup: Any, kernel: EstimatorKernel) -> str | None:
     and ``sup.skip_ticks`` once with each; else what differed. Every branch of the tick must be taken on the
     numpy path (the fast gain's blend, the bank's candidate switch with its parabola fraction, the candidates
     beyond the command history, the bank's and the filter's restart, predict-only ticks): the sensor steps grow
-    (:data:`CHECK_STEPS`) until they are, and a kernel is refused if no sequence covers them. Leaves ``sup``
+    (:data:`CHECK_STEPS`) and the sequence lengthens (:data:`CHECK_STRETCH`) until they are, and a kernel is
+    refused if no sequence covers them. Leaves ``sup``
     reset. Relative to each quantity's largest magnitude over the sequence (at least 1; the absurd sample's
     tick relative to its own values), bound :data:`CHECK_RTOL`."""
     delay0 = sup.delay_ticks
@@ -683,24 +688,24 @@ def difference_from_numpy(sup: Any, kernel: EstimatorKernel) -> str | None:
     missing: set[str] = set(need)
     try:
         with np.errstate(over="ignore", invalid="ignore"):  # (the absurd sample overflows, on purpose)
-            for step in CHECK_STEPS:
-                states, commands = _check_sequence(sup, step)
+            for stretch, step in ((s, x) for s in CHECK_STRETCH for x in CHECK_STEPS):
+                states, commands, skip_at, poison_at = _check_sequence(sup, step, stretch)
                 sup.delay_ticks = delay0
-                ref, seen = _check_run(sup, None, states, commands)
+                ref, seen = _check_run(sup, None, states, commands, skip_at, poison_at)
                 missing = need - seen
                 if not missing:
                     break
             else:
                 return f"was not checked: the start-up sequence did not reach {', '.join(sorted(missing))}"
             sup.delay_ticks = delay0
-            got, _ = _check_run(sup, kernel, states, commands)
+            got, _ = _check_run(sup, kernel, states, commands, skip_at, poison_at)
     finally:
         sup._kernel = kernel
         sup.reset()
         sup.delay_ticks = delay0
     if got.shape != ref.shape:
         return f"differs from the numpy estimate (the trace's shape {got.shape} vs {ref.shape})"
-    poison = CHECK_POISON_AT + (CHECK_POISON_AT > CHECK_SKIP_AT)  # its row (the skip adds one)
+    poison = poison_at + (poison_at > skip_at)  # its row (the skip adds one)
     normal = np.ones(ref.shape[0], dtype=bool)
     normal[poison] = False
     fin = np.isfinite(ref)
