@@ -313,22 +313,32 @@ def test_a_kernel_is_refused_when_the_check_cannot_cover_it(monkeypatch):
         build_controllers(load_airframe("f450"), RATE_HZ, ControllerConfig(estimator_kernel="c"))
 
 
-def test_bad_direct_inputs_fail_as_the_numpy_path_does():
-    """A direct caller (the supervisor fails safe on non-finite samples first): an infinite roll raises ValueError
-    on both paths and leaves both usable; a NaN fixed round trip raises on both; 4 measurements are refused."""
-    ref, c = _pair(ControllerConfig(delay_ticks=2.0))
+@pytest.mark.parametrize("delay_ticks", ["auto", 2.0])
+def test_bad_direct_inputs_fail_as_the_numpy_path_does(delay_ticks):
+    """A direct caller (the supervisor fails safe on non-finite samples first): a roll of 1e306 rad (finite; it
+    scales to infinity) or inf raises ValueError on both paths (math.sin's domain; C's sin gave NaN and a filter
+    NaN for good) and leaves the same state on both, still usable; a NaN fixed round trip raises on both (C's
+    quantise of NaN was undefined); a kernel for other than 5 measurements is refused."""
+    ref, c = _pair(ControllerConfig(delay_ticks=delay_ticks))
     cmp = _Compare(ref, c)
-    good = VehicleState(0.01, 0.0, 0.0, 0.1, 0.0, 0.0, ())
-    for _ in range(3):
+    good = VehicleState(0.01, 0.0, 0.0, 0.1, 0.0, 0.0, (), age_s=0.002, command_latency_s=0.002)
+    for _ in range(40):
         cmp.tick(good, np.full(ref.model.m, ref.hover_u_radps2))
-    for sup in (ref, c):
-        with pytest.raises(ValueError):
-            sup._estimate(replace(good, roll_rad=math.inf))
-        sup.delay_ticks = math.nan
-        with pytest.raises(ValueError):
-            sup._estimate(good)
-        sup.delay_ticks = 2.0
-    cmp.tick(good, None)
+    for roll in (1e306, math.inf):
+        for sup in (ref, c):
+            with pytest.raises(ValueError), np.errstate(over="ignore", invalid="ignore"):
+                sup._estimate(replace(good, roll_rad=roll))
+        for _ in range(30):  # (the bank restarted: past its warm-up again before the next)
+            cmp.tick(good, np.full(ref.model.m, ref.hover_u_radps2))
+    if delay_ticks != "auto":
+        for sup in (ref, c):
+            sup.delay_ticks = math.nan
+            with pytest.raises(ValueError):
+                sup._estimate(good)
+            sup.delay_ticks = delay_ticks
+    for _ in range(5):
+        cmp.tick(good, np.full(ref.model.m, ref.hover_u_radps2))
+    assert np.isfinite(c._estimator.z).all()
     with pytest.raises(ValueError, match="5"):
         from vtol_companion.control.estimator_kernel import EstimatorKernel
 
