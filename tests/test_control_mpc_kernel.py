@@ -217,6 +217,41 @@ def test_a_kernel_that_differs_is_refused(monkeypatch):
         build_controllers(af, RATE_HZ, ControllerConfig(mpc_kernel="c"))
 
 
+# a wrong line each in the C source (a reviewer's mutants the first check accepted at 250 Hz or at both rates)
+_MUTANTS = {
+    "the reference's subtraction": ("xro[n + i] = in[i] - yt[i];", "xro[n + i] = in[i] + yt[i];"),
+    "the guard's upper clamp": (
+        "v = v > K[D_U_MAX] ? K[D_U_MAX] : v;", "v = v > 2.0 * K[D_U_MAX] ? 2.0 * K[D_U_MAX] : v;"),
+    "the guard's clamp flag": ("if (v != u[i]) clamped = 1;", ";"),
+    "the largest slack": ("out[OUT_slack_max] = smax;", "out[OUT_slack_max] = 0.0;"),
+    "a NaN offset": ("if (off[i] != 0.0) has_off = 1;", "if (off[i] != 0.0 && off[i] == off[i]) has_off = 1;"),
+    "the shortcut's trim": ("for (long i = 0; i < m; i++) u[i] = ut[i] + u_s[i] * us[i];",
+                            "for (long i = 0; i < m; i++) u[i] = 1.01 * ut[i] + u_s[i] * us[i];"),
+}
+
+
+@pytest.mark.parametrize("rate_hz", [250.0, 500.0])
+def test_the_start_up_check_refuses_a_wrong_line_in_the_kernel(rate_hz, monkeypatch, tmp_path):
+    """Each mutant built into a temporary cache through the same build path is refused by the start-up check (the
+    unmutated source is accepted: the check reaches the supervisor's entry, the guard, a clamp, the shortcut and
+    OSQP, or it refuses for lack of coverage)."""
+    _library()
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    af = load_airframe("f450")
+    base = build_controllers(af, rate_hz, ControllerConfig(mpc_kernel="numpy")).mpc
+    src = mpc_kernel.c_source()
+    good = native.load_library(mpc_kernel.LIBRARY_KIND, "mpc", (src,), lambda: src)
+    monkeypatch.setattr(mpc_kernel, "CHECKED", {})
+    assert MpcController(base.model, ControllerConfig(mpc_kernel="auto"), base.design, library=good).kernel == "c"
+    for name, (line, wrong) in _MUTANTS.items():
+        assert src.count(line) == 1, name
+        bad = src.replace(line, wrong)
+        lib = native.load_library(mpc_kernel.LIBRARY_KIND, "mpc", (bad,), lambda bad=bad: bad)
+        monkeypatch.setattr(mpc_kernel, "CHECKED", {})
+        mpc = MpcController(base.model, ControllerConfig(mpc_kernel="auto"), base.design, library=lib)
+        assert mpc.kernel == "numpy" and "differs" in mpc.kernel_note, (name, mpc.kernel_note)
+
+
 def test_a_library_without_the_kernel_is_refused(monkeypatch):
     """A cached library that loads but has no mpc_tick: "auto" is numpy's and says why, "c" an error."""
     monkeypatch.setattr(factory, "_MPC_LIBRARY", [ctypes.CDLL(None)])

@@ -344,15 +344,32 @@ class MpcKernel:
         return self.out[0]
 
 
+def _python_guard(u: Any, u_max: float, w_max: float) -> tuple[list[float], list[float], bool]:
+    """Supervisor._guard's numbers on Python floats (its own expressions): the clamped command, c, the flag."""
+    u = [float(v) for v in u]
+    u_c = [v if v > 0.0 else 0.0 if v <= 0.0 else v for v in u]
+    u_c = [u_max if v > u_max else v for v in u_c]
+    return u_c, [math.sqrt(v) / w_max for v in u_c], any(a != b for a, b in zip(u_c, u, strict=True))
+
+
 def difference_from_numpy(mpc: Any, kernel: MpcKernel) -> str | None:
     """The start-up check: None if ``kernel`` and the numpy path of ``mpc`` agree over :data:`CHECK_TICKS` of a
-    fixed pseudo-random sequence (states and references near hover and far from it, so that both the shortcut
-    and OSQP run, offsets none, zero and not, one non-finite state), run through ``mpc.solve`` once with each
-    from a reset, without the time limit; else what differed. The same decision (shortcut or not, status) every
-    tick and commands within :data:`CHECK_RTOL` of the largest. Leaves ``mpc`` reset with its time limit."""
+    fixed pseudo-random sequence, run once with each from a reset, without the time limit; else what differed.
+
+    The sequence: states and references near hover and far from it (the shortcut, OSQP, the boundary between
+    them, saturated commands), offsets none, zero, small, large and one with a NaN, one non-finite state and one
+    finite state whose square overflows (OSQP's infinity clip); every other tick through
+    :meth:`~vtol_companion.control.mpc.MpcController.solve_reference` (the entry the supervisor flies, with the
+    reference's own subtraction), the rest through ``solve``. Per tick: the same status, ``ok`` and iteration
+    count; for a result that flies (``ok``), the command within :data:`CHECK_RTOL` of that tick's own largest
+    |u| (at least 1), and the compiled tick's guard numbers (``MpcController.guarded``: what goes to the motors
+    on the fast path) bit for bit Supervisor._guard's Python; the NaN pattern of every command the same. A
+    sequence that never exercised the guard, a clamp, both entries, the shortcut and OSQP refuses the kernel
+    ("not checked"). Leaves ``mpc`` reset with its time limit."""
     rng = np.random.default_rng(15)
     model = mpc.model
     n, m, p = model.n, model.m, model.p
+    trim = model.y_trim.tolist()
     seq = []
     for t in range(CHECK_TICKS):
         big = (0.003, 0.3, 0.02, 2.0)[(t // 15) % 4]  # the shortcut's, OSQP's, the boundary's, far
@@ -361,28 +378,64 @@ def difference_from_numpy(mpc: Any, kernel: MpcKernel) -> str | None:
         off = None if t % 3 == 0 else (np.zeros(m) if t % 3 == 1 else big * rng.standard_normal(m))
         if t == CHECK_TICKS - 7:
             x_s[0] = math.nan
+        if t == CHECK_TICKS - 11:
+            x_s[0] = 1e160  # finite, its square not: OSQP's infinity clip
+        if t == CHECK_TICKS - 13:
+            off = np.zeros(m)
+            off[0] = math.nan  # (the only non-zero entry: a NaN is an offset, not "no offset")
         seq.append((x_s, r_dev, off))
     limit = mpc.time_limit_s
-    traces = []
+    w_max = float(model.omega_max_radps)
+    u_max = w_max * w_max  # (the supervisor's, computed here, not read from the kernel)
+    traces: list[list[Any]] = []
+    guards: list[Any] = []
     try:
         for use in (None, kernel):
             mpc._kernel = use
             mpc.set_time_limit(None)
             mpc.reset()
-            traces.append([mpc.solve(x.copy(), r.copy(), None if o is None else o.copy()) for x, r, o in seq])
+            out = []
+            for t, (x, r, o) in enumerate(seq):
+                mpc.guarded = None
+                oc = None if o is None else o.copy()
+                if t % 2:  # the supervisor's entry: the references themselves
+                    ref = [v + tv for v, tv in zip(r.tolist(), trim, strict=True)]
+                    res = mpc.solve_reference(x.copy(), *ref, input_offset_s=oc)
+                else:
+                    res = mpc.solve(x.copy(), r.copy(), oc)
+                out.append(res)
+                if use is not None:
+                    g = getattr(mpc, "guarded", None)
+                    guards.append(g if g is not None and g[0] is res else None)
+            traces.append(out)
     finally:
         mpc._kernel = kernel
         mpc.set_time_limit(limit)
         mpc.reset()
-    ref, got = traces
-    scale = max(max((float(np.nanmax(np.abs(a.u_radps2))) for a in ref if np.isfinite(a.u_radps2).any()),
-                    default=1.0), 1.0)
-    for t, (a, b) in enumerate(zip(ref, got, strict=True)):
-        if (a.status, a.ok, a.iterations == 0) != (b.status, b.ok, b.iterations == 0):
+    ref_trace, got = traces
+    seen = {"guard": 0, "clamped": 0, "shortcut": 0, "osqp": 0}
+    for t, (a, b) in enumerate(zip(ref_trace, got, strict=True)):
+        if (a.status, a.ok, a.iterations) != (b.status, b.ok, b.iterations):
             return (f"differs from the numpy MPC (tick {t}: {b.status}, {b.iterations} iterations vs {a.status}, "
                     f"{a.iterations})")
         ua, ub = np.asarray(a.u_radps2), np.asarray(b.u_radps2)
-        far = (np.abs(np.nan_to_num(ub - ua)) > CHECK_RTOL * scale).any()
-        if far or not np.array_equal(np.isnan(ua), np.isnan(ub)):
+        if not np.array_equal(np.isnan(ua), np.isnan(ub)):
             return f"differs from the numpy MPC (tick {t}: u {ub.tolist()!r} vs {ua.tolist()!r})"
+        if a.ok:
+            seen["shortcut" if a.iterations == 0 else "osqp"] += 1
+            scale = max(float(np.max(np.abs(ua))), 1.0)
+            if (np.abs(ub - ua) > CHECK_RTOL * scale).any():
+                return f"differs from the numpy MPC (tick {t}: u {ub.tolist()!r} vs {ua.tolist()!r})"
+            if abs(b.slack_max - a.slack_max) > CHECK_RTOL * max(abs(a.slack_max), 1.0):
+                return f"differs from the numpy MPC (tick {t}: largest slack {b.slack_max!r} vs {a.slack_max!r})"
+        g = guards[t]
+        if g is not None and b.ok:
+            u_c, c, clamped = _python_guard(b.u_radps2, u_max, w_max)
+            if g[1].tolist() != u_c or g[2].tolist() != c or bool(g[3]) != clamped:
+                return f"differs from the Python guard (tick {t}: {g[1].tolist()!r}, {g[3]} vs {u_c!r}, {clamped})"
+            seen["guard"] += 1
+            seen["clamped"] += clamped
+    missing = [k for k, v in seen.items() if v == 0]
+    if missing:
+        return f"was not checked: the start-up sequence did not reach {', '.join(missing)}"
     return None
