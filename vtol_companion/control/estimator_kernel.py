@@ -79,25 +79,8 @@ _IN = ("roll", "pitch", "p", "q", "r", "age_s", "latency_s", "fresh", "delay_fix
 # the start-up check's verdicts in this process: EstimatorKernel.signature -> None (agrees) or the difference
 CHECKED: dict[tuple, str | None] = {}
 
-_C_BODY = r"""
-#include <math.h>
-#include <stdint.h>
-#include <string.h>
-
-typedef void *const *Table;
-
-/* Python's max(a, b) / min(a, b): the first argument unless the second compares greater / smaller */
-static double py_max(double a, double b) { return b > a ? b : a; }
-static double py_min(double a, double b) { return b < a ? b : a; }
-
-/* Python's round(x) for x >= 0: to nearest, ties to even (x - floor(x) is exact) */
-static double py_round(double x) {
-    double f = floor(x), d = x - f;
-    if (d > 0.5) return f + 1.0;
-    if (d < 0.5) return f;
-    return fmod(f, 2.0) == 0.0 ? f : f + 1.0;
-}
-
+# C both controller kernels include (this one's and control/mpc_kernel.py's): the matrix-vector product, in one place
+C_GEMV = r"""
 /* out[r] = sum_c A[r, c] x[c] (A rows x cols, C order), each summed in column order; four rows at a time (four
    independent sums: the same order per row, without waiting on one add chain) */
 static void gemv(const double *restrict A, const double *restrict x, long rows, long cols, double *restrict out) {
@@ -124,6 +107,27 @@ static void gemv(const double *restrict A, const double *restrict x, long rows, 
         out[r] = s;
     }
 }
+"""
+
+_C_BODY = r"""
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+typedef void *const *Table;
+""" + C_GEMV + r"""
+/* Python's max(a, b) / min(a, b): the first argument unless the second compares greater / smaller */
+static double py_max(double a, double b) { return b > a ? b : a; }
+static double py_min(double a, double b) { return b < a ? b : a; }
+
+/* Python's round(x) for x >= 0: to nearest, ties to even (x - floor(x) is exact) */
+static double py_round(double x) {
+    double f = floor(x), d = x - f;
+    if (d > 0.5) return f + 1.0;
+    if (d < 0.5) return f;
+    return fmod(f, 2.0) == 0.0 ? f : f + 1.0;
+}
+
 
 /* OUT = X A (X rows x inner with row stride ldx, A inner x cols, OUT rows with row stride ldo): every entry
    summed in the order of A's rows, accumulated in a local array (no aliasing: the compiler may vectorise over

@@ -66,46 +66,41 @@ def build_controllers(
 
 
 _LIBRARY: list[Any] = []  # the compiled estimator, loaded once per process
+_MPC_LIBRARY: list[Any] = []  # the compiled MPC tick, loaded once per process
+
+
+def _library(choice: str, key: str, cache: list[Any], stem: str, label: str, module: Any) -> tuple[Any, str]:
+    """(the library of ``module`` (its ``c_source``, ``LIBRARY_KIND``) or None, why None) for the config's
+    ``key`` = ``choice``: "numpy" never loads it, "c" raises a ConfigError where it cannot be built or loaded,
+    "auto" falls back to numpy with the reason (``label``: what the reason names)."""
+    if choice == "numpy":
+        return None, ""
+    import vtol_companion.native as native  # the compiler, at start-up only (a cached library is only loaded)
+
+    if not cache:
+        try:
+            src = module.c_source()
+            cache.append(native.load_library(module.LIBRARY_KIND, stem, (src,), lambda: src))
+        except native.NativeUnavailableError as exc:
+            if choice == "c":
+                raise ConfigError(f'controller.{key} = "c": {exc}') from None
+            return None, f"{label}: numpy ({exc})"
+    return cache[0], ""
 
 
 def estimator_library(config: ControllerConfig) -> tuple[Any, str]:
-    """(the compiled estimator's library or None, why None) for ``config.estimator_kernel``: "numpy" never loads
-    it, "c" raises a ConfigError where it cannot be built or loaded, "auto" falls back to numpy with the reason."""
-    if config.estimator_kernel == "numpy":
-        return None, ""
-    import vtol_companion.native as native  # the compiler, at start-up only (a cached library is only loaded)
-    from vtol_companion.control.estimator_kernel import LIBRARY_KIND, c_source
+    """(the compiled estimator's library or None, why None) for ``config.estimator_kernel`` (see :func:`_library`)."""
+    from vtol_companion.control import estimator_kernel
 
-    if not _LIBRARY:
-        try:
-            src = c_source()
-            _LIBRARY.append(native.load_library(LIBRARY_KIND, "estimator", (src,), lambda: src))
-        except native.NativeUnavailableError as exc:
-            if config.estimator_kernel == "c":
-                raise ConfigError(f'controller.estimator_kernel = "c": {exc}') from None
-            return None, f"estimator kernel: numpy ({exc})"
-    return _LIBRARY[0], ""
-
-
-_MPC_LIBRARY: list[Any] = []  # the compiled MPC tick, loaded once per process
+    return _library(config.estimator_kernel, "estimator_kernel", _LIBRARY, "estimator", "estimator kernel",
+                    estimator_kernel)
 
 
 def mpc_library(config: ControllerConfig) -> tuple[Any, str]:
     """(the compiled MPC tick's library or None, why None) for ``config.mpc_kernel``, as :func:`estimator_library`."""
-    if config.mpc_kernel == "numpy":
-        return None, ""
-    import vtol_companion.native as native
-    from vtol_companion.control.mpc_kernel import LIBRARY_KIND, c_source
+    from vtol_companion.control import mpc_kernel
 
-    if not _MPC_LIBRARY:
-        try:
-            src = c_source()
-            _MPC_LIBRARY.append(native.load_library(LIBRARY_KIND, "mpc", (src,), lambda: src))
-        except native.NativeUnavailableError as exc:
-            if config.mpc_kernel == "c":
-                raise ConfigError(f'controller.mpc_kernel = "c": {exc}') from None
-            return None, f"MPC kernel: numpy ({exc})"
-    return _MPC_LIBRARY[0], ""
+    return _library(config.mpc_kernel, "mpc_kernel", _MPC_LIBRARY, "mpc", "MPC kernel", mpc_kernel)
 
 
 def build_rotor_estimator(airframe: Airframe, rate_hz: float) -> RotorEstimator:

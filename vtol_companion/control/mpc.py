@@ -289,18 +289,8 @@ class MpcController:
         k.z[:] = z
         k.c_finish(k.table)  # _osqp's extraction, _result's finiteness, the offset and the guard
         block = k.block.copy()
-        m, finite, slack_max = self.model.m, out[2] != 0.0, out[4]
-        if status == "solved" and not finite:
-            status = "nonfinite"
-        res = SolveResult(
-            u_radps2=block[:m],
-            ok=status == "solved" and finite,
-            status=status,
-            iterations=iterations,
-            solve_time_s=run_time,
-            cost=cost,
-            slack_max=max(slack_max, 0.0) if math.isfinite(slack_max) else slack_max,
-        )
+        m = self.model.m
+        res = self._result(block[:m], status, iterations, run_time, cost, out[4], finite=out[2] != 0.0)
         self.guarded = (res, block[m : 2 * m], block[2 * m :], out[3] != 0.0)
         return res
 
@@ -368,8 +358,10 @@ class MpcController:
             status, iterations, run_time, cost, u_s, slack_max = self._osqp(q, lo, hi, part)
         return self._result(self.model.u_physical(u_s), status, iterations, run_time, cost, slack_max)
 
-    def _result(self, u, status, iterations, run_time, cost, slack_max) -> SolveResult:
-        finite = all_finite(u)
+    def _result(self, u, status, iterations, run_time, cost, slack_max, finite: bool | None = None) -> SolveResult:
+        """The SolveResult of an OSQP (or DAQP) tick; ``finite``: whether ``u`` is (None: found here; the
+        compiled tick's finish computed it)."""
+        finite = all_finite(u) if finite is None else finite
         if status == "solved" and not finite:
             status = "nonfinite"
         return SolveResult(

@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from vtol_companion.control.estimator_kernel import C_GEMV
+
 LIBRARY_KIND = "mpc-kernels"  # native.cache_dir(kind)
 CHECK_TICKS = 120
 CHECK_RTOL = 1e-9  # the start-up check's bound (the tests' is 1e-12)
@@ -59,32 +61,7 @@ _C_BODY = r"""
 #include <string.h>
 
 typedef void *const *Table;
-
-/* out[r] = sum_c A[r, c] x[c] (C order), each summed in column order, four rows at a time */
-static void gemv(const double *restrict A, const double *restrict x, long rows, long cols, double *restrict out) {
-    long r = 0;
-    for (; r + 4 <= rows; r += 4) {
-        const double *a0 = A + r * cols, *a1 = a0 + cols, *a2 = a1 + cols, *a3 = a2 + cols;
-        double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
-        for (long c = 0; c < cols; c++) {
-            double xc = x[c];
-            s0 += a0[c] * xc;
-            s1 += a1[c] * xc;
-            s2 += a2[c] * xc;
-            s3 += a3[c] * xc;
-        }
-        out[r] = s0;
-        out[r + 1] = s1;
-        out[r + 2] = s2;
-        out[r + 3] = s3;
-    }
-    for (; r < rows; r++) {
-        const double *a = A + r * cols;
-        double s = 0.0;
-        for (long c = 0; c < cols; c++) s += a[c] * x[c];
-        out[r] = s;
-    }
-}
+""" + C_GEMV + r"""
 
 /* not (margin < bound).any(): a NaN margin compares false, as numpy's */
 static int feasible(const double *margin, const double *bound, long rows) {
