@@ -138,6 +138,28 @@ def test_faults_corrupt_the_result_without_raising(model):
     assert mpc.solve(x, r).ok and mpc.last_fault is None  # and it recovers at once
 
 
+@pytest.mark.parametrize("adaptive_rho", [False, True])
+def test_a_reset_controller_solves_as_a_fresh_one(model, adaptive_rho):
+    """After reset() the OSQP ticks are a fresh controller's, iteration for iteration: the compiled tick's start-up
+    check runs ~200 solves and then resets, and a flight must not depend on whether it ran (it did: a fresh
+    controller warm-started from its warm-up solve and reset() from hover; an adapted rho was kept)."""
+    cfg = ControllerConfig(unconstrained_shortcut=False, osqp_adaptive_rho=adaptive_rho, mpc_kernel="numpy")
+    rng = np.random.default_rng(3)
+    probe = [(2.0 * rng.standard_normal(model.n), 2.0 * rng.standard_normal(model.p)) for _ in range(5)]
+
+    def ticks(mpc):
+        results = [mpc.solve(x.copy(), d.copy()) for x, d in probe]
+        return [(r.status, r.iterations, r.u_radps2.tolist()) for r in results]
+
+    fresh = ticks(MpcController(model, cfg))
+    used = MpcController(model, cfg)
+    for _ in range(200):
+        used.solve(3.0 * rng.standard_normal(model.n), 3.0 * rng.standard_normal(model.p))
+    used.reset()
+    assert ticks(used) == fresh
+    assert any(it > 0 for _, it, _ in fresh)  # (OSQP ticks, not shortcuts)
+
+
 def test_nonfinite_input_is_a_status_not_an_exception(model):
     mpc = MpcController(model, ControllerConfig())
     x = np.zeros(model.n)

@@ -143,7 +143,9 @@ class MpcController:
             self._daqp = DaqpQp(qp.P, qp.A, qp.q_const, qp.l0, qp.u0)
             self._daqp.set_limits(None, self.time_limit_s)
         self._warm_xr: np.ndarray | None = None  # xr of the last shortcut tick (OSQP's iterate is stale after it)
-        self._warm_zero = False  # set by reset(): start the next OSQP solve from hover
+        # start the next OSQP solve from hover: set here too, so that a fresh controller and a reset() one solve
+        # alike (the kernel's start-up check ends in a reset; a flight must not depend on whether it ran)
+        self._warm_zero = True
         self._st = (ctypes.c_double * 1)()  # _box_shifted, in memory the compiled tick shares
         self._box_shifted = False  # the persistent bounds of the box rows carry an input offset
         self._box_shift = np.zeros(qp.box_rows.stop - qp.box_rows.start)
@@ -229,8 +231,12 @@ class MpcController:
             daqp.set_limits(None, None if seconds is None else self.time_limit_s)
 
     def reset(self) -> None:
-        """Start the next OSQP solve from hover (e.g. after a long pause); DAQP from an empty active set."""
+        """Start the next OSQP solve from hover (e.g. after a long pause); DAQP from an empty active set. The state
+        is a fresh controller's: with ``osqp_adaptive_rho`` OSQP's rho goes back to the configured one (OSQP keeps
+        an adapted rho across solves; re-setting it re-factorises the KKT matrix, so only then)."""
         self._warm_xr, self._warm_zero = None, True
+        if self.config.osqp_adaptive_rho:
+            self._solver.update_settings(rho=self.config.osqp_rho)
         daqp = getattr(self, "_daqp", None)
         if daqp is not None:
             daqp.reset()
