@@ -151,8 +151,13 @@ def test_a_reset_controller_solves_as_a_fresh_one(model, adaptive_rho):
         results = [mpc.solve(x.copy(), d.copy()) for x, d in probe]
         return [(r.status, r.iterations, r.u_radps2.tolist()) for r in results]
 
-    fresh = ticks(MpcController(model, cfg))
-    used = MpcController(model, cfg)
+    def controller():
+        mpc = MpcController(model, cfg)
+        mpc.set_time_limit(None)  # (a time-limited solve depends on the machine's load)
+        return mpc
+
+    fresh = ticks(controller())
+    used = controller()
     for _ in range(200):
         used.solve(3.0 * rng.standard_normal(model.n), 3.0 * rng.standard_normal(model.p))
     used.reset()
