@@ -330,7 +330,8 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
         return msg.target_system in (0, SYSID) and msg.target_component in (0, COMPID)
 
     def _motor_command(self, values: list[float], latch: bool = False) -> bool:
-        """Apply normalised commands c in [0, 1] if armed. Always a lockstep tick.
+        """Apply normalised commands c in [0, 1] if armed (``latch``, a DO_SET_ACTUATOR's: disarmed, store them for
+        the next arming, as PX4). Always a lockstep tick.
 
         A command with any value non-finite or outside [0, 1] (beyond a rounding tolerance) is invalid: it
         is refused whole and counted, the motors keep the previous command (and the command timeout keeps
@@ -349,7 +350,9 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
             self.stats.bad_motor_commands += 1
             return True
         if not self.armed:
-            self.stats.ignored_disarmed += 1
+            self.stats.ignored_disarmed += 1  # (the motors do not move)
+            if latch:  # PX4's Actuator-Set function stores a DO_SET_ACTUATOR value disarmed and gives it at arming
+                self.actuator_set, self.actuator_set_latched = clamped, True
             return True
         self.actuator_set = clamped
         self.actuator_set_latched = self.actuator_set_latched or latch
@@ -378,10 +381,8 @@ class MavlinkFace(TelemetryStreams, FaceOutputs):
                 self.stats.bad_motor_commands += 1
                 self._ack(cmd, result, client)
                 return True
-            if not self.armed:
-                self._ack(cmd, R.MAV_RESULT_DENIED, client)
-            else:
-                self._ack(cmd, R.MAV_RESULT_ACCEPTED, client)
+            # ACCEPTED armed or not, as PX4 (checked on PX4 SITL): a value sent disarmed is stored for the arming
+            self._ack(cmd, R.MAV_RESULT_ACCEPTED, client)
             return self._motor_command(values, latch=True)
         if cmd == R.MAV_CMD_COMPONENT_ARM_DISARM:
             result = self._arm_disarm(p[0], p[1])

@@ -510,3 +510,37 @@ def test_a_do_set_actuator_value_survives_a_disarm_and_comes_back_at_the_next_ar
         assert not face.armed and face.motor_cmd == [0.0] * 4
         arm(True)
         assert face.motor_cmd == pytest.approx([0.6] * 4), "the latched value again, as PX4 gives it"
+
+
+def test_a_do_set_actuator_sent_disarmed_is_accepted_moves_nothing_and_is_what_the_next_arming_gives():
+    # PX4 answers a DO_SET_ACTUATOR ACCEPTED while disarmed (seen on PX4 SITL) and its Actuator-Set function stores
+    # the value (it reads every vehicle_command, armed or not). The companion relies on that: after the autopilot
+    # disarms under it, one idle command is what a pilot's re-arm must meet, not the last flight command.
+    with _face_and_sender() as (face, send_now):
+        acks = []
+        face._ack = lambda command, result, client: acks.append((command, result))  # (the reply itself: test_sitl_udp)
+
+        def send(msg):
+            send_now(msg)
+            time.sleep(0.05)
+            list(face.poll())
+
+        def arm(on: bool):
+            send(mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1.0 if on else 0.0, 0, 0, 0, 0, 0, 0))
+
+        def set_rotors(c: float):
+            value = float(face.plant.airframe.output.values(np.array([c]))[0])
+            send(mavlink.MAVLink_command_long_message(1, 1, 187, 0, *[value] * 4, math.nan, math.nan, 0.0))
+
+        arm(True)
+        set_rotors(0.6)
+        arm(False)
+        set_rotors(0.0)  # disarmed: the companion's idle command
+        assert acks[-1] == (187, mavlink.MAV_RESULT_ACCEPTED)
+        assert face.motor_cmd == [0.0] * 4 and face.stats.ignored_disarmed == 1
+        arm(True)
+        assert face.motor_cmd == pytest.approx([0.0] * 4), "the value sent disarmed, not the flight's 0.6"
+        arm(False)
+        set_rotors(0.3)  # (never armed with this one before: stored all the same)
+        arm(True)
+        assert face.motor_cmd == pytest.approx([0.3] * 4)

@@ -98,7 +98,7 @@ def test_every_command_long_is_acknowledged(sitl_process):
             ((mav.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 2000), mav.MAV_RESULT_DENIED),  # not a stream
             ((mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_MESSAGE_INTERVAL, 30), mav.MAV_RESULT_ACCEPTED),
             ((mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION), mav.MAV_RESULT_ACCEPTED),
-            ((mav.MAV_CMD_DO_SET_ACTUATOR, 0.2, 0.2, 0.2, 0.2, 0, 0, 0), mav.MAV_RESULT_DENIED),  # disarmed
+            ((mav.MAV_CMD_DO_SET_ACTUATOR, 0.2, 0.2, 0.2, 0.2, 0, 0, 0), mav.MAV_RESULT_ACCEPTED),  # disarmed, as PX4
             ((mav.MAV_CMD_COMPONENT_ARM_DISARM, 1), mav.MAV_RESULT_ACCEPTED),
             ((mav.MAV_CMD_DO_SET_ACTUATOR, -1, -1, -1, -1, 0, 0, 0), mav.MAV_RESULT_ACCEPTED),
             ((mav.MAV_CMD_COMPONENT_ARM_DISARM, 0), mav.MAV_RESULT_ACCEPTED),  # on the ground
