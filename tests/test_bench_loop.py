@@ -213,7 +213,8 @@ def test_bad_new_options(capsys, argv, needle):
 def test_bench_loop_short_repeated_run(capsys):
     # the solver that is not the default when its optional package is there (make test installs it)
     solver = "daqp" if importlib.util.find_spec("daqp") else "osqp"
-    argv = ["--loop-duration", "0.4", "--loop-repeat", "2", "--loop-stall-duration", "0.2", "--loop-qp-solver", solver]
+    argv = ["--loop-duration", "0.4", "--loop-repeat", "2", "--loop-stall-duration", "0.2", "--loop-qp-solver", solver,
+            "--loop-mpc-kernel", "numpy"]
     assert main(["bench", "--only", "loop", "--json", *argv]) == 0
     r = json.loads(capsys.readouterr().out)["benchmarks"]["loop"]
     # the loop flew the solver asked for (the session's resolved config), and says so
@@ -244,7 +245,8 @@ def test_bench_loop_short_repeated_run(capsys):
         assert fw["rx_to_tx_p50_us"] >= fw["work_us"] > 0
     assert set(r["ratio_to_floor_work"]) == set(lt.RATIO_KEYS)
     text = bl.format_text(r)
-    assert f"(mpc, {solver}, " in text and " estimator)" in text  # the solver and the estimate that flew
+    assert f"(mpc, {solver}, numpy MPC tick, " in text and " estimator)" in text  # the solver, the tick, the estimate
+    assert r["mpc_kernel"] == "numpy" and all(run_["loop"]["mpc_kernel"] == "numpy" for run_ in r["runs"])
     assert "per run:" in text and "machine: pure spin" in text and "targets (on the medians of 2 runs):" in text
     assert "floor + work (the loop's median compute" in text
     assert "late wake-ups" in text and "budget:" in text and "this machine holds up to" in text

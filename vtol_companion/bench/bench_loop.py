@@ -63,6 +63,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="what computes the estimate for the loop run (default: the run config's [controller] estimator_kernel)",
     )
     p.add_argument(
+        "--loop-mpc-kernel",
+        choices=("auto", "c", "numpy"),
+        default=None,
+        help="what computes the MPC's tick for the loop run (default: the run config's [controller] mpc_kernel)",
+    )
+    p.add_argument(
         "--loop-stall-duration",
         type=float,
         default=5.0,
@@ -102,6 +108,7 @@ def control_loop(
     spin_margin_s: float | None = None,
     qp_solver: str | None = None,
     estimator_kernel: str | None = None,
+    mpc_kernel: str | None = None,
 ) -> dict[str, Any]:
     from vtol_companion.runtime.config import load_config
     from vtol_companion.runtime.demo import sitl_argv, sitl_subprocess
@@ -119,7 +126,8 @@ def control_loop(
             handback=replace(base.handback, enabled=False),  # a throw-away SITL: no hand-back to time
         )
         # one field of this config's own each (an airframe's tuning still applies to the rest)
-        for key, value in (("qp_solver", qp_solver), ("estimator_kernel", estimator_kernel)):
+        given = {"qp_solver": qp_solver, "estimator_kernel": estimator_kernel, "mpc_kernel": mpc_kernel}
+        for key, value in given.items():
             if value is not None:
                 cfg = replace(
                     cfg,
@@ -167,6 +175,8 @@ def control_loop(
         "qp_solver": session.cfg.controller.qp_solver if controller == "mpc" else None,
         # which estimate ran: "c" (compiled), "numpy" ("off": no estimator)
         "estimator_kernel": getattr(session.core.controller, "estimator_kernel", "numpy"),
+        # which computes the MPC's tick: "c" (compiled), "numpy" ("off": the LQR)
+        "mpc_kernel": getattr(session.core.controller, "mpc_kernel", "numpy"),
         "ticks": ticks,
         "motor_commands": st.motor_commands,
         "deadline_misses": st.deadline_misses,
@@ -236,6 +246,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 loop = control_loop(
                     rate, dur, args.loop_controller, Path(tmp), realtime_priority=prio, spin_margin_s=margin_s,
                     qp_solver=args.loop_qp_solver, estimator_kernel=args.loop_estimator_kernel,
+                    mpc_kernel=args.loop_mpc_kernel,
                 )
             floor_b = floor_loop(rate, dur / 2, spin_margin_ns, port, slack_ns, realtime_priority=prio)
             # the loop's own median compute as busy work: how much of the loop's excess over the bare floor is
@@ -274,6 +285,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "controller": args.loop_controller,
         "qp_solver": loop["qp_solver"],
         "estimator_kernel": loop["estimator_kernel"],
+        "mpc_kernel": loop["mpc_kernel"],
         "loadavg_before": list(load_before),
         "loadavg_after": list(os.getloadavg()),
         "floor": floor,
@@ -333,6 +345,7 @@ def format_text(r: dict[str, Any]) -> str:
     out = [
         f"loop at {r['rate_hz']:.0f} Hz for {r['duration_s']:g} s ({r['controller']}"
         + (f", {r['qp_solver']}" if r.get("qp_solver") else "")  # None: the LQR
+        + (f", {r['mpc_kernel']} MPC tick" if r.get("mpc_kernel") not in (None, "off") else "")
         + (f", {r['estimator_kernel']} estimator" if r.get("estimator_kernel") else "")
         + (f", SCHED_FIFO {r['realtime_priority']} for loop and floor" if r.get("realtime_priority") else "")
         + ")"

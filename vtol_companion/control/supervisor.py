@@ -150,11 +150,11 @@ class Supervisor:
             self.estimator_kernel = "numpy"
 
     def _check_kernel(self) -> None:
-        """The compiled estimate against the numpy one, once per library and dimensions in a process: the same
-        pseudo-random sequence (attitude and rate samples with jumps that drive the fast gain, ages and latencies
-        given or not, predict-only ticks, saturated commands) through :meth:`_estimate` and :meth:`settle` on both
-        paths; any value further apart than ``CHECK_RTOL`` refuses the kernel: an error with ``estimator_kernel
-        = "c"``, the numpy estimate (and a note saying why) with "auto"."""
+        """The compiled estimate against the numpy one, once per library and dimensions in a process
+        (``estimator_kernel.difference_from_numpy``: a sequence from the estimator's own model that must take
+        every branch of the tick on the numpy path, compared state for state); a difference, or a sequence that
+        did not cover every branch, refuses the kernel: an error with ``estimator_kernel = "c"``, the numpy
+        estimate (and a note saying why) with "auto"."""
         kernel = self._kernel
         assert kernel is not None
         if kernel.signature not in CHECKED:
