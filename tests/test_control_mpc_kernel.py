@@ -282,3 +282,30 @@ def test_a_replay_runs_the_mpc_tick_the_flight_ran():
     assert (both.estimator_kernel, both.mpc_kernel) == ("auto", "auto")
     forced = ControllerConfig(mpc_kernel="c", estimator_kernel="numpy")
     assert _recorded_estimate(Log({}), forced) is forced
+
+
+def test_a_fault_campaign_flies_the_compiled_tick_as_the_flight_does():
+    """build_controllers(injector=...) wraps the MPC in FaultyMpc; the supervisor still flies the compiled tick's
+    path (solve_reference, the kernel's guard) as an unwrapped flight does, so the evaluation's fault campaigns
+    test the path that flies (they flew the numpy-guard path). A faulted tick falls back to the LQR as before."""
+    _library()
+    from vtol_companion.control.faults import FaultInjector
+
+    af = load_airframe("f450")
+    cfg = ControllerConfig(mpc_kernel="c", recovery_solves=1)
+    plain = build_controllers(af, 250.0, cfg)
+    faulty = build_controllers(af, 250.0, cfg, model=plain.model, injector=FaultInjector(schedule={2: "nonfinite"}))
+    assert plain._mpc_fast and faulty._mpc_fast and type(faulty.mpc).__name__ == "FaultyMpc"
+    entries = []
+    solve_reference = faulty.mpc.mpc.solve_reference
+    faulty.mpc.mpc.solve_reference = lambda *a, **k: entries.append(1) or solve_reference(*a, **k)
+    for sup in (plain, faulty):
+        sup.mpc.set_time_limit(None)
+    state = VehicleState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.sqrt(plain.model.u_trim))
+    modes = []
+    for _ in range(5):
+        a, b = plain.update(state, Reference()), faulty.update(state, Reference())
+        modes.append(b.mode)
+        if b.mode == "mpc":
+            assert np.array_equal(a.u_radps2, b.u_radps2)
+    assert modes == ["mpc", "mpc", "lqr", "mpc", "mpc"] and len(entries) == 5

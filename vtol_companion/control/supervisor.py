@@ -108,10 +108,12 @@ class Supervisor:
         return "off" if self.mpc is None else getattr(self.mpc, "kernel", "numpy")
 
     def _bind_mpc(self) -> None:
-        """The compiled MPC tick (when the MPC is the plain controller with it) reads the compiled estimate's
-        outputs in place and takes the references themselves (:meth:`MpcController.solve_reference`)."""
+        """The compiled MPC tick (when the MPC has it, also behind control.faults.FaultyMpc, which forwards it)
+        reads the compiled estimate's outputs in place and takes the references themselves
+        (:meth:`MpcController.solve_reference`). A fault campaign or a replay flies the path the flight flew: a
+        faulted result is a new object, so its guard is the Python one (``guarded`` names the result it is of)."""
         mpc = self.mpc
-        self._mpc_fast = type(mpc) is MpcController and mpc._kernel is not None
+        self._mpc_fast = mpc is not None and getattr(mpc, "_kernel", None) is not None
         if self._mpc_fast:
             k = self._kernel
             mpc.bind_inputs(None if k is None else k.x_s, None if k is None else k.offset)  # type: ignore[union-attr]
