@@ -60,8 +60,10 @@ class Watchdog:
         ready_r, ready_w = os.pipe()
         os.set_blocking(self._w, False)
         settings = dict(settings, sock_fd=sock_fd, pipe_fd=r, ready_fd=ready_w, controller_pid=os.getpid())
-        # start_new_session: a Ctrl-C or systemd's SIGTERM to the group must not reach it (the controller
-        # decides the end); a SIGKILL of the group does, which is the power-loss case it cannot help with
+        # start_new_session: a Ctrl-C (SIGINT to the terminal's foreground group) or a kill of the controller's
+        # process group does not reach it (the controller decides the end). systemd signals every process of
+        # the unit's cgroup, whatever its session: SIGTERM, ignored (child_main), then after TimeoutStopSec the
+        # final SIGKILL, which ends the watchdog too, as a power loss would
         self.proc = subprocess.Popen(
             [sys.executable, "-I", "-c", _BOOT, _PACKAGE_ROOT, json.dumps(settings)],
             pass_fds=(sock_fd, r, ready_w),
