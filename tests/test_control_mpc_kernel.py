@@ -309,3 +309,17 @@ def test_a_fault_campaign_flies_the_compiled_tick_as_the_flight_does():
         if b.mode == "mpc":
             assert np.array_equal(a.u_radps2, b.u_radps2)
     assert modes == ["mpc", "mpc", "lqr", "mpc", "mpc"] and len(entries) == 5
+
+
+def test_bound_inputs_of_the_wrong_length_are_refused():
+    """The compiled tick reads a bound state and offset in place, n and m doubles: a shorter array would be read
+    past its end, so binding one raises (and the right shapes bind)."""
+    _, c = _pair(ControllerConfig())
+    n, m = c.model.n, c.model.m
+    with pytest.raises(ValueError, match="bound state"):
+        c.bind_inputs(np.zeros(n - 1), np.zeros(m))
+    with pytest.raises(ValueError, match="bound state"):
+        c.bind_inputs(np.zeros(n), np.zeros(m + 1))
+    x, o = np.zeros(n), np.zeros(m)
+    c.bind_inputs(x, o)
+    assert c.solve_reference(x, 0.0, 0.0, 0.0, 1.0, input_offset_s=o).ok

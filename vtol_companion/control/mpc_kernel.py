@@ -300,6 +300,10 @@ class MpcKernel:
         if x_s is None or offset is None:
             self._bound = (None, None, 0, 0)
             return
+        # (the C side reads n and m doubles from them: a shorter array would be read past its end)
+        if x_s.shape != self.xs_buf.shape or offset.shape != self.off_buf.shape:
+            raise ValueError(f"MPC kernel: bound state {x_s.shape} / offset {offset.shape}, expected "
+                             f"{self.xs_buf.shape} / {self.off_buf.shape}")
         self._bound = (x_s, offset, _addr(x_s), _addr(offset))
 
     def tick(self, x_s: np.ndarray, offset: np.ndarray | None) -> float:
