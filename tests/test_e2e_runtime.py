@@ -344,6 +344,9 @@ def test_sigterm_finishes_an_indexed_log(sitl_process, tmp_path):
     with open(path, "rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
     assert "config_toml" in meta["vtol_companion.run"]
+    # which kernels flew: replay resolves "auto" to these (a log without them replays numpy)
+    assert meta["vtol_companion.run"]["mpc_kernel"] in ("c", "numpy")
+    assert meta["vtol_companion.run"]["estimator_kernel"] in ("c", "numpy")
 
 
 # ---- one clear line, exit code 2 ----------------------------------------------------------------------
