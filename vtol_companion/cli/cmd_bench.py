@@ -12,7 +12,7 @@ import sys
 from vtol_companion import __version__
 
 NAME = "bench"
-HELP = "run the benchmarks (MPC solver, SITL lockstep, control loop) with their baselines side by side"
+HELP = "run the benchmarks (MPC solver, MAVLink codec, SITL lockstep, control loop) with their baselines side by side"
 
 
 def _benches() -> list:
@@ -27,7 +27,7 @@ def _benches() -> list:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print machine-readable JSON")
-    p.add_argument("--only", default="", help="comma-separated subset of benchmarks to run")
+    p.add_argument("--only", default="", help="comma-separated subset of benchmarks to run (solver, codec, sitl, loop)")
     for mod in _benches():
         mod.add_arguments(p)
 
