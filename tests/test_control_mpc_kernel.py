@@ -323,3 +323,16 @@ def test_bound_inputs_of_the_wrong_length_are_refused():
     x, o = np.zeros(n), np.zeros(m)
     c.bind_inputs(x, o)
     assert c.solve_reference(x, 0.0, 0.0, 0.0, 1.0, input_offset_s=o).ok
+
+
+def test_the_start_up_check_prints_no_warning(monkeypatch):
+    """The check's 1e160 state overflows on the numpy path on purpose; that must not print a RuntimeWarning on
+    the stderr of every run, demo and evaluation (it did)."""
+    _library()
+    import warnings
+
+    monkeypatch.setattr(mpc_kernel, "CHECKED", {})  # (the check runs once per process: make it run here)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sup = build_controllers(load_airframe("f450"), 250.0, ControllerConfig(mpc_kernel="c"))
+    assert sup.mpc_kernel == "c" and mpc_kernel.CHECKED

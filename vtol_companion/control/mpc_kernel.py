@@ -365,9 +365,18 @@ def difference_from_numpy(mpc: Any, kernel: MpcKernel) -> str | None:
             off = np.zeros(m)
             off[0] = math.nan  # (the only non-zero entry: a NaN is an offset, not "no offset")
         seq.append((x_s, r_dev, off))
-    limit = mpc.time_limit_s
     w_max = float(model.omega_max_radps)
     u_max = w_max * w_max  # (the supervisor's, computed here, not read from the kernel)
+    # (the 1e160 state overflows on the numpy path, on purpose: no RuntimeWarning on every run's stderr)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _check_runs(mpc, kernel, seq, trim, u_max, w_max)
+
+
+def _check_runs(
+    mpc: Any, kernel: MpcKernel, seq: list[Any], trim: list[float], u_max: float, w_max: float
+) -> str | None:
+    """:func:`difference_from_numpy`'s two runs of ``seq`` (numpy, then ``kernel``) and their comparison."""
+    limit = mpc.time_limit_s
     traces: list[list[Any]] = []
     guards: list[Any] = []
     try:
