@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-PROXY = ROOT / "tools" / "lossy_proxy.py"
+PROXY_ARGV = (sys.executable, "-m", "sitl_plant.lossy_proxy")  # (installed with the package)
 BIN = Path(sys.executable).parent
 
 
@@ -46,9 +46,9 @@ def reap(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout_s: float = 1
 
 @contextlib.contextmanager
 def lossy_proxy(target_port: int, *args: str) -> Iterator[tuple[subprocess.Popen, int]]:
-    """tools/lossy_proxy.py in front of ``target_port``; yields (proc, client-side port)."""
+    """The lossy proxy in front of ``target_port``; yields (proc, client-side port)."""
     proc = subprocess.Popen(
-        [sys.executable, str(PROXY), "--target", f"127.0.0.1:{target_port}", *args],
+        [*PROXY_ARGV, "--target", f"127.0.0.1:{target_port}", *args],
         stdout=subprocess.PIPE,
         text=True,
     )

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-PROXY = Path(__file__).resolve().parents[1] / "tools" / "lossy_proxy.py"
+PROXY_ARGV = (sys.executable, "-m", "sitl_plant.lossy_proxy")  # the installed module
+CHECKOUT_PROXY = Path(__file__).resolve().parents[1] / "tools" / "lossy_proxy.py"  # the checkout's script
 
 
 pytestmark = pytest.mark.realtime  # (make test runs these one at a time, after the rest)
@@ -49,7 +50,7 @@ def echo_server():
 @contextmanager
 def proxy(target_port: int, *args: str):
     proc = subprocess.Popen(
-        [sys.executable, str(PROXY), "--target", f"127.0.0.1:{target_port}", *args],
+        [*PROXY_ARGV, "--target", f"127.0.0.1:{target_port}", *args],
         stdout=subprocess.PIPE,
         text=True,
     )
@@ -127,9 +128,10 @@ def test_sigusr1_cuts_and_restores_the_link():
         assert len(_roundtrips(pport, 10)) == 10
 
 
-def test_bad_arguments_exit_2():
-    r = subprocess.run([sys.executable, str(PROXY), "--target", "nonsense"], capture_output=True, text=True)
+@pytest.mark.parametrize("argv", [PROXY_ARGV, (sys.executable, str(CHECKOUT_PROXY))], ids=["module", "checkout"])
+def test_bad_arguments_exit_2(argv):
+    r = subprocess.run([*argv, "--target", "nonsense"], capture_output=True, text=True)
     assert r.returncode == 2
     assert "HOST:PORT" in r.stderr
-    r = subprocess.run([sys.executable, str(PROXY), "--target", "127.0.0.1:1", "--loss", "2"], capture_output=True)
+    r = subprocess.run([*argv, "--target", "127.0.0.1:1", "--loss", "2"], capture_output=True)
     assert r.returncode == 2

@@ -110,18 +110,17 @@ def _reap(proc: subprocess.Popen) -> None:
         proc.stdout.close()
 
 
-PROXY = Path(__file__).resolve().parents[2] / "tools" / "lossy_proxy.py"
+# the project's lossy proxy (installed with the package), run as its own process
+PROXY_ARGV = (sys.executable, "-m", "sitl_plant.lossy_proxy")
 
 
 @contextlib.contextmanager
 def lossy_proxy(
     target_port: int, seed: int, delay_s: float = 0.0, jitter_s: float = 0.0, loss: float = 0.0
 ) -> Iterator[int]:
-    """tools/lossy_proxy.py in front of ``target_port`` with these impairments each way; yields its client-side
-    port; always stopped and reaped. (The project's proxy: from a source checkout only.)"""
-    if not PROXY.is_file():
-        raise LinkError(f"the lossy proxy is not at {PROXY} (run from a source checkout)")
-    argv = [sys.executable, str(PROXY), "--target", f"127.0.0.1:{target_port}", "--seed", str(seed)]
+    """The lossy proxy (``sitl_plant/lossy_proxy.py``) in front of ``target_port`` with these impairments each
+    way; yields its client-side port; always stopped and reaped."""
+    argv = [*PROXY_ARGV, "--target", f"127.0.0.1:{target_port}", "--seed", str(seed)]
     argv += ["--delay-ms", f"{delay_s * 1e3:g}", "--jitter-ms", f"{jitter_s * 1e3:g}", "--loss", f"{loss:g}"]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
     try:
