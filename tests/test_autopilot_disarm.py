@@ -43,6 +43,16 @@ def test_a_pilot_disarming_in_the_air_ends_control_and_nothing_but_idle_is_sent_
                 t_kill = time.monotonic()
                 rc = c.wait(30)
                 wall_s = time.monotonic() - t_kill
+            rearmed = None
+            if profile == "px4" and rc == EXIT_AUTOPILOT_DISARMED:
+                # the pilot re-arms (on the ground by now): PX4, and the SITL, give the Actuator-Set outputs the
+                # last DO_SET_ACTUATOR value again, which must be our idle command, not the flight's
+                pilot.arm(True)
+                deadline = time.monotonic() + 5.0
+                while rearmed is None and time.monotonic() < deadline:
+                    m = pilot.wait_for("ACTUATOR_OUTPUT_STATUS", 1.0)
+                    if m is not None and min(m.actuator[:4]) >= 1000:  # (900 us: still disarmed)
+                        rearmed = list(m.actuator[:4])
         finally:
             pilot.close()
     assert rc == EXIT_AUTOPILOT_DISARMED, c.stderr
@@ -72,3 +82,4 @@ def test_a_pilot_disarming_in_the_air_ends_control_and_nothing_but_idle_is_sent_
         commands = [f.fields for f in after if f.msg_name == "COMMAND_LONG"]
         assert len(commands) == 1 and commands[0]["command"] == DO_SET_ACTUATOR, commands
         assert max(commands[0][f"param{i}"] for i in range(1, 5)) <= 0.0, commands[0]
+        assert rearmed == [1000.0] * 4, rearmed  # the re-arm met idle (1000 us), not the last flight command

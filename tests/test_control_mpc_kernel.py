@@ -320,6 +320,8 @@ def test_bound_inputs_of_the_wrong_length_are_refused():
         c.bind_inputs(np.zeros(n - 1), np.zeros(m))
     with pytest.raises(ValueError, match="bound state"):
         c.bind_inputs(np.zeros(n), np.zeros(m + 1))
+    with pytest.raises(ValueError, match="bound state"):  # (an int64 array would be read as doubles)
+        c.bind_inputs(np.zeros(n, dtype=np.int64), np.zeros(m))
     x, o = np.zeros(n), np.zeros(m)
     c.bind_inputs(x, o)
     assert c.solve_reference(x, 0.0, 0.0, 0.0, 1.0, input_offset_s=o).ok

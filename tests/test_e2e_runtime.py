@@ -344,9 +344,17 @@ def test_sigterm_finishes_an_indexed_log(sitl_process, tmp_path):
     with open(path, "rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
     assert "config_toml" in meta["vtol_companion.run"]
-    # which kernels flew: replay resolves "auto" to these (a log without them replays numpy)
-    assert meta["vtol_companion.run"]["mpc_kernel"] in ("c", "numpy")
-    assert meta["vtol_companion.run"]["estimator_kernel"] in ("c", "numpy")
+    # which kernels flew: replay resolves "auto" to these (a log without them replays numpy); this test's own
+    # process builds the same default controller, so it knows which they must be
+    from vtol_companion.airframe import load_airframe
+    from vtol_companion.control.factory import build_controllers
+    from vtol_companion.runtime.config import load_config
+
+    airframe = load_airframe(load_config().run.airframe)
+    cfg = load_config().on_airframe(airframe)
+    own = build_controllers(airframe, cfg.loop.rate_hz, cfg.controller, primary=cfg.run.controller)
+    assert meta["vtol_companion.run"]["mpc_kernel"] == own.mpc_kernel
+    assert meta["vtol_companion.run"]["estimator_kernel"] == own.estimator_kernel
 
 
 # ---- one clear line, exit code 2 ----------------------------------------------------------------------

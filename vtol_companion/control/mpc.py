@@ -235,7 +235,7 @@ class MpcController:
         is a fresh controller's: with ``osqp_adaptive_rho`` OSQP's rho goes back to the configured one (OSQP keeps
         an adapted rho across solves; re-setting it re-factorises the KKT matrix, so only then)."""
         self._warm_xr, self._warm_zero = None, True
-        if self.config.osqp_adaptive_rho:
+        if self.config.osqp_adaptive_rho and self._daqp is None:  # (with DAQP, OSQP never solves)
             self._solver.update_settings(rho=self.config.osqp_rho)
         daqp = getattr(self, "_daqp", None)
         if daqp is not None:

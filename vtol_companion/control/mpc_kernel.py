@@ -301,9 +301,10 @@ class MpcKernel:
             self._bound = (None, None, 0, 0)
             return
         # (the C side reads n and m doubles from them: a shorter array would be read past its end)
-        if x_s.shape != self.xs_buf.shape or offset.shape != self.off_buf.shape:
-            raise ValueError(f"MPC kernel: bound state {x_s.shape} / offset {offset.shape}, expected "
-                             f"{self.xs_buf.shape} / {self.off_buf.shape}")
+        if x_s.shape != self.xs_buf.shape or offset.shape != self.off_buf.shape or x_s.dtype != np.float64 \
+                or offset.dtype != np.float64:
+            raise ValueError(f"MPC kernel: bound state {x_s.shape} {x_s.dtype} / offset {offset.shape} {offset.dtype}, "
+                             f"expected {self.xs_buf.shape} / {self.off_buf.shape} float64")
         self._bound = (x_s, offset, _addr(x_s), _addr(offset))
 
     def tick(self, x_s: np.ndarray, offset: np.ndarray | None) -> float:
