@@ -260,3 +260,41 @@ def test_metrics_of_a_logged_evaluation_run_agree_with_the_evaluation(tmp_path: 
         else:  # same samples and definitions; the time axis differs by float rounding only (k*dt vs k*dt_ns/1e9)
             assert step[key] == pytest.approx(value, abs=1e-12), key
     assert result.metrics["settling_time_s"] is not None  # a real, settled response was compared
+
+
+def test_a_rate_step_ends_where_an_attitude_target_on_its_axis_takes_over(tmp_path: Path, capsys) -> None:
+    """A roll-rate step and its return, then a roll attitude target (the demo's schedule): the rate reference stays
+    0 in the log while the attitude loop moves the rate, so the return step's hold ends at the target's start;
+    it ran to the end of the flight and its 'overshoot' was the attitude manoeuvre (178 % on the demo's log)."""
+    import math
+
+    import numpy as np
+
+    from vtol_companion import topics
+    from vtol_companion.control.types import Reference, VehicleState
+    from vtol_companion.recorder import open_recorder
+
+    path = tmp_path / "rate-then-attitude.mcap"
+    rec = open_recorder(path, metadata={"run": {"controller": "mpc", "rate_hz": "250"}, "airframe": {"name": "f450"}})
+    rec.start()
+    dt, p, phi = 0.004, 0.0, 0.0
+    for k in range(500):  # 2 s
+        t = k * dt
+        tick_ns = 1_700_000_000_000_000_000 + k * 4_000_000
+        target = 0.3 if t >= 1.2 else None  # roll target from 1.2 s; the rate reference stays 0
+        ref_p = 0.5 if 0.4 <= t < 0.8 else 0.0
+        drive = 8.0 * (target - phi) if target is not None else ref_p  # the attitude loop's rate demand
+        state = VehicleState(phi, 0.0, 0.0, p, 0.0, 0.0, np.full(4, 600.0))
+        rec.record("/ctrl/state", topics.state_payload(k, state, t_s=t), tick_ns + 50_000, tick_ns)
+        ref = Reference(roll_rate_radps=ref_p, roll_rad=target)
+        rec.record("/ctrl/reference", topics.reference_payload(k, ref, t_s=t), tick_ns + 50_000, tick_ns)
+        p = drive + (p - drive) * math.exp(-dt / 0.02)
+        phi += p * dt
+    rec.close()
+    code, out, _ = run(["metrics", str(path), "--json"], capsys)
+    assert code == 0
+    rate_steps = [s for s in json.loads(out)["steps"] if s["kind"] == "rate" and s["axis"] == "roll"]
+    assert [(s["from"], s["to"]) for s in rate_steps] == [(0.0, 0.5), (0.5, 0.0)]
+    back = rate_steps[1]
+    assert back["t_step_s"] + back["hold_s"] < 1.2  # held until the target, not through the attitude manoeuvre
+    assert back["overshoot"] < 0.05  # a first-order lag: no overshoot of its own

@@ -4,8 +4,10 @@ constraint violations and solve-time statistics.
 
 A *step* is a change of a rate reference (``/ctrl/reference`` ``roll|pitch|yaw_rate_radps``) or of an
 attitude target (``roll|pitch|yaw_rad``, when set) by at least ``min_step``; it is held until the next
-change of that reference or the end of the reference phase (a landing is not part of the last hold). The
-response is the matching ``/ctrl/state`` field on the same ticks (joined on the tick instant).
+change of that reference, the end of the reference phase (a landing is not part of the last hold) or, for a
+rate step, an attitude target on the same axis (the rates then follow the attitude loop, not the rate
+reference, which the log keeps at its last value). The response is the matching ``/ctrl/state`` field on
+the same ticks (joined on the tick instant).
 """
 
 from __future__ import annotations
@@ -23,12 +25,17 @@ from vtol_companion.topics import TOPIC_COMMAND, TOPIC_REFERENCE, TOPIC_SOLVE, T
 _ANGLE_FIELDS = {"roll": "roll_rad", "pitch": "pitch_rad", "yaw": "yaw_rad"}
 
 
-def _joined(flight: Flight, state_field: str, ref_field: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(t_s, response, reference) on the ticks that have both, in tick order; reference NaN when null."""
+def _joined(flight: Flight, state_field: str, ref_field: str, unless_set: str | None = None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t_s, response, reference) on the ticks that have both, in tick order; reference NaN when null, and
+    where the reference field ``unless_set`` is set (an attitude target, for a rate reference)."""
     st, rf = flight.table(TOPIC_STATE), flight.table(TOPIC_REFERENCE)
     if not len(st) or not len(rf):
         return np.zeros(0), np.zeros(0), np.zeros(0)
-    ref_at = dict(zip(rf.publish_time_ns.tolist(), rf.number(ref_field).tolist(), strict=True))
+    ref = rf.number(ref_field)
+    if unless_set is not None and rf.has(unless_set):
+        ref = np.where(np.isfinite(rf.number(unless_set)), np.nan, ref)
+    ref_at = dict(zip(rf.publish_time_ns.tolist(), ref.tolist(), strict=True))
     if rf.has("phase"):  # only the reference phase (not a take-off's climb or the landing: runtime/phases.py)
         phases = rf.text("phase")
         ref_at = {pt: v for (pt, v), ph in zip(ref_at.items(), phases, strict=True) if ph in ("fly", "")}
@@ -63,9 +70,11 @@ def _step_metrics(t: np.ndarray, y: np.ndarray, k: int, end: int, before: float,
 def step_results(flight: Flight, min_step: float = 0.05) -> list[dict[str, Any]]:
     results: list[dict[str, Any]] = []
     for axis in AXES:
-        for kind, state_field, ref_field in (("rate", RATE_FIELDS[axis], REF_FIELDS[axis]),
-                                             ("attitude", _ANGLE_FIELDS[axis], _ANGLE_FIELDS[axis])):
-            t, y, r = _joined(flight, state_field, ref_field)
+        for kind, state_field, ref_field, unless in (
+            ("rate", RATE_FIELDS[axis], REF_FIELDS[axis], _ANGLE_FIELDS[axis]),
+            ("attitude", _ANGLE_FIELDS[axis], _ANGLE_FIELDS[axis], None),
+        ):
+            t, y, r = _joined(flight, state_field, ref_field, unless)
             if t.size < 3:
                 continue
             for k, end, before, after in find_steps(t, r, min_step):
