@@ -27,7 +27,7 @@ class InjectedFaultError(RuntimeError):
 class FaultInjector:
     """Either a fixed schedule ``{tick: fault}``, random faults with per-kind probabilities, or both.
 
-    ``draw()`` is called once per tick by the supervisor and returns the fault for that tick (or None).
+    ``draw()`` is called once per MPC solve (FaultyMpc, before it solves) and returns the fault for that tick (or None).
     """
 
     def __init__(

@@ -186,7 +186,7 @@ def _stats(values: Iterable[float | None]) -> tuple[float | None, float | None, 
 
 
 def aggregate(results: Sequence[RunResult], campaign: Campaign, bounds: dict[str, float]) -> dict:
-    """The ``--json`` document (exactly the issue's keys) and the richer summary for summary.json."""
+    """The ``--json`` document (the keys docs/evaluation.md documents) and the richer summary for summary.json."""
     groups: dict[tuple[str, str, str, str], list[RunResult]] = {}
     for r in results:
         groups.setdefault((r.spec.controller, r.spec.axis, r.spec.scenario, r.spec.cell), []).append(r)
