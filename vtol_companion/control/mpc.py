@@ -2,7 +2,10 @@
 
 The cost is the LQR's (same weights, the discrete-ARE terminal weight), so with no constraint active the
 first MPC input is the LQR input. Constraints: the rotor box ``0 <= u <= omega_max^2`` (hard) and the
-attitude limit ``|phi|, |theta| <= a_max`` (soft, with exact-penalty slacks, so the QP is never infeasible).
+attitude limit ``|phi|, |theta| <= a_max`` (soft, with exact-penalty slacks, so the QP is feasible from every
+physical state: 3000 random ones with attitudes to 69 deg, rates to 8 rad/s and any rotor speed in [0,
+omega_max] all solved; OSQP reports ``infeasible`` from states with rotor speeds far outside that range, which
+the rotor estimate never gives, as the start-up check's random probes do: ``ok`` is False and the LQR flies).
 Per tick ``q``, ``l`` and ``u`` are precomputed linear maps of the state and reference; when the QP's
 unconstrained minimiser (also a precomputed map) meets every constraint it is the solution and OSQP is
 skipped (``iterations == 0``), otherwise OSQP re-solves warm-started.
