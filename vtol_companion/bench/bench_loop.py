@@ -44,7 +44,10 @@ from vtol_companion.bench.machine import (
 from vtol_companion.bench.measure import process_cpu_ns
 
 NAME = "loop"
-DESCRIPTION = "control loop at 500 Hz against the SITL over UDP loopback, beside a bare sleep/send/receive floor"
+DESCRIPTION = (
+    "control loop at --loop-rate (default 500 Hz) against the SITL over UDP loopback, beside a bare "
+    "sleep/send/receive floor"
+)
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop-duration", type=float, default=30.0, metavar="S", help="loop run length (default 30)")
