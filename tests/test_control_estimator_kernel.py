@@ -40,6 +40,14 @@ def _pair(cfg: ControllerConfig | None = None, rate_hz: float = RATE_HZ):
     return ref, c
 
 
+def _compiled_or_skip() -> None:
+    """Skips where no compiler builds the compiled estimator (the guard of the tests that build their own)."""
+    try:
+        factory.estimator_library(ControllerConfig(estimator_kernel="c"))
+    except ConfigError as exc:
+        pytest.skip(f"no compiled estimator here: {exc}")
+
+
 class _Compare:
     """Runs the same ticks through both supervisors' estimate and settle, and records how far apart they are."""
 
@@ -184,11 +192,12 @@ def test_numpy_by_choice_and_without_a_compiler(monkeypatch, tmp_path):
     monkeypatch.setattr(native, "COMPILERS", ("no-such-compiler-vtol",))
     monkeypatch.setattr(factory, "_LIBRARY", [])
     said: list[str] = []
-    auto = build_controllers(af, RATE_HZ, ControllerConfig(estimator_kernel="auto"), log=said.append)
+    model = sup.model  # (the rate model is not under test: not derived again in the empty cache)
+    auto = build_controllers(af, RATE_HZ, ControllerConfig(estimator_kernel="auto"), model=model, log=said.append)
     assert auto.estimator_kernel == "numpy" and auto._kernel is None
     assert len(said) == 1 and "no C compiler" in said[0] and auto.estimator_kernel_note == said[0]
     with pytest.raises(ConfigError, match='estimator_kernel = "c": no C compiler'):
-        build_controllers(af, RATE_HZ, ControllerConfig(estimator_kernel="c"))
+        build_controllers(af, RATE_HZ, ControllerConfig(estimator_kernel="c"), model=model)
     with pytest.raises(ConfigError, match=r"controller\.estimator_kernel"):
         ControllerConfig(estimator_kernel="fortran")
 
@@ -198,7 +207,7 @@ def test_a_kernel_that_differs_is_refused(monkeypatch):
     classes) and a wrong estimate: a kernel one part in 1e8 off is refused; "auto" then estimates with numpy."""
     from vtol_companion.control import estimator_kernel, supervisor
 
-    _pair()  # (skips without a compiler)
+    _compiled_or_skip()
     real = estimator_kernel.EstimatorKernel.tick
 
     def skewed(self, state, delay_ticks):
@@ -273,12 +282,14 @@ def test_the_start_up_check_refuses_a_mutated_kernel(monkeypatch, tmp_path, rate
     (at 500 Hz the fast gain, the bank's switch and restart were once never reached) would let it fly."""
     from vtol_companion.control import estimator_kernel, supervisor
 
-    _pair(rate_hz=rate_hz)  # (skips without a compiler)
+    _compiled_or_skip()
     src = estimator_kernel.c_source()
     assert src.count(original) == 1, name
     bad = src.replace(original, mutant)
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    lib = native.load_library(estimator_kernel.LIBRARY_KIND, "estimator", (bad,), lambda: bad)
+    with monkeypatch.context() as env:  # the mutant in a temporary cache (the model stays in the usual one)
+        env.setenv("XDG_CACHE_HOME", str(tmp_path))
+        lib = native.load_library(estimator_kernel.LIBRARY_KIND, "estimator", (bad,), lambda: bad)
+    assert str(tmp_path) in lib._name  # (built there, not taken from the user's cache)
     monkeypatch.setattr(factory, "_LIBRARY", [lib])
     monkeypatch.setattr(supervisor, "CHECKED", {})
     with pytest.raises(ControllerError, match="differs from the numpy estimate"):
@@ -306,7 +317,7 @@ def test_a_kernel_is_refused_when_the_check_cannot_cover_it(monkeypatch):
     """A sequence that never restarts the filters (no absurd sample in it) checks nothing there: refused."""
     from vtol_companion.control import estimator_kernel, supervisor
 
-    _pair()
+    _compiled_or_skip()
     monkeypatch.setattr(estimator_kernel, "CHECK_POISON_AT", 10 * estimator_kernel.CHECK_TICKS)
     monkeypatch.setattr(supervisor, "CHECKED", {})
     with pytest.raises(ControllerError, match="did not reach bank restart, filter restart"):

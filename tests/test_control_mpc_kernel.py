@@ -184,12 +184,13 @@ def test_numpy_by_choice_and_without_a_compiler(monkeypatch, tmp_path):
     monkeypatch.setattr(factory, "_MPC_LIBRARY", [])
     monkeypatch.setattr(factory, "_LIBRARY", [])
     said: list[str] = []
+    model = sup.model  # (the rate model is not under test: not derived again in the empty cache)
     auto = build_controllers(af, RATE_HZ, ControllerConfig(mpc_kernel="auto", estimator_kernel="numpy"),
-                             log=said.append)
+                             model=model, log=said.append)
     assert auto.mpc_kernel == "numpy" and auto.mpc._kernel is None
     assert len(said) == 1 and said[0].startswith("MPC kernel: numpy") and "no C compiler" in said[0]
     with pytest.raises(ConfigError, match='mpc_kernel = "c": no C compiler'):
-        build_controllers(af, RATE_HZ, ControllerConfig(mpc_kernel="c"))
+        build_controllers(af, RATE_HZ, ControllerConfig(mpc_kernel="c"), model=model)
     with pytest.raises(ConfigError, match=r"controller\.mpc_kernel"):
         ControllerConfig(mpc_kernel="fortran")
     assert native.COMPILERS  # (the names the search tried)
@@ -236,9 +237,9 @@ def test_the_start_up_check_refuses_a_wrong_line_in_the_kernel(rate_hz, monkeypa
     unmutated source is accepted: the check reaches the supervisor's entry, the guard, a clamp, the shortcut and
     OSQP, or it refuses for lack of coverage)."""
     _library()
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     af = load_airframe("f450")
-    base = build_controllers(af, rate_hz, ControllerConfig(mpc_kernel="numpy")).mpc
+    base = build_controllers(af, rate_hz, ControllerConfig(mpc_kernel="numpy")).mpc  # (its model from the usual cache)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     src = mpc_kernel.c_source()
     good = native.load_library(mpc_kernel.LIBRARY_KIND, "mpc", (src,), lambda: src)
     monkeypatch.setattr(mpc_kernel, "CHECKED", {})
