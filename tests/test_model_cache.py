@@ -75,9 +75,14 @@ def test_a_damaged_cache_entry_is_regenerated(cache_home):
 
 
 def test_two_processes_building_at_once_both_succeed(cache_home, tmp_path):
+    """...and only one of them derives the model (the build lock): the other loads what the first wrote."""
     code = (
+        "from vtol_companion.model import symbolic\n"
         "from vtol_companion.model.codegen import load_functions\n"
+        "import sys\n"
         "import numpy as np\n"
+        "real = symbolic.derive\n"
+        "symbolic.derive = lambda *a: sys.stderr.write('derived\\n') and real(*a)\n"
         "fn = load_functions(1, False, False, False)\n"
         "print(fn.f(np.zeros(12), np.array([1.0]), np.ones(16))[0].sum())\n"
     )
@@ -93,6 +98,7 @@ def test_two_processes_building_at_once_both_succeed(cache_home, tmp_path):
                 p.wait()
     assert [p.returncode for p in procs] == [0, 0], outs
     assert outs[0][0] == outs[1][0]
+    assert sum(err.count("derived") for _, err in outs) == 1, outs
     assert len(list(cache_home.glob("model_*.py"))) == 1
     assert not list(cache_home.glob("*.tmp"))
 

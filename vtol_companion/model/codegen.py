@@ -6,15 +6,18 @@ preallocated numpy arrays. The source depends only on the model's structure (num
 inertia form), never on parameter values, which are a vector argument. It is cached under
 ``$XDG_CACHE_HOME/vtol-companion`` (default ``~/.cache/vtol-companion``) keyed by a hash of the model
 source and the options, so a second start-up skips sympy altogether. Writes go to a temporary file that is
-then ``os.replace``d, so two processes building at once never see a half-written file.
+then ``os.replace``d, so two processes building at once never see a half-written file; a lock next to the
+file lets only one of the processes starting at once derive a model, the others load what it wrote.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 import os
 import tempfile
+from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
 from types import SimpleNamespace
@@ -110,18 +113,61 @@ def load_functions(n_rotors: int, rotor_lag: bool, paper_form: bool, full_inerti
     """The generated numeric functions, from the disk cache when possible, else derived and cached."""
     key = cache_key(n_rotors, rotor_lag, paper_form, full_inertia)
     path = cache_dir() / f"model_{key}.py"
-    if use_cache and path.is_file():
-        try:
-            return _exec(path.read_text(encoding="utf-8"), str(path))
-        except (OSError, SyntaxError, KeyError, NameError):
-            pass  # a damaged cache entry is regenerated below
+    if not use_cache:
+        return _generate(n_rotors, rotor_lag, paper_form, full_inertia, key)[1]
+    fns = _load_cached(path)
+    if fns is not None:
+        return fns
+    # Not cached: derive it once, not once per process starting at the same time (the test workers, an evaluation's
+    # process pool on a fresh machine): whoever holds the lock derives and writes, the others then load its file.
+    with _build_lock(path):
+        fns = _load_cached(path)  # (written while this process waited)
+        if fns is not None:
+            return fns
+        source, fns = _generate(n_rotors, rotor_lag, paper_form, full_inertia, key)
+        _write_atomic(path, source)
+    return fns
+
+
+def _load_cached(path: Path) -> SimpleNamespace | None:
+    """The cached module at ``path``, or None if there is none (or it is damaged: it is then regenerated)."""
+    if not path.is_file():
+        return None
+    try:
+        return _exec(path.read_text(encoding="utf-8"), str(path))
+    except (OSError, SyntaxError, KeyError, NameError):
+        return None
+
+
+def _generate(n_rotors: int, rotor_lag: bool, paper_form: bool, full_inertia: bool,
+              key: str) -> tuple[str, SimpleNamespace]:
+    """(source, functions) derived with sympy."""
     from vtol_companion.model.symbolic import derive
 
     source = generate_source(derive(n_rotors, rotor_lag, paper_form, full_inertia))
-    fns = _exec(source, f"<generated model {key}>")
-    if use_cache:
-        _write_atomic(path, source)
-    return fns
+    return source, _exec(source, f"<generated model {key}>")
+
+
+@contextlib.contextmanager
+def _build_lock(path: Path) -> Iterator[None]:
+    """An exclusive ``flock`` on ``<path>.lock`` while deriving ``path``; the kernel releases it when its holder
+    exits or dies, so a waiter waits at most for one derivation. Best effort: where the lock cannot be had (an
+    unusable cache, a file system without locks) this process derives the model itself, as without the lock (the
+    writes are atomic either way)."""
+    import fcntl
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path.with_name(path.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o600)
+    except OSError:
+        yield
+        return
+    try:
+        with contextlib.suppress(OSError):  # (ENOLCK and the like: derived without the lock)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # (releases the lock)
 
 
 def _write_atomic(path: Path, text: str) -> None:
