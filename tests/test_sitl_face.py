@@ -487,24 +487,34 @@ def test_the_autopilots_products_by_dot_equal_matmul(airframe_name):
         assert ap._pinv.dot(w).tolist() == (ap._pinv @ w).tolist()
 
 
+def _actuator_set_driver(face, send_now):
+    """(arm, set_rotors) for a face from _face_and_sender, each message delivered and polled; set_rotors(c)
+    is a DO_SET_ACTUATOR of the value the airframe's command mapping gives for rotor command c."""
+
+    def send(msg):
+        send_now(msg)
+        time.sleep(0.05)
+        list(face.poll())
+
+    def arm(on: bool):
+        send(mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1.0 if on else 0.0, 0, 0, 0, 0, 0, 0))
+
+    def set_rotors(c: float):
+        value = float(face.plant.airframe.output.values(np.array([c]))[0])
+        send(mavlink.MAVLink_command_long_message(1, 1, 187, 0, *[value] * 4, math.nan, math.nan, 0.0))
+
+    return arm, set_rotors
+
+
 def test_a_do_set_actuator_value_survives_a_disarm_and_comes_back_at_the_next_arming_as_in_px4():
     # PX4's Actuator-Set outputs keep the last DO_SET_ACTUATOR value across a disarm and give it again at the
     # next arming (src/lib/mixer_module FunctionActuatorSet: only a new command changes it): a companion that
     # stops leaves that value for whoever re-arms. Disarmed, the outputs are at their disarmed value.
     with _face_and_sender() as (face, send_now):
-
-        def send(msg):
-            send_now(msg)
-            time.sleep(0.05)
-            list(face.poll())
-
-        def arm(on: bool):
-            send(mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1.0 if on else 0.0, 0, 0, 0, 0, 0, 0))
-
+        arm, set_rotors = _actuator_set_driver(face, send_now)
         arm(True)
         assert face.motor_cmd == [0.0] * 4  # never commanded: the arming's idle
-        value = float(face.plant.airframe.output.values(np.array([0.6]))[0])  # rotor command 0.6 as a value
-        send(mavlink.MAVLink_command_long_message(1, 1, 187, 0, *[value] * 4, math.nan, math.nan, 0.0))
+        set_rotors(0.6)
         assert face.motor_cmd == pytest.approx([0.6] * 4)
         arm(False)
         assert not face.armed and face.motor_cmd == [0.0] * 4
@@ -519,19 +529,7 @@ def test_a_do_set_actuator_sent_disarmed_is_accepted_moves_nothing_and_is_what_t
     with _face_and_sender() as (face, send_now):
         acks = []
         face._ack = lambda command, result, client: acks.append((command, result))  # (the reply itself: test_sitl_udp)
-
-        def send(msg):
-            send_now(msg)
-            time.sleep(0.05)
-            list(face.poll())
-
-        def arm(on: bool):
-            send(mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1.0 if on else 0.0, 0, 0, 0, 0, 0, 0))
-
-        def set_rotors(c: float):
-            value = float(face.plant.airframe.output.values(np.array([c]))[0])
-            send(mavlink.MAVLink_command_long_message(1, 1, 187, 0, *[value] * 4, math.nan, math.nan, 0.0))
-
+        arm, set_rotors = _actuator_set_driver(face, send_now)
         arm(True)
         set_rotors(0.6)
         arm(False)
