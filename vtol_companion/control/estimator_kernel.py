@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -78,6 +79,12 @@ _DEL = ("cur", "prior", "bias", "prior_seen", "latency", "in_use", "slewing", "a
 _IN = ("roll", "pitch", "p", "q", "r", "age_s", "latency_s", "fresh", "delay_fixed")  # a tick's input (NaN: None)
 # the start-up check's verdicts in this process: EstimatorKernel.signature -> None (agrees) or the difference
 CHECKED: dict[tuple, str | None] = {}
+
+def c_defines(prefix: str, names: Sequence[str]) -> list[str]:
+    """``#define PREFIX_NAME i`` for each name's index i: how both controller kernels' C sources (this one's and
+    control/mpc_kernel.py's) address their Python-filled tables."""
+    return [f"#define {prefix}_{name} {i}" for i, name in enumerate(names)]
+
 
 # C both controller kernels include (this one's and control/mpc_kernel.py's): the matrix-vector product, in one place
 C_GEMV = r"""
@@ -398,12 +405,8 @@ void est_record(Table V) {
 
 def c_source() -> str:
     """The kernel's C source: the index tables' #defines, then the body."""
-    defines = [f"#define I_{name} {i}" for i, name in enumerate(_INTS)]
-    defines += [f"#define D_{name} {i}" for i, name in enumerate(_DBLS)]
-    defines += [f"#define V_{name} {i}" for i, name in enumerate(_PTRS)]
-    defines += [f"#define E_{name} {i}" for i, name in enumerate(_EST)]
-    defines += [f"#define L_{name} {i}" for i, name in enumerate(_DEL)]
-    defines += [f"#define IN_{name} {i}" for i, name in enumerate(_IN)]
+    tables = (("I", _INTS), ("D", _DBLS), ("V", _PTRS), ("E", _EST), ("L", _DEL), ("IN", _IN))
+    defines = [line for prefix, names in tables for line in c_defines(prefix, names)]
     defines.append(f"#define GEMM_MAX {GEMM_MAX}")
     return "/* vtol_companion.control.estimator_kernel: generated, do not edit */\n" + "\n".join(defines) + _C_BODY
 

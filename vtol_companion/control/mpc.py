@@ -289,12 +289,7 @@ class MpcController:
             return res
         if code == NONFINITE:
             return SolveResult(u_radps2=np.full(self.model.m, np.nan), ok=False, status="nonfinite_input")
-        warm = None  # as _osqp's, the last shortcut's solution computed in C (k.warm_z)
-        if self._warm_zero:
-            warm = np.zeros(self.qp.n_vars)
-        elif self._warm_xr is not None:
-            warm = k.warm_z if self._warm_xr is k.warm else self._z_map.dot(self._warm_xr)
-        status, iterations, run_time, cost, z = self._qp_run(k.q, self._l, self._u, warm)
+        status, iterations, run_time, cost, z = self._qp_run(k.q, self._l, self._u, self._warm_start(k))
         k.z[:] = z
         k.c_finish(k.table)  # _osqp's extraction, _result's finiteness, the offset and the guard
         block = k.block.copy()
@@ -387,16 +382,22 @@ class MpcController:
         """One QP solve on the tick's vectors (warm-started as the last tick left it): (status, iterations, run
         time, cost, the first input u_s scaled, the largest slack)."""
         qp = self.qp
-        warm = None
-        if self._warm_zero:
-            warm = np.zeros(qp.n_vars)
-        elif self._warm_xr is not None:
-            warm = self._z_map.dot(self._warm_xr)  # the last shortcut tick's solution
-        status, iterations, run_time, cost, z = self._qp_run(q, lo, hi, warm)
+        status, iterations, run_time, cost, z = self._qp_run(q, lo, hi, self._warm_start())
         u_s = z[qp.u_first] + part[self._u_part]
         slack = z[qp.slack]
         slack_max = float(slack.max()) if slack.size else 0.0  # NaN if OSQP returned NaN
         return status, iterations, run_time, cost, u_s, slack_max
+
+    def _warm_start(self, k: MpcKernel | None = None) -> np.ndarray | None:
+        """The OSQP tick's warm start: hover after a reset, the last shortcut tick's solution after one (z_map @ xr;
+        the compiled tick ``k`` computed it as ``k.warm_z`` when xr is its own), else None (OSQP's own iterate)."""
+        if self._warm_zero:
+            return np.zeros(self.qp.n_vars)
+        if self._warm_xr is None:
+            return None
+        if k is not None and self._warm_xr is k.warm:
+            return k.warm_z
+        return self._z_map.dot(self._warm_xr)
 
     def _qp_run(self, q, lo, hi, warm) -> tuple[str, int, float, float, np.ndarray]:
         """The QP solver on the tick's vectors, warm-started from ``warm`` (None: its own last iterate): (status,

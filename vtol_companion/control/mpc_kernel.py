@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from vtol_companion.control.estimator_kernel import C_GEMV
+from vtol_companion.control.estimator_kernel import C_GEMV, c_defines
 
 LIBRARY_KIND = "mpc-kernels"  # native.cache_dir(kind)
 CHECK_TICKS = 120
@@ -212,13 +212,10 @@ void mpc_finish(Table V) {
 
 def c_source() -> str:
     """The kernel's C source: the index tables' #defines, then the body."""
-    defines = [f"#define I_{name} {i}" for i, name in enumerate(_INTS)]
-    defines += [f"#define D_{name} {i}" for i, name in enumerate(_DBLS)]
-    defines += [f"#define V_{name} {i}" for i, name in enumerate(_PTRS)]
-    defines += [f"#define IN_{name} {i}" for i, name in enumerate(_IN)]
-    defines += [f"#define OUT_{name} {i}" for i, name in enumerate(_OUT)]
+    tables = (("I", _INTS), ("D", _DBLS), ("V", _PTRS), ("IN", _IN), ("OUT", _OUT))
+    defines = [line for prefix, names in tables for line in c_defines(prefix, names)]
     defines.append(f"#define OUT_U {len(_OUT)}")
-    defines += [f"#define ST_{name} {i}" for i, name in enumerate(_ST)]
+    defines += c_defines("ST", _ST)
     defines += [f"#define CODE_OSQP {OSQP}", f"#define CODE_SHORTCUT {SHORTCUT}", f"#define CODE_NONFINITE {NONFINITE}"]
     return "/* vtol_companion.control.mpc_kernel: generated, do not edit */\n" + "\n".join(defines) + _C_BODY
 

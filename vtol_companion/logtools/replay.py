@@ -175,13 +175,10 @@ def _recorded_estimate(log: LogReader, controller: Any) -> Any:
     that flew (the log's metadata says which; a log from before a compiled one existed: numpy's). The compiled
     one where this machine has it, else numpy's."""
     meta = log.metadata.get(METADATA_NAME, {})
-    if controller.estimator_kernel == "auto":
-        flown = meta.get("estimator_kernel", "numpy")
-        controller = replace(controller, estimator_kernel="auto" if flown == "c" else "numpy")
-    # the compiled MPC tick likewise (metadata mpc_kernel; a log without it: numpy's, the only one there was)
-    if controller.mpc_kernel == "auto":
-        flown = meta.get("mpc_kernel", "numpy")
-        controller = replace(controller, mpc_kernel="auto" if flown == "c" else "numpy")
+    for key in ("estimator_kernel", "mpc_kernel"):  # (the metadata keys are the config's)
+        if getattr(controller, key) == "auto":
+            flown = meta.get(key, "numpy")
+            controller = replace(controller, **{key: "auto" if flown == "c" else "numpy"})
     return controller
 
 
